@@ -1,0 +1,23 @@
+// FiLM affine with per-channel parameters: y = x·(1 + γ) + β (post-attention placement).
+//#include grid
+
+struct Params {
+    count: u32,
+    cols: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> gamma: array<f32>;
+@group(0) @binding(3) var<storage, read> beta: array<f32>;
+@group(0) @binding(4) var<storage, read_write> y: array<f32>;
+
+@compute @workgroup_size(256, 1, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_index) li: u32) {
+    let e = flat_group(wid, nwg) * 256u + li;
+    if (e < p.count) {
+        let c = e % p.cols;
+        y[e] = fma(x[e], 1.0 + gamma[c], beta[c]);
+    }
+}

@@ -1,0 +1,43 @@
+// Llama RMSNorm over each row: y = x / sqrt(mean(x²) + eps) · w.
+//#include grid
+
+struct Params {
+    rows: u32,
+    cols: u32,
+    eps: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> weight: array<f32>;
+@group(0) @binding(3) var<storage, read_write> y: array<f32>;
+
+const WG: u32 = 256u;
+var<workgroup> red: array<f32, WG>;
+
+@compute @workgroup_size(WG, 1, 1)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_index) li: u32) {
+    let row = flat_group(wid, nwg);
+    if (row >= p.rows) {
+        return;   // uniform across the workgroup
+    }
+    let base = row * p.cols;
+    var q = 0.0;
+    for (var c = li; c < p.cols; c += WG) {
+        let v = x[base + c];
+        q = fma(v, v, q);
+    }
+    red[li] = q;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (li < s) {
+            red[li] += red[li + s];
+        }
+        workgroupBarrier();
+    }
+    let inv = inverseSqrt(red[0] / f32(p.cols) + p.eps);
+    for (var c = li; c < p.cols; c += WG) {
+        y[base + c] = x[base + c] * inv * weight[c];
+    }
+}

@@ -1,0 +1,212 @@
+//! The CPU reference backend. Matrix products go through faer; everything else is plain Rust
+//! written to be obviously the math in `model.md`. Each `pub fn` here has a GPU twin of the same
+//! name in `crate::gpu::kernels` and a WGSL file in `shaders/`.
+
+mod attention;
+mod linear;
+mod norm;
+mod pointwise;
+mod tokens;
+
+pub use attention::{attention, check_attention_shapes, check_rope_shapes, rope};
+pub use linear::{linear, lora_linear, patch_embed};
+pub use norm::{layernorm, layernorm_film, rmsnorm};
+pub use pointwise::{activation, film, residual, silu_mul};
+pub use tokens::{concat_channels, concat_tokens, gather_rows, mean_tokens, slice_tokens};
+
+use crate::dtype::DType;
+use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
+use anyhow::{ensure, Result};
+
+/// A row-major f32 matrix on the host.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CpuTensor {
+    pub rows: usize,
+    pub cols: usize,
+    pub data: Vec<f32>,
+}
+
+impl CpuTensor {
+    pub fn new(data: Vec<f32>, rows: usize, cols: usize) -> Result<Self> {
+        ensure!(
+            data.len() == rows * cols,
+            "tensor [{rows}, {cols}] needs {} values, got {}",
+            rows * cols,
+            data.len()
+        );
+        Ok(CpuTensor { rows, cols, data })
+    }
+
+    pub fn zeros(rows: usize, cols: usize) -> Self {
+        CpuTensor { rows, cols, data: vec![0.0; rows * cols] }
+    }
+
+    pub fn row(&self, r: usize) -> &[f32] {
+        &self.data[r * self.cols..(r + 1) * self.cols]
+    }
+}
+
+/// A weight matrix in its stored dtype. Kept packed (a 7B model in bf16 would not fit in host
+/// memory widened to f32); kernels widen a block of rows at a time.
+#[derive(Clone, Debug)]
+pub struct CpuWeight {
+    pub dtype: DType,
+    pub rows: usize,
+    pub cols: usize,
+    pub bytes: Vec<u8>,
+}
+
+impl CpuWeight {
+    /// Rows `[r0, r0 + n)` widened to f32, row-major.
+    pub fn rows_f32(&self, r0: usize, n: usize) -> Vec<f32> {
+        let es = self.dtype.size_bytes();
+        let start = r0 * self.cols * es;
+        self.dtype.decode(&self.bytes[start..start + n * self.cols * es])
+    }
+}
+
+/// The CPU backend: eager, every call computes at once.
+#[derive(Default)]
+pub struct CpuOps;
+
+impl CpuOps {
+    pub fn new() -> Self {
+        CpuOps
+    }
+}
+
+impl Ops for CpuOps {
+    type Tensor = CpuTensor;
+    type Weight = CpuWeight;
+
+    fn describe(&self) -> String {
+        format!("cpu: faer ({} threads)", rayon_threads())
+    }
+
+    fn upload(&self, data: &[f32], rows: usize, cols: usize) -> Result<CpuTensor> {
+        CpuTensor::new(data.to_vec(), rows, cols)
+    }
+
+    fn download(&self, t: &CpuTensor) -> Result<Vec<f32>> {
+        Ok(t.data.clone())
+    }
+
+    fn shape(&self, t: &CpuTensor) -> (usize, usize) {
+        (t.rows, t.cols)
+    }
+
+    fn upload_weight(&self, w: &HostWeight<'_>) -> Result<CpuWeight> {
+        Ok(CpuWeight { dtype: w.dtype, rows: w.rows, cols: w.cols, bytes: w.bytes.to_vec() })
+    }
+
+    fn weight_shape(&self, w: &CpuWeight) -> (usize, usize) {
+        (w.rows, w.cols)
+    }
+
+    fn linear(&self, x: &CpuTensor, w: &CpuWeight, b: Option<&CpuTensor>, act: Act) -> Result<CpuTensor> {
+        linear(x, w, b, act)
+    }
+
+    fn lora_linear(
+        &self,
+        x: &CpuTensor,
+        w: &CpuWeight,
+        b: Option<&CpuTensor>,
+        a: &CpuWeight,
+        bm: &CpuWeight,
+        scale: f32,
+    ) -> Result<CpuTensor> {
+        lora_linear(x, w, b, a, bm, scale)
+    }
+
+    fn patch_embed(
+        &self,
+        img: &CpuTensor,
+        height: usize,
+        width: usize,
+        patch: usize,
+        w: &CpuWeight,
+        b: &CpuTensor,
+    ) -> Result<CpuTensor> {
+        patch_embed(img, height, width, patch, w, b)
+    }
+
+    fn layernorm(&self, x: &CpuTensor, w: &CpuTensor, b: &CpuTensor, eps: f32) -> Result<CpuTensor> {
+        layernorm(x, w, b, eps)
+    }
+
+    fn layernorm_film(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: &CpuTensor,
+        g: &CpuTensor,
+        be: &CpuTensor,
+        eps: f32,
+    ) -> Result<CpuTensor> {
+        layernorm_film(x, w, b, g, be, eps)
+    }
+
+    fn rmsnorm(&self, x: &CpuTensor, w: &CpuTensor, eps: f32) -> Result<CpuTensor> {
+        rmsnorm(x, w, eps)
+    }
+
+    fn attention(&self, q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, p: &AttnParams) -> Result<CpuTensor> {
+        attention(q, k, v, p)
+    }
+
+    fn rope(&self, x: &CpuTensor, p: &RopeParams) -> Result<CpuTensor> {
+        rope(x, p)
+    }
+
+    fn activation(&self, x: &CpuTensor, act: Act) -> Result<CpuTensor> {
+        activation(x, act)
+    }
+
+    fn silu_mul(&self, g: &CpuTensor, u: &CpuTensor) -> Result<CpuTensor> {
+        silu_mul(g, u)
+    }
+
+    fn residual(&self, x: &CpuTensor, y: &CpuTensor, s: Option<&CpuTensor>) -> Result<CpuTensor> {
+        residual(x, y, s)
+    }
+
+    fn film(&self, x: &CpuTensor, g: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
+        film(x, g, b)
+    }
+
+    fn mean_tokens(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        mean_tokens(x)
+    }
+
+    fn concat_tokens(&self, parts: &[&CpuTensor]) -> Result<CpuTensor> {
+        concat_tokens(parts)
+    }
+
+    fn concat_channels(&self, parts: &[&CpuTensor]) -> Result<CpuTensor> {
+        concat_channels(parts)
+    }
+
+    fn slice_tokens(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor> {
+        slice_tokens(x, start, len)
+    }
+
+    fn gather_rows(&self, table: &CpuWeight, ids: &[u32]) -> Result<CpuTensor> {
+        gather_rows(table, ids)
+    }
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+/// Check that a per-channel vector matches `cols`.
+pub(crate) fn check_vec(name: &str, v: &CpuTensor, cols: usize) -> Result<()> {
+    ensure!(
+        v.rows == 1 && v.cols == cols,
+        "{name}: expected [1, {cols}], got [{}, {}]",
+        v.rows,
+        v.cols
+    );
+    Ok(())
+}

@@ -1,0 +1,100 @@
+use crate::cpu::{check_attention_shapes, check_rope_shapes};
+use crate::gpu::{grid, GpuOps, GpuTensor};
+use crate::ops::{rope_table, AttnParams, RopeParams};
+use anyhow::Result;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AttnKernelParams {
+    lq: u32,
+    lk: u32,
+    num_heads: u32,
+    group: u32,
+    q_stride: u32,
+    k_stride: u32,
+    v_stride: u32,
+    q_col: u32,
+    k_col: u32,
+    v_col: u32,
+    causal: u32,
+    causal_offset: u32,
+    scale: f32,
+}
+
+/// Queries per workgroup in `attention.wgsl`.
+const BQ: usize = 32;
+
+pub fn attention(ops: &GpuOps, q: &GpuTensor, k: &GpuTensor, v: &GpuTensor, p: &AttnParams) -> Result<GpuTensor> {
+    check_attention_shapes((q.rows, q.cols), (k.rows, k.cols), (v.rows, v.cols), p)?;
+    let out = ops.alloc(q.rows, p.num_heads * p.head_dim)?;
+    let params = AttnKernelParams {
+        lq: q.rows as u32,
+        lk: k.rows as u32,
+        num_heads: p.num_heads as u32,
+        group: (p.num_heads / p.num_kv_heads) as u32,
+        q_stride: q.cols as u32,
+        k_stride: k.cols as u32,
+        v_stride: v.cols as u32,
+        q_col: p.q_col as u32,
+        k_col: p.k_col as u32,
+        v_col: p.v_col as u32,
+        causal: p.causal as u32,
+        causal_offset: (k.rows - q.rows.min(k.rows)) as u32,
+        scale: p.scale,
+    };
+    let defines = [("HD", p.head_dim.to_string())];
+    ops.dispatch(
+        "attention",
+        &defines,
+        bytemuck::bytes_of(&params),
+        &[q.read(), k.read(), v.read(), out.write()],
+        [q.rows.div_ceil(BQ) as u32, p.num_heads as u32, 1],
+    )?;
+    Ok(out)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct RopeKernelParams {
+    rows: u32,
+    cols: u32,
+    num_heads: u32,
+    head_dim: u32,
+    pos_offset: u32,
+}
+
+pub fn rope(ops: &GpuOps, x: &GpuTensor, p: &RopeParams) -> Result<GpuTensor> {
+    check_rope_shapes((x.rows, x.cols), p)?;
+    let needed = p.pos_offset + x.rows;
+    // The cos/sin table is uploaded once per (theta, head dim) and regrown only when a longer
+    // sequence arrives, so steady-state steps upload nothing.
+    let key = (p.theta.to_bits(), p.head_dim);
+    let have = ops.rope_tables.borrow().get(&key).map(|e| e.2).unwrap_or(0);
+    if have < needed {
+        let positions = needed.next_power_of_two().max(1024);
+        let (cos, sin) = rope_table(p.theta, p.head_dim, positions);
+        let half = p.head_dim / 2;
+        let c = ops.upload_bytes(bytemuck::cast_slice(&cos), positions, half)?;
+        let s = ops.upload_bytes(bytemuck::cast_slice(&sin), positions, half)?;
+        ops.rope_tables.borrow_mut().insert(key, (c, s, positions));
+    }
+    let tables = ops.rope_tables.borrow();
+    let (cos, sin, _) = &tables[&key];
+    let y = ops.alloc(x.rows, x.cols)?;
+    let params = RopeKernelParams {
+        rows: x.rows as u32,
+        cols: x.cols as u32,
+        num_heads: p.num_heads as u32,
+        head_dim: p.head_dim as u32,
+        pos_offset: p.pos_offset as u32,
+    };
+    let count = x.rows * p.num_heads * p.head_dim / 2;
+    ops.dispatch(
+        "rope",
+        &[],
+        bytemuck::bytes_of(&params),
+        &[x.read(), cos.read(), sin.read(), y.write()],
+        grid(count.div_ceil(256) as u64),
+    )?;
+    Ok(y)
+}

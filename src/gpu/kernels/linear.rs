@@ -1,0 +1,193 @@
+use super::{check_vec, u32_of, weight_defines};
+use crate::gpu::{grid, GpuOps, GpuTensor, GpuWeight};
+use crate::ops::Act;
+use anyhow::{ensure, Result};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LinearParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    n_total: u32,
+    n_offset: u32,
+    act: u32,
+    has_bias: u32,
+    lora_rank: u32,
+    lora_scale: f32,
+}
+
+/// Rows of X up to which the matrix-vector kernel is used (its accumulator array size).
+pub const MATVEC_MAX_M: usize = 8;
+
+/// Tile shape of the register-blocked kernel: (TM, TN, WG_X, WG_Y, BK).
+const TILE: (u32, u32, u32, u32, u32) = (4, 4, 16, 16, 16);
+
+struct Lora<'a> {
+    t: &'a GpuTensor,
+    b: &'a GpuWeight,
+    scale: f32,
+}
+
+fn linear_impl(
+    ops: &GpuOps,
+    x: &GpuTensor,
+    w: &GpuWeight,
+    bias: Option<&GpuTensor>,
+    act: Act,
+    lora: Option<Lora<'_>>,
+) -> Result<GpuTensor> {
+    ensure!(
+        x.cols == w.cols,
+        "linear: x is [{}, {}] but W is [{}, {}]",
+        x.rows,
+        x.cols,
+        w.rows,
+        w.cols
+    );
+    if let Some(b) = bias {
+        check_vec("linear bias", b, w.rows)?;
+    }
+    let (m, k, n_total) = (x.rows, x.cols, w.rows);
+    u32_of(m * k, "linear input elements")?;
+    u32_of(m * n_total, "linear output elements")?;
+    let y = ops.alloc(m, n_total)?;
+    let matvec = m <= MATVEC_MAX_M;
+    let mut defines = weight_defines(ops, w.dtype);
+    defines.push(("LORA", if lora.is_some() { "1" } else { "0" }.into()));
+    let (tm, tn, wx, wy, bk) = TILE;
+    if matvec {
+        defines.push(("SUBGROUPS", if ops.has(wgpu::Features::SUBGROUP) { "1" } else { "0" }.into()));
+    } else {
+        for (name, v) in [("TM", tm), ("TN", tn), ("WG_X", wx), ("WG_Y", wy), ("BK", bk)] {
+            defines.push((name, v.to_string()));
+        }
+    }
+    let kernel = if matvec { "linear_matvec" } else { "linear" };
+    for chunk in &w.chunks {
+        let params = LinearParams {
+            m: m as u32,
+            n: chunk.rows as u32,
+            k: k as u32,
+            n_total: n_total as u32,
+            n_offset: chunk.row0 as u32,
+            act: act.code(),
+            has_bias: bias.is_some() as u32,
+            lora_rank: lora.as_ref().map_or(0, |l| l.t.cols as u32),
+            lora_scale: lora.as_ref().map_or(0.0, |l| l.scale),
+        };
+        let mut binds = vec![
+            x.read(),
+            chunk.read(),
+            bias.map_or_else(|| ops.dummy(), |b| b.read()),
+            y.write(),
+        ];
+        if let Some(l) = &lora {
+            binds.push(l.t.read());
+            binds.push(l.b.chunks[0].read());
+        }
+        let groups = if matvec {
+            grid(chunk.rows as u64)
+        } else {
+            [
+                (chunk.rows as u32).div_ceil(tn * wx),
+                (m as u32).div_ceil(tm * wy),
+                1,
+            ]
+        };
+        ops.dispatch(kernel, &defines, bytemuck::bytes_of(&params), &binds, groups)?;
+    }
+    Ok(y)
+}
+
+pub fn linear(ops: &GpuOps, x: &GpuTensor, w: &GpuWeight, b: Option<&GpuTensor>, act: Act) -> Result<GpuTensor> {
+    linear_impl(ops, x, w, b, act, None)
+}
+
+/// LoRA fused into the base product's epilogue: `T = x·Aᵀ` first (a small product), then one
+/// pass over W that adds `s·T·Bᵀ` per output.
+pub fn lora_linear(
+    ops: &GpuOps,
+    x: &GpuTensor,
+    w: &GpuWeight,
+    b: Option<&GpuTensor>,
+    a: &GpuWeight,
+    bm: &GpuWeight,
+    scale: f32,
+) -> Result<GpuTensor> {
+    let r = a.rows;
+    ensure!(r > 0 && r <= 64, "lora_linear: rank {r} outside 1..=64");
+    ensure!(a.cols == x.cols, "lora_linear: A is [{}, {}], x has {} columns", a.rows, a.cols, x.cols);
+    ensure!(
+        bm.rows == w.rows && bm.cols == r,
+        "lora_linear: B is [{}, {}], expected [{}, {r}]",
+        bm.rows,
+        bm.cols,
+        w.rows
+    );
+    ensure!(bm.dtype == w.dtype, "lora_linear: B is {} but W is {}", bm.dtype, w.dtype);
+    ensure!(bm.chunks.len() == 1, "lora_linear: B must fit one binding");
+    let t = linear_impl(ops, x, a, None, Act::None, None)?;
+    linear_impl(ops, x, w, b, Act::None, Some(Lora { t: &t, b: bm, scale }))
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PatchParams {
+    channels: u32,
+    height: u32,
+    width: u32,
+    patch_size: u32,
+    grid_w: u32,
+    row_len: u32,
+    total: u32,
+}
+
+/// Patch gather (`patch_embed.wgsl`) followed by `linear` with the bias.
+pub fn patch_embed(
+    ops: &GpuOps,
+    img: &GpuTensor,
+    height: usize,
+    width: usize,
+    patch: usize,
+    w: &GpuWeight,
+    b: &GpuTensor,
+) -> Result<GpuTensor> {
+    let c = img.rows;
+    ensure!(
+        img.cols == height * width,
+        "patch_embed: image has {} pixels per channel, expected {height}×{width}",
+        img.cols
+    );
+    ensure!(
+        patch > 0 && height % patch == 0 && width % patch == 0,
+        "patch_embed: {height}×{width} is not a multiple of patch {patch}"
+    );
+    let row_len = c * patch * patch;
+    ensure!(
+        w.cols == row_len,
+        "patch_embed: W is [{}, {}] but {c} channels × {patch}² = {row_len}",
+        w.rows,
+        w.cols
+    );
+    let (gh, gw) = (height / patch, width / patch);
+    let cols = ops.alloc(gh * gw, row_len)?;
+    let total = gh * gw * row_len;
+    let params = PatchParams {
+        channels: c as u32,
+        height: height as u32,
+        width: width as u32,
+        patch_size: patch as u32,
+        grid_w: gw as u32,
+        row_len: row_len as u32,
+        total: u32_of(total, "patch_embed elements")?,
+    };
+    ops.dispatch(
+        "patch_embed",
+        &[],
+        bytemuck::bytes_of(&params),
+        &[img.read(), cols.write()],
+        grid(total.div_ceil(256) as u64),
+    )?;
+    linear(ops, &cols, w, Some(b), Act::None)
+}

@@ -1,0 +1,183 @@
+//! Thin wrappers, one per WGSL kernel: check shapes, fill the kernel's params, bind, dispatch.
+//! Each function has a CPU twin of the same name in `crate::cpu`.
+
+mod attention;
+mod linear;
+mod norm;
+mod pointwise;
+mod tokens;
+
+use super::{GpuOps, GpuTensor, GpuWeight};
+use crate::dtype::DType;
+use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
+use anyhow::{ensure, Result};
+
+/// Defines that pick a weight dtype's decode path in `shaders/common/weights.wgsl`.
+pub(crate) fn weight_defines(ops: &GpuOps, dtype: DType) -> Vec<(&'static str, String)> {
+    let flag = |b: bool| if b { "1".to_string() } else { "0".to_string() };
+    vec![
+        ("W_F32", flag(dtype == DType::F32)),
+        ("W_F16", flag(dtype == DType::F16)),
+        ("W_BF16", flag(dtype == DType::BF16)),
+        ("NATIVE_F16", flag(dtype == DType::F16 && ops.has(wgpu::Features::SHADER_F16))),
+    ]
+}
+
+pub(crate) fn check_vec(name: &str, v: &GpuTensor, cols: usize) -> Result<()> {
+    ensure!(
+        v.rows == 1 && v.cols == cols,
+        "{name}: expected [1, {cols}], got [{}, {}]",
+        v.rows,
+        v.cols
+    );
+    Ok(())
+}
+
+pub(crate) fn same_shape(op: &str, a: &GpuTensor, b: &GpuTensor) -> Result<()> {
+    ensure!(
+        a.rows == b.rows && a.cols == b.cols,
+        "{op}: shapes [{}, {}] and [{}, {}] differ",
+        a.rows,
+        a.cols,
+        b.rows,
+        b.cols
+    );
+    Ok(())
+}
+
+pub(crate) fn u32_of(v: usize, what: &str) -> Result<u32> {
+    u32::try_from(v).map_err(|_| anyhow::anyhow!("{what} = {v} does not fit the kernels' 32-bit indices"))
+}
+
+impl Ops for GpuOps {
+    type Tensor = GpuTensor;
+    type Weight = GpuWeight;
+
+    fn describe(&self) -> String {
+        let i = self.info();
+        format!("gpu: {} ({:?})", i.name, i.backend)
+    }
+
+    fn upload(&self, data: &[f32], rows: usize, cols: usize) -> Result<GpuTensor> {
+        ensure!(
+            data.len() == rows * cols,
+            "tensor [{rows}, {cols}] needs {} values, got {}",
+            rows * cols,
+            data.len()
+        );
+        self.upload_bytes(bytemuck::cast_slice(data), rows, cols)
+    }
+
+    fn download(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        let bytes = self.read_buffer(&t.buf.buffer, t.buf.offset, t.buf.bytes)?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    fn shape(&self, t: &GpuTensor) -> (usize, usize) {
+        (t.rows, t.cols)
+    }
+
+    fn upload_weight(&self, w: &HostWeight<'_>) -> Result<GpuWeight> {
+        self.upload_weight_impl(w)
+    }
+
+    fn weight_shape(&self, w: &GpuWeight) -> (usize, usize) {
+        (w.rows, w.cols)
+    }
+
+    fn check_output(&self, t: &GpuTensor) -> Result<()> {
+        self.check_guards(t)
+    }
+
+    fn linear(&self, x: &GpuTensor, w: &GpuWeight, b: Option<&GpuTensor>, act: Act) -> Result<GpuTensor> {
+        linear::linear(self, x, w, b, act)
+    }
+
+    fn lora_linear(
+        &self,
+        x: &GpuTensor,
+        w: &GpuWeight,
+        b: Option<&GpuTensor>,
+        a: &GpuWeight,
+        bm: &GpuWeight,
+        scale: f32,
+    ) -> Result<GpuTensor> {
+        linear::lora_linear(self, x, w, b, a, bm, scale)
+    }
+
+    fn patch_embed(
+        &self,
+        img: &GpuTensor,
+        height: usize,
+        width: usize,
+        patch: usize,
+        w: &GpuWeight,
+        b: &GpuTensor,
+    ) -> Result<GpuTensor> {
+        linear::patch_embed(self, img, height, width, patch, w, b)
+    }
+
+    fn layernorm(&self, x: &GpuTensor, w: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+        norm::layernorm(self, x, w, b, None, eps)
+    }
+
+    fn layernorm_film(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: &GpuTensor,
+        g: &GpuTensor,
+        be: &GpuTensor,
+        eps: f32,
+    ) -> Result<GpuTensor> {
+        norm::layernorm(self, x, w, b, Some((g, be)), eps)
+    }
+
+    fn rmsnorm(&self, x: &GpuTensor, w: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+        norm::rmsnorm(self, x, w, eps)
+    }
+
+    fn attention(&self, q: &GpuTensor, k: &GpuTensor, v: &GpuTensor, p: &AttnParams) -> Result<GpuTensor> {
+        attention::attention(self, q, k, v, p)
+    }
+
+    fn rope(&self, x: &GpuTensor, p: &RopeParams) -> Result<GpuTensor> {
+        attention::rope(self, x, p)
+    }
+
+    fn activation(&self, x: &GpuTensor, act: Act) -> Result<GpuTensor> {
+        pointwise::activation(self, x, act)
+    }
+
+    fn silu_mul(&self, g: &GpuTensor, u: &GpuTensor) -> Result<GpuTensor> {
+        pointwise::silu_mul(self, g, u)
+    }
+
+    fn residual(&self, x: &GpuTensor, y: &GpuTensor, s: Option<&GpuTensor>) -> Result<GpuTensor> {
+        pointwise::residual(self, x, y, s)
+    }
+
+    fn film(&self, x: &GpuTensor, g: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
+        pointwise::film(self, x, g, b)
+    }
+
+    fn mean_tokens(&self, x: &GpuTensor) -> Result<GpuTensor> {
+        tokens::mean_tokens(self, x)
+    }
+
+    fn concat_tokens(&self, parts: &[&GpuTensor]) -> Result<GpuTensor> {
+        tokens::concat_tokens(self, parts)
+    }
+
+    fn concat_channels(&self, parts: &[&GpuTensor]) -> Result<GpuTensor> {
+        tokens::concat_channels(self, parts)
+    }
+
+    fn slice_tokens(&self, x: &GpuTensor, start: usize, len: usize) -> Result<GpuTensor> {
+        tokens::slice_tokens(self, x, start, len)
+    }
+
+    fn gather_rows(&self, table: &GpuWeight, ids: &[u32]) -> Result<GpuTensor> {
+        tokens::gather_rows(self, table, ids)
+    }
+}

@@ -1,0 +1,52 @@
+use super::{check_vec, u32_of};
+use crate::gpu::{grid, GpuOps, GpuTensor};
+use anyhow::Result;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct NormParams {
+    rows: u32,
+    cols: u32,
+    eps: f32,
+}
+
+/// LayerNorm, with TacFiLM's `(1 + γ)`, `β` fused in when `film` is given.
+pub fn layernorm(
+    ops: &GpuOps,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: &GpuTensor,
+    film: Option<(&GpuTensor, &GpuTensor)>,
+    eps: f32,
+) -> Result<GpuTensor> {
+    check_vec("layernorm weight", w, x.cols)?;
+    check_vec("layernorm bias", b, x.cols)?;
+    if let Some((g, be)) = film {
+        check_vec("film gamma", g, x.cols)?;
+        check_vec("film beta", be, x.cols)?;
+    }
+    let y = ops.alloc(x.rows, x.cols)?;
+    let params = NormParams { rows: u32_of(x.rows, "rows")?, cols: u32_of(x.cols, "cols")?, eps };
+    let mut binds = vec![x.read(), w.read(), b.read(), y.write()];
+    if let Some((g, be)) = film {
+        binds.push(g.read());
+        binds.push(be.read());
+    }
+    let defines = [("FILM", if film.is_some() { "1" } else { "0" }.to_string())];
+    ops.dispatch("layernorm", &defines, bytemuck::bytes_of(&params), &binds, grid(x.rows as u64))?;
+    Ok(y)
+}
+
+pub fn rmsnorm(ops: &GpuOps, x: &GpuTensor, w: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+    check_vec("rmsnorm weight", w, x.cols)?;
+    let y = ops.alloc(x.rows, x.cols)?;
+    let params = NormParams { rows: u32_of(x.rows, "rows")?, cols: u32_of(x.cols, "cols")?, eps };
+    ops.dispatch(
+        "rmsnorm",
+        &[],
+        bytemuck::bytes_of(&params),
+        &[x.read(), w.read(), y.write()],
+        grid(x.rows as u64),
+    )?;
+    Ok(y)
+}

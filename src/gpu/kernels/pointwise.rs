@@ -1,0 +1,81 @@
+use super::{check_vec, same_shape, u32_of};
+use crate::gpu::{grid, GpuOps, GpuTensor};
+use crate::ops::Act;
+use anyhow::Result;
+
+fn groups(count: usize) -> [u32; 3] {
+    grid(count.div_ceil(256) as u64)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ActParams {
+    count: u32,
+    act: u32,
+}
+
+pub fn activation(ops: &GpuOps, x: &GpuTensor, act: Act) -> Result<GpuTensor> {
+    let count = x.rows * x.cols;
+    let y = ops.alloc(x.rows, x.cols)?;
+    let p = ActParams { count: u32_of(count, "elements")?, act: act.code() };
+    ops.dispatch("activation", &[], bytemuck::bytes_of(&p), &[x.read(), y.write()], groups(count))?;
+    Ok(y)
+}
+
+pub fn silu_mul(ops: &GpuOps, gate: &GpuTensor, up: &GpuTensor) -> Result<GpuTensor> {
+    same_shape("silu_mul", gate, up)?;
+    let count = gate.rows * gate.cols;
+    let y = ops.alloc(gate.rows, gate.cols)?;
+    let p = [u32_of(count, "elements")?];
+    ops.dispatch(
+        "silu_mul",
+        &[],
+        bytemuck::cast_slice(&p),
+        &[gate.read(), up.read(), y.write()],
+        groups(count),
+    )?;
+    Ok(y)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ChannelParams {
+    count: u32,
+    cols: u32,
+    has_scale: u32,
+}
+
+pub fn residual(ops: &GpuOps, x: &GpuTensor, y: &GpuTensor, scale: Option<&GpuTensor>) -> Result<GpuTensor> {
+    same_shape("residual", x, y)?;
+    if let Some(s) = scale {
+        check_vec("residual scale", s, x.cols)?;
+    }
+    let count = x.rows * x.cols;
+    let out = ops.alloc(x.rows, x.cols)?;
+    let p = ChannelParams { count: u32_of(count, "elements")?, cols: x.cols as u32, has_scale: scale.is_some() as u32 };
+    let s = scale.map_or_else(|| ops.dummy(), |s| s.read());
+    ops.dispatch(
+        "residual",
+        &[],
+        bytemuck::bytes_of(&p),
+        &[x.read(), y.read(), s, out.write()],
+        groups(count),
+    )?;
+    Ok(out)
+}
+
+pub fn film(ops: &GpuOps, x: &GpuTensor, gamma: &GpuTensor, beta: &GpuTensor) -> Result<GpuTensor> {
+    check_vec("film gamma", gamma, x.cols)?;
+    check_vec("film beta", beta, x.cols)?;
+    let count = x.rows * x.cols;
+    let y = ops.alloc(x.rows, x.cols)?;
+    let p = [u32_of(count, "elements")?, x.cols as u32];
+    ops.dispatch(
+        "film",
+        &[],
+        bytemuck::cast_slice(&p),
+        &[x.read(), gamma.read(), beta.read(), y.write()],
+        groups(count),
+    )?;
+    Ok(y)
+}

@@ -1,0 +1,128 @@
+use super::{u32_of, weight_defines};
+use crate::gpu::{grid, GpuOps, GpuTensor, GpuWeight};
+use anyhow::{bail, ensure, Result};
+
+pub fn mean_tokens(ops: &GpuOps, x: &GpuTensor) -> Result<GpuTensor> {
+    let y = ops.alloc(1, x.cols)?;
+    let p = [u32_of(x.rows, "rows")?, u32_of(x.cols, "cols")?];
+    ops.dispatch(
+        "mean_tokens",
+        &[],
+        bytemuck::cast_slice(&p),
+        &[x.read(), y.write()],
+        grid(x.cols.div_ceil(256) as u64),
+    )?;
+    Ok(y)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CopyParams {
+    rows: u32,
+    cols: u32,
+    src_stride: u32,
+    src_row0: u32,
+    src_col0: u32,
+    dst_stride: u32,
+    dst_row0: u32,
+    dst_col0: u32,
+}
+
+/// `dst[dst_row0.., dst_col0..] = src[src_row0.., src_col0..]` over a rows×cols block.
+fn copy_block(
+    ops: &GpuOps,
+    src: &GpuTensor,
+    (src_row0, src_col0): (usize, usize),
+    dst: &GpuTensor,
+    (dst_row0, dst_col0): (usize, usize),
+    (rows, cols): (usize, usize),
+) -> Result<()> {
+    let count = rows * cols;
+    let p = CopyParams {
+        rows: rows as u32,
+        cols: cols as u32,
+        src_stride: src.cols as u32,
+        src_row0: src_row0 as u32,
+        src_col0: src_col0 as u32,
+        dst_stride: dst.cols as u32,
+        dst_row0: dst_row0 as u32,
+        dst_col0: dst_col0 as u32,
+    };
+    u32_of(count, "copied elements")?;
+    ops.dispatch(
+        "copy_block",
+        &[],
+        bytemuck::bytes_of(&p),
+        &[src.read(), dst.write()],
+        grid(count.div_ceil(256) as u64),
+    )
+}
+
+pub fn concat_tokens(ops: &GpuOps, parts: &[&GpuTensor]) -> Result<GpuTensor> {
+    ensure!(!parts.is_empty(), "concat_tokens: nothing to concatenate");
+    let cols = parts[0].cols;
+    for p in parts {
+        ensure!(p.cols == cols, "concat_tokens: {} columns vs {cols}", p.cols);
+    }
+    let rows = parts.iter().map(|p| p.rows).sum();
+    let out = ops.alloc(rows, cols)?;
+    let mut r0 = 0;
+    for p in parts {
+        copy_block(ops, p, (0, 0), &out, (r0, 0), (p.rows, cols))?;
+        r0 += p.rows;
+    }
+    Ok(out)
+}
+
+pub fn concat_channels(ops: &GpuOps, parts: &[&GpuTensor]) -> Result<GpuTensor> {
+    ensure!(!parts.is_empty(), "concat_channels: nothing to concatenate");
+    let rows = parts[0].rows;
+    for p in parts {
+        ensure!(p.rows == rows, "concat_channels: {} rows vs {rows}", p.rows);
+    }
+    let cols = parts.iter().map(|p| p.cols).sum();
+    let out = ops.alloc(rows, cols)?;
+    let mut c0 = 0;
+    for p in parts {
+        copy_block(ops, p, (0, 0), &out, (0, c0), (rows, p.cols))?;
+        c0 += p.cols;
+    }
+    Ok(out)
+}
+
+pub fn slice_tokens(ops: &GpuOps, x: &GpuTensor, start: usize, len: usize) -> Result<GpuTensor> {
+    ensure!(
+        start + len <= x.rows,
+        "slice_tokens: rows [{start}, {}) outside [0, {})",
+        start + len,
+        x.rows
+    );
+    let out = ops.alloc(len, x.cols)?;
+    copy_block(ops, x, (start, 0), &out, (0, 0), (len, x.cols))?;
+    Ok(out)
+}
+
+pub fn gather_rows(ops: &GpuOps, table: &GpuWeight, ids: &[u32]) -> Result<GpuTensor> {
+    ensure!(!ids.is_empty(), "gather_rows: no ids");
+    for &id in ids {
+        if id as usize >= table.rows {
+            bail!("gather_rows: id {id} outside a table of {} rows", table.rows);
+        }
+    }
+    let id_buf = ops.upload_bytes(bytemuck::cast_slice(ids), 1, ids.len())?;
+    let out = ops.alloc(ids.len(), table.cols)?;
+    let count = ids.len() * table.cols;
+    u32_of(count, "gathered elements")?;
+    let defines = weight_defines(ops, table.dtype);
+    for chunk in &table.chunks {
+        let p = [ids.len() as u32, table.cols as u32, chunk.row0 as u32, chunk.rows as u32];
+        ops.dispatch(
+            "gather_rows",
+            &defines,
+            bytemuck::cast_slice(&p),
+            &[id_buf.read(), chunk.read(), out.write()],
+            grid(count.div_ceil(256) as u64),
+        )?;
+    }
+    Ok(out)
+}

@@ -1,0 +1,17 @@
+//! `tacfilm`: tactile-conditioned vision-language-action policies on any GPU.
+//!
+//! Layers (see README, "Architecture"):
+//! - [`ops`]: the op interface the model is written against, implemented twice:
+//!   [`gpu::GpuOps`] (hand-written WGSL kernels on wgpu) and [`cpu::CpuOps`] (the faer reference).
+//! - [`parity`]: the harness that runs every op on both backends from the same inputs and
+//!   compares them (used by `cargo test` in `kernels-test/` and by `tacfilm parity`).
+
+pub mod cpu;
+pub mod dtype;
+pub mod gpu;
+pub mod ops;
+pub mod parity;
+pub mod rng;
+
+pub use dtype::DType;
+pub use ops::{Act, AttnParams, HostWeight, Ops, RopeParams};

@@ -1,0 +1,439 @@
+//! The parity harness: every kernel × weight dtype × a list of shapes runs on the GPU backend and
+//! on the CPU reference from the same seeded inputs, and the outputs are compared.
+//!
+//! In the style of llama.cpp's `test-backend-ops`: NMSE `Σ(gpu−ref)²/Σref²` and max-abs error per
+//! case against per-op thresholds ([`tolerance`]), NaN/Inf checks, and (with
+//! `GpuOptions::guard`) guard bytes around every output so that an out-of-bounds write fails
+//! the case. Used by `cargo test -p kernels-test` and by `tacfilm parity`.
+
+use crate::cpu::CpuOps;
+use crate::dtype::DType;
+use crate::gpu::GpuOps;
+use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
+use crate::rng::SplitMix64;
+use anyhow::Result;
+use serde::Serialize;
+
+/// Acceptance thresholds of one op. Inputs are scaled so outputs are O(1), which makes the
+/// absolute bound meaningful.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Tolerance {
+    pub nmse: f64,
+    pub max_abs: f64,
+}
+
+/// The per-op thresholds, all in one place. Both backends compute with the same (widened)
+/// weight values, so what remains is f32 rounding in a different order, and the accuracy of the
+/// GPU's transcendental functions.
+pub fn tolerance(op: &str) -> Tolerance {
+    let t = |nmse, max_abs| Tolerance { nmse, max_abs };
+    match op {
+        // Dot products of length K in another summation order: relative error grows like
+        // √K·2⁻²⁴ (~1e-6 at K = 4096 worst case), NMSE like its square. 1e-9 leaves two orders
+        // of margin at K = 11008 while an off-by-one in a tile shows up as NMSE ~1e-2.
+        "linear" | "lora_linear" | "patch_embed" => t(1e-9, 1e-4),
+        // Two f32 reductions per row (mean, variance) in a tree instead of a sequential f64 sum.
+        "layernorm" | "layernorm_film" | "rmsnorm" => t(1e-10, 2e-5),
+        // exp() on GPUs is accurate to a few ulp (Vulkan allows 3 + 2|x| ulp) and the online
+        // softmax rescales the running sum once per key tile.
+        "attention" => t(1e-10, 2e-5),
+        // erf is a 1.2e-7-relative fit (WGSL has none); tanh/exp come from the driver.
+        "activation" => t(1e-10, 1e-5),
+        // One exp() per element in silu; the rest is a multiply-add.
+        "silu_mul" => t(1e-12, 2e-6),
+        // Same cos/sin table on both sides: only the rounding of two products and a sum.
+        "rope" | "residual" | "film" => t(1e-12, 1e-6),
+        // An f32 sum over at most a few hundred rows against an f64 one.
+        "mean_tokens" => t(1e-12, 1e-6),
+        // Pure data movement and exact widening: must be bit-identical.
+        _ => t(0.0, 0.0),
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct CaseResult {
+    pub op: String,
+    pub dtype: String,
+    pub shape: String,
+    pub nmse: f64,
+    pub max_abs: f64,
+    pub pass: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub adapter: crate::gpu::device::AdapterReport,
+    pub cases: Vec<CaseResult>,
+    pub passed: bool,
+}
+
+/// One parity case: an op, its weight dtype (f32 for ops without weights) and its shape.
+#[derive(Clone, Debug)]
+pub enum Case {
+    Linear { m: usize, k: usize, n: usize, dtype: DType, act: Act, bias: bool },
+    Lora { m: usize, k: usize, n: usize, r: usize, dtype: DType },
+    PatchEmbed { c: usize, h: usize, w: usize, patch: usize, d: usize, dtype: DType },
+    LayerNorm { rows: usize, cols: usize, film: bool },
+    RmsNorm { rows: usize, cols: usize },
+    Attention { lq: usize, lk: usize, heads: usize, kv_heads: usize, hd: usize, causal: bool, fused: bool },
+    Rope { rows: usize, heads: usize, hd: usize, theta: f32, offset: usize },
+    Activation { rows: usize, cols: usize, act: Act },
+    SiluMul { rows: usize, cols: usize },
+    Residual { rows: usize, cols: usize, scale: bool },
+    Film { rows: usize, cols: usize },
+    MeanTokens { rows: usize, cols: usize },
+    ConcatTokens { rows: Vec<usize>, cols: usize },
+    ConcatChannels { rows: usize, cols: Vec<usize> },
+    SliceTokens { rows: usize, cols: usize, start: usize, len: usize },
+    GatherRows { vocab: usize, cols: usize, ids: usize, dtype: DType },
+}
+
+impl Case {
+    pub fn op(&self) -> &'static str {
+        match self {
+            Case::Linear { .. } => "linear",
+            Case::Lora { .. } => "lora_linear",
+            Case::PatchEmbed { .. } => "patch_embed",
+            Case::LayerNorm { film: false, .. } => "layernorm",
+            Case::LayerNorm { film: true, .. } => "layernorm_film",
+            Case::RmsNorm { .. } => "rmsnorm",
+            Case::Attention { .. } => "attention",
+            Case::Rope { .. } => "rope",
+            Case::Activation { .. } => "activation",
+            Case::SiluMul { .. } => "silu_mul",
+            Case::Residual { .. } => "residual",
+            Case::Film { .. } => "film",
+            Case::MeanTokens { .. } => "mean_tokens",
+            Case::ConcatTokens { .. } => "concat_tokens",
+            Case::ConcatChannels { .. } => "concat_channels",
+            Case::SliceTokens { .. } => "slice_tokens",
+            Case::GatherRows { .. } => "gather_rows",
+        }
+    }
+
+    pub fn dtype(&self) -> DType {
+        match self {
+            Case::Linear { dtype, .. }
+            | Case::Lora { dtype, .. }
+            | Case::PatchEmbed { dtype, .. }
+            | Case::GatherRows { dtype, .. } => *dtype,
+            _ => DType::F32,
+        }
+    }
+
+    pub fn shape(&self) -> String {
+        match self {
+            Case::Linear { m, k, n, act, bias, .. } => {
+                format!("m={m} k={k} n={n} act={} bias={bias}", act.name())
+            }
+            Case::Lora { m, k, n, r, .. } => format!("m={m} k={k} n={n} r={r}"),
+            Case::PatchEmbed { c, h, w, patch, d, .. } => format!("c={c} {h}x{w} patch={patch} d={d}"),
+            Case::LayerNorm { rows, cols, .. } | Case::RmsNorm { rows, cols } => format!("{rows}x{cols}"),
+            Case::Attention { lq, lk, heads, kv_heads, hd, causal, fused } => format!(
+                "lq={lq} lk={lk} heads={heads} kv_heads={kv_heads} hd={hd} causal={causal} fused_qkv={fused}"
+            ),
+            Case::Rope { rows, heads, hd, theta, offset } => {
+                format!("rows={rows} heads={heads} hd={hd} theta={theta} offset={offset}")
+            }
+            Case::Activation { rows, cols, act } => format!("{rows}x{cols} {}", act.name()),
+            Case::SiluMul { rows, cols } | Case::Film { rows, cols } | Case::MeanTokens { rows, cols } => {
+                format!("{rows}x{cols}")
+            }
+            Case::Residual { rows, cols, scale } => format!("{rows}x{cols} scale={scale}"),
+            Case::ConcatTokens { rows, cols } => format!("rows={rows:?} cols={cols}"),
+            Case::ConcatChannels { rows, cols } => format!("rows={rows} cols={cols:?}"),
+            Case::SliceTokens { rows, cols, start, len } => format!("{rows}x{cols} [{start}..+{len}]"),
+            Case::GatherRows { vocab, cols, ids, .. } => format!("vocab={vocab} cols={cols} ids={ids}"),
+        }
+    }
+
+    /// Run the case on `o` from inputs made from `seed`; both backends see identical inputs.
+    pub fn run<O: Ops>(&self, o: &O, seed: u64) -> Result<O::Tensor> {
+        let mut rng = SplitMix64::new(seed);
+        let mut t = |rows: usize, cols: usize, scale: f32| -> Result<O::Tensor> {
+            let v = rng.vec(rows * cols, scale);
+            o.upload(&v, rows, cols)
+        };
+        match *self {
+            Case::Linear { m, k, n, dtype, act, bias } => {
+                let x = t(m, k, 1.0)?;
+                let b = t(1, n, 0.5)?;
+                let w = weight(o, seed ^ 1, dtype, n, k)?;
+                o.linear(&x, &w, bias.then_some(&b), act)
+            }
+            Case::Lora { m, k, n, r, dtype } => {
+                let x = t(m, k, 1.0)?;
+                let b = t(1, n, 0.5)?;
+                let w = weight(o, seed ^ 1, dtype, n, k)?;
+                let a = weight(o, seed ^ 2, dtype, r, k)?;
+                let bm = weight(o, seed ^ 3, dtype, n, r)?;
+                // OFT's α = min(r, 16).
+                o.lora_linear(&x, &w, Some(&b), &a, &bm, (r.min(16) as f32) / r as f32)
+            }
+            Case::PatchEmbed { c, h, w: width, patch, d, dtype } => {
+                let img = t(c, h * width, 1.0)?;
+                let b = t(1, d, 0.5)?;
+                let w = weight(o, seed ^ 1, dtype, d, c * patch * patch)?;
+                o.patch_embed(&img, h, width, patch, &w, &b)
+            }
+            Case::LayerNorm { rows, cols, film } => {
+                let x = t(rows, cols, 3.0)?;
+                let w = t(1, cols, 1.0)?;
+                let b = t(1, cols, 0.5)?;
+                if film {
+                    let g = t(1, cols, 0.5)?;
+                    let be = t(1, cols, 0.5)?;
+                    o.layernorm_film(&x, &w, &b, &g, &be, 1e-6)
+                } else {
+                    o.layernorm(&x, &w, &b, 1e-6)
+                }
+            }
+            Case::RmsNorm { rows, cols } => {
+                let x = t(rows, cols, 3.0)?;
+                let w = t(1, cols, 1.0)?;
+                o.rmsnorm(&x, &w, 1e-6)
+            }
+            Case::Attention { lq, lk, heads, kv_heads, hd, causal, fused } => {
+                let mut p = AttnParams::new(heads, hd);
+                p.num_kv_heads = kv_heads;
+                p.causal = causal;
+                // Scale q up so the softmax is peaked as well as flat across cases.
+                if fused {
+                    let d = heads * hd;
+                    let qkv = t(lq, 3 * d, 1.5)?;
+                    p = AttnParams { causal, ..AttnParams::fused_qkv(heads, hd) };
+                    o.attention(&qkv, &qkv, &qkv, &p)
+                } else {
+                    let q = t(lq, heads * hd, 1.5)?;
+                    let k = t(lk, kv_heads * hd, 1.5)?;
+                    let v = t(lk, kv_heads * hd, 1.0)?;
+                    o.attention(&q, &k, &v, &p)
+                }
+            }
+            Case::Rope { rows, heads, hd, theta, offset } => {
+                let x = t(rows, heads * hd, 1.0)?;
+                o.rope(&x, &RopeParams { num_heads: heads, head_dim: hd, theta, pos_offset: offset })
+            }
+            Case::Activation { rows, cols, act } => {
+                let x = t(rows, cols, 8.0)?;
+                o.activation(&x, act)
+            }
+            Case::SiluMul { rows, cols } => {
+                let g = t(rows, cols, 6.0)?;
+                let u = t(rows, cols, 1.0)?;
+                o.silu_mul(&g, &u)
+            }
+            Case::Residual { rows, cols, scale } => {
+                let x = t(rows, cols, 1.0)?;
+                let y = t(rows, cols, 1.0)?;
+                let s = t(1, cols, 1.0)?;
+                o.residual(&x, &y, scale.then_some(&s))
+            }
+            Case::Film { rows, cols } => {
+                let x = t(rows, cols, 1.0)?;
+                let g = t(1, cols, 0.5)?;
+                let b = t(1, cols, 0.5)?;
+                o.film(&x, &g, &b)
+            }
+            Case::MeanTokens { rows, cols } => {
+                let x = t(rows, cols, 1.0)?;
+                o.mean_tokens(&x)
+            }
+            Case::ConcatTokens { ref rows, cols } => {
+                let parts: Vec<O::Tensor> = rows.iter().map(|&r| t(r, cols, 1.0)).collect::<Result<_>>()?;
+                o.concat_tokens(&parts.iter().collect::<Vec<_>>())
+            }
+            Case::ConcatChannels { rows, ref cols } => {
+                let parts: Vec<O::Tensor> = cols.iter().map(|&c| t(rows, c, 1.0)).collect::<Result<_>>()?;
+                o.concat_channels(&parts.iter().collect::<Vec<_>>())
+            }
+            Case::SliceTokens { rows, cols, start, len } => {
+                let x = t(rows, cols, 1.0)?;
+                o.slice_tokens(&x, start, len)
+            }
+            Case::GatherRows { vocab, cols, ids, dtype } => {
+                let table = weight(o, seed ^ 1, dtype, vocab, cols)?;
+                let mut r = SplitMix64::new(seed ^ 7);
+                // Always include the first and last rows: the edges of every chunk's range.
+                let mut list: Vec<u32> = (0..ids).map(|_| r.below(vocab as u64) as u32).collect();
+                list[0] = 0;
+                if ids > 1 {
+                    list[ids - 1] = (vocab - 1) as u32;
+                }
+                o.gather_rows(&table, &list)
+            }
+        }
+    }
+}
+
+/// A `[rows, cols]` weight with values U(−1, 1)/√cols rounded to `dtype`.
+fn weight<O: Ops>(o: &O, seed: u64, dtype: DType, rows: usize, cols: usize) -> Result<O::Weight> {
+    let v = SplitMix64::new(seed).vec(rows * cols, 1.0 / (cols as f32).sqrt());
+    o.upload_weight(&HostWeight::from_f32(dtype, rows, cols, &v))
+}
+
+/// The case list. `real_shapes` adds the full model shapes (for real GPUs: on the software
+/// adapter they take minutes).
+pub fn cases(real_shapes: bool) -> Vec<Case> {
+    use Case::*;
+    let mut v = Vec::new();
+    for dtype in DType::ALL {
+        // M = 1 and M = 8 (matrix-vector path), M = 9 (first tiled), sizes off the 64×64×16
+        // tile grid, K = 1, and scaled-down model shapes.
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (1, 64, 64),
+            (3, 37, 53),
+            (8, 129, 17),
+            (9, 129, 17),
+            (64, 64, 64),
+            (65, 100, 130),
+            (130, 520, 33),
+            (257, 256, 96),
+        ] {
+            v.push(Linear { m, k, n, dtype, act: Act::None, bias: true });
+        }
+        v.push(Linear { m: 5, k: 48, n: 31, dtype, act: Act::None, bias: false });
+        v.push(Lora { m: 5, k: 64, n: 48, r: 8, dtype });
+        v.push(Lora { m: 33, k: 70, n: 45, r: 16, dtype });
+        v.push(Lora { m: 1, k: 256, n: 128, r: 64, dtype });
+        v.push(PatchEmbed { c: 3, h: 28, w: 42, patch: 14, d: 20, dtype });
+        v.push(GatherRows { vocab: 101, cols: 33, ids: 9, dtype });
+    }
+    for act in [Act::Gelu, Act::GeluTanh, Act::Relu, Act::Silu] {
+        v.push(Linear { m: 7, k: 96, n: 50, dtype: DType::F32, act, bias: true });
+        v.push(Linear { m: 70, k: 96, n: 50, dtype: DType::BF16, act, bias: true });
+        v.push(Activation { rows: 3, cols: 1001, act });
+    }
+    v.push(PatchEmbed { c: 6, h: 32, w: 32, patch: 16, d: 24, dtype: DType::F32 });
+    v.push(PatchEmbed { c: 3, h: 56, w: 56, patch: 14, d: 64, dtype: DType::BF16 });
+    for &(rows, cols) in &[(1, 1), (1, 7), (5, 1024), (3, 1000), (257, 72), (2, 4099)] {
+        v.push(LayerNorm { rows, cols, film: false });
+        v.push(LayerNorm { rows, cols, film: true });
+        v.push(RmsNorm { rows, cols });
+    }
+    for &(lq, lk, heads, kv_heads, hd, causal, fused) in &[
+        (1, 1, 1, 1, 8, false, false),
+        (7, 7, 2, 2, 64, false, true),
+        (33, 33, 3, 3, 72, false, true),
+        (17, 40, 2, 2, 128, false, false),
+        (50, 50, 4, 2, 32, false, false),
+        (20, 20, 2, 2, 16, true, false),
+        (5, 12, 2, 2, 16, true, false),
+        (65, 65, 2, 2, 128, false, true),
+        (70, 70, 2, 2, 64, true, true),
+        (257, 257, 4, 4, 64, false, true),
+    ] {
+        v.push(Attention { lq, lk, heads, kv_heads, hd, causal, fused });
+    }
+    v.push(Rope { rows: 7, heads: 2, hd: 16, theta: 10000.0, offset: 0 });
+    v.push(Rope { rows: 33, heads: 4, hd: 128, theta: 10000.0, offset: 5 });
+    v.push(Rope { rows: 600, heads: 1, hd: 64, theta: 500000.0, offset: 0 });
+    v.push(SiluMul { rows: 5, cols: 333 });
+    v.push(Residual { rows: 7, cols: 129, scale: false });
+    v.push(Residual { rows: 7, cols: 129, scale: true });
+    v.push(Film { rows: 9, cols: 77 });
+    v.push(MeanTokens { rows: 196, cols: 65 });
+    v.push(MeanTokens { rows: 1, cols: 10 });
+    v.push(ConcatTokens { rows: vec![1, 5, 3], cols: 33 });
+    v.push(ConcatChannels { rows: 9, cols: vec![10, 13] });
+    v.push(SliceTokens { rows: 20, cols: 17, start: 5, len: 9 });
+    if real_shapes {
+        for dtype in DType::ALL {
+            for &(m, k, n) in &[(256, 1024, 4096), (256, 1152, 4304), (600, 4096, 11008), (1, 4096, 4096)] {
+                v.push(Linear { m, k, n, dtype, act: Act::None, bias: true });
+            }
+            v.push(Lora { m: 600, k: 4096, n: 4096, r: 32, dtype });
+            v.push(PatchEmbed { c: 3, h: 224, w: 224, patch: 14, d: 1024, dtype });
+            v.push(GatherRows { vocab: 32064, cols: 4096, ids: 600, dtype });
+        }
+        v.push(Attention { lq: 600, lk: 600, heads: 32, kv_heads: 32, hd: 128, causal: false, fused: true });
+        v.push(Attention { lq: 600, lk: 600, heads: 32, kv_heads: 32, hd: 64, causal: false, fused: false });
+        v.push(Attention { lq: 256, lk: 256, heads: 16, kv_heads: 16, hd: 72, causal: false, fused: true });
+        v.push(LayerNorm { rows: 600, cols: 4096, film: true });
+        v.push(RmsNorm { rows: 600, cols: 4096 });
+    }
+    v
+}
+
+/// NMSE `Σ(a−r)²/Σr²` (0 when both are zero) and max |a−r|; `None` if `a` has NaN/Inf.
+pub fn compare(got: &[f32], reference: &[f32]) -> (f64, f64, bool) {
+    let mut num = 0.0f64;
+    let mut den = 0.0f64;
+    let mut max_abs = 0.0f64;
+    let mut finite = true;
+    for (&a, &r) in got.iter().zip(reference) {
+        if !a.is_finite() {
+            finite = false;
+            continue;
+        }
+        let d = a as f64 - r as f64;
+        num += d * d;
+        den += (r as f64) * (r as f64);
+        max_abs = max_abs.max(d.abs());
+    }
+    let nmse = if den > 0.0 { num / den } else if num > 0.0 { f64::INFINITY } else { 0.0 };
+    (nmse, max_abs, finite)
+}
+
+/// Run one case on both backends and judge it.
+pub fn check_case(gpu: &GpuOps, cpu: &CpuOps, case: &Case, seed: u64) -> CaseResult {
+    let tol = tolerance(case.op());
+    let mut res = CaseResult {
+        op: case.op().to_string(),
+        dtype: case.dtype().to_string(),
+        shape: case.shape(),
+        nmse: f64::NAN,
+        max_abs: f64::NAN,
+        pass: false,
+        error: None,
+    };
+    let outcome = (|| -> Result<(Vec<f32>, Vec<f32>)> {
+        let g = case.run(gpu, seed)?;
+        let got = gpu.download(&g)?;
+        gpu.check_output(&g)?;
+        let c = case.run(cpu, seed)?;
+        Ok((got, cpu.download(&c)?))
+    })();
+    match outcome {
+        Err(e) => res.error = Some(format!("{e:#}")),
+        Ok((got, reference)) => {
+            if got.len() != reference.len() {
+                res.error = Some(format!("output has {} values, reference {}", got.len(), reference.len()));
+                return res;
+            }
+            let (nmse, max_abs, finite) = compare(&got, &reference);
+            res.nmse = nmse;
+            res.max_abs = max_abs;
+            if !finite {
+                res.error = Some("output has NaN or Inf (an element never written?)".into());
+            } else if !reference.iter().all(|v| v.is_finite()) {
+                res.error = Some("reference has NaN or Inf".into());
+            } else {
+                res.pass = nmse <= tol.nmse && max_abs <= tol.max_abs;
+                if !res.pass {
+                    res.error = Some(format!(
+                        "over tolerance (nmse ≤ {:e}, max_abs ≤ {:e})",
+                        tol.nmse, tol.max_abs
+                    ));
+                }
+            }
+        }
+    }
+    res
+}
+
+/// Run `cases` and build the report.
+pub fn run(gpu: &GpuOps, cases: &[Case], mut progress: impl FnMut(&CaseResult)) -> Report {
+    let cpu = CpuOps::new();
+    let mut results = Vec::with_capacity(cases.len());
+    for (i, case) in cases.iter().enumerate() {
+        let r = check_case(gpu, &cpu, case, 0x7AC_F11A + i as u64);
+        progress(&r);
+        results.push(r);
+    }
+    let passed = results.iter().all(|r| r.pass);
+    Report { adapter: gpu.report(), cases: results, passed }
+}
