@@ -1,8 +1,9 @@
 // Y = act(X·Wᵀ + b) [+ s·T·Bᵀ for LoRA], for M > 8.
 // X [M, K] f32, W [N, K] in its stored dtype, Y [M, n_total] f32; this dispatch writes columns
 // [n_offset, n_offset + N) so that a weight split across bindings fills one output.
-// Register-blocked: a workgroup of WG_X×WG_Y threads computes a BM×BN tile, each thread TM×TN
-// outputs strided by the workgroup size (coalesced stores, conflict-free shared reads).
+// Register-blocked: a workgroup of WG_X×WG_Y threads computes a BM×BN tile staged through
+// workgroup memory in steps of BK, each thread 4×4 outputs strided by the workgroup size
+// (coalesced stores, conflict-free shared reads).
 //#include weights
 //#include activations
 
@@ -29,8 +30,12 @@ struct Params {
 @group(0) @binding(6) var<storage, read> lora_b: array<WWord>;
 //#endif
 
-const TM: u32 = {{TM}}u;
-const TN: u32 = {{TN}}u;
+// Each thread owns a 4×4 block of outputs held in four vec4 accumulators (rows
+// lid.y + i·WG_Y, columns lid.x + j·WG_X): fixed-size vectors instead of an indexed array keep
+// every access static, which some shader compilers (GL on llvmpipe) otherwise lower into long
+// select chains.
+const TM: u32 = 4u;
+const TN: u32 = 4u;
 const WG_X: u32 = {{WG_X}}u;
 const WG_Y: u32 = {{WG_Y}}u;
 const BM: u32 = TM * WG_Y;
@@ -41,6 +46,32 @@ const THREADS: u32 = WG_X * WG_Y;
 var<workgroup> xs: array<f32, BK * BM>;   // [BK][BM]
 var<workgroup> ws: array<f32, BK * BN>;   // [BK][BN]
 
+fn store(gm: u32, col: u32, acc: vec4<f32>) {
+    if (gm >= p.m) {
+        return;
+    }
+    for (var j = 0u; j < TN; j++) {
+        let gn = col + j * WG_X;
+        if (gn >= p.n) {
+            continue;
+        }
+        let out_col = p.n_offset + gn;
+        var v = acc[j];
+        if (p.has_bias != 0u) {
+            v += bias[out_col];
+        }
+//#if LORA
+        var l = 0.0;
+        for (var r = 0u; r < p.lora_rank; r++) {
+            let bi = out_col * p.lora_rank + r;
+            l = fma(lora_t[gm * p.lora_rank + r], w_decode(lora_b[bi / W_PER_WORD], bi % W_PER_WORD), l);
+        }
+        v = fma(p.lora_scale, l, v);
+//#endif
+        y[gm * p.n_total + out_col] = apply_act(p.act, v);
+    }
+}
+
 @compute @workgroup_size(WG_X, WG_Y, 1)
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
@@ -49,10 +80,10 @@ fn main(
 ) {
     let row0 = wid.y * BM;
     let col0 = wid.x * BN;
-    var acc: array<f32, TM * TN>;
-    for (var i = 0u; i < TM * TN; i++) {
-        acc[i] = 0.0;
-    }
+    var acc0 = vec4<f32>(0.0);
+    var acc1 = vec4<f32>(0.0);
+    var acc2 = vec4<f32>(0.0);
+    var acc3 = vec4<f32>(0.0);
 
     for (var k0 = 0u; k0 < p.k; k0 += BK) {
         for (var e = li; e < BM * BK; e += THREADS) {
@@ -80,47 +111,21 @@ fn main(
         }
         workgroupBarrier();
         for (var kk = 0u; kk < BK; kk++) {
-            var a: array<f32, TM>;
-            var b: array<f32, TN>;
-            for (var i = 0u; i < TM; i++) {
-                a[i] = xs[kk * BM + lid.y + i * WG_Y];
-            }
-            for (var j = 0u; j < TN; j++) {
-                b[j] = ws[kk * BN + lid.x + j * WG_X];
-            }
-            for (var i = 0u; i < TM; i++) {
-                for (var j = 0u; j < TN; j++) {
-                    acc[i * TN + j] = fma(a[i], b[j], acc[i * TN + j]);
-                }
-            }
+            let xb = kk * BM + lid.y;
+            let wb = kk * BN + lid.x;
+            let b = vec4<f32>(ws[wb], ws[wb + WG_X], ws[wb + 2u * WG_X], ws[wb + 3u * WG_X]);
+            acc0 = fma(vec4<f32>(xs[xb]), b, acc0);
+            acc1 = fma(vec4<f32>(xs[xb + WG_Y]), b, acc1);
+            acc2 = fma(vec4<f32>(xs[xb + 2u * WG_Y]), b, acc2);
+            acc3 = fma(vec4<f32>(xs[xb + 3u * WG_Y]), b, acc3);
         }
         workgroupBarrier();
     }
 
-    for (var i = 0u; i < TM; i++) {
-        let gm = row0 + lid.y + i * WG_Y;
-        if (gm >= p.m) {
-            continue;
-        }
-        for (var j = 0u; j < TN; j++) {
-            let gn = col0 + lid.x + j * WG_X;
-            if (gn >= p.n) {
-                continue;
-            }
-            let out_col = p.n_offset + gn;
-            var v = acc[i * TN + j];
-            if (p.has_bias != 0u) {
-                v += bias[out_col];
-            }
-//#if LORA
-            var l = 0.0;
-            for (var r = 0u; r < p.lora_rank; r++) {
-                let bi = out_col * p.lora_rank + r;
-                l = fma(lora_t[gm * p.lora_rank + r], w_decode(lora_b[bi / W_PER_WORD], bi % W_PER_WORD), l);
-            }
-            v = fma(p.lora_scale, l, v);
-//#endif
-            y[gm * p.n_total + out_col] = apply_act(p.act, v);
-        }
-    }
+    let col = col0 + lid.x;
+    let gm = row0 + lid.y;
+    store(gm, col, acc0);
+    store(gm + WG_Y, col, acc1);
+    store(gm + 2u * WG_Y, col, acc2);
+    store(gm + 3u * WG_Y, col, acc3);
 }

@@ -123,13 +123,14 @@ fn parity_cmd(device: &DeviceArgs, json: bool, real_shapes: bool, op: Option<Str
     let report = parity::run(&gpu, &cases, |r| {
         if !json {
             println!(
-                "{} {:<15} {:<5} {:<60} nmse {:>9.2e}  max_abs {:>9.2e}{}",
+                "{} {:<15} {:<5} {:<60} nmse {:>9.2e}  max_abs {:>9.2e} {:>8.1} ms{}",
                 if r.pass { "ok  " } else { "FAIL" },
                 r.op,
                 r.dtype,
                 r.shape,
                 r.nmse,
                 r.max_abs,
+                r.gpu_ms,
                 r.error.as_ref().map_or(String::new(), |e| format!("  {e}"))
             );
         }

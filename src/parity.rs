@@ -58,6 +58,8 @@ pub struct CaseResult {
     pub nmse: f64,
     pub max_abs: f64,
     pub pass: bool,
+    /// Wall time of the GPU side (upload, run, readback, guard check).
+    pub gpu_ms: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
 }
@@ -388,12 +390,15 @@ pub fn check_case(gpu: &GpuOps, cpu: &CpuOps, case: &Case, seed: u64) -> CaseRes
         nmse: f64::NAN,
         max_abs: f64::NAN,
         pass: false,
+        gpu_ms: 0.0,
         error: None,
     };
     let outcome = (|| -> Result<(Vec<f32>, Vec<f32>)> {
+        let t0 = std::time::Instant::now();
         let g = case.run(gpu, seed)?;
         let got = gpu.download(&g)?;
         gpu.check_output(&g)?;
+        res.gpu_ms = t0.elapsed().as_secs_f64() * 1e3;
         let c = case.run(cpu, seed)?;
         Ok((got, cpu.download(&c)?))
     })();

@@ -179,7 +179,11 @@ pub(crate) struct BindRef<'a> {
 
 impl GpuTensor {
     pub(crate) fn read(&self) -> BindRef<'_> {
-        BindRef { buffer: &self.buf.buffer, offset: self.buf.offset, size: self.buf.bytes, write: false }
+        // In guard mode the trailing guard region is part of the binding: drivers with robust
+        // buffer access silently drop stores past a binding's end, which would hide an overrun
+        // from the guard check; inside the binding it lands in the guard and is reported.
+        let size = if self.buf.offset > 0 { self.buf.cap - self.buf.offset } else { self.buf.bytes };
+        BindRef { buffer: &self.buf.buffer, offset: self.buf.offset, size, write: false }
     }
     pub(crate) fn write(&self) -> BindRef<'_> {
         BindRef { write: true, ..self.read() }
@@ -537,7 +541,13 @@ impl GpuOps {
             layout: Some(&pl),
             module: &module,
             entry_point: Some("main"),
-            compilation_options: Default::default(),
+            // Every kernel writes its workgroup memory before reading it. The zero-fill wgpu
+            // would insert is a large array constructor that GL drivers compile very slowly
+            // (minutes per kernel on llvmpipe).
+            compilation_options: wgpu::PipelineCompilationOptions {
+                zero_initialize_workgroup_memory: false,
+                ..Default::default()
+            },
             cache: None,
         });
         let v = pollster::block_on(validation.pop());

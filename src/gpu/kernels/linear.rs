@@ -20,7 +20,8 @@ struct LinearParams {
 /// Rows of X up to which the matrix-vector kernel is used (its accumulator array size).
 pub const MATVEC_MAX_M: usize = 8;
 
-/// Tile shape of the register-blocked kernel: (TM, TN, WG_X, WG_Y, BK).
+/// Tile shape of the register-blocked kernel: (TM, TN, WG_X, WG_Y, BK); TM = TN = 4 is fixed
+/// by the shader's vec4 accumulators.
 const TILE: (u32, u32, u32, u32, u32) = (4, 4, 16, 16, 16);
 
 struct Lora<'a> {
@@ -59,7 +60,7 @@ fn linear_impl(
     if matvec {
         defines.push(("SUBGROUPS", if ops.has(wgpu::Features::SUBGROUP) { "1" } else { "0" }.into()));
     } else {
-        for (name, v) in [("TM", tm), ("TN", tn), ("WG_X", wx), ("WG_Y", wy), ("BK", bk)] {
+        for (name, v) in [("WG_X", wx), ("WG_Y", wy), ("BK", bk)] {
             defines.push((name, v.to_string()));
         }
     }
