@@ -12,6 +12,7 @@ pub mod gpu;
 pub mod ops;
 pub mod parity;
 pub mod rng;
+pub mod timing;
 
 pub use dtype::DType;
 pub use ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
