@@ -6,12 +6,16 @@
 //! - [`parity`]: the harness that runs every op on both backends from the same inputs and
 //!   compares them (used by `cargo test` in `kernels-test/` and by `tacfilm parity`).
 
+pub mod checkpoint;
 pub mod cpu;
 pub mod dtype;
 pub mod gpu;
+pub mod model;
 pub mod ops;
 pub mod parity;
+pub mod preprocess;
 pub mod rng;
+pub mod runtime;
 pub mod timing;
 
 pub use dtype::DType;

@@ -258,6 +258,8 @@ pub trait Ops {
     fn concat_tokens(&self, parts: &[&Self::Tensor]) -> Result<Self::Tensor>;
     /// Place side by side along columns (all inputs share `rows`).
     fn concat_channels(&self, parts: &[&Self::Tensor]) -> Result<Self::Tensor>;
+    /// The same row-major data viewed as `[rows, cols]` (no kernel: metadata only).
+    fn reshape(&self, x: &Self::Tensor, rows: usize, cols: usize) -> Result<Self::Tensor>;
     /// Rows `[start, start + len)`.
     fn slice_tokens(&self, x: &Self::Tensor, start: usize, len: usize) -> Result<Self::Tensor>;
     /// Embedding lookup: row `ids[i]` of `table [V, D]` → `[ids.len(), D]`.

@@ -187,6 +187,11 @@ impl Ops for CpuOps {
         concat_channels(parts)
     }
 
+    fn reshape(&self, x: &CpuTensor, rows: usize, cols: usize) -> Result<CpuTensor> {
+        ensure!(rows * cols == x.rows * x.cols, "reshape: [{}, {}] to [{rows}, {cols}]", x.rows, x.cols);
+        CpuTensor::new(x.data.clone(), rows, cols)
+    }
+
     fn slice_tokens(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor> {
         slice_tokens(x, start, len)
     }

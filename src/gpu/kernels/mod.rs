@@ -173,6 +173,11 @@ impl Ops for GpuOps {
         tokens::concat_channels(self, parts)
     }
 
+    fn reshape(&self, x: &GpuTensor, rows: usize, cols: usize) -> Result<GpuTensor> {
+        ensure!(rows * cols == x.rows * x.cols, "reshape: [{}, {}] to [{rows}, {cols}]", x.rows, x.cols);
+        Ok(GpuTensor { rows, cols, ..x.clone() })
+    }
+
     fn slice_tokens(&self, x: &GpuTensor, start: usize, len: usize) -> Result<GpuTensor> {
         tokens::slice_tokens(self, x, start, len)
     }

@@ -1,0 +1,202 @@
+//! The TacFiLM / OpenVLA-OFT policy, written once over [`crate::ops::Ops`].
+
+pub mod fusion;
+pub mod heads;
+pub mod layers;
+pub mod llama;
+pub mod vit;
+
+use crate::checkpoint::config::{Fusion, PolicyConfig};
+use crate::checkpoint::WeightStore;
+use crate::ops::Ops;
+use anyhow::{ensure, Result};
+use fusion::{block_film, FusionModule};
+use heads::{ActionHead, Mlp2, Projector};
+use layers::Loader;
+use llama::Llama;
+use vit::Vit;
+
+/// One step's inputs, already preprocessed (see `crate::preprocess`).
+#[derive(Clone, Debug)]
+pub struct StepInputs {
+    /// Per image (third-person first, then wrist): RGB 8-bit, `img_size²`, row-major HWC.
+    pub images: Vec<Vec<u8>>,
+    /// The tactile encoder's input `[C, H·W]` in [0, 1] (current frame's channels first).
+    pub tactile: Option<Vec<f32>>,
+    /// Raw proprio (normalised inside the step with the dataset statistics).
+    pub proprio: Option<Vec<f32>>,
+    /// Prompt token ids `P` (BOS first, ending in the `▁` token).
+    pub prompt_ids: Vec<u32>,
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ActionChunk {
+    /// `[K][A]` in [−1, 1], straight from the head.
+    pub normalized: Vec<Vec<f32>>,
+    /// `[K][A]` in robot units.
+    pub actions: Vec<Vec<f32>>,
+}
+
+pub struct Policy<O: Ops> {
+    pub cfg: PolicyConfig,
+    towers: Vec<Vit<O>>,
+    tactile: Option<Vit<O>>,
+    fusion: FusionModule<O>,
+    projector: Projector<O>,
+    proprio: Option<Mlp2<O>>,
+    llm: Llama<O>,
+    head: ActionHead<O>,
+    /// The `</s>` id that ends the sequence.
+    pub eos_id: u32,
+}
+
+const TOWER_PREFIX: [&str; 2] = ["vision_backbone.featurizer.", "vision_backbone.fused_featurizer."];
+
+impl<O: Ops> Policy<O> {
+    pub fn load(ops: &O, store: &WeightStore, cfg: &PolicyConfig) -> Result<Self> {
+        let l = Loader::new(ops, store);
+        // The towers' output is that of their second-to-last block: the last is never run.
+        let towers = cfg
+            .towers
+            .iter()
+            .zip(TOWER_PREFIX)
+            .map(|(t, p)| Vit::load(&l, p, t, t.depth - 1, false))
+            .collect::<Result<Vec<_>>>()?;
+        let tactile = match &cfg.tactile {
+            Some(t) if cfg.fusion != Fusion::None => Some(Vit::load(&l, "tactile.", t, t.depth, true)?),
+            _ => None,
+        };
+        let vision_dim: usize = cfg.towers.iter().map(|t| t.embed_dim).sum();
+        let d = cfg.llm.hidden;
+        let proprio = if cfg.proprio_dim > 0 && store.contains("proprio_projector.fc1.weight") {
+            Some(Mlp2::load(&l, "proprio_projector", cfg.proprio_dim, d, d)?)
+        } else {
+            None
+        };
+        Ok(Policy {
+            cfg: cfg.clone(),
+            towers,
+            tactile,
+            fusion: FusionModule::load(&l, cfg)?,
+            projector: Projector::load(&l, vision_dim, d)?,
+            proprio,
+            llm: Llama::load(&l, &cfg.llm)?,
+            head: ActionHead::load(&l, cfg.action_dim * d, d, cfg.action_dim)?,
+            eos_id: 2,
+        })
+    }
+
+    pub fn uses_proprio(&self) -> bool {
+        self.proprio.is_some()
+    }
+
+    pub fn uses_tactile(&self) -> bool {
+        self.tactile.is_some()
+    }
+
+    /// Tokens in front of the prompt text: image patches, the proprio token, concat tokens.
+    pub fn num_patches(&self, num_images: usize) -> usize {
+        let per_image = self.cfg.towers[0].num_patches();
+        let concat = match &self.cfg.fusion {
+            Fusion::Concat { tokens: crate::checkpoint::config::ConcatTokens::Pooled, .. } => 1,
+            Fusion::Concat { .. } => self.cfg.tactile.as_ref().map_or(0, |t| t.num_patches()),
+            _ => 0,
+        };
+        num_images * per_image + self.proprio.is_some() as usize + concat
+    }
+
+    /// One policy step: observation → action chunk. On the GPU everything up to the chunk is
+    /// recorded into one command encoder and read back once.
+    pub fn step(&self, ops: &O, inp: &StepInputs) -> Result<ActionChunk> {
+        let cfg = &self.cfg;
+        let (k, a, d) = (cfg.chunk, cfg.action_dim, cfg.llm.hidden);
+        ensure!(!inp.images.is_empty(), "no camera image");
+        ensure!(
+            inp.images.len() == cfg.num_images,
+            "the policy takes {} image(s) per step, got {}",
+            cfg.num_images,
+            inp.images.len()
+        );
+
+        // Touch: tokens and the pooled embedding z.
+        let (tactile_tokens, z) = match &self.tactile {
+            Some(enc) => {
+                let t = inp.tactile.as_ref().ok_or_else(|| anyhow::anyhow!("this policy needs a tactile frame pair"))?;
+                let c = &enc.cfg;
+                ensure!(t.len() == c.in_chans * c.img_size * c.img_size, "tactile input has {} values", t.len());
+                let x = ops.upload(t, c.in_chans, c.img_size * c.img_size)?;
+                let tokens = enc.forward(ops, &x, &|_| None)?;
+                let z = ops.mean_tokens(&tokens)?;
+                (Some(tokens), Some(z))
+            }
+            None => (None, None),
+        };
+        let film = self.fusion.film_params(ops, z.as_ref())?;
+        let placement = self.fusion.placement();
+
+        // Vision: both towers per image, fused along channels, images along tokens.
+        let mut fused = Vec::with_capacity(inp.images.len());
+        for img in &inp.images {
+            let mut feats = Vec::with_capacity(2);
+            for (t, tower) in self.towers.iter().enumerate() {
+                let planes = normalize_planes(img, tower.cfg.img_size, &tower.cfg.mean, &tower.cfg.std)?;
+                let x = ops.upload(&planes, 3, tower.cfg.img_size * tower.cfg.img_size)?;
+                feats.push(tower.forward(ops, &x, &|i| block_film(film.as_ref(), placement, t, i))?);
+            }
+            let mut f = ops.concat_channels(&[&feats[0], &feats[1]])?;
+            if let Some(tok) = &tactile_tokens {
+                f = self.fusion.cross_attend(ops, f, tok)?;
+            }
+            fused.push(f);
+        }
+        let patches = if fused.len() == 1 { fused.pop().unwrap() } else { ops.concat_tokens(&fused.iter().collect::<Vec<_>>())? };
+        let patches = self.projector.forward(ops, &patches)?;
+
+        // The LLM sequence: [BOS][patches][proprio][concat][prompt][K·A zeros][</s>].
+        let p = &inp.prompt_ids;
+        ensure!(p.len() >= 2, "prompt has no tokens after BOS");
+        let emb = self.llm.embed(ops, p)?;
+        let mut parts = vec![ops.slice_tokens(&emb, 0, 1)?, patches];
+        if let Some(proj) = &self.proprio {
+            let raw = inp.proprio.as_ref().ok_or_else(|| anyhow::anyhow!("this policy needs proprio ({} values)", cfg.proprio_dim))?;
+            ensure!(raw.len() == cfg.proprio_dim, "proprio has {} values, the policy expects {}", raw.len(), cfg.proprio_dim);
+            let bounds = cfg.proprio_bounds.as_ref().ok_or_else(|| anyhow::anyhow!("no proprio statistics"))?;
+            let x = ops.upload(&bounds.normalize(raw), 1, cfg.proprio_dim)?;
+            parts.push(proj.forward(ops, &x)?);
+        }
+        if let (Some(z), Some(tok)) = (&z, &tactile_tokens) {
+            if let Some(t) = self.fusion.concat_tokens(ops, z, tok)? {
+                parts.push(t);
+            }
+        }
+        parts.push(ops.slice_tokens(&emb, 1, p.len() - 1)?);
+        parts.push(ops.upload(&vec![0.0; k * a * d], k * a, d)?);
+        parts.push(self.llm.embed(ops, &[self.eos_id])?);
+        let seq = ops.concat_tokens(&parts.iter().collect::<Vec<_>>())?;
+        drop(parts);
+
+        let h = self.llm.forward(ops, seq)?;
+        // Each action slot is read from the row just before it.
+        let start = self.num_patches(inp.images.len()) + p.len() - 1;
+        let rows = ops.slice_tokens(&h, start, k * a)?;
+        let rows = ops.reshape(&rows, k, a * d)?;
+        let out = self.head.forward(ops, &rows)?;
+        let flat = ops.download(&out)?;
+        let normalized: Vec<Vec<f32>> = flat.chunks(a).map(|c| c.to_vec()).collect();
+        let actions = normalized.iter().map(|r| cfg.action_bounds.unnormalize(r)).collect();
+        Ok(ActionChunk { normalized, actions })
+    }
+}
+
+/// RGB 8-bit HWC → `(x/255 − mean)/std` channel planes `[3, H·W]`.
+pub fn normalize_planes(rgb: &[u8], size: usize, mean: &[f32; 3], std: &[f32; 3]) -> Result<Vec<f32>> {
+    ensure!(rgb.len() == size * size * 3, "image has {} bytes, expected {size}×{size}×3", rgb.len());
+    let n = size * size;
+    let mut out = vec![0.0f32; 3 * n];
+    for i in 0..n {
+        for c in 0..3 {
+            out[c * n + i] = (rgb[i * 3 + c] as f32 / 255.0 - mean[c]) / std[c];
+        }
+    }
+    Ok(out)
+}

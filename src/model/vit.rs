@@ -1,0 +1,155 @@
+//! One ViT implementation for DINOv2, SigLIP and Sparsh: they differ only in configuration
+//! (prefix tokens, LayerScale, position embedding, activation, which blocks run).
+
+use super::layers::{Linear, Loader, Norm};
+use crate::checkpoint::config::{PosEmbed, VitConfig};
+use crate::ops::{Act, AttnParams, Ops};
+use anyhow::Result;
+
+pub struct VitBlock<O: Ops> {
+    pub norm1: Norm<O>,
+    pub qkv: Linear<O>,
+    pub proj: Linear<O>,
+    pub ls1: Option<O::Tensor>,
+    pub norm2: Norm<O>,
+    pub fc1: Linear<O>,
+    pub fc2: Linear<O>,
+    pub ls2: Option<O::Tensor>,
+}
+
+/// FiLM parameters for one block, `[1, D]` each.
+pub enum BlockFilm<'a, T> {
+    /// `LN1(x)·(1 + γ) + β` before attention (TacFiLM).
+    PreAttn(&'a T, &'a T),
+    /// `x·(1 + γ) + β` after the attention residual (OpenVLA-OFT's FiLM).
+    PostAttn(&'a T, &'a T),
+}
+
+pub struct Vit<O: Ops> {
+    pub cfg: VitConfig,
+    pub patch: Linear<O>,
+    /// Class and register tokens `[prefix, D]` (class first), without position.
+    pub prefix: Option<O::Tensor>,
+    pub pos: O::Tensor,
+    pub blocks: Vec<VitBlock<O>>,
+    pub final_norm: Option<Norm<O>>,
+}
+
+/// Sparsh's `SinusoidalEmbed` on the integer patch grid (`ij` order): with `nb = ceil(D/4)` and
+/// `f_k = 10000^(−k/nb)`, patch `(r, c)` gets `[sin(r·f), cos(r·f), sin(c·f), cos(c·f)]` cut to D.
+pub fn sinusoidal_positions(grid: usize, d: usize) -> Vec<f32> {
+    let nb = d.div_ceil(4);
+    let freqs: Vec<f64> = (0..nb).map(|k| 10000f64.powf(-(k as f64) / nb as f64)).collect();
+    let mut out = Vec::with_capacity(grid * grid * d);
+    for r in 0..grid {
+        for c in 0..grid {
+            let mut row = Vec::with_capacity(4 * nb);
+            row.extend(freqs.iter().map(|f| (r as f64 * f).sin() as f32));
+            row.extend(freqs.iter().map(|f| (r as f64 * f).cos() as f32));
+            row.extend(freqs.iter().map(|f| (c as f64 * f).sin() as f32));
+            row.extend(freqs.iter().map(|f| (c as f64 * f).cos() as f32));
+            out.extend_from_slice(&row[..d]);
+        }
+    }
+    out
+}
+
+impl<O: Ops> Vit<O> {
+    /// Load from keys under `prefix` (`…patch_embed.proj`, `…blocks.i.*`). `run_blocks` is how
+    /// many blocks the forward uses (the towers stop one before the last); `final_norm` loads
+    /// `norm.*` (Sparsh applies it).
+    pub fn load(l: &Loader<'_, O>, prefix: &str, cfg: &VitConfig, run_blocks: usize, final_norm: bool) -> Result<Self> {
+        let d = cfg.embed_dim;
+        let n = cfg.num_patches();
+        let patch = l.patch_conv(&format!("{prefix}patch_embed.proj"), d, cfg.in_chans, cfg.patch_size)?;
+        let mut prefix_rows: Vec<f32> = Vec::new();
+        if cfg.class_token {
+            prefix_rows.extend(l.store.f32s(&format!("{prefix}cls_token"), &[1, 1, d])?);
+        }
+        if cfg.reg_tokens > 0 {
+            let name = l.first_of(&[format!("{prefix}reg_token"), format!("{prefix}register_tokens")])?;
+            prefix_rows.extend(l.store.f32s(&name, &[1, cfg.reg_tokens, d])?);
+        }
+        let prefix_t = if prefix_rows.is_empty() { None } else { Some(l.ops.upload(&prefix_rows, cfg.num_prefix(), d)?) };
+        let pos = match cfg.pos {
+            PosEmbed::Learned => l.tensor(&format!("{prefix}pos_embed"), &[1, n, d], n, d)?,
+            PosEmbed::Sinusoidal => {
+                let grid = cfg.img_size / cfg.patch_size;
+                l.ops.upload(&sinusoidal_positions(grid, d), n, d)?
+            }
+        };
+        let mut blocks = Vec::with_capacity(run_blocks);
+        for i in 0..run_blocks {
+            let p = format!("{prefix}blocks.{i}");
+            let ls = |which: &str| -> Result<Option<O::Tensor>> {
+                if !cfg.layerscale {
+                    return Ok(None);
+                }
+                let name = l.first_of(&[format!("{p}.{which}.scale_factor"), format!("{p}.{which}.gamma")])?;
+                Ok(Some(l.vec(&name, d)?))
+            };
+            blocks.push(VitBlock {
+                norm1: l.layernorm(&format!("{p}.norm1"), d, cfg.ln_eps)?,
+                qkv: l.linear(&format!("{p}.attn.qkv"), d, 3 * d, true)?,
+                proj: l.linear(&format!("{p}.attn.proj"), d, d, true)?,
+                ls1: ls("ls1")?,
+                norm2: l.layernorm(&format!("{p}.norm2"), d, cfg.ln_eps)?,
+                fc1: l.linear(&format!("{p}.mlp.fc1"), d, cfg.mlp_hidden, true)?,
+                fc2: l.linear(&format!("{p}.mlp.fc2"), cfg.mlp_hidden, d, true)?,
+                ls2: ls("ls2")?,
+            });
+        }
+        let final_norm = if final_norm { Some(l.layernorm(&format!("{prefix}norm"), d, cfg.ln_eps)?) } else { None };
+        Ok(Vit { cfg: cfg.clone(), patch, prefix: prefix_t, pos, blocks, final_norm })
+    }
+
+    /// `img [C, H·W]` (normalised planes) → patch tokens `[N, D]` after the loaded blocks (and
+    /// the final norm if loaded), prefix tokens dropped. `film(i)` gives block `i`'s FiLM.
+    pub fn forward<'f>(
+        &self,
+        ops: &O,
+        img: &O::Tensor,
+        film: &dyn Fn(usize) -> Option<BlockFilm<'f, O::Tensor>>,
+    ) -> Result<O::Tensor>
+    where
+        O::Tensor: 'f,
+    {
+        let c = &self.cfg;
+        let x = ops.patch_embed(img, c.img_size, c.img_size, c.patch_size, &self.patch.w, self.patch.b.as_ref().unwrap())?;
+        // Position on the patches only; prefix tokens carry none (timm's no_embed_class).
+        let x = ops.residual(&x, &self.pos, None)?;
+        let mut x = match &self.prefix {
+            Some(p) => ops.concat_tokens(&[p, &x])?,
+            None => x,
+        };
+        let attn = AttnParams::fused_qkv(c.num_heads, c.head_dim());
+        for (i, b) in self.blocks.iter().enumerate() {
+            let f = film(i);
+            let pre = match &f {
+                Some(BlockFilm::PreAttn(g, be)) => Some((*g, *be)),
+                _ => None,
+            };
+            let h = b.norm1.ln(ops, &x, pre)?;
+            let qkv = b.qkv.fwd(ops, &h, Act::None)?;
+            let a = ops.attention(&qkv, &qkv, &qkv, &attn)?;
+            let a = b.proj.fwd(ops, &a, Act::None)?;
+            x = ops.residual(&x, &a, b.ls1.as_ref())?;
+            if let Some(BlockFilm::PostAttn(g, be)) = &f {
+                x = ops.film(&x, g, be)?;
+            }
+            let h = b.norm2.ln(ops, &x, None)?;
+            let m = b.fc1.fwd(ops, &h, c.act)?;
+            let m = b.fc2.fwd(ops, &m, Act::None)?;
+            x = ops.residual(&x, &m, b.ls2.as_ref())?;
+        }
+        if let Some(n) = &self.final_norm {
+            x = n.ln(ops, &x, None)?;
+        }
+        let np = c.num_prefix();
+        if np > 0 {
+            let (rows, _) = ops.shape(&x);
+            x = ops.slice_tokens(&x, np, rows - np)?;
+        }
+        Ok(x)
+    }
+}

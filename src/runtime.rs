@@ -1,0 +1,81 @@
+//! What `tacfilm infer` and `tacfilm inspect` share: a checkpoint (or random weights) opened,
+//! its inputs prepared, a policy loaded on the chosen backend.
+
+use crate::checkpoint::config::{ConfigOverrides, PolicyConfig};
+use crate::checkpoint::{CheckpointFiles, WeightStore};
+use crate::dtype::DType;
+use crate::model::{ActionChunk, Policy, StepInputs};
+use crate::ops::Ops;
+use crate::preprocess::PromptTokenizer;
+use anyhow::Result;
+use std::path::Path;
+use std::time::Instant;
+
+pub struct Checkpoint {
+    pub cfg: PolicyConfig,
+    pub store: WeightStore,
+    pub tokenizer: Option<PromptTokenizer>,
+    pub files: Option<CheckpointFiles>,
+}
+
+impl Checkpoint {
+    pub fn open(dir: &Path, ov: &ConfigOverrides) -> Result<Self> {
+        let files = CheckpointFiles::find(dir)?;
+        let cfg = PolicyConfig::load(dir, ov)?;
+        if std::fs::read_dir(dir)?.flatten().any(|e| e.file_name().to_string_lossy().starts_with("vision_backbone--")) {
+            anyhow::bail!(
+                "{}: OFT+ language-FiLM checkpoints (vision_backbone--*.pt) are not supported yet",
+                dir.display()
+            );
+        }
+        let store = files.load_store()?;
+        let tokenizer = Some(PromptTokenizer::load(&files.tokenizer)?);
+        Ok(Checkpoint { cfg, store, tokenizer, files: Some(files) })
+    }
+
+    pub fn random(name: &str, seed: u64) -> Result<Self> {
+        Ok(Checkpoint { cfg: PolicyConfig::named(name)?, store: WeightStore::random(seed, DType::BF16), tokenizer: None, files: None })
+    }
+
+    /// Prompt ids: the checkpoint's tokenizer, or for random weights a stand-in id per byte of
+    /// the prompt (BOS first, `▁` = 29871 last) so that the sequence has the real length.
+    pub fn prompt_ids(&self, instruction: &str) -> Result<Vec<u32>> {
+        match &self.tokenizer {
+            Some(t) => t.ids(instruction),
+            None => {
+                let text = PromptTokenizer::prompt(instruction);
+                let vocab = self.cfg.llm.vocab as u32;
+                let mut ids = vec![1u32];
+                // Llama-2 averages roughly 4 characters per token on English prompts.
+                ids.extend(text.as_bytes().chunks(4).map(|c| 3 + c.iter().map(|&b| b as u32).sum::<u32>() % (vocab - 3)));
+                ids.push(29871 % vocab);
+                Ok(ids)
+            }
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct InferTiming {
+    pub load_ms: f64,
+    pub first_step_ms: f64,
+    pub step_ms: f64,
+}
+
+/// Load the policy on `ops`, run one step to warm up and one timed step.
+pub fn load_and_step<O: Ops>(ops: &O, ck: &Checkpoint, inputs: &StepInputs) -> Result<(ActionChunk, InferTiming)> {
+    let t0 = Instant::now();
+    let policy = Policy::load(ops, &ck.store, &ck.cfg)?;
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t1 = Instant::now();
+    let first = policy.step(ops, inputs)?;
+    let first_step_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let t2 = Instant::now();
+    let second = policy.step(ops, inputs)?;
+    let step_ms = t2.elapsed().as_secs_f64() * 1e3;
+    anyhow::ensure!(
+        first.normalized == second.normalized,
+        "two steps on the same inputs disagreed: the backend is not deterministic"
+    );
+    Ok((second, InferTiming { load_ms, first_step_ms, step_ms }))
+}

@@ -1,0 +1,1243 @@
+#!/usr/bin/env python3
+"""Build the small reference checkpoints under tests/fixtures/ and their expected outputs.
+
+Each fixture directory is a complete, tiny TacFiLM / OpenVLA-OFT checkpoint laid out exactly
+like a published one (sharded model.safetensors, tokenizer.json, torch.save'd action head and
+proprio projector, tacfilm.json, tactile encoder and fusion weights), plus the inputs of one
+control step (PNG images and tactile frames, a proprio vector, an instruction) and
+expected.json with the actions the policy must produce for them.
+
+The models are built from the real upstream modules (timm's VisionTransformer for the two
+vision towers and the Sparsh-style tactile encoder, transformers' Llama for the language
+model) with small shapes and random weights, and the expected outputs are computed in float64
+from exactly the values stored in the files. A second, independent float64 implementation
+written from the file contents alone (plain numpy, no torch modules) must agree with the
+module-based one before the fixture is accepted, so the fixtures test the checkpoint contract
+and not just one way of reading it. Each fixture is also checked to be sensitive to what it is
+about: swapping the two tactile frames, or switching the fusion off, must move the actions.
+
+All fixtures share one random base model (towers, projector, LLM, heads, tactile encoder);
+the fusion weights, dataset statistics and inputs are seeded per fixture. Identical weight
+files are then identical blobs in git.
+
+Usage:
+
+    /work/fixture-venv/bin/python tools/make_fixtures.py            # all fixtures
+    /work/fixture-venv/bin/python tools/make_fixtures.py --only cross_attn
+
+It needs `pip install torch timm transformers safetensors pillow` (tokenizers comes with
+transformers). It is a development tool for regenerating the committed fixtures, not a CI
+dependency: the Rust tests only read the files it writes. Seeds are fixed, so re-running it on
+the same library versions reproduces the files byte for byte.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import re
+import shutil
+import sys
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from PIL import Image
+from safetensors.torch import load_file, save_file
+from timm.models.vision_transformer import VisionTransformer
+from tokenizers import AddedToken, Tokenizer, decoders, normalizers, processors
+from tokenizers.models import BPE
+import transformers
+from transformers import LlamaConfig, LlamaForCausalLM
+from transformers.models.llama.modeling_llama import LlamaRMSNorm
+
+transformers.logging.set_verbosity_error()
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = REPO / "tests" / "fixtures"
+
+F64 = torch.float64
+
+# ---------------------------------------------------------------------------------------------
+# Shapes shared by every fixture
+# ---------------------------------------------------------------------------------------------
+
+CHUNK = 4          # K: actions per chunk
+ACTION_DIM = 3     # A
+PROPRIO_DIM = 5
+LLM_DIM = 64
+UNNORM_KEY = "peg_insertion"
+STOP_ID = 2        # </s>; OFT appends it after the action slots
+PLACEHOLDER_ID = 1 # OFT fills the action slots with torch.ones(); their embeddings are zeroed
+
+DINO_MEAN, DINO_STD = [0.485, 0.456, 0.406], [0.229, 0.224, 0.225]
+SIGLIP_MEAN, SIGLIP_STD = [0.5, 0.5, 0.5], [0.5, 0.5, 0.5]
+
+# Featurizer first, then fused_featurizer (the order OFT concatenates their channels in).
+VISION_TOWERS = [
+    dict(embed_dim=32, depth=3, num_heads=2, mlp_hidden=64, patch_size=14, img_size=28,
+         class_token=True, reg_tokens=4, layerscale=True, act="gelu",
+         mean=DINO_MEAN, std=DINO_STD),
+    dict(embed_dim=24, depth=3, num_heads=2, mlp_hidden=40, patch_size=14, img_size=28,
+         class_token=False, reg_tokens=0, layerscale=False, act="gelu_tanh",
+         mean=SIGLIP_MEAN, std=SIGLIP_STD),
+]
+TOWER_NAMES = ["featurizer", "fused_featurizer"]
+VISION_DIM = sum(t["embed_dim"] for t in VISION_TOWERS)  # 56
+PATCHES_PER_IMAGE = (VISION_TOWERS[0]["img_size"] // VISION_TOWERS[0]["patch_size"]) ** 2
+
+TACTILE = dict(kind="sparsh", embed_dim=32, depth=2, num_heads=2, patch_size=16, img_size=32,
+               in_chans=6, mlp_ratio=4.0, num_register_tokens=1, layerscale=True, frame_stride=5)
+
+TEXT_CONFIG_BASE = dict(hidden_size=LLM_DIM, num_hidden_layers=2, num_attention_heads=4,
+                        intermediate_size=128, rms_norm_eps=1e-6, rope_theta=10000.0)
+
+# The published checkpoints name these; the small towers here are described by
+# tacfilm.json's "vision_towers" instead.
+TIMM_MODEL_IDS = ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"]
+
+
+@dataclass
+class Fixture:
+    name: str
+    seed: int
+    fusion: str                      # none | film | concat | cross_attn
+    instruction: str
+    num_images: int = 1
+    use_proprio: bool = True
+    kv_heads: int = 4
+    dtype: str = "f32"               # storage dtype of every weight file
+    ddp_prefix: bool = False         # `module.` on the .pt keys, as DDP training saves them
+    normalization: str = "bounds_q99"
+    proprio_mask: list | None = None
+    film: dict = field(default_factory=dict)
+    concat: dict = field(default_factory=dict)
+    cross_attn: dict = field(default_factory=dict)
+    notes: str = ""
+
+
+FIXTURES = [
+    Fixture("none_1img", 101, "none", "Insert the peg into the hole",
+            notes="no fusion; tactile encoder present but unused; proprio on"),
+    Fixture("none_noproprio", 102, "none", "Pick up the red block",
+            use_proprio=False,
+            notes="no fusion, no proprio_projector file: NUM_PATCHES has no proprio token"),
+    Fixture("film_pre_all", 103, "film", "Push the BLUE cube to the left", num_images=2,
+            ddp_prefix=True, proprio_mask=[True, True, True, False, True],
+            film=dict(placement="pre_attn", hidden_dim=0,
+                      blocks={"featurizer": [0, 1, 2], "fused_featurizer": [0, 1, 2]}),
+            notes="TacFiLM pre-attention on every block (block 2 of each tower is never run, "
+                  "its FiLM weights are present but have no effect); 2 images; module.-prefixed "
+                  ".pt keys; proprio mask leaves dim 3 unnormalised"),
+    Fixture("film_post_mlp", 104, "film", "Turn the knob to 90\u00b0", kv_heads=2,
+            film=dict(placement="post_attn", hidden_dim=16,
+                      blocks={"featurizer": [1], "fused_featurizer": [0, 2]}),
+            notes="FiLM after attention with a 2-layer generator; explicit block lists; "
+                  "GQA (2 KV heads); the degree sign goes through byte fallback"),
+    Fixture("concat_pooled", 105, "concat", "Wipe the table with the sponge",
+            concat=dict(tokens="pooled", hidden_dim=40),
+            notes="TactileConcat with the pooled embedding: 1 extra token after proprio"),
+    Fixture("concat_patches", 106, "concat", "Place the cup on the plate", num_images=2,
+            normalization="bounds",
+            concat=dict(tokens="patches", hidden_dim=48),
+            notes="TactileConcat with every tactile patch token (4 extra tokens); 2 images; "
+                  "'bounds' (min/max) normalisation instead of q01/q99"),
+    Fixture("cross_attn", 107, "cross_attn", "Open the drawer slowly", num_images=2,
+            ddp_prefix=True,
+            cross_attn=dict(num_blocks=2, num_heads=2, mlp_ratio=2.0),
+            notes="cross-attention from each image's fused patches to the tactile tokens, "
+                  "before the projector; 2 images; module.-prefixed .pt keys"),
+    Fixture("film_pre_all_bf16", 103, "film", "Push the BLUE cube to the left", num_images=2,
+            dtype="bf16", ddp_prefix=True, proprio_mask=[True, True, True, False, True],
+            film=dict(placement="pre_attn", hidden_dim=0,
+                      blocks={"featurizer": [0, 1, 2], "fused_featurizer": [0, 1, 2]}),
+            notes="film_pre_all's weights rounded to bf16 (every tensor in every weight file "
+                  "is bf16, 1-D ones included); expected values computed from the bf16 values "
+                  "widened to float64"),
+]
+
+BASE_SEED = 1000
+BASE_MODULES = ("featurizer", "fused_featurizer", "projector", "llm", "proprio", "tactile", "head")
+
+PROMPT_TEMPLATE = "In: What action should the robot take to {}?\nOut:"
+
+# Extra instructions so the tokenizer learns a vocabulary beyond the fixture prompts.
+EXTRA_INSTRUCTIONS = [
+    "insert the peg into the hole", "pick up the block and place it in the bin",
+    "push the cube to the right", "close the drawer", "open the gripper",
+    "slide the block towards the robot", "press the red button", "put the sponge on the table",
+    "stack the blue cube on the red cube", "rotate the knob clockwise", "lift the cup",
+    "wipe the plate with the sponge", "align the peg with the hole", "move the arm up",
+]
+
+# ---------------------------------------------------------------------------------------------
+# Tokenizer: a tiny Llama-2-style tokenizer.json
+# ---------------------------------------------------------------------------------------------
+
+SPIECE = "\u2581"
+
+
+def _training_units(texts):
+    """Split normalised text into the units sentencepiece would merge within: a piece starts
+    at each "▁" and newlines are left out, so "\\n" reaches the byte-fallback tokens as it does
+    in Llama-2 (<0x0A>). Non-ASCII characters are left out of the training alphabet for the
+    same reason."""
+    units = collections.Counter()
+    for text in texts:
+        norm = SPIECE + text.replace(" ", SPIECE)
+        for line in norm.split("\n"):
+            for piece in re.findall(SPIECE + "?[^" + SPIECE + "]*", line):
+                piece = "".join(ch for ch in piece if ord(ch) < 128 or ch == SPIECE)
+                if piece:
+                    units[piece] += 1
+    return units
+
+
+def _train_bpe(units, num_merges):
+    words = {tuple(u): c for u, c in sorted(units.items())}
+    char_counts = collections.Counter()
+    for w, c in words.items():
+        for ch in w:
+            char_counts[ch] += c
+    merges, merged_tokens = [], []
+    for _ in range(num_merges):
+        pairs = collections.Counter()
+        for w, c in words.items():
+            for a, b in zip(w, w[1:]):
+                pairs[(a, b)] += c
+        if not pairs:
+            break
+        # Highest count wins; ties go to the lexicographically smallest pair so the result
+        # does not depend on dictionary order.
+        best = min(pairs, key=lambda p: (-pairs[p], p))
+        merges.append(best)
+        tok = best[0] + best[1]
+        if tok not in merged_tokens:
+            merged_tokens.append(tok)
+        new_words = {}
+        for w, c in words.items():
+            out, i = [], 0
+            while i < len(w):
+                if i + 1 < len(w) and (w[i], w[i + 1]) == best:
+                    out.append(tok)
+                    i += 2
+                else:
+                    out.append(w[i])
+                    i += 1
+            new_words[tuple(out)] = new_words.get(tuple(out), 0) + c
+        words = new_words
+    chars = sorted(char_counts, key=lambda ch: (-char_counts[ch], ch))
+    return merges, merged_tokens, chars
+
+
+def build_tokenizer(vocab_size=400):
+    """Llama-2 layout: <unk>=0, <s>=1, </s>=2, <0x00>..<0xFF> = 3..258, then the merged pieces,
+    then the single characters (so "▁" sits near the end of the vocabulary, as 29871 does in
+    Llama-2)."""
+    instructions = [f.instruction.lower() for f in FIXTURES] + EXTRA_INSTRUCTIONS
+    texts = [PROMPT_TEMPLATE.format(i) for i in instructions]
+    units = _training_units(texts)
+    n_chars = len({ch for u in units for ch in u})
+    merges, merged, chars = _train_bpe(units, vocab_size - 259 - n_chars)
+    pieces = ["<unk>", "<s>", "</s>"] + [f"<0x{b:02X}>" for b in range(256)] + merged + chars
+    assert len(pieces) == len(set(pieces)) <= 600, len(pieces)
+    vocab = {p: i for i, p in enumerate(pieces)}
+
+    tok = Tokenizer(BPE(vocab=vocab, merges=merges, unk_token="<unk>", fuse_unk=True,
+                        byte_fallback=True))
+    tok.normalizer = normalizers.Sequence([normalizers.Prepend(SPIECE),
+                                           normalizers.Replace(" ", SPIECE)])
+    tok.pre_tokenizer = None
+    tok.post_processor = processors.TemplateProcessing(
+        single="<s> $A", pair="<s> $A <s>:1 $B:1", special_tokens=[("<s>", 1)])
+    tok.decoder = decoders.Sequence([decoders.Replace(SPIECE, " "), decoders.ByteFallback(),
+                                     decoders.Fuse(), decoders.Strip(" ", 1, 0)])
+    tok.add_special_tokens([AddedToken(t, normalized=False, special=True)
+                            for t in ("<unk>", "<s>", "</s>")])
+    data = json.loads(tok.to_str())
+    # Llama-2's published tokenizer.json writes merges as "a b" strings (newer tokenizers
+    # versions write [a, b] pairs; both load). No piece contains a space: spaces are "▁".
+    data["model"]["merges"] = [f"{a} {b}" for a, b in merges]
+    text = json.dumps(data, ensure_ascii=False, indent=2) + "\n"
+    reloaded = Tokenizer.from_str(text)
+    assert reloaded.get_vocab_size() == len(pieces)
+    return text, reloaded, vocab
+
+
+TOKENIZER_CONFIG = {
+    "add_bos_token": True,
+    "add_eos_token": False,
+    "added_tokens_decoder": {
+        str(i): {"content": t, "lstrip": False, "normalized": False, "rstrip": False,
+                 "single_word": False, "special": True}
+        for i, t in enumerate(["<unk>", "<s>", "</s>"])
+    },
+    "bos_token": "<s>",
+    "clean_up_tokenization_spaces": False,
+    "eos_token": "</s>",
+    "legacy": False,
+    "model_max_length": 2048,
+    "padding_side": "right",
+    "sp_model_kwargs": {},
+    "tokenizer_class": "LlamaTokenizer",
+    "unk_token": "<unk>",
+}
+
+
+def prompt_ids(tokenizer, vocab, instruction):
+    prompt = PROMPT_TEMPLATE.format(instruction.lower())
+    ids = tokenizer.encode(prompt).ids
+    assert ids[0] == 1
+    if ids[-1] != vocab[SPIECE]:
+        ids.append(vocab[SPIECE])
+    return prompt, ids
+
+
+# ---------------------------------------------------------------------------------------------
+# Modules (the OFT / TacFiLM heads are small enough to restate with their upstream key names)
+# ---------------------------------------------------------------------------------------------
+
+class FusedProjector(nn.Module):
+    """OFT's PrismaticProjector with a fused backbone: fc1, GELU, fc2, GELU, fc3."""
+
+    def __init__(self, vision_dim, llm_dim):
+        super().__init__()
+        self.fc1 = nn.Linear(vision_dim, 4 * vision_dim)
+        self.fc2 = nn.Linear(4 * vision_dim, llm_dim)
+        self.fc3 = nn.Linear(llm_dim, llm_dim)
+        self.act_fn1, self.act_fn2 = nn.GELU(), nn.GELU()
+
+    def forward(self, x):
+        return self.fc3(self.act_fn2(self.fc2(self.act_fn1(self.fc1(x)))))
+
+
+class ProprioProjector(nn.Module):
+    def __init__(self, proprio_dim, llm_dim):
+        super().__init__()
+        self.fc1 = nn.Linear(proprio_dim, llm_dim)
+        self.fc2 = nn.Linear(llm_dim, llm_dim)
+        self.act_fn1 = nn.GELU()
+
+    def forward(self, x):
+        return self.fc2(self.act_fn1(self.fc1(x)))
+
+
+class MLPResNetBlock(nn.Module):
+    def __init__(self, dim):
+        super().__init__()
+        self.ffn = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.ReLU())
+
+    def forward(self, x):
+        return x + self.ffn(x)
+
+
+class MLPResNet(nn.Module):
+    def __init__(self, num_blocks, input_dim, hidden_dim, output_dim):
+        super().__init__()
+        self.layer_norm1 = nn.LayerNorm(input_dim)
+        self.fc1 = nn.Linear(input_dim, hidden_dim)
+        self.relu = nn.ReLU()
+        self.mlp_resnet_blocks = nn.ModuleList([MLPResNetBlock(hidden_dim)
+                                                for _ in range(num_blocks)])
+        self.layer_norm2 = nn.LayerNorm(hidden_dim)
+        self.fc2 = nn.Linear(hidden_dim, output_dim)
+
+    def forward(self, x):
+        x = self.relu(self.fc1(self.layer_norm1(x)))
+        for block in self.mlp_resnet_blocks:
+            x = block(x)
+        return self.fc2(self.layer_norm2(x))
+
+
+class L1RegressionActionHead(nn.Module):
+    def __init__(self, llm_dim, action_dim):
+        super().__init__()
+        self.model = MLPResNet(2, llm_dim * action_dim, llm_dim, action_dim)
+
+    def predict_action(self, hidden):            # hidden: [K*A, llm_dim]
+        return self.model(hidden.reshape(CHUNK, -1))
+
+
+class DDPWrapper(nn.Module):
+    """Stands in for DistributedDataParallel so state_dict() gets the `module.` prefix (and
+    the matching `_metadata`) that OFT's training checkpoints carry."""
+
+    def __init__(self, module):
+        super().__init__()
+        self.module = module
+
+
+class TwoLayer(nn.Module):
+    def __init__(self, d_in, hidden, d_out):
+        super().__init__()
+        self.fc1 = nn.Linear(d_in, hidden)
+        self.fc2 = nn.Linear(hidden, d_out)
+
+    def forward(self, x):
+        return self.fc2(F.gelu(self.fc1(x)))
+
+
+class FilmGenerator(nn.Module):
+    def __init__(self, z_dim, dim, hidden):
+        super().__init__()
+        if hidden:
+            self.fc1 = nn.Linear(z_dim, hidden)
+            self.fc2 = nn.Linear(hidden, 2 * dim)
+        else:
+            self.proj = nn.Linear(z_dim, 2 * dim)
+        self.dim = dim
+
+    def forward(self, z):
+        out = self.proj(z) if hasattr(self, "proj") else self.fc2(F.gelu(self.fc1(z)))
+        return out[: self.dim], out[self.dim:]
+
+
+class CrossAttention(nn.Module):
+    def __init__(self, dim, num_heads):
+        super().__init__()
+        self.q_proj, self.k_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.v_proj, self.out_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.num_heads = num_heads
+
+    def forward(self, x, t):
+        h = self.num_heads
+        q = self.q_proj(x).unflatten(-1, (h, -1)).transpose(0, 1)   # [h, N, hd]
+        k = self.k_proj(t).unflatten(-1, (h, -1)).transpose(0, 1)
+        v = self.v_proj(t).unflatten(-1, (h, -1)).transpose(0, 1)
+        o = F.scaled_dot_product_attention(q, k, v)
+        return self.out_proj(o.transpose(0, 1).flatten(-2))
+
+
+class CrossAttnBlock(nn.Module):
+    def __init__(self, dim, num_heads, mlp_ratio):
+        super().__init__()
+        self.norm_q, self.norm_kv = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.attn = CrossAttention(dim, num_heads)
+        self.norm_mlp = nn.LayerNorm(dim)
+        self.mlp = TwoLayer(dim, int(dim * mlp_ratio), dim)
+
+    def forward(self, x, t):
+        kv = self.norm_kv(t)
+        x = x + self.attn(self.norm_q(x), kv)
+        return x + self.mlp(self.norm_mlp(x))
+
+
+def make_fusion(fx: Fixture):
+    z_dim = TACTILE["embed_dim"]
+    root = nn.Module()
+    if fx.fusion == "film":
+        root.film = nn.Module()
+        for tname, tcfg in zip(TOWER_NAMES, VISION_TOWERS):
+            tower = nn.Module()
+            tower.blocks = nn.ModuleDict({
+                str(n): FilmGenerator(z_dim, tcfg["embed_dim"], fx.film["hidden_dim"])
+                for n in fx.film["blocks"][tname]})
+            setattr(root.film, tname, tower)
+    elif fx.fusion == "concat":
+        root.tactile_projector = TwoLayer(z_dim, fx.concat["hidden_dim"], LLM_DIM)
+    elif fx.fusion == "cross_attn":
+        ca = nn.Module()
+        ca.tactile_proj = nn.Linear(z_dim, VISION_DIM)
+        ca.blocks = nn.ModuleList([
+            CrossAttnBlock(VISION_DIM, fx.cross_attn["num_heads"], fx.cross_attn["mlp_ratio"])
+            for _ in range(fx.cross_attn["num_blocks"])])
+        root.cross_attn = ca
+    return root
+
+
+def make_tower(cfg):
+    mlp_ratio = cfg["mlp_hidden"] / cfg["embed_dim"]
+    assert int(cfg["embed_dim"] * mlp_ratio) == cfg["mlp_hidden"]
+    return VisionTransformer(
+        img_size=cfg["img_size"], patch_size=cfg["patch_size"], in_chans=3, num_classes=0,
+        # SigLIP keeps its (unused) attention-pool head, as the published files do.
+        global_pool="token" if cfg["class_token"] else "map",
+        embed_dim=cfg["embed_dim"], depth=cfg["depth"], num_heads=cfg["num_heads"],
+        mlp_ratio=mlp_ratio, qkv_bias=True,
+        init_values=1e-5 if cfg["layerscale"] else None,
+        class_token=cfg["class_token"], reg_tokens=cfg["reg_tokens"], no_embed_class=True,
+        act_layer=cfg["act"])
+
+
+def make_tactile_encoder():
+    c = TACTILE
+    enc = VisionTransformer(
+        img_size=c["img_size"], patch_size=c["patch_size"], in_chans=c["in_chans"],
+        num_classes=0, global_pool="", embed_dim=c["embed_dim"], depth=c["depth"],
+        num_heads=c["num_heads"], mlp_ratio=c["mlp_ratio"], qkv_bias=True,
+        init_values=1e-5, class_token=False, reg_tokens=c["num_register_tokens"],
+        no_embed_class=True, act_layer="gelu")
+    # Sparsh adds a fixed sinusoidal position to the patches only; timm's learned pos_embed
+    # with no_embed_class does exactly that once it holds the table (it is not saved).
+    grid = c["img_size"] // c["patch_size"]
+    enc.pos_embed = nn.Parameter(torch.from_numpy(sparsh_sinpos(grid, c["embed_dim"]))[None]
+                                 .float(), requires_grad=False)
+    return enc
+
+
+def sparsh_sinpos(grid, dim):
+    nb = math.ceil(dim / 4)
+    freqs = 10000.0 ** (-np.arange(nb, dtype=np.float64) / nb)
+    rows, cols = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
+    r = rows.reshape(-1, 1).astype(np.float64) * freqs
+    c = cols.reshape(-1, 1).astype(np.float64) * freqs
+    return np.concatenate([np.sin(r), np.cos(r), np.sin(c), np.cos(c)], axis=1)[:, :dim]
+
+
+def make_llm(kv_heads, vocab_size):
+    cfg = LlamaConfig(**TEXT_CONFIG_BASE, num_key_value_heads=kv_heads, vocab_size=vocab_size,
+                      max_position_embeddings=2048, tie_word_embeddings=False,
+                      attn_implementation="sdpa")
+    lm = LlamaForCausalLM(cfg)
+    for layer in lm.model.layers:
+        # OFT decodes all action slots in parallel with full (bidirectional) attention.
+        layer.self_attn.is_causal = False
+    for mod in lm.modules():
+        if isinstance(mod, LlamaRMSNorm):
+            mod.forward = types.MethodType(_rmsnorm_same_dtype, mod)
+    return lm
+
+
+def _rmsnorm_same_dtype(self, x):
+    # Upstream upcasts to float32 (a widening for bf16/f32 activations); for a float64
+    # reference that would be a narrowing, so the same formula is evaluated in x's dtype.
+    return self.weight * (x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.variance_epsilon))
+
+
+def rope_cos_sin(head_dim, theta, positions):
+    inv = 1.0 / (theta ** (torch.arange(0, head_dim, 2, dtype=F64) / head_dim))
+    ang = positions.to(F64)[:, None] * inv[None]
+    emb = torch.cat([ang, ang], dim=-1)
+    return emb.cos()[None], emb.sin()[None]
+
+
+# ---------------------------------------------------------------------------------------------
+# Random weights
+# ---------------------------------------------------------------------------------------------
+
+NORM_TYPES = (nn.LayerNorm, LlamaRMSNorm)
+
+
+def randomize(module, gen, linear_gain=1.0, skip=()):
+    """Overwrite every parameter so no norm, scale or bias is the identity or zero."""
+    def randn(shape):
+        return torch.randn(shape, generator=gen, dtype=torch.float32)
+
+    for mname, mod in module.named_modules():
+        for pname, p in mod.named_parameters(recurse=False):
+            full = f"{mname}.{pname}" if mname else pname
+            if full in skip:
+                continue
+            with torch.no_grad():
+                if isinstance(mod, NORM_TYPES) and pname == "weight":
+                    v = 1.0 + 0.2 * randn(p.shape)
+                elif pname == "gamma":                      # timm LayerScale
+                    v = 0.5 + torch.rand(p.shape, generator=gen)
+                elif pname in ("pos_embed", "cls_token", "reg_token", "latent"):
+                    v = 0.5 * randn(p.shape)
+                elif pname == "bias" or p.ndim == 1:
+                    v = 0.1 * randn(p.shape)
+                elif isinstance(mod, nn.Embedding):
+                    v = 0.5 * randn(p.shape)
+                else:
+                    fan_in = p[0].numel()
+                    v = randn(p.shape) * (linear_gain / math.sqrt(fan_in))
+                p.copy_(v)
+
+
+def quantize_(module, dtype):
+    """Round every parameter to the storage dtype, then widen the module to float64."""
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(p.to(dtype).to(torch.float32))
+    module.double()
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+# ---------------------------------------------------------------------------------------------
+
+def make_image(rng, size):
+    yy, xx = np.mgrid[0:size, 0:size] / (size - 1)
+    base = np.stack([255 * xx, 255 * yy, 255 * (1 - xx * yy)], axis=-1)
+    img = 0.6 * base + 0.4 * rng.uniform(0, 255, (size, size, 3))
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def make_tactile_frame(rng, size, cy, cx):
+    # A background-subtracted DIGIT frame: 127 where nothing touches, a soft contact blob.
+    yy, xx = np.mgrid[0:size, 0:size]
+    blob = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / (2 * (size / 5) ** 2))
+    tint = rng.uniform(-90, 90, 3)
+    img = 127 + blob[..., None] * tint + rng.normal(0, 6, (size, size, 3))
+    return np.clip(np.floor(img), 0, 255).astype(np.uint8)
+
+
+def make_stats_block(rng):
+    def block(dim, mask):
+        lo = rng.uniform(-1.0, -0.1, dim)
+        hi = rng.uniform(0.1, 1.0, dim)
+        d = {
+            "mean": ((lo + hi) / 2).tolist(),
+            "std": ((hi - lo) / 4).tolist(),
+            "max": (hi * 1.2).tolist(),
+            "min": (lo * 1.2).tolist(),
+            "q99": hi.tolist(),
+            "q01": lo.tolist(),
+        }
+        if mask is not None:
+            d["mask"] = mask
+        return d
+
+    return block
+
+
+def save_png(path, arr):
+    Image.fromarray(arr).save(path, format="PNG")
+
+
+def load_png(path):
+    return np.array(Image.open(path).convert("RGB"), dtype=np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy step, through the modules
+# ---------------------------------------------------------------------------------------------
+
+def _film_forward(blk, gamma, beta, placement):
+    def forward(x, attn_mask=None, is_causal=False):
+        if placement == "pre_attn":
+            x = x + blk.ls1(blk.attn(blk.norm1(x) * (1 + gamma) + beta))
+        else:
+            x = x + blk.ls1(blk.attn(blk.norm1(x)))
+            x = x * (1 + gamma) + beta
+        return x + blk.ls2(blk.mlp(blk.norm2(x)))
+    return forward
+
+
+def tower_forward(tower, pixels, film=None, placement=None):
+    """OFT: get_intermediate_layers(n={depth - 2}): the output of the second-to-last block,
+    without the final norm and without prefix tokens."""
+    patched = []
+    for n, (g, b) in (film or {}).items():
+        tower.blocks[n].forward = _film_forward(tower.blocks[n], g, b, placement)
+        patched.append(n)
+    try:
+        out = tower.get_intermediate_layers(pixels, n=[len(tower.blocks) - 2])[0]
+    finally:
+        for n in patched:
+            del tower.blocks[n].forward
+    return out[0]
+
+
+def normalize(values, lo, hi, mask):
+    values, lo, hi = np.asarray(values), np.asarray(lo), np.asarray(hi)
+    return np.where(mask, 2 * (values - lo) / (hi - lo + 1e-8) - 1, values)
+
+
+def bounds(stats, mode):
+    return (stats["q01"], stats["q99"]) if mode == "bounds_q99" else (stats["min"], stats["max"])
+
+
+def run_modules(m, fx, inputs, ids, stats):
+    """The whole step with the torch modules in float64."""
+    tactile = torch.from_numpy(inputs["tactile6"])[None]
+    enc_out = m["tactile"].forward_features(tactile)[0]
+    t_tokens = enc_out[m["tactile"].num_prefix_tokens:]
+    z = t_tokens.mean(0)
+
+    film = {name: {} for name in TOWER_NAMES}
+    if fx.fusion == "film":
+        for tname in TOWER_NAMES:
+            for n, gen in getattr(m["fusion"].film, tname).blocks.items():
+                film[tname][int(n)] = gen(z)
+
+    patch_tokens, debug = [], {}
+    for i, img in enumerate(inputs["images"]):
+        x = torch.from_numpy(img).to(F64).permute(2, 0, 1)[None] / 255.0
+        feats = []
+        for tname, tcfg in zip(TOWER_NAMES, VISION_TOWERS):
+            mean = torch.tensor(tcfg["mean"], dtype=F64)[:, None, None]
+            std = torch.tensor(tcfg["std"], dtype=F64)[:, None, None]
+            feats.append(tower_forward(m[tname], (x - mean) / std, film[tname],
+                                       fx.film.get("placement")))
+            if i == 0:
+                debug[f"{tname}_out_row0"] = feats[-1][0, :8].tolist()
+        fused = torch.cat(feats, dim=-1)                          # [4, 56]
+        if fx.fusion == "cross_attn":
+            t = m["fusion"].cross_attn.tactile_proj(t_tokens)
+            for blk in m["fusion"].cross_attn.blocks:
+                fused = blk(fused, t)
+            if i == 0:
+                debug["cross_attn_out_row0"] = fused[0, :8].tolist()
+        patch_tokens.append(m["projector"](fused))
+    extra = patch_tokens
+    debug["projected_row0"] = patch_tokens[0][0, :8].tolist()
+
+    if fx.use_proprio:
+        lo, hi = bounds(stats["proprio"], fx.normalization)
+        mask = np.asarray(stats["proprio"].get("mask", [True] * PROPRIO_DIM))
+        p = np.clip(normalize(inputs["proprio"], lo, hi, mask), -1.0, 1.0)
+        extra = extra + [m["proprio"](torch.from_numpy(p))[None]]
+        debug["proprio_normalized"] = p.tolist()
+    if fx.fusion == "concat":
+        src = z[None] if fx.concat["tokens"] == "pooled" else t_tokens
+        extra = extra + [m["fusion"].tactile_projector(src)]
+    patches = torch.cat(extra, dim=0)
+    num_patches = patches.shape[0]
+
+    lm = m["llm"]
+    ka = CHUNK * ACTION_DIM
+    ids_t = torch.tensor(ids)
+    emb = lm.model.embed_tokens(ids_t).clone()
+    n_prompt = len(ids) - ka - 1                                  # len(P), BOS included
+    emb[n_prompt:n_prompt + ka] = 0.0
+    seq = torch.cat([emb[:1], patches, emb[1:]], dim=0)[None]
+
+    hidden = llm_forward(lm, seq)
+    assert_bidirectional(lm, seq, hidden)
+    start = num_patches + (n_prompt - 1)
+    act_hidden = hidden[0, start:start + ka]
+    normed = m["head"].predict_action(act_hidden)
+    debug["action_hidden_row0"] = act_hidden[0, :8].tolist()
+    debug["llm_input_sum"] = float(seq.sum())
+    return dict(z=z, normalized=normed, num_patches=num_patches, seq_len=seq.shape[1],
+                num_prompt_tokens=n_prompt - 1, debug=debug)
+
+
+def llm_forward(lm, seq):
+    cfg = lm.config
+    L = seq.shape[1]
+    positions = torch.arange(L)
+    theta = cfg.rope_parameters["rope_theta"]
+    cos, sin = rope_cos_sin(cfg.hidden_size // cfg.num_attention_heads, theta, positions)
+    ref_cos, ref_sin = lm.model.rotary_emb(seq.float(), positions[None])
+    assert torch.allclose(ref_cos.double(), cos, atol=1e-5)
+    assert torch.allclose(ref_sin.double(), sin, atol=1e-5)
+    # An explicit all-zero additive mask: SDPA then never takes its is_causal shortcut.
+    mask = torch.zeros(1, 1, L, L, dtype=F64)
+    h = seq
+    for layer in lm.model.layers:
+        h = layer(h, attention_mask=mask, position_ids=positions[None],
+                  position_embeddings=(cos, sin))
+    return lm.model.norm(h)
+
+
+def assert_bidirectional(lm, seq, hidden):
+    poked = seq.clone()
+    poked[0, -1] += 1.0
+    first = llm_forward(lm, poked)[0, 0]
+    assert (first - hidden[0, 0]).abs().max() > 1e-6, "LLM attention is causal"
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy step again, from the files alone (numpy float64)
+# ---------------------------------------------------------------------------------------------
+
+def _np(t):
+    return t.to(F64).numpy()
+
+
+def np_load_dir(d):
+    idx = json.loads((d / "model.safetensors.index.json").read_text())
+    W = {}
+    for shard in sorted(set(idx["weight_map"].values())):
+        for k, v in load_file(d / shard).items():
+            assert idx["weight_map"][k] == shard
+            W[k] = _np(v)
+    assert set(W) == set(idx["weight_map"])
+    tact = {k: _np(v) for k, v in load_file(d / "tactile_encoder.safetensors").items()}
+    fusion = ({k: _np(v) for k, v in load_file(d / "fusion.safetensors").items()}
+              if (d / "fusion.safetensors").exists() else {})
+
+    def pt(name):
+        sd = torch.load(d / name, map_location="cpu", weights_only=True)
+        return {k.removeprefix("module."): _np(v) for k, v in sd.items()}
+
+    head = pt("action_head--100_checkpoint.pt")
+    proprio = (pt("proprio_projector--100_checkpoint.pt")
+               if (d / "proprio_projector--100_checkpoint.pt").exists() else None)
+    return W, tact, fusion, head, proprio
+
+
+def np_ln(x, w, b, eps):
+    mu = x.mean(-1, keepdims=True)
+    var = ((x - mu) ** 2).mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(var + eps) * w + b
+
+
+_erf = np.vectorize(math.erf)
+
+
+def np_gelu(x):
+    return 0.5 * x * (1 + _erf(x / math.sqrt(2)))
+
+
+def np_gelu_tanh(x):
+    return 0.5 * x * (1 + np.tanh(math.sqrt(2 / math.pi) * (x + 0.044715 * x ** 3)))
+
+
+def np_lin(W, p, x):
+    y = x @ W[p + ".weight"].T
+    return y + W[p + ".bias"] if p + ".bias" in W else y
+
+
+def np_softmax(s):
+    s = s - s.max(-1, keepdims=True)
+    e = np.exp(s)
+    return e / e.sum(-1, keepdims=True)
+
+
+def np_patchify(x, w, b):
+    D, C, p, _ = w.shape
+    _, H, Wd = x.shape
+    gh, gw = H // p, Wd // p
+    cols = x.reshape(C, gh, p, gw, p).transpose(1, 3, 0, 2, 4).reshape(gh * gw, C * p * p)
+    return cols @ w.reshape(D, -1).T + b
+
+
+def np_vit_block(W, p, x, heads, act, ls, film=None, placement=None, eps=1e-6):
+    D = x.shape[-1]
+    h = np_ln(x, W[p + "norm1.weight"], W[p + "norm1.bias"], eps)
+    if film is not None and placement == "pre_attn":
+        h = h * (1 + film[0]) + film[1]
+    qkv = np_lin(W, p + "attn.qkv", h).reshape(-1, 3, heads, D // heads).transpose(1, 2, 0, 3)
+    q, k, v = qkv
+    a = np_softmax(q @ k.transpose(0, 2, 1) / math.sqrt(D // heads)) @ v
+    a = np_lin(W, p + "attn.proj", a.transpose(1, 0, 2).reshape(-1, D))
+    x = x + (W[p + ls[0]] * a if ls else a)
+    if film is not None and placement == "post_attn":
+        x = x * (1 + film[0]) + film[1]
+    h = np_ln(x, W[p + "norm2.weight"], W[p + "norm2.bias"], eps)
+    mlp = np_lin(W, p + "mlp.fc2", act(np_lin(W, p + "mlp.fc1", h)))
+    return x + (W[p + ls[1]] * mlp if ls else mlp)
+
+
+def np_tower(W, pfx, cfg, img_u8, film, placement):
+    x = img_u8.astype(np.float64).transpose(2, 0, 1) / 255.0
+    x = (x - np.array(cfg["mean"])[:, None, None]) / np.array(cfg["std"])[:, None, None]
+    tok = np_patchify(x, W[pfx + "patch_embed.proj.weight"], W[pfx + "patch_embed.proj.bias"])
+    tok = tok + W[pfx + "pos_embed"][0]
+    prefix = []
+    if cfg["class_token"]:
+        prefix.append(W[pfx + "cls_token"][0])
+    if cfg["reg_tokens"]:
+        prefix.append(W[pfx + "reg_token"][0])
+    x = np.concatenate(prefix + [tok], axis=0)
+    act = np_gelu if cfg["act"] == "gelu" else np_gelu_tanh
+    ls = ("ls1.scale_factor", "ls2.scale_factor") if cfg["layerscale"] else None
+    for i in range(cfg["depth"] - 1):
+        x = np_vit_block(W, f"{pfx}blocks.{i}.", x, cfg["num_heads"], act, ls,
+                         film.get(i), placement)
+    return x[len(x) - PATCHES_PER_IMAGE:]
+
+
+def np_sparsh(T, t6):
+    c = TACTILE
+    tok = np_patchify(t6, T["patch_embed.proj.weight"], T["patch_embed.proj.bias"])
+    tok = tok + sparsh_sinpos(c["img_size"] // c["patch_size"], c["embed_dim"])
+    x = np.concatenate([T["register_tokens"][0], tok], axis=0)
+    for i in range(c["depth"]):
+        x = np_vit_block(T, f"blocks.{i}.", x, c["num_heads"], np_gelu,
+                         ("ls1.gamma", "ls2.gamma"))
+    x = np_ln(x, T["norm.weight"], T["norm.bias"], 1e-6)
+    tokens = x[c["num_register_tokens"]:]
+    return tokens, tokens.mean(0)
+
+
+def np_rms(x, w, eps):
+    return x / np.sqrt((x ** 2).mean(-1, keepdims=True) + eps) * w
+
+
+def np_llama(W, tc, x):
+    nh, nkv = tc["num_attention_heads"], tc["num_key_value_heads"]
+    hd = tc["hidden_size"] // nh
+    eps = tc["rms_norm_eps"]
+    L = x.shape[0]
+    inv = 1.0 / (tc["rope_theta"] ** (np.arange(0, hd, 2) / hd))
+    ang = np.arange(L)[:, None] * inv[None]
+    cos, sin = np.cos(np.concatenate([ang, ang], 1)), np.sin(np.concatenate([ang, ang], 1))
+
+    def rope(t):                                   # t: [heads, L, hd]
+        rot = np.concatenate([-t[..., hd // 2:], t[..., :hd // 2]], axis=-1)
+        return t * cos + rot * sin
+
+    for i in range(tc["num_hidden_layers"]):
+        p = f"language_model.model.layers.{i}."
+        h = np_rms(x, W[p + "input_layernorm.weight"], eps)
+        q = rope((h @ W[p + "self_attn.q_proj.weight"].T).reshape(L, nh, hd).transpose(1, 0, 2))
+        k = rope((h @ W[p + "self_attn.k_proj.weight"].T).reshape(L, nkv, hd).transpose(1, 0, 2))
+        v = (h @ W[p + "self_attn.v_proj.weight"].T).reshape(L, nkv, hd).transpose(1, 0, 2)
+        kv_of = np.arange(nh) // (nh // nkv)
+        att = np_softmax(q @ k[kv_of].transpose(0, 2, 1) / math.sqrt(hd)) @ v[kv_of]
+        x = x + att.transpose(1, 0, 2).reshape(L, -1) @ W[p + "self_attn.o_proj.weight"].T
+        h = np_rms(x, W[p + "post_attention_layernorm.weight"], eps)
+        g = h @ W[p + "mlp.gate_proj.weight"].T
+        u = h @ W[p + "mlp.up_proj.weight"].T
+        x = x + ((g / (1 + np.exp(-g))) * u) @ W[p + "mlp.down_proj.weight"].T
+    return np_rms(x, W["language_model.model.norm.weight"], eps)
+
+
+def run_numpy(d, ids, swap_frames=False, fusion=None):
+    """Recompute the step from the directory's files as a runtime would read them.
+    `swap_frames` and `fusion` perturb the step, to check the fixture is sensitive to them."""
+    cfg = json.loads((d / "config.json").read_text())
+    tac = json.loads((d / "tacfilm.json").read_text())
+    stats = json.loads((d / "dataset_statistics.json").read_text())[tac["unnorm_key"]]
+    exp = json.loads((d / "expected.json").read_text())
+    W, T, Fu, H, P = np_load_dir(d)
+    tc = cfg["text_config"]
+
+    frames = [load_png(d / exp["tactile"]), load_png(d / exp["tactile_prev"])]
+    t6 = np.concatenate(frames[::-1] if swap_frames else frames, axis=-1).astype(np.float64).transpose(2, 0, 1) / 255.0
+    t_tokens, z = np_sparsh(T, t6)
+
+    film = {n: {} for n in TOWER_NAMES}
+    fusion = fusion or tac["fusion"]
+    if fusion == "film":
+        for tname, tcfg in zip(TOWER_NAMES, tac["vision_towers"]):
+            D = tcfg["embed_dim"]
+            for n in tac["film"]["blocks"][tname]:
+                p = f"film.{tname}.blocks.{n}."
+                out = (np_lin(Fu, p + "proj", z) if tac["film"]["hidden_dim"] == 0 else
+                       np_lin(Fu, p + "fc2", np_gelu(np_lin(Fu, p + "fc1", z))))
+                film[tname][n] = (out[:D], out[D:])
+
+    tokens = []
+    for name in exp["images"]:
+        img = load_png(d / name)
+        fused = np.concatenate([
+            np_tower(W, f"vision_backbone.{tname}.", tcfg, img, film[tname],
+                     tac.get("film", {}).get("placement"))
+            for tname, tcfg in zip(TOWER_NAMES, tac["vision_towers"])], axis=-1)
+        if fusion == "cross_attn":
+            ca = tac["cross_attn"]
+            t = np_lin(Fu, "cross_attn.tactile_proj", t_tokens)
+            for i in range(ca["num_blocks"]):
+                p = f"cross_attn.blocks.{i}."
+                hq = np_ln(fused, Fu[p + "norm_q.weight"], Fu[p + "norm_q.bias"], 1e-5)
+                hk = np_ln(t, Fu[p + "norm_kv.weight"], Fu[p + "norm_kv.bias"], 1e-5)
+                nh = ca["num_heads"]
+                hd = fused.shape[-1] // nh
+                q = np_lin(Fu, p + "attn.q_proj", hq).reshape(-1, nh, hd).transpose(1, 0, 2)
+                k = np_lin(Fu, p + "attn.k_proj", hk).reshape(-1, nh, hd).transpose(1, 0, 2)
+                v = np_lin(Fu, p + "attn.v_proj", hk).reshape(-1, nh, hd).transpose(1, 0, 2)
+                a = np_softmax(q @ k.transpose(0, 2, 1) / math.sqrt(hd)) @ v
+                fused = fused + np_lin(Fu, p + "attn.out_proj",
+                                       a.transpose(1, 0, 2).reshape(len(fused), -1))
+                hm = np_ln(fused, Fu[p + "norm_mlp.weight"], Fu[p + "norm_mlp.bias"], 1e-5)
+                fused = fused + np_lin(Fu, p + "mlp.fc2", np_gelu(np_lin(Fu, p + "mlp.fc1", hm)))
+        x = np_gelu(np_lin(W, "projector.fc1", fused))
+        x = np_gelu(np_lin(W, "projector.fc2", x))
+        tokens.append(np_lin(W, "projector.fc3", x))
+
+    lo, hi = bounds(stats["proprio"], tac["normalization"])
+    if exp["proprio"] is not None:
+        mask = np.asarray(stats["proprio"].get("mask", [True] * len(lo)))
+        p = np.clip(normalize(exp["proprio"], lo, hi, mask), -1, 1)
+        tokens.append(np_lin(P, "fc2", np_gelu(np_lin(P, "fc1", p)))[None])
+    if fusion == "concat":
+        src = z[None] if tac["concat"]["tokens"] == "pooled" else t_tokens
+        tokens.append(np_lin(Fu, "tactile_projector.fc2",
+                             np_gelu(np_lin(Fu, "tactile_projector.fc1", src))))
+    patches = np.concatenate(tokens, axis=0)
+
+    K, A = tac["num_actions_chunk"], tac["action_dim"]
+    emb = W["language_model.model.embed_tokens.weight"][np.asarray(ids)].copy()
+    n_prompt = len(ids) - K * A - 1
+    emb[n_prompt:n_prompt + K * A] = 0.0
+    seq = np.concatenate([emb[:1], patches, emb[1:]], axis=0)
+    hidden = np_llama(W, tc, seq)
+    start = len(patches) + n_prompt - 1
+    x = hidden[start:start + K * A].reshape(K, -1)
+
+    x = np_ln(x, H["model.layer_norm1.weight"], H["model.layer_norm1.bias"], 1e-5)
+    x = np.maximum(np_lin(H, "model.fc1", x), 0)
+    for j in range(2):
+        p = f"model.mlp_resnet_blocks.{j}.ffn."
+        h = np_ln(x, H[p + "0.weight"], H[p + "0.bias"], 1e-5)
+        x = x + np.maximum(np_lin(H, p + "1", h), 0)
+    x = np_ln(x, H["model.layer_norm2.weight"], H["model.layer_norm2.bias"], 1e-5)
+    normed = np_lin(H, "model.fc2", x)
+
+    a_lo, a_hi = bounds(stats["action"], tac["normalization"])
+    a_mask = np.asarray(stats["action"].get("mask", [True] * A))
+    actions = np.where(a_mask, 0.5 * (normed + 1) * (np.asarray(a_hi) - np.asarray(a_lo) + 1e-8)
+                       + np.asarray(a_lo), normed)
+    return dict(z=z, normalized=normed, actions=actions, num_patches=len(patches),
+                seq_len=len(seq))
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing one fixture
+# ---------------------------------------------------------------------------------------------
+
+def prefixed(prefix, sd):
+    return {prefix + k: v for k, v in sd.items()}
+
+
+def storage(t, dtype):
+    return t.detach().to(dtype).contiguous().clone()
+
+
+def tower_state(tower):
+    sd = tower.state_dict()
+    # OpenVLA-OFT's checkpoints name timm's LayerScale parameter `scale_factor`.
+    return {re.sub(r"\.ls([12])\.gamma$", r".ls\1.scale_factor", k): v for k, v in sd.items()}
+
+
+def write_sharded(d, tensors):
+    """Two shards like a published checkpoint: the vision side, the projector and the first
+    half of the LLM in the first, the rest in the second."""
+    first_prefixes = ("vision_backbone.", "projector.", "language_model.model.embed_tokens.",
+                      "language_model.model.layers.0.")
+    shards = [{}, {}]
+    for k in sorted(tensors):
+        shards[0 if k.startswith(first_prefixes) else 1][k] = tensors[k]
+    names = [f"model-0000{i + 1}-of-00002.safetensors" for i in range(2)]
+    weight_map, total = {}, 0
+    for name, shard in zip(names, shards):
+        save_file(shard, d / name, metadata={"format": "pt"})
+        for k, v in shard.items():
+            weight_map[k] = name
+            total += v.numel() * v.element_size()
+    index = {"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))}
+    write_json(d / "model.safetensors.index.json", index)
+
+
+def write_json(path, obj):
+    path.write_text(json.dumps(obj, indent=2, ensure_ascii=False) + "\n")
+
+
+def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
+    d = out_root / fx.name
+    if d.exists():
+        shutil.rmtree(d)
+    d.mkdir(parents=True)
+    sdtype = torch.bfloat16 if fx.dtype == "bf16" else torch.float32
+
+    torch.manual_seed(fx.seed)
+    m = {}
+    for tname, tcfg in zip(TOWER_NAMES, VISION_TOWERS):
+        m[tname] = make_tower(tcfg)
+    m["projector"] = FusedProjector(VISION_DIM, LLM_DIM)
+    m["llm"] = make_llm(fx.kv_heads, len(vocab))
+    m["head"] = L1RegressionActionHead(LLM_DIM, ACTION_DIM)
+    m["proprio"] = ProprioProjector(PROPRIO_DIM, LLM_DIM)
+    m["tactile"] = make_tactile_encoder()
+    m["fusion"] = make_fusion(fx)
+
+    # The base model is the same in every fixture (each module from its own generator, so a
+    # shape change in one, like the GQA LLM, leaves the others alone): fixtures then differ only
+    # in what they test, and identical weight files are stored once by git. The fusion
+    # weights, statistics and inputs come from the fixture's own seed.
+    for i, key in enumerate(BASE_MODULES):
+        randomize(m[key], torch.Generator().manual_seed(BASE_SEED + i),
+                  linear_gain=0.3 if key == "head" else 1.0,
+                  skip=("pos_embed",) if key == "tactile" else ())
+    randomize(m["fusion"], torch.Generator().manual_seed(fx.seed), linear_gain=1.0)
+    for mod in m.values():
+        quantize_(mod, sdtype)
+        mod.eval()
+    # The position table is computed, never stored: keep it exact rather than rounded.
+    grid = TACTILE["img_size"] // TACTILE["patch_size"]
+    with torch.no_grad():
+        m["tactile"].pos_embed.copy_(
+            torch.from_numpy(sparsh_sinpos(grid, TACTILE["embed_dim"]))[None])
+
+    # ---- weights
+    model_tensors = {}
+    for tname in TOWER_NAMES:
+        model_tensors.update(prefixed(f"vision_backbone.{tname}.", tower_state(m[tname])))
+    model_tensors.update(prefixed("projector.", m["projector"].state_dict()))
+    model_tensors.update(prefixed("language_model.", m["llm"].state_dict()))
+    write_sharded(d, {k: storage(v, sdtype) for k, v in model_tensors.items()})
+
+    tact = {k: v for k, v in m["tactile"].state_dict().items() if k != "pos_embed"}
+    tact["register_tokens"] = tact.pop("reg_token")
+    nb = math.ceil(TACTILE["embed_dim"] / 4)
+    tact["pos_embed.frequency_bands"] = 10000.0 ** (-torch.arange(nb, dtype=F64) / nb)
+    save_file({k: storage(v, sdtype) for k, v in sorted(tact.items())},
+              d / "tactile_encoder.safetensors", metadata={"format": "pt"})
+    if fx.fusion != "none":
+        save_file({k: storage(v, sdtype) for k, v in sorted(m["fusion"].state_dict().items())},
+                  d / "fusion.safetensors", metadata={"format": "pt"})
+
+    def save_pt(module, name):
+        wrapped = DDPWrapper(module) if fx.ddp_prefix else module
+        sd = wrapped.state_dict()
+        meta = getattr(sd, "_metadata", None)
+        out = collections.OrderedDict((k, storage(v, sdtype)) for k, v in sd.items())
+        if meta is not None:
+            out._metadata = meta
+        torch.save(out, d / name)
+
+    save_pt(m["head"], "action_head--100_checkpoint.pt")
+    if fx.use_proprio:
+        save_pt(m["proprio"], "proprio_projector--100_checkpoint.pt")
+
+    # ---- configs
+    rng = np.random.default_rng(fx.seed)
+    block = make_stats_block(rng)
+    stats = {UNNORM_KEY: {
+        "action": block(ACTION_DIM, [True, True, False]),
+        "proprio": block(PROPRIO_DIM, fx.proprio_mask),
+        "num_transitions": 12345,
+        "num_trajectories": 67,
+    }}
+    write_json(d / "dataset_statistics.json", stats)
+    text_config = dict(TEXT_CONFIG_BASE, num_key_value_heads=fx.kv_heads, vocab_size=len(vocab),
+                       model_type="llama", max_position_embeddings=2048,
+                       torch_dtype="bfloat16" if fx.dtype == "bf16" else "float32")
+    config = {
+        "architectures": ["OpenVLAForActionPrediction"],
+        "model_type": "openvla",
+        "arch_specifier": "no-align+fused-gelu-mlp",
+        "vision_backbone_id": "dinosiglip-vit-so-224px",
+        "llm_backbone_id": "llama2-7b-pure",
+        "hf_llm_id": "meta-llama/Llama-2-7b-hf",
+        "image_resize_strategy": "resize-naive",
+        "timm_model_ids": TIMM_MODEL_IDS,
+        "timm_override_act_layers": [None, None],
+        "image_sizes": [VISION_TOWERS[0]["img_size"], VISION_TOWERS[1]["img_size"]],
+        "use_fused_vision_backbone": True,
+        "llm_max_length": 2048,
+        "n_action_bins": 256,
+        "pad_to_multiple_of": 0,
+        "output_projector_states": False,
+        "norm_stats": stats,
+        "text_config": text_config,
+        "torch_dtype": "bfloat16" if fx.dtype == "bf16" else "float32",
+    }
+    write_json(d / "config.json", config)
+    (d / "tokenizer.json").write_text(tok_text)
+    write_json(d / "tokenizer_config.json", TOKENIZER_CONFIG)
+
+    tacfilm = {
+        "fusion": fx.fusion,
+        "num_actions_chunk": CHUNK,
+        "action_dim": ACTION_DIM,
+        "proprio_dim": PROPRIO_DIM,
+        "num_images": fx.num_images,
+        "normalization": fx.normalization,
+        "unnorm_key": UNNORM_KEY,
+        "tactile_encoder": TACTILE,
+        "vision_towers": VISION_TOWERS,
+    }
+    for key in ("film", "concat", "cross_attn"):
+        if fx.fusion == key:
+            tacfilm[key] = getattr(fx, key)
+    write_json(d / "tacfilm.json", tacfilm)
+
+    # ---- inputs
+    images = [make_image(rng, VISION_TOWERS[0]["img_size"]) for _ in range(fx.num_images)]
+    size = TACTILE["img_size"]
+    tac_now = make_tactile_frame(rng, size, 0.4 * size, 0.6 * size)
+    tac_prev = make_tactile_frame(rng, size, 0.5 * size, 0.5 * size)
+    image_names = [f"image{i}.png" for i in range(fx.num_images)]
+    for name, img in zip(image_names, images):
+        save_png(d / name, img)
+    save_png(d / "tactile.png", tac_now)
+    save_png(d / "tactile_prev.png", tac_prev)
+    lo, hi = np.asarray(stats[UNNORM_KEY]["proprio"]["q01"]), \
+        np.asarray(stats[UNNORM_KEY]["proprio"]["q99"])
+    proprio = rng.uniform(lo, hi)
+    proprio[1] = hi[1] + 0.3           # outside the bounds: exercises the clip
+    proprio = [float(round(v, 6)) for v in proprio]
+    inputs = dict(
+        images=[load_png(d / n) for n in image_names],
+        tactile6=(np.concatenate([load_png(d / "tactile.png"), load_png(d / "tactile_prev.png")],
+                                 axis=-1).astype(np.float64).transpose(2, 0, 1) / 255.0),
+        proprio=np.asarray(proprio),
+    )
+
+    prompt, p_ids = prompt_ids(tokenizer, vocab, fx.instruction)
+    ids = p_ids + [PLACEHOLDER_ID] * (CHUNK * ACTION_DIM) + [STOP_ID]
+
+    with torch.no_grad():
+        res = run_modules(m, fx, inputs, ids, stats[UNNORM_KEY])
+    normed = res["normalized"].numpy()
+    a_stats = stats[UNNORM_KEY]["action"]
+    a_lo, a_hi = map(np.asarray, bounds(a_stats, fx.normalization))
+    actions = np.where(a_stats["mask"], 0.5 * (normed + 1) * (a_hi - a_lo + 1e-8) + a_lo, normed)
+
+    expected = {
+        "prompt": prompt,
+        "images": image_names,
+        "tactile": "tactile.png",
+        "tactile_prev": "tactile_prev.png",
+        "proprio": proprio if fx.use_proprio else None,
+        "input_ids": ids,
+        "num_patches": res["num_patches"],
+        "num_prompt_tokens": res["num_prompt_tokens"],
+        "normalized_actions": normed.tolist(),
+        "actions": actions.tolist(),
+        "weights_dtype": fx.dtype,
+        "tactile_z": res["z"].tolist(),
+        "notes": fx.notes,
+        "debug": res["debug"],
+    }
+    write_json(d / "expected.json", expected)
+
+    # ---- the independent check, from the files just written
+    ref = run_numpy(d, ids)
+    assert ref["num_patches"] == res["num_patches"] and ref["seq_len"] == res["seq_len"]
+    for key, a, b in (("tactile_z", ref["z"], res["z"].numpy()),
+                      ("normalized_actions", ref["normalized"], normed),
+                      ("actions", ref["actions"], actions)):
+        err = np.abs(a - b).max()
+        assert err < 1e-10, f"{fx.name}: {key} differs between the two references by {err}"
+    # A runtime that drops the fusion or feeds the two tactile frames in the wrong order must
+    # fail this fixture by a clear margin.
+    swapped = np.abs(run_numpy(d, ids, swap_frames=True)["normalized"] - normed).max()
+    if fx.fusion == "none":
+        assert swapped < 1e-12, swapped
+    else:
+        assert swapped > 2e-3, f"{fx.name}: frame order changes the actions by only {swapped}"
+    unfused = None
+    if fx.fusion in ("film", "cross_attn"):
+        unfused = np.abs(run_numpy(d, ids, fusion="none")["normalized"] - normed).max()
+        assert unfused > 1e-2, f"{fx.name}: the fusion changes the actions by only {unfused}"
+
+    size_kb = sum(f.stat().st_size for f in d.iterdir()) / 1024
+    print(f"{fx.name:20s} L={res['seq_len']:3d} K={CHUNK} A={ACTION_DIM} "
+          f"num_patches={res['num_patches']} prompt={res['num_prompt_tokens']} "
+          f"max|norm action|={np.abs(normed).max():.4f} size={size_kb:.0f} KiB "
+          f"(frames swapped: {swapped:.1e}"
+          + (f", fusion off: {unfused:.1e})" if unfused is not None else ")"))
+
+
+def check_tokenizer(tokenizer, vocab):
+    from transformers import PreTrainedTokenizerFast
+    hf = PreTrainedTokenizerFast(tokenizer_object=tokenizer)
+    for fx in FIXTURES:
+        prompt = PROMPT_TEMPLATE.format(fx.instruction.lower())
+        assert hf(prompt)["input_ids"] == tokenizer.encode(prompt).ids
+    assert tokenizer.encode("\n").ids[1:] == [vocab[SPIECE], vocab["<0x0A>"]]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--only", action="append", help="fixture name (repeatable)")
+    args = ap.parse_args()
+    tok_text, tokenizer, vocab = build_tokenizer()
+    check_tokenizer(tokenizer, vocab)
+    print(f"tokenizer: {len(vocab)} pieces, id('\u2581') = {vocab[SPIECE]}")
+    chosen = [f for f in FIXTURES if not args.only or f.name in args.only]
+    if args.only and len(chosen) != len(set(args.only)):
+        sys.exit(f"unknown fixture in {args.only}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    for fx in chosen:
+        build_fixture(fx, args.out, tok_text, tokenizer, vocab)
+
+
+if __name__ == "__main__":
+    main()
