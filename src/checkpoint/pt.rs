@@ -614,7 +614,7 @@ impl<'p> Unpickler<'p> {
     }
 
     fn set_items(&mut self, mut flat: Vec<Value>) -> Res<()> {
-        if flat.len() % 2 != 0 {
+        if !flat.len().is_multiple_of(2) {
             return Err(self.malformed("SETITEMS with an odd number of items"));
         }
         let target = self.top()?.clone();
