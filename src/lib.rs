@@ -6,10 +6,14 @@
 //! - [`parity`]: the harness that runs every op on both backends from the same inputs and
 //!   compares them (used by `cargo test` in `kernels-test/` and by `tacfilm parity`).
 
+pub mod bench;
 pub mod checkpoint;
+pub mod control;
 pub mod cpu;
 pub mod dtype;
+pub mod flops;
 pub mod gpu;
+pub mod io;
 pub mod model;
 pub mod ops;
 pub mod parity;
@@ -17,6 +21,7 @@ pub mod preprocess;
 pub mod rng;
 pub mod runtime;
 pub mod timing;
+pub mod log;
 
 pub use dtype::DType;
 pub use ops::{Act, AttnParams, HostWeight, Ops, RopeParams};

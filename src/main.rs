@@ -60,6 +60,42 @@ enum Command {
     },
     /// Run the policy once on the given observation and print the action chunk.
     Infer(InferArgs),
+    /// Closed loop on a robot: observe, infer chunks, execute them under the safety guard, log.
+    Run(RunArgs),
+    /// Ten seconds of closed loop on the built-in simulated arm with synthetic sensors and a
+    /// small built-in TacFiLM (random weights: it shows the loop, not a skill).
+    Demo {
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        #[arg(long, default_value = "tacfilm-demo.mcap")]
+        log: PathBuf,
+        /// gpu | cpu (gpu falls back to cpu when no adapter is found)
+        #[arg(long, default_value = "gpu")]
+        device: String,
+        #[command(flatten)]
+        gpu: DeviceArgs,
+    },
+    /// Time one policy step per fusion mode (random weights) on the GPU and the faer CPU path.
+    Bench {
+        /// tiny | small | openvla-7b-sparsh
+        #[arg(long, default_value = "tiny")]
+        config: String,
+        #[command(flatten)]
+        device: DeviceArgs,
+        #[arg(long)]
+        json: bool,
+        /// Fewer repetitions; finishes in under a minute on the software adapter.
+        #[arg(long)]
+        quick: bool,
+        /// Skip the faer CPU path.
+        #[arg(long)]
+        no_cpu: bool,
+        /// Only modes whose name contains this.
+        #[arg(long)]
+        mode: Option<String>,
+        #[arg(long, default_value_t = 10)]
+        reps: usize,
+    },
     /// Check every GPU kernel against the CPU reference on this adapter and driver.
     Parity {
         #[command(flatten)]
@@ -73,6 +109,71 @@ enum Command {
         #[arg(long)]
         op: Option<String>,
     },
+}
+
+#[derive(Args, Clone)]
+struct RunArgs {
+    /// Checkpoint directory (omit with --random-weights).
+    ckpt: Option<PathBuf>,
+    /// Seeded random weights of a named config instead: tiny-tacfilm, openvla-7b-sparsh.
+    #[arg(long)]
+    random_weights: Option<String>,
+    /// franka://HOST[?fci=5|10] or sim
+    #[arg(long, default_value = "sim")]
+    robot: String,
+    /// v4l2:/dev/videoN, replay:FILE.mcap or synthetic
+    #[arg(long, default_value = "synthetic")]
+    camera: String,
+    #[arg(long)]
+    wrist_camera: Option<String>,
+    /// digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic
+    #[arg(long, default_value = "synthetic")]
+    tactile: String,
+    #[arg(long, default_value = "insert the peg into the hole")]
+    prompt: String,
+    #[arg(long, default_value = "episode.mcap")]
+    log: PathBuf,
+    #[arg(long, default_value_t = 10.0)]
+    hz: f64,
+    /// Actions of each chunk to execute (default: the whole chunk).
+    #[arg(long)]
+    execute_steps: Option<usize>,
+    #[arg(long, default_value_t = 60.0)]
+    max_seconds: f64,
+    /// ee_delta | ee_abs
+    #[arg(long, default_value = "ee_delta")]
+    action_space: String,
+    /// gpu | cpu
+    #[arg(long, default_value = "gpu")]
+    device: String,
+    #[command(flatten)]
+    gpu: DeviceArgs,
+    /// Safety limits from a TOML file (fields of SafetyLimits; flags below override).
+    #[arg(long)]
+    safety: Option<PathBuf>,
+    /// Stop when the external force exceeds this (N).
+    #[arg(long)]
+    max_force: Option<f64>,
+    /// Hold when a sensor's newest frame is older than this (ms).
+    #[arg(long)]
+    stale_ms: Option<f64>,
+    /// Task and method names for `tacfilm eval`.
+    #[arg(long, default_value = "task")]
+    task: String,
+    #[arg(long)]
+    method: Option<String>,
+    /// The operator's verdict, when not asked interactively: y (success), d (direct), n (fail).
+    #[arg(long)]
+    label: Option<String>,
+    /// Simulator fault injection: STEP:NEWTONS adds a pressing force from that step on.
+    #[arg(long, hide = true)]
+    sim_inject_force: Option<String>,
+    /// Simulator fault injection: the synthetic tactile sensor stops after N frames.
+    #[arg(long, hide = true)]
+    sim_tactile_stop_after: Option<u64>,
+    /// Simulator fault injection: the robot reports a reflex from this step on.
+    #[arg(long, hide = true)]
+    sim_fail_at_step: Option<u64>,
 }
 
 #[derive(Args)]
@@ -134,6 +235,62 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Parity { device, json, real_shapes, op } => parity_cmd(&device, json, real_shapes, op),
         Command::Inspect { ckpt, json, platform } => inspect(&ckpt, json, platform),
         Command::Infer(args) => infer(&args),
+        Command::Run(args) => run_loop(&args),
+        Command::Bench { config, device, json, quick, no_cpu, mode, reps } => {
+            let opts = tacfilm::bench::BenchOptions {
+                config,
+                gpu: Some(device.options()?),
+                cpu: !no_cpu,
+                reps: if quick { 3 } else { reps },
+                only: mode,
+            };
+            let report = tacfilm::bench::run(&opts, |m| {
+                if !json {
+                    eprintln!("bench: {m}");
+                }
+            })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", tacfilm::bench::markdown(&report));
+                for m in &report.modes {
+                    let stages: Vec<String> = m.gpu_stages.iter().map(|s| format!("{} {:.1}", s.stage, s.ms)).collect();
+                    println!("\n{}: stages (ms, synced) {}", m.mode, stages.join(", "));
+                    for k in m.kernels.iter().take(6) {
+                        println!("  {:<14} {:>4} calls {:>9.2} ms", k.name, k.calls, k.total_ms);
+                    }
+                }
+            }
+            Ok(0)
+        }
+        Command::Demo { seconds, log, device, gpu } => {
+            let args = RunArgs {
+                ckpt: None,
+                random_weights: Some("tiny-tacfilm".into()),
+                robot: "sim".into(),
+                camera: "synthetic".into(),
+                wrist_camera: None,
+                tactile: "synthetic".into(),
+                prompt: "insert the peg into the hole".into(),
+                log,
+                hz: 10.0,
+                execute_steps: None,
+                max_seconds: seconds,
+                action_space: "ee_delta".into(),
+                device,
+                gpu,
+                safety: None,
+                max_force: None,
+                stale_ms: None,
+                task: "demo".into(),
+                method: None,
+                label: Some("n".into()),
+                sim_inject_force: None,
+                sim_tactile_stop_after: None,
+                sim_fail_at_step: None,
+            };
+            run_loop(&args)
+        }
     }
 }
 
@@ -336,4 +493,169 @@ fn infer(a: &InferArgs) -> Result<i32> {
         }
     }
     Ok(0)
+}
+
+fn run_loop(a: &RunArgs) -> Result<i32> {
+    use std::sync::atomic::AtomicBool;
+    use std::sync::Arc;
+    use tacfilm::control::{self, safety, ActionSpace, LoopConfig};
+    use tacfilm::io::sim::{SimConfig, SimRobot, SyntheticCamera, SyntheticTactile};
+    use tacfilm::runtime::{checkpoint_hash, spawn_worker, DeviceChoice};
+
+    let action_space = match a.action_space.as_str() {
+        "ee_delta" => ActionSpace::EeDelta,
+        "ee_abs" => ActionSpace::EeAbs,
+        other => anyhow::bail!("--action-space {other:?}: expected ee_delta or ee_abs"),
+    };
+    let mut limits = match &a.safety {
+        Some(p) => safety::SafetyLimits::from_toml_file(p)?,
+        None => safety::SafetyLimits::default(),
+    };
+    if let Some(f) = a.max_force {
+        limits.max_force = f;
+    }
+    if let Some(s) = a.stale_ms {
+        limits.stale_ms = s;
+    }
+    anyhow::ensure!(a.hz > 0.0 && a.hz <= 100.0, "--hz {} outside (0, 100]", a.hz);
+
+    // Devices first: an unreachable robot or a missing sensor fails before the model loads.
+    let start = std::time::Instant::now();
+    let clock: Arc<dyn Fn() -> u64 + Send + Sync> = Arc::new(move || start.elapsed().as_nanos() as u64);
+    if a.robot != "sim" {
+        if a.robot.starts_with("franka://") {
+            anyhow::bail!("{}: the Franka driver is not available in this build; use --robot sim", a.robot);
+        }
+        anyhow::bail!("--robot {:?}: expected franka://HOST or sim", a.robot);
+    }
+    let mut sim_cfg = SimConfig { fail_at_step: a.sim_fail_at_step, ..SimConfig::default() };
+    if let Some(spec) = &a.sim_inject_force {
+        let (s, f) = spec.split_once(':').ok_or_else(|| anyhow::anyhow!("--sim-inject-force STEP:NEWTONS"))?;
+        sim_cfg.inject_force = Some((s.parse()?, f.parse()?));
+    }
+    let mut robot = SimRobot::new(sim_cfg, clock.clone());
+    let world = robot.world.clone();
+    let sensor = |src: &str, what: &str| -> Result<()> {
+        match src {
+            "synthetic" => Ok(()),
+            s if s.starts_with("v4l2:") || s.starts_with("digit:") || s.starts_with("replay:") => {
+                anyhow::bail!("{what} source {s}: only `synthetic` is available in this build")
+            }
+            s => anyhow::bail!("{what} source {s:?}: expected v4l2:/dev/videoN, digit:SERIAL, replay:FILE.mcap or synthetic"),
+        }
+    };
+    sensor(&a.camera, "camera")?;
+    if let Some(w) = &a.wrist_camera {
+        sensor(w, "wrist camera")?;
+    }
+    sensor(&a.tactile, "tactile")?;
+
+    let ov = ConfigOverrides::default();
+    let ck = open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)?;
+    let cfg = ck.cfg.clone();
+    let prompt_ids = ck.prompt_ids(&a.prompt)?;
+    let ck_name = a.ckpt.as_ref().map_or_else(|| format!("random:{}", a.random_weights.clone().unwrap_or_default()), |p| p.display().to_string());
+    let hash = checkpoint_hash(&ck);
+    let cam_size = (cfg.towers[0].img_size as u32).max(64);
+    let mut camera = SyntheticCamera::new(world.clone(), cam_size, 30.0, false);
+    let mut wrist = (cfg.num_images > 1 || a.wrist_camera.is_some()).then(|| SyntheticCamera::new(world.clone(), cam_size, 30.0, true));
+    let mut tactile = cfg.tactile.as_ref().map(|_| {
+        let mut t = SyntheticTactile::new(world.clone(), 60.0);
+        t.stop_after = a.sim_tactile_stop_after;
+        t
+    });
+
+    let device = match a.device.as_str() {
+        "cpu" => DeviceChoice::Cpu,
+        "gpu" => DeviceChoice::Gpu(a.gpu.options()?),
+        other => anyhow::bail!("--device {other:?}: expected gpu or cpu"),
+    };
+    let is_demo = a.task == "demo";
+    let (worker, describe, _handle) = match spawn_worker(ck, device.clone(), true) {
+        Ok(w) => w,
+        Err(e) if is_demo && matches!(device, DeviceChoice::Gpu(_)) => {
+            eprintln!("no GPU available ({e:#}); running the demo on the CPU");
+            let ck = open_checkpoint(None, a.random_weights.as_deref(), &ov)?;
+            spawn_worker(ck, DeviceChoice::Cpu, true)?
+        }
+        Err(e) => return Err(e),
+    };
+    let method = a.method.clone().unwrap_or_else(|| cfg.fusion.name());
+    let meta = tacfilm::log::EpisodeMeta {
+        task: a.task.clone(),
+        method: method.clone(),
+        prompt: a.prompt.clone(),
+        checkpoint: ck_name,
+        checkpoint_hash: hash,
+        robot: tacfilm::io::Robot::describe(&robot),
+        hz: a.hz,
+        started_unix_ns: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64),
+        extra: [("device".to_string(), describe.clone()), ("action_space".to_string(), a.action_space.clone())].into_iter().collect(),
+    };
+    let mut log = tacfilm::log::EpisodeLog::create(&a.log, &meta)?;
+    let interrupted = Arc::new(AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst));
+    }
+    let loop_cfg = LoopConfig {
+        hz: a.hz,
+        execute_steps: a.execute_steps,
+        max_seconds: a.max_seconds,
+        action_space,
+        img_size: cfg.towers[0].img_size,
+        tactile_size: cfg.tactile.as_ref().map(|t| t.img_size),
+        frame_stride: cfg.frame_stride,
+        proprio_dim: if cfg.proprio_bounds.is_some() { cfg.proprio_dim } else { 0 },
+        num_images: cfg.num_images,
+        prompt_ids,
+    };
+    let guard = safety::SafetyGuard::new(limits, a.hz);
+    eprintln!("running {} on {describe} at {} Hz for up to {} s; logging to {}", cfg.fusion.name(), a.hz, a.max_seconds, a.log.display());
+    let devices = control::Devices {
+        robot: &mut robot,
+        camera: &mut camera,
+        wrist: wrist.as_mut().map(|w| w as &mut dyn tacfilm::io::Camera),
+        tactile: tactile.as_mut().map(|t| t as &mut dyn tacfilm::io::TactileSensor),
+    };
+    let clock_fn = clock.clone();
+    let result = control::run_episode(&loop_cfg, devices, &worker, &guard, &mut log, &move || clock_fn(), &interrupted);
+    // The arm is already stopped (run_episode guarantees it); now the label and the footer.
+    let now = clock();
+    let summary = match result {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = log.safety(now, &tacfilm::log::SafetyEvent { step: 0, kind: "stop".into(), reason: format!("error: {e:#}") });
+            let _ = log.finish();
+            return Err(e);
+        }
+    };
+    let label = match a.label.as_deref() {
+        Some(l) => Some(l.to_string()),
+        None if std::io::IsTerminal::is_terminal(&std::io::stdin()) => {
+            eprint!("outcome? [y] success  [d] direct success  [n] failure  (enter to skip): ");
+            let mut line = String::new();
+            std::io::stdin().read_line(&mut line)?;
+            Some(line.trim().to_string()).filter(|s| !s.is_empty())
+        }
+        None => None,
+    };
+    if let Some(l) = label {
+        let (success, direct) = match l.as_str() {
+            "y" => (true, false),
+            "d" => (true, true),
+            "n" => (false, false),
+            other => anyhow::bail!("label {other:?}: expected y, d or n"),
+        };
+        log.label(clock(), &tacfilm::log::Label { success, direct, note: String::new() })?;
+    }
+    log.finish()?;
+    let p = |x: &control::Percentiles| format!("p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms", x.p50, x.p99, x.max);
+    println!("{} steps, {} chunks in {:.1} s; stopped: {}", summary.steps, summary.chunks, summary.seconds, summary.stop_reason);
+    println!("  step period:        {}", p(&summary.period_ms));
+    println!("  observe → command:  {}", p(&summary.obs_to_cmd_ms));
+    println!("  inference / chunk:  {}", p(&summary.inference_ms));
+    println!("  safety: {} holds, {} clamps", summary.holds, summary.clamps);
+    println!("log: {}", a.log.display());
+    Ok(if summary.fault { 3 } else { 0 })
 }

@@ -185,6 +185,10 @@ pub trait Ops {
     fn shape(&self, t: &Self::Tensor) -> (usize, usize);
     fn upload_weight(&self, w: &HostWeight<'_>) -> Result<Self::Weight>;
     fn weight_shape(&self, w: &Self::Weight) -> (usize, usize);
+    /// Wait until every op issued so far has finished (for timing; a no-op on the CPU).
+    fn sync(&self) -> Result<()> {
+        Ok(())
+    }
     /// Backend-specific checks on an op's output (the GPU backend verifies guard bytes).
     fn check_output(&self, _t: &Self::Tensor) -> Result<()> {
         Ok(())

@@ -79,3 +79,63 @@ pub fn load_and_step<O: Ops>(ops: &O, ck: &Checkpoint, inputs: &StepInputs) -> R
     );
     Ok((second, InferTiming { load_ms, first_step_ms, step_ms }))
 }
+
+/// Where the policy runs.
+#[derive(Clone, Debug)]
+pub enum DeviceChoice {
+    Gpu(crate::gpu::GpuOptions),
+    Cpu,
+}
+
+fn serve<O: Ops>(ops: &O, ck: &Checkpoint, film: bool, rx: std::sync::mpsc::Receiver<crate::control::Request>,
+    tx: std::sync::mpsc::Sender<crate::control::Response>, ready: &std::sync::mpsc::Sender<Result<String>>) {
+    let policy = match Policy::load(ops, &ck.store, &ck.cfg) {
+        Ok(p) => p,
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            return;
+        }
+    };
+    let _ = ready.send(Ok(ops.describe()));
+    for req in rx {
+        let t = Instant::now();
+        let result = policy.step_with_film(ops, &req.inputs, film);
+        let resp = crate::control::Response { chunk: req.chunk, result, inference_ms: t.elapsed().as_secs_f64() * 1e3 };
+        if tx.send(resp).is_err() {
+            break;
+        }
+    }
+}
+
+/// Start the policy on its own thread; returns once it is loaded (or failed to load).
+pub fn spawn_worker(ck: Checkpoint, device: DeviceChoice, film_norms: bool) -> Result<(crate::control::Worker, String, std::thread::JoinHandle<()>)> {
+    let (req_tx, req_rx) = std::sync::mpsc::channel();
+    let (resp_tx, resp_rx) = std::sync::mpsc::channel();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let handle = std::thread::Builder::new().name("policy".into()).spawn(move || match device {
+        DeviceChoice::Cpu => serve(&crate::cpu::CpuOps::new(), &ck, film_norms, req_rx, resp_tx, &ready_tx),
+        DeviceChoice::Gpu(opts) => match crate::gpu::GpuOps::new(&opts) {
+            Ok(ops) => serve(&ops, &ck, film_norms, req_rx, resp_tx, &ready_tx),
+            Err(e) => {
+                let _ = ready_tx.send(Err(e));
+            }
+        },
+    })?;
+    let describe = ready_rx.recv().map_err(|_| anyhow::anyhow!("the policy thread died while loading"))??;
+    Ok((crate::control::Worker { tx: req_tx, rx: resp_rx }, describe, handle))
+}
+
+/// A short hash of a checkpoint's config and weight index, to tie logs to the weights.
+pub fn checkpoint_hash(ck: &Checkpoint) -> String {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    format!("{:?}", ck.cfg).hash(&mut h);
+    if let Some(f) = &ck.files {
+        for p in f.model_shards.iter().chain([&f.action_head]) {
+            if let Ok(m) = std::fs::metadata(p) {
+                (p.file_name(), m.len()).hash(&mut h);
+            }
+        }
+    }
+    format!("{:016x}", h.finish())
+}

@@ -578,11 +578,41 @@ impl PolicyConfig {
         }
     }
 
+    /// A small TacFiLM with the real structure (two towers with DINOv2's and SigLIP's
+    /// features, Sparsh, FiLM on every block, chunk 8 × 7 end-effector deltas, proprio 8): the
+    /// built-in model of `tacfilm demo`, fast enough for a 10 Hz loop on the software adapter.
+    pub fn tiny_tacfilm() -> Self {
+        let dino = VitConfig { embed_dim: 64, depth: 4, num_heads: 4, mlp_hidden: 128, img_size: 56, ..dinov2_large() };
+        let siglip = VitConfig { embed_dim: 48, depth: 4, num_heads: 4, mlp_hidden: 96, img_size: 56, ..siglip_so400m() };
+        let towers = vec![dino, siglip];
+        let blocks = towers.iter().map(|t| (0..t.depth).collect()).collect();
+        // ±5 mm and ±0.02 rad per step; the gripper (last) is passed through unnormalised.
+        let hi = vec![0.005, 0.005, 0.005, 0.02, 0.02, 0.02, 1.0];
+        let mut mask = vec![true; 7];
+        mask[6] = false;
+        PolicyConfig {
+            towers,
+            llm: LlamaConfig { hidden: 128, layers: 2, heads: 4, kv_heads: 4, intermediate: 256, rms_eps: 1e-6, rope_theta: 10000.0, vocab: 512 },
+            chunk: 8,
+            action_dim: 7,
+            proprio_dim: 8,
+            num_images: 1,
+            normalization: Normalization::BoundsQ99,
+            unnorm_key: "demo".into(),
+            tactile: Some(VitConfig { embed_dim: 64, depth: 2, num_heads: 4, mlp_hidden: 256, img_size: 64, ..sparsh_base() }),
+            frame_stride: 5,
+            fusion: Fusion::Film { placement: FilmPlacement::PreAttn, hidden_dim: 0, blocks },
+            action_bounds: Bounds { lo: hi.iter().map(|v| -v).collect(), hi, mask },
+            proprio_bounds: Some(Bounds { lo: vec![-1.0; 8], hi: vec![1.0; 8], mask: vec![true; 8] }),
+        }
+    }
+
     /// Named random-weight configurations.
     pub fn named(name: &str) -> Result<Self> {
         match name {
             "openvla-7b-sparsh" => Ok(Self::openvla_7b_sparsh()),
-            other => bail!("unknown model config {other:?} (openvla-7b-sparsh)"),
+            "tiny-tacfilm" => Ok(Self::tiny_tacfilm()),
+            other => bail!("unknown model config {other:?} (openvla-7b-sparsh, tiny-tacfilm)"),
         }
     }
 }

@@ -130,6 +130,12 @@ impl WeightStore {
         WeightStore { random: Some((seed, dtype)), ..Default::default() }
     }
 
+    /// A random store whose tensors are all zeros (calloc'd, never touched): for counting
+    /// parameters and FLOPs without paying for random generation.
+    pub fn shapes_only(dtype: DType) -> Self {
+        WeightStore { random: Some((u64::MAX, dtype)), ..Default::default() }
+    }
+
     pub fn is_random(&self) -> bool {
         self.random.is_some()
     }
@@ -152,7 +158,18 @@ impl WeightStore {
         let n: usize = shape.iter().product();
         let fan_in = if shape.len() >= 2 { shape[1..].iter().product::<usize>() } else { 1 };
         if shape.len() >= 2 && name.ends_with("weight") {
-            rng.vec(n, 1.0 / (fan_in as f32).sqrt())
+            // Large matrices in parallel blocks, each seeded from the name and block index.
+            use rayon::prelude::*;
+            const BLOCK: usize = 1 << 20;
+            let scale = 1.0 / (fan_in as f32).sqrt();
+            let mut out = vec![0.0f32; n];
+            out.par_chunks_mut(BLOCK).enumerate().for_each(|(i, c)| {
+                let mut r = crate::rng::SplitMix64::new(h ^ (i as u64).wrapping_mul(0x9E37_79B9));
+                for v in c.iter_mut() {
+                    *v = r.uniform() * scale;
+                }
+            });
+            out
         } else if name.ends_with("norm.weight") || name.contains("norm1.weight") || name.contains("norm2.weight")
             || name.contains("layernorm.weight") || name.contains("layer_norm") && name.ends_with("weight")
             || name.contains("ffn.0.weight") || name.contains("norm_") && name.ends_with("weight") {
@@ -214,7 +231,10 @@ impl WeightStore {
     /// A matrix viewed as `[rows, cols]`: `shape` must be the stored shape (e.g. a conv kernel
     /// `[D, C, p, p]` viewed as `[D, C·p·p]`).
     pub fn matrix(&self, name: &str, shape: &[usize], rows: usize, cols: usize) -> Result<HostWeight<'_>> {
-        if let Some((_, dtype)) = self.random {
+        if let Some((seed, dtype)) = self.random {
+            if seed == u64::MAX {
+                return HostWeight::new(dtype, rows, cols, Cow::Owned(vec![0u8; rows * cols * dtype.size_bytes()]));
+            }
             return Ok(HostWeight::from_f32(dtype, rows, cols, &self.invent(name, shape)));
         }
         let t = self.info(name)?;
@@ -230,7 +250,10 @@ impl WeightStore {
 
     /// Any tensor of the given shape, widened to f32.
     pub fn f32s(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
-        if let Some((_, dtype)) = self.random {
+        if let Some((seed, dtype)) = self.random {
+            if seed == u64::MAX {
+                return Ok(vec![0.0; shape.iter().product()]);
+            }
             return Ok(self.invent(name, shape).into_iter().map(|v| dtype.round_trip(v)).collect());
         }
         let t = self.info(name)?;

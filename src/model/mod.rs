@@ -108,6 +108,25 @@ impl<O: Ops> Policy<O> {
     /// One policy step: observation → action chunk. On the GPU everything up to the chunk is
     /// recorded into one command encoder and read back once.
     pub fn step(&self, ops: &O, inp: &StepInputs) -> Result<ActionChunk> {
+        Ok(self.step_with_film(ops, inp, false)?.0)
+    }
+
+    /// [`Policy::step`], optionally also returning the L2 norms of every modulated block's γ
+    /// and β (`[tower][(block, ‖γ‖, ‖β‖)]`): the per-step tactile bias the paper inspects. The
+    /// norms cost one small readback per tower after the chunk.
+    pub fn step_with_film(&self, ops: &O, inp: &StepInputs, film_norms: bool) -> Result<(ActionChunk, Option<Vec<Vec<(usize, f64, f64)>>>)> {
+        self.step_staged(ops, inp, film_norms, &mut |_| Ok(()))
+    }
+
+    /// The step with `stage(name)` called as each stage's work has been issued (`tactile`,
+    /// `film`, `towers`, `projector`, `llm`, `head`); the bench syncs and times there.
+    pub fn step_staged(
+        &self,
+        ops: &O,
+        inp: &StepInputs,
+        film_norms: bool,
+        stage: &mut dyn FnMut(&'static str) -> Result<()>,
+    ) -> Result<(ActionChunk, Option<Vec<Vec<(usize, f64, f64)>>>)> {
         let cfg = &self.cfg;
         let (k, a, d) = (cfg.chunk, cfg.action_dim, cfg.llm.hidden);
         ensure!(!inp.images.is_empty(), "no camera image");
@@ -131,8 +150,10 @@ impl<O: Ops> Policy<O> {
             }
             None => (None, None),
         };
+        stage("tactile")?;
         let film = self.fusion.film_params(ops, z.as_ref())?;
         let placement = self.fusion.placement();
+        stage("film")?;
 
         // Vision: both towers per image, fused along channels, images along tokens.
         let mut fused = Vec::with_capacity(inp.images.len());
@@ -150,7 +171,9 @@ impl<O: Ops> Policy<O> {
             fused.push(f);
         }
         let patches = if fused.len() == 1 { fused.pop().unwrap() } else { ops.concat_tokens(&fused.iter().collect::<Vec<_>>())? };
+        stage("towers")?;
         let patches = self.projector.forward(ops, &patches)?;
+        stage("projector")?;
 
         // The LLM sequence: [BOS][patches][proprio][concat][prompt][K·A zeros][</s>].
         let p = &inp.prompt_ids;
@@ -176,16 +199,40 @@ impl<O: Ops> Policy<O> {
         drop(parts);
 
         let h = self.llm.forward(ops, seq)?;
+        stage("llm")?;
         // Each action slot is read from the row just before it.
         let start = self.num_patches(inp.images.len()) + p.len() - 1;
         let rows = ops.slice_tokens(&h, start, k * a)?;
         let rows = ops.reshape(&rows, k, a * d)?;
         let out = self.head.forward(ops, &rows)?;
         let flat = ops.download(&out)?;
+        stage("head")?;
         let normalized: Vec<Vec<f32>> = flat.chunks(a).map(|c| c.to_vec()).collect();
         let actions = normalized.iter().map(|r| cfg.action_bounds.unnormalize(r)).collect();
-        Ok(ActionChunk { normalized, actions })
+        let norms = match (&film, film_norms) {
+            (Some(params), true) => Some(film_norm_rows(ops, params)?),
+            _ => None,
+        };
+        Ok((ActionChunk { normalized, actions }, norms))
     }
+}
+
+fn film_norm_rows<O: Ops>(ops: &O, params: &fusion::FilmParams<O::Tensor>) -> Result<Vec<Vec<(usize, f64, f64)>>> {
+    let l2 = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    let mut out = Vec::new();
+    for tower in params {
+        let blocks: Vec<(usize, &O::Tensor, &O::Tensor)> =
+            tower.iter().enumerate().filter_map(|(i, p)| p.as_ref().map(|(g, b)| (i, g, b))).collect();
+        if blocks.is_empty() {
+            out.push(Vec::new());
+            continue;
+        }
+        let g = ops.download(&ops.concat_tokens(&blocks.iter().map(|b| b.1).collect::<Vec<_>>())?)?;
+        let b = ops.download(&ops.concat_tokens(&blocks.iter().map(|b| b.2).collect::<Vec<_>>())?)?;
+        let d = g.len() / blocks.len();
+        out.push(blocks.iter().enumerate().map(|(j, (i, _, _))| (*i, l2(&g[j * d..(j + 1) * d]), l2(&b[j * d..(j + 1) * d]))).collect());
+    }
+    Ok(out)
 }
 
 /// RGB 8-bit HWC → `(x/255 − mean)/std` channel planes `[3, H·W]`.

@@ -85,6 +85,10 @@ impl Ops for GpuOps {
         (w.rows, w.cols)
     }
 
+    fn sync(&self) -> Result<()> {
+        GpuOps::sync(self)
+    }
+
     fn check_output(&self, t: &GpuTensor) -> Result<()> {
         self.check_guards(t)
     }

@@ -1,0 +1,236 @@
+//! `tacfilm bench`: one policy step per fusion mode with random weights, per stage and in
+//! total, with the work it does (FLOPs, sequence length, parameters the fusion adds), memory
+//! and per-kernel GPU time; the same configs on the faer CPU path beside it.
+
+use crate::checkpoint::config::{film_preset, ConcatTokens, FilmPlacement, Fusion, PolicyConfig, VitConfig};
+use crate::checkpoint::WeightStore;
+use crate::cpu::CpuOps;
+use crate::dtype::DType;
+use crate::flops::CountOps;
+use crate::gpu::{GpuOps, GpuOptions, KernelTime};
+use crate::model::{Policy, StepInputs};
+use crate::ops::Ops;
+use crate::timing::{measure, Timing};
+use anyhow::Result;
+use serde::Serialize;
+use std::time::Instant;
+
+/// A config for benches between the demo model and the 7B one: ViT-B-sized towers, a 1B-ish
+/// decoder, Sparsh-small.
+pub fn small_config() -> PolicyConfig {
+    let mut c = PolicyConfig::tiny_tacfilm();
+    let dino = VitConfig { embed_dim: 384, depth: 12, num_heads: 6, mlp_hidden: 1536, img_size: 224, ..c.towers[0].clone() };
+    let siglip = VitConfig { embed_dim: 384, depth: 12, num_heads: 6, mlp_hidden: 1536, img_size: 224, ..c.towers[1].clone() };
+    c.towers = vec![dino, siglip];
+    c.llm = crate::checkpoint::config::LlamaConfig { hidden: 1024, layers: 8, heads: 16, kv_heads: 16, intermediate: 2816, vocab: 32064, ..c.llm };
+    c.tactile = Some(VitConfig { embed_dim: 384, depth: 12, num_heads: 6, mlp_hidden: 1536, img_size: 224, ..c.tactile.clone().unwrap() });
+    c.num_images = 2;
+    c
+}
+
+pub fn config(name: &str) -> Result<PolicyConfig> {
+    match name {
+        "tiny" => Ok(PolicyConfig::tiny_tacfilm()),
+        "small" => Ok(small_config()),
+        other => PolicyConfig::named(other),
+    }
+}
+
+/// The fusion modes the paper compares, on a base config.
+pub fn modes(base: &PolicyConfig) -> Result<Vec<(String, PolicyConfig)>> {
+    let mut out = Vec::new();
+    let with = |f: Fusion| PolicyConfig { fusion: f, ..base.clone() };
+    out.push(("none".to_string(), with(Fusion::None)));
+    for preset in ["all", "early", "middle", "late"] {
+        let blocks = base.towers.iter().map(|t| film_preset(preset, t.depth)).collect::<Result<Vec<_>>>()?;
+        out.push((format!("film_{preset}"), with(Fusion::Film { placement: FilmPlacement::PreAttn, hidden_dim: 0, blocks })));
+    }
+    let d = base.llm.hidden;
+    out.push(("concat_pooled".into(), with(Fusion::Concat { tokens: ConcatTokens::Pooled, hidden_dim: d })));
+    out.push(("concat_patches".into(), with(Fusion::Concat { tokens: ConcatTokens::Patches, hidden_dim: d })));
+    let dv: usize = base.towers.iter().map(|t| t.embed_dim).sum();
+    let heads = (1..=dv).find(|h| dv % h == 0 && dv / h <= 128).unwrap_or(1);
+    out.push(("cross_attn".into(), with(Fusion::CrossAttn { num_blocks: 6, num_heads: heads, mlp_ratio: 4.0 })));
+    Ok(out)
+}
+
+/// Stand-in inputs of the right shapes.
+pub fn random_inputs(cfg: &PolicyConfig) -> StepInputs {
+    let size = cfg.towers[0].img_size;
+    let mut rng = crate::rng::SplitMix64::new(3);
+    let images = (0..cfg.num_images).map(|_| (0..size * size * 3).map(|_| rng.below(256) as u8).collect()).collect();
+    let tactile = cfg.tactile.as_ref().map(|t| (0..t.in_chans * t.img_size * t.img_size).map(|_| (rng.uniform() + 1.0) / 2.0).collect());
+    // A typical OFT prompt is about 20 tokens.
+    let mut prompt_ids = vec![1u32];
+    prompt_ids.extend((0..18).map(|i| 3 + i * 7 % (cfg.llm.vocab as u32 - 3)));
+    prompt_ids.push(29871 % cfg.llm.vocab as u32);
+    StepInputs { images, tactile, proprio: Some(vec![0.0; cfg.proprio_dim]), prompt_ids }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct StageTime {
+    pub stage: String,
+    pub ms: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ModeResult {
+    pub mode: String,
+    pub llm_seq_len: usize,
+    pub gflop: f64,
+    pub params: u64,
+    /// Parameters beyond the vision-only policy: fusion module plus tactile encoder.
+    pub params_added: u64,
+    pub fusion_params: u64,
+    pub gpu: Option<Timing>,
+    pub gpu_stages: Vec<StageTime>,
+    pub gpu_overhead_vs_none_pct: Option<f64>,
+    pub actions_per_s: Option<f64>,
+    pub peak_device_bytes: Option<u64>,
+    pub kernels: Vec<KernelTime>,
+    pub cpu: Option<Timing>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    pub config: String,
+    pub adapter: Option<crate::gpu::device::AdapterReport>,
+    pub modes: Vec<ModeResult>,
+}
+
+pub struct BenchOptions {
+    pub config: String,
+    pub gpu: Option<GpuOptions>,
+    pub cpu: bool,
+    pub reps: usize,
+    pub only: Option<String>,
+}
+
+fn count(cfg: &PolicyConfig, inputs: &StepInputs) -> Result<(f64, u64, usize)> {
+    let ops = CountOps::default();
+    let store = WeightStore::shapes_only(DType::BF16);
+    let p = Policy::load(&ops, &store, cfg)?;
+    let params = ops.params.get();
+    ops.take_flops();
+    ops.params.set(0);
+    p.step(&ops, inputs)?;
+    let seq = p.num_patches(inputs.images.len()) + inputs.prompt_ids.len() + cfg.chunk * cfg.action_dim + 1;
+    Ok((ops.take_flops(), params, seq))
+}
+
+fn time_steps<O: Ops>(ops: &O, p: &Policy<O>, inputs: &StepInputs, reps: usize) -> Result<Timing> {
+    p.step(ops, inputs)?;
+    let mut err = None;
+    let t = measure(1, reps, || {
+        if let Err(e) = p.step(ops, inputs) {
+            err = Some(e);
+        }
+    });
+    match err {
+        Some(e) => Err(e),
+        None => Ok(t),
+    }
+}
+
+pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchReport> {
+    let base = config(&opts.config)?;
+    let inputs = random_inputs(&base);
+    let gpu = match &opts.gpu {
+        Some(g) => Some(GpuOps::new(&GpuOptions { profile: true, ..g.clone() })?),
+        None => None,
+    };
+    let mut out = Vec::new();
+    let (_, vision_only_params, _) = count(&PolicyConfig { fusion: Fusion::None, tactile: None, ..base.clone() }, &inputs)?;
+    let mut none_ms = None;
+    for (name, cfg) in modes(&base)? {
+        if opts.only.as_ref().is_some_and(|o| !name.contains(o.as_str())) {
+            continue;
+        }
+        progress(&name);
+        let (flops, params, seq) = count(&cfg, &inputs)?;
+        let (_, no_fusion_params, _) = count(&PolicyConfig { fusion: Fusion::None, ..cfg.clone() }, &inputs)?;
+        let store = WeightStore::random(7, DType::BF16);
+        let mut r = ModeResult {
+            mode: name.clone(),
+            llm_seq_len: seq,
+            gflop: flops / 1e9,
+            params,
+            params_added: params - vision_only_params,
+            fusion_params: params - no_fusion_params,
+            gpu: None,
+            gpu_stages: Vec::new(),
+            gpu_overhead_vs_none_pct: None,
+            actions_per_s: None,
+            peak_device_bytes: None,
+            kernels: Vec::new(),
+            cpu: None,
+        };
+        if let Some(g) = &gpu {
+            g.trim_pool();
+            let p = Policy::load(g, &store, &cfg)?;
+            // Steady state first (pipelines compiled, pool filled), kernel times from it.
+            p.step(g, &inputs)?;
+            g.take_kernel_times();
+            p.step(g, &inputs)?;
+            r.kernels = g.take_kernel_times();
+            let t = time_steps(g, &p, &inputs, opts.reps)?;
+            // Stage split: a sync at each stage boundary (the total above has none).
+            let mut stages = Vec::new();
+            let mut last = Instant::now();
+            p.step_staged(g, &inputs, false, &mut |s| {
+                g.sync()?;
+                let now = Instant::now();
+                stages.push(StageTime { stage: s.to_string(), ms: (now - last).as_secs_f64() * 1e3 });
+                last = now;
+                Ok(())
+            })?;
+            let st = g.stats();
+            r.peak_device_bytes = Some(st.weight_bytes + st.pool_peak_bytes);
+            r.actions_per_s = Some(cfg.chunk as f64 / (t.median_ms / 1e3));
+            if name == "none" {
+                none_ms = Some(t.median_ms);
+            }
+            r.gpu_overhead_vs_none_pct = none_ms.map(|n| 100.0 * (t.median_ms - n) / n);
+            r.gpu = Some(t);
+            r.gpu_stages = stages;
+            drop(p);
+        }
+        if opts.cpu {
+            let cpu = CpuOps::new();
+            let p = Policy::load(&cpu, &store, &cfg)?;
+            r.cpu = Some(time_steps(&cpu, &p, &inputs, opts.reps.min(3))?);
+        }
+        out.push(r);
+    }
+    Ok(BenchReport { config: opts.config.clone(), adapter: gpu.as_ref().map(|g| g.report()), modes: out })
+}
+
+/// The markdown table `tacfilm bench` prints and RESULTS.md keeps.
+pub fn markdown(r: &BenchReport) -> String {
+    let mut s = String::new();
+    if let Some(a) = &r.adapter {
+        s.push_str(&format!("config `{}` on {} ({}, {})\n\n", r.config, a.name, a.backend, a.driver_info));
+    }
+    s.push_str("| mode | LLM tokens | GFLOP | params added | GPU median ms | GPU p99 ms | vs none | actions/s | peak GPU MiB | faer ms | faer/GPU |\n");
+    s.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    for m in &r.modes {
+        let g = m.gpu.map_or("–".into(), |t| format!("{:.1}", t.median_ms));
+        let p99 = m.gpu.map_or("–".into(), |t| format!("{:.1}", t.p99_ms));
+        let ov = m.gpu_overhead_vs_none_pct.map_or("–".into(), |v| format!("{v:+.1}%"));
+        let aps = m.actions_per_s.map_or("–".into(), |v| format!("{v:.1}"));
+        let mem = m.peak_device_bytes.map_or("–".into(), |b| format!("{:.0}", b as f64 / 1048576.0));
+        let c = m.cpu.map_or("–".into(), |t| format!("{:.1}", t.median_ms));
+        let ratio = match (m.cpu, m.gpu) {
+            (Some(c), Some(g)) => format!("{:.2}×", c.median_ms / g.median_ms),
+            _ => "–".into(),
+        };
+        s.push_str(&format!(
+            "| {} | {} | {:.2} | {:.2} M | {g} | {p99} | {ov} | {aps} | {mem} | {c} | {ratio} |\n",
+            m.mode,
+            m.llm_seq_len,
+            m.gflop,
+            m.params_added as f64 / 1e6
+        ));
+    }
+    s
+}

@@ -1,0 +1,373 @@
+//! The closed loop: observe → infer a chunk → execute its actions at the control rate, with
+//! the next chunk inferred while the current one executes, every step checked by the safety
+//! guard, and everything logged. The arm is left stopped on every exit path.
+
+pub mod safety;
+
+use crate::io::{matmul3, pose_from, pose_rotation, pose_translation, rpy_matrix, Camera, Pose, Robot, RobotState, TactileSensor};
+use crate::log::{ActionRecord, ChunkRecord, EpisodeLog, FilmNorm, FilmRecord, ObservationRecord, SafetyEvent, TimingRecord};
+use crate::model::{ActionChunk, StepInputs};
+use anyhow::{anyhow, Result};
+use safety::{SafetyGuard, Verdict};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, Sender, TryRecvError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ActionSpace {
+    /// `[dx, dy, dz, droll, dpitch, dyaw, gripper]` relative to the measured pose (OFT/LIBERO).
+    EeDelta,
+    /// `[x, y, z, roll, pitch, yaw, gripper]` in the base frame.
+    EeAbs,
+}
+
+#[derive(Clone, Debug)]
+pub struct LoopConfig {
+    pub hz: f64,
+    /// Actions of each chunk to execute before switching to the next (default: all of it).
+    pub execute_steps: Option<usize>,
+    pub max_seconds: f64,
+    pub action_space: ActionSpace,
+    /// Tower image size and tactile settings the inputs are prepared for.
+    pub img_size: usize,
+    pub tactile_size: Option<usize>,
+    pub frame_stride: usize,
+    pub proprio_dim: usize,
+    pub num_images: usize,
+    pub prompt_ids: Vec<u32>,
+}
+
+/// One inference request and its answer, across the worker thread.
+pub struct Request {
+    pub chunk: u64,
+    pub inputs: StepInputs,
+}
+
+pub struct Response {
+    pub chunk: u64,
+    pub result: Result<(ActionChunk, Option<Vec<Vec<(usize, f64, f64)>>>)>,
+    pub inference_ms: f64,
+}
+
+/// The policy running on its own thread (GPU backends are not shared across threads, and the
+/// control loop must keep its rate while a chunk is inferred).
+pub struct Worker {
+    pub tx: Sender<Request>,
+    pub rx: Receiver<Response>,
+}
+
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Percentiles {
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+    pub n: usize,
+}
+
+pub fn percentiles(v: &[f64]) -> Percentiles {
+    if v.is_empty() {
+        return Percentiles::default();
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let at = |q: f64| s[((s.len() as f64 * q).ceil() as usize).clamp(1, s.len()) - 1];
+    Percentiles { p50: at(0.5), p99: at(0.99), max: *s.last().unwrap(), n: s.len() }
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RunSummary {
+    pub steps: u64,
+    pub chunks: u64,
+    pub seconds: f64,
+    pub stop_reason: String,
+    /// A stop the safety guard or a fault caused (as opposed to time or operator).
+    pub fault: bool,
+    pub period_ms: Percentiles,
+    pub obs_to_cmd_ms: Percentiles,
+    pub inference_ms: Percentiles,
+    pub holds: u64,
+    pub clamps: u64,
+}
+
+/// Leaves the arm stopped however the loop ends (errors and panics included).
+struct StopGuard<'a>(&'a mut dyn Robot);
+
+impl Drop for StopGuard<'_> {
+    fn drop(&mut self) {
+        let _ = self.0.stop();
+    }
+}
+
+/// OFT's proprio for a Franka: end-effector position, axis-angle orientation, and the two
+/// finger positions, cut or zero-padded to the policy's proprio dimension.
+pub fn proprio_from_state(s: &RobotState, dim: usize) -> Vec<f32> {
+    let t = pose_translation(&s.o_t_ee);
+    let r = pose_rotation(&s.o_t_ee);
+    let ang = ((r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+    let aa = if ang.abs() < 1e-9 {
+        [0.0; 3]
+    } else {
+        let k = ang / (2.0 * ang.sin().max(1e-9));
+        [(r[2][1] - r[1][2]) * k, (r[0][2] - r[2][0]) * k, (r[1][0] - r[0][1]) * k]
+    };
+    let mut v = vec![t[0], t[1], t[2], aa[0], aa[1], aa[2], s.gripper_width / 2.0, -s.gripper_width / 2.0];
+    v.resize(dim, 0.0);
+    v.into_iter().map(|x| x as f32).collect()
+}
+
+/// The end-effector target one action asks for.
+pub fn action_target(space: ActionSpace, state: &RobotState, a: &[f32]) -> (Pose, f64) {
+    let g = |i: usize| a.get(i).copied().unwrap_or(0.0) as f64;
+    let gripper = a.last().map_or(0.0, |&v| ((v as f64 + 1.0) / 2.0).clamp(0.0, 1.0));
+    match space {
+        ActionSpace::EeDelta => {
+            let t = pose_translation(&state.o_t_ee);
+            let r = matmul3(&rpy_matrix(g(3), g(4), g(5)), &pose_rotation(&state.o_t_ee));
+            (pose_from(r, [t[0] + g(0), t[1] + g(1), t[2] + g(2)]), gripper)
+        }
+        ActionSpace::EeAbs => (pose_from(rpy_matrix(g(3), g(4), g(5)), [g(0), g(1), g(2)]), gripper),
+    }
+}
+
+fn jpeg(img: &image::RgbImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    let _ = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85).encode_image(img);
+    out
+}
+
+pub struct Devices<'a> {
+    pub robot: &'a mut dyn Robot,
+    pub camera: &'a mut dyn Camera,
+    pub wrist: Option<&'a mut dyn Camera>,
+    pub tactile: Option<&'a mut dyn TactileSensor>,
+}
+
+/// Run one episode. `clock` is the monotonic ns clock the devices share.
+pub fn run_episode(
+    cfg: &LoopConfig,
+    dev: Devices<'_>,
+    worker: &Worker,
+    guard: &SafetyGuard,
+    log: &mut EpisodeLog,
+    clock: &dyn Fn() -> u64,
+    interrupted: &Arc<AtomicBool>,
+) -> Result<RunSummary> {
+    let Devices { robot, camera, mut wrist, mut tactile } = dev;
+    let robot = StopGuard(robot);
+    let period = Duration::from_secs_f64(1.0 / cfg.hz);
+    let t0 = Instant::now();
+    let mut next_tick = t0;
+    let (mut steps, mut chunks_done, mut holds, mut clamps) = (0u64, 0u64, 0u64, 0u64);
+    let (mut periods, mut latencies, mut inference) = (Vec::new(), Vec::new(), Vec::new());
+    let mut last_step_ns: Option<u64> = None;
+    // The chunk being executed: (id, actions, next index) and the one being inferred.
+    let mut current: Option<(u64, Vec<Vec<f32>>, usize)> = None;
+    let mut pending: Option<u64> = None;
+    let mut ready: Option<(u64, Vec<Vec<f32>>)> = None;
+    let mut next_id = 0u64;
+    let mut last_inference_ms = 0.0f64;
+    let mut last_image_seq = [0u64; 3];
+    let execute = |len: usize| cfg.execute_steps.unwrap_or(len).min(len).max(1);
+    let (stop_reason, fault) = loop {
+        // Keep the rate: sleep to the next tick; if late, skip ahead rather than bunch up.
+        let now_i = Instant::now();
+        if next_tick > now_i {
+            std::thread::sleep(next_tick - now_i);
+        }
+        next_tick += period;
+        if next_tick < Instant::now() {
+            next_tick = Instant::now() + period;
+        }
+        let now = clock();
+        if interrupted.load(Ordering::SeqCst) {
+            break ("operator interrupt (Ctrl-C)".to_string(), false);
+        }
+        if t0.elapsed().as_secs_f64() >= cfg.max_seconds {
+            break (format!("time limit of {} s reached", cfg.max_seconds), false);
+        }
+        if let Some(prev) = last_step_ns {
+            periods.push((now - prev) as f64 / 1e6);
+        }
+        last_step_ns = Some(now);
+
+        // Observe.
+        let state = match robot.0.read() {
+            Ok(s) => s,
+            Err(e) => break (format!("robot error: {e:#}"), true),
+        };
+        let cam = camera.latest(now)?;
+        let wr = match wrist.as_mut() {
+            Some(w) => w.latest(now)?,
+            None => None,
+        };
+        let tac = match tactile.as_mut() {
+            Some(t) => t.pair(now, cfg.frame_stride)?,
+            None => None,
+        };
+        for (slot, topic, frame) in [(0, "/camera/third_person", cam.as_ref()), (1, "/camera/wrist", wr.as_ref()), (2, "/tactile", tac.as_ref().map(|p| &p.0))] {
+            if let Some(f) = frame {
+                if f.seq != last_image_seq[slot] {
+                    last_image_seq[slot] = f.seq;
+                    log.image(topic, f.t_ns, topic.trim_start_matches('/'), "jpeg", &jpeg(&f.rgb))?;
+                }
+            }
+        }
+        log.observation(
+            now,
+            &ObservationRecord {
+                step: steps,
+                q: state.q,
+                dq: state.dq,
+                ee_pose: state.o_t_ee,
+                wrench: state.o_f_ext_hat_k,
+                gripper_width: state.gripper_width,
+                gripper_closed: state.gripper_closed,
+            },
+        )?;
+        // The oldest of the newest frames the policy needs decides staleness.
+        let mut newest_age_ms = 0.0f64;
+        let needs = [Some(cam.as_ref().map(|f| f.t_ns)), (cfg.num_images > 1).then(|| wr.as_ref().map(|f| f.t_ns)), tactile.as_ref().map(|_| tac.as_ref().map(|p| p.0.t_ns))];
+        for n in needs.into_iter().flatten() {
+            newest_age_ms = newest_age_ms.max(match n {
+                Some(t) => now.saturating_sub(t) as f64 / 1e6,
+                None => f64::INFINITY,
+            });
+        }
+
+        // Collect a finished chunk.
+        match worker.rx.try_recv() {
+            Ok(resp) => {
+                pending = None;
+                last_inference_ms = resp.inference_ms;
+                inference.push(resp.inference_ms);
+                let (chunk, film) = resp.result.map_err(|e| anyhow!("inference failed: {e:#}"))?;
+                log.chunk(now, &ChunkRecord {
+                    chunk: resp.chunk,
+                    step: steps,
+                    normalized: chunk.normalized.iter().map(|r| r.iter().map(|&v| v as f64).collect()).collect(),
+                    actions: chunk.actions.iter().map(|r| r.iter().map(|&v| v as f64).collect()).collect(),
+                    inference_ms: resp.inference_ms,
+                })?;
+                if let Some(f) = film {
+                    let towers = f.iter().map(|t| t.iter().map(|&(b, g, be)| FilmNorm { block: b as u32, gamma_l2: g, beta_l2: be }).collect()).collect();
+                    log.film(now, &FilmRecord { chunk: resp.chunk, towers })?;
+                }
+                ready = Some((resp.chunk, chunk.actions));
+            }
+            Err(TryRecvError::Empty) => {}
+            Err(TryRecvError::Disconnected) => break ("inference worker exited".to_string(), true),
+        }
+        if current.as_ref().is_none_or(|(_, a, i)| *i >= execute(a.len())) {
+            if let Some((id, acts)) = ready.take() {
+                current = Some((id, acts, 0));
+                chunks_done += 1;
+            }
+        }
+        // Start the next inference early enough to arrive when the current chunk runs out.
+        let remaining = current.as_ref().map_or(0, |(_, a, i)| execute(a.len()).saturating_sub(*i));
+        let lead = ((last_inference_ms / 1e3) * cfg.hz).ceil() as usize + 1;
+        if pending.is_none() && ready.is_none() && remaining <= lead {
+            if let (Some(c), true) = (&cam, newest_age_ms.is_finite()) {
+                let mut images = vec![crate::preprocess::camera_image(&c.rgb, cfg.img_size, false)?];
+                if cfg.num_images > 1 {
+                    if let Some(w) = &wr {
+                        images.push(crate::preprocess::camera_image(&w.rgb, cfg.img_size, false)?);
+                    }
+                }
+                let tactile_in = match (&tac, cfg.tactile_size, tactile.as_ref()) {
+                    (Some((cur, prev)), Some(size), Some(t)) => Some(crate::preprocess::tactile_input(&cur.rgb, &prev.rgb, t.background(), size)?),
+                    _ => None,
+                };
+                let inputs = StepInputs {
+                    images,
+                    tactile: tactile_in,
+                    proprio: (cfg.proprio_dim > 0).then(|| proprio_from_state(&state, cfg.proprio_dim)),
+                    prompt_ids: cfg.prompt_ids.clone(),
+                };
+                if worker.tx.send(Request { chunk: next_id, inputs }).is_err() {
+                    break ("inference worker exited".to_string(), true);
+                }
+                pending = Some(next_id);
+                next_id += 1;
+            }
+        }
+
+        // Act.
+        let action = current.as_mut().and_then(|(id, acts, i)| {
+            if *i < execute(acts.len()) {
+                *i += 1;
+                Some((*id, *i - 1, acts[*i - 1].clone()))
+            } else {
+                None
+            }
+        });
+        let (target, gripper, chunk_id, index) = match &action {
+            Some((id, i, a)) => {
+                let (t, g) = action_target(cfg.action_space, &state, a);
+                (t, g, *id, *i)
+            }
+            None => (state.o_t_ee, if state.gripper_closed { 1.0 } else { 0.0 }, u64::MAX, 0),
+        };
+        let verdict = if action.is_none() {
+            Verdict::Hold(if steps == 0 || chunks_done == 0 { "waiting for the first chunk".into() } else { "inference overrun: no action ready".into() })
+        } else {
+            guard.check(&state, &target, newest_age_ms)
+        };
+        let held = !matches!(verdict, Verdict::Execute { .. });
+        let result = match &verdict {
+            Verdict::Execute { target, clamped } => {
+                if let Some(why) = clamped {
+                    clamps += 1;
+                    log.safety(now, &SafetyEvent { step: steps, kind: "clamp".into(), reason: why.clone() })?;
+                }
+                robot.0.command(target, gripper)
+            }
+            Verdict::Hold(why) => {
+                holds += 1;
+                log.safety(now, &SafetyEvent { step: steps, kind: "hold".into(), reason: why.clone() })?;
+                robot.0.hold()
+            }
+            Verdict::Stop(why) => {
+                log.safety(now, &SafetyEvent { step: steps, kind: "stop".into(), reason: why.clone() })?;
+                break (why.clone(), true);
+            }
+        };
+        let cmd_target = match &verdict {
+            Verdict::Execute { target, .. } => *target,
+            _ => state.o_t_ee,
+        };
+        log.action(now, &ActionRecord {
+            step: steps,
+            chunk: chunk_id,
+            index_in_chunk: index as u32,
+            action: action.as_ref().map_or_else(Vec::new, |(_, _, a)| a.iter().map(|&v| v as f64).collect()),
+            target_pose: cmd_target,
+            gripper,
+            held,
+        })?;
+        if let Err(e) = result {
+            break (format!("robot error: {e:#}"), true);
+        }
+        let lat = (clock() - now) as f64 / 1e6;
+        latencies.push(lat);
+        log.timing(now, &TimingRecord { step: steps, period_ms: periods.last().copied().unwrap_or(0.0), obs_to_cmd_ms: lat, inference_ms: None })?;
+        steps += 1;
+    };
+    let now = clock();
+    let _ = robot.0.stop();
+    log.safety(now, &SafetyEvent { step: steps, kind: "stop".into(), reason: format!("episode end: {stop_reason}") })?;
+    drop(robot);
+    Ok(RunSummary {
+        steps,
+        chunks: chunks_done,
+        seconds: t0.elapsed().as_secs_f64(),
+        stop_reason,
+        fault,
+        period_ms: percentiles(&periods),
+        obs_to_cmd_ms: percentiles(&latencies),
+        inference_ms: percentiles(&inference),
+        holds,
+        clamps,
+    })
+}

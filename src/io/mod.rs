@@ -1,0 +1,107 @@
+//! The devices a policy step reads and commands, behind small traits so that the real
+//! drivers, replayed logs and synthetic sources are interchangeable.
+
+pub mod franka;
+pub mod sim;
+
+use anyhow::Result;
+use image::RgbImage;
+
+/// A homogeneous transform, column-major as libfranka's `O_T_EE`.
+pub type Pose = [f64; 16];
+
+pub fn pose_translation(p: &Pose) -> [f64; 3] {
+    [p[12], p[13], p[14]]
+}
+
+/// The rotation block of a column-major pose as rows.
+pub fn pose_rotation(p: &Pose) -> [[f64; 3]; 3] {
+    [[p[0], p[4], p[8]], [p[1], p[5], p[9]], [p[2], p[6], p[10]]]
+}
+
+pub fn pose_from(rot: [[f64; 3]; 3], t: [f64; 3]) -> Pose {
+    [
+        rot[0][0], rot[1][0], rot[2][0], 0.0, rot[0][1], rot[1][1], rot[2][1], 0.0, rot[0][2], rot[1][2], rot[2][2], 0.0, t[0],
+        t[1], t[2], 1.0,
+    ]
+}
+
+/// Rotation matrix from roll/pitch/yaw (extrinsic XYZ, as OFT's end-effector deltas).
+pub fn rpy_matrix(r: f64, p: f64, y: f64) -> [[f64; 3]; 3] {
+    let (sr, cr) = r.sin_cos();
+    let (sp, cp) = p.sin_cos();
+    let (sy, cy) = y.sin_cos();
+    [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+}
+
+pub fn matmul3(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let mut m = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            m[i][j] = (0..3).map(|k| a[i][k] * b[k][j]).sum();
+        }
+    }
+    m
+}
+
+/// Angle of the rotation taking `a` to `b`.
+pub fn rotation_angle(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> f64 {
+    // trace(aᵀb) = 1 + 2 cos θ
+    let tr: f64 = (0..3).map(|i| (0..3).map(|k| a[k][i] * b[k][i]).sum::<f64>()).sum();
+    ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
+}
+
+/// What the robot reports each control step (libfranka's names).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RobotState {
+    pub q: [f64; 7],
+    pub dq: [f64; 7],
+    pub o_t_ee: Pose,
+    /// Estimated external wrench on the end effector in the base frame, `[F; τ]`.
+    pub o_f_ext_hat_k: [f64; 6],
+    pub gripper_width: f64,
+    pub gripper_closed: bool,
+}
+
+impl RobotState {
+    pub fn force_norm(&self) -> f64 {
+        self.o_f_ext_hat_k[..3].iter().map(|f| f * f).sum::<f64>().sqrt()
+    }
+}
+
+pub trait Robot {
+    fn describe(&self) -> String;
+    fn read(&mut self) -> Result<RobotState>;
+    /// Move towards an end-effector target (Cartesian) and set the gripper (0 open … 1 closed).
+    fn command(&mut self, target: &Pose, gripper: f64) -> Result<()>;
+    /// Keep the current pose.
+    fn hold(&mut self) -> Result<()>;
+    /// Stop all motion and leave the arm stopped; must be safe to call more than once.
+    fn stop(&mut self) -> Result<()>;
+}
+
+/// A camera or tactile frame with its capture time (monotonic ns since the run started).
+#[derive(Clone, Debug)]
+pub struct Frame {
+    pub seq: u64,
+    pub t_ns: u64,
+    pub rgb: RgbImage,
+}
+
+pub trait Camera {
+    fn describe(&self) -> String;
+    /// The newest frame, if any arrived since the run started.
+    fn latest(&mut self, now_ns: u64) -> Result<Option<Frame>>;
+}
+
+pub trait TactileSensor {
+    fn describe(&self) -> String;
+    /// The no-contact background captured at start (None: frames are already subtracted).
+    fn background(&self) -> Option<&RgbImage>;
+    /// Frame `t` and frame `t − stride` of the sensor stream.
+    fn pair(&mut self, now_ns: u64, stride: usize) -> Result<Option<(Frame, Frame)>>;
+}
