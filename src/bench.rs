@@ -194,6 +194,7 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
             r.gpu = Some(t);
             r.gpu_stages = stages;
             drop(p);
+            g.trim_pool();
         }
         if opts.cpu {
             let cpu = CpuOps::new();

@@ -51,6 +51,15 @@ impl DType {
 
     /// Encode f32 values as little-endian bytes of this dtype (round to nearest even).
     pub fn encode(self, values: &[f32]) -> Vec<u8> {
+        // Model-sized tensors (random weights of a 7B config) are converted in parallel.
+        const PAR: usize = 1 << 22;
+        if values.len() > PAR && self != DType::F32 {
+            use rayon::prelude::*;
+            let es = self.size_bytes();
+            let mut out = vec![0u8; values.len() * es];
+            out.par_chunks_mut(PAR * es).zip(values.par_chunks(PAR)).for_each(|(o, v)| o.copy_from_slice(&self.encode(v)));
+            return out;
+        }
         match self {
             DType::F32 => bytemuck::cast_slice(values).to_vec(),
             DType::F16 => values

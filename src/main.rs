@@ -95,6 +95,9 @@ enum Command {
         mode: Option<String>,
         #[arg(long, default_value_t = 10)]
         reps: usize,
+        /// Also write the markdown table to this file.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
     },
     /// Check every GPU kernel against the CPU reference on this adapter and driver.
     Parity {
@@ -236,7 +239,7 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Inspect { ckpt, json, platform } => inspect(&ckpt, json, platform),
         Command::Infer(args) => infer(&args),
         Command::Run(args) => run_loop(&args),
-        Command::Bench { config, device, json, quick, no_cpu, mode, reps } => {
+        Command::Bench { config, device, json, quick, no_cpu, mode, reps, markdown } => {
             let opts = tacfilm::bench::BenchOptions {
                 config,
                 gpu: Some(device.options()?),
@@ -249,6 +252,9 @@ fn run(cli: Cli) -> Result<i32> {
                     eprintln!("bench: {m}");
                 }
             })?;
+            if let Some(p) = &markdown {
+                std::fs::write(p, tacfilm::bench::markdown(&report))?;
+            }
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {

@@ -111,6 +111,19 @@ pub struct GpuWeight {
     pub rows: usize,
     pub cols: usize,
     pub chunks: Vec<WeightChunk>,
+    /// Keeps the device's weight-byte count right when the weight is dropped.
+    _account: WeightAccount,
+}
+
+struct WeightAccount {
+    total: Rc<Cell<u64>>,
+    bytes: u64,
+}
+
+impl Drop for WeightAccount {
+    fn drop(&mut self) {
+        self.total.set(self.total.get().saturating_sub(self.bytes));
+    }
 }
 
 #[derive(Default)]
@@ -213,7 +226,7 @@ pub struct GpuOps {
     overrides: RefCell<HashMap<String, String>>,
     pub(crate) rope_tables: RefCell<HashMap<(u32, usize), (GpuTensor, GpuTensor, usize)>>,
     stats: RefCell<GpuStats>,
-    weight_bytes: Cell<u64>,
+    weight_bytes: Rc<Cell<u64>>,
 }
 
 impl GpuOps {
@@ -286,7 +299,7 @@ impl GpuOps {
             overrides: RefCell::default(),
             rope_tables: RefCell::default(),
             stats: RefCell::default(),
-            weight_bytes: Cell::new(0),
+            weight_bytes: Rc::new(Cell::new(0)),
         })
     }
 
@@ -400,12 +413,14 @@ impl GpuOps {
         Ok(GpuTensor { buf: Rc::new(buf), rows, cols })
     }
 
-    /// Drop every pooled buffer not in use (after loading, or between model sizes).
+    /// Drop every pooled buffer not in use (after loading, or between model sizes) and start
+    /// the peak count afresh.
     pub fn trim_pool(&self) {
         let mut pool = self.pool.borrow_mut();
         let freed: u64 = pool.free.iter().map(|(cap, v)| cap * v.len() as u64).sum();
         pool.free.clear();
         pool.held -= freed;
+        pool.peak = pool.held;
     }
 
     pub(crate) fn dummy(&self) -> BindRef<'_> {
@@ -440,6 +455,7 @@ impl GpuOps {
             self.max_binding
         );
         let mut chunks = Vec::new();
+        let mut total = 0;
         let mut row0 = 0;
         while row0 < w.rows {
             let rows = per_chunk.min(w.rows - row0);
@@ -460,11 +476,13 @@ impl GpuOps {
                 view.slice(..data.len()).copy_from_slice(data);
             }
             buffer.unmap();
-            self.weight_bytes.set(self.weight_bytes.get() + size);
+            total += size;
             chunks.push(WeightChunk { buffer, row0, rows, bytes: size });
             row0 += rows;
         }
-        Ok(GpuWeight { dtype: w.dtype, rows: w.rows, cols: w.cols, chunks })
+        self.weight_bytes.set(self.weight_bytes.get() + total);
+        let account = WeightAccount { total: self.weight_bytes.clone(), bytes: total };
+        Ok(GpuWeight { dtype: w.dtype, rows: w.rows, cols: w.cols, chunks, _account: account })
     }
 
     // ---- pipelines and dispatch -----------------------------------------------------------

@@ -233,6 +233,28 @@ mod tests {
         }
     }
 
+    /// Equal up to a few ULP in every number. The file holds the shortest exact decimal of each
+    /// f64, but serde_json parses floats best-effort (within an ULP or so) unless its
+    /// `float_roundtrip` feature is on.
+    fn assert_close<T: serde::Serialize + std::fmt::Debug>(a: &T, b: &T) {
+        fn walk(a: &serde_json::Value, b: &serde_json::Value) -> bool {
+            use serde_json::Value::*;
+            match (a, b) {
+                (Number(x), Number(y)) => {
+                    let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
+                    x == y || (x - y).abs() <= 4.0 * f64::EPSILON * x.abs().max(y.abs())
+                }
+                (Array(x), Array(y)) => x.len() == y.len() && x.iter().zip(y).all(|(x, y)| walk(x, y)),
+                (Object(x), Object(y)) => {
+                    x.len() == y.len() && x.iter().all(|(k, v)| y.get(k).is_some_and(|w| walk(v, w)))
+                }
+                _ => a == b,
+            }
+        }
+        let (va, vb) = (serde_json::to_value(a).unwrap(), serde_json::to_value(b).unwrap());
+        assert!(walk(&va, &vb), "{a:?}\n!=\n{b:?}");
+    }
+
     const T0: u64 = 1_700_000_000_000_000_000;
     const STEP_NS: u64 = 100_000_000; // 10 Hz
 
@@ -350,9 +372,12 @@ mod tests {
         assert_eq!(ep.observations.len(), 20);
         for (i, (t, o)) in ep.observations.iter().enumerate() {
             assert_eq!(*t, T0 + i as u64 * STEP_NS);
-            assert_eq!(o, &obs(i as u64));
+            assert_close(o, &obs(i as u64));
         }
-        assert_eq!(ep.actions.iter().map(|(_, a)| a.clone()).collect::<Vec<_>>(), (0..20).map(action).collect::<Vec<_>>());
+        assert_eq!(ep.actions.len(), 20);
+        for (i, (_, a)) in ep.actions.iter().enumerate() {
+            assert_close(a, &action(i as u64));
+        }
         assert_eq!(ep.chunks.len(), 3);
         assert_eq!(ep.chunks[1].1.step, 8);
         assert_eq!(ep.films.len(), 3);
@@ -425,7 +450,7 @@ mod tests {
                     let j = v["joints"].as_array().unwrap();
                     assert_eq!(j.len(), 9);
                     assert_eq!(j[0]["name"], "panda_joint1");
-                    assert_eq!(j[6]["position"], 0.6);
+                    assert!((j[6]["position"].as_f64().unwrap() - 0.6).abs() < 1e-12);
                     assert_eq!(j[8]["name"], "panda_finger_joint2");
                     assert_eq!(j[8]["position"], 0.01);
                     seen_joints = true;
@@ -468,10 +493,11 @@ mod tests {
             // Every observation, action and timing older than a second before the kill is there,
             // in order and intact.
             let n_obs = ep.observations.len() as u64;
+            eprintln!("cut +{extra}: {n_obs} observations, {} actions, {:?} images", ep.actions.len(), ep.images);
             assert!(n_obs <= 50);
             for (i, (t, o)) in ep.observations.iter().enumerate() {
                 assert_eq!(*t, T0 + i as u64 * STEP_NS);
-                assert_eq!(o, &obs(i as u64));
+                assert_close(o, &obs(i as u64));
             }
             for (name, times) in [
                 ("observation", ep.observations.iter().map(|x| x.0).collect::<Vec<_>>()),

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The GPU run: build in release, the parity suite at the real model shapes, `tacfilm bench` at
+# the 7B config for every fusion mode, and `linear` at the real shapes. Sized for under 8
+# minutes on an H100. Writes everything to $OUT (or benches/out/): one JSON per part, and
+# summary.md to paste into benches/RESULTS.md with the card, driver and date.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+out="${OUT:-benches/out}"
+mkdir -p "$out"
+export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-$(mktemp -d)}"
+log() { echo "== $(date +%T) $*" | tee -a "$out/summary.log"; }
+
+log "build"
+cargo build --release --bin tacfilm --bench kernels 2>&1 | tail -3
+
+{
+  echo "# GPU run $(date -u +%Y-%m-%d)"
+  echo
+  echo '```'
+  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv 2>/dev/null || echo "no nvidia-smi"
+  ./target/release/tacfilm info | head -8
+  echo '```'
+} > "$out/summary.md"
+./target/release/tacfilm info --json > "$out/info.json"
+
+log "parity at real shapes"
+timeout 150 ./target/release/tacfilm parity --real-shapes --json > "$out/parity.json"
+echo "parity exit code $?" | tee -a "$out/summary.log"
+python3 - "$out/parity.json" >> "$out/summary.md" <<'PY' || true
+import json, sys
+r = json.load(open(sys.argv[1]))
+print(f"\n## Parity: {'all passed' if r['passed'] else 'FAILURES'} ({len(r['cases'])} cases)\n")
+worst = {}
+for c in r["cases"]:
+    k = (c["op"], c["dtype"])
+    w = worst.setdefault(k, [0.0, 0.0, True])
+    w[0] = max(w[0], c["nmse"] if c["nmse"] == c["nmse"] else float("inf"))
+    w[1] = max(w[1], c["max_abs"] if c["max_abs"] == c["max_abs"] else float("inf"))
+    w[2] = w[2] and c["pass"]
+print("| op | dtype | worst nmse | worst max_abs | pass |\n|---|---|---:|---:|---|")
+for (op, dt), (n, m, p) in sorted(worst.items()):
+    print(f"| {op} | {dt} | {n:.2e} | {m:.2e} | {p} |")
+PY
+
+log "linear at the real shapes"
+TACFILM_BENCH_JSON="$out/kernels.json" timeout 120 cargo bench --bench kernels -- --real > "$out/kernels.md" 2>&1
+{ echo; echo "## Kernels"; echo; cat "$out/kernels.md"; } >> "$out/summary.md"
+
+log "bench: openvla-7b-sparsh, every fusion mode"
+timeout 240 ./target/release/tacfilm bench --config openvla-7b-sparsh --no-cpu --reps 5 --json \
+  --markdown "$out/bench-7b.md" > "$out/bench-7b.json"
+echo "bench exit code $?" | tee -a "$out/summary.log"
+{ echo; echo "## Policy step, openvla-7b-sparsh (random weights, 2 images + proprio)"; echo; cat "$out/bench-7b.md" 2>/dev/null; } >> "$out/summary.md"
+log "done"
