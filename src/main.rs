@@ -75,6 +75,30 @@ enum Command {
         #[command(flatten)]
         gpu: DeviceArgs,
     },
+    /// The paper's metrics per task and method from episode logs: success %, direct %,
+    /// max force, completion time.
+    Eval {
+        /// Episode logs (.mcap) or directories of them.
+        #[arg(required = true)]
+        logs: Vec<PathBuf>,
+        #[arg(long)]
+        json: bool,
+        /// Write force-over-time and completion-time plots to this PNG.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
+    /// Label an episode log after the fact (the latest label wins).
+    Label {
+        log: PathBuf,
+        #[arg(long, group = "verdict")]
+        success: bool,
+        #[arg(long, group = "verdict")]
+        direct: bool,
+        #[arg(long, group = "verdict")]
+        fail: bool,
+        #[arg(long)]
+        note: Option<String>,
+    },
     /// Time one policy step per fusion mode (random weights) on the GPU and the faer CPU path.
     Bench {
         /// tiny | small | openvla-7b-sparsh
@@ -239,6 +263,16 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Inspect { ckpt, json, platform } => inspect(&ckpt, json, platform),
         Command::Infer(args) => infer(&args),
         Command::Run(args) => run_loop(&args),
+        Command::Eval { logs, json, plot } => tacfilm::log::eval_cli(&logs, json, plot.as_deref()),
+        Command::Label { log, success, direct, fail, note } => {
+            let kind = match (success, direct, fail) {
+                (true, _, _) => tacfilm::log::LabelKind::Success,
+                (_, true, _) => tacfilm::log::LabelKind::Direct,
+                (_, _, true) => tacfilm::log::LabelKind::Fail,
+                _ => anyhow::bail!("give one of --success, --direct, --fail"),
+            };
+            tacfilm::log::label_cli(&log, kind, note.as_deref())
+        }
         Command::Bench { config, device, json, quick, no_cpu, mode, reps, markdown } => {
             let opts = tacfilm::bench::BenchOptions {
                 config,

@@ -1,0 +1,136 @@
+//! The closed loop on the built-in simulated arm: tracking, logging, and every fault path
+//! leaves the arm stopped and the log readable.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use tacfilm::log::read_episode;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("tacfilm-loop-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+/// `tacfilm run` on the sim with synthetic sensors; `extra` may replace any default device.
+fn run(log: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["run", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--log", log.to_str().unwrap()];
+    for (flag, default) in [("--robot", "sim"), ("--camera", "synthetic"), ("--tactile", "synthetic")] {
+        if !extra.contains(&flag) {
+            args.extend([flag, default]);
+        }
+    }
+    Command::new(env!("CARGO_BIN_EXE_tacfilm")).args(&args).args(extra).output().unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+#[test]
+fn a_sim_episode_tracks_targets_and_logs_every_topic() {
+    let log = tmp("ok.mcap");
+    let out = run(&log, &["--max-seconds", "3", "--label", "y", "--task", "peg", "--method", "tacfilm"]);
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(text(&out).contains("step period"), "no latency summary: {}", text(&out));
+    let ep = read_episode(&log).unwrap();
+    assert!(ep.complete);
+    for topic in [
+        "/camera/third_person", "/tactile", "/observation", "/joint_states", "/ee_pose", "/wrench", "/action", "/chunk",
+        "/film", "/timing", "/safety", "/episode", "/episode/label",
+    ] {
+        assert!(ep.topics.contains(topic), "missing topic {topic}: {:?}", ep.topics);
+    }
+    assert!((25..=31).contains(&ep.observations.len()), "{} observations in 3 s at 10 Hz", ep.observations.len());
+    assert!(ep.chunks.len() >= 2);
+    assert!(!ep.films.is_empty() && !ep.films[0].1.towers[0].is_empty(), "FiLM norms not logged");
+    let label = ep.label.unwrap();
+    assert!(label.success && !label.direct);
+    let meta = ep.meta.unwrap();
+    assert_eq!((meta.task.as_str(), meta.method.as_str()), ("peg", "tacfilm"));
+    // The measured end-effector position one step after a command is within 2 mm of the
+    // target (the sim tracks with a 50 ms time constant; steps are clamped to 10 mm).
+    let mut checked = 0;
+    for (_, a) in ep.actions.iter().filter(|(_, a)| !a.held) {
+        if let Some((_, o)) = ep.observations.iter().find(|(_, o)| o.step == a.step + 1) {
+            let err: f64 = (0..3).map(|i| (o.ee_pose[12 + i] - a.target_pose[12 + i]).powi(2)).sum::<f64>().sqrt();
+            assert!(err < 2e-3, "step {}: tracking error {:.2} mm", a.step, err * 1e3);
+            checked += 1;
+        }
+    }
+    assert!(checked >= 10, "only {checked} executed actions to check");
+}
+
+#[test]
+fn an_external_force_over_the_limit_stops_the_arm() {
+    let log = tmp("force.mcap");
+    let out = run(&log, &["--max-seconds", "4", "--sim-inject-force", "15:50", "--max-force", "30"]);
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out));
+    assert!(text(&out).contains("external force"), "{}", text(&out));
+    let ep = read_episode(&log).unwrap();
+    assert!(ep.complete);
+    let stop = ep.safety.iter().find(|(_, e)| e.kind == "stop").expect("a stop event");
+    assert!(stop.1.reason.contains("external force"), "{:?}", stop.1);
+    // Nothing is commanded after the stop.
+    assert!(ep.actions.iter().all(|(_, a)| a.step < stop.1.step));
+}
+
+#[test]
+fn a_tactile_sensor_that_stops_sending_makes_the_arm_hold() {
+    let log = tmp("stale.mcap");
+    let out = run(&log, &["--max-seconds", "3", "--sim-tactile-stop-after", "40", "--stale-ms", "200"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let ep = read_episode(&log).unwrap();
+    let first = ep.safety.iter().find(|(_, e)| e.kind == "hold" && e.reason.contains("stale sensor")).expect("a stale-sensor hold");
+    // From the first stale hold on, every step holds.
+    assert!(ep.actions.iter().filter(|(_, a)| a.step >= first.1.step).all(|(_, a)| a.held));
+}
+
+#[test]
+fn a_robot_fault_stops_with_its_reason_and_the_log_stays_readable() {
+    let log = tmp("fault.mcap");
+    let out = run(&log, &["--max-seconds", "4", "--sim-fail-at-step", "12"]);
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out));
+    assert!(text(&out).contains("robot error"), "{}", text(&out));
+    let ep = read_episode(&log).unwrap();
+    assert!(ep.complete);
+    assert!(ep.safety.iter().any(|(_, e)| e.reason.contains("robot reflex")));
+}
+
+#[test]
+fn bad_devices_are_one_line_errors() {
+    for (flag, value, expect) in [
+        ("--robot", "franka://127.0.0.9", "127.0.0.9"),
+        ("--robot", "ur5://x", "expected franka://HOST or sim"),
+        ("--camera", "v4l2:/dev/video99", "/dev/video99"),
+        ("--tactile", "digit:D00000", "D00000"),
+    ] {
+        let log = tmp("bad.mcap");
+        let out = run(&log, &[flag, value, "--max-seconds", "1"]);
+        assert!(!out.status.success(), "{flag} {value} ran");
+        let err = String::from_utf8_lossy(&out.stderr);
+        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+        assert_eq!(lines.len(), 1, "{flag} {value}: expected one line, got {err}");
+        assert!(lines[0].starts_with("error: ") && lines[0].contains(expect), "{flag} {value}: {err}");
+    }
+}
+
+#[test]
+fn eval_reads_labelled_episodes() {
+    let a = tmp("eval-a.mcap");
+    let b = tmp("eval-b.mcap");
+    for (log, label) in [(&a, "y"), (&b, "d")] {
+        let out = run(log, &["--max-seconds", "1", "--label", label, "--task", "peg", "--method", "tacfilm"]);
+        assert!(out.status.success(), "{}", text(&out));
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm")).args(["eval", "--json"]).arg(&a).arg(&b).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let row = v.as_array().map(|a| a[0].clone()).unwrap_or_else(|| v["methods"][0].clone());
+    assert_eq!(row["episodes"], 2, "{v}");
+    assert_eq!(row["success_pct"].as_f64().unwrap(), 100.0, "{v}");
+    assert_eq!(row["direct_pct"].as_f64().unwrap(), 50.0, "{v}");
+    // Relabel one as a failure.
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm")).args(["label"]).arg(&a).arg("--fail").output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(!read_episode(&a).unwrap().label.unwrap().success);
+}
