@@ -560,8 +560,11 @@ fn run_loop(a: &RunArgs) -> Result<i32> {
     anyhow::ensure!(a.hz > 0.0 && a.hz <= 100.0, "--hz {} outside (0, 100]", a.hz);
 
     // Devices first: an unreachable robot or a missing sensor fails before the model loads.
+    // One clock for devices and the log: UNIX time in ns (so Foxglove shows wall-clock times),
+    // advanced by the monotonic clock (so steps are never reordered by a clock adjustment).
     let start = std::time::Instant::now();
-    let clock: Arc<dyn Fn() -> u64 + Send + Sync> = Arc::new(move || start.elapsed().as_nanos() as u64);
+    let unix0 = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+    let clock: Arc<dyn Fn() -> u64 + Send + Sync> = Arc::new(move || unix0 + start.elapsed().as_nanos() as u64);
     if a.robot != "sim" {
         if a.robot.starts_with("franka://") {
             anyhow::bail!("{}: the Franka driver is not available in this build; use --robot sim", a.robot);
@@ -629,7 +632,7 @@ fn run_loop(a: &RunArgs) -> Result<i32> {
         checkpoint_hash: hash,
         robot: tacfilm::io::Robot::describe(&robot),
         hz: a.hz,
-        started_unix_ns: std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64),
+        started_unix_ns: clock(),
         extra: [("device".to_string(), describe.clone()), ("action_space".to_string(), a.action_space.clone())].into_iter().collect(),
     };
     let mut log = tacfilm::log::EpisodeLog::create(&a.log, &meta)?;

@@ -14,8 +14,9 @@
 use super::{pose_translation, Pose, Robot, RobotState};
 use anyhow::{anyhow, bail, Result};
 use ::franka::{
-    Backend, CartesianTargetControl, FciVersion, FrankaError, Gripper, OtgLimits, RealtimeConfig,
-    RobotMode, RobotOptions, TargetControlOptions, VersionPolicy,
+    Backend, CartesianTargetControl, FciVersion, FrankaError, Gripper, ImpedanceOptions,
+    JointTargetControlOptions, OtgLimits, RealtimeConfig, RobotMode, RobotOptions,
+    TargetControlOptions, VersionPolicy,
 };
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
@@ -26,11 +27,14 @@ use std::time::{Duration, Instant};
 /// What turns the target stream into commands on the 1 kHz loop.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ControlBackend {
-    /// Joint torques from `franka-rs`'s impedance law following the generated pose (its
-    /// default; needs the robot model, which FR3 serves and FER has built in).
-    Impedance,
-    /// A Cartesian pose stream tracked by the robot's own Cartesian impedance controller.
+    /// A pose stream (joint positions for [`FrankaRobot::move_to_joints`]) tracked by the
+    /// robot's own impedance controller: libfranka's usual way, and what the FCI simulator
+    /// tracks.
     RobotController,
+    /// Joint torques from `franka-rs`'s impedance law. It anchors on the model's pose of the
+    /// end effector, so it assumes `O_T_EE` is that frame (true on a robot; franka-sim reports
+    /// link7, 0.107 m short of the flange, and its torque interface does not hold the arm).
+    Impedance,
 }
 
 #[derive(Clone, Debug)]
@@ -83,7 +87,7 @@ impl Default for FrankaOptions {
             // libfranka's examples (generate_*_motion.cpp).
             collision_torque: [20.0; 7],
             collision_force: [20.0; 6],
-            backend: ControlBackend::Impedance,
+            backend: ControlBackend::RobotController,
             // franka-rs's defaults: well below where an FER's ready pose trips the joint-space
             // continuity check or the collision threshold.
             max_velocity: 0.3,
@@ -404,6 +408,84 @@ impl FrankaRobot {
         }
         self.stopped = false;
         Ok(())
+    }
+
+    /// Moves the arm to joint configuration `q` (rad) at `speed` (a fraction of the joint
+    /// velocity/acceleration limits, 0.05..=1) and returns once it is there (within 5 mrad,
+    /// at rest) or fails after `timeout`. For resets between episodes: it ends a running
+    /// Cartesian motion first, and the next command starts a new one from the new pose.
+    pub fn move_to_joints(&mut self, q: [f64; 7], speed: f64, timeout: Duration) -> Result<()> {
+        self.check_dead()?;
+        if !q.iter().all(|v| v.is_finite()) {
+            bail!("{}: joint target is not finite", self.label);
+        }
+        let was_stopped = self.stopped;
+        self.stop()?;
+        self.stopped = was_stopped;
+        self.check_dead()?;
+        if self.opts.recover_errors {
+            let robot = self.robot.clone();
+            let reflex = bounded(self.opts.state_timeout.max(Duration::from_secs(1)), move || robot.read_once())
+                .and_then(|r| r.ok())
+                .is_some_and(|s| s.robot_mode == RobotMode::Reflex);
+            if reflex {
+                self.recover()?;
+            }
+        }
+        let start = self.fresh_state()?.q;
+        let span = (0..7).map(|i| (q[i] - start[i]).abs()).fold(0.0, f64::max);
+        let version = self.robot.fci_version();
+        let backend = match self.opts.backend {
+            ControlBackend::RobotController => Backend::RobotController,
+            ControlBackend::Impedance => Backend::Impedance(ImpedanceOptions::joint()),
+        };
+        let options = JointTargetControlOptions::default()
+            .with_backend(backend)
+            .with_limits(JointTargetControlOptions::scaled_limits(version, speed.clamp(0.05, 1.0)))
+            // The guard is on the distance from the start; this move goes `span` on purpose.
+            .with_max_deviation(span + 0.2);
+        let robot = self.robot.clone();
+        let control = match bounded(self.opts.setup_timeout, move || robot.start_joint_target_control(options)) {
+            None => bail!("{}: joint motion did not start within {}", self.label, secs(self.opts.setup_timeout)),
+            Some(Err(e)) => {
+                let t = self.note(&e);
+                bail!("{}: cannot start joint motion ({t})", self.label)
+            }
+            Some(Ok(c)) => c,
+        };
+        if let Err(e) = control.set_joints(q) {
+            let t = self.note(&e);
+            let _ = bounded(self.opts.stop_timeout, move || control.stop());
+            bail!("{}: joint target rejected ({t})", self.label);
+        }
+        let deadline = Instant::now() + timeout;
+        let mut arrived = false;
+        let mut worst = (0, 0.0);
+        while control.is_running() && Instant::now() < deadline {
+            let s = control.state();
+            worst = (0..7).map(|i| (i, (s.q[i] - q[i]).abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+            let moving = s.dq.iter().map(|v| v.abs()).fold(0.0, f64::max);
+            if std::env::var("FDBG").is_ok() { eprintln!("off {:?} q {:?} q_d {:?} dq {:.4}", worst, s.q, s.q_d, moving); }
+            if worst.1 < 5e-3 && moving < 1e-2 {
+                arrived = true;
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let ended = bounded(self.opts.stop_timeout, move || control.stop());
+        self.last_state = None;
+        match ended {
+            None => bail!("{}: joint motion did not finish within {}", self.label, secs(self.opts.stop_timeout)),
+            Some(Err(e)) => {
+                let t = self.note(&e);
+                self.last_error = Some(t.clone());
+                bail!("{}: joint motion failed ({t})", self.label)
+            }
+            Some(Ok(())) if !arrived => {
+                bail!("{}: joint motion did not arrive within {}", self.label, secs(timeout))
+            }
+            Some(Ok(())) => Ok(()),
+        }
     }
 
     fn check_dead(&self) -> Result<()> {

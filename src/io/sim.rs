@@ -234,7 +234,11 @@ impl TactileSensor for SyntheticTactile {
     }
 
     fn pair(&mut self, now_ns: u64, stride: usize) -> Result<Option<(Frame, Frame)>> {
-        // Produce every frame the sensor would have sent since the last call.
+        // Produce every frame the sensor would have sent since the last call (the stream
+        // starts at the first call).
+        if self.next_ns == 0 {
+            self.next_ns = now_ns;
+        }
         while self.next_ns <= now_ns {
             if self.stop_after.is_some_and(|n| self.seq >= n) {
                 break;

@@ -53,7 +53,7 @@ mod plot;
 mod reader;
 mod writer;
 
-pub use eval::{evaluate, markdown_table, max_force, completion_time_s, MethodStats};
+pub use eval::{completion_time_s, evaluate, markdown_table, max_force, MethodStats};
 pub use plot::{legend, plot};
 pub use reader::{read_episode, relabel, Episode};
 pub use writer::{quaternion_from_o_t_ee, EpisodeLog};
@@ -333,7 +333,10 @@ pub fn eval_cli(paths: &[PathBuf], json: bool, plot_path: Option<&Path>) -> Resu
         match read_episode(f) {
             Ok(ep) => {
                 if !ep.complete {
-                    eprintln!("warning: {}: no footer (interrupted run); using what was written", f.display());
+                    eprintln!(
+                        "warning: {}: no footer (interrupted run); using what was written",
+                        f.display()
+                    );
                 }
                 if ep.meta.is_none() {
                     eprintln!("warning: {}: no episode metadata; grouped as task/method \"?\"", f.display());
@@ -409,8 +412,7 @@ mod nullable {
     pub fn arr<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
         let x = vec(d)?;
         let n = x.len();
-        x.try_into()
-            .map_err(|_| D::Error::invalid_length(n, &format!("an array of {N} numbers").as_str()))
+        x.try_into().map_err(|_| D::Error::invalid_length(n, &format!("an array of {N} numbers").as_str()))
     }
 }
 
@@ -457,7 +459,10 @@ mod tests {
 
     #[test]
     fn operator_keys() {
-        assert_eq!(Label::from_operator_key('y', ""), Some(Label { success: true, direct: false, note: "".into() }));
+        assert_eq!(
+            Label::from_operator_key('y', ""),
+            Some(Label { success: true, direct: false, note: "".into() })
+        );
         assert_eq!(Label::from_operator_key('D', "x").map(|l| (l.success, l.direct)), Some((true, true)));
         assert_eq!(Label::from_operator_key('n', "").map(|l| l.is_success()), Some(false));
         assert_eq!(Label::from_operator_key('q', ""), None);

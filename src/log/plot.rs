@@ -58,12 +58,12 @@ impl Panel {
 pub fn plot(episodes: &[Episode], path: &Path) -> Result<()> {
     let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
     let colours = legend(episodes);
-    let colour_of = |method: &str| {
-        colours.iter().find(|(m, _)| m == method).map(|(_, c)| *c).unwrap_or([0, 0, 0])
-    };
+    let colour_of =
+        |method: &str| colours.iter().find(|(m, _)| m == method).map(|(_, c)| *c).unwrap_or([0, 0, 0]);
 
     // Left: force traces.
-    let traces: Vec<(Vec<(f64, f64)>, [u8; 3])> = episodes
+    type Trace = (Vec<(f64, f64)>, [u8; 3]);
+    let traces: Vec<Trace> = episodes
         .iter()
         .map(|ep| {
             let t0 = ep.observations.iter().map(|(t, _)| *t).min().unwrap_or(0);
@@ -276,7 +276,8 @@ mod tests {
                 ..Default::default()
             }
         };
-        let eps = vec![mk("oft", 20.0, 30), mk("tacfilm", 8.0, 12), mk("tacfilm", 6.0, 10), Episode::default()];
+        let eps =
+            vec![mk("oft", 20.0, 30), mk("tacfilm", 8.0, 12), mk("tacfilm", 6.0, 10), Episode::default()];
         let dir = std::env::temp_dir().join(format!("tacfilm-log-plot-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("plot.png");

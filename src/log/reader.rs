@@ -175,7 +175,8 @@ fn rewrite_with_label(buf: &[u8], tmp: &Path, label: &Label) -> Result<()> {
                 w.write_to_known_channel(&header, &data)?;
                 last_time = last_time.max(header.log_time);
                 if Some(header.channel_id) == label_channel {
-                    max_seq_on_label = Some(max_seq_on_label.map_or(header.sequence, |s| s.max(header.sequence)));
+                    max_seq_on_label =
+                        Some(max_seq_on_label.map_or(header.sequence, |s| s.max(header.sequence)));
                 }
             }
             Record::Metadata(m) => w.write_metadata(&m)?,
@@ -195,7 +196,8 @@ fn rewrite_with_label(buf: &[u8], tmp: &Path, label: &Label) -> Result<()> {
     let channel = match label_channel {
         Some(id) => id,
         None => {
-            let schema_id = w.add_schema("tacfilm.Label", "jsonschema", &serde_json::to_vec(&schema_label())?)?;
+            let schema_id =
+                w.add_schema("tacfilm.Label", "jsonschema", &serde_json::to_vec(&schema_label())?)?;
             let id = max_channel_id.checked_add(1).context("no free channel id")?;
             w.add_channel_with_id(id, schema_id, topics::LABEL, "json", &BTreeMap::new())?
         }
@@ -348,7 +350,8 @@ mod tests {
                 },
             )
             .unwrap();
-            log.image("/camera/third_person", t, "camera", "jpeg", &[0xff, 0xd8, step as u8, 0xff, 0xd9]).unwrap();
+            log.image("/camera/third_person", t, "camera", "jpeg", &[0xff, 0xd8, step as u8, 0xff, 0xd9])
+                .unwrap();
             log.image("/digit", t, "digit", "png", &[0x89, b'P', b'N', b'G', step as u8]).unwrap();
         }
     }
@@ -359,8 +362,11 @@ mod tests {
         let path = dir.0.join("ep.mcap");
         let mut log = EpisodeLog::create(&path, &meta()).unwrap();
         write_steps(&mut log, 0..20);
-        log.safety(T0 + 3 * STEP_NS, &SafetyEvent { step: 3, kind: "hold".into(), reason: "force 31 N > 30 N".into() })
-            .unwrap();
+        log.safety(
+            T0 + 3 * STEP_NS,
+            &SafetyEvent { step: 3, kind: "hold".into(), reason: "force 31 N > 30 N".into() },
+        )
+        .unwrap();
         let label = Label { success: true, direct: false, note: "recovered once".into() };
         log.label(T0 + 20 * STEP_NS, &label).unwrap();
         log.finish().unwrap();
@@ -390,8 +396,19 @@ mod tests {
         assert_eq!(ep.images.get("/camera/third_person"), Some(&20));
         assert_eq!(ep.images.get("/digit"), Some(&20));
         let want: BTreeSet<String> = [
-            "/episode", "/observation", "/joint_states", "/ee_pose", "/wrench", "/action", "/chunk",
-            "/film", "/timing", "/safety", "/episode/label", "/camera/third_person", "/digit",
+            "/episode",
+            "/observation",
+            "/joint_states",
+            "/ee_pose",
+            "/wrench",
+            "/action",
+            "/chunk",
+            "/film",
+            "/timing",
+            "/safety",
+            "/episode/label",
+            "/camera/third_person",
+            "/digit",
         ]
         .iter()
         .map(|s| s.to_string())
@@ -432,7 +449,9 @@ mod tests {
             match m.channel.topic.as_str() {
                 "/digit" if !seen_image => {
                     use base64::Engine as _;
-                    let bytes = base64::engine::general_purpose::STANDARD.decode(v["data"].as_str().unwrap()).unwrap();
+                    let bytes = base64::engine::general_purpose::STANDARD
+                        .decode(v["data"].as_str().unwrap())
+                        .unwrap();
                     assert_eq!(bytes, vec![0x89, b'P', b'N', b'G', 0]);
                     assert_eq!(v["format"], "png");
                     assert_eq!(v["frame_id"], "digit");
@@ -472,7 +491,7 @@ mod tests {
         let path = dir.0.join("ep.mcap");
         let mut log = EpisodeLog::create(&path, &meta()).unwrap();
         write_steps(&mut log, 0..50); // 5 s at 10 Hz
-        // What a kill -9 now would leave: the bytes up to the last flush.
+                                      // What a kill -9 now would leave: the bytes up to the last flush.
         let at_kill = std::fs::read(&path).unwrap();
         log.finish().unwrap();
         let full = std::fs::read(&path).unwrap();
@@ -493,8 +512,8 @@ mod tests {
             // Every observation, action and timing older than a second before the kill is there,
             // in order and intact.
             let n_obs = ep.observations.len() as u64;
-            eprintln!("cut +{extra}: {n_obs} observations, {} actions, {:?} images", ep.actions.len(), ep.images);
-            assert!(n_obs <= 50);
+            // Flushes at t = 1, 2, 3, 4 s: steps 0..=40 are on disk, 41..=49 were pending.
+            assert!((40..=50).contains(&n_obs), "{n_obs} observations kept");
             for (i, (t, o)) in ep.observations.iter().enumerate() {
                 assert_eq!(*t, T0 + i as u64 * STEP_NS);
                 assert_close(o, &obs(i as u64));

@@ -2,8 +2,8 @@
 //! most about a second.
 
 use super::{
-    topics, ActionRecord, ChunkRecord, EpisodeMeta, FilmRecord, Label, ObservationRecord,
-    SafetyEvent, TimingRecord, METADATA_NAME,
+    topics, ActionRecord, ChunkRecord, EpisodeMeta, FilmRecord, Label, ObservationRecord, SafetyEvent,
+    TimingRecord, METADATA_NAME,
 };
 use anyhow::{bail, Context, Result};
 use base64::Engine as _;
@@ -231,12 +231,8 @@ impl EpisodeLog {
 
     fn write(&mut self, channel_id: u16, t_ns: u64, data: &[u8]) -> Result<()> {
         let seq = self.sequence.entry(channel_id).or_insert(0);
-        let header = mcap::records::MessageHeader {
-            channel_id,
-            sequence: *seq,
-            log_time: t_ns,
-            publish_time: t_ns,
-        };
+        let header =
+            mcap::records::MessageHeader { channel_id, sequence: *seq, log_time: t_ns, publish_time: t_ns };
         *seq = seq.wrapping_add(1);
         self.w
             .write_to_known_channel(&header, data)
@@ -593,6 +589,12 @@ mod tests {
     }
 
     #[test]
+    fn can_move_to_a_logging_thread() {
+        fn send<T: Send>() {}
+        send::<EpisodeLog>();
+    }
+
+    #[test]
     fn refuses_to_overwrite_and_bad_formats() {
         let dir = std::env::temp_dir().join(format!("tacfilm-log-writer-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -605,9 +607,7 @@ mod tests {
         // A topic keeps one schema.
         let l = Label::default();
         assert!(log.label(2, &l).is_ok());
-        assert!(log
-            .json("/cam", "tacfilm.Label", schema_label, 3, &l)
-            .is_err());
+        assert!(log.json("/cam", "tacfilm.Label", schema_label, 3, &l).is_err());
         log.finish().unwrap();
         std::fs::remove_dir_all(&dir).unwrap();
     }
