@@ -240,6 +240,9 @@ struct InferArgs {
     /// Centre-crop 0.9 of the area (checkpoints trained with crop augmentation).
     #[arg(long)]
     center_crop: bool,
+    /// Fold unmerged LoRA weights (OFT+ vision backbones) into the base weights at load.
+    #[arg(long)]
+    merge_lora: bool,
     #[arg(long)]
     json: bool,
 }
@@ -477,7 +480,8 @@ fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i32> 
 
 fn infer(a: &InferArgs) -> Result<i32> {
     let ov = ConfigOverrides { platform: a.platform.clone(), unnorm_key: a.unnorm_key.clone() };
-    let ck = open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)?;
+    let mut ck = open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)?;
+    ck.merge_lora = a.merge_lora;
     let cfg = &ck.cfg;
     let size = cfg.towers[0].img_size;
     let random = ck.store.is_random();

@@ -16,25 +16,21 @@ pub struct Checkpoint {
     pub store: WeightStore,
     pub tokenizer: Option<PromptTokenizer>,
     pub files: Option<CheckpointFiles>,
+    /// Fold unmerged LoRA into the base weights at load (`--merge-lora`).
+    pub merge_lora: bool,
 }
 
 impl Checkpoint {
     pub fn open(dir: &Path, ov: &ConfigOverrides) -> Result<Self> {
         let files = CheckpointFiles::find(dir)?;
         let cfg = PolicyConfig::load(dir, ov)?;
-        if std::fs::read_dir(dir)?.flatten().any(|e| e.file_name().to_string_lossy().starts_with("vision_backbone--")) {
-            anyhow::bail!(
-                "{}: OFT+ language-FiLM checkpoints (vision_backbone--*.pt) are not supported yet",
-                dir.display()
-            );
-        }
         let store = files.load_store()?;
         let tokenizer = Some(PromptTokenizer::load(&files.tokenizer)?);
-        Ok(Checkpoint { cfg, store, tokenizer, files: Some(files) })
+        Ok(Checkpoint { cfg, store, tokenizer, files: Some(files), merge_lora: false })
     }
 
     pub fn random(name: &str, seed: u64) -> Result<Self> {
-        Ok(Checkpoint { cfg: PolicyConfig::named(name)?, store: WeightStore::random(seed, DType::BF16), tokenizer: None, files: None })
+        Ok(Checkpoint { cfg: PolicyConfig::named(name)?, store: WeightStore::random(seed, DType::BF16), tokenizer: None, files: None, merge_lora: false })
     }
 
     /// Prompt ids: the checkpoint's tokenizer, or for random weights a stand-in id per byte of
@@ -65,7 +61,7 @@ pub struct InferTiming {
 /// Load the policy on `ops`, run one step to warm up and one timed step.
 pub fn load_and_step<O: Ops>(ops: &O, ck: &Checkpoint, inputs: &StepInputs) -> Result<(ActionChunk, InferTiming)> {
     let t0 = Instant::now();
-    let policy = Policy::load(ops, &ck.store, &ck.cfg)?;
+    let policy = Policy::load_with(ops, &ck.store, &ck.cfg, ck.merge_lora)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
     let first = policy.step(ops, inputs)?;
@@ -89,7 +85,7 @@ pub enum DeviceChoice {
 
 fn serve<O: Ops>(ops: &O, ck: &Checkpoint, film: bool, rx: std::sync::mpsc::Receiver<crate::control::Request>,
     tx: std::sync::mpsc::Sender<crate::control::Response>, ready: &std::sync::mpsc::Sender<Result<String>>) {
-    let policy = match Policy::load(ops, &ck.store, &ck.cfg) {
+    let policy = match Policy::load_with(ops, &ck.store, &ck.cfg, ck.merge_lora) {
         Ok(p) => p,
         Err(e) => {
             let _ = ready.send(Err(e));

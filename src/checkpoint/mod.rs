@@ -19,6 +19,8 @@ pub struct CheckpointFiles {
     pub proprio_projector: Option<PathBuf>,
     pub tactile_encoder: Option<PathBuf>,
     pub fusion: Option<PathBuf>,
+    /// OFT+ only: the whole FiLM-wrapped vision backbone (language FiLM, unmerged LoRA).
+    pub vision_backbone: Option<PathBuf>,
     pub tokenizer: PathBuf,
 }
 
@@ -83,6 +85,7 @@ impl CheckpointFiles {
             proprio_projector: find_component(dir, "proprio_projector")?,
             tactile_encoder: opt("tactile_encoder.safetensors"),
             fusion: opt("fusion.safetensors"),
+            vision_backbone: find_component(dir, "vision_backbone")?,
             tokenizer,
         })
     }
@@ -102,6 +105,16 @@ impl CheckpointFiles {
             bar.set_message(shard.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
             s.add_safetensors(shard, "")?;
             bar.inc(1);
+        }
+        if let Some(p) = &self.vision_backbone {
+            // Its tower tensors replace those of model.safetensors (inserted later, they win).
+            // The state dict is the backbone module's, so names may lack the prefix.
+            let rename = |n: &str| if n.starts_with("vision_backbone.") { n.to_string() } else { format!("vision_backbone.{n}") };
+            if p.extension().is_some_and(|e| e == "safetensors") {
+                s.add_safetensors(p, "")?;
+            } else {
+                s.add_pt_mapped(p, &rename)?;
+            }
         }
         s.add_file(&self.action_head, "action_head.")?;
         bar.inc(1);

@@ -91,15 +91,20 @@ impl WeightStore {
     /// Read a `.pt` state dict (never executing its pickle) and register its tensors under
     /// `prefix`, dropping DDP's `module.` prefix.
     pub fn add_pt(&mut self, path: &Path, prefix: &str) -> Result<usize> {
+        self.add_pt_mapped(path, &|name| format!("{prefix}{name}"))
+    }
+
+    /// [`WeightStore::add_pt`] with each name (after dropping `module.`) mapped by `rename`.
+    pub fn add_pt_mapped(&mut self, path: &Path, rename: &dyn Fn(&str) -> String) -> Result<usize> {
         let tensors = pt::read_pt(path)?;
         let file_idx = self.files.len();
         self.files.push(path.to_path_buf());
         let n = tensors.len();
         for (name, t) in tensors {
-            let name = name.strip_prefix("module.").unwrap_or(&name).to_string();
+            let name = rename(name.strip_prefix("module.").unwrap_or(&name));
             self.owned.push(t.data);
             self.tensors.insert(
-                format!("{prefix}{name}"),
+                name,
                 TensorInfo { dtype: t.dtype, shape: t.shape, source: Source::Owned(self.owned.len() - 1), file: file_idx },
             );
         }

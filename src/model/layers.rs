@@ -9,18 +9,38 @@ use std::borrow::Cow;
 pub struct Loader<'a, O: Ops> {
     pub ops: &'a O,
     pub store: &'a WeightStore,
+    /// Fold unmerged LoRA factors into their base weight at load (`--merge-lora`) instead of
+    /// running them through `lora_linear` every step.
+    pub merge_lora: bool,
 }
 
 pub struct Linear<O: Ops> {
     pub w: O::Weight,
     pub b: Option<O::Tensor>,
     pub out_dim: usize,
+    /// Unmerged LoRA `(A [r, in], B [out, r], α/r)`.
+    pub lora: Option<(O::Weight, O::Weight, f32)>,
 }
 
 impl<O: Ops> Linear<O> {
     pub fn fwd(&self, ops: &O, x: &O::Tensor, act: Act) -> Result<O::Tensor> {
-        ops.linear(x, &self.w, self.b.as_ref(), act)
+        match &self.lora {
+            None => ops.linear(x, &self.w, self.b.as_ref(), act),
+            Some((a, bm, s)) => {
+                let y = ops.lora_linear(x, &self.w, self.b.as_ref(), a, bm, *s)?;
+                if act == Act::None {
+                    Ok(y)
+                } else {
+                    ops.activation(&y, act)
+                }
+            }
+        }
     }
+}
+
+/// OFT's LoRA scale: `α = min(r, 16)` (α is not stored; r is `lora_A`'s row count).
+pub fn lora_scale(r: usize) -> f32 {
+    r.min(16) as f32 / r as f32
 }
 
 pub struct Norm<O: Ops> {
@@ -46,7 +66,7 @@ impl<O: Ops> Norm<O> {
 
 impl<'a, O: Ops> Loader<'a, O> {
     pub fn new(ops: &'a O, store: &'a WeightStore) -> Self {
-        Loader { ops, store }
+        Loader { ops, store, merge_lora: false }
     }
 
     /// A `[1, len]` f32 tensor from any stored dtype (biases, norms, LayerScale are small).
@@ -61,9 +81,45 @@ impl<'a, O: Ops> Loader<'a, O> {
         self.ops.upload(&v, rows, cols)
     }
 
-    /// `Linear(in→out)` at `{prefix}.weight` (+ `{prefix}.bias`).
+    /// `Linear(in→out)` at `{prefix}.weight` (+ `{prefix}.bias`), or a PEFT LoRA layer there
+    /// (`{prefix}.base_layer.*`, `{prefix}.lora_A.default.weight`, `{prefix}.lora_B.default.weight`).
     pub fn linear(&self, prefix: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear<O>> {
+        let base = format!("{prefix}.base_layer");
+        if !self.store.is_random() && self.store.contains(&format!("{base}.weight")) {
+            return self.lora_linear(prefix, &base, in_dim, out_dim, bias);
+        }
         self.linear_rows(prefix, in_dim, out_dim, 0, out_dim, bias)
+    }
+
+    fn lora_linear(&self, prefix: &str, base: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear<O>> {
+        let a_name = format!("{prefix}.lora_A.default.weight");
+        let b_name = format!("{prefix}.lora_B.default.weight");
+        let r = self.store.info(&a_name)?.shape.first().copied().unwrap_or(0);
+        ensure!(r > 0, "{a_name}: empty LoRA rank");
+        let a = self.store.linear(&a_name, r, in_dim)?;
+        let bm = self.store.linear(&b_name, out_dim, r)?;
+        let s = lora_scale(r);
+        let w = self.store.linear(&format!("{base}.weight"), out_dim, in_dim)?;
+        let b = if bias { Some(self.vec(&format!("{base}.bias"), out_dim)?) } else { None };
+        if self.merge_lora {
+            // W + s·B·A, in f64, rounded back to the stored dtype.
+            let (wv, av, bv) = (w.to_f32(), a.to_f32(), bm.to_f32());
+            let mut merged = vec![0f32; out_dim * in_dim];
+            for o in 0..out_dim {
+                for i in 0..in_dim {
+                    let d: f64 = (0..r).map(|k| bv[o * r + k] as f64 * av[k * in_dim + i] as f64).sum();
+                    merged[o * in_dim + i] = (wv[o * in_dim + i] as f64 + s as f64 * d) as f32;
+                }
+            }
+            let hw = HostWeight::from_f32(w.dtype, out_dim, in_dim, &merged);
+            return Ok(Linear { w: self.ops.upload_weight(&hw)?, b, out_dim, lora: None });
+        }
+        Ok(Linear {
+            w: self.ops.upload_weight(&w)?,
+            b,
+            out_dim,
+            lora: Some((self.ops.upload_weight(&a)?, self.ops.upload_weight(&bm)?, s)),
+        })
     }
 
     /// Output rows `[r0, r0 + n)` of a `Linear(in→out)`: FiLM generators emit `[γ; β]` stacked
@@ -80,7 +136,7 @@ impl<'a, O: Ops> Loader<'a, O> {
         } else {
             None
         };
-        Ok(Linear { w, b, out_dim: n })
+        Ok(Linear { w, b, out_dim: n, lora: None })
     }
 
     /// A Conv2d with kernel = stride = patch, viewed as `[D, C·p·p]`.
@@ -88,7 +144,7 @@ impl<'a, O: Ops> Loader<'a, O> {
         let w = self.store.matrix(&format!("{prefix}.weight"), &[d, c, p, p], d, c * p * p)?;
         let w = self.ops.upload_weight(&w)?;
         let b = Some(self.vec(&format!("{prefix}.bias"), d)?);
-        Ok(Linear { w, b, out_dim: d })
+        Ok(Linear { w, b, out_dim: d, lora: None })
     }
 
     pub fn layernorm(&self, prefix: &str, d: usize, eps: f32) -> Result<Norm<O>> {

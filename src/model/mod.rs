@@ -46,6 +46,9 @@ pub struct Policy<O: Ops> {
     proprio: Option<Mlp2<O>>,
     llm: Llama<O>,
     head: ActionHead<O>,
+    /// OFT+'s language FiLM: per tower, per block, `(scale, shift)` from the mean prompt
+    /// embedding to γ and β (applied after attention).
+    lang_film: Option<Vec<Vec<(layers::Linear<O>, layers::Linear<O>)>>>,
     /// The `</s>` id that ends the sequence.
     pub eos_id: u32,
 }
@@ -54,7 +57,12 @@ const TOWER_PREFIX: [&str; 2] = ["vision_backbone.featurizer.", "vision_backbone
 
 impl<O: Ops> Policy<O> {
     pub fn load(ops: &O, store: &WeightStore, cfg: &PolicyConfig) -> Result<Self> {
-        let l = Loader::new(ops, store);
+        Self::load_with(ops, store, cfg, false)
+    }
+
+    /// `merge_lora`: fold unmerged LoRA factors into the base weights at load.
+    pub fn load_with(ops: &O, store: &WeightStore, cfg: &PolicyConfig, merge_lora: bool) -> Result<Self> {
+        let l = Loader { merge_lora, ..Loader::new(ops, store) };
         // The towers' output is that of their second-to-last block: the last is never run.
         let towers = cfg
             .towers
@@ -73,8 +81,30 @@ impl<O: Ops> Policy<O> {
         } else {
             None
         };
+        let lang_film = if !store.is_random() && store.contains("vision_backbone.featurizer.blocks.0.scale.weight") {
+            ensure!(
+                !matches!(cfg.fusion, Fusion::Film { .. }),
+                "this checkpoint has both tactile FiLM and OFT+'s language FiLM; a policy has one FiLM source"
+            );
+            let mut per_tower = Vec::new();
+            for (t, p) in cfg.towers.iter().zip(TOWER_PREFIX) {
+                let mut blocks = Vec::new();
+                for n in 0..t.depth - 1 {
+                    let b = format!("{p}blocks.{n}");
+                    blocks.push((
+                        l.linear(&format!("{b}.scale"), d, t.embed_dim, true)?,
+                        l.linear(&format!("{b}.shift"), d, t.embed_dim, true)?,
+                    ));
+                }
+                per_tower.push(blocks);
+            }
+            Some(per_tower)
+        } else {
+            None
+        };
         Ok(Policy {
             cfg: cfg.clone(),
+            lang_film,
             towers,
             tactile,
             fusion: FusionModule::load(&l, cfg)?,
@@ -151,8 +181,27 @@ impl<O: Ops> Policy<O> {
             None => (None, None),
         };
         stage("tactile")?;
-        let film = self.fusion.film_params(ops, z.as_ref())?;
-        let placement = self.fusion.placement();
+        let p = &inp.prompt_ids;
+        ensure!(p.len() >= 2, "prompt has no tokens after BOS");
+        let emb = self.llm.embed(ops, p)?;
+        let eos = self.llm.embed(ops, &[self.eos_id])?;
+        let (film, placement) = match &self.lang_film {
+            Some(gens) => {
+                // OFT+: the mean input embedding over every non-action position (BOS, prompt,
+                // `▁`, `</s>`), taken before the action slots are zeroed.
+                let a = ops.mean_tokens(&ops.concat_tokens(&[&emb, &eos])?)?;
+                let mut params = Vec::new();
+                for tower in gens {
+                    let mut v = Vec::new();
+                    for (scale, shift) in tower {
+                        v.push(Some((scale.fwd(ops, &a, crate::ops::Act::None)?, shift.fwd(ops, &a, crate::ops::Act::None)?)));
+                    }
+                    params.push(v);
+                }
+                (Some(params), Some(crate::checkpoint::config::FilmPlacement::PostAttn))
+            }
+            None => (self.fusion.film_params(ops, z.as_ref())?, self.fusion.placement()),
+        };
         stage("film")?;
 
         // Vision: both towers per image, fused along channels, images along tokens.
@@ -176,9 +225,6 @@ impl<O: Ops> Policy<O> {
         stage("projector")?;
 
         // The LLM sequence: [BOS][patches][proprio][concat][prompt][K·A zeros][</s>].
-        let p = &inp.prompt_ids;
-        ensure!(p.len() >= 2, "prompt has no tokens after BOS");
-        let emb = self.llm.embed(ops, p)?;
         let mut parts = vec![ops.slice_tokens(&emb, 0, 1)?, patches];
         if let Some(proj) = &self.proprio {
             let raw = inp.proprio.as_ref().ok_or_else(|| anyhow::anyhow!("this policy needs proprio ({} values)", cfg.proprio_dim))?;
@@ -194,7 +240,7 @@ impl<O: Ops> Policy<O> {
         }
         parts.push(ops.slice_tokens(&emb, 1, p.len() - 1)?);
         parts.push(ops.upload(&vec![0.0; k * a * d], k * a, d)?);
-        parts.push(self.llm.embed(ops, &[self.eos_id])?);
+        parts.push(eos);
         let seq = ops.concat_tokens(&parts.iter().collect::<Vec<_>>())?;
         drop(parts);
 

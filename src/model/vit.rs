@@ -81,6 +81,9 @@ impl<O: Ops> Vit<O> {
         let mut blocks = Vec::with_capacity(run_blocks);
         for i in 0..run_blocks {
             let p = format!("{prefix}blocks.{i}");
+            // OFT+ wraps every block for its language FiLM: the block's own tensors sit under
+            // `blocks.i.block.*`.
+            let p = if !l.store.is_random() && l.store.contains(&format!("{p}.block.norm1.weight")) { format!("{p}.block") } else { p };
             let ls = |which: &str| -> Result<Option<O::Tensor>> {
                 if !cfg.layerscale {
                     return Ok(None);
