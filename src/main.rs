@@ -307,6 +307,10 @@ fn run(cli: Cli) -> Result<i32> {
             Ok(0)
         }
         Command::Demo { seconds, log, device, gpu } => {
+            // The demo's log is its own output: a rerun replaces it (`run` never overwrites).
+            if log.exists() {
+                std::fs::remove_file(&log)?;
+            }
             let args = RunArgs {
                 ckpt: None,
                 random_weights: Some("tiny-tacfilm".into()),

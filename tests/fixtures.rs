@@ -120,3 +120,14 @@ fn gpu_matches_pytorch_and_the_cpu_on_every_fixture() {
         assert!(egc <= f.bound, "{}: GPU and CPU differ by {egc:e}", f.name);
     }
 }
+
+#[test]
+fn merged_lora_matches_the_unmerged_reference() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oftplus_langfilm");
+    let mut f = load(&dir);
+    f.ck.merge_lora = true;
+    let (chunk, _) = load_and_step(&CpuOps::new(), &f.ck, &f.inputs).unwrap();
+    let e = max_err(&chunk.normalized, &f.expected);
+    eprintln!("cpu oftplus --merge-lora normalized max-abs {e:.2e}");
+    assert!(e <= 1e-4, "merged LoRA off by {e:e}");
+}

@@ -14,7 +14,9 @@ from exactly the values stored in the files. A second, independent float64 imple
 written from the file contents alone (plain numpy, no torch modules) must agree with the
 module-based one before the fixture is accepted, so the fixtures test the checkpoint contract
 and not just one way of reading it. Each fixture is also checked to be sensitive to what it is
-about: swapping the two tactile frames, or switching the fusion off, must move the actions.
+about: swapping the two tactile frames, or switching the fusion off, must move the actions (and
+for the OpenVLA-OFT+ fixture, dropping its LoRA, its language FiLM or the tower tensors its
+vision_backbone file replaces).
 
 All fixtures share one random base model (towers, projector, LLM, heads, tactile encoder);
 the fusion weights, dataset statistics and inputs are seeded per fixture. Identical weight
@@ -120,6 +122,14 @@ class Fixture:
     film: dict = field(default_factory=dict)
     concat: dict = field(default_factory=dict)
     cross_attn: dict = field(default_factory=dict)
+    tactile: bool = True             # tactile_encoder.safetensors and the tactile inputs
+    # OpenVLA-OFT+ language FiLM: a vision_backbone--100_checkpoint.pt holding the whole
+    # FiLM-wrapped backbone with unmerged LoRA of this rank. Empty: no such file.
+    oftplus: dict = field(default_factory=dict)
+    # The shared tokenizer is trained on these fixtures' prompts. A fixture that uses an
+    # instruction the training text already holds leaves it out, so adding that fixture
+    # leaves tokenizer.json (and with it every other fixture) unchanged.
+    in_tokenizer_corpus: bool = True
     notes: str = ""
 
 
@@ -161,6 +171,14 @@ FIXTURES = [
             notes="film_pre_all's weights rounded to bf16 (every tensor in every weight file "
                   "is bf16, 1-D ones included); expected values computed from the bf16 values "
                   "widened to float64"),
+    Fixture("oftplus_langfilm", 108, "none", "Stack the blue cube on the red cube",
+            tactile=False, in_tokenizer_corpus=False, oftplus=dict(lora_rank=20),
+            notes="plain OpenVLA-OFT+ checkpoint (no tactile encoder): "
+                  "vision_backbone--100_checkpoint.pt replaces every tower tensor of "
+                  "model.safetensors; language FiLM after attention in every block of both "
+                  "towers from the mean input embedding of the non-action ids; unmerged LoRA "
+                  "with r=20, alpha=min(r,16)=16, scale 0.8 on every Linear of the towers; "
+                  "the last block of each tower runs but its output is not used"),
 ]
 
 BASE_SEED = 1000
@@ -241,7 +259,8 @@ def build_tokenizer(vocab_size=400):
     """Llama-2 layout: <unk>=0, <s>=1, </s>=2, <0x00>..<0xFF> = 3..258, then the merged pieces,
     then the single characters (so "▁" sits near the end of the vocabulary, as 29871 does in
     Llama-2)."""
-    instructions = [f.instruction.lower() for f in FIXTURES] + EXTRA_INSTRUCTIONS
+    instructions = ([f.instruction.lower() for f in FIXTURES if f.in_tokenizer_corpus]
+                    + EXTRA_INSTRUCTIONS)
     texts = [PROMPT_TEMPLATE.format(i) for i in instructions]
     units = _training_units(texts)
     n_chars = len({ch for u in units for ch in u})
@@ -427,6 +446,94 @@ class CrossAttnBlock(nn.Module):
         kv = self.norm_kv(t)
         x = x + self.attn(self.norm_q(x), kv)
         return x + self.mlp(self.norm_mlp(x))
+
+
+class LoraLinear(nn.Module):
+    """PEFT's lora.Linear with its one adapter ("default"), as its state dict names it:
+    base_layer.{weight,bias}, lora_A.default.weight [r, in], lora_B.default.weight [out, r]."""
+
+    def __init__(self, base: nn.Linear, r, alpha):
+        super().__init__()
+        self.base_layer = base
+        self.lora_A = nn.ModuleDict({"default": nn.Linear(base.in_features, r, bias=False)})
+        self.lora_B = nn.ModuleDict({"default": nn.Linear(r, base.out_features, bias=False)})
+        self.scaling = alpha / r
+
+    def forward(self, x):
+        return self.base_layer(x) + self.lora_B["default"](self.lora_A["default"](x)) * self.scaling
+
+
+def add_lora(module, r, alpha):
+    """PEFT's target_modules="all-linear" on a tower: every nn.Linear gets an adapter."""
+    for name, child in list(module.named_children()):
+        if isinstance(child, nn.Linear):
+            setattr(module, name, LoraLinear(child, r, alpha))
+        else:
+            add_lora(child, r, alpha)
+
+
+class FiLMedVisionTransformerBlock(nn.Module):
+    """OFT's language-FiLM block wrapper (prismatic/models/film_vit_wrapper.py): the FiLM
+    affine sits between the attention and the MLP halves of the wrapped timm block."""
+
+    def __init__(self, block, vision_dim, llm_dim):
+        super().__init__()
+        self.block = block
+        self.scale = nn.Linear(llm_dim, vision_dim)
+        self.shift = nn.Linear(llm_dim, vision_dim)
+
+    def forward(self, x, average_language_embedding):
+        gamma = self.scale(average_language_embedding)[:, None]
+        beta = self.shift(average_language_embedding)[:, None]
+        b = self.block
+        x = x + b.drop_path1(b.ls1(b.attn(b.norm1(x))))
+        x = x * (1 + gamma) + beta
+        return x + b.drop_path2(b.ls2(b.mlp(b.norm2(x))))
+
+
+def make_oftplus_backbone(fx: Fixture):
+    """The module whose state_dict() OFT saves as vision_backbone--<step>_checkpoint.pt: a
+    FiLMedPrismaticVisionBackbone around the LoRA-wrapped towers (LoRA is applied to the
+    whole model first, the FiLM wrapper after, so scale/shift are plain Linears).
+
+    Its towers are drawn afresh, independently of model.safetensors, so every tower tensor the
+    file replaces differs from the one it replaces. LoRA B is random, not zero."""
+    r = fx.oftplus["lora_rank"]
+    alpha = min(r, 16)
+    root = nn.Module()
+    root.vision_backbone = nn.Module()
+    for i, (tname, tcfg) in enumerate(zip(TOWER_NAMES, VISION_TOWERS)):
+        vit = make_tower(tcfg)
+        randomize(vit, torch.Generator().manual_seed(fx.seed * 1000 + i))
+        add_lora(vit, r, alpha)
+        vit.blocks = nn.Sequential(*[FiLMedVisionTransformerBlock(b, tcfg["embed_dim"], LLM_DIM)
+                                     for b in vit.blocks])
+        gen = torch.Generator().manual_seed(fx.seed * 1000 + 10 + i)
+        with torch.no_grad():
+            for mod in vit.modules():
+                if isinstance(mod, LoraLinear):
+                    a, b = mod.lora_A["default"].weight, mod.lora_B["default"].weight
+                    a.copy_(torch.randn(a.shape, generator=gen) / math.sqrt(a.shape[1]))
+                    b.copy_(0.5 * torch.randn(b.shape, generator=gen) / math.sqrt(b.shape[1]))
+                elif isinstance(mod, FiLMedVisionTransformerBlock):
+                    for lin in (mod.scale, mod.shift):
+                        lin.weight.copy_(0.1 * torch.randn(lin.weight.shape, generator=gen))
+                        lin.bias.copy_(0.1 * torch.randn(lin.bias.shape, generator=gen))
+        setattr(root.vision_backbone, tname, vit)
+    return root
+
+
+def oftplus_tower_forward(vit, pixels, language):
+    """OFT's FiLMedVisionTransformer.get_intermediate_layers(n={depth - 2}): every block runs
+    with the language embedding, the output of the second-to-last one is taken, no final norm,
+    prefix tokens dropped."""
+    x = vit.norm_pre(vit.patch_drop(vit._pos_embed(vit.patch_embed(pixels))))
+    out = None
+    for i, blk in enumerate(vit.blocks):
+        x = blk(x, language)
+        if i == len(vit.blocks) - 2:
+            out = x
+    return out[0, vit.num_prefix_tokens:]
 
 
 def make_fusion(fx: Fixture):
@@ -648,10 +755,12 @@ def bounds(stats, mode):
 
 def run_modules(m, fx, inputs, ids, stats):
     """The whole step with the torch modules in float64."""
-    tactile = torch.from_numpy(inputs["tactile6"])[None]
-    enc_out = m["tactile"].forward_features(tactile)[0]
-    t_tokens = enc_out[m["tactile"].num_prefix_tokens:]
-    z = t_tokens.mean(0)
+    z = t_tokens = None
+    if fx.tactile:
+        tactile = torch.from_numpy(inputs["tactile6"])[None]
+        enc_out = m["tactile"].forward_features(tactile)[0]
+        t_tokens = enc_out[m["tactile"].num_prefix_tokens:]
+        z = t_tokens.mean(0)
 
     film = {name: {} for name in TOWER_NAMES}
     if fx.fusion == "film":
@@ -659,15 +768,34 @@ def run_modules(m, fx, inputs, ids, stats):
             for n, gen in getattr(m["fusion"].film, tname).blocks.items():
                 film[tname][int(n)] = gen(z)
 
-    patch_tokens, debug = [], {}
+    lm = m["llm"]
+    ka = CHUNK * ACTION_DIM
+    ids_t = torch.tensor(ids)
+    n_prompt = len(ids) - ka - 1                                  # len(P), BOS included
+    debug = {}
+    language = None
+    if fx.oftplus:
+        # OFT's predict_action: the embeddings of every id outside the action mask (P and
+        # </s>), before the action slots are zeroed, averaged over the sequence.
+        emb_all = lm.model.embed_tokens(ids_t)
+        keep = torch.ones(len(ids), dtype=torch.bool)
+        keep[n_prompt:n_prompt + ka] = False
+        language = emb_all[keep][None].mean(dim=1)               # [1, llm_dim]
+        debug["language_mean_head"] = language[0, :8].tolist()
+
+    patch_tokens = []
     for i, img in enumerate(inputs["images"]):
         x = torch.from_numpy(img).to(F64).permute(2, 0, 1)[None] / 255.0
         feats = []
         for tname, tcfg in zip(TOWER_NAMES, VISION_TOWERS):
             mean = torch.tensor(tcfg["mean"], dtype=F64)[:, None, None]
             std = torch.tensor(tcfg["std"], dtype=F64)[:, None, None]
-            feats.append(tower_forward(m[tname], (x - mean) / std, film[tname],
-                                       fx.film.get("placement")))
+            if fx.oftplus:
+                vit = getattr(m["oftplus"].vision_backbone, tname)
+                feats.append(oftplus_tower_forward(vit, (x - mean) / std, language))
+            else:
+                feats.append(tower_forward(m[tname], (x - mean) / std, film[tname],
+                                           fx.film.get("placement")))
             if i == 0:
                 debug[f"{tname}_out_row0"] = feats[-1][0, :8].tolist()
         fused = torch.cat(feats, dim=-1)                          # [4, 56]
@@ -693,11 +821,7 @@ def run_modules(m, fx, inputs, ids, stats):
     patches = torch.cat(extra, dim=0)
     num_patches = patches.shape[0]
 
-    lm = m["llm"]
-    ka = CHUNK * ACTION_DIM
-    ids_t = torch.tensor(ids)
     emb = lm.model.embed_tokens(ids_t).clone()
-    n_prompt = len(ids) - ka - 1                                  # len(P), BOS included
     emb[n_prompt:n_prompt + ka] = 0.0
     seq = torch.cat([emb[:1], patches, emb[1:]], dim=0)[None]
 
@@ -753,7 +877,8 @@ def np_load_dir(d):
             assert idx["weight_map"][k] == shard
             W[k] = _np(v)
     assert set(W) == set(idx["weight_map"])
-    tact = {k: _np(v) for k, v in load_file(d / "tactile_encoder.safetensors").items()}
+    tact = ({k: _np(v) for k, v in load_file(d / "tactile_encoder.safetensors").items()}
+            if (d / "tactile_encoder.safetensors").exists() else {})
     fusion = ({k: _np(v) for k, v in load_file(d / "fusion.safetensors").items()}
               if (d / "fusion.safetensors").exists() else {})
 
@@ -764,7 +889,9 @@ def np_load_dir(d):
     head = pt("action_head--100_checkpoint.pt")
     proprio = (pt("proprio_projector--100_checkpoint.pt")
                if (d / "proprio_projector--100_checkpoint.pt").exists() else None)
-    return W, tact, fusion, head, proprio
+    backbone = (pt("vision_backbone--100_checkpoint.pt")
+                if (d / "vision_backbone--100_checkpoint.pt").exists() else None)
+    return W, tact, fusion, head, proprio, backbone
 
 
 def np_ln(x, w, b, eps):
@@ -885,21 +1012,77 @@ def np_llama(W, tc, x):
     return np_rms(x, W["language_model.model.norm.weight"], eps)
 
 
-def run_numpy(d, ids, swap_frames=False, fusion=None):
+def np_oftplus(W, VB, language, ablate=None):
+    """Apply an OFT+ vision_backbone file: every tower tensor it holds replaces the one in
+    model.safetensors (`blocks.n.block.` is the wrapped block), LoRA merged as
+    W = base + (alpha/r)·B·A with r read from lora_A and alpha = min(r, 16), and the language
+    FiLM (gamma, beta) = (scale(a), shift(a)) of every block. `ablate` perturbs the step:
+    "no_lora" (B = 0), "no_film", "no_replace" (the non-block tower tensors of
+    model.safetensors kept)."""
+    W = dict(W)
+    film = {t: {} for t in TOWER_NAMES}
+    seen = set()
+    for k, v in VB.items():
+        tname, rest = re.fullmatch(r"vision_backbone\.(featurizer|fused_featurizer)\.(.+)",
+                                   k).groups()
+        fm = re.fullmatch(r"blocks\.(\d+)\.(scale|shift)\.(weight|bias)", rest)
+        if fm or ".lora_A." in rest or ".lora_B." in rest:
+            continue
+        name = re.sub(r"^blocks\.(\d+)\.block\.", r"blocks.\1.", rest)
+        if ".base_layer." in rest:
+            name = name.replace(".base_layer.", ".")
+            if rest.endswith(".weight"):
+                stem = k[: -len(".base_layer.weight")]
+                A, B = VB[stem + ".lora_A.default.weight"], VB[stem + ".lora_B.default.weight"]
+                r = A.shape[0]
+                if ablate != "no_lora":
+                    v = v + (min(r, 16) / r) * (B @ A)
+        key = f"vision_backbone.{tname}.{name}"
+        assert key in W, f"{k} replaces nothing in model.safetensors ({key})"
+        assert W[key].shape == v.shape, key
+        seen.add(key)
+        if ablate == "no_replace" and not name.startswith("blocks."):
+            continue
+        W[key] = v
+    missing = [k for k in W if k.startswith("vision_backbone.") and k not in seen]
+    assert not missing, f"tower tensors the vision_backbone file lacks: {missing[:4]}"
+    if ablate != "no_film":
+        for k in VB:
+            fm = re.fullmatch(r"vision_backbone\.(\w+)\.blocks\.(\d+)\.scale\.weight", k)
+            if fm:
+                p = k[: -len("scale.weight")]
+                film[fm.group(1)][int(fm.group(2))] = (np_lin(VB, p + "scale", language),
+                                                       np_lin(VB, p + "shift", language))
+    return W, film
+
+
+def run_numpy(d, ids, swap_frames=False, fusion=None, oftplus_ablate=None):
     """Recompute the step from the directory's files as a runtime would read them.
-    `swap_frames` and `fusion` perturb the step, to check the fixture is sensitive to them."""
+    `swap_frames`, `fusion` and `oftplus_ablate` perturb the step, to check the fixture is
+    sensitive to them."""
     cfg = json.loads((d / "config.json").read_text())
     tac = json.loads((d / "tacfilm.json").read_text())
     stats = json.loads((d / "dataset_statistics.json").read_text())[tac["unnorm_key"]]
     exp = json.loads((d / "expected.json").read_text())
-    W, T, Fu, H, P = np_load_dir(d)
+    W, T, Fu, H, P, VB = np_load_dir(d)
     tc = cfg["text_config"]
+    K, A = tac["num_actions_chunk"], tac["action_dim"]
+    n_prompt = len(ids) - K * A - 1
 
-    frames = [load_png(d / exp["tactile"]), load_png(d / exp["tactile_prev"])]
-    t6 = np.concatenate(frames[::-1] if swap_frames else frames, axis=-1).astype(np.float64).transpose(2, 0, 1) / 255.0
-    t_tokens, z = np_sparsh(T, t6)
+    t_tokens = z = None
+    if "tactile_encoder" in tac:
+        frames = [load_png(d / exp["tactile"]), load_png(d / exp["tactile_prev"])]
+        t6 = (np.concatenate(frames[::-1] if swap_frames else frames, axis=-1)
+              .astype(np.float64).transpose(2, 0, 1) / 255.0)
+        t_tokens, z = np_sparsh(T, t6)
 
     film = {n: {} for n in TOWER_NAMES}
+    placement = tac.get("film", {}).get("placement")
+    if VB is not None:
+        rows = np.asarray(ids[:n_prompt] + ids[n_prompt + K * A:])
+        language = W["language_model.model.embed_tokens.weight"][rows].mean(0)
+        W, film = np_oftplus(W, VB, language, oftplus_ablate)
+        placement = "post_attn"
     fusion = fusion or tac["fusion"]
     if fusion == "film":
         for tname, tcfg in zip(TOWER_NAMES, tac["vision_towers"]):
@@ -914,8 +1097,7 @@ def run_numpy(d, ids, swap_frames=False, fusion=None):
     for name in exp["images"]:
         img = load_png(d / name)
         fused = np.concatenate([
-            np_tower(W, f"vision_backbone.{tname}.", tcfg, img, film[tname],
-                     tac.get("film", {}).get("placement"))
+            np_tower(W, f"vision_backbone.{tname}.", tcfg, img, film[tname], placement)
             for tname, tcfg in zip(TOWER_NAMES, tac["vision_towers"])], axis=-1)
         if fusion == "cross_attn":
             ca = tac["cross_attn"]
@@ -949,9 +1131,7 @@ def run_numpy(d, ids, swap_frames=False, fusion=None):
                              np_gelu(np_lin(Fu, "tactile_projector.fc1", src))))
     patches = np.concatenate(tokens, axis=0)
 
-    K, A = tac["num_actions_chunk"], tac["action_dim"]
     emb = W["language_model.model.embed_tokens.weight"][np.asarray(ids)].copy()
-    n_prompt = len(ids) - K * A - 1
     emb[n_prompt:n_prompt + K * A] = 0.0
     seq = np.concatenate([emb[:1], patches, emb[1:]], axis=0)
     hidden = np_llama(W, tc, seq)
@@ -1033,6 +1213,8 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
     m["proprio"] = ProprioProjector(PROPRIO_DIM, LLM_DIM)
     m["tactile"] = make_tactile_encoder()
     m["fusion"] = make_fusion(fx)
+    if fx.oftplus:
+        m["oftplus"] = make_oftplus_backbone(fx)
 
     # The base model is the same in every fixture (each module from its own generator, so a
     # shape change in one, like the GQA LLM, leaves the others alone): fixtures then differ only
@@ -1060,12 +1242,13 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
     model_tensors.update(prefixed("language_model.", m["llm"].state_dict()))
     write_sharded(d, {k: storage(v, sdtype) for k, v in model_tensors.items()})
 
-    tact = {k: v for k, v in m["tactile"].state_dict().items() if k != "pos_embed"}
-    tact["register_tokens"] = tact.pop("reg_token")
-    nb = math.ceil(TACTILE["embed_dim"] / 4)
-    tact["pos_embed.frequency_bands"] = 10000.0 ** (-torch.arange(nb, dtype=F64) / nb)
-    save_file({k: storage(v, sdtype) for k, v in sorted(tact.items())},
-              d / "tactile_encoder.safetensors", metadata={"format": "pt"})
+    if fx.tactile:
+        tact = {k: v for k, v in m["tactile"].state_dict().items() if k != "pos_embed"}
+        tact["register_tokens"] = tact.pop("reg_token")
+        nb = math.ceil(TACTILE["embed_dim"] / 4)
+        tact["pos_embed.frequency_bands"] = 10000.0 ** (-torch.arange(nb, dtype=F64) / nb)
+        save_file({k: storage(v, sdtype) for k, v in sorted(tact.items())},
+                  d / "tactile_encoder.safetensors", metadata={"format": "pt"})
     if fx.fusion != "none":
         save_file({k: storage(v, sdtype) for k, v in sorted(m["fusion"].state_dict().items())},
                   d / "fusion.safetensors", metadata={"format": "pt"})
@@ -1074,7 +1257,10 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
         wrapped = DDPWrapper(module) if fx.ddp_prefix else module
         sd = wrapped.state_dict()
         meta = getattr(sd, "_metadata", None)
-        out = collections.OrderedDict((k, storage(v, sdtype)) for k, v in sd.items())
+        # LayerScale's `gamma` is `scale_factor` in OFT's patched towers.
+        out = collections.OrderedDict(
+            (re.sub(r"\.ls([12])\.gamma$", r".ls\1.scale_factor", k), storage(v, sdtype))
+            for k, v in sd.items())
         if meta is not None:
             out._metadata = meta
         torch.save(out, d / name)
@@ -1082,6 +1268,8 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
     save_pt(m["head"], "action_head--100_checkpoint.pt")
     if fx.use_proprio:
         save_pt(m["proprio"], "proprio_projector--100_checkpoint.pt")
+    if fx.oftplus:
+        save_pt(m["oftplus"], "vision_backbone--100_checkpoint.pt")
 
     # ---- configs
     rng = np.random.default_rng(fx.seed)
@@ -1131,6 +1319,8 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
         "tactile_encoder": TACTILE,
         "vision_towers": VISION_TOWERS,
     }
+    if not fx.tactile:
+        del tacfilm["tactile_encoder"]
     for key in ("film", "concat", "cross_attn"):
         if fx.fusion == key:
             tacfilm[key] = getattr(fx, key)
@@ -1139,13 +1329,15 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
     # ---- inputs
     images = [make_image(rng, VISION_TOWERS[0]["img_size"]) for _ in range(fx.num_images)]
     size = TACTILE["img_size"]
-    tac_now = make_tactile_frame(rng, size, 0.4 * size, 0.6 * size)
-    tac_prev = make_tactile_frame(rng, size, 0.5 * size, 0.5 * size)
+    if fx.tactile:
+        tac_now = make_tactile_frame(rng, size, 0.4 * size, 0.6 * size)
+        tac_prev = make_tactile_frame(rng, size, 0.5 * size, 0.5 * size)
     image_names = [f"image{i}.png" for i in range(fx.num_images)]
     for name, img in zip(image_names, images):
         save_png(d / name, img)
-    save_png(d / "tactile.png", tac_now)
-    save_png(d / "tactile_prev.png", tac_prev)
+    if fx.tactile:
+        save_png(d / "tactile.png", tac_now)
+        save_png(d / "tactile_prev.png", tac_prev)
     lo, hi = np.asarray(stats[UNNORM_KEY]["proprio"]["q01"]), \
         np.asarray(stats[UNNORM_KEY]["proprio"]["q99"])
     proprio = rng.uniform(lo, hi)
@@ -1154,7 +1346,8 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
     inputs = dict(
         images=[load_png(d / n) for n in image_names],
         tactile6=(np.concatenate([load_png(d / "tactile.png"), load_png(d / "tactile_prev.png")],
-                                 axis=-1).astype(np.float64).transpose(2, 0, 1) / 255.0),
+                                 axis=-1).astype(np.float64).transpose(2, 0, 1) / 255.0
+                  if fx.tactile else None),
         proprio=np.asarray(proprio),
     )
 
@@ -1171,8 +1364,8 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
     expected = {
         "prompt": prompt,
         "images": image_names,
-        "tactile": "tactile.png",
-        "tactile_prev": "tactile_prev.png",
+        "tactile": "tactile.png" if fx.tactile else None,
+        "tactile_prev": "tactile_prev.png" if fx.tactile else None,
         "proprio": proprio if fx.use_proprio else None,
         "input_ids": ids,
         "num_patches": res["num_patches"],
@@ -1180,7 +1373,7 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
         "normalized_actions": normed.tolist(),
         "actions": actions.tolist(),
         "weights_dtype": fx.dtype,
-        "tactile_z": res["z"].tolist(),
+        "tactile_z": res["z"].tolist() if fx.tactile else None,
         "notes": fx.notes,
         "debug": res["debug"],
     }
@@ -1189,29 +1382,41 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
     # ---- the independent check, from the files just written
     ref = run_numpy(d, ids)
     assert ref["num_patches"] == res["num_patches"] and ref["seq_len"] == res["seq_len"]
-    for key, a, b in (("tactile_z", ref["z"], res["z"].numpy()),
-                      ("normalized_actions", ref["normalized"], normed),
-                      ("actions", ref["actions"], actions)):
+    compared = [("normalized_actions", ref["normalized"], normed),
+                ("actions", ref["actions"], actions)]
+    if fx.tactile:
+        compared.append(("tactile_z", ref["z"], res["z"].numpy()))
+    for key, a, b in compared:
         err = np.abs(a - b).max()
         assert err < 1e-10, f"{fx.name}: {key} differs between the two references by {err}"
     # A runtime that drops the fusion or feeds the two tactile frames in the wrong order must
     # fail this fixture by a clear margin.
-    swapped = np.abs(run_numpy(d, ids, swap_frames=True)["normalized"] - normed).max()
-    if fx.fusion == "none":
-        assert swapped < 1e-12, swapped
-    else:
-        assert swapped > 2e-3, f"{fx.name}: frame order changes the actions by only {swapped}"
-    unfused = None
+    checks = []
+    if fx.tactile:
+        swapped = np.abs(run_numpy(d, ids, swap_frames=True)["normalized"] - normed).max()
+        if fx.fusion == "none":
+            assert swapped < 1e-12, swapped
+        else:
+            assert swapped > 2e-3, f"{fx.name}: frame order changes the actions by only {swapped}"
+        checks.append(f"frames swapped: {swapped:.1e}")
     if fx.fusion in ("film", "cross_attn"):
         unfused = np.abs(run_numpy(d, ids, fusion="none")["normalized"] - normed).max()
         assert unfused > 1e-2, f"{fx.name}: the fusion changes the actions by only {unfused}"
+        checks.append(f"fusion off: {unfused:.1e}")
+    if fx.oftplus:
+        # Likewise a runtime that drops the LoRA, the language FiLM, or the file's
+        # replacement of the non-block tower tensors.
+        for ablate, what in (("no_lora", "LoRA B = 0"), ("no_film", "FiLM off"),
+                             ("no_replace", "tower tensors not replaced")):
+            dev = np.abs(run_numpy(d, ids, oftplus_ablate=ablate)["normalized"] - normed).max()
+            assert dev > 1e-2, f"{fx.name}: {what} changes the actions by only {dev}"
+            checks.append(f"{what}: {dev:.1e}")
 
     size_kb = sum(f.stat().st_size for f in d.iterdir()) / 1024
     print(f"{fx.name:20s} L={res['seq_len']:3d} K={CHUNK} A={ACTION_DIM} "
           f"num_patches={res['num_patches']} prompt={res['num_prompt_tokens']} "
           f"max|norm action|={np.abs(normed).max():.4f} size={size_kb:.0f} KiB "
-          f"(frames swapped: {swapped:.1e}"
-          + (f", fusion off: {unfused:.1e})" if unfused is not None else ")"))
+          f"({', '.join(checks)})")
 
 
 def check_tokenizer(tokenizer, vocab):

@@ -130,6 +130,12 @@ pub fn action_target(space: ActionSpace, state: &RobotState, a: &[f32]) -> (Pose
     }
 }
 
+fn png(img: &image::RgbImage) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    let _ = img.write_to(&mut out, image::ImageFormat::Png);
+    out.into_inner()
+}
+
 fn jpeg(img: &image::RgbImage) -> Vec<u8> {
     let mut out = Vec::new();
     let _ = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85).encode_image(img);
@@ -155,6 +161,10 @@ pub fn run_episode(
 ) -> Result<RunSummary> {
     let Devices { robot, camera, mut wrist, mut tactile } = dev;
     let robot = StopGuard(robot);
+    // The tactile background, so a replay of this log can subtract it as the run did.
+    if let Some(bg) = tactile.as_ref().and_then(|t| t.background()) {
+        log.image("/tactile/background", clock(), "tactile", "png", &png(bg))?;
+    }
     let period = Duration::from_secs_f64(1.0 / cfg.hz);
     let t0 = Instant::now();
     let mut next_tick = t0;

@@ -465,7 +465,6 @@ impl FrankaRobot {
             let s = control.state();
             worst = (0..7).map(|i| (i, (s.q[i] - q[i]).abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
             let moving = s.dq.iter().map(|v| v.abs()).fold(0.0, f64::max);
-            if std::env::var("FDBG").is_ok() { eprintln!("off {:?} q {:?} q_d {:?} dq {:.4}", worst, s.q, s.q_d, moving); }
             if worst.1 < 5e-3 && moving < 1e-2 {
                 arrived = true;
                 break;
@@ -481,9 +480,13 @@ impl FrankaRobot {
                 self.last_error = Some(t.clone());
                 bail!("{}: joint motion failed ({t})", self.label)
             }
-            Some(Ok(())) if !arrived => {
-                bail!("{}: joint motion did not arrive within {}", self.label, secs(timeout))
-            }
+            Some(Ok(())) if !arrived => bail!(
+                "{}: joint motion did not arrive within {} (joint {} {:.3} rad off)",
+                self.label,
+                secs(timeout),
+                worst.0 + 1,
+                worst.1
+            ),
             Some(Ok(())) => Ok(()),
         }
     }

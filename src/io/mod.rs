@@ -2,6 +2,7 @@
 //! drivers, replayed logs and synthetic sources are interchangeable.
 
 pub mod franka;
+pub mod replay;
 pub mod sim;
 
 use anyhow::Result;

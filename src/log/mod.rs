@@ -44,9 +44,9 @@
 //! - `tacfilm label episode.mcap --success|--direct|--fail`: [`relabel`] rewrites every message
 //!   it can read into a complete file, with the label added.
 //!
-//! Without either, `mcap cat episode.mcap --json` and Python's `mcap` reader
-//! (`mcap.reader.make_reader(f).iter_messages()`, which does not need the summary) read the
-//! messages that were written.
+//! Without either, Python's `mcap` package reads what was written if told not to look for the
+//! summary: `NonSeekingReader(f).iter_messages(log_time_order=False)` (it raises `EndOfFile` at
+//! the cut; `make_reader` picks the seeking reader, which fails on a missing footer).
 
 mod eval;
 mod plot;
