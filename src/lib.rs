@@ -15,6 +15,7 @@ pub mod flops;
 pub mod gpu;
 pub mod io;
 pub mod model;
+pub mod offline;
 pub mod ops;
 pub mod parity;
 pub mod preprocess;

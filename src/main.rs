@@ -99,6 +99,25 @@ enum Command {
         #[arg(long)]
         note: Option<String>,
     },
+    /// Run a policy on a recorded episode and report per-step L1 error against its actions.
+    Replay {
+        /// Checkpoint directory (omit with --random-weights).
+        #[arg(long)]
+        ckpt: Option<PathBuf>,
+        #[arg(long)]
+        random_weights: Option<String>,
+        episode: PathBuf,
+        /// dim=0.8 (80 % dimmer camera) or freeze=0.5 (half of the frames update)
+        #[arg(long)]
+        perturb: Option<String>,
+        /// gpu | cpu
+        #[arg(long, default_value = "gpu")]
+        device: String,
+        #[command(flatten)]
+        gpu: DeviceArgs,
+        #[arg(long)]
+        json: bool,
+    },
     /// Time one policy step per fusion mode (random weights) on the GPU and the faer CPU path.
     Bench {
         /// tiny | small | openvla-7b-sparsh
@@ -266,6 +285,27 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Inspect { ckpt, json, platform } => inspect(&ckpt, json, platform),
         Command::Infer(args) => infer(&args),
         Command::Run(args) => run_loop(&args),
+        Command::Replay { ckpt, random_weights, episode, perturb, device, gpu, json } => {
+            let perturb = match &perturb {
+                Some(p) => tacfilm::offline::Perturbation::parse(p)?,
+                None => tacfilm::offline::Perturbation::None,
+            };
+            let ck = open_checkpoint(ckpt.as_ref(), random_weights.as_deref(), &ConfigOverrides::default())?;
+            let r = match device.as_str() {
+                "cpu" => tacfilm::offline::replay(&CpuOps::new(), &ck, &episode, perturb)?,
+                "gpu" => tacfilm::offline::replay(&GpuOps::new(&gpu.options()?)?, &ck, &episode, perturb)?,
+                other => anyhow::bail!("--device {other:?}: expected gpu or cpu"),
+            };
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                for s in &r.steps {
+                    println!("step {:>4}  L1 {:.5}", s.step, s.l1);
+                }
+                println!("{} chunks, {} steps, mean L1 {:.5} ({:?})", r.chunks, r.steps.len(), r.mean_l1, r.perturbation);
+            }
+            Ok(0)
+        }
         Command::Eval { logs, json, plot } => tacfilm::log::eval_cli(&logs, json, plot.as_deref()),
         Command::Label { log, success, direct, fail, note } => {
             let kind = match (success, direct, fail) {

@@ -134,3 +134,34 @@ fn eval_reads_labelled_episodes() {
     assert!(out.status.success(), "{}", text(&out));
     assert!(!read_episode(&a).unwrap().label.unwrap().success);
 }
+
+#[test]
+fn replay_compares_the_policy_with_a_recorded_episode() {
+    let log = tmp("replay.mcap");
+    let out = run(&log, &["--max-seconds", "2"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let replay = |extra: &[&str]| -> serde_json::Value {
+        let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+            .args(["replay", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--json"])
+            .arg(&log)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", text(&out));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let plain = replay(&[]);
+    let dim = replay(&["--perturb", "dim=0.8"]);
+    let steps = plain["steps"].as_array().unwrap();
+    assert!(steps.len() >= 10, "{plain}");
+    let l1 = plain["mean_l1"].as_f64().unwrap();
+    assert!(l1.is_finite() && l1 >= 0.0);
+    // Dimming the camera by 80 % changes what the policy sees, and so its actions.
+    assert!((dim["mean_l1"].as_f64().unwrap() - l1).abs() > 1e-6, "dimming changed nothing: {plain} {dim}");
+    let bad = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["replay", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--perturb", "blur=3"])
+        .arg(&log)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("expected dim=F or freeze=F"));
+}
