@@ -159,7 +159,7 @@ fn replay_compares_the_policy_with_a_recorded_episode() {
     // Dimming the camera by 80 % changes what the policy sees, and so its actions.
     assert!((dim["mean_l1"].as_f64().unwrap() - l1).abs() > 1e-6, "dimming changed nothing: {plain} {dim}");
     let bad = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["replay", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--perturb", "blur=3"])
+        .args(["replay", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--perturb", "blur=0.3"])
         .arg(&log)
         .output()
         .unwrap();
