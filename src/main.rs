@@ -62,6 +62,8 @@ enum Command {
     Infer(InferArgs),
     /// Closed loop on a robot: observe, infer chunks, execute them under the safety guard, log.
     Run(RunArgs),
+    /// Record demonstrations by teleoperation (SpaceMouse), in the same log layout as `run`.
+    Record(RunArgs),
     /// Ten seconds of closed loop on the built-in simulated arm with synthetic sensors and a
     /// small built-in TacFiLM (random weights: it shows the loop, not a skill).
     Demo {
@@ -211,6 +213,16 @@ struct RunArgs {
     /// The operator's verdict, when not asked interactively: y (success), d (direct), n (fail).
     #[arg(long)]
     label: Option<String>,
+    /// (record) The operator's device: spacemouse (found by vendor id), spacemouse:/dev/hidrawN,
+    /// or scripted (a fixed motion, for dry runs).
+    #[arg(long, default_value = "spacemouse")]
+    teleop: String,
+    /// (record) Translation gain: metres per step at full deflection.
+    #[arg(long, default_value_t = 0.01)]
+    teleop_translation_gain: f64,
+    /// (record) Rotation gain: radians per step at full deflection.
+    #[arg(long, default_value_t = 0.04)]
+    teleop_rotation_gain: f64,
     /// Simulator fault injection: STEP:NEWTONS adds a pressing force from that step on.
     #[arg(long, hide = true)]
     sim_inject_force: Option<String>,
@@ -284,7 +296,8 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Parity { device, json, real_shapes, op } => parity_cmd(&device, json, real_shapes, op),
         Command::Inspect { ckpt, json, platform } => inspect(&ckpt, json, platform),
         Command::Infer(args) => infer(&args),
-        Command::Run(args) => run_loop(&args),
+        Command::Run(args) => run_loop(&args, false),
+        Command::Record(args) => run_loop(&args, true),
         Command::Replay { ckpt, random_weights, episode, perturb, device, gpu, json } => {
             let perturb = match &perturb {
                 Some(p) => tacfilm::offline::Perturbation::parse(p)?,
@@ -372,11 +385,14 @@ fn run(cli: Cli) -> Result<i32> {
                 task: "demo".into(),
                 method: None,
                 label: Some("n".into()),
+                teleop: "scripted".into(),
+                teleop_translation_gain: 0.01,
+                teleop_rotation_gain: 0.04,
                 sim_inject_force: None,
                 sim_tactile_stop_after: None,
                 sim_fail_at_step: None,
             };
-            run_loop(&args)
+            run_loop(&args, false)
         }
     }
 }
@@ -583,7 +599,7 @@ fn infer(a: &InferArgs) -> Result<i32> {
     Ok(0)
 }
 
-fn run_loop(a: &RunArgs) -> Result<i32> {
+fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     use std::sync::atomic::AtomicBool;
     use std::sync::Arc;
     use tacfilm::control::{self, safety, ActionSpace, LoopConfig};
@@ -641,12 +657,33 @@ fn run_loop(a: &RunArgs) -> Result<i32> {
     }
     sensor(&a.tactile, "tactile")?;
 
+    let mut teleop: Option<Box<dyn control::Teleop>> = None;
+    if record {
+        let gains = tacfilm::io::spacemouse::TeleopGains {
+            translation: a.teleop_translation_gain,
+            rotation: a.teleop_rotation_gain,
+            ..Default::default()
+        };
+        teleop = Some(match a.teleop.as_str() {
+            "scripted" => Box::new(control::ScriptedTeleop),
+            "spacemouse" => Box::new(control::SpaceMouseTeleop::new(tacfilm::io::spacemouse::SpaceMouse::open("auto")?, gains)),
+            s if s.starts_with("spacemouse:") => {
+                Box::new(control::SpaceMouseTeleop::new(tacfilm::io::spacemouse::SpaceMouse::open(&s["spacemouse:".len()..])?, gains))
+            }
+            other => anyhow::bail!("--teleop {other:?}: expected spacemouse, spacemouse:/dev/hidrawN or scripted"),
+        });
+    }
     let ov = ConfigOverrides::default();
-    let ck = open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)?;
+    // Recording needs no policy: the tiny config only sizes the sensors' inputs.
+    let ck = if record { Checkpoint::random("tiny-tacfilm", 0)? } else { open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)? };
     let cfg = ck.cfg.clone();
     let prompt_ids = ck.prompt_ids(&a.prompt)?;
-    let ck_name = a.ckpt.as_ref().map_or_else(|| format!("random:{}", a.random_weights.clone().unwrap_or_default()), |p| p.display().to_string());
-    let hash = checkpoint_hash(&ck);
+    let ck_name = if record {
+        "teleop".to_string()
+    } else {
+        a.ckpt.as_ref().map_or_else(|| format!("random:{}", a.random_weights.clone().unwrap_or_default()), |p| p.display().to_string())
+    };
+    let hash = if record { String::new() } else { checkpoint_hash(&ck) };
     let cam_size = (cfg.towers[0].img_size as u32).max(64);
     let mut camera = SyntheticCamera::new(world.clone(), cam_size, 30.0, false);
     let mut wrist = (cfg.num_images > 1 || a.wrist_camera.is_some()).then(|| SyntheticCamera::new(world.clone(), cam_size, 30.0, true));
@@ -662,16 +699,21 @@ fn run_loop(a: &RunArgs) -> Result<i32> {
         other => anyhow::bail!("--device {other:?}: expected gpu or cpu"),
     };
     let is_demo = a.task == "demo";
-    let (worker, describe, _handle) = match spawn_worker(ck, device.clone(), true) {
-        Ok(w) => w,
-        Err(e) if is_demo && matches!(device, DeviceChoice::Gpu(_)) => {
-            eprintln!("no GPU available ({e:#}); running the demo on the CPU");
-            let ck = open_checkpoint(None, a.random_weights.as_deref(), &ov)?;
-            spawn_worker(ck, DeviceChoice::Cpu, true)?
-        }
-        Err(e) => return Err(e),
+    let (worker, describe) = if let Some(t) = &teleop {
+        (None, t.describe())
+    } else {
+        let (w, d, _handle) = match spawn_worker(ck, device.clone(), true) {
+            Ok(w) => w,
+            Err(e) if is_demo && matches!(device, DeviceChoice::Gpu(_)) => {
+                eprintln!("no GPU available ({e:#}); running the demo on the CPU");
+                let ck = open_checkpoint(None, a.random_weights.as_deref(), &ov)?;
+                spawn_worker(ck, DeviceChoice::Cpu, true)?
+            }
+            Err(e) => return Err(e),
+        };
+        (Some(w), d)
     };
-    let method = a.method.clone().unwrap_or_else(|| cfg.fusion.name());
+    let method = a.method.clone().unwrap_or_else(|| if record { "teleop".into() } else { cfg.fusion.name() });
     let meta = tacfilm::log::EpisodeMeta {
         task: a.task.clone(),
         method: method.clone(),
@@ -702,7 +744,8 @@ fn run_loop(a: &RunArgs) -> Result<i32> {
         prompt_ids,
     };
     let guard = safety::SafetyGuard::new(limits, a.hz);
-    eprintln!("running {} on {describe} at {} Hz for up to {} s; logging to {}", cfg.fusion.name(), a.hz, a.max_seconds, a.log.display());
+    let what = if record { "recording".to_string() } else { format!("running {}", cfg.fusion.name()) };
+    eprintln!("{what} on {describe} at {} Hz for up to {} s; logging to {}", a.hz, a.max_seconds, a.log.display());
     let devices = control::Devices {
         robot: &mut robot,
         camera: &mut camera,
@@ -710,7 +753,16 @@ fn run_loop(a: &RunArgs) -> Result<i32> {
         tactile: tactile.as_mut().map(|t| t as &mut dyn tacfilm::io::TactileSensor),
     };
     let clock_fn = clock.clone();
-    let result = control::run_episode(&loop_cfg, devices, &worker, &guard, &mut log, &move || clock_fn(), &interrupted);
+    let result = control::run_episode(
+        &loop_cfg,
+        devices,
+        worker.as_ref(),
+        teleop.as_deref_mut().map(|t| t as &mut dyn control::Teleop),
+        &guard,
+        &mut log,
+        &move || clock_fn(),
+        &interrupted,
+    );
     // The arm is already stopped (run_episode guarantees it); now the label and the footer.
     let now = clock();
     let summary = match result {

@@ -165,3 +165,35 @@ fn replay_compares_the_policy_with_a_recorded_episode() {
         .unwrap();
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("expected dim=F or freeze=F"));
 }
+
+#[test]
+fn record_logs_a_teleoperated_demonstration_in_the_same_layout() {
+    let log = tmp("record.mcap");
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["record", "--teleop", "scripted", "--max-seconds", "2", "--label", "d", "--task", "peg", "--log"])
+        .arg(&log)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let ep = read_episode(&log).unwrap();
+    assert!(ep.complete);
+    for topic in ["/camera/third_person", "/tactile", "/tactile/background", "/observation", "/action", "/ee_pose"] {
+        assert!(ep.topics.contains(topic), "missing {topic}");
+    }
+    assert_eq!(ep.meta.as_ref().unwrap().method, "teleop");
+    assert!(ep.label.unwrap().direct);
+    // The scripted operator descends 3 mm per step: the arm follows.
+    let z0 = ep.observations.first().unwrap().1.ee_pose[14];
+    let z1 = ep.observations.last().unwrap().1.ee_pose[14];
+    assert!(z0 - z1 > 0.03, "the arm did not follow the operator: {z0} -> {z1}");
+    let executed = ep.actions.iter().filter(|(_, a)| !a.held).count();
+    assert!(executed >= 15, "{executed} executed teleop actions");
+    // A SpaceMouse that is not there is a one-line error.
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["record", "--teleop", "spacemouse:/dev/hidraw-none", "--max-seconds", "1", "--log"])
+        .arg(tmp("record-bad.mcap"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).trim().starts_with("error: /dev/hidraw-none: cannot open the SpaceMouse"), "{}", text(&out));
+}

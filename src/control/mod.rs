@@ -149,11 +149,66 @@ pub struct Devices<'a> {
     pub tactile: Option<&'a mut dyn TactileSensor>,
 }
 
+/// A human (or a script) driving the arm for demonstrations: one action per control step.
+pub trait Teleop {
+    fn describe(&self) -> String;
+    /// `[dx, dy, dz, droll, dpitch, dyaw, gripper]`, gripper −1 open … +1 closed.
+    fn action(&mut self, step: u64) -> Result<Vec<f32>>;
+}
+
+/// The SpaceMouse: 6-DoF deltas through the gains; button 1 toggles the gripper.
+pub struct SpaceMouseTeleop {
+    pub mouse: crate::io::spacemouse::SpaceMouse,
+    pub gains: crate::io::spacemouse::TeleopGains,
+    closed: bool,
+    last_buttons: u32,
+}
+
+impl SpaceMouseTeleop {
+    pub fn new(mouse: crate::io::spacemouse::SpaceMouse, gains: crate::io::spacemouse::TeleopGains) -> Self {
+        SpaceMouseTeleop { mouse, gains, closed: false, last_buttons: 0 }
+    }
+}
+
+impl Teleop for SpaceMouseTeleop {
+    fn describe(&self) -> String {
+        format!("SpaceMouse {}", self.mouse.path().display())
+    }
+
+    fn action(&mut self, _step: u64) -> Result<Vec<f32>> {
+        let s = self.mouse.state()?;
+        if s.buttons & 1 != 0 && self.last_buttons & 1 == 0 {
+            self.closed = !self.closed;
+        }
+        self.last_buttons = s.buttons;
+        let d = crate::io::spacemouse::teleop_delta(&s, &self.gains);
+        let mut a: Vec<f32> = d.iter().map(|&v| v as f32).collect();
+        a.push(if self.closed { 1.0 } else { -1.0 });
+        Ok(a)
+    }
+}
+
+/// A scripted operator (tests, dry runs): a slow descent with a sideways sweep, closing the
+/// gripper half-way.
+pub struct ScriptedTeleop;
+
+impl Teleop for ScriptedTeleop {
+    fn describe(&self) -> String {
+        "scripted teleop".into()
+    }
+
+    fn action(&mut self, step: u64) -> Result<Vec<f32>> {
+        let t = step as f32 * 0.1;
+        Ok(vec![0.002 * t.sin(), 0.002 * t.cos(), -0.003, 0.0, 0.0, 0.0, if step > 20 { 1.0 } else { -1.0 }])
+    }
+}
+
 /// Run one episode. `clock` is the monotonic ns clock the devices share.
 pub fn run_episode(
     cfg: &LoopConfig,
     dev: Devices<'_>,
-    worker: &Worker,
+    worker: Option<&Worker>,
+    mut teleop: Option<&mut dyn Teleop>,
     guard: &SafetyGuard,
     log: &mut EpisodeLog,
     clock: &dyn Fn() -> u64,
@@ -245,8 +300,17 @@ pub fn run_episode(
             });
         }
 
-        // Collect a finished chunk.
-        match worker.rx.try_recv() {
+        // Collect a finished chunk (a teleoperated episode has no policy).
+        if let Some(op) = teleop.as_mut() {
+            let a = op.action(steps)?;
+            current = Some((u64::MAX, vec![a], 0));
+            chunks_done = chunks_done.max(1);
+        }
+        let polled = match worker {
+            Some(w) => w.rx.try_recv(),
+            None => Err(TryRecvError::Empty),
+        };
+        match polled {
             Ok(resp) => {
                 pending = None;
                 last_inference_ms = resp.inference_ms;
@@ -277,7 +341,7 @@ pub fn run_episode(
         // Start the next inference early enough to arrive when the current chunk runs out.
         let remaining = current.as_ref().map_or(0, |(_, a, i)| execute(a.len()).saturating_sub(*i));
         let lead = ((last_inference_ms / 1e3) * cfg.hz).ceil() as usize + 1;
-        if pending.is_none() && ready.is_none() && remaining <= lead {
+        if let (Some(worker), true) = (worker, pending.is_none() && ready.is_none() && remaining <= lead) {
             if let (Some(c), true) = (&cam, newest_age_ms.is_finite()) {
                 let mut images = vec![crate::preprocess::camera_image(&c.rgb, cfg.img_size, false)?];
                 if cfg.num_images > 1 {

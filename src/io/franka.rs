@@ -11,13 +11,12 @@
 //! call waits on the network without a bound: `franka-rs` blocks indefinitely on a command
 //! reply, so connect, setup and stop run on helper threads with deadlines.
 
-use super::{pose_translation, Pose, Robot, RobotState};
-use anyhow::{anyhow, bail, Result};
+use super::{Pose, Robot, RobotState};
 use ::franka::{
-    Backend, CartesianTargetControl, FciVersion, FrankaError, Gripper, ImpedanceOptions,
-    JointTargetControlOptions, OtgLimits, RealtimeConfig, RobotMode, RobotOptions,
-    TargetControlOptions, VersionPolicy,
+    Backend, CartesianTargetControl, FciVersion, FrankaError, Gripper, ImpedanceOptions, JointTargetControlOptions,
+    OtgLimits, RealtimeConfig, RobotMode, RobotOptions, TargetControlOptions, VersionPolicy,
 };
+use anyhow::{anyhow, bail, Result};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Condvar, Mutex};
@@ -112,9 +111,7 @@ pub struct FrankaUrl {
 
 impl FrankaUrl {
     pub fn parse(url: &str) -> Result<FrankaUrl> {
-        let rest = url
-            .strip_prefix("franka://")
-            .ok_or_else(|| anyhow!("{url}: expected franka://HOST[?fci=5|10]"))?;
+        let rest = url.strip_prefix("franka://").ok_or_else(|| anyhow!("{url}: expected franka://HOST[?fci=5|10]"))?;
         let (address, query) = match rest.split_once('?') {
             Some((a, q)) => (a, Some(q)),
             None => (rest, None),
@@ -310,9 +307,7 @@ fn connect_error(e: &FrankaError, fci: Option<FciVersion>) -> String {
                 (Some(_), 10) => "; use ?fci=10 or leave fci out",
                 _ => "",
             };
-            format!(
-                "handshake failed (the robot speaks FCI v{server_version}, this client v{library_version}{hint})"
-            )
+            format!("handshake failed (the robot speaks FCI v{server_version}, this client v{library_version}{hint})")
         }
         FrankaError::Protocol(m) => format!("handshake failed ({})", one_line(m)),
         other => format!("cannot connect ({})", franka_text(other)),
@@ -364,7 +359,9 @@ pub fn connect(url: &str, opts: &FrankaOptions) -> Result<FrankaRobot> {
         Some(Ok(g)) => g,
     };
     let gripper = match gripper {
-        Some(g) => Some(GripperLink::start(g, opts.gripper_speed, opts.gripper_force).map_err(|e| anyhow!("{label}: {e}"))?),
+        Some(g) => {
+            Some(GripperLink::start(g, opts.gripper_speed, opts.gripper_force).map_err(|e| anyhow!("{label}: {e}"))?)
+        }
         None => None,
     };
     Ok(FrankaRobot {
@@ -549,7 +546,7 @@ impl FrankaRobot {
         let o = &self.opts;
         let mut t = TargetControlOptions::default();
         let backend = match o.backend {
-            ControlBackend::Impedance => t.backend.clone(),
+            ControlBackend::Impedance => t.backend,
             ControlBackend::RobotController => Backend::RobotController,
         };
         let limits = OtgLimits { max_velocity: o.max_velocity, ..t.limits };
@@ -591,7 +588,8 @@ impl FrankaRobot {
                     let t = self.note(&e);
                     if self.opts.recover_errors && !recovered && self.dead.is_none() {
                         // A reflex left from before refuses the Move; clear it once and retry.
-                        let in_reflex = self.robot.read_once().map(|s| s.robot_mode == RobotMode::Reflex).unwrap_or(false);
+                        let in_reflex =
+                            self.robot.read_once().map(|s| s.robot_mode == RobotMode::Reflex).unwrap_or(false);
                         if in_reflex {
                             recovered = true;
                             self.recover()?;
@@ -759,7 +757,11 @@ impl Robot for FrankaRobot {
                         }
                         bail!("{}: cannot stop the motion ({t})", self.label)
                     }
-                    None => bail!("{}: the robot did not answer StopMove within {}", self.label, secs(self.opts.stop_timeout)),
+                    None => bail!(
+                        "{}: the robot did not answer StopMove within {}",
+                        self.label,
+                        secs(self.opts.stop_timeout)
+                    ),
                 }
             }
         }
@@ -770,12 +772,6 @@ impl Drop for FrankaRobot {
     fn drop(&mut self) {
         let _ = self.stop();
     }
-}
-
-/// Distance (m) between the translations of two poses.
-pub fn translation_error(a: &Pose, b: &Pose) -> f64 {
-    let (a, b) = (pose_translation(a), pose_translation(b));
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
 #[cfg(test)]
@@ -797,8 +793,13 @@ mod tests {
 
     #[test]
     fn errors_are_one_line_without_prefixes() {
-        assert_eq!(one_line("libfranka: Motion aborted by reflex!\n  [cartesian_reflex]\n"), "Motion aborted by reflex!; [cartesian_reflex]");
-        let e = FrankaError::Network("libfranka: Connection to FCI refused. Please install FCI feature or enable FCI mode in Desk.".into());
+        assert_eq!(
+            one_line("libfranka: Motion aborted by reflex!\n  [cartesian_reflex]\n"),
+            "Motion aborted by reflex!; [cartesian_reflex]"
+        );
+        let e = FrankaError::Network(
+            "libfranka: Connection to FCI refused. Please install FCI feature or enable FCI mode in Desk.".into(),
+        );
         assert_eq!(connect_error(&e, None), "cannot connect (connection refused; is FCI enabled in Desk?)");
         let e = FrankaError::IncompatibleVersion { server_version: 5, library_version: 10 };
         assert!(connect_error(&e, Some(FciVersion::V10)).contains("?fci=5"));

@@ -4,6 +4,7 @@
 pub mod franka;
 pub mod replay;
 pub mod sim;
+pub mod spacemouse;
 
 use anyhow::Result;
 use image::RgbImage;
