@@ -205,6 +205,9 @@ struct RunArgs {
     /// Hold when a sensor's newest frame is older than this (ms).
     #[arg(long)]
     stale_ms: Option<f64>,
+    /// (franka) Run the robot's automatic error recovery on connect.
+    #[arg(long)]
+    recover_errors: bool,
     /// Task and method names for `tacfilm eval`.
     #[arg(long, default_value = "task")]
     task: String,
@@ -386,6 +389,7 @@ fn run(cli: Cli) -> Result<i32> {
                 method: None,
                 label: Some("n".into()),
                 teleop: "scripted".into(),
+                recover_errors: false,
                 teleop_translation_gain: 0.01,
                 teleop_rotation_gain: 0.04,
                 sim_inject_force: None,
@@ -629,34 +633,23 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     let start = std::time::Instant::now();
     let unix0 = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
     let clock: Arc<dyn Fn() -> u64 + Send + Sync> = Arc::new(move || unix0 + start.elapsed().as_nanos() as u64);
-    if a.robot != "sim" {
-        if a.robot.starts_with("franka://") {
-            anyhow::bail!("{}: the Franka driver is not available in this build; use --robot sim", a.robot);
-        }
-        anyhow::bail!("--robot {:?}: expected franka://HOST or sim", a.robot);
-    }
+    // The robot: the built-in sim or a Franka over FCI (connects now: an unreachable host
+    // fails before anything else starts).
     let mut sim_cfg = SimConfig { fail_at_step: a.sim_fail_at_step, ..SimConfig::default() };
     if let Some(spec) = &a.sim_inject_force {
         let (s, f) = spec.split_once(':').ok_or_else(|| anyhow::anyhow!("--sim-inject-force STEP:NEWTONS"))?;
         sim_cfg.inject_force = Some((s.parse()?, f.parse()?));
     }
-    let mut robot = SimRobot::new(sim_cfg, clock.clone());
-    let world = robot.world.clone();
-    let sensor = |src: &str, what: &str| -> Result<()> {
-        match src {
-            "synthetic" => Ok(()),
-            s if s.starts_with("v4l2:") || s.starts_with("digit:") || s.starts_with("replay:") => {
-                anyhow::bail!("{what} source {s}: only `synthetic` is available in this build")
-            }
-            s => anyhow::bail!("{what} source {s:?}: expected v4l2:/dev/videoN, digit:SERIAL, replay:FILE.mcap or synthetic"),
-        }
+    let sim = SimRobot::new(sim_cfg, clock.clone());
+    let world = sim.world.clone();
+    let mut robot: Box<dyn tacfilm::io::Robot> = if a.robot == "sim" {
+        Box::new(sim)
+    } else if a.robot.starts_with("franka://") {
+        let opts = tacfilm::io::franka::FrankaOptions { recover_errors: a.recover_errors, ..Default::default() };
+        Box::new(tacfilm::io::franka::connect(&a.robot, &opts)?)
+    } else {
+        anyhow::bail!("--robot {:?}: expected franka://HOST or sim", a.robot);
     };
-    sensor(&a.camera, "camera")?;
-    if let Some(w) = &a.wrist_camera {
-        sensor(w, "wrist camera")?;
-    }
-    sensor(&a.tactile, "tactile")?;
-
     let mut teleop: Option<Box<dyn control::Teleop>> = None;
     if record {
         let gains = tacfilm::io::spacemouse::TeleopGains {
@@ -685,13 +678,31 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     };
     let hash = if record { String::new() } else { checkpoint_hash(&ck) };
     let cam_size = (cfg.towers[0].img_size as u32).max(64);
-    let mut camera = SyntheticCamera::new(world.clone(), cam_size, 30.0, false);
-    let mut wrist = (cfg.num_images > 1 || a.wrist_camera.is_some()).then(|| SyntheticCamera::new(world.clone(), cam_size, 30.0, true));
-    let mut tactile = cfg.tactile.as_ref().map(|_| {
-        let mut t = SyntheticTactile::new(world.clone(), 60.0);
-        t.stop_after = a.sim_tactile_stop_after;
-        t
-    });
+    let camera_src = |spec: &str, wrist: bool| -> Result<Box<dyn tacfilm::io::Camera>> {
+        Ok(match spec {
+            "synthetic" => Box::new(SyntheticCamera::new(world.clone(), cam_size, 30.0, wrist)),
+            s if s.starts_with("replay:") => Box::new(tacfilm::io::replay::ReplayCamera::open(
+                std::path::Path::new(&s["replay:".len()..]),
+                if wrist { "/camera/wrist" } else { "/camera/third_person" },
+            )?),
+            s if s.starts_with("v4l2:") => anyhow::bail!("{s}: V4L2 capture is not available in this build"),
+            s => anyhow::bail!("camera source {s:?}: expected v4l2:/dev/videoN, replay:FILE.mcap or synthetic"),
+        })
+    };
+    let mut camera = camera_src(&a.camera, false)?;
+    let wrist_spec = a.wrist_camera.clone().or_else(|| (cfg.num_images > 1).then(|| a.camera.clone()));
+    let mut wrist = wrist_spec.map(|w| camera_src(&w, true)).transpose()?;
+    let mut tactile: Option<Box<dyn tacfilm::io::TactileSensor>> = match (&cfg.tactile, a.tactile.as_str()) {
+        (None, _) if !record => None,
+        (_, "synthetic") => {
+            let mut t = SyntheticTactile::new(world.clone(), 60.0);
+            t.stop_after = a.sim_tactile_stop_after;
+            Some(Box::new(t))
+        }
+        (_, s) if s.starts_with("replay:") => Some(Box::new(tacfilm::io::replay::ReplayTactile::open(std::path::Path::new(&s["replay:".len()..]))?)),
+        (_, s) if s.starts_with("digit:") || s.starts_with("v4l2:") => anyhow::bail!("{s}: DIGIT/V4L2 capture is not available in this build"),
+        (_, s) => anyhow::bail!("tactile source {s:?}: expected digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic"),
+    };
 
     let device = match a.device.as_str() {
         "cpu" => DeviceChoice::Cpu,
@@ -720,7 +731,7 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         prompt: a.prompt.clone(),
         checkpoint: ck_name,
         checkpoint_hash: hash,
-        robot: tacfilm::io::Robot::describe(&robot),
+        robot: robot.describe(),
         hz: a.hz,
         started_unix_ns: clock(),
         extra: [("device".to_string(), describe.clone()), ("action_space".to_string(), a.action_space.clone())].into_iter().collect(),
@@ -747,10 +758,10 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     let what = if record { "recording".to_string() } else { format!("running {}", cfg.fusion.name()) };
     eprintln!("{what} on {describe} at {} Hz for up to {} s; logging to {}", a.hz, a.max_seconds, a.log.display());
     let devices = control::Devices {
-        robot: &mut robot,
-        camera: &mut camera,
-        wrist: wrist.as_mut().map(|w| w as &mut dyn tacfilm::io::Camera),
-        tactile: tactile.as_mut().map(|t| t as &mut dyn tacfilm::io::TactileSensor),
+        robot: robot.as_mut(),
+        camera: camera.as_mut(),
+        wrist: wrist.as_deref_mut().map(|w| w as &mut dyn tacfilm::io::Camera),
+        tactile: tactile.as_deref_mut().map(|t| t as &mut dyn tacfilm::io::TactileSensor),
     };
     let clock_fn = clock.clone();
     let result = control::run_episode(
