@@ -685,7 +685,11 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
                 std::path::Path::new(&s["replay:".len()..]),
                 if wrist { "/camera/wrist" } else { "/camera/third_person" },
             )?),
-            s if s.starts_with("v4l2:") => anyhow::bail!("{s}: V4L2 capture is not available in this build"),
+            s if s.starts_with("v4l2:") => Box::new(tacfilm::io::v4l2::V4l2Camera::open(
+                std::path::Path::new(&s["v4l2:".len()..]),
+                &tacfilm::io::v4l2::V4l2Options::default(),
+                clock.clone(),
+            )?),
             s => anyhow::bail!("camera source {s:?}: expected v4l2:/dev/videoN, replay:FILE.mcap or synthetic"),
         })
     };
@@ -700,7 +704,9 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
             Some(Box::new(t))
         }
         (_, s) if s.starts_with("replay:") => Some(Box::new(tacfilm::io::replay::ReplayTactile::open(std::path::Path::new(&s["replay:".len()..]))?)),
-        (_, s) if s.starts_with("digit:") || s.starts_with("v4l2:") => anyhow::bail!("{s}: DIGIT/V4L2 capture is not available in this build"),
+        (_, s) if s.starts_with("digit:") || s.starts_with("v4l2:") => {
+            Some(Box::new(tacfilm::io::digit::Digit::open(s, &tacfilm::io::digit::DigitOptions::default(), clock.clone())?))
+        }
         (_, s) => anyhow::bail!("tactile source {s:?}: expected digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic"),
     };
 

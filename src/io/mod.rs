@@ -1,10 +1,12 @@
 //! The devices a policy step reads and commands, behind small traits so that the real
 //! drivers, replayed logs and synthetic sources are interchangeable.
 
+pub mod digit;
 pub mod franka;
 pub mod replay;
 pub mod sim;
 pub mod spacemouse;
+pub mod v4l2;
 
 use anyhow::Result;
 use image::RgbImage;
