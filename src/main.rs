@@ -208,6 +208,9 @@ struct RunArgs {
     /// (franka) Run the robot's automatic error recovery on connect.
     #[arg(long)]
     recover_errors: bool,
+    /// (franka) No gripper is attached (or it is not to be used).
+    #[arg(long)]
+    no_gripper: bool,
     /// Task and method names for `tacfilm eval`.
     #[arg(long, default_value = "task")]
     task: String,
@@ -390,6 +393,7 @@ fn run(cli: Cli) -> Result<i32> {
                 label: Some("n".into()),
                 teleop: "scripted".into(),
                 recover_errors: false,
+                no_gripper: false,
                 teleop_translation_gain: 0.01,
                 teleop_rotation_gain: 0.04,
                 sim_inject_force: None,
@@ -645,7 +649,7 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     let mut robot: Box<dyn tacfilm::io::Robot> = if a.robot == "sim" {
         Box::new(sim)
     } else if a.robot.starts_with("franka://") {
-        let opts = tacfilm::io::franka::FrankaOptions { recover_errors: a.recover_errors, ..Default::default() };
+        let opts = tacfilm::io::franka::FrankaOptions { recover_errors: a.recover_errors, gripper: !a.no_gripper, ..Default::default() };
         Box::new(tacfilm::io::franka::connect(&a.robot, &opts)?)
     } else {
         anyhow::bail!("--robot {:?}: expected franka://HOST or sim", a.robot);

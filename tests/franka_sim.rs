@@ -28,6 +28,9 @@ const READY: [f64; 7] = [
     std::f64::consts::FRAC_PI_4,
 ];
 
+/// One simulator serves one client: the tests that use it take turns.
+static SIM_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn ci() -> bool {
     std::env::var("CI").is_ok_and(|v| v == "true")
 }
@@ -152,6 +155,7 @@ const SETTLE_TIMEOUT: Duration = Duration::from_secs(8);
 
 #[test]
 fn franka_driver_against_the_fci_simulator() {
+    let _turn = SIM_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let t0 = Instant::now();
     let mut sim = match start_sim() {
         Ok(s) => s,
@@ -323,4 +327,101 @@ fn malformed_urls_are_refused() {
         let e = connect(url, &FrankaOptions::default()).err().expect(url);
         assert!(!e.to_string().contains('\n'));
     }
+}
+
+/// `tacfilm run` itself against the simulator: the policy loop over the real FCI protocol.
+#[test]
+fn tacfilm_run_drives_the_simulated_fr3() {
+    let _turn = SIM_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let _sim = match start_sim() {
+        Ok(s) => s,
+        Err(reason) => {
+            assert!(!ci(), "CI=true and the FCI simulator is unavailable: {reason}");
+            println!("SKIPPED: FCI simulator unavailable: {reason}");
+            return;
+        }
+    };
+    // Start from the ready pose (inside the default workspace box), then hand the robot over.
+    {
+        let mut robot = connect_sim();
+        robot.move_to_joints(READY, 0.3, Duration::from_secs(15)).expect("move to the ready pose");
+        robot.stop().unwrap();
+    }
+    let log = std::env::temp_dir().join(format!("tacfilm-franka-run-{}.mcap", std::process::id()));
+    let _ = std::fs::remove_file(&log);
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["run", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--robot", "franka://127.0.0.1", "--no-gripper"])
+        .args(["--camera", "synthetic", "--tactile", "synthetic", "--max-seconds", "3", "--log"])
+        .arg(&log)
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success(), "{text}");
+    let ep = tacfilm::log::read_episode(&log).unwrap();
+    assert!(ep.complete);
+    for topic in ["/camera/third_person", "/tactile", "/observation", "/joint_states", "/ee_pose", "/action", "/chunk", "/film", "/safety"] {
+        assert!(ep.topics.contains(topic), "missing {topic}");
+    }
+    assert!(ep.meta.unwrap().robot.contains("FCI v10"));
+    // The measured end-effector position follows each executed target: within 20 mm one step
+    // later (the simulator lags 1–4 mm at 10 Hz on an idle machine, up to ~10 mm under load),
+    // and within 8 mm on average.
+    let mut errs = Vec::new();
+    for (_, a) in ep.actions.iter().filter(|(_, a)| !a.held) {
+        if let Some((_, o)) = ep.observations.iter().find(|(_, o)| o.step == a.step + 1) {
+            errs.push(dist(&o.ee_pose, &a.target_pose));
+        }
+    }
+    assert!(errs.len() >= 10, "only {} executed steps", errs.len());
+    let worst = errs.iter().cloned().fold(0.0, f64::max);
+    let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+    eprintln!("tacfilm run on franka-sim: tracking error mean {:.2} mm, worst {:.2} mm over {} steps", mean * 1e3, worst * 1e3, errs.len());
+    assert!(worst < 0.020 && mean < 0.008, "tracking: mean {:.1} mm, worst {:.1} mm", mean * 1e3, worst * 1e3);
+}
+
+/// The simulator dies mid-episode: `tacfilm run` ends with a robot error (exit 3) and a
+/// readable log that records why.
+#[test]
+fn tacfilm_run_survives_the_simulator_dying() {
+    let _turn = SIM_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    let mut sim = match start_sim() {
+        Ok(s) => s,
+        Err(reason) => {
+            assert!(!ci(), "CI=true and the FCI simulator is unavailable: {reason}");
+            println!("SKIPPED: FCI simulator unavailable: {reason}");
+            return;
+        }
+    };
+    let Some(mut child) = sim.child.take() else {
+        println!("SKIPPED: the simulator was started outside this test; not killing it");
+        return;
+    };
+    {
+        let mut robot = connect_sim();
+        robot.move_to_joints(READY, 0.3, Duration::from_secs(15)).expect("move to the ready pose");
+        robot.stop().unwrap();
+    }
+    let log = std::env::temp_dir().join(format!("tacfilm-franka-kill-{}.mcap", std::process::id()));
+    let _ = std::fs::remove_file(&log);
+    let run = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["run", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--robot", "franka://127.0.0.1", "--no-gripper"])
+        .args(["--max-seconds", "20", "--log"])
+        .arg(&log)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    let _ = child.kill();
+    let _ = child.wait();
+    let t = Instant::now();
+    let out = run.wait_with_output().unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(t.elapsed() < Duration::from_secs(5), "the run took {:?} to notice", t.elapsed());
+    assert_eq!(out.status.code(), Some(3), "{text}");
+    assert!(text.contains("robot error"), "{text}");
+    let ep = tacfilm::log::read_episode(&log).unwrap();
+    assert!(ep.complete, "the log was not finished");
+    assert!(ep.safety.iter().any(|(_, e)| e.kind == "stop" && e.reason.contains("robot error")), "{:?}", ep.safety);
+    assert!(ep.observations.len() >= 10);
 }

@@ -82,6 +82,15 @@ impl SafetyGuard {
         let cur = pose_translation(&state.o_t_ee);
         let mut t = pose_translation(target);
         let mut why = Vec::new();
+        // The target into the workspace box first, then the step towards it limited, so that an
+        // arm that starts outside the box is brought in at the step limit, never in one jump.
+        for i in 0..3 {
+            let c = t[i].clamp(l.workspace_min[i], l.workspace_max[i]);
+            if c != t[i] {
+                why.push(format!("axis {} clamped to the workspace box", ["x", "y", "z"][i]));
+                t[i] = c;
+            }
+        }
         // Per-step translation, and speed at the control rate, whichever is tighter.
         let max_step = l.max_step_translation.min(l.max_speed / self.hz);
         let d: Vec<f64> = (0..3).map(|i| t[i] - cur[i]).collect();
@@ -92,13 +101,6 @@ impl SafetyGuard {
                 t[i] = cur[i] + d[i] * s;
             }
             why.push(format!("step {:.1} mm clamped to {:.1} mm", n * 1e3, max_step * 1e3));
-        }
-        for i in 0..3 {
-            let c = t[i].clamp(l.workspace_min[i], l.workspace_max[i]);
-            if c != t[i] {
-                why.push(format!("axis {} clamped to the workspace box", ["x", "y", "z"][i]));
-                t[i] = c;
-            }
         }
         let r_cur = pose_rotation(&state.o_t_ee);
         let mut r = pose_rotation(target);
@@ -165,6 +167,15 @@ mod tests {
         target[14] = -1.0;
         let Verdict::Execute { target: t, .. } = g.check(&state(), &target, 0.0) else { panic!() };
         assert!((t[14] - 0.05).abs() < 1e-12);
+    }
+
+    #[test]
+    fn an_arm_outside_the_box_is_brought_in_at_the_step_limit() {
+        let g = SafetyGuard::new(SafetyLimits::default(), 10.0);
+        let mut s = state();
+        s.o_t_ee[14] = 0.80; // above the box
+        let Verdict::Execute { target: t, .. } = g.check(&s, &s.o_t_ee.clone(), 0.0) else { panic!() };
+        assert!((t[14] - 0.79).abs() < 1e-9, "{}", t[14]);
     }
 
     #[test]
