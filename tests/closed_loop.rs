@@ -205,3 +205,24 @@ fn record_logs_a_teleoperated_demonstration_in_the_same_layout() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).trim().starts_with("error: /dev/hidraw-none: cannot open the SpaceMouse"), "{}", text(&out));
 }
+
+#[test]
+fn ctrl_c_stops_the_arm_and_finishes_the_log() {
+    let log = tmp("sigint.mcap");
+    let child = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["run", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--robot", "sim", "--max-seconds", "30", "--log"])
+        .arg(&log)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+    let ep = read_episode(&log).unwrap();
+    assert!(ep.complete);
+    assert!(ep.safety.iter().any(|(_, e)| e.kind == "stop" && e.reason.contains("Ctrl-C")), "{:?}", ep.safety);
+    assert!(ep.observations.len() < 100, "the run went on after Ctrl-C");
+}
