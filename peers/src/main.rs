@@ -30,15 +30,17 @@ fn main() {
         let flop = 2.0 * (m * k * n) as f64;
         let x = ours.upload(&rng.vec(m * k, 1.0), m, k).unwrap();
         let w = ours.upload_weight(&HostWeight::from_f32(DType::F32, n, k, &rng.vec(n * k, 0.05))).unwrap();
+        // Both sides read the whole result back: that is what forces burn's lazy graph to run
+        // the full product (reading a slice of it lets burn shrink the work).
         let t_ours = measure(1, reps, || {
-            let _y = ours.linear(&x, &w, None, Act::None).unwrap();
-            ours.sync().unwrap();
+            let y = ours.linear(&x, &w, None, Act::None).unwrap();
+            ours.download(&y).unwrap();
         });
         let a = Tensor::<2>::random([m, k], Distribution::Uniform(-1.0, 1.0), &device);
         let b = Tensor::<2>::random([k, n], Distribution::Uniform(-1.0, 1.0), &device);
         let t_peer = measure(1, reps, || {
-            // Reading one element back forces the work to finish, as sync() does for ours.
-            let _ = a.clone().matmul(b.clone()).slice([0..1, 0..1]).into_data();
+            let v: Vec<f32> = a.clone().matmul(b.clone()).into_data().to_vec().expect("f32 data");
+            std::hint::black_box(v);
         });
         rows.push(("linear f32".to_string(), format!("{m}x{k}x{n}"), flop, t_ours.median_ms, t_peer.median_ms));
     }
@@ -47,15 +49,16 @@ fn main() {
     let qkv = ours.upload(&rng.vec(l * 3 * d, 1.0), l, 3 * d).unwrap();
     let p = AttnParams::fused_qkv(heads, hd);
     let t_ours = measure(1, reps, || {
-        let _o = ours.attention(&qkv, &qkv, &qkv, &p).unwrap();
-        ours.sync().unwrap();
+        let o = ours.attention(&qkv, &qkv, &qkv, &p).unwrap();
+        ours.download(&o).unwrap();
     });
     let q = Tensor::<3>::random([heads, l, hd], Distribution::Uniform(-1.0, 1.0), &device);
     let scale = 1.0 / (hd as f32).sqrt();
     let t_peer = measure(1, reps, || {
         let s = q.clone().matmul(q.clone().swap_dims(1, 2)).mul_scalar(scale);
         let o = softmax(s, 2).matmul(q.clone());
-        let _ = o.slice([0..1, 0..1, 0..1]).into_data();
+        let v: Vec<f32> = o.into_data().to_vec().expect("f32 data");
+        std::hint::black_box(v);
     });
     rows.push(("attention".to_string(), format!("{l} tok x {heads} heads x {hd}"), 4.0 * (l * l * d) as f64, t_ours.median_ms, t_peer.median_ms));
 
