@@ -28,12 +28,19 @@ struct Row {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick");
-    let opts = GpuOptions { adapter: AdapterChoice::from_flag_or_env(None), ..Default::default() };
+    let opts = GpuOptions {
+        adapter: AdapterChoice::from_flag_or_env(None),
+        ..Default::default()
+    };
     let gpu = match GpuOps::new(&opts) {
         Ok(g) => g,
         Err(e) => {
             eprintln!("no GPU adapter: {e:#}");
-            std::process::exit(if std::env::var("CI").is_ok_and(|v| v == "true") { 1 } else { 0 });
+            std::process::exit(if std::env::var("CI").is_ok_and(|v| v == "true") {
+                1
+            } else {
+                0
+            });
         }
     };
     let real = args.iter().any(|a| a == "--real") || !gpu.is_software();
@@ -105,18 +112,33 @@ fn main() {
         info.name,
         info.backend,
         info.driver_info,
-        if real { "full model shapes" } else { "scaled down (K, N / 4; 8 heads) for the software adapter" }
+        if real {
+            "full model shapes"
+        } else {
+            "scaled down (K, N / 4; 8 heads) for the software adapter"
+        }
     );
-    println!("| op | weights | GPU ms | GPU GFLOP/s | GPU GB/s | faer ms | faer GFLOP/s | GPU/faer |");
+    println!(
+        "| op | weights | GPU ms | GPU GFLOP/s | GPU GB/s | faer ms | faer GFLOP/s | GPU/faer |"
+    );
     println!("|---|---|---:|---:|---:|---:|---:|---:|");
     let mut json = Vec::new();
     for r in &rows {
         let gf = r.flop / (r.gpu.median_ms * 1e6);
         let gb = r.bytes / (r.gpu.median_ms * 1e6);
-        let (cms, cgf) = r.cpu.map_or((f64::NAN, f64::NAN), |c| (c.median_ms, r.flop / (c.median_ms * 1e6)));
+        let (cms, cgf) = r.cpu.map_or((f64::NAN, f64::NAN), |c| {
+            (c.median_ms, r.flop / (c.median_ms * 1e6))
+        });
         println!(
             "| {} | {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2}x |",
-            r.name, r.dtype, r.gpu.median_ms, gf, gb, cms, cgf, gf / cgf
+            r.name,
+            r.dtype,
+            r.gpu.median_ms,
+            gf,
+            gb,
+            cms,
+            cgf,
+            gf / cgf
         );
         json.push(serde_json::json!({
             "op": r.name, "dtype": r.dtype, "flop": r.flop, "bytes": r.bytes,
@@ -124,7 +146,11 @@ fn main() {
         }));
     }
     let s = gpu.stats();
-    println!("GPU memory: weights {:.1} MiB, activation pool peak {:.1} MiB", s.weight_bytes as f64 / 1048576.0, s.pool_peak_bytes as f64 / 1048576.0);
+    println!(
+        "GPU memory: weights {:.1} MiB, activation pool peak {:.1} MiB",
+        s.weight_bytes as f64 / 1048576.0,
+        s.pool_peak_bytes as f64 / 1048576.0
+    );
     if let Ok(path) = std::env::var("TACFILM_BENCH_JSON") {
         let doc = serde_json::json!({ "adapter": gpu.report(), "real_shapes": real, "rows": json });
         std::fs::write(&path, serde_json::to_string_pretty(&doc).unwrap()).unwrap();

@@ -2,7 +2,9 @@
 //! total, with the work it does (FLOPs, sequence length, parameters the fusion adds), memory
 //! and per-kernel GPU time; the same configs on the faer CPU path beside it.
 
-use crate::checkpoint::config::{film_preset, ConcatTokens, FilmPlacement, Fusion, PolicyConfig, VitConfig};
+use crate::checkpoint::config::{
+    film_preset, ConcatTokens, FilmPlacement, Fusion, PolicyConfig, VitConfig,
+};
 use crate::checkpoint::WeightStore;
 use crate::cpu::CpuOps;
 use crate::dtype::DType;
@@ -19,11 +21,40 @@ use std::time::Instant;
 /// decoder, Sparsh-small.
 pub fn small_config() -> PolicyConfig {
     let mut c = PolicyConfig::tiny_tacfilm();
-    let dino = VitConfig { embed_dim: 384, depth: 12, num_heads: 6, mlp_hidden: 1536, img_size: 224, ..c.towers[0].clone() };
-    let siglip = VitConfig { embed_dim: 384, depth: 12, num_heads: 6, mlp_hidden: 1536, img_size: 224, ..c.towers[1].clone() };
+    let dino = VitConfig {
+        embed_dim: 384,
+        depth: 12,
+        num_heads: 6,
+        mlp_hidden: 1536,
+        img_size: 224,
+        ..c.towers[0].clone()
+    };
+    let siglip = VitConfig {
+        embed_dim: 384,
+        depth: 12,
+        num_heads: 6,
+        mlp_hidden: 1536,
+        img_size: 224,
+        ..c.towers[1].clone()
+    };
     c.towers = vec![dino, siglip];
-    c.llm = crate::checkpoint::config::LlamaConfig { hidden: 1024, layers: 8, heads: 16, kv_heads: 16, intermediate: 2816, vocab: 32064, ..c.llm };
-    c.tactile = Some(VitConfig { embed_dim: 384, depth: 12, num_heads: 6, mlp_hidden: 1536, img_size: 224, ..c.tactile.clone().unwrap() });
+    c.llm = crate::checkpoint::config::LlamaConfig {
+        hidden: 1024,
+        layers: 8,
+        heads: 16,
+        kv_heads: 16,
+        intermediate: 2816,
+        vocab: 32064,
+        ..c.llm
+    };
+    c.tactile = Some(VitConfig {
+        embed_dim: 384,
+        depth: 12,
+        num_heads: 6,
+        mlp_hidden: 1536,
+        img_size: 224,
+        ..c.tactile.clone().unwrap()
+    });
     c.num_images = 2;
     c
 }
@@ -39,18 +70,51 @@ pub fn config(name: &str) -> Result<PolicyConfig> {
 /// The fusion modes the paper compares, on a base config.
 pub fn modes(base: &PolicyConfig) -> Result<Vec<(String, PolicyConfig)>> {
     let mut out = Vec::new();
-    let with = |f: Fusion| PolicyConfig { fusion: f, ..base.clone() };
+    let with = |f: Fusion| PolicyConfig {
+        fusion: f,
+        ..base.clone()
+    };
     out.push(("none".to_string(), with(Fusion::None)));
     for preset in ["all", "early", "middle", "late"] {
-        let blocks = base.towers.iter().map(|t| film_preset(preset, t.depth)).collect::<Result<Vec<_>>>()?;
-        out.push((format!("film_{preset}"), with(Fusion::Film { placement: FilmPlacement::PreAttn, hidden_dim: 0, blocks })));
+        let blocks = base
+            .towers
+            .iter()
+            .map(|t| film_preset(preset, t.depth))
+            .collect::<Result<Vec<_>>>()?;
+        out.push((
+            format!("film_{preset}"),
+            with(Fusion::Film {
+                placement: FilmPlacement::PreAttn,
+                hidden_dim: 0,
+                blocks,
+            }),
+        ));
     }
     let d = base.llm.hidden;
-    out.push(("concat_pooled".into(), with(Fusion::Concat { tokens: ConcatTokens::Pooled, hidden_dim: d })));
-    out.push(("concat_patches".into(), with(Fusion::Concat { tokens: ConcatTokens::Patches, hidden_dim: d })));
+    out.push((
+        "concat_pooled".into(),
+        with(Fusion::Concat {
+            tokens: ConcatTokens::Pooled,
+            hidden_dim: d,
+        }),
+    ));
+    out.push((
+        "concat_patches".into(),
+        with(Fusion::Concat {
+            tokens: ConcatTokens::Patches,
+            hidden_dim: d,
+        }),
+    ));
     let dv: usize = base.towers.iter().map(|t| t.embed_dim).sum();
     let heads = (1..=dv).find(|h| dv % h == 0 && dv / h <= 128).unwrap_or(1);
-    out.push(("cross_attn".into(), with(Fusion::CrossAttn { num_blocks: 6, num_heads: heads, mlp_ratio: 4.0 })));
+    out.push((
+        "cross_attn".into(),
+        with(Fusion::CrossAttn {
+            num_blocks: 6,
+            num_heads: heads,
+            mlp_ratio: 4.0,
+        }),
+    ));
     Ok(out)
 }
 
@@ -58,13 +122,24 @@ pub fn modes(base: &PolicyConfig) -> Result<Vec<(String, PolicyConfig)>> {
 pub fn random_inputs(cfg: &PolicyConfig) -> StepInputs {
     let size = cfg.towers[0].img_size;
     let mut rng = crate::rng::SplitMix64::new(3);
-    let images = (0..cfg.num_images).map(|_| (0..size * size * 3).map(|_| rng.below(256) as u8).collect()).collect();
-    let tactile = cfg.tactile.as_ref().map(|t| (0..t.in_chans * t.img_size * t.img_size).map(|_| (rng.uniform() + 1.0) / 2.0).collect());
+    let images = (0..cfg.num_images)
+        .map(|_| (0..size * size * 3).map(|_| rng.below(256) as u8).collect())
+        .collect();
+    let tactile = cfg.tactile.as_ref().map(|t| {
+        (0..t.in_chans * t.img_size * t.img_size)
+            .map(|_| (rng.uniform() + 1.0) / 2.0)
+            .collect()
+    });
     // A typical OFT prompt is about 20 tokens.
     let mut prompt_ids = vec![1u32];
     prompt_ids.extend((0..18).map(|i| 3 + i * 7 % (cfg.llm.vocab as u32 - 3)));
     prompt_ids.push(29871 % cfg.llm.vocab as u32);
-    StepInputs { images, tactile, proprio: Some(vec![0.0; cfg.proprio_dim]), prompt_ids }
+    StepInputs {
+        images,
+        tactile,
+        proprio: Some(vec![0.0; cfg.proprio_dim]),
+        prompt_ids,
+    }
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -114,7 +189,10 @@ fn count(cfg: &PolicyConfig, inputs: &StepInputs) -> Result<(f64, u64, usize)> {
     ops.take_flops();
     ops.params.set(0);
     p.step(&ops, inputs)?;
-    let seq = p.num_patches(inputs.images.len()) + inputs.prompt_ids.len() + cfg.chunk * cfg.action_dim + 1;
+    let seq = p.num_patches(inputs.images.len())
+        + inputs.prompt_ids.len()
+        + cfg.chunk * cfg.action_dim
+        + 1;
     Ok((ops.take_flops(), params, seq))
 }
 
@@ -136,19 +214,39 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
     let base = config(&opts.config)?;
     let inputs = random_inputs(&base);
     let gpu = match &opts.gpu {
-        Some(g) => Some(GpuOps::new(&GpuOptions { profile: true, ..g.clone() })?),
+        Some(g) => Some(GpuOps::new(&GpuOptions {
+            profile: true,
+            ..g.clone()
+        })?),
         None => None,
     };
     let mut out = Vec::new();
-    let (_, vision_only_params, _) = count(&PolicyConfig { fusion: Fusion::None, tactile: None, ..base.clone() }, &inputs)?;
+    let (_, vision_only_params, _) = count(
+        &PolicyConfig {
+            fusion: Fusion::None,
+            tactile: None,
+            ..base.clone()
+        },
+        &inputs,
+    )?;
     let mut none_ms = None;
     for (name, cfg) in modes(&base)? {
-        if opts.only.as_ref().is_some_and(|o| !name.contains(o.as_str())) {
+        if opts
+            .only
+            .as_ref()
+            .is_some_and(|o| !name.contains(o.as_str()))
+        {
             continue;
         }
         progress(&name);
         let (flops, params, seq) = count(&cfg, &inputs)?;
-        let (_, no_fusion_params, _) = count(&PolicyConfig { fusion: Fusion::None, ..cfg.clone() }, &inputs)?;
+        let (_, no_fusion_params, _) = count(
+            &PolicyConfig {
+                fusion: Fusion::None,
+                ..cfg.clone()
+            },
+            &inputs,
+        )?;
         let store = WeightStore::random(7, DType::BF16);
         let mut r = ModeResult {
             mode: name.clone(),
@@ -180,7 +278,10 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
             p.step_staged(g, &inputs, false, &mut |s| {
                 g.sync()?;
                 let now = Instant::now();
-                stages.push(StageTime { stage: s.to_string(), ms: (now - last).as_secs_f64() * 1e3 });
+                stages.push(StageTime {
+                    stage: s.to_string(),
+                    ms: (now - last).as_secs_f64() * 1e3,
+                });
                 last = now;
                 Ok(())
             })?;
@@ -203,23 +304,34 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
         }
         out.push(r);
     }
-    Ok(BenchReport { config: opts.config.clone(), adapter: gpu.as_ref().map(|g| g.report()), modes: out })
+    Ok(BenchReport {
+        config: opts.config.clone(),
+        adapter: gpu.as_ref().map(|g| g.report()),
+        modes: out,
+    })
 }
 
 /// The markdown table `tacfilm bench` prints and RESULTS.md keeps.
 pub fn markdown(r: &BenchReport) -> String {
     let mut s = String::new();
     if let Some(a) = &r.adapter {
-        s.push_str(&format!("config `{}` on {} ({}, {})\n\n", r.config, a.name, a.backend, a.driver_info));
+        s.push_str(&format!(
+            "config `{}` on {} ({}, {})\n\n",
+            r.config, a.name, a.backend, a.driver_info
+        ));
     }
-    s.push_str("| mode | LLM tokens | GFLOP | params added | GPU median ms | GPU p99 ms | vs none | actions/s | peak GPU MiB | faer ms | faer/GPU |\n");
+    s.push_str("| mode | LLM tokens | GFLOP | params added | GPU median ms | GPU p99 ms | vs none | actions/s | peak GPU MiB | faer ms | faer ms / GPU ms |\n");
     s.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     for m in &r.modes {
         let g = m.gpu.map_or("–".into(), |t| format!("{:.1}", t.median_ms));
         let p99 = m.gpu.map_or("–".into(), |t| format!("{:.1}", t.p99_ms));
-        let ov = m.gpu_overhead_vs_none_pct.map_or("–".into(), |v| format!("{v:+.1}%"));
+        let ov = m
+            .gpu_overhead_vs_none_pct
+            .map_or("–".into(), |v| format!("{v:+.1}%"));
         let aps = m.actions_per_s.map_or("–".into(), |v| format!("{v:.1}"));
-        let mem = m.peak_device_bytes.map_or("–".into(), |b| format!("{:.0}", b as f64 / 1048576.0));
+        let mem = m
+            .peak_device_bytes
+            .map_or("–".into(), |b| format!("{:.0}", b as f64 / 1048576.0));
         let c = m.cpu.map_or("–".into(), |t| format!("{:.1}", t.median_ms));
         let ratio = match (m.cpu, m.gpu) {
             (Some(c), Some(g)) => format!("{:.2}×", c.median_ms / g.median_ms),

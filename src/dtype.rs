@@ -57,7 +57,9 @@ impl DType {
             use rayon::prelude::*;
             let es = self.size_bytes();
             let mut out = vec![0u8; values.len() * es];
-            out.par_chunks_mut(PAR * es).zip(values.par_chunks(PAR)).for_each(|(o, v)| o.copy_from_slice(&self.encode(v)));
+            out.par_chunks_mut(PAR * es)
+                .zip(values.par_chunks(PAR))
+                .for_each(|(o, v)| o.copy_from_slice(&self.encode(v)));
             return out;
         }
         match self {
@@ -76,7 +78,11 @@ impl DType {
     /// Decode little-endian bytes of this dtype into f32 (exact: every f16/bf16 is an f32).
     pub fn decode_into(self, bytes: &[u8], out: &mut [f32]) {
         let n = out.len();
-        assert_eq!(bytes.len(), n * self.size_bytes(), "decode: byte length mismatch");
+        assert_eq!(
+            bytes.len(),
+            n * self.size_bytes(),
+            "decode: byte length mismatch"
+        );
         match self {
             DType::F32 => {
                 for (o, c) in out.iter_mut().zip(bytes.chunks_exact(4)) {

@@ -41,14 +41,22 @@ impl Ops for CountOps {
         *t
     }
     fn upload_weight(&self, w: &HostWeight<'_>) -> Result<T> {
-        self.params.set(self.params.get() + (w.rows * w.cols) as u64);
+        self.params
+            .set(self.params.get() + (w.rows * w.cols) as u64);
         Ok((w.rows, w.cols))
     }
     fn weight_shape(&self, w: &T) -> (usize, usize) {
         *w
     }
     fn linear(&self, x: &T, w: &T, _b: Option<&T>, _a: Act) -> Result<T> {
-        ensure!(x.1 == w.1, "linear: x [{}, {}] vs W [{}, {}]", x.0, x.1, w.0, w.1);
+        ensure!(
+            x.1 == w.1,
+            "linear: x [{}, {}] vs W [{}, {}]",
+            x.0,
+            x.1,
+            w.0,
+            w.1
+        );
         self.add(2.0 * (x.0 * x.1 * w.0) as f64);
         Ok((x.0, w.0))
     }

@@ -14,6 +14,7 @@ pub mod dtype;
 pub mod flops;
 pub mod gpu;
 pub mod io;
+pub mod log;
 pub mod model;
 pub mod offline;
 pub mod ops;
@@ -22,7 +23,6 @@ pub mod preprocess;
 pub mod rng;
 pub mod runtime;
 pub mod timing;
-pub mod log;
 
 pub use dtype::DType;
 pub use ops::{Act, AttnParams, HostWeight, Ops, RopeParams};

@@ -2,18 +2,22 @@
 
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
-use tacfilm::gpu::device::{self, AdapterChoice};
-use tacfilm::gpu::{GpuOps, GpuOptions};
 use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
+use tacfilm::gpu::device::{self, AdapterChoice};
+use tacfilm::gpu::{GpuOps, GpuOptions};
 use tacfilm::model::StepInputs;
 use tacfilm::parity;
 use tacfilm::preprocess;
 use tacfilm::runtime::{load_and_step, Checkpoint};
 
 #[derive(Parser)]
-#[command(name = "tacfilm", version, about = "Tactile-conditioned VLA policies on any GPU")]
+#[command(
+    name = "tacfilm",
+    version,
+    about = "Tactile-conditioned VLA policies on any GPU"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -299,20 +303,46 @@ fn main() {
 fn run(cli: Cli) -> Result<i32> {
     match cli.command {
         Command::Info { json, backend } => info(json, backend.as_deref()),
-        Command::Parity { device, json, real_shapes, op } => parity_cmd(&device, json, real_shapes, op),
-        Command::Inspect { ckpt, json, platform } => inspect(&ckpt, json, platform),
+        Command::Parity {
+            device,
+            json,
+            real_shapes,
+            op,
+        } => parity_cmd(&device, json, real_shapes, op),
+        Command::Inspect {
+            ckpt,
+            json,
+            platform,
+        } => inspect(&ckpt, json, platform),
         Command::Infer(args) => infer(&args),
         Command::Run(args) => run_loop(&args, false),
         Command::Record(args) => run_loop(&args, true),
-        Command::Replay { ckpt, random_weights, episode, perturb, device, gpu, json } => {
+        Command::Replay {
+            ckpt,
+            random_weights,
+            episode,
+            perturb,
+            device,
+            gpu,
+            json,
+        } => {
             let perturb = match &perturb {
                 Some(p) => tacfilm::offline::Perturbation::parse(p)?,
                 None => tacfilm::offline::Perturbation::None,
             };
-            let ck = open_checkpoint(ckpt.as_ref(), random_weights.as_deref(), &ConfigOverrides::default())?;
+            let ck = open_checkpoint(
+                ckpt.as_ref(),
+                random_weights.as_deref(),
+                &ConfigOverrides::default(),
+            )?;
             let r = match device.as_str() {
                 "cpu" => tacfilm::offline::replay(&CpuOps::new(), &ck, &episode, perturb)?,
-                "gpu" => tacfilm::offline::replay(&GpuOps::new(&gpu.options()?)?, &ck, &episode, perturb)?,
+                "gpu" => tacfilm::offline::replay(
+                    &GpuOps::new(&gpu.options()?)?,
+                    &ck,
+                    &episode,
+                    perturb,
+                )?,
                 other => anyhow::bail!("--device {other:?}: expected gpu or cpu"),
             };
             if json {
@@ -321,12 +351,24 @@ fn run(cli: Cli) -> Result<i32> {
                 for s in &r.steps {
                     println!("step {:>4}  L1 {:.5}", s.step, s.l1);
                 }
-                println!("{} chunks, {} steps, mean L1 {:.5} ({:?})", r.chunks, r.steps.len(), r.mean_l1, r.perturbation);
+                println!(
+                    "{} chunks, {} steps, mean L1 {:.5} ({:?})",
+                    r.chunks,
+                    r.steps.len(),
+                    r.mean_l1,
+                    r.perturbation
+                );
             }
             Ok(0)
         }
         Command::Eval { logs, json, plot } => tacfilm::log::eval_cli(&logs, json, plot.as_deref()),
-        Command::Label { log, success, direct, fail, note } => {
+        Command::Label {
+            log,
+            success,
+            direct,
+            fail,
+            note,
+        } => {
             let kind = match (success, direct, fail) {
                 (true, _, _) => tacfilm::log::LabelKind::Success,
                 (_, true, _) => tacfilm::log::LabelKind::Direct,
@@ -335,7 +377,16 @@ fn run(cli: Cli) -> Result<i32> {
             };
             tacfilm::log::label_cli(&log, kind, note.as_deref())
         }
-        Command::Bench { config, device, json, quick, no_cpu, mode, reps, markdown } => {
+        Command::Bench {
+            config,
+            device,
+            json,
+            quick,
+            no_cpu,
+            mode,
+            reps,
+            markdown,
+        } => {
             let opts = tacfilm::bench::BenchOptions {
                 config,
                 gpu: Some(device.options()?),
@@ -356,16 +407,28 @@ fn run(cli: Cli) -> Result<i32> {
             } else {
                 print!("{}", tacfilm::bench::markdown(&report));
                 for m in &report.modes {
-                    let stages: Vec<String> = m.gpu_stages.iter().map(|s| format!("{} {:.1}", s.stage, s.ms)).collect();
+                    let stages: Vec<String> = m
+                        .gpu_stages
+                        .iter()
+                        .map(|s| format!("{} {:.1}", s.stage, s.ms))
+                        .collect();
                     println!("\n{}: stages (ms, synced) {}", m.mode, stages.join(", "));
                     for k in m.kernels.iter().take(6) {
-                        println!("  {:<14} {:>4} calls {:>9.2} ms", k.name, k.calls, k.total_ms);
+                        println!(
+                            "  {:<14} {:>4} calls {:>9.2} ms",
+                            k.name, k.calls, k.total_ms
+                        );
                     }
                 }
             }
             Ok(0)
         }
-        Command::Demo { seconds, log, device, gpu } => {
+        Command::Demo {
+            seconds,
+            log,
+            device,
+            gpu,
+        } => {
             // The demo's log is its own output: a rerun replaces it (`run` never overwrites).
             if log.exists() {
                 std::fs::remove_file(&log)?;
@@ -407,9 +470,15 @@ fn run(cli: Cli) -> Result<i32> {
 
 fn info(json: bool, backend: Option<&str>) -> Result<i32> {
     let backends = device::backends_from_flag_or_env(backend)?;
-    let reports: Vec<_> = device::enumerate(backends).iter().map(device::report).collect();
+    let reports: Vec<_> = device::enumerate(backends)
+        .iter()
+        .map(device::report)
+        .collect();
     if json {
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "adapters": reports }))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({ "adapters": reports }))?
+        );
         return Ok(0);
     }
     if reports.is_empty() {
@@ -417,9 +486,22 @@ fn info(json: bool, backend: Option<&str>) -> Result<i32> {
         return Ok(1);
     }
     for r in &reports {
-        println!("{} [{}] {}{}", r.name, r.backend, r.device_type, if r.software { " (software)" } else { "" });
+        println!(
+            "{} [{}] {}{}",
+            r.name,
+            r.backend,
+            r.device_type,
+            if r.software { " (software)" } else { "" }
+        );
         println!("  driver: {} {}", r.driver, r.driver_info);
-        println!("  features: {}", if r.features.is_empty() { "none".into() } else { r.features.join(", ") });
+        println!(
+            "  features: {}",
+            if r.features.is_empty() {
+                "none".into()
+            } else {
+                r.features.join(", ")
+            }
+        );
         let l = &r.limits;
         println!(
             "  limits: storage binding {} MiB, buffer {} MiB, {} storage buffers/stage, workgroup storage {} KiB, {} invocations",
@@ -430,14 +512,25 @@ fn info(json: bool, backend: Option<&str>) -> Result<i32> {
             l.max_compute_invocations_per_workgroup
         );
         if r.subgroup_max_size > 0 {
-            println!("  subgroup size: {}..{}", r.subgroup_min_size, r.subgroup_max_size);
+            println!(
+                "  subgroup size: {}..{}",
+                r.subgroup_min_size, r.subgroup_max_size
+            );
         }
     }
     Ok(0)
 }
 
-fn parity_cmd(device: &DeviceArgs, json: bool, real_shapes: bool, op: Option<String>) -> Result<i32> {
-    let opts = GpuOptions { guard: true, ..device.options()? };
+fn parity_cmd(
+    device: &DeviceArgs,
+    json: bool,
+    real_shapes: bool,
+    op: Option<String>,
+) -> Result<i32> {
+    let opts = GpuOptions {
+        guard: true,
+        ..device.options()?
+    };
     let gpu = GpuOps::new(&opts)?;
     let real = real_shapes || !gpu.is_software();
     let mut cases = parity::cases(real);
@@ -446,7 +539,13 @@ fn parity_cmd(device: &DeviceArgs, json: bool, real_shapes: bool, op: Option<Str
     }
     if !json {
         let i = gpu.info();
-        println!("parity on {} ({:?}), {} cases{}", i.name, i.backend, cases.len(), if real { ", real model shapes" } else { "" });
+        println!(
+            "parity on {} ({:?}), {} cases{}",
+            i.name,
+            i.backend,
+            cases.len(),
+            if real { ", real model shapes" } else { "" }
+        );
     }
     let report = parity::run(&gpu, &cases, |r| {
         if !json {
@@ -472,7 +571,11 @@ fn parity_cmd(device: &DeviceArgs, json: bool, real_shapes: bool, op: Option<Str
     Ok(if report.passed { 0 } else { 1 })
 }
 
-fn open_checkpoint(ckpt: Option<&PathBuf>, random: Option<&str>, ov: &ConfigOverrides) -> Result<Checkpoint> {
+fn open_checkpoint(
+    ckpt: Option<&PathBuf>,
+    random: Option<&str>,
+    ov: &ConfigOverrides,
+) -> Result<Checkpoint> {
     match (ckpt, random) {
         (_, Some(name)) => Checkpoint::random(name, 0x7AC),
         (Some(dir), None) => Checkpoint::open(dir, ov),
@@ -481,7 +584,13 @@ fn open_checkpoint(ckpt: Option<&PathBuf>, random: Option<&str>, ov: &ConfigOver
 }
 
 fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i32> {
-    let ck = Checkpoint::open(ckpt, &ConfigOverrides { platform, unnorm_key: None })?;
+    let ck = Checkpoint::open(
+        ckpt,
+        &ConfigOverrides {
+            platform,
+            unnorm_key: None,
+        },
+    )?;
     let c = &ck.cfg;
     let parts = [
         ("featurizer", "vision_backbone.featurizer."),
@@ -531,23 +640,63 @@ fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i32> 
     } else {
         println!("{}", ckpt.display());
         for (i, t) in c.towers.iter().enumerate() {
-            println!("  tower {i}: ViT d={} depth={} heads={} mlp={} patch={} img={} prefix={}", t.embed_dim, t.depth, t.num_heads, t.mlp_hidden, t.patch_size, t.img_size, t.num_prefix());
+            println!(
+                "  tower {i}: ViT d={} depth={} heads={} mlp={} patch={} img={} prefix={}",
+                t.embed_dim,
+                t.depth,
+                t.num_heads,
+                t.mlp_hidden,
+                t.patch_size,
+                t.img_size,
+                t.num_prefix()
+            );
         }
-        println!("  llm: d={} layers={} heads={}/{} ffn={} vocab={}", c.llm.hidden, c.llm.layers, c.llm.heads, c.llm.kv_heads, c.llm.intermediate, c.llm.vocab);
+        println!(
+            "  llm: d={} layers={} heads={}/{} ffn={} vocab={}",
+            c.llm.hidden,
+            c.llm.layers,
+            c.llm.heads,
+            c.llm.kv_heads,
+            c.llm.intermediate,
+            c.llm.vocab
+        );
         if let Some(t) = &c.tactile {
-            println!("  tactile: sparsh d={} depth={} heads={} patch={}", t.embed_dim, t.depth, t.num_heads, t.patch_size);
+            println!(
+                "  tactile: sparsh d={} depth={} heads={} patch={}",
+                t.embed_dim, t.depth, t.num_heads, t.patch_size
+            );
         }
-        println!("  fusion: {}  {}", c.fusion.name(), if film_blocks.is_null() { String::new() } else { format!("blocks {film_blocks}") });
-        println!("  actions: chunk {} × {} dims, proprio {}, images {}", c.chunk, c.action_dim, c.proprio_dim, c.num_images);
+        println!(
+            "  fusion: {}  {}",
+            c.fusion.name(),
+            if film_blocks.is_null() {
+                String::new()
+            } else {
+                format!("blocks {film_blocks}")
+            }
+        );
+        println!(
+            "  actions: chunk {} × {} dims, proprio {}, images {}",
+            c.chunk, c.action_dim, c.proprio_dim, c.num_images
+        );
         for comp in &comps {
-            println!("  {:<26} {:>14} params {:>10.1} MiB {}", comp["component"].as_str().unwrap(), comp["params"], comp["bytes"].as_u64().unwrap() as f64 / 1048576.0, comp["dtypes"]);
+            println!(
+                "  {:<26} {:>14} params {:>10.1} MiB {}",
+                comp["component"].as_str().unwrap(),
+                comp["params"],
+                comp["bytes"].as_u64().unwrap() as f64 / 1048576.0,
+                comp["dtypes"]
+            );
         }
     }
     Ok(0)
 }
 
 fn infer(a: &InferArgs) -> Result<i32> {
-    let ov = ConfigOverrides { platform: a.platform.clone(), unnorm_key: a.unnorm_key.clone() };
+    let ov = ConfigOverrides {
+        platform: a.platform.clone(),
+        unnorm_key: a.unnorm_key.clone(),
+    };
     let mut ck = open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)?;
     ck.merge_lora = a.merge_lora;
     let cfg = &ck.cfg;
@@ -556,24 +705,48 @@ fn infer(a: &InferArgs) -> Result<i32> {
     // Images: as given; random-weight runs may omit them (mid-grey stand-ins of the right size).
     let mut images = Vec::new();
     for p in &a.images {
-        images.push(preprocess::camera_image(&preprocess::load_rgb(p)?, size, a.center_crop)?);
+        images.push(preprocess::camera_image(
+            &preprocess::load_rgb(p)?,
+            size,
+            a.center_crop,
+        )?);
     }
     if images.is_empty() && random {
         images = vec![vec![128u8; size * size * 3]; cfg.num_images];
     }
     let tactile = match (&cfg.tactile, &a.tactile, &a.tactile_prev) {
         (Some(t), Some(cur), Some(prev)) => {
-            let bg = a.tactile_bg.as_ref().map(|p| preprocess::load_rgb(p)).transpose()?;
-            Some(preprocess::tactile_input(&preprocess::load_rgb(cur)?, &preprocess::load_rgb(prev)?, bg.as_ref(), t.img_size)?)
+            let bg = a
+                .tactile_bg
+                .as_ref()
+                .map(|p| preprocess::load_rgb(p))
+                .transpose()?;
+            Some(preprocess::tactile_input(
+                &preprocess::load_rgb(cur)?,
+                &preprocess::load_rgb(prev)?,
+                bg.as_ref(),
+                t.img_size,
+            )?)
         }
         (Some(t), None, None) if random => Some(vec![0.5; t.in_chans * t.img_size * t.img_size]),
         (Some(_), _, _) if cfg.fusion != tacfilm::checkpoint::config::Fusion::None => {
-            anyhow::bail!("this policy uses touch ({}): give --tactile and --tactile-prev", cfg.fusion.name())
+            anyhow::bail!(
+                "this policy uses touch ({}): give --tactile and --tactile-prev",
+                cfg.fusion.name()
+            )
         }
         _ => None,
     };
-    let proprio = a.proprio.clone().or_else(|| (random && cfg.proprio_dim > 0).then(|| vec![0.0; cfg.proprio_dim]));
-    let inputs = StepInputs { images, tactile, proprio, prompt_ids: ck.prompt_ids(&a.prompt)? };
+    let proprio = a
+        .proprio
+        .clone()
+        .or_else(|| (random && cfg.proprio_dim > 0).then(|| vec![0.0; cfg.proprio_dim]));
+    let inputs = StepInputs {
+        images,
+        tactile,
+        proprio,
+        prompt_ids: ck.prompt_ids(&a.prompt)?,
+    };
     let (chunk, timing, device) = match a.device.as_str() {
         "cpu" => {
             let ops = CpuOps::new();
@@ -584,7 +757,11 @@ fn infer(a: &InferArgs) -> Result<i32> {
             let ops = GpuOps::new(&a.gpu.options()?)?;
             let (c, t) = load_and_step(&ops, &ck, &inputs)?;
             let s = ops.stats();
-            eprintln!("gpu memory: weights {:.1} MiB, activations peak {:.1} MiB", s.weight_bytes as f64 / 1048576.0, s.pool_peak_bytes as f64 / 1048576.0);
+            eprintln!(
+                "gpu memory: weights {:.1} MiB, activations peak {:.1} MiB",
+                s.weight_bytes as f64 / 1048576.0,
+                s.pool_peak_bytes as f64 / 1048576.0
+            );
             (c, t, tacfilm::ops::Ops::describe(&ops))
         }
         other => anyhow::bail!("--device {other:?}: expected gpu or cpu"),
@@ -599,9 +776,21 @@ fn infer(a: &InferArgs) -> Result<i32> {
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
-        println!("{device}, fusion {}: load {:.0} ms, first step {:.1} ms, step {:.1} ms", cfg.fusion.name(), timing.load_ms, timing.first_step_ms, timing.step_ms);
+        println!(
+            "{device}, fusion {}: load {:.0} ms, first step {:.1} ms, step {:.1} ms",
+            cfg.fusion.name(),
+            timing.load_ms,
+            timing.first_step_ms,
+            timing.step_ms
+        );
         for (i, row) in chunk.actions.iter().enumerate() {
-            println!("  action {i}: {}", row.iter().map(|v| format!("{v:+.4}")).collect::<Vec<_>>().join(" "));
+            println!(
+                "  action {i}: {}",
+                row.iter()
+                    .map(|v| format!("{v:+.4}"))
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
         }
     }
     Ok(0)
@@ -629,19 +818,31 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     if let Some(s) = a.stale_ms {
         limits.stale_ms = s;
     }
-    anyhow::ensure!(a.hz > 0.0 && a.hz <= 100.0, "--hz {} outside (0, 100]", a.hz);
+    anyhow::ensure!(
+        a.hz > 0.0 && a.hz <= 100.0,
+        "--hz {} outside (0, 100]",
+        a.hz
+    );
 
     // Devices first: an unreachable robot or a missing sensor fails before the model loads.
     // One clock for devices and the log: UNIX time in ns (so Foxglove shows wall-clock times),
     // advanced by the monotonic clock (so steps are never reordered by a clock adjustment).
     let start = std::time::Instant::now();
-    let unix0 = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
-    let clock: Arc<dyn Fn() -> u64 + Send + Sync> = Arc::new(move || unix0 + start.elapsed().as_nanos() as u64);
+    let unix0 = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let clock: Arc<dyn Fn() -> u64 + Send + Sync> =
+        Arc::new(move || unix0 + start.elapsed().as_nanos() as u64);
     // The robot: the built-in sim or a Franka over FCI (connects now: an unreachable host
     // fails before anything else starts).
-    let mut sim_cfg = SimConfig { fail_at_step: a.sim_fail_at_step, ..SimConfig::default() };
+    let mut sim_cfg = SimConfig {
+        fail_at_step: a.sim_fail_at_step,
+        ..SimConfig::default()
+    };
     if let Some(spec) = &a.sim_inject_force {
-        let (s, f) = spec.split_once(':').ok_or_else(|| anyhow::anyhow!("--sim-inject-force STEP:NEWTONS"))?;
+        let (s, f) = spec
+            .split_once(':')
+            .ok_or_else(|| anyhow::anyhow!("--sim-inject-force STEP:NEWTONS"))?;
         sim_cfg.inject_force = Some((s.parse()?, f.parse()?));
     }
     let sim = SimRobot::new(sim_cfg, clock.clone());
@@ -649,7 +850,11 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     let mut robot: Box<dyn tacfilm::io::Robot> = if a.robot == "sim" {
         Box::new(sim)
     } else if a.robot.starts_with("franka://") {
-        let opts = tacfilm::io::franka::FrankaOptions { recover_errors: a.recover_errors, gripper: !a.no_gripper, ..Default::default() };
+        let opts = tacfilm::io::franka::FrankaOptions {
+            recover_errors: a.recover_errors,
+            gripper: !a.no_gripper,
+            ..Default::default()
+        };
         Box::new(tacfilm::io::franka::connect(&a.robot, &opts)?)
     } else {
         anyhow::bail!("--robot {:?}: expected franka://HOST or sim", a.robot);
@@ -663,42 +868,68 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         };
         teleop = Some(match a.teleop.as_str() {
             "scripted" => Box::new(control::ScriptedTeleop),
-            "spacemouse" => Box::new(control::SpaceMouseTeleop::new(tacfilm::io::spacemouse::SpaceMouse::open("auto")?, gains)),
-            s if s.starts_with("spacemouse:") => {
-                Box::new(control::SpaceMouseTeleop::new(tacfilm::io::spacemouse::SpaceMouse::open(&s["spacemouse:".len()..])?, gains))
-            }
-            other => anyhow::bail!("--teleop {other:?}: expected spacemouse, spacemouse:/dev/hidrawN or scripted"),
+            "spacemouse" => Box::new(control::SpaceMouseTeleop::new(
+                tacfilm::io::spacemouse::SpaceMouse::open("auto")?,
+                gains,
+            )),
+            s if s.starts_with("spacemouse:") => Box::new(control::SpaceMouseTeleop::new(
+                tacfilm::io::spacemouse::SpaceMouse::open(&s["spacemouse:".len()..])?,
+                gains,
+            )),
+            other => anyhow::bail!(
+                "--teleop {other:?}: expected spacemouse, spacemouse:/dev/hidrawN or scripted"
+            ),
         });
     }
     let ov = ConfigOverrides::default();
     // Recording needs no policy: the tiny config only sizes the sensors' inputs.
-    let ck = if record { Checkpoint::random("tiny-tacfilm", 0)? } else { open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)? };
+    let ck = if record {
+        Checkpoint::random("tiny-tacfilm", 0)?
+    } else {
+        open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)?
+    };
     let cfg = ck.cfg.clone();
     let prompt_ids = ck.prompt_ids(&a.prompt)?;
     let ck_name = if record {
         "teleop".to_string()
     } else {
-        a.ckpt.as_ref().map_or_else(|| format!("random:{}", a.random_weights.clone().unwrap_or_default()), |p| p.display().to_string())
+        a.ckpt.as_ref().map_or_else(
+            || format!("random:{}", a.random_weights.clone().unwrap_or_default()),
+            |p| p.display().to_string(),
+        )
     };
-    let hash = if record { String::new() } else { checkpoint_hash(&ck) };
+    let hash = if record {
+        String::new()
+    } else {
+        checkpoint_hash(&ck)
+    };
     let cam_size = (cfg.towers[0].img_size as u32).max(64);
     let camera_src = |spec: &str, wrist: bool| -> Result<Box<dyn tacfilm::io::Camera>> {
         Ok(match spec {
             "synthetic" => Box::new(SyntheticCamera::new(world.clone(), cam_size, 30.0, wrist)),
             s if s.starts_with("replay:") => Box::new(tacfilm::io::replay::ReplayCamera::open(
                 std::path::Path::new(&s["replay:".len()..]),
-                if wrist { "/camera/wrist" } else { "/camera/third_person" },
+                if wrist {
+                    "/camera/wrist"
+                } else {
+                    "/camera/third_person"
+                },
             )?),
             s if s.starts_with("v4l2:") => Box::new(tacfilm::io::v4l2::V4l2Camera::open(
                 std::path::Path::new(&s["v4l2:".len()..]),
                 &tacfilm::io::v4l2::V4l2Options::default(),
                 clock.clone(),
             )?),
-            s => anyhow::bail!("camera source {s:?}: expected v4l2:/dev/videoN, replay:FILE.mcap or synthetic"),
+            s => anyhow::bail!(
+                "camera source {s:?}: expected v4l2:/dev/videoN, replay:FILE.mcap or synthetic"
+            ),
         })
     };
     let mut camera = camera_src(&a.camera, false)?;
-    let wrist_spec = a.wrist_camera.clone().or_else(|| (cfg.num_images > 1).then(|| a.camera.clone()));
+    let wrist_spec = a
+        .wrist_camera
+        .clone()
+        .or_else(|| (cfg.num_images > 1).then(|| a.camera.clone()));
     let mut wrist = wrist_spec.map(|w| camera_src(&w, true)).transpose()?;
     let mut tactile: Option<Box<dyn tacfilm::io::TactileSensor>> = match (&cfg.tactile, a.tactile.as_str()) {
         (None, _) if !record => None,
@@ -734,7 +965,13 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         };
         (Some(w), d)
     };
-    let method = a.method.clone().unwrap_or_else(|| if record { "teleop".into() } else { cfg.fusion.name() });
+    let method = a.method.clone().unwrap_or_else(|| {
+        if record {
+            "teleop".into()
+        } else {
+            cfg.fusion.name()
+        }
+    });
     let meta = tacfilm::log::EpisodeMeta {
         task: a.task.clone(),
         method: method.clone(),
@@ -744,7 +981,12 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         robot: robot.describe(),
         hz: a.hz,
         started_unix_ns: clock(),
-        extra: [("device".to_string(), describe.clone()), ("action_space".to_string(), a.action_space.clone())].into_iter().collect(),
+        extra: [
+            ("device".to_string(), describe.clone()),
+            ("action_space".to_string(), a.action_space.clone()),
+        ]
+        .into_iter()
+        .collect(),
     };
     let mut log = tacfilm::log::EpisodeLog::create(&a.log, &meta)?;
     let interrupted = Arc::new(AtomicBool::new(false));
@@ -760,18 +1002,35 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         img_size: cfg.towers[0].img_size,
         tactile_size: cfg.tactile.as_ref().map(|t| t.img_size),
         frame_stride: cfg.frame_stride,
-        proprio_dim: if cfg.proprio_bounds.is_some() { cfg.proprio_dim } else { 0 },
+        proprio_dim: if cfg.proprio_bounds.is_some() {
+            cfg.proprio_dim
+        } else {
+            0
+        },
         num_images: cfg.num_images,
         prompt_ids,
     };
     let guard = safety::SafetyGuard::new(limits, a.hz);
-    let what = if record { "recording".to_string() } else { format!("running {}", cfg.fusion.name()) };
-    eprintln!("{what} on {describe} at {} Hz for up to {} s; logging to {}", a.hz, a.max_seconds, a.log.display());
+    let what = if record {
+        "recording".to_string()
+    } else {
+        format!("running {}", cfg.fusion.name())
+    };
+    eprintln!(
+        "{what} on {describe} at {} Hz for up to {} s; logging to {}",
+        a.hz,
+        a.max_seconds,
+        a.log.display()
+    );
     let devices = control::Devices {
         robot: robot.as_mut(),
         camera: camera.as_mut(),
-        wrist: wrist.as_deref_mut().map(|w| w as &mut dyn tacfilm::io::Camera),
-        tactile: tactile.as_deref_mut().map(|t| t as &mut dyn tacfilm::io::TactileSensor),
+        wrist: wrist
+            .as_deref_mut()
+            .map(|w| w as &mut dyn tacfilm::io::Camera),
+        tactile: tactile
+            .as_deref_mut()
+            .map(|t| t as &mut dyn tacfilm::io::TactileSensor),
     };
     let clock_fn = clock.clone();
     let result = control::run_episode(
@@ -789,7 +1048,14 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     let summary = match result {
         Ok(s) => s,
         Err(e) => {
-            let _ = log.safety(now, &tacfilm::log::SafetyEvent { step: 0, kind: "stop".into(), reason: format!("error: {e:#}") });
+            let _ = log.safety(
+                now,
+                &tacfilm::log::SafetyEvent {
+                    step: 0,
+                    kind: "stop".into(),
+                    reason: format!("error: {e:#}"),
+                },
+            );
             let _ = log.finish();
             return Err(e);
         }
@@ -811,15 +1077,33 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
             "n" => (false, false),
             other => anyhow::bail!("label {other:?}: expected y, d or n"),
         };
-        log.label(clock(), &tacfilm::log::Label { success, direct, note: String::new() })?;
+        log.label(
+            clock(),
+            &tacfilm::log::Label {
+                success,
+                direct,
+                note: String::new(),
+            },
+        )?;
     }
     log.finish()?;
-    let p = |x: &control::Percentiles| format!("p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms", x.p50, x.p99, x.max);
-    println!("{} steps, {} chunks in {:.1} s; stopped: {}", summary.steps, summary.chunks, summary.seconds, summary.stop_reason);
+    let p = |x: &control::Percentiles| {
+        format!(
+            "p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+            x.p50, x.p99, x.max
+        )
+    };
+    println!(
+        "{} steps, {} chunks in {:.1} s; stopped: {}",
+        summary.steps, summary.chunks, summary.seconds, summary.stop_reason
+    );
     println!("  step period:        {}", p(&summary.period_ms));
     println!("  observe → command:  {}", p(&summary.obs_to_cmd_ms));
     println!("  inference / chunk:  {}", p(&summary.inference_ms));
-    println!("  safety: {} holds, {} clamps", summary.holds, summary.clamps);
+    println!(
+        "  safety: {} holds, {} clamps",
+        summary.holds, summary.clamps
+    );
     println!("log: {}", a.log.display());
     Ok(if summary.fault { 3 } else { 0 })
 }

@@ -25,9 +25,16 @@ pub enum Perturbation {
 
 impl Perturbation {
     pub fn parse(s: &str) -> Result<Self> {
-        let (k, v) = s.split_once('=').ok_or_else(|| anyhow::anyhow!("--perturb {s:?}: expected dim=F or freeze=F"))?;
-        let v: f32 = v.parse().map_err(|_| anyhow::anyhow!("--perturb {s:?}: {v:?} is not a number"))?;
-        ensure!((0.0..1.0).contains(&v), "--perturb {s:?}: the fraction must be in [0, 1)");
+        let (k, v) = s
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--perturb {s:?}: expected dim=F or freeze=F"))?;
+        let v: f32 = v
+            .parse()
+            .map_err(|_| anyhow::anyhow!("--perturb {s:?}: {v:?} is not a number"))?;
+        ensure!(
+            (0.0..1.0).contains(&v),
+            "--perturb {s:?}: the fraction must be in [0, 1)"
+        );
         match k {
             "dim" => Ok(Perturbation::Dim(v)),
             "freeze" => Ok(Perturbation::Freeze(v)),
@@ -87,19 +94,43 @@ fn state_of(o: &ObservationRecord) -> RobotState {
 
 /// Predict a chunk at every chunk start of the recorded episode (every K executed steps) from
 /// the frames and state logged there, and compare with the actions recorded for those steps.
-pub fn replay<O: Ops>(ops: &O, ck: &Checkpoint, episode: &Path, perturb: Perturbation) -> Result<ReplayReport> {
+pub fn replay<O: Ops>(
+    ops: &O,
+    ck: &Checkpoint,
+    episode: &Path,
+    perturb: Perturbation,
+) -> Result<ReplayReport> {
     let cfg = &ck.cfg;
     let ep = read_episode(episode)?;
-    ensure!(!ep.observations.is_empty(), "{}: no observations", episode.display());
-    let instruction = ep.meta.as_ref().map(|m| m.prompt.clone()).unwrap_or_default();
+    ensure!(
+        !ep.observations.is_empty(),
+        "{}: no observations",
+        episode.display()
+    );
+    let instruction = ep
+        .meta
+        .as_ref()
+        .map(|m| m.prompt.clone())
+        .unwrap_or_default();
     let mut cams = read_images(episode, "/camera/third_person")?;
-    ensure!(!cams.is_empty(), "{}: no /camera/third_person images", episode.display());
+    ensure!(
+        !cams.is_empty(),
+        "{}: no /camera/third_person images",
+        episode.display()
+    );
     perturb.apply(&mut cams);
     let mut wrist = read_images(episode, "/camera/wrist")?;
     perturb.apply(&mut wrist);
-    ensure!(cfg.num_images == 1 || !wrist.is_empty(), "{}: the policy needs a wrist camera; the log has none", episode.display());
+    ensure!(
+        cfg.num_images == 1 || !wrist.is_empty(),
+        "{}: the policy needs a wrist camera; the log has none",
+        episode.display()
+    );
     let tactile = read_images(episode, "/tactile")?;
-    let bg = read_images(episode, "/tactile/background")?.into_iter().next().map(|(_, i)| i);
+    let bg = read_images(episode, "/tactile/background")?
+        .into_iter()
+        .next()
+        .map(|(_, i)| i);
     let policy = Policy::load_with(ops, &ck.store, cfg, ck.merge_lora)?;
     let prompt_ids = ck.prompt_ids(&instruction)?;
     let k = cfg.chunk;
@@ -108,33 +139,74 @@ pub fn replay<O: Ops>(ops: &O, ck: &Checkpoint, episode: &Path, perturb: Perturb
     let mut chunks = 0;
     for window in ep.observations.chunks(k) {
         let (t, obs) = &window[0];
-        let mut images = vec![crate::preprocess::camera_image(&frame_at(&cams, *t).unwrap().1, size, false)?];
+        let mut images = vec![crate::preprocess::camera_image(
+            &frame_at(&cams, *t).unwrap().1,
+            size,
+            false,
+        )?];
         if cfg.num_images > 1 {
-            images.push(crate::preprocess::camera_image(&frame_at(&wrist, *t).unwrap().1, size, false)?);
+            images.push(crate::preprocess::camera_image(
+                &frame_at(&wrist, *t).unwrap().1,
+                size,
+                false,
+            )?);
         }
         let tac = match &cfg.tactile {
             Some(tc) if !tactile.is_empty() => {
                 let back = (cfg.frame_stride as f64 / 60.0 * 1e9) as u64;
                 let cur = &frame_at(&tactile, *t).unwrap().1;
                 let prev = &frame_at(&tactile, t.saturating_sub(back)).unwrap().1;
-                Some(crate::preprocess::tactile_input(cur, prev, bg.as_ref(), tc.img_size)?)
+                Some(crate::preprocess::tactile_input(
+                    cur,
+                    prev,
+                    bg.as_ref(),
+                    tc.img_size,
+                )?)
             }
-            Some(_) => bail!("{}: the policy uses touch; the log has no /tactile images", episode.display()),
+            Some(_) => bail!(
+                "{}: the policy uses touch; the log has no /tactile images",
+                episode.display()
+            ),
             None => None,
         };
-        let proprio = (cfg.proprio_dim > 0).then(|| crate::control::proprio_from_state(&state_of(obs), cfg.proprio_dim));
-        let chunk = policy.step(ops, &StepInputs { images, tactile: tac, proprio, prompt_ids: prompt_ids.clone() })?;
+        let proprio = (cfg.proprio_dim > 0)
+            .then(|| crate::control::proprio_from_state(&state_of(obs), cfg.proprio_dim));
+        let chunk = policy.step(
+            ops,
+            &StepInputs {
+                images,
+                tactile: tac,
+                proprio,
+                prompt_ids: prompt_ids.clone(),
+            },
+        )?;
         chunks += 1;
         for (i, (_, o)) in window.iter().enumerate() {
-            let rec = ep.actions.iter().find(|(_, a)| a.step == o.step && !a.held && !a.action.is_empty());
+            let rec = ep
+                .actions
+                .iter()
+                .find(|(_, a)| a.step == o.step && !a.held && !a.action.is_empty());
             if let (Some((_, rec)), Some(pred)) = (rec, chunk.actions.get(i)) {
                 let n = pred.len().min(rec.action.len());
-                let l1 = (0..n).map(|d| (pred[d] as f64 - rec.action[d]).abs()).sum::<f64>() / n as f64;
+                let l1 = (0..n)
+                    .map(|d| (pred[d] as f64 - rec.action[d]).abs())
+                    .sum::<f64>()
+                    / n as f64;
                 steps.push(StepError { step: o.step, l1 });
             }
         }
     }
-    ensure!(!steps.is_empty(), "{}: no executed actions to compare with", episode.display());
+    ensure!(
+        !steps.is_empty(),
+        "{}: no executed actions to compare with",
+        episode.display()
+    );
     let mean_l1 = steps.iter().map(|s| s.l1).sum::<f64>() / steps.len() as f64;
-    Ok(ReplayReport { episode: episode.display().to_string(), perturbation: perturb, chunks, steps, mean_l1 })
+    Ok(ReplayReport {
+        episode: episode.display().to_string(),
+        perturbation: perturb,
+        chunks,
+        steps,
+        mean_l1,
+    })
 }

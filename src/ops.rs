@@ -155,13 +155,23 @@ impl<'a> HostWeight<'a> {
             "weight [{rows}, {cols}] {dtype} needs {want} bytes, got {}",
             bytes.len()
         );
-        Ok(HostWeight { dtype, rows, cols, bytes })
+        Ok(HostWeight {
+            dtype,
+            rows,
+            cols,
+            bytes,
+        })
     }
 
     /// Round f32 values to `dtype` and keep them in that dtype.
     pub fn from_f32(dtype: DType, rows: usize, cols: usize, values: &[f32]) -> HostWeight<'static> {
         assert_eq!(values.len(), rows * cols);
-        HostWeight { dtype, rows, cols, bytes: Cow::Owned(dtype.encode(values)) }
+        HostWeight {
+            dtype,
+            rows,
+            cols,
+            bytes: Cow::Owned(dtype.encode(values)),
+        }
     }
 
     /// The values widened to f32 (what every kernel computes with).
@@ -196,8 +206,13 @@ pub trait Ops {
 
     // ---- matrix products -----------------------------------------------------------------
     /// `act(x·Wᵀ + b)`: `x [M, K]`, `W [N, K]`, `b [1, N]` → `[M, N]`.
-    fn linear(&self, x: &Self::Tensor, w: &Self::Weight, b: Option<&Self::Tensor>, act: Act)
-        -> Result<Self::Tensor>;
+    fn linear(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Weight,
+        b: Option<&Self::Tensor>,
+        act: Act,
+    ) -> Result<Self::Tensor>;
 
     /// `x·Wᵀ + b + s·(x·Aᵀ)·Bᵀ` with unmerged LoRA factors `A [r, K]`, `B [N, r]`, `s = α/r`.
     fn lora_linear(
@@ -224,8 +239,13 @@ pub trait Ops {
     ) -> Result<Self::Tensor>;
 
     // ---- normalisation -------------------------------------------------------------------
-    fn layernorm(&self, x: &Self::Tensor, w: &Self::Tensor, b: &Self::Tensor, eps: f32)
-        -> Result<Self::Tensor>;
+    fn layernorm(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: &Self::Tensor,
+        eps: f32,
+    ) -> Result<Self::Tensor>;
     /// `(LN(x)·w + b)·(1 + γ) + β` in one pass (TacFiLM's pre-attention FiLM).
     fn layernorm_film(
         &self,
@@ -240,8 +260,13 @@ pub trait Ops {
 
     // ---- attention -----------------------------------------------------------------------
     /// Softmax attention; output `[Lq, num_heads·head_dim]`.
-    fn attention(&self, q: &Self::Tensor, k: &Self::Tensor, v: &Self::Tensor, p: &AttnParams)
-        -> Result<Self::Tensor>;
+    fn attention(
+        &self,
+        q: &Self::Tensor,
+        k: &Self::Tensor,
+        v: &Self::Tensor,
+        p: &AttnParams,
+    ) -> Result<Self::Tensor>;
     fn rope(&self, x: &Self::Tensor, p: &RopeParams) -> Result<Self::Tensor>;
 
     // ---- element-wise --------------------------------------------------------------------
@@ -249,11 +274,19 @@ pub trait Ops {
     /// SwiGLU: `silu(gate)·up`.
     fn silu_mul(&self, gate: &Self::Tensor, up: &Self::Tensor) -> Result<Self::Tensor>;
     /// Residual add `x + s⊙y`, with `s [1, cols]` a per-channel scale (LayerScale) or none.
-    fn residual(&self, x: &Self::Tensor, y: &Self::Tensor, scale: Option<&Self::Tensor>)
-        -> Result<Self::Tensor>;
+    fn residual(
+        &self,
+        x: &Self::Tensor,
+        y: &Self::Tensor,
+        scale: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor>;
     /// FiLM affine `x·(1 + γ) + β` with per-channel `γ`, `β` (post-attention placement).
-    fn film(&self, x: &Self::Tensor, gamma: &Self::Tensor, beta: &Self::Tensor)
-        -> Result<Self::Tensor>;
+    fn film(
+        &self,
+        x: &Self::Tensor,
+        gamma: &Self::Tensor,
+        beta: &Self::Tensor,
+    ) -> Result<Self::Tensor>;
 
     // ---- token bookkeeping ---------------------------------------------------------------
     /// Mean over rows: `[L, D]` → `[1, D]`.

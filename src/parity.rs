@@ -74,22 +74,96 @@ pub struct Report {
 /// One parity case: an op, its weight dtype (f32 for ops without weights) and its shape.
 #[derive(Clone, Debug)]
 pub enum Case {
-    Linear { m: usize, k: usize, n: usize, dtype: DType, act: Act, bias: bool },
-    Lora { m: usize, k: usize, n: usize, r: usize, dtype: DType },
-    PatchEmbed { c: usize, h: usize, w: usize, patch: usize, d: usize, dtype: DType },
-    LayerNorm { rows: usize, cols: usize, film: bool },
-    RmsNorm { rows: usize, cols: usize },
-    Attention { lq: usize, lk: usize, heads: usize, kv_heads: usize, hd: usize, causal: bool, fused: bool },
-    Rope { rows: usize, heads: usize, hd: usize, theta: f32, offset: usize },
-    Activation { rows: usize, cols: usize, act: Act },
-    SiluMul { rows: usize, cols: usize },
-    Residual { rows: usize, cols: usize, scale: bool },
-    Film { rows: usize, cols: usize },
-    MeanTokens { rows: usize, cols: usize },
-    ConcatTokens { rows: Vec<usize>, cols: usize },
-    ConcatChannels { rows: usize, cols: Vec<usize> },
-    SliceTokens { rows: usize, cols: usize, start: usize, len: usize },
-    GatherRows { vocab: usize, cols: usize, ids: usize, dtype: DType },
+    Linear {
+        m: usize,
+        k: usize,
+        n: usize,
+        dtype: DType,
+        act: Act,
+        bias: bool,
+    },
+    Lora {
+        m: usize,
+        k: usize,
+        n: usize,
+        r: usize,
+        dtype: DType,
+    },
+    PatchEmbed {
+        c: usize,
+        h: usize,
+        w: usize,
+        patch: usize,
+        d: usize,
+        dtype: DType,
+    },
+    LayerNorm {
+        rows: usize,
+        cols: usize,
+        film: bool,
+    },
+    RmsNorm {
+        rows: usize,
+        cols: usize,
+    },
+    Attention {
+        lq: usize,
+        lk: usize,
+        heads: usize,
+        kv_heads: usize,
+        hd: usize,
+        causal: bool,
+        fused: bool,
+    },
+    Rope {
+        rows: usize,
+        heads: usize,
+        hd: usize,
+        theta: f32,
+        offset: usize,
+    },
+    Activation {
+        rows: usize,
+        cols: usize,
+        act: Act,
+    },
+    SiluMul {
+        rows: usize,
+        cols: usize,
+    },
+    Residual {
+        rows: usize,
+        cols: usize,
+        scale: bool,
+    },
+    Film {
+        rows: usize,
+        cols: usize,
+    },
+    MeanTokens {
+        rows: usize,
+        cols: usize,
+    },
+    ConcatTokens {
+        rows: Vec<usize>,
+        cols: usize,
+    },
+    ConcatChannels {
+        rows: usize,
+        cols: Vec<usize>,
+    },
+    SliceTokens {
+        rows: usize,
+        cols: usize,
+        start: usize,
+        len: usize,
+    },
+    GatherRows {
+        vocab: usize,
+        cols: usize,
+        ids: usize,
+        dtype: DType,
+    },
 }
 
 impl Case {
@@ -159,7 +233,14 @@ impl Case {
             o.upload(&v, rows, cols)
         };
         match *self {
-            Case::Linear { m, k, n, dtype, act, bias } => {
+            Case::Linear {
+                m,
+                k,
+                n,
+                dtype,
+                act,
+                bias,
+            } => {
                 let x = t(m, k, 1.0)?;
                 let b = t(1, n, 0.5)?;
                 let w = weight(o, seed ^ 1, dtype, n, k)?;
@@ -174,7 +255,14 @@ impl Case {
                 // OFT's α = min(r, 16).
                 o.lora_linear(&x, &w, Some(&b), &a, &bm, (r.min(16) as f32) / r as f32)
             }
-            Case::PatchEmbed { c, h, w: width, patch, d, dtype } => {
+            Case::PatchEmbed {
+                c,
+                h,
+                w: width,
+                patch,
+                d,
+                dtype,
+            } => {
                 let img = t(c, h * width, 1.0)?;
                 let b = t(1, d, 0.5)?;
                 let w = weight(o, seed ^ 1, dtype, d, c * patch * patch)?;
@@ -197,7 +285,15 @@ impl Case {
                 let w = t(1, cols, 1.0)?;
                 o.rmsnorm(&x, &w, 1e-6)
             }
-            Case::Attention { lq, lk, heads, kv_heads, hd, causal, fused } => {
+            Case::Attention {
+                lq,
+                lk,
+                heads,
+                kv_heads,
+                hd,
+                causal,
+                fused,
+            } => {
                 let mut p = AttnParams::new(heads, hd);
                 p.num_kv_heads = kv_heads;
                 p.causal = causal;
@@ -205,7 +301,10 @@ impl Case {
                 if fused {
                     let d = heads * hd;
                     let qkv = t(lq, 3 * d, 1.5)?;
-                    p = AttnParams { causal, ..AttnParams::fused_qkv(heads, hd) };
+                    p = AttnParams {
+                        causal,
+                        ..AttnParams::fused_qkv(heads, hd)
+                    };
                     o.attention(&qkv, &qkv, &qkv, &p)
                 } else {
                     let q = t(lq, heads * hd, 1.5)?;
@@ -214,9 +313,23 @@ impl Case {
                     o.attention(&q, &k, &v, &p)
                 }
             }
-            Case::Rope { rows, heads, hd, theta, offset } => {
+            Case::Rope {
+                rows,
+                heads,
+                hd,
+                theta,
+                offset,
+            } => {
                 let x = t(rows, heads * hd, 1.0)?;
-                o.rope(&x, &RopeParams { num_heads: heads, head_dim: hd, theta, pos_offset: offset })
+                o.rope(
+                    &x,
+                    &RopeParams {
+                        num_heads: heads,
+                        head_dim: hd,
+                        theta,
+                        pos_offset: offset,
+                    },
+                )
             }
             Case::Activation { rows, cols, act } => {
                 let x = t(rows, cols, 8.0)?;
@@ -244,18 +357,34 @@ impl Case {
                 o.mean_tokens(&x)
             }
             Case::ConcatTokens { ref rows, cols } => {
-                let parts: Vec<O::Tensor> = rows.iter().map(|&r| t(r, cols, 1.0)).collect::<Result<_>>()?;
+                let parts: Vec<O::Tensor> = rows
+                    .iter()
+                    .map(|&r| t(r, cols, 1.0))
+                    .collect::<Result<_>>()?;
                 o.concat_tokens(&parts.iter().collect::<Vec<_>>())
             }
             Case::ConcatChannels { rows, ref cols } => {
-                let parts: Vec<O::Tensor> = cols.iter().map(|&c| t(rows, c, 1.0)).collect::<Result<_>>()?;
+                let parts: Vec<O::Tensor> = cols
+                    .iter()
+                    .map(|&c| t(rows, c, 1.0))
+                    .collect::<Result<_>>()?;
                 o.concat_channels(&parts.iter().collect::<Vec<_>>())
             }
-            Case::SliceTokens { rows, cols, start, len } => {
+            Case::SliceTokens {
+                rows,
+                cols,
+                start,
+                len,
+            } => {
                 let x = t(rows, cols, 1.0)?;
                 o.slice_tokens(&x, start, len)
             }
-            Case::GatherRows { vocab, cols, ids, dtype } => {
+            Case::GatherRows {
+                vocab,
+                cols,
+                ids,
+                dtype,
+            } => {
                 let table = weight(o, seed ^ 1, dtype, vocab, cols)?;
                 let mut r = SplitMix64::new(seed ^ 7);
                 // Always include the first and last rows: the edges of every chunk's range.
@@ -295,25 +424,109 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
             (130, 520, 33),
             (257, 256, 96),
         ] {
-            v.push(Linear { m, k, n, dtype, act: Act::None, bias: true });
+            v.push(Linear {
+                m,
+                k,
+                n,
+                dtype,
+                act: Act::None,
+                bias: true,
+            });
         }
-        v.push(Linear { m: 5, k: 48, n: 31, dtype, act: Act::None, bias: false });
-        v.push(Lora { m: 5, k: 64, n: 48, r: 8, dtype });
-        v.push(Lora { m: 33, k: 70, n: 45, r: 16, dtype });
-        v.push(Lora { m: 1, k: 256, n: 128, r: 64, dtype });
-        v.push(PatchEmbed { c: 3, h: 28, w: 42, patch: 14, d: 20, dtype });
-        v.push(GatherRows { vocab: 101, cols: 33, ids: 9, dtype });
+        v.push(Linear {
+            m: 5,
+            k: 48,
+            n: 31,
+            dtype,
+            act: Act::None,
+            bias: false,
+        });
+        v.push(Lora {
+            m: 5,
+            k: 64,
+            n: 48,
+            r: 8,
+            dtype,
+        });
+        v.push(Lora {
+            m: 33,
+            k: 70,
+            n: 45,
+            r: 16,
+            dtype,
+        });
+        v.push(Lora {
+            m: 1,
+            k: 256,
+            n: 128,
+            r: 64,
+            dtype,
+        });
+        v.push(PatchEmbed {
+            c: 3,
+            h: 28,
+            w: 42,
+            patch: 14,
+            d: 20,
+            dtype,
+        });
+        v.push(GatherRows {
+            vocab: 101,
+            cols: 33,
+            ids: 9,
+            dtype,
+        });
     }
     for act in [Act::Gelu, Act::GeluTanh, Act::Relu, Act::Silu] {
-        v.push(Linear { m: 7, k: 96, n: 50, dtype: DType::F32, act, bias: true });
-        v.push(Linear { m: 70, k: 96, n: 50, dtype: DType::BF16, act, bias: true });
-        v.push(Activation { rows: 3, cols: 1001, act });
+        v.push(Linear {
+            m: 7,
+            k: 96,
+            n: 50,
+            dtype: DType::F32,
+            act,
+            bias: true,
+        });
+        v.push(Linear {
+            m: 70,
+            k: 96,
+            n: 50,
+            dtype: DType::BF16,
+            act,
+            bias: true,
+        });
+        v.push(Activation {
+            rows: 3,
+            cols: 1001,
+            act,
+        });
     }
-    v.push(PatchEmbed { c: 6, h: 32, w: 32, patch: 16, d: 24, dtype: DType::F32 });
-    v.push(PatchEmbed { c: 3, h: 56, w: 56, patch: 14, d: 64, dtype: DType::BF16 });
+    v.push(PatchEmbed {
+        c: 6,
+        h: 32,
+        w: 32,
+        patch: 16,
+        d: 24,
+        dtype: DType::F32,
+    });
+    v.push(PatchEmbed {
+        c: 3,
+        h: 56,
+        w: 56,
+        patch: 14,
+        d: 64,
+        dtype: DType::BF16,
+    });
     for &(rows, cols) in &[(1, 1), (1, 7), (5, 1024), (3, 1000), (257, 72), (2, 4099)] {
-        v.push(LayerNorm { rows, cols, film: false });
-        v.push(LayerNorm { rows, cols, film: true });
+        v.push(LayerNorm {
+            rows,
+            cols,
+            film: false,
+        });
+        v.push(LayerNorm {
+            rows,
+            cols,
+            film: true,
+        });
         v.push(RmsNorm { rows, cols });
     }
     for &(lq, lk, heads, kv_heads, hd, causal, fused) in &[
@@ -328,34 +541,143 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
         (70, 70, 2, 2, 64, true, true),
         (257, 257, 4, 4, 64, false, true),
     ] {
-        v.push(Attention { lq, lk, heads, kv_heads, hd, causal, fused });
+        v.push(Attention {
+            lq,
+            lk,
+            heads,
+            kv_heads,
+            hd,
+            causal,
+            fused,
+        });
     }
-    v.push(Rope { rows: 7, heads: 2, hd: 16, theta: 10000.0, offset: 0 });
-    v.push(Rope { rows: 33, heads: 4, hd: 128, theta: 10000.0, offset: 5 });
-    v.push(Rope { rows: 600, heads: 1, hd: 64, theta: 500000.0, offset: 0 });
+    v.push(Rope {
+        rows: 7,
+        heads: 2,
+        hd: 16,
+        theta: 10000.0,
+        offset: 0,
+    });
+    v.push(Rope {
+        rows: 33,
+        heads: 4,
+        hd: 128,
+        theta: 10000.0,
+        offset: 5,
+    });
+    v.push(Rope {
+        rows: 600,
+        heads: 1,
+        hd: 64,
+        theta: 500000.0,
+        offset: 0,
+    });
     v.push(SiluMul { rows: 5, cols: 333 });
-    v.push(Residual { rows: 7, cols: 129, scale: false });
-    v.push(Residual { rows: 7, cols: 129, scale: true });
+    v.push(Residual {
+        rows: 7,
+        cols: 129,
+        scale: false,
+    });
+    v.push(Residual {
+        rows: 7,
+        cols: 129,
+        scale: true,
+    });
     v.push(Film { rows: 9, cols: 77 });
-    v.push(MeanTokens { rows: 196, cols: 65 });
+    v.push(MeanTokens {
+        rows: 196,
+        cols: 65,
+    });
     v.push(MeanTokens { rows: 1, cols: 10 });
-    v.push(ConcatTokens { rows: vec![1, 5, 3], cols: 33 });
-    v.push(ConcatChannels { rows: 9, cols: vec![10, 13] });
-    v.push(SliceTokens { rows: 20, cols: 17, start: 5, len: 9 });
+    v.push(ConcatTokens {
+        rows: vec![1, 5, 3],
+        cols: 33,
+    });
+    v.push(ConcatChannels {
+        rows: 9,
+        cols: vec![10, 13],
+    });
+    v.push(SliceTokens {
+        rows: 20,
+        cols: 17,
+        start: 5,
+        len: 9,
+    });
     if real_shapes {
         for dtype in DType::ALL {
-            for &(m, k, n) in &[(256, 1024, 4096), (256, 1152, 4304), (600, 4096, 11008), (1, 4096, 4096)] {
-                v.push(Linear { m, k, n, dtype, act: Act::None, bias: true });
+            for &(m, k, n) in &[
+                (256, 1024, 4096),
+                (256, 1152, 4304),
+                (600, 4096, 11008),
+                (1, 4096, 4096),
+            ] {
+                v.push(Linear {
+                    m,
+                    k,
+                    n,
+                    dtype,
+                    act: Act::None,
+                    bias: true,
+                });
             }
-            v.push(Lora { m: 600, k: 4096, n: 4096, r: 32, dtype });
-            v.push(PatchEmbed { c: 3, h: 224, w: 224, patch: 14, d: 1024, dtype });
-            v.push(GatherRows { vocab: 32064, cols: 4096, ids: 600, dtype });
+            v.push(Lora {
+                m: 600,
+                k: 4096,
+                n: 4096,
+                r: 32,
+                dtype,
+            });
+            v.push(PatchEmbed {
+                c: 3,
+                h: 224,
+                w: 224,
+                patch: 14,
+                d: 1024,
+                dtype,
+            });
+            v.push(GatherRows {
+                vocab: 32064,
+                cols: 4096,
+                ids: 600,
+                dtype,
+            });
         }
-        v.push(Attention { lq: 600, lk: 600, heads: 32, kv_heads: 32, hd: 128, causal: false, fused: true });
-        v.push(Attention { lq: 600, lk: 600, heads: 32, kv_heads: 32, hd: 64, causal: false, fused: false });
-        v.push(Attention { lq: 256, lk: 256, heads: 16, kv_heads: 16, hd: 72, causal: false, fused: true });
-        v.push(LayerNorm { rows: 600, cols: 4096, film: true });
-        v.push(RmsNorm { rows: 600, cols: 4096 });
+        v.push(Attention {
+            lq: 600,
+            lk: 600,
+            heads: 32,
+            kv_heads: 32,
+            hd: 128,
+            causal: false,
+            fused: true,
+        });
+        v.push(Attention {
+            lq: 600,
+            lk: 600,
+            heads: 32,
+            kv_heads: 32,
+            hd: 64,
+            causal: false,
+            fused: false,
+        });
+        v.push(Attention {
+            lq: 256,
+            lk: 256,
+            heads: 16,
+            kv_heads: 16,
+            hd: 72,
+            causal: false,
+            fused: true,
+        });
+        v.push(LayerNorm {
+            rows: 600,
+            cols: 4096,
+            film: true,
+        });
+        v.push(RmsNorm {
+            rows: 600,
+            cols: 4096,
+        });
     }
     v
 }
@@ -376,7 +698,13 @@ pub fn compare(got: &[f32], reference: &[f32]) -> (f64, f64, bool) {
         den += (r as f64) * (r as f64);
         max_abs = max_abs.max(d.abs());
     }
-    let nmse = if den > 0.0 { num / den } else if num > 0.0 { f64::INFINITY } else { 0.0 };
+    let nmse = if den > 0.0 {
+        num / den
+    } else if num > 0.0 {
+        f64::INFINITY
+    } else {
+        0.0
+    };
     (nmse, max_abs, finite)
 }
 
@@ -406,7 +734,11 @@ pub fn check_case(gpu: &GpuOps, cpu: &CpuOps, case: &Case, seed: u64) -> CaseRes
         Err(e) => res.error = Some(format!("{e:#}")),
         Ok((got, reference)) => {
             if got.len() != reference.len() {
-                res.error = Some(format!("output has {} values, reference {}", got.len(), reference.len()));
+                res.error = Some(format!(
+                    "output has {} values, reference {}",
+                    got.len(),
+                    reference.len()
+                ));
                 return res;
             }
             let (nmse, max_abs, finite) = compare(&got, &reference);
@@ -440,5 +772,9 @@ pub fn run(gpu: &GpuOps, cases: &[Case], mut progress: impl FnMut(&CaseResult)) 
         results.push(r);
     }
     let passed = results.iter().all(|r| r.pass);
-    Report { adapter: gpu.report(), cases: results, passed }
+    Report {
+        adapter: gpu.report(),
+        cases: results,
+        passed,
+    }
 }

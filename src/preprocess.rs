@@ -19,7 +19,8 @@ pub fn camera_image(img: &RgbImage, size: usize, center_crop: bool) -> Result<Ve
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95)
             .encode_image(&img)
             .context("JPEG round trip")?;
-        let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)?.to_rgb8();
+        let decoded =
+            image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)?.to_rgb8();
         img = image::imageops::resize(&decoded, size as u32, size as u32, FilterType::Lanczos3);
     }
     if center_crop {
@@ -53,7 +54,11 @@ pub fn subtract_background(frame: &RgbImage, bg: &RgbImage) -> Result<RgbImage> 
 /// One tactile frame to `size²`: rotate a landscape frame 90° clockwise (DIGIT streams 320×240),
 /// then a bilinear resize unless it is already that size.
 pub fn tactile_frame(frame: &RgbImage, size: usize) -> RgbImage {
-    let f = if frame.width() > frame.height() { image::imageops::rotate90(frame) } else { frame.clone() };
+    let f = if frame.width() > frame.height() {
+        image::imageops::rotate90(frame)
+    } else {
+        frame.clone()
+    };
     if f.width() as usize == size && f.height() as usize == size {
         f
     } else {
@@ -63,7 +68,12 @@ pub fn tactile_frame(frame: &RgbImage, size: usize) -> RgbImage {
 
 /// The tactile encoder's input `[6, size²]` in [0, 1]: current frame's channels, then the frame
 /// `stride` steps earlier. Without a background the frames are taken as already subtracted.
-pub fn tactile_input(cur: &RgbImage, prev: &RgbImage, bg: Option<&RgbImage>, size: usize) -> Result<Vec<f32>> {
+pub fn tactile_input(
+    cur: &RgbImage,
+    prev: &RgbImage,
+    bg: Option<&RgbImage>,
+    size: usize,
+) -> Result<Vec<f32>> {
     let prep = |f: &RgbImage| -> Result<RgbImage> {
         let f = match bg {
             Some(b) => subtract_background(f, b)?,
@@ -93,17 +103,26 @@ pub struct PromptTokenizer {
 
 impl PromptTokenizer {
     pub fn load(path: &Path) -> Result<Self> {
-        let tok = tokenizers::Tokenizer::from_file(path).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-        let blank_id = tok.token_to_id("▁").ok_or_else(|| anyhow!("{}: the vocabulary has no `▁` token", path.display()))?;
+        let tok = tokenizers::Tokenizer::from_file(path)
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        let blank_id = tok
+            .token_to_id("▁")
+            .ok_or_else(|| anyhow!("{}: the vocabulary has no `▁` token", path.display()))?;
         Ok(PromptTokenizer { tok, blank_id })
     }
 
     pub fn prompt(instruction: &str) -> String {
-        format!("In: What action should the robot take to {}?\nOut:", instruction.to_lowercase())
+        format!(
+            "In: What action should the robot take to {}?\nOut:",
+            instruction.to_lowercase()
+        )
     }
 
     pub fn ids(&self, instruction: &str) -> Result<Vec<u32>> {
-        let enc = self.tok.encode(Self::prompt(instruction), true).map_err(|e| anyhow!("tokenizing the prompt: {e}"))?;
+        let enc = self
+            .tok
+            .encode(Self::prompt(instruction), true)
+            .map_err(|e| anyhow!("tokenizing the prompt: {e}"))?;
         let mut ids = enc.get_ids().to_vec();
         if ids.last() != Some(&self.blank_id) {
             ids.push(self.blank_id);

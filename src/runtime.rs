@@ -26,11 +26,23 @@ impl Checkpoint {
         let cfg = PolicyConfig::load(dir, ov)?;
         let store = files.load_store()?;
         let tokenizer = Some(PromptTokenizer::load(&files.tokenizer)?);
-        Ok(Checkpoint { cfg, store, tokenizer, files: Some(files), merge_lora: false })
+        Ok(Checkpoint {
+            cfg,
+            store,
+            tokenizer,
+            files: Some(files),
+            merge_lora: false,
+        })
     }
 
     pub fn random(name: &str, seed: u64) -> Result<Self> {
-        Ok(Checkpoint { cfg: PolicyConfig::named(name)?, store: WeightStore::random(seed, DType::BF16), tokenizer: None, files: None, merge_lora: false })
+        Ok(Checkpoint {
+            cfg: PolicyConfig::named(name)?,
+            store: WeightStore::random(seed, DType::BF16),
+            tokenizer: None,
+            files: None,
+            merge_lora: false,
+        })
     }
 
     /// Prompt ids: the checkpoint's tokenizer, or for random weights a stand-in id per byte of
@@ -43,7 +55,11 @@ impl Checkpoint {
                 let vocab = self.cfg.llm.vocab as u32;
                 let mut ids = vec![1u32];
                 // Llama-2 averages roughly 4 characters per token on English prompts.
-                ids.extend(text.as_bytes().chunks(4).map(|c| 3 + c.iter().map(|&b| b as u32).sum::<u32>() % (vocab - 3)));
+                ids.extend(
+                    text.as_bytes()
+                        .chunks(4)
+                        .map(|c| 3 + c.iter().map(|&b| b as u32).sum::<u32>() % (vocab - 3)),
+                );
                 ids.push(29871 % vocab);
                 Ok(ids)
             }
@@ -59,7 +75,11 @@ pub struct InferTiming {
 }
 
 /// Load the policy on `ops`, run one step to warm up and one timed step.
-pub fn load_and_step<O: Ops>(ops: &O, ck: &Checkpoint, inputs: &StepInputs) -> Result<(ActionChunk, InferTiming)> {
+pub fn load_and_step<O: Ops>(
+    ops: &O,
+    ck: &Checkpoint,
+    inputs: &StepInputs,
+) -> Result<(ActionChunk, InferTiming)> {
     let t0 = Instant::now();
     let policy = Policy::load_with(ops, &ck.store, &ck.cfg, ck.merge_lora)?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -73,7 +93,14 @@ pub fn load_and_step<O: Ops>(ops: &O, ck: &Checkpoint, inputs: &StepInputs) -> R
         first.normalized == second.normalized,
         "two steps on the same inputs disagreed: the backend is not deterministic"
     );
-    Ok((second, InferTiming { load_ms, first_step_ms, step_ms }))
+    Ok((
+        second,
+        InferTiming {
+            load_ms,
+            first_step_ms,
+            step_ms,
+        },
+    ))
 }
 
 /// Where the policy runs.
@@ -83,8 +110,14 @@ pub enum DeviceChoice {
     Cpu,
 }
 
-fn serve<O: Ops>(ops: &O, ck: &Checkpoint, film: bool, rx: std::sync::mpsc::Receiver<crate::control::Request>,
-    tx: std::sync::mpsc::Sender<crate::control::Response>, ready: &std::sync::mpsc::Sender<Result<String>>) {
+fn serve<O: Ops>(
+    ops: &O,
+    ck: &Checkpoint,
+    film: bool,
+    rx: std::sync::mpsc::Receiver<crate::control::Request>,
+    tx: std::sync::mpsc::Sender<crate::control::Response>,
+    ready: &std::sync::mpsc::Sender<Result<String>>,
+) {
     let policy = match Policy::load_with(ops, &ck.store, &ck.cfg, ck.merge_lora) {
         Ok(p) => p,
         Err(e) => {
@@ -96,7 +129,11 @@ fn serve<O: Ops>(ops: &O, ck: &Checkpoint, film: bool, rx: std::sync::mpsc::Rece
     for req in rx {
         let t = Instant::now();
         let result = policy.step_with_film(ops, &req.inputs, film);
-        let resp = crate::control::Response { chunk: req.chunk, result, inference_ms: t.elapsed().as_secs_f64() * 1e3 };
+        let resp = crate::control::Response {
+            chunk: req.chunk,
+            result,
+            inference_ms: t.elapsed().as_secs_f64() * 1e3,
+        };
         if tx.send(resp).is_err() {
             break;
         }
@@ -104,21 +141,43 @@ fn serve<O: Ops>(ops: &O, ck: &Checkpoint, film: bool, rx: std::sync::mpsc::Rece
 }
 
 /// Start the policy on its own thread; returns once it is loaded (or failed to load).
-pub fn spawn_worker(ck: Checkpoint, device: DeviceChoice, film_norms: bool) -> Result<(crate::control::Worker, String, std::thread::JoinHandle<()>)> {
+pub fn spawn_worker(
+    ck: Checkpoint,
+    device: DeviceChoice,
+    film_norms: bool,
+) -> Result<(crate::control::Worker, String, std::thread::JoinHandle<()>)> {
     let (req_tx, req_rx) = std::sync::mpsc::channel();
     let (resp_tx, resp_rx) = std::sync::mpsc::channel();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-    let handle = std::thread::Builder::new().name("policy".into()).spawn(move || match device {
-        DeviceChoice::Cpu => serve(&crate::cpu::CpuOps::new(), &ck, film_norms, req_rx, resp_tx, &ready_tx),
-        DeviceChoice::Gpu(opts) => match crate::gpu::GpuOps::new(&opts) {
-            Ok(ops) => serve(&ops, &ck, film_norms, req_rx, resp_tx, &ready_tx),
-            Err(e) => {
-                let _ = ready_tx.send(Err(e));
-            }
+    let handle = std::thread::Builder::new()
+        .name("policy".into())
+        .spawn(move || match device {
+            DeviceChoice::Cpu => serve(
+                &crate::cpu::CpuOps::new(),
+                &ck,
+                film_norms,
+                req_rx,
+                resp_tx,
+                &ready_tx,
+            ),
+            DeviceChoice::Gpu(opts) => match crate::gpu::GpuOps::new(&opts) {
+                Ok(ops) => serve(&ops, &ck, film_norms, req_rx, resp_tx, &ready_tx),
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                }
+            },
+        })?;
+    let describe = ready_rx
+        .recv()
+        .map_err(|_| anyhow::anyhow!("the policy thread died while loading"))??;
+    Ok((
+        crate::control::Worker {
+            tx: req_tx,
+            rx: resp_rx,
         },
-    })?;
-    let describe = ready_rx.recv().map_err(|_| anyhow::anyhow!("the policy thread died while loading"))??;
-    Ok((crate::control::Worker { tx: req_tx, rx: resp_rx }, describe, handle))
+        describe,
+        handle,
+    ))
 }
 
 /// A short hash of a checkpoint's config and weight index, to tie logs to the weights.

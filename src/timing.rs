@@ -26,5 +26,10 @@ pub fn measure(warmup: usize, reps: usize, mut f: impl FnMut()) -> Timing {
         .collect();
     t.sort_by(f64::total_cmp);
     let p99 = t[((t.len() as f64 * 0.99).ceil() as usize).clamp(1, t.len()) - 1];
-    Timing { median_ms: t[t.len() / 2], p99_ms: p99, min_ms: t[0], reps }
+    Timing {
+        median_ms: t[t.len() / 2],
+        p99_ms: p99,
+        min_ms: t[0],
+        reps,
+    }
 }

@@ -26,7 +26,12 @@ fn infer_error(dir: &Path) -> String {
         .arg(dir.join("image0.png"))
         .arg("--image")
         .arg(dir.join("image1.png"))
-        .args(["--tactile", dir.join("tactile.png").to_str().unwrap(), "--tactile-prev", dir.join("tactile_prev.png").to_str().unwrap()])
+        .args([
+            "--tactile",
+            dir.join("tactile.png").to_str().unwrap(),
+            "--tactile-prev",
+            dir.join("tactile_prev.png").to_str().unwrap(),
+        ])
         .args(["--proprio", "0.1,0.2,0.3,0.4,0.5"])
         .output()
         .unwrap();
@@ -45,12 +50,31 @@ fn the_intact_fixture_runs() {
     let dir = copy_fixture("intact");
     let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
         .args(["infer", dir.to_str().unwrap(), "--device", "cpu", "--json"])
-        .args(["--image", dir.join("image0.png").to_str().unwrap(), "--image", dir.join("image1.png").to_str().unwrap()])
-        .args(["--tactile", dir.join("tactile.png").to_str().unwrap(), "--tactile-prev", dir.join("tactile_prev.png").to_str().unwrap()])
-        .args(["--proprio", "0.1,0.2,0.3,0.4,0.5", "--prompt", "insert the peg"])
+        .args([
+            "--image",
+            dir.join("image0.png").to_str().unwrap(),
+            "--image",
+            dir.join("image1.png").to_str().unwrap(),
+        ])
+        .args([
+            "--tactile",
+            dir.join("tactile.png").to_str().unwrap(),
+            "--tactile-prev",
+            dir.join("tactile_prev.png").to_str().unwrap(),
+        ])
+        .args([
+            "--proprio",
+            "0.1,0.2,0.3,0.4,0.5",
+            "--prompt",
+            "insert the peg",
+        ])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["actions"].as_array().unwrap().len(), 4);
     assert_eq!(v["normalized_actions"][0].as_array().unwrap().len(), 3);
@@ -64,9 +88,17 @@ fn a_truncated_shard_is_reported() {
     let dir = copy_fixture("truncated");
     let shard = dir.join("model-00002-of-00002.safetensors");
     let len = std::fs::metadata(&shard).unwrap().len();
-    std::fs::OpenOptions::new().write(true).open(&shard).unwrap().set_len(len / 2).unwrap();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&shard)
+        .unwrap()
+        .set_len(len / 2)
+        .unwrap();
     let e = infer_error(&dir);
-    assert!(e.contains("model-00002-of-00002.safetensors") && e.contains("truncated or corrupt"), "{e}");
+    assert!(
+        e.contains("model-00002-of-00002.safetensors") && e.contains("truncated or corrupt"),
+        "{e}"
+    );
 }
 
 fn rewrite_safetensors(path: &Path, edit: impl Fn(&str, &[usize]) -> Option<Vec<usize>>) {
@@ -84,7 +116,12 @@ fn rewrite_safetensors(path: &Path, edit: impl Fn(&str, &[usize]) -> Option<Vec<
     }
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = kept
         .iter()
-        .map(|(n, d, s, b)| (n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap()))
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+            )
+        })
         .collect();
     let out = safetensors::serialize(views, None).unwrap();
     std::fs::write(path, out).unwrap();
@@ -94,7 +131,9 @@ fn rewrite_safetensors(path: &Path, edit: impl Fn(&str, &[usize]) -> Option<Vec<
 fn a_missing_key_is_named() {
     let dir = copy_fixture("missing");
     let key = "language_model.model.layers.1.mlp.down_proj.weight";
-    rewrite_safetensors(&dir.join("model-00002-of-00002.safetensors"), |n, s| (n != key).then(|| s.to_vec()));
+    rewrite_safetensors(&dir.join("model-00002-of-00002.safetensors"), |n, s| {
+        (n != key).then(|| s.to_vec())
+    });
     let e = infer_error(&dir);
     assert!(e.contains(&format!("missing weight `{key}`")), "{e}");
 }
@@ -104,27 +143,43 @@ fn a_wrong_shape_is_named() {
     let dir = copy_fixture("shape");
     let key = "projector.fc3.weight";
     rewrite_safetensors(&dir.join("model-00001-of-00002.safetensors"), |n, s| {
-        Some(if n == key { vec![s[0], s[1] - 1] } else { s.to_vec() })
+        Some(if n == key {
+            vec![s[0], s[1] - 1]
+        } else {
+            s.to_vec()
+        })
     });
     let e = infer_error(&dir);
-    assert!(e.contains(key) && e.contains("has shape [64, 63], expected [64, 64]"), "{e}");
+    assert!(
+        e.contains(key) && e.contains("has shape [64, 63], expected [64, 64]"),
+        "{e}"
+    );
 }
 
 #[test]
 fn a_config_that_contradicts_the_weights_is_reported() {
     let dir = copy_fixture("config");
     let path = dir.join("tacfilm.json");
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     v["vision_towers"][0]["embed_dim"] = serde_json::json!(48);
     std::fs::write(&path, v.to_string()).unwrap();
     let e = infer_error(&dir);
-    assert!(e.contains("expected") && e.contains("vision_backbone.featurizer"), "{e}");
+    assert!(
+        e.contains("expected") && e.contains("vision_backbone.featurizer"),
+        "{e}"
+    );
 }
 
 #[test]
 fn a_pickle_that_wants_to_run_code_is_refused() {
     let dir = copy_fixture("pickle");
-    let head = std::fs::read_dir(&dir).unwrap().flatten().find(|e| e.file_name().to_string_lossy().starts_with("action_head--")).unwrap().path();
+    let head = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .find(|e| e.file_name().to_string_lossy().starts_with("action_head--"))
+        .unwrap()
+        .path();
     // data.pkl: posix.system("touch <marker>") via GLOBAL + REDUCE, as a malicious checkpoint would.
     let marker = dir.join("pwned");
     let cmd = format!("touch {}", marker.display());
@@ -136,7 +191,8 @@ fn a_pickle_that_wants_to_run_code_is_refused() {
     pkl.extend_from_slice(&[0x85, b'R', b'.']);
     let file = std::fs::File::create(&head).unwrap();
     let mut zip = zip::ZipWriter::new(file);
-    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     zip.start_file("archive/data.pkl", opts).unwrap();
     zip.write_all(&pkl).unwrap();
     zip.start_file("archive/byteorder", opts).unwrap();
@@ -144,6 +200,9 @@ fn a_pickle_that_wants_to_run_code_is_refused() {
     zip.finish().unwrap();
     let marker_path = marker.clone();
     let e = infer_error(&dir);
-    assert!(e.contains("posix.system") || e.contains("posix system"), "{e}");
+    assert!(
+        e.contains("posix.system") || e.contains("posix system"),
+        "{e}"
+    );
     assert!(!marker_path.exists(), "the pickle's code ran");
 }

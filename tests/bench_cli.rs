@@ -4,32 +4,70 @@ use std::process::Command;
 
 #[test]
 fn bench_quick_json_runs_every_mode() {
-    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm")).args(["bench", "--quick", "--json"]).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["bench", "--quick", "--json"])
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
-    if !out.status.success() && stderr.contains("no GPU adapter") && !std::env::var("CI").is_ok_and(|v| v == "true") {
+    if !out.status.success()
+        && stderr.contains("no GPU adapter")
+        && !std::env::var("CI").is_ok_and(|v| v == "true")
+    {
         eprintln!("SKIPPED: no adapter");
         return;
     }
     assert!(out.status.success(), "{stderr}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("bench --json is JSON");
-    let modes: Vec<&str> = v["modes"].as_array().unwrap().iter().map(|m| m["mode"].as_str().unwrap()).collect();
+    let modes: Vec<&str> = v["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["mode"].as_str().unwrap())
+        .collect();
     assert_eq!(
         modes,
-        ["none", "film_all", "film_early", "film_middle", "film_late", "concat_pooled", "concat_patches", "cross_attn"]
+        [
+            "none",
+            "film_all",
+            "film_early",
+            "film_middle",
+            "film_late",
+            "concat_pooled",
+            "concat_patches",
+            "cross_attn"
+        ]
     );
     for m in v["modes"].as_array().unwrap() {
         let name = m["mode"].as_str().unwrap();
-        assert!(m["gpu"]["median_ms"].as_f64().unwrap() > 0.0, "{name}: no GPU timing");
-        assert!(m["cpu"]["median_ms"].as_f64().unwrap() > 0.0, "{name}: no CPU timing");
+        assert!(
+            m["gpu"]["median_ms"].as_f64().unwrap() > 0.0,
+            "{name}: no GPU timing"
+        );
+        assert!(
+            m["cpu"]["median_ms"].as_f64().unwrap() > 0.0,
+            "{name}: no CPU timing"
+        );
         assert!(m["gflop"].as_f64().unwrap() > 0.0);
         assert!(m["llm_seq_len"].as_u64().unwrap() > 0);
         assert!(m["peak_device_bytes"].as_u64().unwrap() > 0);
-        let stages: Vec<&str> = m["gpu_stages"].as_array().unwrap().iter().map(|s| s["stage"].as_str().unwrap()).collect();
-        assert_eq!(stages, ["tactile", "film", "towers", "projector", "llm", "head"], "{name}");
+        let stages: Vec<&str> = m["gpu_stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["stage"].as_str().unwrap())
+            .collect();
+        assert_eq!(
+            stages,
+            ["tactile", "film", "towers", "projector", "llm", "head"],
+            "{name}"
+        );
         if name == "none" {
             assert_eq!(m["params_added"].as_u64().unwrap(), 0);
         } else {
-            assert!(m["params_added"].as_u64().unwrap() > 0, "{name} adds no parameters?");
+            assert!(
+                m["params_added"].as_u64().unwrap() > 0,
+                "{name} adds no parameters?"
+            );
         }
     }
     // Touch-as-tokens lengthens the LLM sequence; FiLM does not.
@@ -37,7 +75,15 @@ fn bench_quick_json_runs_every_mode() {
     assert_eq!(len(1), len(0));
     assert_eq!(len(5), len(0) + 1);
     assert!(len(6) > len(5));
-    if v["adapter"]["features"].as_array().unwrap().iter().any(|f| f == "timestamp_query") {
-        assert!(!v["modes"][0]["kernels"].as_array().unwrap().is_empty(), "no per-kernel times");
+    if v["adapter"]["features"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|f| f == "timestamp_query")
+    {
+        assert!(
+            !v["modes"][0]["kernels"].as_array().unwrap().is_empty(),
+            "no per-kernel times"
+        );
     }
 }

@@ -3,7 +3,10 @@
 use std::process::Command;
 
 fn tacfilm(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_tacfilm")).args(args).output().expect("run tacfilm")
+    Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(args)
+        .output()
+        .expect("run tacfilm")
 }
 
 fn ci() -> bool {
@@ -13,7 +16,11 @@ fn ci() -> bool {
 #[test]
 fn info_json_lists_adapters_with_features_and_limits() {
     let out = tacfilm(&["info", "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("info --json is JSON");
     let adapters = v["adapters"].as_array().expect("adapters array");
     if adapters.is_empty() {
@@ -21,21 +28,40 @@ fn info_json_lists_adapters_with_features_and_limits() {
         return;
     }
     for a in adapters {
-        for key in ["name", "backend", "device_type", "driver", "features", "limits"] {
+        for key in [
+            "name",
+            "backend",
+            "device_type",
+            "driver",
+            "features",
+            "limits",
+        ] {
             assert!(a.get(key).is_some(), "adapter entry lacks {key}: {a}");
         }
-        assert!(a["limits"]["max_storage_buffer_binding_size"].as_u64().unwrap() > 0);
+        assert!(
+            a["limits"]["max_storage_buffer_binding_size"]
+                .as_u64()
+                .unwrap()
+                > 0
+        );
     }
 }
 
 #[test]
 fn parity_json_has_the_documented_shape() {
     let out = tacfilm(&["parity", "--json", "--op", "rope"]);
-    if !out.status.success() && !ci() && String::from_utf8_lossy(&out.stderr).contains("no GPU adapter") {
+    if !out.status.success()
+        && !ci()
+        && String::from_utf8_lossy(&out.stderr).contains("no GPU adapter")
+    {
         eprintln!("SKIPPED: no adapter");
         return;
     }
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("parity --json is JSON");
     assert!(v["adapter"]["name"].is_string());
     assert_eq!(v["passed"], serde_json::Value::Bool(true));

@@ -13,40 +13,101 @@ fn tmp(name: &str) -> PathBuf {
 
 /// `tacfilm run` on the sim with synthetic sensors; `extra` may replace any default device.
 fn run(log: &Path, extra: &[&str]) -> Output {
-    let mut args = vec!["run", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--log", log.to_str().unwrap()];
-    for (flag, default) in [("--robot", "sim"), ("--camera", "synthetic"), ("--tactile", "synthetic")] {
+    let mut args = vec![
+        "run",
+        "--random-weights",
+        "tiny-tacfilm",
+        "--device",
+        "cpu",
+        "--log",
+        log.to_str().unwrap(),
+    ];
+    for (flag, default) in [
+        ("--robot", "sim"),
+        ("--camera", "synthetic"),
+        ("--tactile", "synthetic"),
+    ] {
         if !extra.contains(&flag) {
             args.extend([flag, default]);
         }
     }
-    Command::new(env!("CARGO_BIN_EXE_tacfilm")).args(&args).args(extra).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(&args)
+        .args(extra)
+        .output()
+        .unwrap()
 }
 
 fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
 }
 
 #[test]
 fn a_sim_episode_tracks_targets_and_logs_every_topic() {
     let log = tmp("ok.mcap");
-    let out = run(&log, &["--max-seconds", "3", "--label", "y", "--task", "peg", "--method", "tacfilm"]);
+    let out = run(
+        &log,
+        &[
+            "--max-seconds",
+            "3",
+            "--label",
+            "y",
+            "--task",
+            "peg",
+            "--method",
+            "tacfilm",
+        ],
+    );
     assert!(out.status.success(), "{}", text(&out));
-    assert!(text(&out).contains("step period"), "no latency summary: {}", text(&out));
+    assert!(
+        text(&out).contains("step period"),
+        "no latency summary: {}",
+        text(&out)
+    );
     let ep = read_episode(&log).unwrap();
     assert!(ep.complete);
     for topic in [
-        "/camera/third_person", "/tactile", "/observation", "/joint_states", "/ee_pose", "/wrench", "/action", "/chunk",
-        "/film", "/timing", "/safety", "/episode", "/episode/label",
+        "/camera/third_person",
+        "/tactile",
+        "/observation",
+        "/joint_states",
+        "/ee_pose",
+        "/wrench",
+        "/action",
+        "/chunk",
+        "/film",
+        "/timing",
+        "/safety",
+        "/episode",
+        "/episode/label",
     ] {
-        assert!(ep.topics.contains(topic), "missing topic {topic}: {:?}", ep.topics);
+        assert!(
+            ep.topics.contains(topic),
+            "missing topic {topic}: {:?}",
+            ep.topics
+        );
     }
-    assert!((25..=31).contains(&ep.observations.len()), "{} observations in 3 s at 10 Hz", ep.observations.len());
+    assert!(
+        (25..=31).contains(&ep.observations.len()),
+        "{} observations in 3 s at 10 Hz",
+        ep.observations.len()
+    );
     assert!(ep.chunks.len() >= 2);
-    assert!(!ep.films.is_empty() && !ep.films[0].1.towers[0].is_empty(), "FiLM norms not logged");
+    assert!(
+        !ep.films.is_empty() && !ep.films[0].1.towers[0].is_empty(),
+        "FiLM norms not logged"
+    );
     let label = ep.label.unwrap();
     assert!(label.success && !label.direct);
     let meta = ep.meta.unwrap();
-    assert_eq!((meta.task.as_str(), meta.method.as_str()), ("peg", "tacfilm"));
+    assert_eq!(
+        (meta.task.as_str(), meta.method.as_str()),
+        ("peg", "tacfilm")
+    );
     // The measured end-effector position follows each commanded target as the sim's first-order
     // tracking (τ = 50 ms) predicts over the time that actually passed until the next
     // observation: residual ≤ 1.5 × step × e^(−(Δt − 20 ms)/τ) + 0.2 mm. At 10 Hz that is
@@ -56,12 +117,24 @@ fn a_sim_episode_tracks_targets_and_logs_every_topic() {
         let now = ep.observations.iter().find(|(_, o)| o.step == a.step);
         let next = ep.observations.iter().find(|(_, o)| o.step == a.step + 1);
         if let (Some((t0, o0)), Some((t1, o1))) = (now, next) {
-            let dist = |p: &[f64; 16], q: &[f64; 16]| (0..3).map(|i| (p[12 + i] - q[12 + i]).powi(2)).sum::<f64>().sqrt();
+            let dist = |p: &[f64; 16], q: &[f64; 16]| {
+                (0..3)
+                    .map(|i| (p[12 + i] - q[12 + i]).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            };
             let step = dist(&o0.ee_pose, &a.target_pose);
             let dt = (*t1 - *t0) as f64 * 1e-9;
             let bound = 1.5 * step * (-(dt - 0.02).max(0.0) / 0.05).exp() + 2e-4;
             let err = dist(&o1.ee_pose, &a.target_pose);
-            assert!(err <= bound, "step {}: tracking error {:.2} mm, bound {:.2} mm (Δt {:.0} ms)", a.step, err * 1e3, bound * 1e3, dt * 1e3);
+            assert!(
+                err <= bound,
+                "step {}: tracking error {:.2} mm, bound {:.2} mm (Δt {:.0} ms)",
+                a.step,
+                err * 1e3,
+                bound * 1e3,
+                dt * 1e3
+            );
             checked += 1;
         }
     }
@@ -71,12 +144,26 @@ fn a_sim_episode_tracks_targets_and_logs_every_topic() {
 #[test]
 fn an_external_force_over_the_limit_stops_the_arm() {
     let log = tmp("force.mcap");
-    let out = run(&log, &["--max-seconds", "4", "--sim-inject-force", "15:50", "--max-force", "30"]);
+    let out = run(
+        &log,
+        &[
+            "--max-seconds",
+            "4",
+            "--sim-inject-force",
+            "15:50",
+            "--max-force",
+            "30",
+        ],
+    );
     assert_eq!(out.status.code(), Some(3), "{}", text(&out));
     assert!(text(&out).contains("external force"), "{}", text(&out));
     let ep = read_episode(&log).unwrap();
     assert!(ep.complete);
-    let stop = ep.safety.iter().find(|(_, e)| e.kind == "stop").expect("a stop event");
+    let stop = ep
+        .safety
+        .iter()
+        .find(|(_, e)| e.kind == "stop")
+        .expect("a stop event");
     assert!(stop.1.reason.contains("external force"), "{:?}", stop.1);
     // Nothing is commanded after the stop.
     assert!(ep.actions.iter().all(|(_, a)| a.step < stop.1.step));
@@ -85,12 +172,30 @@ fn an_external_force_over_the_limit_stops_the_arm() {
 #[test]
 fn a_tactile_sensor_that_stops_sending_makes_the_arm_hold() {
     let log = tmp("stale.mcap");
-    let out = run(&log, &["--max-seconds", "3", "--sim-tactile-stop-after", "40", "--stale-ms", "200"]);
+    let out = run(
+        &log,
+        &[
+            "--max-seconds",
+            "3",
+            "--sim-tactile-stop-after",
+            "40",
+            "--stale-ms",
+            "200",
+        ],
+    );
     assert!(out.status.success(), "{}", text(&out));
     let ep = read_episode(&log).unwrap();
-    let first = ep.safety.iter().find(|(_, e)| e.kind == "hold" && e.reason.contains("stale sensor")).expect("a stale-sensor hold");
+    let first = ep
+        .safety
+        .iter()
+        .find(|(_, e)| e.kind == "hold" && e.reason.contains("stale sensor"))
+        .expect("a stale-sensor hold");
     // From the first stale hold on, every step holds.
-    assert!(ep.actions.iter().filter(|(_, a)| a.step >= first.1.step).all(|(_, a)| a.held));
+    assert!(ep
+        .actions
+        .iter()
+        .filter(|(_, a)| a.step >= first.1.step)
+        .all(|(_, a)| a.held));
 }
 
 #[test]
@@ -101,7 +206,10 @@ fn a_robot_fault_stops_with_its_reason_and_the_log_stays_readable() {
     assert!(text(&out).contains("robot error"), "{}", text(&out));
     let ep = read_episode(&log).unwrap();
     assert!(ep.complete);
-    assert!(ep.safety.iter().any(|(_, e)| e.reason.contains("robot reflex")));
+    assert!(ep
+        .safety
+        .iter()
+        .any(|(_, e)| e.reason.contains("robot reflex")));
 }
 
 #[test]
@@ -117,8 +225,15 @@ fn bad_devices_are_one_line_errors() {
         assert!(!out.status.success(), "{flag} {value} ran");
         let err = String::from_utf8_lossy(&out.stderr);
         let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-        assert_eq!(lines.len(), 1, "{flag} {value}: expected one line, got {err}");
-        assert!(lines[0].starts_with("error: ") && lines[0].contains(expect), "{flag} {value}: {err}");
+        assert_eq!(
+            lines.len(),
+            1,
+            "{flag} {value}: expected one line, got {err}"
+        );
+        assert!(
+            lines[0].starts_with("error: ") && lines[0].contains(expect),
+            "{flag} {value}: {err}"
+        );
     }
 }
 
@@ -127,18 +242,43 @@ fn eval_reads_labelled_episodes() {
     let a = tmp("eval-a.mcap");
     let b = tmp("eval-b.mcap");
     for (log, label) in [(&a, "y"), (&b, "d")] {
-        let out = run(log, &["--max-seconds", "1", "--label", label, "--task", "peg", "--method", "tacfilm"]);
+        let out = run(
+            log,
+            &[
+                "--max-seconds",
+                "1",
+                "--label",
+                label,
+                "--task",
+                "peg",
+                "--method",
+                "tacfilm",
+            ],
+        );
         assert!(out.status.success(), "{}", text(&out));
     }
-    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm")).args(["eval", "--json"]).arg(&a).arg(&b).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["eval", "--json"])
+        .arg(&a)
+        .arg(&b)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let row = v.as_array().map(|a| a[0].clone()).unwrap_or_else(|| v["methods"][0].clone());
+    let row = v
+        .as_array()
+        .map(|a| a[0].clone())
+        .unwrap_or_else(|| v["methods"][0].clone());
     assert_eq!(row["episodes"], 2, "{v}");
     assert_eq!(row["success_pct"].as_f64().unwrap(), 100.0, "{v}");
     assert_eq!(row["direct_pct"].as_f64().unwrap(), 50.0, "{v}");
     // Relabel one as a failure.
-    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm")).args(["label"]).arg(&a).arg("--fail").output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["label"])
+        .arg(&a)
+        .arg("--fail")
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", text(&out));
     assert!(!read_episode(&a).unwrap().label.unwrap().success);
 }
@@ -150,7 +290,14 @@ fn replay_compares_the_policy_with_a_recorded_episode() {
     assert!(out.status.success(), "{}", text(&out));
     let replay = |extra: &[&str]| -> serde_json::Value {
         let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-            .args(["replay", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--json"])
+            .args([
+                "replay",
+                "--random-weights",
+                "tiny-tacfilm",
+                "--device",
+                "cpu",
+                "--json",
+            ])
             .arg(&log)
             .args(extra)
             .output()
@@ -165,27 +312,59 @@ fn replay_compares_the_policy_with_a_recorded_episode() {
     let l1 = plain["mean_l1"].as_f64().unwrap();
     assert!(l1.is_finite() && l1 >= 0.0);
     // Dimming the camera by 80 % changes what the policy sees, and so its actions.
-    assert!((dim["mean_l1"].as_f64().unwrap() - l1).abs() > 1e-6, "dimming changed nothing: {plain} {dim}");
+    assert!(
+        (dim["mean_l1"].as_f64().unwrap() - l1).abs() > 1e-6,
+        "dimming changed nothing: {plain} {dim}"
+    );
     let bad = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["replay", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--perturb", "blur=0.3"])
+        .args([
+            "replay",
+            "--random-weights",
+            "tiny-tacfilm",
+            "--device",
+            "cpu",
+            "--perturb",
+            "blur=0.3",
+        ])
         .arg(&log)
         .output()
         .unwrap();
-    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("expected dim=F or freeze=F"));
+    assert!(
+        !bad.status.success()
+            && String::from_utf8_lossy(&bad.stderr).contains("expected dim=F or freeze=F")
+    );
 }
 
 #[test]
 fn record_logs_a_teleoperated_demonstration_in_the_same_layout() {
     let log = tmp("record.mcap");
     let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["record", "--teleop", "scripted", "--max-seconds", "2", "--label", "d", "--task", "peg", "--log"])
+        .args([
+            "record",
+            "--teleop",
+            "scripted",
+            "--max-seconds",
+            "2",
+            "--label",
+            "d",
+            "--task",
+            "peg",
+            "--log",
+        ])
         .arg(&log)
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let ep = read_episode(&log).unwrap();
     assert!(ep.complete);
-    for topic in ["/camera/third_person", "/tactile", "/tactile/background", "/observation", "/action", "/ee_pose"] {
+    for topic in [
+        "/camera/third_person",
+        "/tactile",
+        "/tactile/background",
+        "/observation",
+        "/action",
+        "/ee_pose",
+    ] {
         assert!(ep.topics.contains(topic), "missing {topic}");
     }
     assert_eq!(ep.meta.as_ref().unwrap().method, "teleop");
@@ -193,36 +372,72 @@ fn record_logs_a_teleoperated_demonstration_in_the_same_layout() {
     // The scripted operator descends 3 mm per step: the arm follows.
     let z0 = ep.observations.first().unwrap().1.ee_pose[14];
     let z1 = ep.observations.last().unwrap().1.ee_pose[14];
-    assert!(z0 - z1 > 0.03, "the arm did not follow the operator: {z0} -> {z1}");
+    assert!(
+        z0 - z1 > 0.03,
+        "the arm did not follow the operator: {z0} -> {z1}"
+    );
     let executed = ep.actions.iter().filter(|(_, a)| !a.held).count();
     assert!(executed >= 15, "{executed} executed teleop actions");
     // A SpaceMouse that is not there is a one-line error.
     let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["record", "--teleop", "spacemouse:/dev/hidraw-none", "--max-seconds", "1", "--log"])
+        .args([
+            "record",
+            "--teleop",
+            "spacemouse:/dev/hidraw-none",
+            "--max-seconds",
+            "1",
+            "--log",
+        ])
         .arg(tmp("record-bad.mcap"))
         .output()
         .unwrap();
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).trim().starts_with("error: /dev/hidraw-none: cannot open the SpaceMouse"), "{}", text(&out));
+    assert!(
+        String::from_utf8_lossy(&out.stderr)
+            .trim()
+            .starts_with("error: /dev/hidraw-none: cannot open the SpaceMouse"),
+        "{}",
+        text(&out)
+    );
 }
 
 #[test]
 fn ctrl_c_stops_the_arm_and_finishes_the_log() {
     let log = tmp("sigint.mcap");
     let child = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["run", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--robot", "sim", "--max-seconds", "30", "--log"])
+        .args([
+            "run",
+            "--random-weights",
+            "tiny-tacfilm",
+            "--device",
+            "cpu",
+            "--robot",
+            "sim",
+            "--max-seconds",
+            "30",
+            "--log",
+        ])
         .arg(&log)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
     std::thread::sleep(std::time::Duration::from_secs(2));
-    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(status.success());
     let out = child.wait_with_output().unwrap();
     assert_eq!(out.status.code(), Some(0), "{}", text(&out));
     let ep = read_episode(&log).unwrap();
     assert!(ep.complete);
-    assert!(ep.safety.iter().any(|(_, e)| e.kind == "stop" && e.reason.contains("Ctrl-C")), "{:?}", ep.safety);
+    assert!(
+        ep.safety
+            .iter()
+            .any(|(_, e)| e.kind == "stop" && e.reason.contains("Ctrl-C")),
+        "{:?}",
+        ep.safety
+    );
     assert!(ep.observations.len() < 100, "the run went on after Ctrl-C");
 }

@@ -19,7 +19,11 @@ fn fixtures() -> Vec<PathBuf> {
         .filter(|p| p.join("expected.json").exists())
         .collect();
     v.sort();
-    assert!(v.len() >= 8, "expected the fixture checkpoints under {}", root.display());
+    assert!(
+        v.len() >= 8,
+        "expected the fixture checkpoints under {}",
+        root.display()
+    );
     v
 }
 
@@ -33,21 +37,32 @@ struct Fixture {
 }
 
 fn load(dir: &Path) -> Fixture {
-    let exp: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
-    let ck = Checkpoint::open(dir, &ConfigOverrides::default()).unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()));
+    let exp: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
+    let ck = Checkpoint::open(dir, &ConfigOverrides::default())
+        .unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()));
     let size = ck.cfg.towers[0].img_size;
     let images = exp["images"]
         .as_array()
         .unwrap()
         .iter()
-        .map(|f| preprocess::camera_image(&preprocess::load_rgb(&dir.join(f.as_str().unwrap())).unwrap(), size, false).unwrap())
+        .map(|f| {
+            preprocess::camera_image(
+                &preprocess::load_rgb(&dir.join(f.as_str().unwrap())).unwrap(),
+                size,
+                false,
+            )
+            .unwrap()
+        })
         .collect();
     let tactile = ck.cfg.tactile.as_ref().map(|t| {
         let cur = preprocess::load_rgb(&dir.join(exp["tactile"].as_str().unwrap())).unwrap();
         let prev = preprocess::load_rgb(&dir.join(exp["tactile_prev"].as_str().unwrap())).unwrap();
         preprocess::tactile_input(&cur, &prev, None, t.img_size).unwrap()
     });
-    let proprio = exp["proprio"].as_array().map(|a| a.iter().map(|v| v.as_f64().unwrap() as f32).collect());
+    let proprio = exp["proprio"]
+        .as_array()
+        .map(|a| a.iter().map(|v| v.as_f64().unwrap() as f32).collect());
     // expected.json holds the formatted prompt; the runtime formats it from the instruction.
     let prompt = exp["prompt"].as_str().unwrap();
     let instruction = prompt
@@ -56,16 +71,42 @@ fn load(dir: &Path) -> Fixture {
         .unwrap_or_else(|| panic!("unexpected prompt format {prompt:?}"));
     assert_eq!(preprocess::PromptTokenizer::prompt(instruction), prompt);
     let ids = ck.prompt_ids(instruction).unwrap();
-    let want_ids: Vec<u32> = exp["input_ids"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
+    let want_ids: Vec<u32> = exp["input_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
     // input_ids = P ++ placeholders ++ </s>: P is the prefix.
-    assert_eq!(&want_ids[..ids.len()], &ids[..], "{}: prompt ids differ from the tokenizer's", dir.display());
+    assert_eq!(
+        &want_ids[..ids.len()],
+        &ids[..],
+        "{}: prompt ids differ from the tokenizer's",
+        dir.display()
+    );
     let rows = |k: &str| -> Vec<Vec<f64>> {
-        exp[k].as_array().unwrap().iter().map(|r| r.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()).collect()
+        exp[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| {
+                r.as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect()
+            })
+            .collect()
     };
     let bf16 = exp["weights_dtype"] == "bf16";
     Fixture {
         name: dir.file_name().unwrap().to_string_lossy().into_owned(),
-        inputs: StepInputs { images, tactile, proprio, prompt_ids: ids },
+        inputs: StepInputs {
+            images,
+            tactile,
+            proprio,
+            prompt_ids: ids,
+        },
         expected: rows("normalized_actions"),
         expected_actions: rows("actions"),
         ck,
@@ -76,7 +117,11 @@ fn load(dir: &Path) -> Fixture {
 
 fn max_err(got: &[Vec<f32>], want: &[Vec<f64>]) -> f64 {
     assert_eq!(got.len(), want.len());
-    got.iter().flatten().zip(want.iter().flatten()).map(|(&g, &w)| (g as f64 - w).abs()).fold(0.0, f64::max)
+    got.iter()
+        .flatten()
+        .zip(want.iter().flatten())
+        .map(|(&g, &w)| (g as f64 - w).abs())
+        .fold(0.0, f64::max)
 }
 
 #[test]
@@ -84,20 +129,39 @@ fn cpu_reference_matches_pytorch_on_every_fixture() {
     let cpu = CpuOps::new();
     for dir in fixtures() {
         let f = load(&dir);
-        let (chunk, _) = load_and_step(&cpu, &f.ck, &f.inputs).unwrap_or_else(|e| panic!("{}: {e:#}", f.name));
+        let (chunk, _) =
+            load_and_step(&cpu, &f.ck, &f.inputs).unwrap_or_else(|e| panic!("{}: {e:#}", f.name));
         let e = max_err(&chunk.normalized, &f.expected);
         let ea = max_err(&chunk.actions, &f.expected_actions);
-        eprintln!("cpu {:<20} normalized max-abs {e:.2e}, actions {ea:.2e}", f.name);
-        assert!(e <= f.bound, "{}: CPU normalized actions off by {e:e} (bound {:e})", f.name, f.bound);
-        assert!(ea <= f.bound * 10.0, "{}: un-normalised actions off by {ea:e}", f.name);
+        eprintln!(
+            "cpu {:<20} normalized max-abs {e:.2e}, actions {ea:.2e}",
+            f.name
+        );
+        assert!(
+            e <= f.bound,
+            "{}: CPU normalized actions off by {e:e} (bound {:e})",
+            f.name,
+            f.bound
+        );
+        assert!(
+            ea <= f.bound * 10.0,
+            "{}: un-normalised actions off by {ea:e}",
+            f.name
+        );
     }
 }
 
 fn gpu() -> Option<GpuOps> {
-    match GpuOps::new(&GpuOptions { adapter: AdapterChoice::from_flag_or_env(None), ..Default::default() }) {
+    match GpuOps::new(&GpuOptions {
+        adapter: AdapterChoice::from_flag_or_env(None),
+        ..Default::default()
+    }) {
         Ok(g) => Some(g),
         Err(e) => {
-            assert!(!std::env::var("CI").is_ok_and(|v| v == "true"), "CI=true and no GPU adapter: {e:#}");
+            assert!(
+                !std::env::var("CI").is_ok_and(|v| v == "true"),
+                "CI=true and no GPU adapter: {e:#}"
+            );
             eprintln!("SKIPPED: no GPU adapter ({e:#})");
             None
         }
@@ -110,13 +174,26 @@ fn gpu_matches_pytorch_and_the_cpu_on_every_fixture() {
     let cpu = CpuOps::new();
     for dir in fixtures() {
         let f = load(&dir);
-        let (g, _) = load_and_step(&gpu, &f.ck, &f.inputs).unwrap_or_else(|e| panic!("{}: {e:#}", f.name));
+        let (g, _) =
+            load_and_step(&gpu, &f.ck, &f.inputs).unwrap_or_else(|e| panic!("{}: {e:#}", f.name));
         let (c, _) = load_and_step(&cpu, &f.ck, &f.inputs).unwrap();
         let e = max_err(&g.normalized, &f.expected);
-        let c64: Vec<Vec<f64>> = c.normalized.iter().map(|r| r.iter().map(|&v| v as f64).collect()).collect();
+        let c64: Vec<Vec<f64>> = c
+            .normalized
+            .iter()
+            .map(|r| r.iter().map(|&v| v as f64).collect())
+            .collect();
         let egc = max_err(&g.normalized, &c64);
-        eprintln!("gpu {:<20} normalized max-abs {e:.2e} vs PyTorch, {egc:.2e} vs CPU", f.name);
-        assert!(e <= f.bound, "{}: GPU normalized actions off by {e:e} (bound {:e})", f.name, f.bound);
+        eprintln!(
+            "gpu {:<20} normalized max-abs {e:.2e} vs PyTorch, {egc:.2e} vs CPU",
+            f.name
+        );
+        assert!(
+            e <= f.bound,
+            "{}: GPU normalized actions off by {e:e} (bound {:e})",
+            f.name,
+            f.bound
+        );
         assert!(egc <= f.bound, "{}: GPU and CPU differ by {egc:e}", f.name);
     }
 }

@@ -74,7 +74,8 @@ fn start_sim() -> Result<Sim, String> {
         return Ok(Sim { child: None, log });
     }
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tools/franka-sim.sh");
-    let out = std::fs::File::create(&log).map_err(|e| format!("cannot create {}: {e}", log.display()))?;
+    let out =
+        std::fs::File::create(&log).map_err(|e| format!("cannot create {}: {e}", log.display()))?;
     let err = out.try_clone().map_err(|e| e.to_string())?;
     let child = Command::new("bash")
         .arg(&script)
@@ -83,14 +84,23 @@ fn start_sim() -> Result<Sim, String> {
         .stderr(err)
         .spawn()
         .map_err(|e| format!("cannot run {}: {e}", script.display()))?;
-    let mut sim = Sim { child: Some(child), log };
+    let mut sim = Sim {
+        child: Some(child),
+        log,
+    };
     // The first run creates the venv and installs the simulator; later runs start in ~1 s.
     let deadline = Instant::now() + Duration::from_secs(300);
     loop {
         if listening(SIM_ADDR) {
             return Ok(sim);
         }
-        if let Some(status) = sim.child.as_mut().unwrap().try_wait().map_err(|e| e.to_string())? {
+        if let Some(status) = sim
+            .child
+            .as_mut()
+            .unwrap()
+            .try_wait()
+            .map_err(|e| e.to_string())?
+        {
             sim.child = None;
             return Err(format!(
                 "tools/franka-sim.sh exited ({status}) before listening on {SIM_ADDR}:\n{}",
@@ -98,7 +108,10 @@ fn start_sim() -> Result<Sim, String> {
             ));
         }
         if Instant::now() > deadline {
-            return Err(format!("the simulator did not listen on {SIM_ADDR} within 300 s:\n{}", log_tail(&sim.log)));
+            return Err(format!(
+                "the simulator did not listen on {SIM_ADDR} within 300 s:\n{}",
+                log_tail(&sim.log)
+            ));
         }
         std::thread::sleep(Duration::from_millis(200));
     }
@@ -106,7 +119,10 @@ fn start_sim() -> Result<Sim, String> {
 
 fn sim_options() -> FrankaOptions {
     // The simulator is started with --no-gripper.
-    FrankaOptions { gripper: false, ..FrankaOptions::default() }
+    FrankaOptions {
+        gripper: false,
+        ..FrankaOptions::default()
+    }
 }
 
 /// The listener is up before the physics is; retry the handshake for a few seconds.
@@ -137,7 +153,10 @@ fn dist(a: &Pose, b: &Pose) -> f64 {
 fn assert_one_line_naming(e: &anyhow::Error, host: &str) {
     let s = e.to_string();
     assert!(!s.contains('\n'), "error is not one line: {s:?}");
-    assert!(s.starts_with(&format!("franka://{host}")), "error does not name {host}: {s}");
+    assert!(
+        s.starts_with(&format!("franka://{host}")),
+        "error does not name {host}: {s}"
+    );
 }
 
 // Measured on the 2-core development machine (franka-sim 1.1.7, MuJoCo, the default
@@ -160,7 +179,10 @@ fn franka_driver_against_the_fci_simulator() {
     let mut sim = match start_sim() {
         Ok(s) => s,
         Err(reason) => {
-            assert!(!ci(), "CI=true and the FCI simulator is unavailable: {reason}");
+            assert!(
+                !ci(),
+                "CI=true and the FCI simulator is unavailable: {reason}"
+            );
             println!("SKIPPED: FCI simulator unavailable: {reason}");
             return;
         }
@@ -168,10 +190,15 @@ fn franka_driver_against_the_fci_simulator() {
     // Once the simulator answers: a Panda/FER connection to an FR3 fails the handshake,
     // naming what the robot speaks. (The simulator serves one client at a time.)
     drop(connect_sim());
-    let e = connect("franka://127.0.0.1?fci=5", &sim_options()).err().expect("FCI v5 against an FR3");
+    let e = connect("franka://127.0.0.1?fci=5", &sim_options())
+        .err()
+        .expect("FCI v5 against an FR3");
     eprintln!("{e}");
     assert_one_line_naming(&e, "127.0.0.1");
-    assert!(e.to_string().contains("handshake failed") && e.to_string().contains("v10"), "{e}");
+    assert!(
+        e.to_string().contains("handshake failed") && e.to_string().contains("v10"),
+        "{e}"
+    );
     let mut robot = connect_sim();
     let what = robot.describe();
     eprintln!("connected: {what}");
@@ -181,7 +208,11 @@ fn franka_driver_against_the_fci_simulator() {
     let s = robot.read().expect("read");
     assert!(s.q.iter().chain(&s.dq).all(|v| v.is_finite()));
     let p = s.o_t_ee;
-    assert_eq!([p[3], p[7], p[11], p[15]], [0.0, 0.0, 0.0, 1.0], "O_T_EE is column-major with a last row 0 0 0 1");
+    assert_eq!(
+        [p[3], p[7], p[11], p[15]],
+        [0.0, 0.0, 0.0, 1.0],
+        "O_T_EE is column-major with a last row 0 0 0 1"
+    );
     let r = pose_rotation(&p);
     for i in 0..3 {
         let n: f64 = r.iter().map(|row| row[i] * row[i]).sum();
@@ -193,9 +224,13 @@ fn franka_driver_against_the_fci_simulator() {
 
     // The simulator keeps the arm wherever the last client left it and starts at an upright
     // pose near a singularity: start from libfranka's ready pose.
-    robot.move_to_joints(READY, 0.3, Duration::from_secs(15)).expect("move to the ready pose");
+    robot
+        .move_to_joints(READY, 0.3, Duration::from_secs(15))
+        .expect("move to the ready pose");
     let s2 = robot.read().expect("read at the ready pose");
-    let off = (0..7).map(|i| (s2.q[i] - READY[i]).abs()).fold(0.0, f64::max);
+    let off = (0..7)
+        .map(|i| (s2.q[i] - READY[i]).abs())
+        .fold(0.0, f64::max);
     assert!(off < 0.01, "{off} rad from the ready pose");
 
     // (2) 10 Hz targets: 3 cm along x and 2 cm along z over 3 s.
@@ -209,10 +244,15 @@ fn franka_driver_against_the_fci_simulator() {
     for k in 1..=steps {
         let a = k as f64 / steps as f64;
         let target = offset(&start, [0.03 * a, 0.0, 0.02 * a]);
-        robot.command(&target, 0.0).unwrap_or_else(|e| panic!("command {k}: {e}"));
+        robot
+            .command(&target, 0.0)
+            .unwrap_or_else(|e| panic!("command {k}: {e}"));
         next += period;
         std::thread::sleep(next.saturating_duration_since(Instant::now()));
-        let m = robot.read().unwrap_or_else(|e| panic!("read {k}: {e}")).o_t_ee;
+        let m = robot
+            .read()
+            .unwrap_or_else(|e| panic!("read {k}: {e}"))
+            .o_t_ee;
         max_lag = max_lag.max(dist(&m, &target));
         max_rot = max_rot.max(rotation_angle(&pose_rotation(&m), &pose_rotation(&start)));
     }
@@ -235,9 +275,21 @@ fn franka_driver_against_the_fci_simulator() {
         final_err * 1e3,
         max_rot * 1e3
     );
-    assert!(max_lag <= RAMP_LAG_TOLERANCE, "lag {:.2} mm during the ramp", max_lag * 1e3);
-    assert!(final_err <= FINAL_TOLERANCE, "final error {:.2} mm", final_err * 1e3);
-    assert!(max_rot <= ROTATION_TOLERANCE, "orientation drifted {:.1} mrad", max_rot * 1e3);
+    assert!(
+        max_lag <= RAMP_LAG_TOLERANCE,
+        "lag {:.2} mm during the ramp",
+        max_lag * 1e3
+    );
+    assert!(
+        final_err <= FINAL_TOLERANCE,
+        "final error {:.2} mm",
+        final_err * 1e3
+    );
+    assert!(
+        max_rot <= ROTATION_TOLERANCE,
+        "orientation drifted {:.1} mrad",
+        max_rot * 1e3
+    );
 
     // (3) Stop, twice; the arm stays; commands are refused until resume.
     robot.stop().expect("stop");
@@ -246,7 +298,11 @@ fn franka_driver_against_the_fci_simulator() {
     let e = robot.command(&goal, 0.0).expect_err("command after stop");
     assert_one_line_naming(&e, "127.0.0.1");
     let after = robot.read().expect("read after stop").o_t_ee;
-    assert!(dist(&after, &goal) < FINAL_TOLERANCE, "stopped {:.2} mm from the goal", dist(&after, &goal) * 1e3);
+    assert!(
+        dist(&after, &goal) < FINAL_TOLERANCE,
+        "stopped {:.2} mm from the goal",
+        dist(&after, &goal) * 1e3
+    );
     robot.hold().expect_err("hold after stop");
 
     // (4) The simulator dies mid-motion.
@@ -261,34 +317,56 @@ fn franka_driver_against_the_fci_simulator() {
     std::thread::sleep(Duration::from_millis(300));
     assert!(robot.is_moving());
     let left = dist(&robot.read().expect("read while moving").o_t_ee, &away);
-    assert!(left > 0.005, "the 5 cm move is over ({:.1} mm left) before the simulator dies", left * 1e3);
+    assert!(
+        left > 0.005,
+        "the 5 cm move is over ({:.1} mm left) before the simulator dies",
+        left * 1e3
+    );
     child.kill().expect("kill the simulator");
     child.wait().expect("reap the simulator");
     let killed = Instant::now();
     let mut failure = None;
     for i in 0.. {
         let call = Instant::now();
-        let r = if i % 2 == 0 { robot.read().map(|_| ()) } else { robot.command(&goal, 0.0) };
-        assert!(call.elapsed() < Duration::from_secs(2), "a call hung for {:?}", call.elapsed());
+        let r = if i % 2 == 0 {
+            robot.read().map(|_| ())
+        } else {
+            robot.command(&goal, 0.0)
+        };
+        assert!(
+            call.elapsed() < Duration::from_secs(2),
+            "a call hung for {:?}",
+            call.elapsed()
+        );
         if let Err(e) = r {
             failure = Some(e);
             break;
         }
-        assert!(killed.elapsed() < Duration::from_secs(2), "no error {:?} after the simulator died", killed.elapsed());
+        assert!(
+            killed.elapsed() < Duration::from_secs(2),
+            "no error {:?} after the simulator died",
+            killed.elapsed()
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     let e = failure.unwrap();
     eprintln!("after the kill ({:?}): {e}", killed.elapsed());
     assert_one_line_naming(&e, "127.0.0.1");
     let call = Instant::now();
-    let e2 = robot.command(&goal, 0.0).expect_err("command on a dead connection");
+    let e2 = robot
+        .command(&goal, 0.0)
+        .expect_err("command on a dead connection");
     eprintln!("then: {e2}");
     assert_one_line_naming(&e2, "127.0.0.1");
     robot.read().expect_err("read on a dead connection");
     robot.stop().expect("stop after the connection died");
     robot.stop().expect("stop again");
     drop(robot);
-    assert!(call.elapsed() < Duration::from_secs(2), "calls on a dead connection took {:?}", call.elapsed());
+    assert!(
+        call.elapsed() < Duration::from_secs(2),
+        "calls on a dead connection took {:?}",
+        call.elapsed()
+    );
     eprintln!("total {:.1} s", t0.elapsed().as_secs_f64());
 }
 
@@ -296,9 +374,15 @@ fn franka_driver_against_the_fci_simulator() {
 fn unreachable_host_fails_quickly_with_one_line() {
     // Nothing listens on 127.0.0.9 unless a simulator bound every address; then use a port
     // that nothing serves.
-    let url = if listening("127.0.0.9:1337") { "franka://127.0.0.9:9" } else { "franka://127.0.0.9" };
+    let url = if listening("127.0.0.9:1337") {
+        "franka://127.0.0.9:9"
+    } else {
+        "franka://127.0.0.9"
+    };
     let t = Instant::now();
-    let e = connect(url, &FrankaOptions::default()).err().expect("connect to nothing");
+    let e = connect(url, &FrankaOptions::default())
+        .err()
+        .expect("connect to nothing");
     let took = t.elapsed();
     eprintln!("{url}: {e} ({took:?})");
     assert!(took < Duration::from_secs(3), "took {took:?}");
@@ -311,9 +395,14 @@ fn silent_host_fails_within_the_connect_timeout() {
     // Accepts the TCP connection but never answers the handshake.
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let port = listener.local_addr().unwrap().port();
-    let opts = FrankaOptions { connect_timeout: Duration::from_millis(800), ..FrankaOptions::default() };
+    let opts = FrankaOptions {
+        connect_timeout: Duration::from_millis(800),
+        ..FrankaOptions::default()
+    };
     let t = Instant::now();
-    let e = connect(&format!("franka://127.0.0.1:{port}"), &opts).err().expect("connect to a silent host");
+    let e = connect(&format!("franka://127.0.0.1:{port}"), &opts)
+        .err()
+        .expect("connect to a silent host");
     let took = t.elapsed();
     eprintln!("{e} ({took:?})");
     assert!(took < Duration::from_millis(1500), "took {took:?}");
@@ -336,7 +425,10 @@ fn tacfilm_run_drives_the_simulated_fr3() {
     let _sim = match start_sim() {
         Ok(s) => s,
         Err(reason) => {
-            assert!(!ci(), "CI=true and the FCI simulator is unavailable: {reason}");
+            assert!(
+                !ci(),
+                "CI=true and the FCI simulator is unavailable: {reason}"
+            );
             println!("SKIPPED: FCI simulator unavailable: {reason}");
             return;
         }
@@ -344,22 +436,55 @@ fn tacfilm_run_drives_the_simulated_fr3() {
     // Start from the ready pose (inside the default workspace box), then hand the robot over.
     {
         let mut robot = connect_sim();
-        robot.move_to_joints(READY, 0.3, Duration::from_secs(15)).expect("move to the ready pose");
+        robot
+            .move_to_joints(READY, 0.3, Duration::from_secs(15))
+            .expect("move to the ready pose");
         robot.stop().unwrap();
     }
     let log = std::env::temp_dir().join(format!("tacfilm-franka-run-{}.mcap", std::process::id()));
     let _ = std::fs::remove_file(&log);
     let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["run", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--robot", "franka://127.0.0.1", "--no-gripper"])
-        .args(["--camera", "synthetic", "--tactile", "synthetic", "--max-seconds", "3", "--log"])
+        .args([
+            "run",
+            "--random-weights",
+            "tiny-tacfilm",
+            "--device",
+            "cpu",
+            "--robot",
+            "franka://127.0.0.1",
+            "--no-gripper",
+        ])
+        .args([
+            "--camera",
+            "synthetic",
+            "--tactile",
+            "synthetic",
+            "--max-seconds",
+            "3",
+            "--log",
+        ])
         .arg(&log)
         .output()
         .unwrap();
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(out.status.success(), "{text}");
     let ep = tacfilm::log::read_episode(&log).unwrap();
     assert!(ep.complete);
-    for topic in ["/camera/third_person", "/tactile", "/observation", "/joint_states", "/ee_pose", "/action", "/chunk", "/film", "/safety"] {
+    for topic in [
+        "/camera/third_person",
+        "/tactile",
+        "/observation",
+        "/joint_states",
+        "/ee_pose",
+        "/action",
+        "/chunk",
+        "/film",
+        "/safety",
+    ] {
         assert!(ep.topics.contains(topic), "missing {topic}");
     }
     assert!(ep.meta.unwrap().robot.contains("FCI v10"));
@@ -375,8 +500,18 @@ fn tacfilm_run_drives_the_simulated_fr3() {
     assert!(errs.len() >= 10, "only {} executed steps", errs.len());
     let worst = errs.iter().cloned().fold(0.0, f64::max);
     let mean = errs.iter().sum::<f64>() / errs.len() as f64;
-    eprintln!("tacfilm run on franka-sim: tracking error mean {:.2} mm, worst {:.2} mm over {} steps", mean * 1e3, worst * 1e3, errs.len());
-    assert!(worst < 0.020 && mean < 0.008, "tracking: mean {:.1} mm, worst {:.1} mm", mean * 1e3, worst * 1e3);
+    eprintln!(
+        "tacfilm run on franka-sim: tracking error mean {:.2} mm, worst {:.2} mm over {} steps",
+        mean * 1e3,
+        worst * 1e3,
+        errs.len()
+    );
+    assert!(
+        worst < 0.020 && mean < 0.008,
+        "tracking: mean {:.1} mm, worst {:.1} mm",
+        mean * 1e3,
+        worst * 1e3
+    );
 }
 
 /// The simulator dies mid-episode: `tacfilm run` ends with a robot error (exit 3) and a
@@ -387,7 +522,10 @@ fn tacfilm_run_survives_the_simulator_dying() {
     let mut sim = match start_sim() {
         Ok(s) => s,
         Err(reason) => {
-            assert!(!ci(), "CI=true and the FCI simulator is unavailable: {reason}");
+            assert!(
+                !ci(),
+                "CI=true and the FCI simulator is unavailable: {reason}"
+            );
             println!("SKIPPED: FCI simulator unavailable: {reason}");
             return;
         }
@@ -398,13 +536,24 @@ fn tacfilm_run_survives_the_simulator_dying() {
     };
     {
         let mut robot = connect_sim();
-        robot.move_to_joints(READY, 0.3, Duration::from_secs(15)).expect("move to the ready pose");
+        robot
+            .move_to_joints(READY, 0.3, Duration::from_secs(15))
+            .expect("move to the ready pose");
         robot.stop().unwrap();
     }
     let log = std::env::temp_dir().join(format!("tacfilm-franka-kill-{}.mcap", std::process::id()));
     let _ = std::fs::remove_file(&log);
     let run = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["run", "--random-weights", "tiny-tacfilm", "--device", "cpu", "--robot", "franka://127.0.0.1", "--no-gripper"])
+        .args([
+            "run",
+            "--random-weights",
+            "tiny-tacfilm",
+            "--device",
+            "cpu",
+            "--robot",
+            "franka://127.0.0.1",
+            "--no-gripper",
+        ])
         .args(["--max-seconds", "20", "--log"])
         .arg(&log)
         .stdout(Stdio::piped())
@@ -416,12 +565,26 @@ fn tacfilm_run_survives_the_simulator_dying() {
     let _ = child.wait();
     let t = Instant::now();
     let out = run.wait_with_output().unwrap();
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(t.elapsed() < Duration::from_secs(5), "the run took {:?} to notice", t.elapsed());
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "the run took {:?} to notice",
+        t.elapsed()
+    );
     assert_eq!(out.status.code(), Some(3), "{text}");
     assert!(text.contains("robot error"), "{text}");
     let ep = tacfilm::log::read_episode(&log).unwrap();
     assert!(ep.complete, "the log was not finished");
-    assert!(ep.safety.iter().any(|(_, e)| e.kind == "stop" && e.reason.contains("robot error")), "{:?}", ep.safety);
+    assert!(
+        ep.safety
+            .iter()
+            .any(|(_, e)| e.kind == "stop" && e.reason.contains("robot error")),
+        "{:?}",
+        ep.safety
+    );
     assert!(ep.observations.len() >= 10);
 }

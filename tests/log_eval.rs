@@ -9,14 +9,24 @@ use tacfilm::log::{
 const S: u64 = 1_000_000_000;
 
 fn label(success: bool, direct: bool) -> Option<Label> {
-    Some(Label { success, direct, note: String::new() })
+    Some(Label {
+        success,
+        direct,
+        note: String::new(),
+    })
 }
 
 /// An episode sampled at 10 Hz from `start_ns` for `secs` seconds. Every sample's force is half
 /// of `peak` except one in the middle, which is `peak` itself; torques are large so that
 /// counting them as force would show. Halving is exact in binary, so the peak magnitude is
 /// exactly ‖peak‖ for the integer vectors used below.
-fn episode(method: &str, label: Option<Label>, peak: [f64; 3], start_ns: u64, secs: u64) -> Episode {
+fn episode(
+    method: &str,
+    label: Option<Label>,
+    peak: [f64; 3],
+    start_ns: u64,
+    secs: u64,
+) -> Episode {
     let n = secs * 10;
     let observations = (0..=n)
         .map(|i| {
@@ -50,7 +60,13 @@ fn episodes() -> Vec<Episode> {
     vec![
         // "tacfilm": a direct success, a recovered success, a failure.
         episode("tacfilm", label(true, true), [2.0, 3.0, 6.0], 7 * S, 50), // ‖f‖ = 7, 50 s
-        episode("tacfilm", label(true, false), [-1.0, 4.0, -8.0], 1000 * S, 60), // 9, 60 s
+        episode(
+            "tacfilm",
+            label(true, false),
+            [-1.0, 4.0, -8.0],
+            1000 * S,
+            60,
+        ), // 9, 60 s
         episode("tacfilm", label(false, false), [2.0, -6.0, 9.0], 3, 100), // 11, 100 s
         // "oft": a success marked only as direct, a failure, and one never labelled.
         episode("oft", label(false, true), [1.0, 2.0, 2.0], 0, 40), // 3, 40 s
@@ -117,7 +133,10 @@ fn evaluate_matches_the_hand_computation() {
         lines[0],
         "| Task | Method | Episodes | Unlabelled | Success (%) | Direct (%) | Avg. Max Force (N) | Avg. Time (s) |"
     );
-    assert_eq!(lines[2], "| circle-peg-3mm | oft | 3 | 1 | 50.00 | 50.00 | 9.00 ± 6.00 | 60.00 ± 20.00 |");
+    assert_eq!(
+        lines[2],
+        "| circle-peg-3mm | oft | 3 | 1 | 50.00 | 50.00 | 9.00 ± 6.00 | 60.00 ± 20.00 |"
+    );
     assert_eq!(
         lines[3],
         "| circle-peg-3mm | tacfilm | 3 | 0 | 66.67 | 33.33 | 9.00 ± 1.63 | 70.00 ± 21.60 |"
@@ -133,12 +152,24 @@ fn tasks_group_separately() {
     eps[2].meta.as_mut().unwrap().task = "usb".into();
     let stats = evaluate(&eps);
     assert_eq!(
-        stats.iter().map(|s| (s.task.as_str(), s.method.as_str(), s.episodes)).collect::<Vec<_>>(),
-        [("circle-peg-3mm", "oft", 3), ("circle-peg-3mm", "tacfilm", 2), ("usb", "tacfilm", 1),]
+        stats
+            .iter()
+            .map(|s| (s.task.as_str(), s.method.as_str(), s.episodes))
+            .collect::<Vec<_>>(),
+        [
+            ("circle-peg-3mm", "oft", 3),
+            ("circle-peg-3mm", "tacfilm", 2),
+            ("usb", "tacfilm", 1),
+        ]
     );
     let usb = &stats[2];
     assert_eq!(
-        (usb.success_pct, usb.direct_pct, usb.max_force_mean, usb.max_force_std),
+        (
+            usb.success_pct,
+            usb.direct_pct,
+            usb.max_force_mean,
+            usb.max_force_std
+        ),
         (0.0, 0.0, 11.0, 0.0)
     );
     assert_eq!((usb.time_mean_s, usb.time_std_s), (100.0, 0.0));
@@ -154,7 +185,10 @@ fn evaluate_from_log_files() {
     let mut paths = Vec::new();
     for (i, ep) in episodes().iter().enumerate() {
         let path = dir.join(format!("ep{i}.mcap"));
-        let meta = EpisodeMeta { started_unix_ns: ep.observations[0].0, ..ep.meta.clone().unwrap() };
+        let meta = EpisodeMeta {
+            started_unix_ns: ep.observations[0].0,
+            ..ep.meta.clone().unwrap()
+        };
         let mut log = EpisodeLog::create(&path, &meta).unwrap();
         for (t, o) in &ep.observations {
             log.observation(*t, o).unwrap();
@@ -180,18 +214,38 @@ fn evaluate_from_log_files() {
 
     // The CLI entry points.
     assert_eq!(
-        tacfilm::log::eval_cli(std::slice::from_ref(&dir), true, Some(&dir.join("plot.png"))).unwrap(),
+        tacfilm::log::eval_cli(
+            std::slice::from_ref(&dir),
+            true,
+            Some(&dir.join("plot.png"))
+        )
+        .unwrap(),
         0
     );
     assert!(dir.join("plot.png").exists());
     assert_eq!(
-        tacfilm::log::label_cli(&paths[5], tacfilm::log::LabelKind::Direct, Some("operator fixed")).unwrap(),
+        tacfilm::log::label_cli(
+            &paths[5],
+            tacfilm::log::LabelKind::Direct,
+            Some("operator fixed")
+        )
+        .unwrap(),
         0
     );
     let ep5 = read_episode(&paths[5]).unwrap();
-    assert_eq!(ep5.label, Some(Label { success: true, direct: true, note: "operator fixed".into() }));
+    assert_eq!(
+        ep5.label,
+        Some(Label {
+            success: true,
+            direct: true,
+            note: "operator fixed".into()
+        })
+    );
     // A file that is not a log makes eval report it and exit 1, still printing the rest.
     std::fs::write(dir.join("junk.mcap"), b"not an mcap").unwrap();
-    assert_eq!(tacfilm::log::eval_cli(std::slice::from_ref(&dir), false, None).unwrap(), 1);
+    assert_eq!(
+        tacfilm::log::eval_cli(std::slice::from_ref(&dir), false, None).unwrap(),
+        1
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -10,7 +10,10 @@ use tacfilm::parity::{self, Case, Report};
 /// Open a GPU backend in guard mode. Without an adapter this fails under `CI=true` (parity must
 /// never be skipped silently there) and otherwise returns `None` with a loud message.
 pub fn gpu_or_skip(opts: GpuOptions) -> Option<GpuOps> {
-    let opts = GpuOptions { guard: true, ..opts };
+    let opts = GpuOptions {
+        guard: true,
+        ..opts
+    };
     match GpuOps::new(&opts) {
         Ok(g) => {
             eprintln!("parity adapter: {}", tacfilm::ops::Ops::describe(&g));
@@ -42,22 +45,30 @@ pub fn run_quiet(gpu: &GpuOps, cases: &[Case]) -> Report {
 /// Print every failing case and panic if any failed.
 pub fn assert_all_pass(report: &Report) {
     let failed: Vec<_> = report.cases.iter().filter(|c| !c.pass).collect();
-    let worst = report
-        .cases
-        .iter()
-        .filter(|c| c.pass)
-        .fold(std::collections::BTreeMap::<String, (f64, f64)>::new(), |mut m, c| {
+    let worst = report.cases.iter().filter(|c| c.pass).fold(
+        std::collections::BTreeMap::<String, (f64, f64)>::new(),
+        |mut m, c| {
             let e = m.entry(c.op.clone()).or_insert((0.0, 0.0));
             e.0 = e.0.max(c.nmse);
             e.1 = e.1.max(c.max_abs);
             m
-        });
+        },
+    );
     for (op, (nmse, max_abs)) in &worst {
         eprintln!("worst {op:<16} nmse {nmse:.2e} max_abs {max_abs:.2e}");
     }
     for c in &failed {
-        eprintln!("FAIL {} {} {}: nmse {:e} max_abs {:e} {:?}", c.op, c.dtype, c.shape, c.nmse, c.max_abs, c.error);
+        eprintln!(
+            "FAIL {} {} {}: nmse {:e} max_abs {:e} {:?}",
+            c.op, c.dtype, c.shape, c.nmse, c.max_abs, c.error
+        );
     }
-    assert!(failed.is_empty(), "{} of {} parity cases failed on {}", failed.len(), report.cases.len(), report.adapter.name);
+    assert!(
+        failed.is_empty(),
+        "{} of {} parity cases failed on {}",
+        failed.len(),
+        report.cases.len(),
+        report.adapter.name
+    );
     assert!(report.passed);
 }

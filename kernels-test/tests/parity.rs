@@ -8,7 +8,9 @@ use tacfilm::parity::{cases, Case};
 /// The whole suite on the default adapter (the software Vulkan adapter in CI).
 #[test]
 fn every_kernel_matches_the_cpu_reference() {
-    let Some(gpu) = gpu_or_skip(env_options()) else { return };
+    let Some(gpu) = gpu_or_skip(env_options()) else {
+        return;
+    };
     let report = run_quiet(&gpu, &cases(!gpu.is_software()));
     assert!(report.cases.len() > 90);
     assert_all_pass(&report);
@@ -18,9 +20,16 @@ fn every_kernel_matches_the_cpu_reference() {
 /// subgroups, so the fallback paths run.
 #[test]
 fn every_kernel_matches_on_the_gl_backend() {
-    let opts = GpuOptions { adapter: AdapterChoice::Auto, backends: Some(wgpu::Backends::GL), ..Default::default() };
+    let opts = GpuOptions {
+        adapter: AdapterChoice::Auto,
+        backends: Some(wgpu::Backends::GL),
+        ..Default::default()
+    };
     let Some(gpu) = gpu_or_skip(opts) else { return };
-    assert!(!gpu.has(wgpu::Features::SHADER_F16) || !gpu.is_software(), "GL on llvmpipe was expected without SHADER_F16");
+    assert!(
+        !gpu.has(wgpu::Features::SHADER_F16) || !gpu.is_software(),
+        "GL on llvmpipe was expected without SHADER_F16"
+    );
     let report = run_quiet(&gpu, &cases(false));
     assert_all_pass(&report);
 }
@@ -36,7 +45,12 @@ fn fallback_paths_match_without_f16_and_subgroups() {
     let Some(gpu) = gpu_or_skip(opts) else { return };
     assert!(!gpu.has(wgpu::Features::SHADER_F16) && !gpu.has(wgpu::Features::SUBGROUP));
     let mut list = cases(false);
-    list.retain(|c| matches!(c.op(), "linear" | "lora_linear" | "gather_rows" | "patch_embed"));
+    list.retain(|c| {
+        matches!(
+            c.op(),
+            "linear" | "lora_linear" | "gather_rows" | "patch_embed"
+        )
+    });
     assert_all_pass(&run_quiet(&gpu, &list));
 }
 
@@ -44,21 +58,59 @@ fn fallback_paths_match_without_f16_and_subgroups() {
 /// the suite's weights span tens of chunks, chunk edges included.
 #[test]
 fn weights_split_across_bindings() {
-    let opts = GpuOptions { max_binding: Some(4096), ..env_options() };
+    let opts = GpuOptions {
+        max_binding: Some(4096),
+        ..env_options()
+    };
     let Some(gpu) = gpu_or_skip(opts) else { return };
     let w = gpu
-        .upload_weight(&HostWeight::from_f32(DType::BF16, 300, 100, &vec![0.5; 30_000]))
+        .upload_weight(&HostWeight::from_f32(
+            DType::BF16,
+            300,
+            100,
+            &vec![0.5; 30_000],
+        ))
         .unwrap();
-    assert!(w.chunks.len() >= 10, "expected a split weight, got {} chunks", w.chunks.len());
+    assert!(
+        w.chunks.len() >= 10,
+        "expected a split weight, got {} chunks",
+        w.chunks.len()
+    );
     let mut list = Vec::new();
     for dtype in DType::ALL {
         for m in [1, 3] {
-            list.push(Case::Linear { m, k: 100, n: 300, dtype, act: Act::None, bias: true });
+            list.push(Case::Linear {
+                m,
+                k: 100,
+                n: 300,
+                dtype,
+                act: Act::None,
+                bias: true,
+            });
         }
         // The tiled path (M > 8) with chunks narrower than one 64-column tile.
-        list.push(Case::Linear { m: 9, k: 100, n: 110, dtype, act: Act::None, bias: true });
-        list.push(Case::Linear { m: 2, k: 33, n: 301, dtype, act: Act::Gelu, bias: true });
-        list.push(Case::GatherRows { vocab: 301, cols: 33, ids: 9, dtype });
+        list.push(Case::Linear {
+            m: 9,
+            k: 100,
+            n: 110,
+            dtype,
+            act: Act::None,
+            bias: true,
+        });
+        list.push(Case::Linear {
+            m: 2,
+            k: 33,
+            n: 301,
+            dtype,
+            act: Act::Gelu,
+            bias: true,
+        });
+        list.push(Case::GatherRows {
+            vocab: 301,
+            cols: 33,
+            ids: 9,
+            dtype,
+        });
     }
     assert_all_pass(&run_quiet(&gpu, &list));
 }
@@ -70,7 +122,10 @@ fn broken(kernel: &str, from: &str, to: &str, filter: &str) -> tacfilm::parity::
         None => panic!("mutation tests need an adapter"),
     };
     let src = tacfilm::gpu::shader::source(kernel).unwrap();
-    assert!(src.contains(from), "mutation target {from:?} not found in {kernel}.wgsl");
+    assert!(
+        src.contains(from),
+        "mutation target {from:?} not found in {kernel}.wgsl"
+    );
     gpu.override_shader(kernel, src.replacen(from, to, 1));
     let mut list = cases(false);
     list.retain(|c| c.op() == filter);
@@ -87,10 +142,17 @@ fn an_off_by_one_at_a_tile_edge_is_caught() {
         return;
     }
     // The last K element of a partial BK tile is dropped.
-    let r = broken("linear", "if (gm < p.m && gk < p.k) {", "if (gm < p.m && gk + 1u < p.k) {", "linear");
+    let r = broken(
+        "linear",
+        "if (gm < p.m && gk < p.k) {",
+        "if (gm < p.m && gk + 1u < p.k) {",
+        "linear",
+    );
     let failed: Vec<_> = r.cases.iter().filter(|c| !c.pass).collect();
     assert!(!failed.is_empty(), "a broken tiled linear passed the suite");
-    assert!(failed.iter().all(|c| c.error.as_deref().unwrap_or("").contains("over tolerance")));
+    assert!(failed
+        .iter()
+        .all(|c| c.error.as_deref().unwrap_or("").contains("over tolerance")));
 }
 
 #[test]
@@ -103,9 +165,18 @@ fn an_out_of_bounds_store_is_caught_by_the_guard_bytes() {
     let guard_hits = r
         .cases
         .iter()
-        .filter(|c| c.error.as_deref().unwrap_or("").contains("out-of-bounds write"))
+        .filter(|c| {
+            c.error
+                .as_deref()
+                .unwrap_or("")
+                .contains("out-of-bounds write")
+        })
         .count();
-    assert!(guard_hits > 0, "no case reported a guard violation: {:?}", r.cases.iter().map(|c| &c.error).collect::<Vec<_>>());
+    assert!(
+        guard_hits > 0,
+        "no case reported a guard violation: {:?}",
+        r.cases.iter().map(|c| &c.error).collect::<Vec<_>>()
+    );
 }
 
 #[test]
@@ -113,10 +184,23 @@ fn a_causal_mask_off_by_one_is_caught() {
     if !has_adapter() {
         return;
     }
-    let r = broken("attention", "j <= qi + p.causal_offset", "j < qi + p.causal_offset + 2u", "attention");
-    let failed: Vec<_> = r.cases.iter().filter(|c| !c.pass).map(|c| c.shape.clone()).collect();
+    let r = broken(
+        "attention",
+        "j <= qi + p.causal_offset",
+        "j < qi + p.causal_offset + 2u",
+        "attention",
+    );
+    let failed: Vec<_> = r
+        .cases
+        .iter()
+        .filter(|c| !c.pass)
+        .map(|c| c.shape.clone())
+        .collect();
     assert!(!failed.is_empty(), "a broken causal mask passed");
-    assert!(failed.iter().all(|s| s.contains("causal=true")), "non-causal cases should be unaffected: {failed:?}");
+    assert!(
+        failed.iter().all(|s| s.contains("causal=true")),
+        "non-causal cases should be unaffected: {failed:?}"
+    );
 }
 
 #[test]
@@ -125,6 +209,14 @@ fn an_unwritten_output_is_caught_as_nan() {
         return;
     }
     // The residual kernel skips the last element.
-    let r = broken("residual", "if (e >= p.count) {", "if (e + 1u >= p.count) {", "residual");
-    assert!(r.cases.iter().all(|c| !c.pass && c.error.as_deref().unwrap_or("").contains("NaN")));
+    let r = broken(
+        "residual",
+        "if (e >= p.count) {",
+        "if (e + 1u >= p.count) {",
+        "residual",
+    );
+    assert!(r
+        .cases
+        .iter()
+        .all(|c| !c.pass && c.error.as_deref().unwrap_or("").contains("NaN")));
 }

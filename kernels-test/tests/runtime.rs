@@ -10,14 +10,27 @@ fn plain_gpu(opts: GpuOptions) -> Option<GpuOps> {
     // gpu_or_skip turns on guard mode; these tests want the pooled, unguarded path.
     let g = gpu_or_skip(opts.clone())?;
     drop(g);
-    Some(GpuOps::new(&GpuOptions { guard: false, ..opts }).expect("adapter seen a moment ago"))
+    Some(
+        GpuOps::new(&GpuOptions {
+            guard: false,
+            ..opts
+        })
+        .expect("adapter seen a moment ago"),
+    )
 }
 
 /// A small block: layernorm → fused QKV → attention → projection → residual.
-fn block(gpu: &GpuOps, x: &<GpuOps as Ops>::Tensor, ws: &[<GpuOps as Ops>::Weight], v: &[<GpuOps as Ops>::Tensor]) -> Vec<f32> {
+fn block(
+    gpu: &GpuOps,
+    x: &<GpuOps as Ops>::Tensor,
+    ws: &[<GpuOps as Ops>::Weight],
+    v: &[<GpuOps as Ops>::Tensor],
+) -> Vec<f32> {
     let h = gpu.layernorm(x, &v[0], &v[1], 1e-6).unwrap();
     let qkv = gpu.linear(&h, &ws[0], None, Act::None).unwrap();
-    let a = gpu.attention(&qkv, &qkv, &qkv, &AttnParams::fused_qkv(2, 16)).unwrap();
+    let a = gpu
+        .attention(&qkv, &qkv, &qkv, &AttnParams::fused_qkv(2, 16))
+        .unwrap();
     let o = gpu.linear(&a, &ws[1], Some(&v[1]), Act::Gelu).unwrap();
     let y = gpu.residual(x, &o, Some(&v[0])).unwrap();
     gpu.download(&y).unwrap()
@@ -25,22 +38,44 @@ fn block(gpu: &GpuOps, x: &<GpuOps as Ops>::Tensor, ws: &[<GpuOps as Ops>::Weigh
 
 #[test]
 fn steady_state_creates_no_buffers_or_pipelines() {
-    let Some(gpu) = plain_gpu(env_options()) else { return };
+    let Some(gpu) = plain_gpu(env_options()) else {
+        return;
+    };
     let d = 32;
     let x = gpu.upload(&vec![0.1; 20 * d], 20, d).unwrap();
     let ws = [
-        gpu.upload_weight(&HostWeight::from_f32(DType::BF16, 3 * d, d, &vec![0.01; 3 * d * d])).unwrap(),
-        gpu.upload_weight(&HostWeight::from_f32(DType::F16, d, d, &vec![0.02; d * d])).unwrap(),
+        gpu.upload_weight(&HostWeight::from_f32(
+            DType::BF16,
+            3 * d,
+            d,
+            &vec![0.01; 3 * d * d],
+        ))
+        .unwrap(),
+        gpu.upload_weight(&HostWeight::from_f32(DType::F16, d, d, &vec![0.02; d * d]))
+            .unwrap(),
     ];
-    let v = [gpu.upload(&vec![1.0; d], 1, d).unwrap(), gpu.upload(&vec![0.0; d], 1, d).unwrap()];
+    let v = [
+        gpu.upload(&vec![1.0; d], 1, d).unwrap(),
+        gpu.upload(&vec![0.0; d], 1, d).unwrap(),
+    ];
     let first = block(&gpu, &x, &ws, &v);
     let warm = gpu.stats();
     for _ in 0..5 {
-        assert_eq!(block(&gpu, &x, &ws, &v), first, "repeated steps must be deterministic");
+        assert_eq!(
+            block(&gpu, &x, &ws, &v),
+            first,
+            "repeated steps must be deterministic"
+        );
     }
     let after = gpu.stats();
-    assert_eq!(after.buffers_created, warm.buffers_created, "buffers created in the steady state");
-    assert_eq!(after.pipelines_created, warm.pipelines_created, "pipelines created in the steady state");
+    assert_eq!(
+        after.buffers_created, warm.buffers_created,
+        "buffers created in the steady state"
+    );
+    assert_eq!(
+        after.pipelines_created, warm.pipelines_created,
+        "pipelines created in the steady state"
+    );
     assert!(after.dispatches > warm.dispatches);
     // One submit per step (the readback).
     assert_eq!(after.submits - warm.submits, 5);
@@ -48,11 +83,19 @@ fn steady_state_creates_no_buffers_or_pipelines() {
 
 #[test]
 fn a_shader_error_is_a_result_not_a_panic() {
-    let Some(gpu) = plain_gpu(env_options()) else { return };
+    let Some(gpu) = plain_gpu(env_options()) else {
+        return;
+    };
     gpu.override_shader("film", "this is not wgsl".into());
     let x = gpu.upload(&[1.0, 2.0], 1, 2).unwrap();
-    let err = gpu.film(&x, &x, &x).err().expect("a broken shader must fail");
-    assert!(format!("{err:#}").contains("compiling kernel film"), "{err:#}");
+    let err = gpu
+        .film(&x, &x, &x)
+        .err()
+        .expect("a broken shader must fail");
+    assert!(
+        format!("{err:#}").contains("compiling kernel film"),
+        "{err:#}"
+    );
     // The device is still usable afterwards.
     let y = gpu.residual(&x, &x, None).unwrap();
     assert_eq!(gpu.download(&y).unwrap(), vec![2.0, 4.0]);
@@ -60,30 +103,56 @@ fn a_shader_error_is_a_result_not_a_panic() {
 
 #[test]
 fn shape_errors_name_the_op() {
-    let Some(gpu) = plain_gpu(env_options()) else { return };
+    let Some(gpu) = plain_gpu(env_options()) else {
+        return;
+    };
     let x = gpu.upload(&[0.0; 6], 2, 3).unwrap();
-    let w = gpu.upload_weight(&HostWeight::from_f32(DType::F32, 4, 5, &[0.0; 20])).unwrap();
+    let w = gpu
+        .upload_weight(&HostWeight::from_f32(DType::F32, 4, 5, &[0.0; 20]))
+        .unwrap();
     let e = gpu.linear(&x, &w, None, Act::None).err().unwrap();
-    assert!(e.to_string().contains("linear: x is [2, 3] but W is [4, 5]"), "{e}");
+    assert!(
+        e.to_string()
+            .contains("linear: x is [2, 3] but W is [4, 5]"),
+        "{e}"
+    );
     let e = gpu.gather_rows(&w, &[4]).err().unwrap();
-    assert!(e.to_string().contains("id 4 outside a table of 4 rows"), "{e}");
+    assert!(
+        e.to_string().contains("id 4 outside a table of 4 rows"),
+        "{e}"
+    );
 }
 
 #[test]
 fn timestamps_give_per_kernel_times() {
-    let Some(gpu) = plain_gpu(GpuOptions { profile: true, ..env_options() }) else { return };
+    let Some(gpu) = plain_gpu(GpuOptions {
+        profile: true,
+        ..env_options()
+    }) else {
+        return;
+    };
     if !gpu.has(wgpu::Features::TIMESTAMP_QUERY) {
         eprintln!("adapter has no TIMESTAMP_QUERY: per-kernel times are unavailable on it");
         assert!(gpu.take_kernel_times().is_empty());
         return;
     }
     let x = gpu.upload(&vec![0.5; 64 * 64], 64, 64).unwrap();
-    let w = gpu.upload_weight(&HostWeight::from_f32(DType::F32, 64, 64, &vec![0.5; 64 * 64])).unwrap();
+    let w = gpu
+        .upload_weight(&HostWeight::from_f32(
+            DType::F32,
+            64,
+            64,
+            &vec![0.5; 64 * 64],
+        ))
+        .unwrap();
     let y = gpu.linear(&x, &w, None, Act::Relu).unwrap();
     let z = gpu.activation(&y, Act::Silu).unwrap();
     gpu.download(&z).unwrap();
     let times = gpu.take_kernel_times();
     let names: Vec<_> = times.iter().map(|t| t.name.as_str()).collect();
-    assert!(names.contains(&"linear") && names.contains(&"activation"), "{names:?}");
+    assert!(
+        names.contains(&"linear") && names.contains(&"activation"),
+        "{names:?}"
+    );
     assert!(times.iter().all(|t| t.calls == 1 && t.total_ms >= 0.0));
 }

@@ -20,7 +20,11 @@ fn main() {
     let reps = if quick { 3 } else { 10 };
     let real = !ours.is_software();
     let div = if real { 1 } else { 4 };
-    let mut shapes = vec![(256, 1024 / div, 4096 / div), (600, 4096 / div, 11008 / div), (1, 4096 / div, 4096 / div)];
+    let mut shapes = vec![
+        (256, 1024 / div, 4096 / div),
+        (600, 4096 / div, 11008 / div),
+        (1, 4096 / div, 4096 / div),
+    ];
     if quick {
         shapes.truncate(2);
     }
@@ -29,7 +33,14 @@ fn main() {
     for &(m, k, n) in &shapes {
         let flop = 2.0 * (m * k * n) as f64;
         let x = ours.upload(&rng.vec(m * k, 1.0), m, k).unwrap();
-        let w = ours.upload_weight(&HostWeight::from_f32(DType::F32, n, k, &rng.vec(n * k, 0.05))).unwrap();
+        let w = ours
+            .upload_weight(&HostWeight::from_f32(
+                DType::F32,
+                n,
+                k,
+                &rng.vec(n * k, 0.05),
+            ))
+            .unwrap();
         // Both sides read the whole result back: that is what forces burn's lazy graph to run
         // the full product (reading a slice of it lets burn shrink the work).
         let t_ours = measure(1, reps, || {
@@ -39,10 +50,21 @@ fn main() {
         let a = Tensor::<2>::random([m, k], Distribution::Uniform(-1.0, 1.0), &device);
         let b = Tensor::<2>::random([k, n], Distribution::Uniform(-1.0, 1.0), &device);
         let t_peer = measure(1, reps, || {
-            let v: Vec<f32> = a.clone().matmul(b.clone()).into_data().to_vec().expect("f32 data");
+            let v: Vec<f32> = a
+                .clone()
+                .matmul(b.clone())
+                .into_data()
+                .to_vec()
+                .expect("f32 data");
             std::hint::black_box(v);
         });
-        rows.push(("linear f32".to_string(), format!("{m}x{k}x{n}"), flop, t_ours.median_ms, t_peer.median_ms));
+        rows.push((
+            "linear f32".to_string(),
+            format!("{m}x{k}x{n}"),
+            flop,
+            t_ours.median_ms,
+            t_peer.median_ms,
+        ));
     }
     let (l, heads, hd) = (if real { 600 } else { 256 }, if real { 32 } else { 8 }, 64);
     let d = heads * hd;
@@ -55,12 +77,21 @@ fn main() {
     let q = Tensor::<3>::random([heads, l, hd], Distribution::Uniform(-1.0, 1.0), &device);
     let scale = 1.0 / (hd as f32).sqrt();
     let t_peer = measure(1, reps, || {
-        let s = q.clone().matmul(q.clone().swap_dims(1, 2)).mul_scalar(scale);
+        let s = q
+            .clone()
+            .matmul(q.clone().swap_dims(1, 2))
+            .mul_scalar(scale);
         let o = softmax(s, 2).matmul(q.clone());
         let v: Vec<f32> = o.into_data().to_vec().expect("f32 data");
         std::hint::black_box(v);
     });
-    rows.push(("attention".to_string(), format!("{l} tok x {heads} heads x {hd}"), 4.0 * (l * l * d) as f64, t_ours.median_ms, t_peer.median_ms));
+    rows.push((
+        "attention".to_string(),
+        format!("{l} tok x {heads} heads x {hd}"),
+        4.0 * (l * l * d) as f64,
+        t_ours.median_ms,
+        t_peer.median_ms,
+    ));
 
     let info = ours.info();
     if json {
@@ -73,11 +104,27 @@ fn main() {
             .collect();
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({"adapter": info.name, "backend": format!("{:?}", info.backend), "rows": v})).unwrap());
     } else {
-        println!("adapter: {} ({:?}){}", info.name, info.backend, if real { "" } else { ", shapes scaled down (K, N / 4)" });
-        println!("| op | shape | ours ms | ours GFLOP/s | CubeCL ms | CubeCL GFLOP/s | ours/CubeCL |");
+        println!(
+            "adapter: {} ({:?}){}",
+            info.name,
+            info.backend,
+            if real {
+                ""
+            } else {
+                ", shapes scaled down (K, N / 4)"
+            }
+        );
+        println!(
+            "| op | shape | ours ms | ours GFLOP/s | CubeCL ms | CubeCL GFLOP/s | ours/CubeCL |"
+        );
         println!("|---|---|---:|---:|---:|---:|---:|");
         for (op, shape, flop, o, pe) in &rows {
-            println!("| {op} | {shape} | {o:.2} | {:.2} | {pe:.2} | {:.2} | {:.2}× |", flop / (o * 1e6), flop / (pe * 1e6), pe / o);
+            println!(
+                "| {op} | {shape} | {o:.2} | {:.2} | {pe:.2} | {:.2} | {:.2}× |",
+                flop / (o * 1e6),
+                flop / (pe * 1e6),
+                pe / o
+            );
         }
     }
 }

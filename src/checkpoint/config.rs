@@ -143,7 +143,10 @@ impl LlamaConfig {
     /// `text_config` may be sparse: OFT builds it with `LlamaConfig(**text_config)`, so a
     /// missing field takes transformers' default.
     pub fn from_json(v: &Value) -> Result<Self> {
-        let d = LlamaConfig { vocab: 32000, ..Self::llama2_7b() };
+        let d = LlamaConfig {
+            vocab: 32000,
+            ..Self::llama2_7b()
+        };
         let u = |k: &str, def: usize| v.get(k).and_then(Value::as_u64).map_or(def, |x| x as usize);
         let f = |k: &str, def: f32| v.get(k).and_then(Value::as_f64).map_or(def, |x| x as f32);
         let heads = u("num_attention_heads", d.heads);
@@ -157,8 +160,18 @@ impl LlamaConfig {
             rope_theta: f("rope_theta", d.rope_theta),
             vocab: u("vocab_size", d.vocab),
         };
-        ensure!(c.hidden % c.heads == 0, "text_config: hidden_size {} is not a multiple of {} heads", c.hidden, c.heads);
-        ensure!(c.heads % c.kv_heads == 0, "text_config: {} heads over {} kv heads", c.heads, c.kv_heads);
+        ensure!(
+            c.hidden % c.heads == 0,
+            "text_config: hidden_size {} is not a multiple of {} heads",
+            c.hidden,
+            c.heads
+        );
+        ensure!(
+            c.heads % c.kv_heads == 0,
+            "text_config: {} heads over {} kv heads",
+            c.heads,
+            c.kv_heads
+        );
         Ok(c)
     }
 
@@ -182,9 +195,20 @@ pub enum ConcatTokens {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Fusion {
     None,
-    Film { placement: FilmPlacement, hidden_dim: usize, blocks: Vec<Vec<usize>> },
-    Concat { tokens: ConcatTokens, hidden_dim: usize },
-    CrossAttn { num_blocks: usize, num_heads: usize, mlp_ratio: f32 },
+    Film {
+        placement: FilmPlacement,
+        hidden_dim: usize,
+        blocks: Vec<Vec<usize>>,
+    },
+    Concat {
+        tokens: ConcatTokens,
+        hidden_dim: usize,
+    },
+    CrossAttn {
+        num_blocks: usize,
+        num_heads: usize,
+        mlp_ratio: f32,
+    },
 }
 
 impl Fusion {
@@ -192,10 +216,23 @@ impl Fusion {
         match self {
             Fusion::None => "none".into(),
             Fusion::Film { placement, .. } => {
-                format!("film ({})", if *placement == FilmPlacement::PreAttn { "pre_attn" } else { "post_attn" })
+                format!(
+                    "film ({})",
+                    if *placement == FilmPlacement::PreAttn {
+                        "pre_attn"
+                    } else {
+                        "post_attn"
+                    }
+                )
             }
-            Fusion::Concat { tokens: ConcatTokens::Pooled, .. } => "concat (pooled)".into(),
-            Fusion::Concat { tokens: ConcatTokens::Patches, .. } => "concat (patches)".into(),
+            Fusion::Concat {
+                tokens: ConcatTokens::Pooled,
+                ..
+            } => "concat (pooled)".into(),
+            Fusion::Concat {
+                tokens: ConcatTokens::Patches,
+                ..
+            } => "concat (patches)".into(),
             Fusion::CrossAttn { .. } => "cross_attn".into(),
         }
     }
@@ -239,17 +276,29 @@ impl Bounds {
                 .and_then(Value::as_array)
                 .ok_or_else(|| anyhow!("dataset statistics: {what} has no `{k}`"))?
                 .iter()
-                .map(|x| x.as_f64().map(|x| x as f32).ok_or_else(|| anyhow!("dataset statistics: {what}.{k} is not numeric")))
+                .map(|x| {
+                    x.as_f64()
+                        .map(|x| x as f32)
+                        .ok_or_else(|| anyhow!("dataset statistics: {what}.{k} is not numeric"))
+                })
                 .collect()
         };
         let lo = vec(lo_k)?;
         let hi = vec(hi_k)?;
-        ensure!(lo.len() == hi.len(), "dataset statistics: {what}.{lo_k} and {hi_k} differ in length");
+        ensure!(
+            lo.len() == hi.len(),
+            "dataset statistics: {what}.{lo_k} and {hi_k} differ in length"
+        );
         let mask = match v.get("mask").and_then(Value::as_array) {
             Some(m) => m.iter().map(|b| b.as_bool().unwrap_or(true)).collect(),
             None => vec![true; lo.len()],
         };
-        ensure!(mask.len() == lo.len(), "dataset statistics: {what}.mask has {} entries for {} dims", mask.len(), lo.len());
+        ensure!(
+            mask.len() == lo.len(),
+            "dataset statistics: {what}.mask has {} entries for {} dims",
+            mask.len(),
+            lo.len()
+        );
         Ok(Bounds { lo, hi, mask })
     }
 
@@ -258,7 +307,11 @@ impl Bounds {
         p.iter()
             .enumerate()
             .map(|(i, &x)| {
-                let y = if self.mask[i] { 2.0 * (x - self.lo[i]) / (self.hi[i] - self.lo[i] + 1e-8) - 1.0 } else { x };
+                let y = if self.mask[i] {
+                    2.0 * (x - self.lo[i]) / (self.hi[i] - self.lo[i] + 1e-8) - 1.0
+                } else {
+                    x
+                };
                 y.clamp(-1.0, 1.0)
             })
             .collect()
@@ -268,7 +321,13 @@ impl Bounds {
     pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
         x.iter()
             .enumerate()
-            .map(|(i, &v)| if self.mask[i] { 0.5 * (v + 1.0) * (self.hi[i] - self.lo[i] + 1e-8) + self.lo[i] } else { v })
+            .map(|(i, &v)| {
+                if self.mask[i] {
+                    0.5 * (v + 1.0) * (self.hi[i] - self.lo[i] + 1e-8) + self.lo[i]
+                } else {
+                    v
+                }
+            })
             .collect()
     }
 }
@@ -303,12 +362,16 @@ pub fn platform(name: &str) -> Result<(usize, usize, usize, Normalization)> {
 }
 
 fn read_json(path: &Path) -> Result<Value> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))
 }
 
 fn usize_of(v: &Value, k: &str, what: &str) -> Result<usize> {
-    v.get(k).and_then(Value::as_u64).map(|x| x as usize).ok_or_else(|| anyhow!("{what}: `{k}` missing or not an integer"))
+    v.get(k)
+        .and_then(Value::as_u64)
+        .map(|x| x as usize)
+        .ok_or_else(|| anyhow!("{what}: `{k}` missing or not an integer"))
 }
 
 fn act_of(s: &str) -> Result<Act> {
@@ -321,7 +384,11 @@ fn act_of(s: &str) -> Result<Act> {
 
 fn tower_from_json(v: &Value, i: usize) -> Result<VitConfig> {
     let what = format!("tacfilm.json vision_towers[{i}]");
-    let defaults = if i == 0 { dinov2_large() } else { siglip_so400m() };
+    let defaults = if i == 0 {
+        dinov2_large()
+    } else {
+        siglip_so400m()
+    };
     let triple = |k: &str, def: [f32; 3]| -> Result<[f32; 3]> {
         match v.get(k).and_then(Value::as_array) {
             None => Ok(def),
@@ -337,9 +404,18 @@ fn tower_from_json(v: &Value, i: usize) -> Result<VitConfig> {
         patch_size: usize_of(v, "patch_size", &what)?,
         img_size: usize_of(v, "img_size", &what)?,
         in_chans: 3,
-        class_token: v.get("class_token").and_then(Value::as_bool).unwrap_or(defaults.class_token),
-        reg_tokens: v.get("reg_tokens").and_then(Value::as_u64).map_or(defaults.reg_tokens, |x| x as usize),
-        layerscale: v.get("layerscale").and_then(Value::as_bool).unwrap_or(defaults.layerscale),
+        class_token: v
+            .get("class_token")
+            .and_then(Value::as_bool)
+            .unwrap_or(defaults.class_token),
+        reg_tokens: v
+            .get("reg_tokens")
+            .and_then(Value::as_u64)
+            .map_or(defaults.reg_tokens, |x| x as usize),
+        layerscale: v
+            .get("layerscale")
+            .and_then(Value::as_bool)
+            .unwrap_or(defaults.layerscale),
         act: act_of(v.get("act").and_then(Value::as_str).unwrap_or("gelu"))?,
         pos: PosEmbed::Learned,
         ln_eps: 1e-6,
@@ -367,7 +443,9 @@ fn tactile_from_json(v: &Value) -> Result<(VitConfig, usize)> {
     let what = "tacfilm.json tactile_encoder";
     let kind = v.get("kind").and_then(Value::as_str).unwrap_or("sparsh");
     if kind != "sparsh" {
-        bail!("{what}: kind {kind:?} is not supported (only \"sparsh\"; T3 is not implemented yet)");
+        bail!(
+            "{what}: kind {kind:?} is not supported (only \"sparsh\"; T3 is not implemented yet)"
+        );
     }
     let d = usize_of(v, "embed_dim", what)?;
     let ratio = v.get("mlp_ratio").and_then(Value::as_f64).unwrap_or(4.0);
@@ -378,12 +456,21 @@ fn tactile_from_json(v: &Value) -> Result<(VitConfig, usize)> {
         mlp_hidden: (d as f64 * ratio) as usize,
         patch_size: usize_of(v, "patch_size", what)?,
         img_size: usize_of(v, "img_size", what)?,
-        in_chans: v.get("in_chans").and_then(Value::as_u64).map_or(6, |x| x as usize),
-        reg_tokens: v.get("num_register_tokens").and_then(Value::as_u64).map_or(1, |x| x as usize),
+        in_chans: v
+            .get("in_chans")
+            .and_then(Value::as_u64)
+            .map_or(6, |x| x as usize),
+        reg_tokens: v
+            .get("num_register_tokens")
+            .and_then(Value::as_u64)
+            .map_or(1, |x| x as usize),
         layerscale: v.get("layerscale").and_then(Value::as_bool).unwrap_or(true),
         ..sparsh_base()
     };
-    let stride = v.get("frame_stride").and_then(Value::as_u64).map_or(5, |x| x as usize);
+    let stride = v
+        .get("frame_stride")
+        .and_then(Value::as_u64)
+        .map_or(5, |x| x as usize);
     Ok((cfg, stride))
 }
 
@@ -392,30 +479,59 @@ fn fusion_from_json(t: &Value, towers: &[VitConfig]) -> Result<Fusion> {
     Ok(match mode {
         "none" => Fusion::None,
         "film" => {
-            let f = t.get("film").ok_or_else(|| anyhow!("tacfilm.json: fusion \"film\" needs a `film` section"))?;
-            let placement = match f.get("placement").and_then(Value::as_str).unwrap_or("pre_attn") {
+            let f = t
+                .get("film")
+                .ok_or_else(|| anyhow!("tacfilm.json: fusion \"film\" needs a `film` section"))?;
+            let placement = match f
+                .get("placement")
+                .and_then(Value::as_str)
+                .unwrap_or("pre_attn")
+            {
                 "pre_attn" => FilmPlacement::PreAttn,
                 "post_attn" => FilmPlacement::PostAttn,
                 other => bail!("tacfilm.json: film placement {other:?} (pre_attn, post_attn)"),
             };
-            let blocks_v = f.get("blocks").cloned().unwrap_or(Value::String("all".into()));
+            let blocks_v = f
+                .get("blocks")
+                .cloned()
+                .unwrap_or(Value::String("all".into()));
             let mut blocks = Vec::new();
-            for (i, (tower, name)) in towers.iter().zip(["featurizer", "fused_featurizer"]).enumerate() {
-                let spec = if blocks_v.is_object() { blocks_v.get(name).cloned().unwrap_or(Value::Array(vec![])) } else { blocks_v.clone() };
+            for (i, (tower, name)) in towers
+                .iter()
+                .zip(["featurizer", "fused_featurizer"])
+                .enumerate()
+            {
+                let spec = if blocks_v.is_object() {
+                    blocks_v.get(name).cloned().unwrap_or(Value::Array(vec![]))
+                } else {
+                    blocks_v.clone()
+                };
                 let list = match &spec {
                     Value::String(p) => film_preset(p, tower.depth)?,
                     Value::Array(a) => a
                         .iter()
-                        .map(|x| x.as_u64().map(|x| x as usize).ok_or_else(|| anyhow!("tacfilm.json: film.blocks.{name} has a non-integer")))
+                        .map(|x| {
+                            x.as_u64().map(|x| x as usize).ok_or_else(|| {
+                                anyhow!("tacfilm.json: film.blocks.{name} has a non-integer")
+                            })
+                        })
                         .collect::<Result<_>>()?,
                     _ => bail!("tacfilm.json: film.blocks.{name} must be a preset name or a list"),
                 };
                 for &b in &list {
-                    ensure!(b < tower.depth, "tacfilm.json: FiLM block {b} of tower {i} ({name}) is past its depth {}", tower.depth);
+                    ensure!(
+                        b < tower.depth,
+                        "tacfilm.json: FiLM block {b} of tower {i} ({name}) is past its depth {}",
+                        tower.depth
+                    );
                 }
                 blocks.push(list);
             }
-            Fusion::Film { placement, hidden_dim: f.get("hidden_dim").and_then(Value::as_u64).unwrap_or(0) as usize, blocks }
+            Fusion::Film {
+                placement,
+                hidden_dim: f.get("hidden_dim").and_then(Value::as_u64).unwrap_or(0) as usize,
+                blocks,
+            }
         }
         "concat" => {
             let c = t.get("concat").cloned().unwrap_or(Value::Null);
@@ -424,7 +540,10 @@ fn fusion_from_json(t: &Value, towers: &[VitConfig]) -> Result<Fusion> {
                 "patches" => ConcatTokens::Patches,
                 other => bail!("tacfilm.json: concat tokens {other:?} (pooled, patches)"),
             };
-            Fusion::Concat { tokens, hidden_dim: c.get("hidden_dim").and_then(Value::as_u64).unwrap_or(4096) as usize }
+            Fusion::Concat {
+                tokens,
+                hidden_dim: c.get("hidden_dim").and_then(Value::as_u64).unwrap_or(4096) as usize,
+            }
         }
         "cross_attn" => {
             let c = t.get("cross_attn").cloned().unwrap_or(Value::Null);
@@ -449,9 +568,21 @@ impl PolicyConfig {
     pub fn load(dir: &Path, ov: &ConfigOverrides) -> Result<Self> {
         let config = read_json(&dir.join("config.json"))?;
         let tacfilm_path = dir.join("tacfilm.json");
-        let t = if tacfilm_path.exists() { Some(read_json(&tacfilm_path)?) } else { None };
-        let towers = match t.as_ref().and_then(|t| t.get("vision_towers")).and_then(Value::as_array) {
-            Some(list) => list.iter().enumerate().map(|(i, v)| tower_from_json(v, i)).collect::<Result<Vec<_>>>()?,
+        let t = if tacfilm_path.exists() {
+            Some(read_json(&tacfilm_path)?)
+        } else {
+            None
+        };
+        let towers = match t
+            .as_ref()
+            .and_then(|t| t.get("vision_towers"))
+            .and_then(Value::as_array)
+        {
+            Some(list) => list
+                .iter()
+                .enumerate()
+                .map(|(i, v)| tower_from_json(v, i))
+                .collect::<Result<Vec<_>>>()?,
             None => {
                 let ids = config
                     .get("timm_model_ids")
@@ -460,9 +591,14 @@ impl PolicyConfig {
                 towers_from_timm_ids(ids)?
             }
         };
-        ensure!(towers.len() == 2, "expected a fused backbone of two towers, found {}", towers.len());
         ensure!(
-            towers[0].img_size == towers[1].img_size && towers[0].patch_size == towers[1].patch_size,
+            towers.len() == 2,
+            "expected a fused backbone of two towers, found {}",
+            towers.len()
+        );
+        ensure!(
+            towers[0].img_size == towers[1].img_size
+                && towers[0].patch_size == towers[1].patch_size,
             "the two towers must share image and patch size so their patch grids line up"
         );
         let llm = LlamaConfig::from_json(config.get("text_config").unwrap_or(&Value::Null))?;
@@ -472,17 +608,28 @@ impl PolicyConfig {
                 chunk = usize_of(t, "num_actions_chunk", "tacfilm.json")?;
                 action_dim = usize_of(t, "action_dim", "tacfilm.json")?;
                 proprio_dim = t.get("proprio_dim").and_then(Value::as_u64).unwrap_or(0) as usize;
-                normalization = match t.get("normalization").and_then(Value::as_str).unwrap_or("bounds_q99") {
+                normalization = match t
+                    .get("normalization")
+                    .and_then(Value::as_str)
+                    .unwrap_or("bounds_q99")
+                {
                     "bounds_q99" => Normalization::BoundsQ99,
                     "bounds" => Normalization::Bounds,
                     other => bail!("tacfilm.json: normalization {other:?} (bounds_q99, bounds)"),
                 };
                 num_images = t.get("num_images").and_then(Value::as_u64).unwrap_or(1) as usize;
-                unnorm_key = ov.unnorm_key.clone().or_else(|| t.get("unnorm_key").and_then(Value::as_str).map(String::from));
+                unnorm_key = ov.unnorm_key.clone().or_else(|| {
+                    t.get("unnorm_key")
+                        .and_then(Value::as_str)
+                        .map(String::from)
+                });
             }
             None => {
                 let p = ov.platform.as_deref().ok_or_else(|| {
-                    anyhow!("{} has no tacfilm.json: give --platform libero|aloha|bridge", dir.display())
+                    anyhow!(
+                        "{} has no tacfilm.json: give --platform libero|aloha|bridge",
+                        dir.display()
+                    )
                 })?;
                 (chunk, action_dim, proprio_dim, normalization) = platform(p)?;
                 num_images = 1;
@@ -510,17 +657,32 @@ impl PolicyConfig {
         let stats = if stats_path.exists() {
             read_json(&stats_path)?
         } else {
-            config.get("norm_stats").cloned().ok_or_else(|| anyhow!("{}: no dataset_statistics.json and no norm_stats", dir.display()))?
+            config.get("norm_stats").cloned().ok_or_else(|| {
+                anyhow!(
+                    "{}: no dataset_statistics.json and no norm_stats",
+                    dir.display()
+                )
+            })?
         };
-        let obj = stats.as_object().ok_or_else(|| anyhow!("dataset statistics must be an object"))?;
+        let obj = stats
+            .as_object()
+            .ok_or_else(|| anyhow!("dataset statistics must be an object"))?;
         let key = match unnorm_key {
             Some(k) => k,
             None if obj.len() == 1 => obj.keys().next().unwrap().clone(),
-            None => bail!("dataset statistics has {} entries ({}); choose one with --unnorm-key", obj.len(), obj.keys().cloned().collect::<Vec<_>>().join(", ")),
+            None => bail!(
+                "dataset statistics has {} entries ({}); choose one with --unnorm-key",
+                obj.len(),
+                obj.keys().cloned().collect::<Vec<_>>().join(", ")
+            ),
         };
-        let entry = obj.get(&key).ok_or_else(|| anyhow!("dataset statistics has no entry {key:?}"))?;
+        let entry = obj
+            .get(&key)
+            .ok_or_else(|| anyhow!("dataset statistics has no entry {key:?}"))?;
         let action_bounds = Bounds::from_json(
-            entry.get("action").ok_or_else(|| anyhow!("dataset statistics {key:?} has no `action`"))?,
+            entry
+                .get("action")
+                .ok_or_else(|| anyhow!("dataset statistics {key:?} has no `action`"))?,
             normalization,
             "action",
         )?;
@@ -532,7 +694,11 @@ impl PolicyConfig {
         let proprio_bounds = match entry.get("proprio") {
             Some(p) if proprio_dim > 0 => {
                 let b = Bounds::from_json(p, normalization, "proprio")?;
-                ensure!(b.lo.len() == proprio_dim, "dataset statistics {key:?}: proprio has {} dims, expected {proprio_dim}", b.lo.len());
+                ensure!(
+                    b.lo.len() == proprio_dim,
+                    "dataset statistics {key:?}: proprio has {} dims, expected {proprio_dim}",
+                    b.lo.len()
+                );
                 Some(b)
             }
             _ => None,
@@ -572,9 +738,21 @@ impl PolicyConfig {
             unnorm_key: "random".into(),
             tactile: Some(sparsh_base()),
             frame_stride: 5,
-            fusion: Fusion::Film { placement: FilmPlacement::PreAttn, hidden_dim: 0, blocks },
-            action_bounds: Bounds { lo: vec![-1.0; 7], hi: vec![1.0; 7], mask: vec![true; 7] },
-            proprio_bounds: Some(Bounds { lo: vec![-1.0; 8], hi: vec![1.0; 8], mask: vec![true; 8] }),
+            fusion: Fusion::Film {
+                placement: FilmPlacement::PreAttn,
+                hidden_dim: 0,
+                blocks,
+            },
+            action_bounds: Bounds {
+                lo: vec![-1.0; 7],
+                hi: vec![1.0; 7],
+                mask: vec![true; 7],
+            },
+            proprio_bounds: Some(Bounds {
+                lo: vec![-1.0; 8],
+                hi: vec![1.0; 8],
+                mask: vec![true; 8],
+            }),
         }
     }
 
@@ -582,8 +760,22 @@ impl PolicyConfig {
     /// features, Sparsh, FiLM on every block, chunk 8 × 7 end-effector deltas, proprio 8): the
     /// built-in model of `tacfilm demo`, fast enough for a 10 Hz loop on the software adapter.
     pub fn tiny_tacfilm() -> Self {
-        let dino = VitConfig { embed_dim: 64, depth: 4, num_heads: 4, mlp_hidden: 128, img_size: 56, ..dinov2_large() };
-        let siglip = VitConfig { embed_dim: 48, depth: 4, num_heads: 4, mlp_hidden: 96, img_size: 56, ..siglip_so400m() };
+        let dino = VitConfig {
+            embed_dim: 64,
+            depth: 4,
+            num_heads: 4,
+            mlp_hidden: 128,
+            img_size: 56,
+            ..dinov2_large()
+        };
+        let siglip = VitConfig {
+            embed_dim: 48,
+            depth: 4,
+            num_heads: 4,
+            mlp_hidden: 96,
+            img_size: 56,
+            ..siglip_so400m()
+        };
         let towers = vec![dino, siglip];
         let blocks = towers.iter().map(|t| (0..t.depth).collect()).collect();
         // ±5 mm and ±0.02 rad per step; the gripper (last) is passed through unnormalised.
@@ -592,18 +784,46 @@ impl PolicyConfig {
         mask[6] = false;
         PolicyConfig {
             towers,
-            llm: LlamaConfig { hidden: 128, layers: 2, heads: 4, kv_heads: 4, intermediate: 256, rms_eps: 1e-6, rope_theta: 10000.0, vocab: 512 },
+            llm: LlamaConfig {
+                hidden: 128,
+                layers: 2,
+                heads: 4,
+                kv_heads: 4,
+                intermediate: 256,
+                rms_eps: 1e-6,
+                rope_theta: 10000.0,
+                vocab: 512,
+            },
             chunk: 8,
             action_dim: 7,
             proprio_dim: 8,
             num_images: 1,
             normalization: Normalization::BoundsQ99,
             unnorm_key: "demo".into(),
-            tactile: Some(VitConfig { embed_dim: 64, depth: 2, num_heads: 4, mlp_hidden: 256, img_size: 64, ..sparsh_base() }),
+            tactile: Some(VitConfig {
+                embed_dim: 64,
+                depth: 2,
+                num_heads: 4,
+                mlp_hidden: 256,
+                img_size: 64,
+                ..sparsh_base()
+            }),
             frame_stride: 5,
-            fusion: Fusion::Film { placement: FilmPlacement::PreAttn, hidden_dim: 0, blocks },
-            action_bounds: Bounds { lo: hi.iter().map(|v| -v).collect(), hi, mask },
-            proprio_bounds: Some(Bounds { lo: vec![-1.0; 8], hi: vec![1.0; 8], mask: vec![true; 8] }),
+            fusion: Fusion::Film {
+                placement: FilmPlacement::PreAttn,
+                hidden_dim: 0,
+                blocks,
+            },
+            action_bounds: Bounds {
+                lo: hi.iter().map(|v| -v).collect(),
+                hi,
+                mask,
+            },
+            proprio_bounds: Some(Bounds {
+                lo: vec![-1.0; 8],
+                hi: vec![1.0; 8],
+                mask: vec![true; 8],
+            }),
         }
     }
 

@@ -29,9 +29,17 @@ fn find_component(dir: &Path, stem: &str) -> Result<Option<PathBuf>> {
     let mut found: Vec<(u64, PathBuf)> = Vec::new();
     for e in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
         let p = e?.path();
-        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or("").to_string();
+        let name = p
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("")
+            .to_string();
         if let Some(rest) = name.strip_prefix(&format!("{stem}--")) {
-            let step = rest.split('_').next().and_then(|s| s.parse().ok()).unwrap_or(0);
+            let step = rest
+                .split('_')
+                .next()
+                .and_then(|s| s.parse().ok())
+                .unwrap_or(0);
             if name.ends_with(".pt") || name.ends_with(".safetensors") {
                 found.push((step, p));
             }
@@ -49,12 +57,16 @@ impl CheckpointFiles {
         let index = dir.join("model.safetensors.index.json");
         let model_shards = if index.exists() {
             let text = std::fs::read_to_string(&index)?;
-            let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", index.display()))?;
+            let v: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{} is not valid JSON", index.display()))?;
             let map = v
                 .get("weight_map")
                 .and_then(|m| m.as_object())
                 .ok_or_else(|| anyhow!("{}: no weight_map", index.display()))?;
-            let mut shards: Vec<String> = map.values().filter_map(|s| s.as_str().map(String::from)).collect();
+            let mut shards: Vec<String> = map
+                .values()
+                .filter_map(|s| s.as_str().map(String::from))
+                .collect();
             shards.sort();
             shards.dedup();
             shards.into_iter().map(|s| dir.join(s)).collect()
@@ -65,7 +77,11 @@ impl CheckpointFiles {
         };
         for s in &model_shards {
             if !s.exists() {
-                bail!("{}: shard {} listed in the index is missing", dir.display(), s.display());
+                bail!(
+                    "{}: shard {} listed in the index is missing",
+                    dir.display(),
+                    s.display()
+                );
             }
         }
         let action_head = find_component(dir, "action_head")?
@@ -96,20 +112,32 @@ impl CheckpointFiles {
         let mut s = WeightStore::new();
         let bar = indicatif::ProgressBar::new(self.model_shards.len() as u64 + 4);
         bar.set_style(
-            indicatif::ProgressStyle::with_template("loading {bar:30} {pos}/{len} {msg}").expect("static template"),
+            indicatif::ProgressStyle::with_template("loading {bar:30} {pos}/{len} {msg}")
+                .expect("static template"),
         );
         if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
             bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
         }
         for shard in &self.model_shards {
-            bar.set_message(shard.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
+            bar.set_message(
+                shard
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+            );
             s.add_safetensors(shard, "")?;
             bar.inc(1);
         }
         if let Some(p) = &self.vision_backbone {
             // Its tower tensors replace those of model.safetensors (inserted later, they win).
             // The state dict is the backbone module's, so names may lack the prefix.
-            let rename = |n: &str| if n.starts_with("vision_backbone.") { n.to_string() } else { format!("vision_backbone.{n}") };
+            let rename = |n: &str| {
+                if n.starts_with("vision_backbone.") {
+                    n.to_string()
+                } else {
+                    format!("vision_backbone.{n}")
+                }
+            };
             if p.extension().is_some_and(|e| e == "safetensors") {
                 s.add_safetensors(p, "")?;
             } else {

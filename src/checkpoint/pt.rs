@@ -54,7 +54,8 @@ pub fn read_pt(path: &Path) -> Result<BTreeMap<String, PtTensor>> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| path.display().to_string());
-    let bytes = std::fs::read(path).map_err(|e| anyhow!("{what}: cannot read {}: {e}", path.display()))?;
+    let bytes =
+        std::fs::read(path).map_err(|e| anyhow!("{what}: cannot read {}: {e}", path.display()))?;
     read_pt_bytes(&bytes, &what)
 }
 
@@ -117,16 +118,30 @@ fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
             flatten(&root, "", 0, &mut visits, &mut named)?;
         }
         Value::Tensor(_) => return Err("the pickle holds a single tensor, not a state dict".into()),
-        other => return Err(format!("the pickle holds {}, not a state dict", other.kind())),
+        other => {
+            return Err(format!(
+                "the pickle holds {}, not a state dict",
+                other.kind()
+            ))
+        }
     }
 
-    let mut storages = Storages { zip, bytes, prefix, cache: HashMap::new(), total_bytes: 0 };
+    let mut storages = Storages {
+        zip,
+        bytes,
+        prefix,
+        cache: HashMap::new(),
+        total_bytes: 0,
+    };
     let mut out = BTreeMap::new();
     let mut out_bytes = 0u64;
     for (name, tensor) in named {
         let t = materialize(&name, &tensor, &mut storages)?;
         out_bytes += t.data.len() as u64;
-        let limit = storages.total_bytes.saturating_mul(MAX_AMPLIFICATION).saturating_add(AMPLIFICATION_SLACK);
+        let limit = storages
+            .total_bytes
+            .saturating_mul(MAX_AMPLIFICATION)
+            .saturating_add(AMPLIFICATION_SLACK);
         if out_bytes > limit {
             return Err(format!(
                 "tensors add up to {out_bytes} bytes from {} bytes of storage (more than {MAX_AMPLIFICATION}x): refusing a corrupted or hostile file",
@@ -142,13 +157,21 @@ fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
 }
 
 fn read_entry(zip: &mut zip::ZipArchive<Cursor<&[u8]>>, name: &str, limit: u64) -> Res<Vec<u8>> {
-    let mut f = zip.by_name(name).map_err(|e| format!("cannot open {name}: {e}"))?;
+    let mut f = zip
+        .by_name(name)
+        .map_err(|e| format!("cannot open {name}: {e}"))?;
     if f.size() > limit {
-        return Err(format!("{name} is {} bytes, more than the {limit} allowed", f.size()));
+        return Err(format!(
+            "{name} is {} bytes, more than the {limit} allowed",
+            f.size()
+        ));
     }
     let mut buf = Vec::new();
     // `take` guards against a size field that understates the real content.
-    (&mut f).take(limit + 1).read_to_end(&mut buf).map_err(|e| format!("cannot read {name}: {e}"))?;
+    (&mut f)
+        .take(limit + 1)
+        .read_to_end(&mut buf)
+        .map_err(|e| format!("cannot read {name}: {e}"))?;
     if buf.len() as u64 > limit {
         return Err(format!("{name} is larger than the {limit} bytes allowed"));
     }
@@ -193,17 +216,28 @@ impl<'a> Storages<'a> {
         let name = format!("{}data/{key}", self.prefix);
         let mut f = match self.zip.by_name(&name) {
             Ok(f) => f,
-            Err(zip::result::ZipError::FileNotFound) => return Err(format!("tensor storage data/{key} is missing")),
+            Err(zip::result::ZipError::FileNotFound) => {
+                return Err(format!("tensor storage data/{key} is missing"))
+            }
             Err(e) => return Err(format!("cannot open tensor storage data/{key}: {e}")),
         };
-        if f.compression() == zip::CompressionMethod::Stored && !f.encrypted() && f.compressed_size() == f.size() {
+        if f.compression() == zip::CompressionMethod::Stored
+            && !f.encrypted()
+            && f.compressed_size() == f.size()
+        {
             let start = usize::try_from(f.data_start()).ok();
             let len = usize::try_from(f.size()).ok();
             match (start, len) {
-                (Some(start), Some(len)) if start.checked_add(len).is_some_and(|end| end <= self.bytes.len()) => {
+                (Some(start), Some(len))
+                    if start
+                        .checked_add(len)
+                        .is_some_and(|end| end <= self.bytes.len()) =>
+                {
                     Ok(StorageData::Range(start, start + len))
                 }
-                _ => Err(format!("tensor storage data/{key} runs past the end of the file (truncated?)")),
+                _ => Err(format!(
+                    "tensor storage data/{key} runs past the end of the file (truncated?)"
+                )),
             }
         } else {
             let mut buf = Vec::new();
@@ -490,7 +524,13 @@ impl Drop for Unpickler<'_> {
 
 impl<'p> Unpickler<'p> {
     fn new(data: &'p [u8]) -> Self {
-        Unpickler { data, pos: 0, stack: Vec::new(), marks: Vec::new(), memo: HashMap::new() }
+        Unpickler {
+            data,
+            pos: 0,
+            stack: Vec::new(),
+            marks: Vec::new(),
+            memo: HashMap::new(),
+        }
     }
 
     fn malformed(&self, what: &str) -> String {
@@ -535,11 +575,11 @@ impl<'p> Unpickler<'p> {
 
     fn line(&mut self) -> Res<&'p str> {
         let rest = &self.data[self.pos..];
-        let n = rest
-            .iter()
-            .position(|&b| b == b'\n')
-            .ok_or_else(|| "pickle ends in the middle of a GLOBAL name (truncated data.pkl)".to_string())?;
-        let s = std::str::from_utf8(&rest[..n]).map_err(|_| self.malformed("GLOBAL name is not UTF-8"))?;
+        let n = rest.iter().position(|&b| b == b'\n').ok_or_else(|| {
+            "pickle ends in the middle of a GLOBAL name (truncated data.pkl)".to_string()
+        })?;
+        let s = std::str::from_utf8(&rest[..n])
+            .map_err(|_| self.malformed("GLOBAL name is not UTF-8"))?;
         self.pos += n + 1;
         Ok(s)
     }
@@ -578,18 +618,25 @@ impl<'p> Unpickler<'p> {
         if self.stack.len() <= self.floor() {
             return Err(self.malformed("stack underflow"));
         }
-        self.stack.pop().ok_or_else(|| self.malformed("stack underflow"))
+        self.stack
+            .pop()
+            .ok_or_else(|| self.malformed("stack underflow"))
     }
 
     fn top(&self) -> Res<&Value> {
         if self.stack.len() <= self.floor() {
             return Err(self.malformed("stack underflow"));
         }
-        self.stack.last().ok_or_else(|| self.malformed("stack underflow"))
+        self.stack
+            .last()
+            .ok_or_else(|| self.malformed("stack underflow"))
     }
 
     fn pop_mark(&mut self) -> Res<Vec<Value>> {
-        let m = self.marks.pop().ok_or_else(|| self.malformed("no MARK on the stack"))?;
+        let m = self
+            .marks
+            .pop()
+            .ok_or_else(|| self.malformed("no MARK on the stack"))?;
         Ok(self.stack.split_off(m.min(self.stack.len())))
     }
 
@@ -604,7 +651,11 @@ impl<'p> Unpickler<'p> {
     }
 
     fn memo_get(&mut self, idx: u32) -> Res<()> {
-        let v = self.memo.get(&idx).cloned().ok_or_else(|| self.malformed(&format!("memo entry {idx} was never stored")))?;
+        let v = self
+            .memo
+            .get(&idx)
+            .cloned()
+            .ok_or_else(|| self.malformed(&format!("memo entry {idx} was never stored")))?;
         self.push(v);
         Ok(())
     }
@@ -627,7 +678,9 @@ impl<'p> Unpickler<'p> {
             pairs.push((k, v));
         }
         drop(it);
-        let mut d = dict.try_borrow_mut().map_err(|_| self.malformed("dict is busy"))?;
+        let mut d = dict
+            .try_borrow_mut()
+            .map_err(|_| self.malformed("dict is busy"))?;
         d.0.extend(pairs);
         Ok(())
     }
@@ -637,7 +690,9 @@ impl<'p> Unpickler<'p> {
         let Value::List(list) = target else {
             return Err(self.malformed(&format!("APPEND(S) on {}", target.kind())));
         };
-        let mut l = list.try_borrow_mut().map_err(|_| self.malformed("list is busy"))?;
+        let mut l = list
+            .try_borrow_mut()
+            .map_err(|_| self.malformed("list is busy"))?;
         l.0.extend(items);
         Ok(())
     }
@@ -683,7 +738,8 @@ impl<'p> Unpickler<'p> {
                     self.memo_put(i)?;
                 }
                 0x94 => {
-                    let i = u32::try_from(self.memo.len()).map_err(|_| self.malformed("memo is full"))?;
+                    let i = u32::try_from(self.memo.len())
+                        .map_err(|_| self.malformed("memo is full"))?;
                     self.memo_put(i)?;
                 }
                 b'h' => {
@@ -771,7 +827,8 @@ impl<'p> Unpickler<'p> {
                 }
                 0x8b => {
                     let n = self.u32()? as i32;
-                    let n = usize::try_from(n).map_err(|_| self.malformed("negative LONG4 length"))?;
+                    let n =
+                        usize::try_from(n).map_err(|_| self.malformed("negative LONG4 length"))?;
                     let v = self.long(n)?;
                     self.push(v);
                 }
@@ -802,7 +859,8 @@ impl<'p> Unpickler<'p> {
                 }
                 b'T' => {
                     let n = self.u32()? as i32;
-                    let n = usize::try_from(n).map_err(|_| self.malformed("negative BINSTRING length"))?;
+                    let n = usize::try_from(n)
+                        .map_err(|_| self.malformed("negative BINSTRING length"))?;
                     let v = self.text(n)?;
                     self.push(v);
                 }
@@ -838,7 +896,9 @@ impl<'p> Unpickler<'p> {
                     let _state = self.pop()?;
                     let target = self.top()?;
                     if !matches!(target, Value::Dict(_)) {
-                        return Err(self.malformed(&format!("BUILD on {} is not supported", target.kind())));
+                        return Err(
+                            self.malformed(&format!("BUILD on {} is not supported", target.kind()))
+                        );
                     }
                 }
                 other => {
@@ -851,8 +911,14 @@ impl<'p> Unpickler<'p> {
 
     /// `('storage', storage_class, key, location, numel)`, as written by torch.save.
     fn persistent_load(&self, pid: &Value) -> Res<StorageRef> {
-        let bad = |why: &str| self.malformed(&format!("persistent id is not a torch storage reference: {why}"));
-        let Value::Tuple(t) = pid else { return Err(bad(pid.kind())) };
+        let bad = |why: &str| {
+            self.malformed(&format!(
+                "persistent id is not a torch storage reference: {why}"
+            ))
+        };
+        let Value::Tuple(t) = pid else {
+            return Err(bad(pid.kind()));
+        };
         let [tag, class, key, location, numel] = t.0.as_slice() else {
             return Err(bad(&format!("tuple of {} items", t.0.len())));
         };
@@ -862,7 +928,9 @@ impl<'p> Unpickler<'p> {
         let Value::Global(Global::Storage(kind)) = class else {
             return Err(bad("second item is not a storage class"));
         };
-        let Value::Str(key) = key else { return Err(bad("key is not a string")) };
+        let Value::Str(key) = key else {
+            return Err(bad("key is not a string"));
+        };
         // The device the storage lived on ('cpu', 'cuda:0', ...) does not affect the bytes.
         if !matches!(location, Value::Str(_)) {
             return Err(bad("location is not a string"));
@@ -871,12 +939,19 @@ impl<'p> Unpickler<'p> {
             Value::Int(n) if *n >= 0 => *n as u64,
             _ => return Err(bad("element count is not a non-negative int")),
         };
-        Ok(StorageRef { kind: kind.clone(), key: key.clone(), numel })
+        Ok(StorageRef {
+            kind: kind.clone(),
+            key: key.clone(),
+            numel,
+        })
     }
 
     fn reduce(&self, func: &Value, args: &Value) -> Res<Value> {
         let Value::Tuple(args) = args else {
-            return Err(self.malformed(&format!("REDUCE arguments are {}, not a tuple", args.kind())));
+            return Err(self.malformed(&format!(
+                "REDUCE arguments are {}, not a tuple",
+                args.kind()
+            )));
         };
         let args = args.0.as_slice();
         let Value::Global(g) = func else {
@@ -892,10 +967,15 @@ impl<'p> Unpickler<'p> {
             Global::RebuildTensorV2 => {
                 // (storage, storage_offset, size, stride, requires_grad, backward_hooks[, metadata])
                 if args.len() != 6 && args.len() != 7 {
-                    return Err(self.malformed(&format!("_rebuild_tensor_v2 takes 6 or 7 arguments, got {}", args.len())));
+                    return Err(self.malformed(&format!(
+                        "_rebuild_tensor_v2 takes 6 or 7 arguments, got {}",
+                        args.len()
+                    )));
                 }
                 let Value::Storage(storage) = &args[0] else {
-                    return Err(self.malformed("_rebuild_tensor_v2: first argument is not a storage"));
+                    return Err(
+                        self.malformed("_rebuild_tensor_v2: first argument is not a storage")
+                    );
                 };
                 let offset = self.non_negative(&args[1], "storage offset")?;
                 let shape = self.int_tuple(&args[2], "size")?;
@@ -907,17 +987,31 @@ impl<'p> Unpickler<'p> {
                         stride.len()
                     )));
                 }
-                Ok(Value::Tensor(Rc::new(TensorRef { storage: storage.clone(), offset, shape, stride })))
+                Ok(Value::Tensor(Rc::new(TensorRef {
+                    storage: storage.clone(),
+                    offset,
+                    shape,
+                    stride,
+                })))
             }
             // (data, requires_grad, backward_hooks[, state]): a Parameter is its tensor here.
             Global::RebuildParameter | Global::RebuildParameterWithState => {
-                let want = if matches!(g, Global::RebuildParameter) { 3 } else { 4 };
+                let want = if matches!(g, Global::RebuildParameter) {
+                    3
+                } else {
+                    4
+                };
                 if args.len() != want {
-                    return Err(self.malformed(&format!("_rebuild_parameter takes {want} arguments, got {}", args.len())));
+                    return Err(self.malformed(&format!(
+                        "_rebuild_parameter takes {want} arguments, got {}",
+                        args.len()
+                    )));
                 }
                 match &args[0] {
                     Value::Tensor(t) => Ok(Value::Tensor(t.clone())),
-                    other => Err(self.malformed(&format!("_rebuild_parameter of {}", other.kind()))),
+                    other => {
+                        Err(self.malformed(&format!("_rebuild_parameter of {}", other.kind())))
+                    }
                 }
             }
             Global::Storage(kind) => {
@@ -927,7 +1021,9 @@ impl<'p> Unpickler<'p> {
                     StorageKind::Float(DType::BF16) => "torch.BFloat16Storage",
                     StorageKind::Other(n) => n,
                 };
-                Err(format!("refusing to call {name}: storages are only loaded by reference"))
+                Err(format!(
+                    "refusing to call {name}: storages are only loaded by reference"
+                ))
             }
         }
     }
@@ -973,13 +1069,23 @@ fn key_string(k: &Value, prefix: &str) -> Res<String> {
     }
 }
 
-fn flatten(v: &Value, prefix: &str, depth: usize, visits: &mut usize, out: &mut Vec<(String, Rc<TensorRef>)>) -> Res<()> {
+fn flatten(
+    v: &Value,
+    prefix: &str,
+    depth: usize,
+    visits: &mut usize,
+    out: &mut Vec<(String, Rc<TensorRef>)>,
+) -> Res<()> {
     *visits += 1;
     if *visits > MAX_VISITS {
-        return Err(format!("the pickle describes more than {MAX_VISITS} values (shared containers?): refusing"));
+        return Err(format!(
+            "the pickle describes more than {MAX_VISITS} values (shared containers?): refusing"
+        ));
     }
     if depth > MAX_DEPTH {
-        return Err(format!("containers nested more than {MAX_DEPTH} deep under `{prefix}` (or a reference cycle)"));
+        return Err(format!(
+            "containers nested more than {MAX_DEPTH} deep under `{prefix}` (or a reference cycle)"
+        ));
     }
     match v {
         Value::Tensor(t) => out.push((prefix.to_string(), t.clone())),
@@ -1035,29 +1141,55 @@ fn materialize(name: &str, t: &TensorRef, storages: &mut Storages) -> Res<PtTens
         ));
     }
 
-    let shape: Vec<usize> = t.shape.iter().map(|&d| usize::try_from(d).map_err(|_| overflow())).collect::<Res<_>>()?;
-    let numel = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or_else(overflow)?;
+    let shape: Vec<usize> = t
+        .shape
+        .iter()
+        .map(|&d| usize::try_from(d).map_err(|_| overflow()))
+        .collect::<Res<_>>()?;
+    let numel = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(overflow)?;
     let nbytes = numel.checked_mul(es).ok_or_else(overflow)?;
     if numel == 0 {
-        return Ok(PtTensor { dtype, shape, data: Vec::new() });
+        return Ok(PtTensor {
+            dtype,
+            shape,
+            data: Vec::new(),
+        });
     }
 
     // Size-1 dims never move the address, so drop them (their strides can be anything).
-    let dims: Vec<(u64, u64)> = t.shape.iter().zip(&t.stride).filter(|(&n, _)| n != 1).map(|(&n, &st)| (n, st)).collect();
+    let dims: Vec<(u64, u64)> = t
+        .shape
+        .iter()
+        .zip(&t.stride)
+        .filter(|(&n, _)| n != 1)
+        .map(|(&n, &st)| (n, st))
+        .collect();
     let last = dims
         .iter()
-        .try_fold(t.offset, |a, &(n, st)| (n - 1).checked_mul(st).and_then(|x| a.checked_add(x)))
+        .try_fold(t.offset, |a, &(n, st)| {
+            (n - 1).checked_mul(st).and_then(|x| a.checked_add(x))
+        })
         .ok_or_else(overflow)?;
     if last >= s.numel {
         let need = last.saturating_add(1).saturating_mul(es as u64);
-        return Err(format!("storage data/{key} has {} bytes but the tensor `{name}` needs {need}", src.len()));
+        return Err(format!(
+            "storage data/{key} has {} bytes but the tensor `{name}` needs {need}",
+            src.len()
+        ));
     }
     // Every address below is at most `last` < storage numel, so plain usize arithmetic is safe.
     let offset = t.offset as usize;
-    let dims: Vec<(usize, usize)> = dims.iter().map(|&(n, st)| (n as usize, st as usize)).collect();
+    let dims: Vec<(usize, usize)> = dims
+        .iter()
+        .map(|&(n, st)| (n as usize, st as usize))
+        .collect();
 
     let mut data = Vec::new();
-    data.try_reserve_exact(nbytes).map_err(|_| format!("tensor `{name}`: cannot allocate {nbytes} bytes"))?;
+    data.try_reserve_exact(nbytes)
+        .map_err(|_| format!("tensor `{name}`: cannot allocate {nbytes} bytes"))?;
 
     let mut expect_stride = 1usize;
     let contiguous = dims.iter().rev().all(|&(n, st)| {
@@ -1120,13 +1252,19 @@ mod tests {
             self
         }
         fn global(&mut self, module: &str, name: &str) -> &mut Self {
-            self.op(b'c').raw(module.as_bytes()).op(b'\n').raw(name.as_bytes()).op(b'\n')
+            self.op(b'c')
+                .raw(module.as_bytes())
+                .op(b'\n')
+                .raw(name.as_bytes())
+                .op(b'\n')
         }
         fn stack_global(&mut self, module: &str, name: &str) -> &mut Self {
             self.short_str(module).short_str(name).op(0x93)
         }
         fn str(&mut self, s: &str) -> &mut Self {
-            self.op(b'X').raw(&(s.len() as u32).to_le_bytes()).raw(s.as_bytes())
+            self.op(b'X')
+                .raw(&(s.len() as u32).to_le_bytes())
+                .raw(s.as_bytes())
         }
         fn short_str(&mut self, s: &str) -> &mut Self {
             self.op(0x8c).op(s.len() as u8).raw(s.as_bytes())
@@ -1145,10 +1283,31 @@ mod tests {
             self.global("collections", "OrderedDict").op(b')').op(b'R')
         }
         #[allow(clippy::too_many_arguments)]
-        fn tensor(&mut self, class: &str, key: &str, storage_numel: i32, offset: i32, shape: &[i64], stride: &[i64]) -> &mut Self {
+        fn tensor(
+            &mut self,
+            class: &str,
+            key: &str,
+            storage_numel: i32,
+            offset: i32,
+            shape: &[i64],
+            stride: &[i64],
+        ) -> &mut Self {
             self.global("torch._utils", "_rebuild_tensor_v2").op(b'(');
-            self.op(b'(').str("storage").global("torch", class).str(key).str("cpu").int(storage_numel).op(b't').op(b'Q');
-            self.int(offset).ints(shape).ints(stride).op(0x89).ordered_dict().op(b't').op(b'R')
+            self.op(b'(')
+                .str("storage")
+                .global("torch", class)
+                .str(key)
+                .str("cpu")
+                .int(storage_numel)
+                .op(b't')
+                .op(b'Q');
+            self.int(offset)
+                .ints(shape)
+                .ints(stride)
+                .op(0x89)
+                .ordered_dict()
+                .op(b't')
+                .op(b'R')
         }
         fn stop(&mut self) -> Vec<u8> {
             self.op(b'.');
@@ -1162,7 +1321,8 @@ mod tests {
 
     fn zip_pt_with(pickle: &[u8], storages: &[(&str, Vec<u8>)], byteorder: &str) -> Vec<u8> {
         let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
-        let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+        let opts = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
         let mut put = |name: &str, data: &[u8]| {
             w.start_file(format!("archive/{name}"), opts).unwrap();
             w.write_all(data).unwrap();
@@ -1192,10 +1352,18 @@ mod tests {
     fn basic_file() -> Vec<u8> {
         let mut p = P::new();
         p.ordered_dict().op(b'(');
-        p.str("fc.weight").tensor("FloatStorage", "0", 6, 0, &[2, 3], &[3, 1]);
-        p.str("fc.bias").tensor("BFloat16Storage", "1", 3, 0, &[3], &[1]);
+        p.str("fc.weight")
+            .tensor("FloatStorage", "0", 6, 0, &[2, 3], &[3, 1]);
+        p.str("fc.bias")
+            .tensor("BFloat16Storage", "1", 3, 0, &[3], &[1]);
         let pkl = p.op(b'u').stop();
-        zip_pt(&pkl, &[("0", f32s(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.5])), ("1", DType::BF16.encode(&[0.5, -1.25, 3.0]))])
+        zip_pt(
+            &pkl,
+            &[
+                ("0", f32s(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.5])),
+                ("1", DType::BF16.encode(&[0.5, -1.25, 3.0])),
+            ],
+        )
     }
 
     #[test]
@@ -1217,19 +1385,27 @@ mod tests {
         p.ordered_dict().op(b'(');
         // Every other element starting at 1, plus a transpose, plus a 0-d element, all sharing
         // storage "0".
-        p.str("strided").tensor("FloatStorage", "0", 6, 1, &[2], &[2]);
-        p.str("transposed").tensor("FloatStorage", "0", 6, 0, &[3, 2], &[1, 3]);
+        p.str("strided")
+            .tensor("FloatStorage", "0", 6, 1, &[2], &[2]);
+        p.str("transposed")
+            .tensor("FloatStorage", "0", 6, 0, &[3, 2], &[1, 3]);
         p.str("scalar").tensor("FloatStorage", "0", 6, 4, &[], &[]);
-        p.str("rows").tensor("FloatStorage", "0", 6, 3, &[1, 3], &[99, 1]);
-        p.str("expanded").tensor("FloatStorage", "0", 6, 2, &[2, 2], &[0, 1]);
-        p.str("empty").tensor("FloatStorage", "0", 6, 0, &[0, 5], &[5, 1]);
+        p.str("rows")
+            .tensor("FloatStorage", "0", 6, 3, &[1, 3], &[99, 1]);
+        p.str("expanded")
+            .tensor("FloatStorage", "0", 6, 2, &[2, 2], &[0, 1]);
+        p.str("empty")
+            .tensor("FloatStorage", "0", 6, 0, &[0, 5], &[5, 1]);
         let pkl = p.op(b'u').stop();
         let file = zip_pt(&pkl, &[("0", f32s(&[10.0, 11.0, 12.0, 13.0, 14.0, 15.0]))]);
         let m = read_pt_bytes(&file, "head.pt").unwrap();
         assert_eq!(m["strided"].to_f32(), [11.0, 13.0]);
         // storage viewed as [[10,11,12],[13,14,15]], transposed -> [[10,13],[11,14],[12,15]]
         assert_eq!(m["transposed"].shape, [3, 2]);
-        assert_eq!(m["transposed"].to_f32(), [10.0, 13.0, 11.0, 14.0, 12.0, 15.0]);
+        assert_eq!(
+            m["transposed"].to_f32(),
+            [10.0, 13.0, 11.0, 14.0, 12.0, 15.0]
+        );
         assert_eq!(m["scalar"].shape, Vec::<usize>::new());
         assert_eq!(m["scalar"].to_f32(), [14.0]);
         assert_eq!(m["rows"].to_f32(), [13.0, 14.0, 15.0]);
@@ -1241,14 +1417,25 @@ mod tests {
     #[test]
     fn refuses_posix_system() {
         let mut p = P::new();
-        p.global("posix", "system").str("touch /tmp/tacfilm-pwned").op(0x85).op(b'R');
+        p.global("posix", "system")
+            .str("touch /tmp/tacfilm-pwned")
+            .op(0x85)
+            .op(b'R');
         let e = err(&zip_pt(&p.stop(), &[]));
-        assert!(e.contains("refusing to unpickle global `posix.system`"), "{e}");
+        assert!(
+            e.contains("refusing to unpickle global `posix.system`"),
+            "{e}"
+        );
     }
 
     #[test]
     fn refuses_other_globals() {
-        for (m, n) in [("builtins", "eval"), ("__builtin__", "getattr"), ("numpy.core.multiarray", "_reconstruct"), ("torch", "load")] {
+        for (m, n) in [
+            ("builtins", "eval"),
+            ("__builtin__", "getattr"),
+            ("numpy.core.multiarray", "_reconstruct"),
+            ("torch", "load"),
+        ] {
             let mut p = P::new();
             p.global(m, n);
             let e = err(&zip_pt(&p.stop(), &[]));
@@ -1260,9 +1447,16 @@ mod tests {
     fn refuses_builtins_eval_via_stack_global() {
         let mut p = P::new();
         p.0[1] = 4;
-        p.stack_global("builtins", "eval").op(0x94).short_str("1+1").op(0x85).op(b'R');
+        p.stack_global("builtins", "eval")
+            .op(0x94)
+            .short_str("1+1")
+            .op(0x85)
+            .op(b'R');
         let e = err(&zip_pt(&p.stop(), &[]));
-        assert!(e.contains("refusing to unpickle global `builtins.eval`"), "{e}");
+        assert!(
+            e.contains("refusing to unpickle global `builtins.eval`"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -1270,7 +1464,10 @@ mod tests {
         let mut p = P::new();
         p.global("collections", "OrderedDict").op(b')').op(0x81); // NEWOBJ
         let e = err(&zip_pt(&p.stop(), &[]));
-        assert!(e.ends_with("unsupported pickle opcode 0x81 (NEWOBJ)"), "{e}");
+        assert!(
+            e.ends_with("unsupported pickle opcode 0x81 (NEWOBJ)"),
+            "{e}"
+        );
         let e = err(&zip_pt(&[0x80, 2, 0xf0, b'.'], &[]));
         assert!(e.contains("unknown pickle opcode 0xf0"), "{e}");
         // Calling a storage class is not something torch.save writes.
@@ -1303,25 +1500,43 @@ mod tests {
     #[test]
     fn storage_size_and_bounds_are_checked() {
         let mut p = P::new();
-        p.ordered_dict().op(b'(').str("a").tensor("FloatStorage", "0", 4, 0, &[4], &[1]);
+        p.ordered_dict()
+            .op(b'(')
+            .str("a")
+            .tensor("FloatStorage", "0", 4, 0, &[4], &[1]);
         let file = zip_pt(&p.op(b'u').stop(), &[("0", vec![0; 12])]);
         let e = err(&file);
-        assert!(e.starts_with("head.pt: storage data/0 has 12 bytes but the tensor needs 16"), "{e}");
+        assert!(
+            e.starts_with("head.pt: storage data/0 has 12 bytes but the tensor needs 16"),
+            "{e}"
+        );
 
         let mut p = P::new();
-        p.ordered_dict().op(b'(').str("a").tensor("FloatStorage", "0", 4, 2, &[2], &[2]);
+        p.ordered_dict()
+            .op(b'(')
+            .str("a")
+            .tensor("FloatStorage", "0", 4, 2, &[2], &[2]);
         let file = zip_pt(&p.op(b'u').stop(), &[("0", vec![0; 16])]);
         let e = err(&file);
-        assert!(e.contains("storage data/0 has 16 bytes but the tensor `a` needs 20"), "{e}");
+        assert!(
+            e.contains("storage data/0 has 16 bytes but the tensor `a` needs 20"),
+            "{e}"
+        );
     }
 
     #[test]
     fn unsupported_dtype_names_tensor_and_storage() {
         let mut p = P::new();
-        p.ordered_dict().op(b'(').str("bn.num_batches_tracked").tensor("LongStorage", "0", 1, 0, &[], &[]);
+        p.ordered_dict()
+            .op(b'(')
+            .str("bn.num_batches_tracked")
+            .tensor("LongStorage", "0", 1, 0, &[], &[]);
         let file = zip_pt(&p.op(b'u').stop(), &[("0", vec![0; 8])]);
         let e = err(&file);
-        assert!(e.contains("`bn.num_batches_tracked`") && e.contains("torch.LongStorage"), "{e}");
+        assert!(
+            e.contains("`bn.num_batches_tracked`") && e.contains("torch.LongStorage"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -1337,7 +1552,8 @@ mod tests {
         let mut p = P::new();
         p.op(b'}').op(b'q').op(0).op(b'(');
         p.str("model").ordered_dict().op(b'(');
-        p.str("fc1.weight").tensor("HalfStorage", "0", 2, 0, &[2], &[1]);
+        p.str("fc1.weight")
+            .tensor("HalfStorage", "0", 2, 0, &[2], &[1]);
         p.op(b'u');
         p.str("step").int(5);
         p.str("lr").op(b'G').raw(&0.1f64.to_be_bytes());
@@ -1348,9 +1564,15 @@ mod tests {
         p.str("heads").op(b']').op(b'(');
         p.tensor("FloatStorage", "1", 1, 0, &[1], &[1]);
         p.op(b'e');
-        let file = zip_pt(&p.op(b'u').stop(), &[("0", DType::F16.encode(&[1.0, -2.0])), ("1", f32s(&[7.0]))]);
+        let file = zip_pt(
+            &p.op(b'u').stop(),
+            &[("0", DType::F16.encode(&[1.0, -2.0])), ("1", f32s(&[7.0]))],
+        );
         let m = read_pt_bytes(&file, "head.pt").unwrap();
-        assert_eq!(m.keys().collect::<Vec<_>>(), ["heads.0", "model.fc1.weight"]);
+        assert_eq!(
+            m.keys().collect::<Vec<_>>(),
+            ["heads.0", "model.fc1.weight"]
+        );
         assert_eq!(m["model.fc1.weight"].dtype, DType::F16);
         assert_eq!(m["model.fc1.weight"].to_f32(), [1.0, -2.0]);
         assert_eq!(m["heads.0"].to_f32(), [7.0]);
@@ -1363,14 +1585,32 @@ mod tests {
         let mut p = P::new();
         p.0[1] = 4;
         p.op(0x95).raw(&0u64.to_le_bytes());
-        p.stack_global("collections", "OrderedDict").op(0x94).op(b')').op(b'R').op(0x94).op(b'(');
+        p.stack_global("collections", "OrderedDict")
+            .op(0x94)
+            .op(b')')
+            .op(b'R')
+            .op(0x94)
+            .op(b'(');
         p.short_str("module.w").op(0x94);
-        p.stack_global("torch._utils", "_rebuild_parameter").op(0x94);
+        p.stack_global("torch._utils", "_rebuild_parameter")
+            .op(0x94);
         p.tensor("FloatStorage", "0", 2, 0, &[2], &[1]).op(0x94);
-        p.op(0x88).ordered_dict().op(0x87).op(b'R').op(b'r').raw(&100u32.to_le_bytes());
+        p.op(0x88)
+            .ordered_dict()
+            .op(0x87)
+            .op(b'R')
+            .op(b'r')
+            .raw(&100u32.to_le_bytes());
         p.short_str("tied").op(b'j').raw(&100u32.to_le_bytes());
         p.op(b'u');
-        p.op(b'}').short_str("_metadata").ordered_dict().short_str("").op(b'}').short_str("version").op(b'K').op(1);
+        p.op(b'}')
+            .short_str("_metadata")
+            .ordered_dict()
+            .short_str("")
+            .op(b'}')
+            .short_str("version")
+            .op(b'K')
+            .op(1);
         p.op(b's').op(b's').op(b's').op(b'b');
         let file = zip_pt(&p.stop(), &[("0", f32s(&[3.0, 4.0]))]);
         let m = read_pt_bytes(&file, "head.pt").unwrap();
@@ -1401,7 +1641,17 @@ mod tests {
         let mut p = P::new();
         p.op(b'}').op(b'q').op(0);
         for i in 1..60u8 {
-            p.op(b'}').op(b'(').str("a").op(b'h').op(i - 1).str("b").op(b'h').op(i - 1).op(b'u').op(b'q').op(i);
+            p.op(b'}')
+                .op(b'(')
+                .str("a")
+                .op(b'h')
+                .op(i - 1)
+                .str("b")
+                .op(b'h')
+                .op(i - 1)
+                .op(b'u')
+                .op(b'q')
+                .op(i);
         }
         let e = err(&zip_pt(&p.stop(), &[]));
         assert!(e.contains("refusing") || e.contains("nested"), "{e}");
@@ -1446,11 +1696,25 @@ mod tests {
         let mut p = P::new();
         p.op(b'}').op(b'q').op(0).op(b'(');
         p.str("model").ordered_dict().op(b'q').op(1).op(b'(');
-        p.str("a").tensor("FloatStorage", "0", 6, 1, &[2, 2], &[3, 1]);
+        p.str("a")
+            .tensor("FloatStorage", "0", 6, 1, &[2, 2], &[3, 1]);
         p.str("b").tensor("BFloat16Storage", "1", 3, 0, &[3], &[1]);
-        p.op(b'u').str("step").int(3).str("l").op(b']').op(b'h').op(1).op(b'a');
+        p.op(b'u')
+            .str("step")
+            .int(3)
+            .str("l")
+            .op(b']')
+            .op(b'h')
+            .op(1)
+            .op(b'a');
         let pkl = p.op(b'u').stop();
-        (pkl, vec![("0", f32s(&[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])), ("1", DType::BF16.encode(&[1.0, 2.0, 3.0]))])
+        (
+            pkl,
+            vec![
+                ("0", f32s(&[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])),
+                ("1", DType::BF16.encode(&[1.0, 2.0, 3.0])),
+            ],
+        )
     }
 
     #[test]
@@ -1458,7 +1722,10 @@ mod tests {
         let (pkl, storages) = nested_pickle_and_storages();
         let file = zip_pt(&pkl, &storages);
         let m = read_pt_bytes(&file, "x.pt").unwrap();
-        assert_eq!(m.keys().collect::<Vec<_>>(), ["l.0.a", "l.0.b", "model.a", "model.b"]);
+        assert_eq!(
+            m.keys().collect::<Vec<_>>(),
+            ["l.0.a", "l.0.b", "model.a", "model.b"]
+        );
         assert_eq!(m["model.a"].to_f32(), [1.0, 2.0, 4.0, 5.0]);
         let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
         let mut oks = 0;
@@ -1471,7 +1738,10 @@ mod tests {
             if read_pt_bytes(&zip_pt(&mutate(&mut rng, &pkl), &storages), "x.pt").is_ok() {
                 oks += 1;
             }
-            let short: Vec<_> = storages.iter().map(|(k, v)| (*k, mutate(&mut rng, v))).collect();
+            let short: Vec<_> = storages
+                .iter()
+                .map(|(k, v)| (*k, mutate(&mut rng, v)))
+                .collect();
             let _ = read_pt_bytes(&zip_pt(&pkl, &short), "x.pt");
         }
         eprintln!("{oks} of 400 mutated files still parsed");
@@ -1482,24 +1752,46 @@ mod tests {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pt");
         let json = dir.join("sample.json");
         if !json.exists() {
-            eprintln!("skipping: {} not found (generate with tools/make_pt_samples.py)", json.display());
+            eprintln!(
+                "skipping: {} not found (generate with tools/make_pt_samples.py)",
+                json.display()
+            );
             return;
         }
-        let expected: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        let expected: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
         let files = expected.as_object().unwrap();
         assert!(!files.is_empty());
         for (file, tensors) in files {
             let got = read_pt(&dir.join(file)).unwrap_or_else(|e| panic!("{e:#}"));
             let tensors = tensors.as_object().unwrap();
-            assert_eq!(got.keys().collect::<Vec<_>>(), tensors.keys().collect::<Vec<_>>(), "{file}");
+            assert_eq!(
+                got.keys().collect::<Vec<_>>(),
+                tensors.keys().collect::<Vec<_>>(),
+                "{file}"
+            );
             for (name, want) in tensors {
                 let t = &got[name];
-                assert_eq!(t.dtype.name(), want["dtype"].as_str().unwrap(), "{file} {name}");
-                let shape: Vec<usize> = want["shape"].as_array().unwrap().iter().map(|d| d.as_u64().unwrap() as usize).collect();
+                assert_eq!(
+                    t.dtype.name(),
+                    want["dtype"].as_str().unwrap(),
+                    "{file} {name}"
+                );
+                let shape: Vec<usize> = want["shape"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|d| d.as_u64().unwrap() as usize)
+                    .collect();
                 assert_eq!(t.shape, shape, "{file} {name}");
                 let hex: String = t.data.iter().map(|b| format!("{b:02x}")).collect();
                 assert_eq!(hex, want["hex"].as_str().unwrap(), "{file} {name}");
-                let values: Vec<f64> = want["values"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+                let values: Vec<f64> = want["values"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect();
                 let got_values: Vec<f64> = t.to_f32().iter().map(|&v| v as f64).collect();
                 assert_eq!(got_values, values, "{file} {name}");
             }

@@ -49,7 +49,10 @@ fn dtype_of(d: safetensors::Dtype, key: &str, file: &Path) -> Result<DType> {
         safetensors::Dtype::F32 => DType::F32,
         safetensors::Dtype::F16 => DType::F16,
         safetensors::Dtype::BF16 => DType::BF16,
-        other => bail!("{}: tensor {key} has dtype {other:?}; only f32, f16 and bf16 are supported", file.display()),
+        other => bail!(
+            "{}: tensor {key} has dtype {other:?}; only f32, f16 and bf16 are supported",
+            file.display()
+        ),
     })
 }
 
@@ -61,12 +64,18 @@ impl WeightStore {
     /// Memory-map a safetensors file and register its tensors under `prefix`. The header and
     /// every tensor's byte range are validated now, so a truncated file fails here with its name.
     pub fn add_safetensors(&mut self, path: &Path, prefix: &str) -> Result<usize> {
-        let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+        let file =
+            std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
         // SAFETY: the map is read-only and the file is not modified while we hold it (a
         // checkpoint is not rewritten under a running policy).
-        let map = unsafe { Mmap::map(&file) }.with_context(|| format!("mapping {}", path.display()))?;
-        let st = safetensors::SafeTensors::deserialize(&map)
-            .map_err(|e| anyhow!("{}: not a valid safetensors file ({e}); truncated or corrupt?", path.display()))?;
+        let map =
+            unsafe { Mmap::map(&file) }.with_context(|| format!("mapping {}", path.display()))?;
+        let st = safetensors::SafeTensors::deserialize(&map).map_err(|e| {
+            anyhow!(
+                "{}: not a valid safetensors file ({e}); truncated or corrupt?",
+                path.display()
+            )
+        })?;
         let base = map.as_ptr() as usize;
         let file_idx = self.files.len();
         let map_idx = self.maps.len();
@@ -78,7 +87,12 @@ impl WeightStore {
             let key = format!("{prefix}{name}");
             self.tensors.insert(
                 key,
-                TensorInfo { dtype, shape: view.shape().to_vec(), source: Source::Mapped(map_idx, off, data.len()), file: file_idx },
+                TensorInfo {
+                    dtype,
+                    shape: view.shape().to_vec(),
+                    source: Source::Mapped(map_idx, off, data.len()),
+                    file: file_idx,
+                },
             );
             n += 1;
         }
@@ -105,7 +119,12 @@ impl WeightStore {
             self.owned.push(t.data);
             self.tensors.insert(
                 name,
-                TensorInfo { dtype: t.dtype, shape: t.shape, source: Source::Owned(self.owned.len() - 1), file: file_idx },
+                TensorInfo {
+                    dtype: t.dtype,
+                    shape: t.shape,
+                    source: Source::Owned(self.owned.len() - 1),
+                    file: file_idx,
+                },
             );
         }
         Ok(n)
@@ -125,20 +144,33 @@ impl WeightStore {
         if self.files.is_empty() {
             self.files.push(PathBuf::from("<generated>"));
         }
-        self.tensors
-            .insert(name.to_string(), TensorInfo { dtype, shape, source: Source::Owned(self.owned.len() - 1), file: 0 });
+        self.tensors.insert(
+            name.to_string(),
+            TensorInfo {
+                dtype,
+                shape,
+                source: Source::Owned(self.owned.len() - 1),
+                file: 0,
+            },
+        );
     }
 
     /// A store that invents every tensor it is asked for (see `random`). Optional parts are
     /// present, and the action head has OFT's two residual blocks.
     pub fn random(seed: u64, dtype: DType) -> Self {
-        WeightStore { random: Some((seed, dtype)), ..Default::default() }
+        WeightStore {
+            random: Some((seed, dtype)),
+            ..Default::default()
+        }
     }
 
     /// A random store whose tensors are all zeros (calloc'd, never touched): for counting
     /// parameters and FLOPs without paying for random generation.
     pub fn shapes_only(dtype: DType) -> Self {
-        WeightStore { random: Some((u64::MAX, dtype)), ..Default::default() }
+        WeightStore {
+            random: Some((u64::MAX, dtype)),
+            ..Default::default()
+        }
     }
 
     pub fn is_random(&self) -> bool {
@@ -158,10 +190,16 @@ impl WeightStore {
     /// LayerScale ≈ 0.1, everything else small.
     fn invent(&self, name: &str, shape: &[usize]) -> Vec<f32> {
         let (seed, _) = self.random.expect("random store");
-        let h = name.bytes().fold(seed ^ 0xcbf2_9ce4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+        let h = name.bytes().fold(seed ^ 0xcbf2_9ce4_8422_2325, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        });
         let mut rng = crate::rng::SplitMix64::new(h);
         let n: usize = shape.iter().product();
-        let fan_in = if shape.len() >= 2 { shape[1..].iter().product::<usize>() } else { 1 };
+        let fan_in = if shape.len() >= 2 {
+            shape[1..].iter().product::<usize>()
+        } else {
+            1
+        };
         if shape.len() >= 2 && name.ends_with("weight") {
             // Large matrices in parallel blocks, each seeded from the name and block index.
             use rayon::prelude::*;
@@ -175,9 +213,14 @@ impl WeightStore {
                 }
             });
             out
-        } else if name.ends_with("norm.weight") || name.contains("norm1.weight") || name.contains("norm2.weight")
-            || name.contains("layernorm.weight") || name.contains("layer_norm") && name.ends_with("weight")
-            || name.contains("ffn.0.weight") || name.contains("norm_") && name.ends_with("weight") {
+        } else if name.ends_with("norm.weight")
+            || name.contains("norm1.weight")
+            || name.contains("norm2.weight")
+            || name.contains("layernorm.weight")
+            || name.contains("layer_norm") && name.ends_with("weight")
+            || name.contains("ffn.0.weight")
+            || name.contains("norm_") && name.ends_with("weight")
+        {
             rng.vec(n, 0.1).into_iter().map(|v| 1.0 + v).collect()
         } else if name.contains(".ls1.") || name.contains(".ls2.") {
             rng.vec(n, 0.05).into_iter().map(|v| 0.1 + v).collect()
@@ -199,9 +242,19 @@ impl WeightStore {
     }
 
     pub fn info(&self, name: &str) -> Result<&TensorInfo> {
-        anyhow::ensure!(self.random.is_none(), "random-weights store has no stored tensor `{name}`");
+        anyhow::ensure!(
+            self.random.is_none(),
+            "random-weights store has no stored tensor `{name}`"
+        );
         self.tensors.get(name).ok_or_else(|| {
-            let files: Vec<_> = self.files.iter().map(|f| f.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned())).collect();
+            let files: Vec<_> = self
+                .files
+                .iter()
+                .map(|f| {
+                    f.file_name()
+                        .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+                })
+                .collect();
             anyhow!("missing weight `{name}` (looked in {})", files.join(", "))
         })
     }
@@ -228,19 +281,41 @@ impl WeightStore {
         }
         let need = t.numel() * t.dtype.size_bytes();
         if self.bytes(t).len() != need {
-            bail!("weight `{name}` in {}: {} bytes for shape {:?} {}", self.file_name(t), self.bytes(t).len(), t.shape, t.dtype);
+            bail!(
+                "weight `{name}` in {}: {} bytes for shape {:?} {}",
+                self.file_name(t),
+                self.bytes(t).len(),
+                t.shape,
+                t.dtype
+            );
         }
         Ok(())
     }
 
     /// A matrix viewed as `[rows, cols]`: `shape` must be the stored shape (e.g. a conv kernel
     /// `[D, C, p, p]` viewed as `[D, C·p·p]`).
-    pub fn matrix(&self, name: &str, shape: &[usize], rows: usize, cols: usize) -> Result<HostWeight<'_>> {
+    pub fn matrix(
+        &self,
+        name: &str,
+        shape: &[usize],
+        rows: usize,
+        cols: usize,
+    ) -> Result<HostWeight<'_>> {
         if let Some((seed, dtype)) = self.random {
             if seed == u64::MAX {
-                return HostWeight::new(dtype, rows, cols, Cow::Owned(vec![0u8; rows * cols * dtype.size_bytes()]));
+                return HostWeight::new(
+                    dtype,
+                    rows,
+                    cols,
+                    Cow::Owned(vec![0u8; rows * cols * dtype.size_bytes()]),
+                );
             }
-            return Ok(HostWeight::from_f32(dtype, rows, cols, &self.invent(name, shape)));
+            return Ok(HostWeight::from_f32(
+                dtype,
+                rows,
+                cols,
+                &self.invent(name, shape),
+            ));
         }
         let t = self.info(name)?;
         self.check_shape(name, t, shape)?;
@@ -259,7 +334,11 @@ impl WeightStore {
             if seed == u64::MAX {
                 return Ok(vec![0.0; shape.iter().product()]);
             }
-            return Ok(self.invent(name, shape).into_iter().map(|v| dtype.round_trip(v)).collect());
+            return Ok(self
+                .invent(name, shape)
+                .into_iter()
+                .map(|v| dtype.round_trip(v))
+                .collect());
         }
         let t = self.info(name)?;
         self.check_shape(name, t, shape)?;
@@ -271,11 +350,18 @@ impl WeightStore {
         self.tensors
             .iter()
             .filter(|(k, _)| k.starts_with(prefix))
-            .fold((0, 0), |(b, n), (_, t)| (b + t.numel() * t.dtype.size_bytes(), n + t.numel()))
+            .fold((0, 0), |(b, n), (_, t)| {
+                (b + t.numel() * t.dtype.size_bytes(), n + t.numel())
+            })
     }
 
     pub fn dtypes(&self, prefix: &str) -> Vec<DType> {
-        let mut v: Vec<DType> = self.tensors.iter().filter(|(k, _)| k.starts_with(prefix)).map(|(_, t)| t.dtype).collect();
+        let mut v: Vec<DType> = self
+            .tensors
+            .iter()
+            .filter(|(k, _)| k.starts_with(prefix))
+            .map(|(_, t)| t.dtype)
+            .collect();
         v.sort_by_key(|d| d.name());
         v.dedup();
         v

@@ -4,8 +4,14 @@
 
 pub mod safety;
 
-use crate::io::{matmul3, pose_from, pose_rotation, pose_translation, rpy_matrix, Camera, Pose, Robot, RobotState, TactileSensor};
-use crate::log::{ActionRecord, ChunkRecord, EpisodeLog, FilmNorm, FilmRecord, ObservationRecord, SafetyEvent, TimingRecord};
+use crate::io::{
+    matmul3, pose_from, pose_rotation, pose_translation, rpy_matrix, Camera, Pose, Robot,
+    RobotState, TactileSensor,
+};
+use crate::log::{
+    ActionRecord, ChunkRecord, EpisodeLog, FilmNorm, FilmRecord, ObservationRecord, SafetyEvent,
+    TimingRecord,
+};
 use crate::model::{ActionChunk, StepInputs};
 use anyhow::{anyhow, Result};
 use safety::{SafetyGuard, Verdict};
@@ -72,7 +78,12 @@ pub fn percentiles(v: &[f64]) -> Percentiles {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     let at = |q: f64| s[((s.len() as f64 * q).ceil() as usize).clamp(1, s.len()) - 1];
-    Percentiles { p50: at(0.5), p99: at(0.99), max: *s.last().unwrap(), n: s.len() }
+    Percentiles {
+        p50: at(0.5),
+        p99: at(0.99),
+        max: *s.last().unwrap(),
+        n: s.len(),
+    }
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -104,14 +115,29 @@ impl Drop for StopGuard<'_> {
 pub fn proprio_from_state(s: &RobotState, dim: usize) -> Vec<f32> {
     let t = pose_translation(&s.o_t_ee);
     let r = pose_rotation(&s.o_t_ee);
-    let ang = ((r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+    let ang = ((r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0)
+        .clamp(-1.0, 1.0)
+        .acos();
     let aa = if ang.abs() < 1e-9 {
         [0.0; 3]
     } else {
         let k = ang / (2.0 * ang.sin().max(1e-9));
-        [(r[2][1] - r[1][2]) * k, (r[0][2] - r[2][0]) * k, (r[1][0] - r[0][1]) * k]
+        [
+            (r[2][1] - r[1][2]) * k,
+            (r[0][2] - r[2][0]) * k,
+            (r[1][0] - r[0][1]) * k,
+        ]
     };
-    let mut v = vec![t[0], t[1], t[2], aa[0], aa[1], aa[2], s.gripper_width / 2.0, -s.gripper_width / 2.0];
+    let mut v = vec![
+        t[0],
+        t[1],
+        t[2],
+        aa[0],
+        aa[1],
+        aa[2],
+        s.gripper_width / 2.0,
+        -s.gripper_width / 2.0,
+    ];
     v.resize(dim, 0.0);
     v.into_iter().map(|x| x as f32).collect()
 }
@@ -119,14 +145,22 @@ pub fn proprio_from_state(s: &RobotState, dim: usize) -> Vec<f32> {
 /// The end-effector target one action asks for.
 pub fn action_target(space: ActionSpace, state: &RobotState, a: &[f32]) -> (Pose, f64) {
     let g = |i: usize| a.get(i).copied().unwrap_or(0.0) as f64;
-    let gripper = a.last().map_or(0.0, |&v| ((v as f64 + 1.0) / 2.0).clamp(0.0, 1.0));
+    let gripper = a
+        .last()
+        .map_or(0.0, |&v| ((v as f64 + 1.0) / 2.0).clamp(0.0, 1.0));
     match space {
         ActionSpace::EeDelta => {
             let t = pose_translation(&state.o_t_ee);
             let r = matmul3(&rpy_matrix(g(3), g(4), g(5)), &pose_rotation(&state.o_t_ee));
-            (pose_from(r, [t[0] + g(0), t[1] + g(1), t[2] + g(2)]), gripper)
+            (
+                pose_from(r, [t[0] + g(0), t[1] + g(1), t[2] + g(2)]),
+                gripper,
+            )
         }
-        ActionSpace::EeAbs => (pose_from(rpy_matrix(g(3), g(4), g(5)), [g(0), g(1), g(2)]), gripper),
+        ActionSpace::EeAbs => (
+            pose_from(rpy_matrix(g(3), g(4), g(5)), [g(0), g(1), g(2)]),
+            gripper,
+        ),
     }
 }
 
@@ -165,8 +199,16 @@ pub struct SpaceMouseTeleop {
 }
 
 impl SpaceMouseTeleop {
-    pub fn new(mouse: crate::io::spacemouse::SpaceMouse, gains: crate::io::spacemouse::TeleopGains) -> Self {
-        SpaceMouseTeleop { mouse, gains, closed: false, last_buttons: 0 }
+    pub fn new(
+        mouse: crate::io::spacemouse::SpaceMouse,
+        gains: crate::io::spacemouse::TeleopGains,
+    ) -> Self {
+        SpaceMouseTeleop {
+            mouse,
+            gains,
+            closed: false,
+            last_buttons: 0,
+        }
     }
 }
 
@@ -199,7 +241,15 @@ impl Teleop for ScriptedTeleop {
 
     fn action(&mut self, step: u64) -> Result<Vec<f32>> {
         let t = step as f32 * 0.1;
-        Ok(vec![0.002 * t.sin(), 0.002 * t.cos(), -0.003, 0.0, 0.0, 0.0, if step > 20 { 1.0 } else { -1.0 }])
+        Ok(vec![
+            0.002 * t.sin(),
+            0.002 * t.cos(),
+            -0.003,
+            0.0,
+            0.0,
+            0.0,
+            if step > 20 { 1.0 } else { -1.0 },
+        ])
     }
 }
 
@@ -214,7 +264,12 @@ pub fn run_episode(
     clock: &dyn Fn() -> u64,
     interrupted: &Arc<AtomicBool>,
 ) -> Result<RunSummary> {
-    let Devices { robot, camera, mut wrist, mut tactile } = dev;
+    let Devices {
+        robot,
+        camera,
+        mut wrist,
+        mut tactile,
+    } = dev;
     let robot = StopGuard(robot);
     // The tactile background, so a replay of this log can subtract it as the run did.
     if let Some(bg) = tactile.as_ref().and_then(|t| t.background()) {
@@ -249,7 +304,10 @@ pub fn run_episode(
             break ("operator interrupt (Ctrl-C)".to_string(), false);
         }
         if t0.elapsed().as_secs_f64() >= cfg.max_seconds {
-            break (format!("time limit of {} s reached", cfg.max_seconds), false);
+            break (
+                format!("time limit of {} s reached", cfg.max_seconds),
+                false,
+            );
         }
         if let Some(prev) = last_step_ns {
             periods.push((now - prev) as f64 / 1e6);
@@ -270,11 +328,21 @@ pub fn run_episode(
             Some(t) => t.pair(now, cfg.frame_stride)?,
             None => None,
         };
-        for (slot, topic, frame) in [(0, "/camera/third_person", cam.as_ref()), (1, "/camera/wrist", wr.as_ref()), (2, "/tactile", tac.as_ref().map(|p| &p.0))] {
+        for (slot, topic, frame) in [
+            (0, "/camera/third_person", cam.as_ref()),
+            (1, "/camera/wrist", wr.as_ref()),
+            (2, "/tactile", tac.as_ref().map(|p| &p.0)),
+        ] {
             if let Some(f) = frame {
                 if f.seq != last_image_seq[slot] {
                     last_image_seq[slot] = f.seq;
-                    log.image(topic, f.t_ns, topic.trim_start_matches('/'), "jpeg", &jpeg(&f.rgb))?;
+                    log.image(
+                        topic,
+                        f.t_ns,
+                        topic.trim_start_matches('/'),
+                        "jpeg",
+                        &jpeg(&f.rgb),
+                    )?;
                 }
             }
         }
@@ -292,7 +360,11 @@ pub fn run_episode(
         )?;
         // The oldest of the newest frames the policy needs decides staleness.
         let mut newest_age_ms = 0.0f64;
-        let needs = [Some(cam.as_ref().map(|f| f.t_ns)), (cfg.num_images > 1).then(|| wr.as_ref().map(|f| f.t_ns)), tactile.as_ref().map(|_| tac.as_ref().map(|p| p.0.t_ns))];
+        let needs = [
+            Some(cam.as_ref().map(|f| f.t_ns)),
+            (cfg.num_images > 1).then(|| wr.as_ref().map(|f| f.t_ns)),
+            tactile.as_ref().map(|_| tac.as_ref().map(|p| p.0.t_ns)),
+        ];
         for n in needs.into_iter().flatten() {
             newest_age_ms = newest_age_ms.max(match n {
                 Some(t) => now.saturating_sub(t) as f64 / 1e6,
@@ -315,51 +387,112 @@ pub fn run_episode(
                 pending = None;
                 last_inference_ms = resp.inference_ms;
                 inference.push(resp.inference_ms);
-                let (chunk, film) = resp.result.map_err(|e| anyhow!("inference failed: {e:#}"))?;
-                log.chunk(now, &ChunkRecord {
-                    chunk: resp.chunk,
-                    step: steps,
-                    normalized: chunk.normalized.iter().map(|r| r.iter().map(|&v| v as f64).collect()).collect(),
-                    actions: chunk.actions.iter().map(|r| r.iter().map(|&v| v as f64).collect()).collect(),
-                    inference_ms: resp.inference_ms,
-                })?;
+                let (chunk, film) = resp
+                    .result
+                    .map_err(|e| anyhow!("inference failed: {e:#}"))?;
+                log.chunk(
+                    now,
+                    &ChunkRecord {
+                        chunk: resp.chunk,
+                        step: steps,
+                        normalized: chunk
+                            .normalized
+                            .iter()
+                            .map(|r| r.iter().map(|&v| v as f64).collect())
+                            .collect(),
+                        actions: chunk
+                            .actions
+                            .iter()
+                            .map(|r| r.iter().map(|&v| v as f64).collect())
+                            .collect(),
+                        inference_ms: resp.inference_ms,
+                    },
+                )?;
                 if let Some(f) = film {
-                    let towers = f.iter().map(|t| t.iter().map(|&(b, g, be)| FilmNorm { block: b as u32, gamma_l2: g, beta_l2: be }).collect()).collect();
-                    log.film(now, &FilmRecord { chunk: resp.chunk, towers })?;
+                    let towers = f
+                        .iter()
+                        .map(|t| {
+                            t.iter()
+                                .map(|&(b, g, be)| FilmNorm {
+                                    block: b as u32,
+                                    gamma_l2: g,
+                                    beta_l2: be,
+                                })
+                                .collect()
+                        })
+                        .collect();
+                    log.film(
+                        now,
+                        &FilmRecord {
+                            chunk: resp.chunk,
+                            towers,
+                        },
+                    )?;
                 }
                 ready = Some((resp.chunk, chunk.actions));
             }
             Err(TryRecvError::Empty) => {}
             Err(TryRecvError::Disconnected) => break ("inference worker exited".to_string(), true),
         }
-        if current.as_ref().is_none_or(|(_, a, i)| *i >= execute(a.len())) {
+        if current
+            .as_ref()
+            .is_none_or(|(_, a, i)| *i >= execute(a.len()))
+        {
             if let Some((id, acts)) = ready.take() {
                 current = Some((id, acts, 0));
                 chunks_done += 1;
             }
         }
         // Start the next inference early enough to arrive when the current chunk runs out.
-        let remaining = current.as_ref().map_or(0, |(_, a, i)| execute(a.len()).saturating_sub(*i));
+        let remaining = current
+            .as_ref()
+            .map_or(0, |(_, a, i)| execute(a.len()).saturating_sub(*i));
         let lead = ((last_inference_ms / 1e3) * cfg.hz).ceil() as usize + 1;
-        if let (Some(worker), true) = (worker, pending.is_none() && ready.is_none() && remaining <= lead) {
+        if let (Some(worker), true) = (
+            worker,
+            pending.is_none() && ready.is_none() && remaining <= lead,
+        ) {
             if let (Some(c), true) = (&cam, newest_age_ms.is_finite()) {
-                let mut images = vec![crate::preprocess::camera_image(&c.rgb, cfg.img_size, false)?];
+                let mut images = vec![crate::preprocess::camera_image(
+                    &c.rgb,
+                    cfg.img_size,
+                    false,
+                )?];
                 if cfg.num_images > 1 {
                     if let Some(w) = &wr {
-                        images.push(crate::preprocess::camera_image(&w.rgb, cfg.img_size, false)?);
+                        images.push(crate::preprocess::camera_image(
+                            &w.rgb,
+                            cfg.img_size,
+                            false,
+                        )?);
                     }
                 }
                 let tactile_in = match (&tac, cfg.tactile_size, tactile.as_ref()) {
-                    (Some((cur, prev)), Some(size), Some(t)) => Some(crate::preprocess::tactile_input(&cur.rgb, &prev.rgb, t.background(), size)?),
+                    (Some((cur, prev)), Some(size), Some(t)) => {
+                        Some(crate::preprocess::tactile_input(
+                            &cur.rgb,
+                            &prev.rgb,
+                            t.background(),
+                            size,
+                        )?)
+                    }
                     _ => None,
                 };
                 let inputs = StepInputs {
                     images,
                     tactile: tactile_in,
-                    proprio: (cfg.proprio_dim > 0).then(|| proprio_from_state(&state, cfg.proprio_dim)),
+                    proprio: (cfg.proprio_dim > 0)
+                        .then(|| proprio_from_state(&state, cfg.proprio_dim)),
                     prompt_ids: cfg.prompt_ids.clone(),
                 };
-                if worker.tx.send(Request { chunk: next_id, inputs }).is_err() {
+                if worker
+                    .tx
+                    .send(Request {
+                        chunk: next_id,
+                        inputs,
+                    })
+                    .is_err()
+                {
                     break ("inference worker exited".to_string(), true);
                 }
                 pending = Some(next_id);
@@ -381,10 +514,19 @@ pub fn run_episode(
                 let (t, g) = action_target(cfg.action_space, &state, a);
                 (t, g, *id, *i)
             }
-            None => (state.o_t_ee, if state.gripper_closed { 1.0 } else { 0.0 }, u64::MAX, 0),
+            None => (
+                state.o_t_ee,
+                if state.gripper_closed { 1.0 } else { 0.0 },
+                u64::MAX,
+                0,
+            ),
         };
         let verdict = if action.is_none() {
-            Verdict::Hold(if steps == 0 || chunks_done == 0 { "waiting for the first chunk".into() } else { "inference overrun: no action ready".into() })
+            Verdict::Hold(if steps == 0 || chunks_done == 0 {
+                "waiting for the first chunk".into()
+            } else {
+                "inference overrun: no action ready".into()
+            })
         } else {
             guard.check(&state, &target, newest_age_ms)
         };
@@ -393,17 +535,38 @@ pub fn run_episode(
             Verdict::Execute { target, clamped } => {
                 if let Some(why) = clamped {
                     clamps += 1;
-                    log.safety(now, &SafetyEvent { step: steps, kind: "clamp".into(), reason: why.clone() })?;
+                    log.safety(
+                        now,
+                        &SafetyEvent {
+                            step: steps,
+                            kind: "clamp".into(),
+                            reason: why.clone(),
+                        },
+                    )?;
                 }
                 robot.0.command(target, gripper)
             }
             Verdict::Hold(why) => {
                 holds += 1;
-                log.safety(now, &SafetyEvent { step: steps, kind: "hold".into(), reason: why.clone() })?;
+                log.safety(
+                    now,
+                    &SafetyEvent {
+                        step: steps,
+                        kind: "hold".into(),
+                        reason: why.clone(),
+                    },
+                )?;
                 robot.0.hold()
             }
             Verdict::Stop(why) => {
-                log.safety(now, &SafetyEvent { step: steps, kind: "stop".into(), reason: why.clone() })?;
+                log.safety(
+                    now,
+                    &SafetyEvent {
+                        step: steps,
+                        kind: "stop".into(),
+                        reason: why.clone(),
+                    },
+                )?;
                 break (why.clone(), true);
             }
         };
@@ -411,26 +574,46 @@ pub fn run_episode(
             Verdict::Execute { target, .. } => *target,
             _ => state.o_t_ee,
         };
-        log.action(now, &ActionRecord {
-            step: steps,
-            chunk: chunk_id,
-            index_in_chunk: index as u32,
-            action: action.as_ref().map_or_else(Vec::new, |(_, _, a)| a.iter().map(|&v| v as f64).collect()),
-            target_pose: cmd_target,
-            gripper,
-            held,
-        })?;
+        log.action(
+            now,
+            &ActionRecord {
+                step: steps,
+                chunk: chunk_id,
+                index_in_chunk: index as u32,
+                action: action
+                    .as_ref()
+                    .map_or_else(Vec::new, |(_, _, a)| a.iter().map(|&v| v as f64).collect()),
+                target_pose: cmd_target,
+                gripper,
+                held,
+            },
+        )?;
         if let Err(e) = result {
             break (format!("robot error: {e:#}"), true);
         }
         let lat = (clock() - now) as f64 / 1e6;
         latencies.push(lat);
-        log.timing(now, &TimingRecord { step: steps, period_ms: periods.last().copied().unwrap_or(0.0), obs_to_cmd_ms: lat, inference_ms: None })?;
+        log.timing(
+            now,
+            &TimingRecord {
+                step: steps,
+                period_ms: periods.last().copied().unwrap_or(0.0),
+                obs_to_cmd_ms: lat,
+                inference_ms: None,
+            },
+        )?;
         steps += 1;
     };
     let now = clock();
     let _ = robot.0.stop();
-    log.safety(now, &SafetyEvent { step: steps, kind: "stop".into(), reason: format!("episode end: {stop_reason}") })?;
+    log.safety(
+        now,
+        &SafetyEvent {
+            step: steps,
+            kind: "stop".into(),
+            reason: format!("episode end: {stop_reason}"),
+        },
+    )?;
     drop(robot);
     Ok(RunSummary {
         steps,

@@ -40,7 +40,8 @@ impl Default for SafetyLimits {
 
 impl SafetyLimits {
     pub fn from_toml_file(path: &std::path::Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         toml::from_str(&text).with_context(|| format!("{}: invalid safety limits", path.display()))
     }
 }
@@ -49,7 +50,10 @@ impl SafetyLimits {
 #[derive(Clone, Debug, PartialEq)]
 pub enum Verdict {
     /// Send this target (possibly clamped: `clamped` says why).
-    Execute { target: Pose, clamped: Option<String> },
+    Execute {
+        target: Pose,
+        clamped: Option<String>,
+    },
     /// Keep the current pose this step.
     Hold(String),
     /// End the episode and stop the arm.
@@ -71,10 +75,16 @@ impl SafetyGuard {
         let l = &self.limits;
         let f = state.force_norm();
         if !f.is_finite() || f > l.max_force {
-            return Verdict::Stop(format!("external force {f:.1} N over the limit {:.1} N", l.max_force));
+            return Verdict::Stop(format!(
+                "external force {f:.1} N over the limit {:.1} N",
+                l.max_force
+            ));
         }
         if newest_frame_age_ms > l.stale_ms {
-            return Verdict::Hold(format!("stale sensor: newest frame is {newest_frame_age_ms:.0} ms old (limit {:.0} ms)", l.stale_ms));
+            return Verdict::Hold(format!(
+                "stale sensor: newest frame is {newest_frame_age_ms:.0} ms old (limit {:.0} ms)",
+                l.stale_ms
+            ));
         }
         if target.iter().any(|v| !v.is_finite()) {
             return Verdict::Hold("policy produced a non-finite target".into());
@@ -87,7 +97,10 @@ impl SafetyGuard {
         for i in 0..3 {
             let c = t[i].clamp(l.workspace_min[i], l.workspace_max[i]);
             if c != t[i] {
-                why.push(format!("axis {} clamped to the workspace box", ["x", "y", "z"][i]));
+                why.push(format!(
+                    "axis {} clamped to the workspace box",
+                    ["x", "y", "z"][i]
+                ));
                 t[i] = c;
             }
         }
@@ -100,7 +113,11 @@ impl SafetyGuard {
             for i in 0..3 {
                 t[i] = cur[i] + d[i] * s;
             }
-            why.push(format!("step {:.1} mm clamped to {:.1} mm", n * 1e3, max_step * 1e3));
+            why.push(format!(
+                "step {:.1} mm clamped to {:.1} mm",
+                n * 1e3,
+                max_step * 1e3
+            ));
         }
         let r_cur = pose_rotation(&state.o_t_ee);
         let mut r = pose_rotation(target);
@@ -108,9 +125,15 @@ impl SafetyGuard {
         if ang > l.max_step_rotation {
             // Interpolate on the rotation by scaling its axis-angle: R = R_cur·exp(s·log(R_curᵀR)).
             r = slerp(&r_cur, &r, l.max_step_rotation / ang);
-            why.push(format!("rotation {:.3} rad clamped to {:.3} rad", ang, l.max_step_rotation));
+            why.push(format!(
+                "rotation {:.3} rad clamped to {:.3} rad",
+                ang, l.max_step_rotation
+            ));
         }
-        Verdict::Execute { target: pose_from(r, t), clamped: (!why.is_empty()).then(|| why.join("; ")) }
+        Verdict::Execute {
+            target: pose_from(r, t),
+            clamped: (!why.is_empty()).then(|| why.join("; ")),
+        }
     }
 }
 
@@ -123,12 +146,18 @@ fn slerp(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3], s: f64) -> [[f64; 3]; 3] {
             rel[i][j] = (0..3).map(|k| a[k][i] * b[k][j]).sum();
         }
     }
-    let ang = ((rel[0][0] + rel[1][1] + rel[2][2] - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+    let ang = ((rel[0][0] + rel[1][1] + rel[2][2] - 1.0) / 2.0)
+        .clamp(-1.0, 1.0)
+        .acos();
     if ang < 1e-9 {
         return *a;
     }
     let k = 1.0 / (2.0 * ang.sin());
-    let axis = [(rel[2][1] - rel[1][2]) * k, (rel[0][2] - rel[2][0]) * k, (rel[1][0] - rel[0][1]) * k];
+    let axis = [
+        (rel[2][1] - rel[1][2]) * k,
+        (rel[0][2] - rel[2][0]) * k,
+        (rel[1][0] - rel[0][1]) * k,
+    ];
     let th = ang * s;
     let (st, ct) = th.sin_cos();
     let [x, y, z] = axis;
@@ -147,7 +176,14 @@ mod tests {
     use crate::io::{rpy_matrix, sim::home_pose};
 
     fn state() -> RobotState {
-        RobotState { q: [0.0; 7], dq: [0.0; 7], o_t_ee: home_pose(), o_f_ext_hat_k: [0.0; 6], gripper_width: 0.08, gripper_closed: false }
+        RobotState {
+            q: [0.0; 7],
+            dq: [0.0; 7],
+            o_t_ee: home_pose(),
+            o_f_ext_hat_k: [0.0; 6],
+            gripper_width: 0.08,
+            gripper_closed: false,
+        }
     }
 
     #[test]
@@ -155,17 +191,28 @@ mod tests {
         let g = SafetyGuard::new(SafetyLimits::default(), 10.0);
         let mut target = home_pose();
         target[12] += 0.05;
-        let Verdict::Execute { target: t, clamped } = g.check(&state(), &target, 0.0) else { panic!() };
+        let Verdict::Execute { target: t, clamped } = g.check(&state(), &target, 0.0) else {
+            panic!()
+        };
         assert!((t[12] - home_pose()[12] - 0.01).abs() < 1e-9);
         assert!(clamped.unwrap().contains("clamped"));
     }
 
     #[test]
     fn the_workspace_box_holds() {
-        let g = SafetyGuard::new(SafetyLimits { max_step_translation: 1.0, max_speed: 100.0, ..Default::default() }, 10.0);
+        let g = SafetyGuard::new(
+            SafetyLimits {
+                max_step_translation: 1.0,
+                max_speed: 100.0,
+                ..Default::default()
+            },
+            10.0,
+        );
         let mut target = home_pose();
         target[14] = -1.0;
-        let Verdict::Execute { target: t, .. } = g.check(&state(), &target, 0.0) else { panic!() };
+        let Verdict::Execute { target: t, .. } = g.check(&state(), &target, 0.0) else {
+            panic!()
+        };
         assert!((t[14] - 0.05).abs() < 1e-12);
     }
 
@@ -174,16 +221,23 @@ mod tests {
         let g = SafetyGuard::new(SafetyLimits::default(), 10.0);
         let mut s = state();
         s.o_t_ee[14] = 0.80; // above the box
-        let Verdict::Execute { target: t, .. } = g.check(&s, &s.o_t_ee.clone(), 0.0) else { panic!() };
+        let Verdict::Execute { target: t, .. } = g.check(&s, &s.o_t_ee.clone(), 0.0) else {
+            panic!()
+        };
         assert!((t[14] - 0.79).abs() < 1e-9, "{}", t[14]);
     }
 
     #[test]
     fn rotation_is_clamped_along_the_geodesic() {
         let g = SafetyGuard::new(SafetyLimits::default(), 10.0);
-        let r = crate::io::matmul3(&crate::io::pose_rotation(&home_pose()), &rpy_matrix(0.0, 0.0, 0.5));
+        let r = crate::io::matmul3(
+            &crate::io::pose_rotation(&home_pose()),
+            &rpy_matrix(0.0, 0.0, 0.5),
+        );
         let target = pose_from(r, crate::io::pose_translation(&home_pose()));
-        let Verdict::Execute { target: t, clamped } = g.check(&state(), &target, 0.0) else { panic!() };
+        let Verdict::Execute { target: t, clamped } = g.check(&state(), &target, 0.0) else {
+            panic!()
+        };
         let got = rotation_angle(&pose_rotation(&home_pose()), &pose_rotation(&t));
         assert!((got - 0.05).abs() < 1e-9, "{got}");
         assert!(clamped.is_some());
@@ -195,14 +249,19 @@ mod tests {
         let mut s = state();
         s.o_f_ext_hat_k[2] = 31.0;
         assert!(matches!(g.check(&s, &home_pose(), 0.0), Verdict::Stop(r) if r.contains("31.0 N")));
-        assert!(matches!(g.check(&state(), &home_pose(), 400.0), Verdict::Hold(r) if r.contains("stale")));
+        assert!(
+            matches!(g.check(&state(), &home_pose(), 400.0), Verdict::Hold(r) if r.contains("stale"))
+        );
     }
 
     #[test]
     fn limits_come_from_toml() {
         let l: SafetyLimits = toml::from_str("max_force = 12.5\nstale_ms = 100").unwrap();
         assert_eq!(l.max_force, 12.5);
-        assert_eq!(l.max_step_translation, SafetyLimits::default().max_step_translation);
+        assert_eq!(
+            l.max_step_translation,
+            SafetyLimits::default().max_step_translation
+        );
         assert!(toml::from_str::<SafetyLimits>("max_forse = 1").is_err());
     }
 }

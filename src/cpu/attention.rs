@@ -10,14 +10,35 @@ pub fn check_attention_shapes(
     p: &AttnParams,
 ) -> Result<()> {
     let (h, hk, hd) = (p.num_heads, p.num_kv_heads, p.head_dim);
-    ensure!(h > 0 && hk > 0 && h % hk == 0, "attention: {h} heads over {hk} kv heads");
-    ensure!(hd > 0 && hd <= 128, "attention: head dim {hd} not in 1..=128");
-    ensure!(p.q_col + h * hd <= qc, "attention: q needs columns up to {}, has {qc}", p.q_col + h * hd);
-    ensure!(p.k_col + hk * hd <= kc, "attention: k needs columns up to {}, has {kc}", p.k_col + hk * hd);
-    ensure!(p.v_col + hk * hd <= vc, "attention: v needs columns up to {}, has {vc}", p.v_col + hk * hd);
+    ensure!(
+        h > 0 && hk > 0 && h % hk == 0,
+        "attention: {h} heads over {hk} kv heads"
+    );
+    ensure!(
+        hd > 0 && hd <= 128,
+        "attention: head dim {hd} not in 1..=128"
+    );
+    ensure!(
+        p.q_col + h * hd <= qc,
+        "attention: q needs columns up to {}, has {qc}",
+        p.q_col + h * hd
+    );
+    ensure!(
+        p.k_col + hk * hd <= kc,
+        "attention: k needs columns up to {}, has {kc}",
+        p.k_col + hk * hd
+    );
+    ensure!(
+        p.v_col + hk * hd <= vc,
+        "attention: v needs columns up to {}, has {vc}",
+        p.v_col + hk * hd
+    );
     ensure!(lk == lv && lk > 0, "attention: {lk} keys but {lv} values");
     ensure!(lq > 0, "attention: no queries");
-    ensure!(!p.causal || lk >= lq, "attention: causal mask needs Lk >= Lq");
+    ensure!(
+        !p.causal || lk >= lq,
+        "attention: causal mask needs Lk >= Lq"
+    );
     Ok(())
 }
 
@@ -30,11 +51,21 @@ pub fn attention(q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, p: &AttnParams) ->
     let mut out = CpuTensor::zeros(lq, p.num_heads * hd);
     for h in 0..p.num_heads {
         let kh = h / group;
-        let qm = MatRef::from_row_major_slice_with_stride(&q.data[p.q_col + h * hd..], lq, hd, q.cols);
-        let km = MatRef::from_row_major_slice_with_stride(&k.data[p.k_col + kh * hd..], lk, hd, k.cols);
-        let vm = MatRef::from_row_major_slice_with_stride(&v.data[p.v_col + kh * hd..], lk, hd, v.cols);
+        let qm =
+            MatRef::from_row_major_slice_with_stride(&q.data[p.q_col + h * hd..], lq, hd, q.cols);
+        let km =
+            MatRef::from_row_major_slice_with_stride(&k.data[p.k_col + kh * hd..], lk, hd, k.cols);
+        let vm =
+            MatRef::from_row_major_slice_with_stride(&v.data[p.v_col + kh * hd..], lk, hd, v.cols);
         let mut s = Mat::<f32>::zeros(lq, lk);
-        matmul(s.as_mut(), Accum::Replace, qm, km.transpose(), p.scale, Par::rayon(0));
+        matmul(
+            s.as_mut(),
+            Accum::Replace,
+            qm,
+            km.transpose(),
+            p.scale,
+            Par::rayon(0),
+        );
         for i in 0..lq {
             let visible = if p.causal { i + offset + 1 } else { lk };
             let mut mx = f32::NEG_INFINITY;
@@ -43,7 +74,11 @@ pub fn attention(q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, p: &AttnParams) ->
             }
             let mut sum = 0.0f64;
             for j in 0..lk {
-                let e = if j < visible { ((s[(i, j)] - mx) as f64).exp() } else { 0.0 };
+                let e = if j < visible {
+                    ((s[(i, j)] - mx) as f64).exp()
+                } else {
+                    0.0
+                };
                 s[(i, j)] = e as f32;
                 sum += e;
             }
@@ -52,7 +87,14 @@ pub fn attention(q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, p: &AttnParams) ->
             }
         }
         let mut o = Mat::<f32>::zeros(lq, hd);
-        matmul(o.as_mut(), Accum::Replace, s.as_ref(), vm, 1.0f32, Par::rayon(0));
+        matmul(
+            o.as_mut(),
+            Accum::Replace,
+            s.as_ref(),
+            vm,
+            1.0f32,
+            Par::rayon(0),
+        );
         for i in 0..lq {
             for d in 0..hd {
                 out.data[i * p.num_heads * hd + h * hd + d] = o[(i, d)];

@@ -73,7 +73,13 @@ pub fn lora_linear(
 ) -> Result<CpuTensor> {
     check_linear(x, w, b)?;
     let r = a.rows;
-    ensure!(a.cols == x.cols, "lora_linear: A is [{}, {}], x has {} columns", a.rows, a.cols, x.cols);
+    ensure!(
+        a.cols == x.cols,
+        "lora_linear: A is [{}, {}], x has {} columns",
+        a.rows,
+        a.cols,
+        x.cols
+    );
     ensure!(
         bm.rows == w.rows && bm.cols == r,
         "lora_linear: B is [{}, {}], expected [{}, {r}]",
@@ -95,7 +101,12 @@ pub fn lora_linear(
 }
 
 /// Gather non-overlapping patches into rows `[C·p·p]` in PyTorch's `[C, p, p]` order.
-pub(crate) fn im2col(img: &CpuTensor, height: usize, width: usize, patch: usize) -> Result<CpuTensor> {
+pub(crate) fn im2col(
+    img: &CpuTensor,
+    height: usize,
+    width: usize,
+    patch: usize,
+) -> Result<CpuTensor> {
     let c = img.rows;
     ensure!(
         img.cols == height * width,

@@ -38,7 +38,11 @@ impl CpuTensor {
     }
 
     pub fn zeros(rows: usize, cols: usize) -> Self {
-        CpuTensor { rows, cols, data: vec![0.0; rows * cols] }
+        CpuTensor {
+            rows,
+            cols,
+            data: vec![0.0; rows * cols],
+        }
     }
 
     pub fn row(&self, r: usize) -> &[f32] {
@@ -61,7 +65,8 @@ impl CpuWeight {
     pub fn rows_f32(&self, r0: usize, n: usize) -> Vec<f32> {
         let es = self.dtype.size_bytes();
         let start = r0 * self.cols * es;
-        self.dtype.decode(&self.bytes[start..start + n * self.cols * es])
+        self.dtype
+            .decode(&self.bytes[start..start + n * self.cols * es])
     }
 }
 
@@ -96,14 +101,25 @@ impl Ops for CpuOps {
     }
 
     fn upload_weight(&self, w: &HostWeight<'_>) -> Result<CpuWeight> {
-        Ok(CpuWeight { dtype: w.dtype, rows: w.rows, cols: w.cols, bytes: w.bytes.to_vec() })
+        Ok(CpuWeight {
+            dtype: w.dtype,
+            rows: w.rows,
+            cols: w.cols,
+            bytes: w.bytes.to_vec(),
+        })
     }
 
     fn weight_shape(&self, w: &CpuWeight) -> (usize, usize) {
         (w.rows, w.cols)
     }
 
-    fn linear(&self, x: &CpuTensor, w: &CpuWeight, b: Option<&CpuTensor>, act: Act) -> Result<CpuTensor> {
+    fn linear(
+        &self,
+        x: &CpuTensor,
+        w: &CpuWeight,
+        b: Option<&CpuTensor>,
+        act: Act,
+    ) -> Result<CpuTensor> {
         linear(x, w, b, act)
     }
 
@@ -131,7 +147,13 @@ impl Ops for CpuOps {
         patch_embed(img, height, width, patch, w, b)
     }
 
-    fn layernorm(&self, x: &CpuTensor, w: &CpuTensor, b: &CpuTensor, eps: f32) -> Result<CpuTensor> {
+    fn layernorm(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: &CpuTensor,
+        eps: f32,
+    ) -> Result<CpuTensor> {
         layernorm(x, w, b, eps)
     }
 
@@ -151,7 +173,13 @@ impl Ops for CpuOps {
         rmsnorm(x, w, eps)
     }
 
-    fn attention(&self, q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, p: &AttnParams) -> Result<CpuTensor> {
+    fn attention(
+        &self,
+        q: &CpuTensor,
+        k: &CpuTensor,
+        v: &CpuTensor,
+        p: &AttnParams,
+    ) -> Result<CpuTensor> {
         attention(q, k, v, p)
     }
 
@@ -188,7 +216,12 @@ impl Ops for CpuOps {
     }
 
     fn reshape(&self, x: &CpuTensor, rows: usize, cols: usize) -> Result<CpuTensor> {
-        ensure!(rows * cols == x.rows * x.cols, "reshape: [{}, {}] to [{rows}, {cols}]", x.rows, x.cols);
+        ensure!(
+            rows * cols == x.rows * x.cols,
+            "reshape: [{}, {}] to [{rows}, {cols}]",
+            x.rows,
+            x.cols
+        );
         CpuTensor::new(x.data.clone(), rows, cols)
     }
 
@@ -202,7 +235,9 @@ impl Ops for CpuOps {
 }
 
 fn rayon_threads() -> usize {
-    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
 }
 
 /// Check that a per-channel vector matches `cols`.

@@ -15,7 +15,11 @@ fn same_shape(op: &str, a: &CpuTensor, b: &CpuTensor) -> Result<()> {
 }
 
 pub fn activation(x: &CpuTensor, act: Act) -> Result<CpuTensor> {
-    let data = x.data.iter().map(|&v| act.apply_f64(v as f64) as f32).collect();
+    let data = x
+        .data
+        .iter()
+        .map(|&v| act.apply_f64(v as f64) as f32)
+        .collect();
     CpuTensor::new(data, x.rows, x.cols)
 }
 

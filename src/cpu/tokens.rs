@@ -18,7 +18,11 @@ pub fn concat_tokens(parts: &[&CpuTensor]) -> Result<CpuTensor> {
     let cols = parts[0].cols;
     let mut data = Vec::new();
     for p in parts {
-        ensure!(p.cols == cols, "concat_tokens: {} columns vs {cols}", p.cols);
+        ensure!(
+            p.cols == cols,
+            "concat_tokens: {} columns vs {cols}",
+            p.cols
+        );
         data.extend_from_slice(&p.data);
     }
     let rows = data.len() / cols.max(1);
@@ -48,14 +52,21 @@ pub fn slice_tokens(x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor
         start + len,
         x.rows
     );
-    CpuTensor::new(x.data[start * x.cols..(start + len) * x.cols].to_vec(), len, x.cols)
+    CpuTensor::new(
+        x.data[start * x.cols..(start + len) * x.cols].to_vec(),
+        len,
+        x.cols,
+    )
 }
 
 pub fn gather_rows(table: &CpuWeight, ids: &[u32]) -> Result<CpuTensor> {
     let mut data = Vec::with_capacity(ids.len() * table.cols);
     for &id in ids {
         if id as usize >= table.rows {
-            bail!("gather_rows: id {id} outside a table of {} rows", table.rows);
+            bail!(
+                "gather_rows: id {id} outside a table of {} rows",
+                table.rows
+            );
         }
         data.extend(table.rows_f32(id as usize, 1));
     }

@@ -53,7 +53,10 @@ pub fn parse_backends(s: &str) -> Result<wgpu::Backends> {
 }
 
 pub fn backends_from_flag_or_env(flag: Option<&str>) -> Result<Option<wgpu::Backends>> {
-    match flag.map(str::to_string).or_else(|| std::env::var("TACFILM_BACKEND").ok()) {
+    match flag
+        .map(str::to_string)
+        .or_else(|| std::env::var("TACFILM_BACKEND").ok())
+    {
         Some(s) => parse_backends(&s).map(Some),
         None => Ok(None),
     }
@@ -125,7 +128,9 @@ pub fn select(choice: &AdapterChoice, backends: Option<wgpu::Backends>) -> Resul
         AdapterChoice::Software => adapters.iter().position(|a| is_software(&a.get_info())),
         AdapterChoice::Name(n) => {
             let n = n.to_ascii_lowercase();
-            adapters.iter().position(|a| a.get_info().name.to_ascii_lowercase().contains(&n))
+            adapters
+                .iter()
+                .position(|a| a.get_info().name.to_ascii_lowercase().contains(&n))
         }
     };
     match pos {
@@ -194,7 +199,15 @@ impl GpuDevice {
         device.set_device_lost_callback(move |reason, msg| {
             sink.push(format!("device lost ({reason:?}): {msg}"));
         });
-        Ok(GpuDevice { adapter, device, queue, info, features, limits, errors })
+        Ok(GpuDevice {
+            adapter,
+            device,
+            queue,
+            info,
+            features,
+            limits,
+            errors,
+        })
     }
 }
 
@@ -231,13 +244,20 @@ pub fn report(adapter: &wgpu::Adapter) -> AdapterReport {
     report_parts(&adapter.get_info(), adapter.features(), &adapter.limits())
 }
 
-pub fn report_parts(info: &wgpu::AdapterInfo, f: wgpu::Features, l: &wgpu::Limits) -> AdapterReport {
+pub fn report_parts(
+    info: &wgpu::AdapterInfo,
+    f: wgpu::Features,
+    l: &wgpu::Limits,
+) -> AdapterReport {
     let mut features = Vec::new();
     for (flag, name) in [
         (wgpu::Features::SHADER_F16, "shader_f16"),
         (wgpu::Features::SUBGROUP, "subgroup"),
         (wgpu::Features::TIMESTAMP_QUERY, "timestamp_query"),
-        (wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES, "timestamp_query_inside_passes"),
+        (
+            wgpu::Features::TIMESTAMP_QUERY_INSIDE_PASSES,
+            "timestamp_query_inside_passes",
+        ),
         (wgpu::Features::SHADER_F64, "shader_f64"),
         (wgpu::Features::SHADER_INT64, "shader_int64"),
     ] {

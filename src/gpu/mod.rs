@@ -195,17 +195,34 @@ impl GpuTensor {
         // In guard mode the trailing guard region is part of the binding: drivers with robust
         // buffer access silently drop stores past a binding's end, which would hide an overrun
         // from the guard check; inside the binding it lands in the guard and is reported.
-        let size = if self.buf.offset > 0 { self.buf.cap - self.buf.offset } else { self.buf.bytes };
-        BindRef { buffer: &self.buf.buffer, offset: self.buf.offset, size, write: false }
+        let size = if self.buf.offset > 0 {
+            self.buf.cap - self.buf.offset
+        } else {
+            self.buf.bytes
+        };
+        BindRef {
+            buffer: &self.buf.buffer,
+            offset: self.buf.offset,
+            size,
+            write: false,
+        }
     }
     pub(crate) fn write(&self) -> BindRef<'_> {
-        BindRef { write: true, ..self.read() }
+        BindRef {
+            write: true,
+            ..self.read()
+        }
     }
 }
 
 impl WeightChunk {
     pub(crate) fn read(&self) -> BindRef<'_> {
-        BindRef { buffer: &self.buffer, offset: 0, size: self.bytes, write: false }
+        BindRef {
+            buffer: &self.buffer,
+            offset: 0,
+            size: self.bytes,
+            write: false,
+        }
     }
 }
 
@@ -241,7 +258,10 @@ impl GpuOps {
             disabled |= wgpu::Features::TIMESTAMP_QUERY;
         }
         let dev = GpuDevice::open(adapter, disabled)?;
-        let limit = dev.limits.max_storage_buffer_binding_size.min(dev.limits.max_buffer_size);
+        let limit = dev
+            .limits
+            .max_storage_buffer_binding_size
+            .min(dev.limits.max_buffer_size);
         let max_binding = opts.max_binding.map_or(limit, |m| m.min(limit)) & !3;
         let params_buf = dev.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("kernel params"),
@@ -343,7 +363,11 @@ impl GpuOps {
     pub fn take_kernel_times(&self) -> Vec<KernelTime> {
         let mut v: Vec<KernelTime> = std::mem::take(&mut *self.times.borrow_mut())
             .into_iter()
-            .map(|(name, (calls, ns))| KernelTime { name: name.to_string(), calls, total_ms: ns / 1e6 })
+            .map(|(name, (calls, ns))| KernelTime {
+                name: name.to_string(),
+                calls,
+                total_ms: ns / 1e6,
+            })
             .collect();
         v.sort_by(|a, b| b.total_ms.total_cmp(&a.total_ms));
         v
@@ -372,7 +396,9 @@ impl GpuOps {
             "tensor [{rows}, {cols}] is {bytes} bytes, over this adapter's storage binding limit of {}",
             self.max_binding
         );
-        let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
+        let usage = wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_SRC
+            | wgpu::BufferUsages::COPY_DST;
         if self.guard {
             let cap = GUARD_BYTES + bytes.next_multiple_of(4) + GUARD_BYTES;
             let buffer = self.dev.device.create_buffer(&wgpu::BufferDescriptor {
@@ -390,8 +416,18 @@ impl GpuOps {
                 view.copy_from_slice(bytemuck::cast_slice(&fill));
             }
             buffer.unmap();
-            let buf = Buf { buffer, offset: GUARD_BYTES, bytes, cap, pool: None };
-            return Ok(GpuTensor { buf: Rc::new(buf), rows, cols });
+            let buf = Buf {
+                buffer,
+                offset: GUARD_BYTES,
+                bytes,
+                cap,
+                pool: None,
+            };
+            return Ok(GpuTensor {
+                buf: Rc::new(buf),
+                rows,
+                cols,
+            });
         }
         let cap = bytes.next_multiple_of(256);
         let mut pool = self.pool.borrow_mut();
@@ -409,8 +445,18 @@ impl GpuOps {
                 })
             }
         };
-        let buf = Buf { buffer, offset: 0, bytes, cap, pool: Some(Rc::downgrade(&self.pool)) };
-        Ok(GpuTensor { buf: Rc::new(buf), rows, cols })
+        let buf = Buf {
+            buffer,
+            offset: 0,
+            bytes,
+            cap,
+            pool: Some(Rc::downgrade(&self.pool)),
+        };
+        Ok(GpuTensor {
+            buf: Rc::new(buf),
+            rows,
+            cols,
+        })
     }
 
     /// Drop every pooled buffer not in use (after loading, or between model sizes) and start
@@ -424,7 +470,12 @@ impl GpuOps {
     }
 
     pub(crate) fn dummy(&self) -> BindRef<'_> {
-        BindRef { buffer: &self.dummy, offset: 0, size: 256, write: false }
+        BindRef {
+            buffer: &self.dummy,
+            offset: 0,
+            size: 256,
+            write: false,
+        }
     }
 
     pub(crate) fn upload_bytes(&self, bytes: &[u8], rows: usize, cols: usize) -> Result<GpuTensor> {
@@ -432,12 +483,19 @@ impl GpuOps {
         // queue writes land before the next submit's commands: submit them first.
         self.flush()?;
         let t = self.alloc(rows, cols)?;
-        self.dev.queue.write_buffer(&t.buf.buffer, t.buf.offset, bytes);
+        self.dev
+            .queue
+            .write_buffer(&t.buf.buffer, t.buf.offset, bytes);
         Ok(t)
     }
 
     pub(crate) fn upload_weight_impl(&self, w: &HostWeight<'_>) -> Result<GpuWeight> {
-        ensure!(w.rows > 0 && w.cols > 0, "empty weight [{}, {}]", w.rows, w.cols);
+        ensure!(
+            w.rows > 0 && w.cols > 0,
+            "empty weight [{}, {}]",
+            w.rows,
+            w.cols
+        );
         let es = w.dtype.size_bytes() as u64;
         let row_bytes = w.cols as u64 * es;
         // Rows per chunk: as many as fit one binding; an even count keeps 16-bit chunks word
@@ -477,12 +535,26 @@ impl GpuOps {
             }
             buffer.unmap();
             total += size;
-            chunks.push(WeightChunk { buffer, row0, rows, bytes: size });
+            chunks.push(WeightChunk {
+                buffer,
+                row0,
+                rows,
+                bytes: size,
+            });
             row0 += rows;
         }
         self.weight_bytes.set(self.weight_bytes.get() + total);
-        let account = WeightAccount { total: self.weight_bytes.clone(), bytes: total };
-        Ok(GpuWeight { dtype: w.dtype, rows: w.rows, cols: w.cols, chunks, _account: account })
+        let account = WeightAccount {
+            total: self.weight_bytes.clone(),
+            bytes: total,
+        };
+        Ok(GpuWeight {
+            dtype: w.dtype,
+            rows: w.rows,
+            cols: w.cols,
+            chunks,
+            _account: account,
+        })
     }
 
     // ---- pipelines and dispatch -----------------------------------------------------------
@@ -491,11 +563,17 @@ impl GpuOps {
         if let Some(s) = self.overrides.borrow().get(name) {
             return Ok(s.clone());
         }
-        shader::source(name).map(str::to_string).ok_or_else(|| anyhow!("no shader named {name}"))
+        shader::source(name)
+            .map(str::to_string)
+            .ok_or_else(|| anyhow!("no shader named {name}"))
     }
 
-    pub(crate) fn pipeline(&self, kernel: &'static str, defines: &[(&str, String)], writes: &[bool])
-        -> Result<Rc<Pipeline>> {
+    pub(crate) fn pipeline(
+        &self,
+        kernel: &'static str,
+        defines: &[(&str, String)],
+        writes: &[bool],
+    ) -> Result<Rc<Pipeline>> {
         let mut key = String::from(kernel);
         for (k, v) in defines {
             key.push_str(&format!("|{k}={v}"));
@@ -521,7 +599,9 @@ impl GpuOps {
         } else {
             // SAFETY: bounds checks are removed only from our own kernels, each of which the
             // parity suite runs over odd shapes with guard bytes around every output.
-            unsafe { device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
+            unsafe {
+                device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked())
+            }
         };
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
@@ -588,7 +668,10 @@ impl GpuOps {
         binds: &[BindRef<'_>],
         groups: [u32; 3],
     ) -> Result<()> {
-        ensure!(params.len() as u64 <= PARAM_SLOT, "{kernel}: params exceed one slot");
+        ensure!(
+            params.len() as u64 <= PARAM_SLOT,
+            "{kernel}: params exceed one slot"
+        );
         let max = self.dev.limits.max_compute_workgroups_per_dimension;
         ensure!(
             groups.iter().all(|&g| g <= max),
@@ -630,11 +713,14 @@ impl GpuOps {
                 }),
             });
         }
-        let bind_group = self.dev.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(kernel),
-            layout: &pipeline.layout,
-            entries: &entries,
-        });
+        let bind_group = self
+            .dev
+            .device
+            .create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(kernel),
+                layout: &pipeline.layout,
+                entries: &entries,
+            });
         let query = self.profiler.as_ref().map(|p| {
             let i = b.queries.len() as u32;
             b.queries.push(kernel);
@@ -642,7 +728,9 @@ impl GpuOps {
         });
         let device = &self.dev.device;
         let enc = b.encoder.get_or_insert_with(|| {
-            device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
+            device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("step"),
+            })
         });
         let timestamp_writes = query.map(|(p, i)| wgpu::ComputePassTimestampWrites {
             query_set: &p.set,
@@ -670,7 +758,9 @@ impl GpuOps {
         };
         if b.slots > 0 {
             let used = (b.slots * PARAM_SLOT) as usize;
-            self.dev.queue.write_buffer(&self.params_buf, 0, &b.params[..used]);
+            self.dev
+                .queue
+                .write_buffer(&self.params_buf, 0, &b.params[..used]);
         }
         let n_queries = b.queries.len() as u32;
         if let (Some(p), true) = (&self.profiler, n_queries > 0) {
@@ -729,7 +819,12 @@ impl GpuOps {
     }
 
     /// Copy `size` bytes at `offset` of `src` back to the host.
-    pub(crate) fn read_buffer(&self, src: &wgpu::Buffer, offset: u64, size: u64) -> Result<Vec<u8>> {
+    pub(crate) fn read_buffer(
+        &self,
+        src: &wgpu::Buffer,
+        offset: u64,
+        size: u64,
+    ) -> Result<Vec<u8>> {
         let cap = size.next_multiple_of(256);
         let staging = self.staging.borrow_mut().get_mut(&cap).and_then(Vec::pop);
         let staging = staging.unwrap_or_else(|| {
@@ -744,14 +839,20 @@ impl GpuOps {
             let mut b = self.batch.borrow_mut();
             let device = &self.dev.device;
             let enc = b.encoder.get_or_insert_with(|| {
-                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") })
+                device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some("step"),
+                })
             });
             enc.copy_buffer_to_buffer(src, offset, &staging, 0, Some(size.next_multiple_of(4)));
         }
         self.flush()?;
         let mut data = self.read_mapped(&staging, size.next_multiple_of(4))?;
         data.truncate(size as usize);
-        self.staging.borrow_mut().entry(cap).or_default().push(staging);
+        self.staging
+            .borrow_mut()
+            .entry(cap)
+            .or_default()
+            .push(staging);
         Ok(data)
     }
 

@@ -45,7 +45,11 @@ shader_table!(
 );
 
 /// Expand `src` with `defines` (see the module docs).
-pub fn preprocess(src: &str, defines: &[(&str, String)], overrides: &dyn Fn(&str) -> Option<String>) -> Result<String> {
+pub fn preprocess(
+    src: &str,
+    defines: &[(&str, String)],
+    overrides: &dyn Fn(&str) -> Option<String>,
+) -> Result<String> {
     let mut out = String::new();
     if defines.iter().any(|(k, v)| *k == "NATIVE_F16" && v == "1") {
         out.push_str("enable f16;\n");
@@ -58,7 +62,10 @@ pub fn preprocess(src: &str, defines: &[(&str, String)], overrides: &dyn Fn(&str
     }
     if let Some(pos) = text.find("{{") {
         let end = text[pos..].find("}}").map_or(pos + 20, |e| pos + e + 2);
-        bail!("shader uses an undefined placeholder {}", &text[pos..end.min(text.len())]);
+        bail!(
+            "shader uses an undefined placeholder {}",
+            &text[pos..end.min(text.len())]
+        );
     }
     Ok(text)
 }
@@ -87,16 +94,22 @@ fn expand(
             };
             stack.push((is_set(flag) != neg, active(&stack)));
         } else if t == "//#else" {
-            let top = stack.last_mut().ok_or_else(|| anyhow!("//#else without //#if"))?;
+            let top = stack
+                .last_mut()
+                .ok_or_else(|| anyhow!("//#else without //#if"))?;
             top.0 = !top.0;
         } else if t == "//#endif" {
-            stack.pop().ok_or_else(|| anyhow!("//#endif without //#if"))?;
+            stack
+                .pop()
+                .ok_or_else(|| anyhow!("//#endif without //#if"))?;
         } else if let Some(name) = t.strip_prefix("//#include ") {
             if active(&stack) {
                 let name = format!("common/{}", name.trim());
                 let inc = match overrides(&name) {
                     Some(s) => s,
-                    None => source(&name).ok_or_else(|| anyhow!("unknown shader include {name}"))?.to_string(),
+                    None => source(&name)
+                        .ok_or_else(|| anyhow!("unknown shader include {name}"))?
+                        .to_string(),
                 };
                 expand(&inc, defines, overrides, out, depth + 1)?;
             }

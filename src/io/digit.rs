@@ -3,7 +3,9 @@
 //! background taken at start and a ring of recent frames so the policy can see frame `t` next
 //! to frame `t − stride`.
 
-use super::v4l2::{Capture, Clock, Format, CID_ZOOM_ABSOLUTE, FrameSource, V4l2Options, V4l2Stream};
+use super::v4l2::{
+    Capture, Clock, Format, FrameSource, V4l2Options, V4l2Stream, CID_ZOOM_ABSOLUTE,
+};
 use super::{Frame, TactileSensor};
 use anyhow::{anyhow, bail, Result};
 use image::RgbImage;
@@ -63,7 +65,14 @@ pub struct DigitOptions {
 
 impl Default for DigitOptions {
     fn default() -> Self {
-        DigitOptions { mode: DigitMode::Qvga60, settle_frames: 15, background_frames: 10, led: None, portrait: false, start_timeout: Duration::from_secs(5) }
+        DigitOptions {
+            mode: DigitMode::Qvga60,
+            settle_frames: 15,
+            background_frames: 10,
+            led: None,
+            portrait: false,
+            start_timeout: Duration::from_secs(5),
+        }
     }
 }
 
@@ -80,7 +89,10 @@ pub struct FrameRing {
 impl FrameRing {
     pub fn new(cap: usize) -> FrameRing {
         assert!(cap > 0, "a ring holds at least one frame");
-        FrameRing { frames: VecDeque::with_capacity(cap), cap }
+        FrameRing {
+            frames: VecDeque::with_capacity(cap),
+            cap,
+        }
     }
 
     pub fn push(&mut self, f: Frame) {
@@ -124,7 +136,13 @@ pub struct BackgroundAverager {
 
 impl BackgroundAverager {
     pub fn new(skip: usize, need: usize) -> BackgroundAverager {
-        BackgroundAverager { skip, need: need.max(1), sum: Vec::new(), n: 0, size: (0, 0) }
+        BackgroundAverager {
+            skip,
+            need: need.max(1),
+            sum: Vec::new(),
+            n: 0,
+            size: (0, 0),
+        }
     }
 
     /// Feed one frame; the background once enough have been averaged.
@@ -174,38 +192,59 @@ pub fn list_digits() -> Vec<DigitInfo> {
 /// gives `major:minor`, `<udev_root>/data/c<major>:<minor>` the device's `E:KEY=VALUE`
 /// properties), so the lookup needs no libudev.
 pub fn list_digits_in(sys_root: &Path, udev_root: &Path) -> Vec<DigitInfo> {
-    let Ok(dir) = std::fs::read_dir(sys_root.join("class/video4linux")) else { return Vec::new() };
+    let Ok(dir) = std::fs::read_dir(sys_root.join("class/video4linux")) else {
+        return Vec::new();
+    };
     let mut nodes: Vec<(u32, String)> = dir
         .filter_map(|e| e.ok())
         .filter_map(|e| {
             let name = e.file_name().to_string_lossy().into_owned();
-            name.strip_prefix("video").and_then(|n| n.parse::<u32>().ok()).map(|n| (n, name))
+            name.strip_prefix("video")
+                .and_then(|n| n.parse::<u32>().ok())
+                .map(|n| (n, name))
         })
         .collect();
     nodes.sort();
     let mut out: Vec<DigitInfo> = Vec::new();
     for (_, name) in nodes {
         let node = sys_root.join("class/video4linux").join(&name);
-        let Ok(dev) = std::fs::read_to_string(node.join("dev")) else { continue };
-        let Ok(db) = std::fs::read_to_string(udev_root.join("data").join(format!("c{}", dev.trim()))) else { continue };
+        let Ok(dev) = std::fs::read_to_string(node.join("dev")) else {
+            continue;
+        };
+        let Ok(db) =
+            std::fs::read_to_string(udev_root.join("data").join(format!("c{}", dev.trim())))
+        else {
+            continue;
+        };
         let prop = |key: &str| {
-            db.lines().filter_map(|l| l.strip_prefix("E:")).find_map(|l| l.strip_prefix(key).and_then(|r| r.strip_prefix('='))).map(str::to_string)
+            db.lines()
+                .filter_map(|l| l.strip_prefix("E:"))
+                .find_map(|l| l.strip_prefix(key).and_then(|r| r.strip_prefix('=')))
+                .map(str::to_string)
         };
         if prop("ID_MODEL").as_deref() != Some("DIGIT") {
             continue;
         }
-        let Some(serial) = prop("ID_SERIAL_SHORT") else { continue };
+        let Some(serial) = prop("ID_SERIAL_SHORT") else {
+            continue;
+        };
         // Newer kernels give each UVC camera a second, metadata-only node with the same
         // properties: keep the image node, known from v4l_id's capabilities or, without
         // those, from being the device's first node.
         let is_capture = match prop("ID_V4L_CAPABILITIES") {
             Some(caps) => caps.contains(":capture:"),
-            None => std::fs::read_to_string(node.join("index")).map(|i| i.trim() == "0").unwrap_or(true),
+            None => std::fs::read_to_string(node.join("index"))
+                .map(|i| i.trim() == "0")
+                .unwrap_or(true),
         };
         if !is_capture || out.iter().any(|d| d.serial == serial) {
             continue;
         }
-        out.push(DigitInfo { serial, path: PathBuf::from("/dev").join(&name), revision: prop("ID_REVISION") });
+        out.push(DigitInfo {
+            serial,
+            path: PathBuf::from("/dev").join(&name),
+            revision: prop("ID_REVISION"),
+        });
     }
     out
 }
@@ -224,8 +263,14 @@ pub fn find_digit_in(serial: &str, sys_root: &Path, udev_root: &Path) -> Result<
     if all.is_empty() {
         bail!("DIGIT {serial} not found (no DIGIT connected)");
     }
-    let others: Vec<String> = all.iter().map(|d| format!("{} at {}", d.serial, d.path.display())).collect();
-    bail!("DIGIT {serial} not found (connected DIGITs: {})", others.join(", "))
+    let others: Vec<String> = all
+        .iter()
+        .map(|d| format!("{} at {}", d.serial, d.path.display()))
+        .collect();
+    bail!(
+        "DIGIT {serial} not found (connected DIGITs: {})",
+        others.join(", ")
+    )
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -258,11 +303,19 @@ impl Digit {
             bail!("tactile source {spec:?}: expected digit:<serial> or v4l2:/dev/videoN");
         };
         let (width, height) = opts.mode.size();
-        let vopts = V4l2Options { width, height, fps: opts.mode.fps(), prefer: Format::Mjpg };
+        let vopts = V4l2Options {
+            width,
+            height,
+            fps: opts.mode.fps(),
+            prefer: Format::Mjpg,
+        };
         let stream = V4l2Stream::open(&path, &vopts, clock)?;
         if let Some([r, g, b]) = opts.led {
             if r > 15 || g > 15 || b > 15 {
-                bail!("{}: LED intensities are 0-15 per channel, got [{r}, {g}, {b}]", path.display());
+                bail!(
+                    "{}: LED intensities are 0-15 per channel, got [{r}, {g}, {b}]",
+                    path.display()
+                );
             }
             let v = (r as i32) << 8 | (g as i32) << 4 | b as i32;
             stream
@@ -277,10 +330,17 @@ impl Digit {
     }
 
     /// A DIGIT over any frame source (replay, tests). Blocks until the background is taken.
-    pub fn from_source(desc: String, source: Box<dyn FrameSource>, opts: &DigitOptions) -> Result<Digit> {
+    pub fn from_source(
+        desc: String,
+        source: Box<dyn FrameSource>,
+        opts: &DigitOptions,
+    ) -> Result<Digit> {
         let state = State {
             ring: FrameRing::new(RING_LEN),
-            averager: Some(BackgroundAverager::new(opts.settle_frames, opts.background_frames)),
+            averager: Some(BackgroundAverager::new(
+                opts.settle_frames,
+                opts.background_frames,
+            )),
             background: None,
             frames: 0,
         };
@@ -322,10 +382,18 @@ impl Digit {
                 );
             }
             // Wake periodically as well, to notice a stream that died without a frame.
-            s = cv.wait_timeout(s, (deadline - now).min(Duration::from_millis(50))).unwrap().0;
+            s = cv
+                .wait_timeout(s, (deadline - now).min(Duration::from_millis(50)))
+                .unwrap()
+                .0;
         };
         drop(s);
-        Ok(Digit { desc, background, shared, capture })
+        Ok(Digit {
+            desc,
+            background,
+            shared,
+            capture,
+        })
     }
 
     /// Frames received since the start.
@@ -357,7 +425,11 @@ mod tests {
     use image::Rgb;
 
     fn frame(seq: u64) -> Frame {
-        Frame { seq, t_ns: seq * 16_666_667, rgb: RgbImage::from_pixel(4, 3, Rgb([seq as u8, 0, 0])) }
+        Frame {
+            seq,
+            t_ns: seq * 16_666_667,
+            rgb: RgbImage::from_pixel(4, 3, Rgb([seq as u8, 0, 0])),
+        }
     }
 
     #[test]
@@ -398,7 +470,10 @@ mod tests {
         let mut one = BackgroundAverager::new(0, 1);
         assert_eq!(one.push(&img(77)).unwrap(), img(77));
         let mut zero = BackgroundAverager::new(0, 0);
-        assert!(zero.push(&img(5)).is_some(), "0 frames means a single frame");
+        assert!(
+            zero.push(&img(5)).is_some(),
+            "0 frames means a single frame"
+        );
     }
 
     /// Frames whose red channel is their sequence number, one every `period`; optionally an
@@ -423,17 +498,31 @@ mod tests {
                 bail!("fake DIGIT: device disconnected");
             }
             self.next += 1;
-            Ok(Some(Frame { seq: self.next, t_ns: self.next * 1_000_000, rgb: RgbImage::from_pixel(32, 24, Rgb([self.next as u8, 100, 50])) }))
+            Ok(Some(Frame {
+                seq: self.next,
+                t_ns: self.next * 1_000_000,
+                rgb: RgbImage::from_pixel(32, 24, Rgb([self.next as u8, 100, 50])),
+            }))
         }
     }
 
     fn opts() -> DigitOptions {
-        DigitOptions { settle_frames: 2, background_frames: 3, start_timeout: Duration::from_secs(5), ..DigitOptions::default() }
+        DigitOptions {
+            settle_frames: 2,
+            background_frames: 3,
+            start_timeout: Duration::from_secs(5),
+            ..DigitOptions::default()
+        }
     }
 
     #[test]
     fn digit_takes_the_background_then_serves_strided_pairs() {
-        let src = FakeDigit { next: 0, period: Duration::from_millis(1), fail_after: None, silent: false };
+        let src = FakeDigit {
+            next: 0,
+            period: Duration::from_millis(1),
+            fail_after: None,
+            silent: false,
+        };
         let mut d = Digit::from_source("fake DIGIT".into(), Box::new(src), &opts()).unwrap();
         // Frames 3, 4 and 5 averaged.
         assert_eq!(d.background().unwrap()[(0, 0)].0, [4, 100, 50]);
@@ -445,13 +534,25 @@ mod tests {
         assert_eq!(cur.seq - prev.seq, 4);
         assert_eq!(prev.rgb[(0, 0)][0], prev.seq as u8);
         let (cur, prev) = d.pair(0, 500).unwrap().unwrap();
-        assert_eq!(cur.seq - prev.seq, RING_LEN as u64 - 1, "clamped to the ring");
+        assert_eq!(
+            cur.seq - prev.seq,
+            RING_LEN as u64 - 1,
+            "clamped to the ring"
+        );
     }
 
     #[test]
     fn portrait_rotates_like_digit_interface() {
-        let src = FakeDigit { next: 0, period: Duration::from_millis(1), fail_after: None, silent: false };
-        let o = DigitOptions { portrait: true, ..opts() };
+        let src = FakeDigit {
+            next: 0,
+            period: Duration::from_millis(1),
+            fail_after: None,
+            silent: false,
+        };
+        let o = DigitOptions {
+            portrait: true,
+            ..opts()
+        };
         let mut d = Digit::from_source("fake DIGIT".into(), Box::new(src), &o).unwrap();
         assert_eq!(d.background().unwrap().dimensions(), (24, 32));
         assert_eq!(d.pair(0, 1).unwrap().unwrap().0.rgb.dimensions(), (24, 32));
@@ -467,16 +568,41 @@ mod tests {
 
     #[test]
     fn a_failing_or_silent_sensor_errors() {
-        let src = FakeDigit { next: 0, period: Duration::ZERO, fail_after: Some(1), silent: false };
-        let e = Digit::from_source("fake DIGIT".into(), Box::new(src), &opts()).err().unwrap();
+        let src = FakeDigit {
+            next: 0,
+            period: Duration::ZERO,
+            fail_after: Some(1),
+            silent: false,
+        };
+        let e = Digit::from_source("fake DIGIT".into(), Box::new(src), &opts())
+            .err()
+            .unwrap();
         assert_eq!(e.to_string(), "fake DIGIT: device disconnected");
 
-        let src = FakeDigit { next: 0, period: Duration::from_millis(5), fail_after: None, silent: true };
-        let o = DigitOptions { start_timeout: Duration::from_millis(200), ..opts() };
-        let e = Digit::from_source("fake DIGIT".into(), Box::new(src), &o).err().unwrap();
-        assert_eq!(e.to_string(), "fake DIGIT: no background within 0.2 s (0 frames arrived, 5 needed)");
+        let src = FakeDigit {
+            next: 0,
+            period: Duration::from_millis(5),
+            fail_after: None,
+            silent: true,
+        };
+        let o = DigitOptions {
+            start_timeout: Duration::from_millis(200),
+            ..opts()
+        };
+        let e = Digit::from_source("fake DIGIT".into(), Box::new(src), &o)
+            .err()
+            .unwrap();
+        assert_eq!(
+            e.to_string(),
+            "fake DIGIT: no background within 0.2 s (0 frames arrived, 5 needed)"
+        );
 
-        let src = FakeDigit { next: 0, period: Duration::from_millis(1), fail_after: Some(10), silent: false };
+        let src = FakeDigit {
+            next: 0,
+            period: Duration::from_millis(1),
+            fail_after: Some(10),
+            silent: false,
+        };
         let mut d = Digit::from_source("fake DIGIT".into(), Box::new(src), &opts()).unwrap();
         let deadline = Instant::now() + Duration::from_secs(5);
         let e = loop {
@@ -496,7 +622,8 @@ mod tests {
 
     impl FakeTree {
         fn new(name: &str) -> FakeTree {
-            let root = std::env::temp_dir().join(format!("tacfilm-digit-{name}-{}", std::process::id()));
+            let root =
+                std::env::temp_dir().join(format!("tacfilm-digit-{name}-{}", std::process::id()));
             let _ = std::fs::remove_dir_all(&root);
             std::fs::create_dir_all(root.join("sys/class/video4linux")).unwrap();
             std::fs::create_dir_all(root.join("udev/data")).unwrap();
@@ -508,7 +635,9 @@ mod tests {
             std::fs::create_dir_all(&dir).unwrap();
             std::fs::write(dir.join("dev"), format!("81:{n}\n")).unwrap();
             std::fs::write(dir.join("index"), format!("{index}\n")).unwrap();
-            let mut db = format!("S:v4l/by-path/pci-0000:00:14.0-usb-0:1:1.0-video-index{index}\nI:1234567\n");
+            let mut db = format!(
+                "S:v4l/by-path/pci-0000:00:14.0-usb-0:1:1.0-video-index{index}\nI:1234567\n"
+            );
             for (k, v) in props {
                 db.push_str(&format!("E:{k}={v}\n"));
             }
@@ -517,7 +646,12 @@ mod tests {
         }
 
         fn digit(&self, n: u32, index: u32, serial: &str, caps: Option<&str>) {
-            let mut props = vec![("ID_VENDOR", "YCB"), ("ID_MODEL", "DIGIT"), ("ID_REVISION", "0200"), ("ID_SERIAL_SHORT", serial)];
+            let mut props = vec![
+                ("ID_VENDOR", "YCB"),
+                ("ID_MODEL", "DIGIT"),
+                ("ID_REVISION", "0200"),
+                ("ID_SERIAL_SHORT", serial),
+            ];
             if let Some(c) = caps {
                 props.push(("ID_V4L_CAPABILITIES", c));
             }
@@ -538,18 +672,40 @@ mod tests {
     #[test]
     fn udev_lookup_finds_the_image_node_by_serial() {
         let t = FakeTree::new("found");
-        t.node(0, 0, &[("ID_MODEL", "HD_Webcam"), ("ID_SERIAL_SHORT", "D20001"), ("ID_V4L_CAPABILITIES", ":capture:")]);
-        t.node(1, 1, &[("ID_MODEL", "HD_Webcam"), ("ID_V4L_CAPABILITIES", ":")]);
+        t.node(
+            0,
+            0,
+            &[
+                ("ID_MODEL", "HD_Webcam"),
+                ("ID_SERIAL_SHORT", "D20001"),
+                ("ID_V4L_CAPABILITIES", ":capture:"),
+            ],
+        );
+        t.node(
+            1,
+            1,
+            &[("ID_MODEL", "HD_Webcam"), ("ID_V4L_CAPABILITIES", ":")],
+        );
         // D20001's image node and its metadata node; D20002 without v4l_id's capabilities.
         t.digit(2, 0, "D20001", Some(":capture:"));
         t.digit(3, 1, "D20001", Some(":"));
         t.digit(10, 0, "D20002", None);
         t.digit(11, 1, "D20002", None);
         assert_eq!(t.find("D20001").unwrap(), PathBuf::from("/dev/video2"));
-        assert_eq!(t.find("digit:D20002").unwrap(), PathBuf::from("/dev/video10"));
+        assert_eq!(
+            t.find("digit:D20002").unwrap(),
+            PathBuf::from("/dev/video10")
+        );
         let all = list_digits_in(&t.root.join("sys"), &t.root.join("udev"));
         assert_eq!(all.len(), 2);
-        assert_eq!(all[0], DigitInfo { serial: "D20001".into(), path: "/dev/video2".into(), revision: Some("0200".into()) });
+        assert_eq!(
+            all[0],
+            DigitInfo {
+                serial: "D20001".into(),
+                path: "/dev/video2".into(),
+                revision: Some("0200".into())
+            }
+        );
     }
 
     #[test]
@@ -565,26 +721,54 @@ mod tests {
     #[test]
     fn udev_lookup_with_no_digit() {
         let t = FakeTree::new("none");
-        t.node(0, 0, &[("ID_MODEL", "HD_Webcam"), ("ID_SERIAL_SHORT", "SN1")]);
-        assert_eq!(t.find("D20001").unwrap_err().to_string(), "DIGIT D20001 not found (no DIGIT connected)");
+        t.node(
+            0,
+            0,
+            &[("ID_MODEL", "HD_Webcam"), ("ID_SERIAL_SHORT", "SN1")],
+        );
+        assert_eq!(
+            t.find("D20001").unwrap_err().to_string(),
+            "DIGIT D20001 not found (no DIGIT connected)"
+        );
         // No video4linux class at all (a machine without cameras or without sysfs).
-        let e = find_digit_in("D20001", &t.root.join("nowhere"), &t.root.join("udev")).unwrap_err().to_string();
+        let e = find_digit_in("D20001", &t.root.join("nowhere"), &t.root.join("udev"))
+            .unwrap_err()
+            .to_string();
         assert_eq!(e, "DIGIT D20001 not found (no DIGIT connected)");
     }
 
     #[test]
     fn bad_specs_are_rejected() {
         let clk: Clock = Arc::new(|| 0);
-        let e = Digit::open("D20001", &DigitOptions::default(), clk.clone()).err().unwrap().to_string();
-        assert!(e.contains("expected digit:<serial> or v4l2:/dev/videoN"), "{e}");
-        let e = Digit::open("v4l2:/dev/video-tacfilm-absent", &DigitOptions::default(), clk).err().unwrap().to_string();
+        let e = Digit::open("D20001", &DigitOptions::default(), clk.clone())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("expected digit:<serial> or v4l2:/dev/videoN"),
+            "{e}"
+        );
+        let e = Digit::open(
+            "v4l2:/dev/video-tacfilm-absent",
+            &DigitOptions::default(),
+            clk,
+        )
+        .err()
+        .unwrap()
+        .to_string();
         assert_eq!(e, "/dev/video-tacfilm-absent: no such device");
     }
 
     #[test]
     fn modes() {
-        assert_eq!((DigitMode::default().size(), DigitMode::default().fps()), ((320, 240), 60));
-        assert_eq!((DigitMode::Vga30.size(), DigitMode::Vga30.fps()), ((640, 480), 30));
+        assert_eq!(
+            (DigitMode::default().size(), DigitMode::default().fps()),
+            ((320, 240), 60)
+        );
+        assert_eq!(
+            (DigitMode::Vga30.size(), DigitMode::Vga30.fps()),
+            ((640, 480), 30)
+        );
     }
 
     /// `DIGIT_SERIAL=D20001 cargo test --release --lib io::digit::tests::hardware -- --ignored`

@@ -13,8 +13,9 @@
 
 use super::{Pose, Robot, RobotState};
 use ::franka::{
-    Backend, CartesianTargetControl, FciVersion, FrankaError, Gripper, ImpedanceOptions, JointTargetControlOptions,
-    OtgLimits, RealtimeConfig, RobotMode, RobotOptions, TargetControlOptions, VersionPolicy,
+    Backend, CartesianTargetControl, FciVersion, FrankaError, Gripper, ImpedanceOptions,
+    JointTargetControlOptions, OtgLimits, RealtimeConfig, RobotMode, RobotOptions,
+    TargetControlOptions, VersionPolicy,
 };
 use anyhow::{anyhow, bail, Result};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -111,7 +112,9 @@ pub struct FrankaUrl {
 
 impl FrankaUrl {
     pub fn parse(url: &str) -> Result<FrankaUrl> {
-        let rest = url.strip_prefix("franka://").ok_or_else(|| anyhow!("{url}: expected franka://HOST[?fci=5|10]"))?;
+        let rest = url
+            .strip_prefix("franka://")
+            .ok_or_else(|| anyhow!("{url}: expected franka://HOST[?fci=5|10]"))?;
         let (address, query) = match rest.split_once('?') {
             Some((a, q)) => (a, Some(q)),
             None => (rest, None),
@@ -121,14 +124,21 @@ impl FrankaUrl {
             bail!("{url}: expected franka://HOST[?fci=5|10]");
         }
         let mut fci = None;
-        for kv in query.into_iter().flat_map(|q| q.split('&')).filter(|kv| !kv.is_empty()) {
+        for kv in query
+            .into_iter()
+            .flat_map(|q| q.split('&'))
+            .filter(|kv| !kv.is_empty())
+        {
             fci = Some(match kv {
                 "fci=10" => FciVersion::V10,
                 "fci=5" => FciVersion::V5,
                 _ => bail!("{url}: unknown parameter {kv:?} (expected fci=5 for Panda/FER or fci=10 for FR3)"),
             });
         }
-        Ok(FrankaUrl { address: address.to_string(), fci })
+        Ok(FrankaUrl {
+            address: address.to_string(),
+            fci,
+        })
     }
 }
 
@@ -148,60 +158,88 @@ struct GripperLink {
 impl GripperLink {
     fn start(gripper: Gripper, speed: f64, force: f64) -> Result<GripperLink> {
         let gripper = Arc::new(gripper);
-        let first = gripper.read_once().map_err(|e| anyhow!("gripper: {}", franka_text(&e)))?;
-        let max_width = if first.max_width > 0.0 { first.max_width } else { 0.08 };
+        let first = gripper
+            .read_once()
+            .map_err(|e| anyhow!("gripper: {}", franka_text(&e)))?;
+        let max_width = if first.max_width > 0.0 {
+            first.max_width
+        } else {
+            0.08
+        };
         let want = Arc::new((Mutex::new(None::<bool>), Condvar::new()));
         let width_bits = Arc::new(AtomicU64::new(first.width.to_bits()));
         let error = Arc::new(Mutex::new(None));
         let quit = Arc::new(AtomicBool::new(false));
         let mut threads = Vec::new();
         {
-            let (g, w, e, q) = (gripper.clone(), width_bits.clone(), error.clone(), quit.clone());
-            threads.push(std::thread::Builder::new().name("franka-gripper-state".into()).spawn(move || {
-                while !q.load(Ordering::SeqCst) {
-                    match g.read_once() {
-                        Ok(s) => w.store(s.width.to_bits(), Ordering::SeqCst),
-                        Err(err) => {
-                            *e.lock().unwrap() = Some(format!("gripper: {}", franka_text(&err)));
-                            return;
+            let (g, w, e, q) = (
+                gripper.clone(),
+                width_bits.clone(),
+                error.clone(),
+                quit.clone(),
+            );
+            threads.push(
+                std::thread::Builder::new()
+                    .name("franka-gripper-state".into())
+                    .spawn(move || {
+                        while !q.load(Ordering::SeqCst) {
+                            match g.read_once() {
+                                Ok(s) => w.store(s.width.to_bits(), Ordering::SeqCst),
+                                Err(err) => {
+                                    *e.lock().unwrap() =
+                                        Some(format!("gripper: {}", franka_text(&err)));
+                                    return;
+                                }
+                            }
+                            std::thread::sleep(Duration::from_millis(20));
                         }
-                    }
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-            })?);
+                    })?,
+            );
         }
         {
             let (g, want, e, q) = (gripper, want.clone(), error.clone(), quit.clone());
-            threads.push(std::thread::Builder::new().name("franka-gripper-command".into()).spawn(move || {
-                let mut done: Option<bool> = None;
-                loop {
-                    let target = {
-                        let (lock, cv) = &*want;
-                        let mut w = lock.lock().unwrap();
-                        while !q.load(Ordering::SeqCst) && (w.is_none() || *w == done) {
-                            w = cv.wait_timeout(w, Duration::from_millis(100)).unwrap().0;
+            threads.push(
+                std::thread::Builder::new()
+                    .name("franka-gripper-command".into())
+                    .spawn(move || {
+                        let mut done: Option<bool> = None;
+                        loop {
+                            let target = {
+                                let (lock, cv) = &*want;
+                                let mut w = lock.lock().unwrap();
+                                while !q.load(Ordering::SeqCst) && (w.is_none() || *w == done) {
+                                    w = cv.wait_timeout(w, Duration::from_millis(100)).unwrap().0;
+                                }
+                                if q.load(Ordering::SeqCst) {
+                                    return;
+                                }
+                                w.unwrap()
+                            };
+                            // Closing is a grasp with wide tolerances: "holding something" and
+                            // "closed on nothing" both count, only a failure to move is an error.
+                            let r = if target {
+                                g.grasp(0.0, speed, force, max_width, max_width).map(|_| ())
+                            } else {
+                                g.move_gripper(max_width, speed).map(|_| ())
+                            };
+                            if let Err(err) = r {
+                                *e.lock().unwrap() =
+                                    Some(format!("gripper: {}", franka_text(&err)));
+                                return;
+                            }
+                            done = Some(target);
                         }
-                        if q.load(Ordering::SeqCst) {
-                            return;
-                        }
-                        w.unwrap()
-                    };
-                    // Closing is a grasp with wide tolerances: "holding something" and
-                    // "closed on nothing" both count, only a failure to move is an error.
-                    let r = if target {
-                        g.grasp(0.0, speed, force, max_width, max_width).map(|_| ())
-                    } else {
-                        g.move_gripper(max_width, speed).map(|_| ())
-                    };
-                    if let Err(err) = r {
-                        *e.lock().unwrap() = Some(format!("gripper: {}", franka_text(&err)));
-                        return;
-                    }
-                    done = Some(target);
-                }
-            })?);
+                    })?,
+            );
         }
-        Ok(GripperLink { want, closed: None, width_bits, error, quit, threads })
+        Ok(GripperLink {
+            want,
+            closed: None,
+            width_bits,
+            error,
+            quit,
+            threads,
+        })
     }
 
     fn command(&mut self, g: f64) -> Result<()> {
@@ -257,7 +295,10 @@ pub struct FrankaRobot {
 
 /// Runs `f` on a helper thread and gives up waiting after `timeout`; the thread is left to
 /// finish on its own, dropping what it returns.
-fn bounded<T: Send + 'static>(timeout: Duration, f: impl FnOnce() -> T + Send + 'static) -> Option<T> {
+fn bounded<T: Send + 'static>(
+    timeout: Duration,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Option<T> {
     let (tx, rx) = mpsc::sync_channel(1);
     std::thread::Builder::new()
         .name("franka-call".into())
@@ -278,7 +319,11 @@ fn one_line(s: &str) -> String {
         .lines()
         .map(|l| l.trim())
         .filter(|l| !l.is_empty())
-        .map(|l| l.strip_prefix("libfranka: ").or_else(|| l.strip_prefix("libfranka ")).unwrap_or(l))
+        .map(|l| {
+            l.strip_prefix("libfranka: ")
+                .or_else(|| l.strip_prefix("libfranka "))
+                .unwrap_or(l)
+        })
         .collect();
     parts.join("; ")
 }
@@ -299,9 +344,14 @@ fn connect_error(e: &FrankaError, fci: Option<FciVersion>) -> String {
         FrankaError::Network(m) if m.contains("refused") => {
             "cannot connect (connection refused; is FCI enabled in Desk?)".into()
         }
-        FrankaError::Network(m) if m.to_lowercase().contains("timeout") => "cannot connect (timed out)".into(),
+        FrankaError::Network(m) if m.to_lowercase().contains("timeout") => {
+            "cannot connect (timed out)".into()
+        }
         FrankaError::Network(m) => format!("cannot connect ({})", one_line(m)),
-        FrankaError::IncompatibleVersion { server_version, library_version } => {
+        FrankaError::IncompatibleVersion {
+            server_version,
+            library_version,
+        } => {
             let hint = match (fci, *server_version) {
                 (Some(_), 5) => "; use ?fci=5 or leave fci out",
                 (Some(_), 10) => "; use ?fci=10 or leave fci out",
@@ -317,51 +367,77 @@ fn connect_error(e: &FrankaError, fci: Option<FciVersion>) -> String {
 pub fn connect(url: &str, opts: &FrankaOptions) -> Result<FrankaRobot> {
     let target = FrankaUrl::parse(url)?;
     let label = format!("franka://{}", target.address);
-    let realtime = if opts.realtime { RealtimeConfig::Enforce } else { RealtimeConfig::Ignore };
+    let realtime = if opts.realtime {
+        RealtimeConfig::Enforce
+    } else {
+        RealtimeConfig::Ignore
+    };
     let policy = target.fci.map_or(VersionPolicy::Auto, VersionPolicy::Exact);
     let robot = {
         let address = target.address.clone();
         let options = RobotOptions::new(realtime).with_version(policy);
-        bounded(opts.connect_timeout, move || ::franka::Robot::with_options(&address, options))
-            .ok_or_else(|| anyhow!("{label}: cannot connect (no answer within {})", secs(opts.connect_timeout)))?
-            .map_err(|e| anyhow!("{label}: {}", connect_error(&e, target.fci)))?
+        bounded(opts.connect_timeout, move || {
+            ::franka::Robot::with_options(&address, options)
+        })
+        .ok_or_else(|| {
+            anyhow!(
+                "{label}: cannot connect (no answer within {})",
+                secs(opts.connect_timeout)
+            )
+        })?
+        .map_err(|e| anyhow!("{label}: {}", connect_error(&e, target.fci)))?
     };
     let robot = Arc::new(robot);
 
     let setup = {
         let (robot, o, address) = (robot.clone(), opts.clone(), target.address.clone());
-        bounded(opts.setup_timeout, move || -> Result<Option<Gripper>, String> {
-            // A state first: a handshake alone does not prove the state stream reaches us
-            // (a firewall dropping UDP shows up here, not at connect).
-            let state = robot.read_once().map_err(|e| format!("no robot state ({})", franka_text(&e)))?;
-            if o.recover_errors && state.robot_mode == RobotMode::Reflex {
-                robot.automatic_error_recovery().map_err(|e| format!("error recovery failed ({})", franka_text(&e)))?;
-            }
-            let (t, f) = (o.collision_torque, o.collision_force);
-            // FCI v5 takes all eight arrays; FCI v10 the same call.
-            robot
-                .set_collision_behavior(t, t, t, t, f, f, f, f)
-                .map_err(|e| format!("cannot set collision thresholds ({})", franka_text(&e)))?;
-            if !o.gripper {
-                return Ok(None);
-            }
-            // The hand listens on its own port (1338) of the same host.
-            let host = match address.rsplit_once(':') {
-                Some((h, p)) if !h.contains(':') && p.parse::<u16>().is_ok() => h.to_string(),
-                _ => address.clone(),
-            };
-            Gripper::new(&host).map(Some).map_err(|e| format!("cannot connect to the gripper ({})", franka_text(&e)))
-        })
+        bounded(
+            opts.setup_timeout,
+            move || -> Result<Option<Gripper>, String> {
+                // A state first: a handshake alone does not prove the state stream reaches us
+                // (a firewall dropping UDP shows up here, not at connect).
+                let state = robot
+                    .read_once()
+                    .map_err(|e| format!("no robot state ({})", franka_text(&e)))?;
+                if o.recover_errors && state.robot_mode == RobotMode::Reflex {
+                    robot
+                        .automatic_error_recovery()
+                        .map_err(|e| format!("error recovery failed ({})", franka_text(&e)))?;
+                }
+                let (t, f) = (o.collision_torque, o.collision_force);
+                // FCI v5 takes all eight arrays; FCI v10 the same call.
+                robot
+                    .set_collision_behavior(t, t, t, t, f, f, f, f)
+                    .map_err(|e| {
+                        format!("cannot set collision thresholds ({})", franka_text(&e))
+                    })?;
+                if !o.gripper {
+                    return Ok(None);
+                }
+                // The hand listens on its own port (1338) of the same host.
+                let host = match address.rsplit_once(':') {
+                    Some((h, p)) if !h.contains(':') && p.parse::<u16>().is_ok() => h.to_string(),
+                    _ => address.clone(),
+                };
+                Gripper::new(&host)
+                    .map(Some)
+                    .map_err(|e| format!("cannot connect to the gripper ({})", franka_text(&e)))
+            },
+        )
     };
     let gripper = match setup {
-        None => bail!("{label}: setup did not finish within {}", secs(opts.setup_timeout)),
+        None => bail!(
+            "{label}: setup did not finish within {}",
+            secs(opts.setup_timeout)
+        ),
         Some(Err(e)) => bail!("{label}: {e}"),
         Some(Ok(g)) => g,
     };
     let gripper = match gripper {
-        Some(g) => {
-            Some(GripperLink::start(g, opts.gripper_speed, opts.gripper_force).map_err(|e| anyhow!("{label}: {e}"))?)
-        }
+        Some(g) => Some(
+            GripperLink::start(g, opts.gripper_speed, opts.gripper_force)
+                .map_err(|e| anyhow!("{label}: {e}"))?,
+        ),
         None => None,
     };
     Ok(FrankaRobot {
@@ -422,9 +498,12 @@ impl FrankaRobot {
         self.check_dead()?;
         if self.opts.recover_errors {
             let robot = self.robot.clone();
-            let reflex = bounded(self.opts.state_timeout.max(Duration::from_secs(1)), move || robot.read_once())
-                .and_then(|r| r.ok())
-                .is_some_and(|s| s.robot_mode == RobotMode::Reflex);
+            let reflex = bounded(
+                self.opts.state_timeout.max(Duration::from_secs(1)),
+                move || robot.read_once(),
+            )
+            .and_then(|r| r.ok())
+            .is_some_and(|s| s.robot_mode == RobotMode::Reflex);
             if reflex {
                 self.recover()?;
             }
@@ -438,12 +517,21 @@ impl FrankaRobot {
         };
         let options = JointTargetControlOptions::default()
             .with_backend(backend)
-            .with_limits(JointTargetControlOptions::scaled_limits(version, speed.clamp(0.05, 1.0)))
+            .with_limits(JointTargetControlOptions::scaled_limits(
+                version,
+                speed.clamp(0.05, 1.0),
+            ))
             // The guard is on the distance from the start; this move goes `span` on purpose.
             .with_max_deviation(span + 0.2);
         let robot = self.robot.clone();
-        let control = match bounded(self.opts.setup_timeout, move || robot.start_joint_target_control(options)) {
-            None => bail!("{}: joint motion did not start within {}", self.label, secs(self.opts.setup_timeout)),
+        let control = match bounded(self.opts.setup_timeout, move || {
+            robot.start_joint_target_control(options)
+        }) {
+            None => bail!(
+                "{}: joint motion did not start within {}",
+                self.label,
+                secs(self.opts.setup_timeout)
+            ),
             Some(Err(e)) => {
                 let t = self.note(&e);
                 bail!("{}: cannot start joint motion ({t})", self.label)
@@ -460,7 +548,9 @@ impl FrankaRobot {
         let mut worst = (0, 0.0);
         while control.is_running() && Instant::now() < deadline {
             let s = control.state();
-            worst = (0..7).map(|i| (i, (s.q[i] - q[i]).abs())).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+            worst = (0..7)
+                .map(|i| (i, (s.q[i] - q[i]).abs()))
+                .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
             let moving = s.dq.iter().map(|v| v.abs()).fold(0.0, f64::max);
             if worst.1 < 5e-3 && moving < 1e-2 {
                 arrived = true;
@@ -471,7 +561,11 @@ impl FrankaRobot {
         let ended = bounded(self.opts.stop_timeout, move || control.stop());
         self.last_state = None;
         match ended {
-            None => bail!("{}: joint motion did not finish within {}", self.label, secs(self.opts.stop_timeout)),
+            None => bail!(
+                "{}: joint motion did not finish within {}",
+                self.label,
+                secs(self.opts.stop_timeout)
+            ),
             Some(Err(e)) => {
                 let t = self.note(&e);
                 self.last_error = Some(t.clone());
@@ -502,7 +596,11 @@ impl FrankaRobot {
             || text.contains("server closed connection")
             || text.contains("UDP receive")
             || text.contains("TCP ");
-        let text = if lost { format!("connection lost ({text})") } else { text };
+        let text = if lost {
+            format!("connection lost ({text})")
+        } else {
+            text
+        };
         if lost {
             self.dead = Some(text.clone());
         }
@@ -511,8 +609,14 @@ impl FrankaRobot {
 
     fn recover(&mut self) -> Result<()> {
         let robot = self.robot.clone();
-        match bounded(self.opts.setup_timeout, move || robot.automatic_error_recovery()) {
-            None => bail!("{}: error recovery did not finish within {}", self.label, secs(self.opts.setup_timeout)),
+        match bounded(self.opts.setup_timeout, move || {
+            robot.automatic_error_recovery()
+        }) {
+            None => bail!(
+                "{}: error recovery did not finish within {}",
+                self.label,
+                secs(self.opts.setup_timeout)
+            ),
             Some(Err(e)) => {
                 let t = self.note(&e);
                 bail!("{}: error recovery failed ({t})", self.label)
@@ -549,8 +653,14 @@ impl FrankaRobot {
             ControlBackend::Impedance => t.backend,
             ControlBackend::RobotController => Backend::RobotController,
         };
-        let limits = OtgLimits { max_velocity: o.max_velocity, ..t.limits };
-        let rotation = OtgLimits { max_velocity: o.max_angular_velocity, ..t.rotation_limits };
+        let limits = OtgLimits {
+            max_velocity: o.max_velocity,
+            ..t.limits
+        };
+        let rotation = OtgLimits {
+            max_velocity: o.max_angular_velocity,
+            ..t.rotation_limits
+        };
         t = t
             .with_backend(backend)
             .with_limits(limits)
@@ -573,9 +683,14 @@ impl FrankaRobot {
             let options = self.target_options();
             // The start returns after the loop's first cycle; bounded in case the robot never
             // answers the Move.
-            match bounded(self.opts.setup_timeout, move || robot.start_cartesian_target_control(options)) {
+            match bounded(self.opts.setup_timeout, move || {
+                robot.start_cartesian_target_control(options)
+            }) {
                 None => {
-                    let t = format!("motion did not start within {}", secs(self.opts.setup_timeout));
+                    let t = format!(
+                        "motion did not start within {}",
+                        secs(self.opts.setup_timeout)
+                    );
                     self.dead = Some(t.clone());
                     bail!("{}: {t}", self.label);
                 }
@@ -588,8 +703,11 @@ impl FrankaRobot {
                     let t = self.note(&e);
                     if self.opts.recover_errors && !recovered && self.dead.is_none() {
                         // A reflex left from before refuses the Move; clear it once and retry.
-                        let in_reflex =
-                            self.robot.read_once().map(|s| s.robot_mode == RobotMode::Reflex).unwrap_or(false);
+                        let in_reflex = self
+                            .robot
+                            .read_once()
+                            .map(|s| s.robot_mode == RobotMode::Reflex)
+                            .unwrap_or(false);
                         if in_reflex {
                             recovered = true;
                             self.recover()?;
@@ -642,8 +760,13 @@ impl FrankaRobot {
                     bail!("{}: {e}", self.label);
                 }
                 if Instant::now() >= deadline {
-                    let waited = self.last_state.map_or(0, |(_, at)| at.elapsed().as_millis());
-                    bail!("{}: no robot state for {waited} ms (connection lost?)", self.label);
+                    let waited = self
+                        .last_state
+                        .map_or(0, |(_, at)| at.elapsed().as_millis());
+                    bail!(
+                        "{}: no robot state for {waited} ms (connection lost?)",
+                        self.label
+                    );
                 }
                 std::thread::sleep(Duration::from_micros(500));
             }
@@ -668,7 +791,11 @@ impl FrankaRobot {
             o_t_ee: s.O_T_EE,
             o_f_ext_hat_k: s.O_F_ext_hat_K,
             gripper_width: self.gripper.as_ref().map_or(0.0, |g| g.width()),
-            gripper_closed: self.gripper.as_ref().and_then(|g| g.closed).unwrap_or(false),
+            gripper_closed: self
+                .gripper
+                .as_ref()
+                .and_then(|g| g.closed)
+                .unwrap_or(false),
         }
     }
 }
@@ -684,7 +811,11 @@ impl Robot for FrankaRobot {
             self.label,
             version_name(self.robot.fci_version()),
             self.robot.server_version(),
-            if self.gripper.is_some() { "Franka Hand" } else { "no gripper" }
+            if self.gripper.is_some() {
+                "Franka Hand"
+            } else {
+                "no gripper"
+            }
         )
     }
 
@@ -714,7 +845,8 @@ impl Robot for FrankaRobot {
         }
         self.gripper_cmd = gripper.clamp(0.0, 1.0);
         if let Some(g) = &mut self.gripper {
-            g.command(self.gripper_cmd).map_err(|e| anyhow!("{}: {e}", self.label))?;
+            g.command(self.gripper_cmd)
+                .map_err(|e| anyhow!("{}: {e}", self.label))?;
         }
         Ok(())
     }
@@ -781,11 +913,32 @@ mod tests {
     #[test]
     fn parses_urls() {
         let u = FrankaUrl::parse("franka://10.0.0.2").unwrap();
-        assert_eq!(u, FrankaUrl { address: "10.0.0.2".into(), fci: None });
-        assert_eq!(FrankaUrl::parse("franka://fr3.local?fci=10").unwrap().fci, Some(FciVersion::V10));
-        assert_eq!(FrankaUrl::parse("franka://panda/?fci=5").unwrap().fci, Some(FciVersion::V5));
-        assert_eq!(FrankaUrl::parse("franka://127.0.0.1:1400").unwrap().address, "127.0.0.1:1400");
-        for bad in ["10.0.0.2", "franka://", "franka://a/b", "franka://x?fci=7", "franka://x?speed=1"] {
+        assert_eq!(
+            u,
+            FrankaUrl {
+                address: "10.0.0.2".into(),
+                fci: None
+            }
+        );
+        assert_eq!(
+            FrankaUrl::parse("franka://fr3.local?fci=10").unwrap().fci,
+            Some(FciVersion::V10)
+        );
+        assert_eq!(
+            FrankaUrl::parse("franka://panda/?fci=5").unwrap().fci,
+            Some(FciVersion::V5)
+        );
+        assert_eq!(
+            FrankaUrl::parse("franka://127.0.0.1:1400").unwrap().address,
+            "127.0.0.1:1400"
+        );
+        for bad in [
+            "10.0.0.2",
+            "franka://",
+            "franka://a/b",
+            "franka://x?fci=7",
+            "franka://x?speed=1",
+        ] {
             let e = FrankaUrl::parse(bad).unwrap_err().to_string();
             assert!(e.starts_with(bad) && !e.contains('\n'), "{e}");
         }
@@ -800,8 +953,14 @@ mod tests {
         let e = FrankaError::Network(
             "libfranka: Connection to FCI refused. Please install FCI feature or enable FCI mode in Desk.".into(),
         );
-        assert_eq!(connect_error(&e, None), "cannot connect (connection refused; is FCI enabled in Desk?)");
-        let e = FrankaError::IncompatibleVersion { server_version: 5, library_version: 10 };
+        assert_eq!(
+            connect_error(&e, None),
+            "cannot connect (connection refused; is FCI enabled in Desk?)"
+        );
+        let e = FrankaError::IncompatibleVersion {
+            server_version: 5,
+            library_version: 10,
+        };
         assert!(connect_error(&e, Some(FciVersion::V10)).contains("?fci=5"));
     }
 }

@@ -25,8 +25,8 @@ pub fn pose_rotation(p: &Pose) -> [[f64; 3]; 3] {
 
 pub fn pose_from(rot: [[f64; 3]; 3], t: [f64; 3]) -> Pose {
     [
-        rot[0][0], rot[1][0], rot[2][0], 0.0, rot[0][1], rot[1][1], rot[2][1], 0.0, rot[0][2], rot[1][2], rot[2][2], 0.0, t[0],
-        t[1], t[2], 1.0,
+        rot[0][0], rot[1][0], rot[2][0], 0.0, rot[0][1], rot[1][1], rot[2][1], 0.0, rot[0][2],
+        rot[1][2], rot[2][2], 0.0, t[0], t[1], t[2], 1.0,
     ]
 }
 
@@ -55,7 +55,9 @@ pub fn matmul3(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
 /// Angle of the rotation taking `a` to `b`.
 pub fn rotation_angle(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> f64 {
     // trace(aᵀb) = 1 + 2 cos θ
-    let tr: f64 = (0..3).map(|i| (0..3).map(|k| a[k][i] * b[k][i]).sum::<f64>()).sum();
+    let tr: f64 = (0..3)
+        .map(|i| (0..3).map(|k| a[k][i] * b[k][i]).sum::<f64>())
+        .sum();
     ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
 }
 
@@ -73,7 +75,11 @@ pub struct RobotState {
 
 impl RobotState {
     pub fn force_norm(&self) -> f64 {
-        self.o_f_ext_hat_k[..3].iter().map(|f| f * f).sum::<f64>().sqrt()
+        self.o_f_ext_hat_k[..3]
+            .iter()
+            .map(|f| f * f)
+            .sum::<f64>()
+            .sqrt()
     }
 }
 

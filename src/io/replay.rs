@@ -25,14 +25,21 @@ pub fn read_images(path: &Path, topic: &str) -> Result<Vec<(u64, RgbImage)>> {
             Record::Channel(c) => {
                 channels.insert(c.id, c.topic.clone());
             }
-            Record::Message { header, data } if channels.get(&header.channel_id).is_some_and(|t| t == topic) => {
+            Record::Message { header, data }
+                if channels.get(&header.channel_id).is_some_and(|t| t == topic) =>
+            {
                 let v: serde_json::Value = serde_json::from_slice(&data)
                     .with_context(|| format!("{}: image on {topic} is not JSON", path.display()))?;
-                let b64 = v["data"].as_str().ok_or_else(|| anyhow!("{}: image on {topic} has no data", path.display()))?;
+                let b64 = v["data"]
+                    .as_str()
+                    .ok_or_else(|| anyhow!("{}: image on {topic} has no data", path.display()))?;
                 let bytes = base64::engine::general_purpose::STANDARD
                     .decode(b64)
-                    .with_context(|| format!("{}: image on {topic} is not base64", path.display()))?;
-                let img = image::load_from_memory(&bytes).with_context(|| format!("{}: undecodable image on {topic}", path.display()))?;
+                    .with_context(|| {
+                        format!("{}: image on {topic} is not base64", path.display())
+                    })?;
+                let img = image::load_from_memory(&bytes)
+                    .with_context(|| format!("{}: undecodable image on {topic}", path.display()))?;
                 out.push((header.log_time, img.to_rgb8()));
             }
             _ => {}
@@ -60,7 +67,11 @@ impl ReplayCamera {
         if frames.is_empty() {
             bail!("{}: no images on {topic}", path.display());
         }
-        Ok(ReplayCamera { name: format!("replay {} {topic}", path.display()), frames, start: None })
+        Ok(ReplayCamera {
+            name: format!("replay {} {topic}", path.display()),
+            frames,
+            start: None,
+        })
     }
 }
 
@@ -72,10 +83,17 @@ impl Camera for ReplayCamera {
     fn latest(&mut self, now_ns: u64) -> Result<Option<Frame>> {
         let (run0, log0) = *self.start.get_or_insert((now_ns, self.frames[0].0));
         let t = log0 + now_ns.saturating_sub(run0);
-        let i = self.frames.partition_point(|(ft, _)| *ft <= t).saturating_sub(1);
+        let i = self
+            .frames
+            .partition_point(|(ft, _)| *ft <= t)
+            .saturating_sub(1);
         let (ft, img) = &self.frames[i];
         // The end of the recording: no newer frames (the staleness check then holds the arm).
-        Ok(Some(Frame { seq: i as u64 + 1, t_ns: run0 + (ft - log0), rgb: img.clone() }))
+        Ok(Some(Frame {
+            seq: i as u64 + 1,
+            t_ns: run0 + (ft - log0),
+            rgb: img.clone(),
+        }))
     }
 }
 
@@ -88,8 +106,15 @@ pub struct ReplayTactile {
 
 impl ReplayTactile {
     pub fn open(path: &Path) -> Result<Self> {
-        let bg = read_images(path, "/tactile/background")?.into_iter().next().map(|(_, i)| i);
-        Ok(ReplayTactile { cam: ReplayCamera::open(path, "/tactile")?, bg, history: Vec::new() })
+        let bg = read_images(path, "/tactile/background")?
+            .into_iter()
+            .next()
+            .map(|(_, i)| i);
+        Ok(ReplayTactile {
+            cam: ReplayCamera::open(path, "/tactile")?,
+            bg,
+            history: Vec::new(),
+        })
     }
 }
 
@@ -105,13 +130,21 @@ impl TactileSensor for ReplayTactile {
     /// The log holds the tactile frame seen at each control step, not the sensor's full stream,
     /// so `t − stride` is the logged frame closest to `stride` sensor frames (at 60 fps) earlier.
     fn pair(&mut self, now_ns: u64, stride: usize) -> Result<Option<(Frame, Frame)>> {
-        let Some(cur) = self.cam.latest(now_ns)? else { return Ok(None) };
+        let Some(cur) = self.cam.latest(now_ns)? else {
+            return Ok(None);
+        };
         if self.history.last().is_none_or(|f| f.seq != cur.seq) {
             self.history.push(cur.clone());
         }
         let back = (stride as f64 / 60.0 * 1e9) as u64;
         let want = cur.t_ns.saturating_sub(back);
-        let prev = self.history.iter().rev().find(|f| f.t_ns <= want).unwrap_or(&self.history[0]).clone();
+        let prev = self
+            .history
+            .iter()
+            .rev()
+            .find(|f| f.t_ns <= want)
+            .unwrap_or(&self.history[0])
+            .clone();
         Ok(Some((cur, prev)))
     }
 }

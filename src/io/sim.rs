@@ -2,7 +2,10 @@
 //! be exercised end to end without hardware (first-order pose tracking, a contact surface that
 //! pushes back, a camera and a DIGIT-like sensor that see the state).
 
-use super::{pose_from, pose_rotation, pose_translation, Camera, Frame, Pose, Robot, RobotState, TactileSensor};
+use super::{
+    pose_from, pose_rotation, pose_translation, Camera, Frame, Pose, Robot, RobotState,
+    TactileSensor,
+};
 use anyhow::{bail, Result};
 use image::{Rgb, RgbImage};
 use std::collections::VecDeque;
@@ -24,7 +27,13 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        SimConfig { tau: 0.05, surface_z: 0.30, stiffness: 2000.0, inject_force: None, fail_at_step: None }
+        SimConfig {
+            tau: 0.05,
+            surface_z: 0.30,
+            stiffness: 2000.0,
+            inject_force: None,
+            fail_at_step: None,
+        }
     }
 }
 
@@ -42,7 +51,10 @@ pub struct SimWorld {
 
 pub fn home_pose() -> Pose {
     // Gripper pointing down (180° about x) above the table, as Franka's ready pose.
-    pose_from([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]], [0.45, 0.0, 0.40])
+    pose_from(
+        [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+        [0.45, 0.0, 0.40],
+    )
 }
 
 pub struct SimRobot {
@@ -55,8 +67,20 @@ impl SimRobot {
     /// `clock` gives monotonic ns: the simulation integrates over real elapsed time.
     pub fn new(cfg: SimConfig, clock: Arc<dyn Fn() -> u64 + Send + Sync>) -> Self {
         let home = home_pose();
-        let world = SimWorld { pose: home, target: home, gripper: 0.0, force: [0.0; 3], steps: 0, last_ns: clock(), stopped: false };
-        SimRobot { cfg, world: Arc::new(Mutex::new(world)), clock }
+        let world = SimWorld {
+            pose: home,
+            target: home,
+            gripper: 0.0,
+            force: [0.0; 3],
+            steps: 0,
+            last_ns: clock(),
+            stopped: false,
+        };
+        SimRobot {
+            cfg,
+            world: Arc::new(Mutex::new(world)),
+            clock,
+        }
     }
 
     fn advance(&self, w: &mut SimWorld) {
@@ -148,13 +172,25 @@ pub struct SyntheticCamera {
 
 impl SyntheticCamera {
     pub fn new(world: Arc<Mutex<SimWorld>>, size: u32, fps: f64, wrist: bool) -> Self {
-        SyntheticCamera { world, size, wrist, seq: 0, period_ns: (1e9 / fps) as u64, last: None }
+        SyntheticCamera {
+            world,
+            size,
+            wrist,
+            seq: 0,
+            period_ns: (1e9 / fps) as u64,
+            last: None,
+        }
     }
 }
 
 impl Camera for SyntheticCamera {
     fn describe(&self) -> String {
-        format!("synthetic {} camera {}×{}", if self.wrist { "wrist" } else { "third-person" }, self.size, self.size)
+        format!(
+            "synthetic {} camera {}×{}",
+            if self.wrist { "wrist" } else { "third-person" },
+            self.size,
+            self.size
+        )
     }
 
     fn latest(&mut self, now_ns: u64) -> Result<Option<Frame>> {
@@ -173,7 +209,8 @@ impl Camera for SyntheticCamera {
         };
         let img = RgbImage::from_fn(self.size, self.size, |x, y| {
             let (dx, dy) = (x as f64 - cx, y as f64 - cy);
-            let hole = ((x as f64 - s * 0.5).powi(2) + (y as f64 - s * 0.5).powi(2)).sqrt() < s * 0.04;
+            let hole =
+                ((x as f64 - s * 0.5).powi(2) + (y as f64 - s * 0.5).powi(2)).sqrt() < s * 0.04;
             if dx * dx + dy * dy < r * r {
                 Rgb([200, 60, 40])
             } else if hole {
@@ -183,7 +220,11 @@ impl Camera for SyntheticCamera {
             }
         });
         self.seq += 1;
-        let f = Frame { seq: self.seq, t_ns: now_ns, rgb: img };
+        let f = Frame {
+            seq: self.seq,
+            t_ns: now_ns,
+            rgb: img,
+        };
         self.last = Some(f.clone());
         Ok(Some(f))
     }
@@ -206,8 +247,18 @@ const RING: usize = 64;
 
 impl SyntheticTactile {
     pub fn new(world: Arc<Mutex<SimWorld>>, fps: f64) -> Self {
-        let bg = RgbImage::from_fn(320, 240, |x, y| Rgb([120 + (x % 7) as u8, 130 + (y % 5) as u8, 140]));
-        SyntheticTactile { world, bg, ring: VecDeque::new(), period_ns: (1e9 / fps) as u64, next_ns: 0, seq: 0, stop_after: None }
+        let bg = RgbImage::from_fn(320, 240, |x, y| {
+            Rgb([120 + (x % 7) as u8, 130 + (y % 5) as u8, 140])
+        });
+        SyntheticTactile {
+            world,
+            bg,
+            ring: VecDeque::new(),
+            period_ns: (1e9 / fps) as u64,
+            next_ns: 0,
+            seq: 0,
+            stop_after: None,
+        }
     }
 
     fn render(&self, force: f64) -> RgbImage {
@@ -217,7 +268,11 @@ impl SyntheticTactile {
             let d = ((x as f64 - 160.0).powi(2) + (y as f64 - 120.0).powi(2)).sqrt();
             if d < r {
                 let k = (1.0 - d / r.max(1e-6)) * 80.0;
-                px.0 = [px.0[0].saturating_add(k as u8), px.0[1], px.0[2].saturating_sub(k as u8)];
+                px.0 = [
+                    px.0[0].saturating_add(k as u8),
+                    px.0[1],
+                    px.0[2].saturating_sub(k as u8),
+                ];
             }
         }
         img
@@ -245,7 +300,11 @@ impl TactileSensor for SyntheticTactile {
             }
             let force = self.world.lock().unwrap().force[2];
             self.seq += 1;
-            self.ring.push_back(Frame { seq: self.seq, t_ns: self.next_ns, rgb: self.render(force) });
+            self.ring.push_back(Frame {
+                seq: self.seq,
+                t_ns: self.next_ns,
+                rgb: self.render(force),
+            });
             if self.ring.len() > RING {
                 self.ring.pop_front();
             }
@@ -254,7 +313,9 @@ impl TactileSensor for SyntheticTactile {
         if self.stop_after.is_some_and(|n| self.seq >= n) {
             self.next_ns = now_ns + self.period_ns;
         }
-        let Some(cur) = self.ring.back().cloned() else { return Ok(None) };
+        let Some(cur) = self.ring.back().cloned() else {
+            return Ok(None);
+        };
         let prev_idx = self.ring.len().saturating_sub(1 + stride);
         Ok(Some((cur, self.ring[prev_idx].clone())))
     }

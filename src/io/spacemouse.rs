@@ -23,7 +23,8 @@ pub struct SpaceMouseState {
 
 /// Apply one HID report to the state. Unknown reports are ignored (some models send others).
 pub fn apply_report(state: &mut SpaceMouseState, report: &[u8]) {
-    let val = |b: &[u8], i: usize| i16::from_le_bytes([b[1 + 2 * i], b[2 + 2 * i]]) as f64 / AXIS_RANGE;
+    let val =
+        |b: &[u8], i: usize| i16::from_le_bytes([b[1 + 2 * i], b[2 + 2 * i]]) as f64 / AXIS_RANGE;
     match report.first() {
         Some(1) if report.len() >= 13 => {
             for i in 0..6 {
@@ -41,7 +42,11 @@ pub fn apply_report(state: &mut SpaceMouseState, report: &[u8]) {
             }
         }
         Some(3) if report.len() >= 2 => {
-            state.buttons = report[1..].iter().take(4).enumerate().fold(0u32, |b, (i, &v)| b | (v as u32) << (8 * i));
+            state.buttons = report[1..]
+                .iter()
+                .take(4)
+                .enumerate()
+                .fold(0u32, |b, (i, &v)| b | (v as u32) << (8 * i));
         }
         _ => {}
     }
@@ -50,14 +55,22 @@ pub fn apply_report(state: &mut SpaceMouseState, report: &[u8]) {
 /// The first hidraw node of a 3Dconnexion device, from sysfs (`root` is `/sys` normally).
 pub fn find_spacemouse_in(root: &Path) -> Result<PathBuf> {
     let class = root.join("class/hidraw");
-    let entries = std::fs::read_dir(&class).with_context(|| format!("listing {}", class.display()))?;
-    let mut names: Vec<_> = entries.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    let entries =
+        std::fs::read_dir(&class).with_context(|| format!("listing {}", class.display()))?;
+    let mut names: Vec<_> = entries
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
     names.sort();
     for n in names {
-        let uevent = std::fs::read_to_string(class.join(&n).join("device/uevent")).unwrap_or_default();
+        let uevent =
+            std::fs::read_to_string(class.join(&n).join("device/uevent")).unwrap_or_default();
         // HID_ID=0003:0000256F:0000C635 (bus:vendor:product)
         if let Some(id) = uevent.lines().find_map(|l| l.strip_prefix("HID_ID=")) {
-            let vendor = id.split(':').nth(1).and_then(|v| u32::from_str_radix(v, 16).ok());
+            let vendor = id
+                .split(':')
+                .nth(1)
+                .and_then(|v| u32::from_str_radix(v, 16).ok());
             if vendor.is_some_and(|v| VENDORS.contains(&v)) {
                 return Ok(PathBuf::from("/dev").join(n));
             }
@@ -75,28 +88,38 @@ pub struct SpaceMouse {
 impl SpaceMouse {
     /// `spec`: `auto` or a hidraw path.
     pub fn open(spec: &str) -> Result<Self> {
-        let path = if spec == "auto" { find_spacemouse_in(Path::new("/sys"))? } else { PathBuf::from(spec) };
-        let mut f = std::fs::File::open(&path).map_err(|e| anyhow!("{}: cannot open the SpaceMouse ({e})", path.display()))?;
+        let path = if spec == "auto" {
+            find_spacemouse_in(Path::new("/sys"))?
+        } else {
+            PathBuf::from(spec)
+        };
+        let mut f = std::fs::File::open(&path)
+            .map_err(|e| anyhow!("{}: cannot open the SpaceMouse ({e})", path.display()))?;
         let state = Arc::new(Mutex::new(Ok(SpaceMouseState::default())));
         let shared = state.clone();
         let p = path.clone();
-        std::thread::Builder::new().name("spacemouse".into()).spawn(move || {
-            let mut buf = [0u8; 64];
-            loop {
-                match f.read(&mut buf) {
-                    Ok(0) | Err(_) => {
-                        *shared.lock().unwrap() = Err(format!("{}: the SpaceMouse stopped sending (unplugged?)", p.display()));
-                        return;
-                    }
-                    Ok(n) => {
-                        let mut s = shared.lock().unwrap();
-                        if let Ok(st) = s.as_mut() {
-                            apply_report(st, &buf[..n]);
+        std::thread::Builder::new()
+            .name("spacemouse".into())
+            .spawn(move || {
+                let mut buf = [0u8; 64];
+                loop {
+                    match f.read(&mut buf) {
+                        Ok(0) | Err(_) => {
+                            *shared.lock().unwrap() = Err(format!(
+                                "{}: the SpaceMouse stopped sending (unplugged?)",
+                                p.display()
+                            ));
+                            return;
+                        }
+                        Ok(n) => {
+                            let mut s = shared.lock().unwrap();
+                            if let Ok(st) = s.as_mut() {
+                                apply_report(st, &buf[..n]);
+                            }
                         }
                     }
                 }
-            }
-        })?;
+            })?;
         Ok(SpaceMouse { path, state })
     }
 
@@ -119,7 +142,11 @@ pub struct TeleopGains {
 
 impl Default for TeleopGains {
     fn default() -> Self {
-        TeleopGains { translation: 0.01, rotation: 0.04, deadzone: 0.08 }
+        TeleopGains {
+            translation: 0.01,
+            rotation: 0.04,
+            deadzone: 0.08,
+        }
     }
 }
 
@@ -128,7 +155,11 @@ pub fn teleop_delta(s: &SpaceMouseState, g: &TeleopGains) -> [f64; 6] {
     let mut d = [0.0; 6];
     for i in 0..6 {
         let a = s.axes[i].clamp(-1.0, 1.0);
-        let a = if a.abs() < g.deadzone { 0.0 } else { (a.abs() - g.deadzone) / (1.0 - g.deadzone) * a.signum() };
+        let a = if a.abs() < g.deadzone {
+            0.0
+        } else {
+            (a.abs() - g.deadzone) / (1.0 - g.deadzone) * a.signum()
+        };
         d[i] = a * if i < 3 { g.translation } else { g.rotation };
     }
     d
@@ -163,7 +194,10 @@ mod tests {
     #[test]
     fn dead_zone_and_gains() {
         let g = TeleopGains::default();
-        let s = SpaceMouseState { axes: [0.05, 1.0, -1.0, 0.0, 0.5, 0.0], buttons: 0 };
+        let s = SpaceMouseState {
+            axes: [0.05, 1.0, -1.0, 0.0, 0.5, 0.0],
+            buttons: 0,
+        };
         let d = teleop_delta(&s, &g);
         assert_eq!(d[0], 0.0);
         assert!((d[1] - 0.01).abs() < 1e-12 && (d[2] + 0.01).abs() < 1e-12);
@@ -173,14 +207,27 @@ mod tests {
     #[test]
     fn finds_the_device_in_sysfs() {
         let root = std::env::temp_dir().join(format!("tacfilm-sm-{}", std::process::id()));
-        for (n, id) in [("hidraw0", "0003:0000046A:00000011"), ("hidraw3", "0003:0000256F:0000C635")] {
+        for (n, id) in [
+            ("hidraw0", "0003:0000046A:00000011"),
+            ("hidraw3", "0003:0000256F:0000C635"),
+        ] {
             let d = root.join("class/hidraw").join(n).join("device");
             std::fs::create_dir_all(&d).unwrap();
-            std::fs::write(d.join("uevent"), format!("DRIVER=hid-generic\nHID_ID={id}\n")).unwrap();
+            std::fs::write(
+                d.join("uevent"),
+                format!("DRIVER=hid-generic\nHID_ID={id}\n"),
+            )
+            .unwrap();
         }
-        assert_eq!(find_spacemouse_in(&root).unwrap(), PathBuf::from("/dev/hidraw3"));
+        assert_eq!(
+            find_spacemouse_in(&root).unwrap(),
+            PathBuf::from("/dev/hidraw3")
+        );
         std::fs::remove_dir_all(root.join("class/hidraw/hidraw3")).unwrap();
-        assert!(find_spacemouse_in(&root).unwrap_err().to_string().contains("no 3Dconnexion"));
+        assert!(find_spacemouse_in(&root)
+            .unwrap_err()
+            .to_string()
+            .contains("no 3Dconnexion"));
         let _ = std::fs::remove_dir_all(&root);
     }
 }

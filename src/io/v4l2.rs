@@ -70,7 +70,18 @@ const fn fourcc(c: &[u8; 4]) -> u32 {
 
 /// A fourcc as its four characters (non-printable bytes as `?`).
 pub fn fourcc_str(f: u32) -> String {
-    f.to_le_bytes().iter().map(|&b| if b.is_ascii_graphic() || b == b' ' { b as char } else { '?' }).collect::<String>().trim_end().to_string()
+    f.to_le_bytes()
+        .iter()
+        .map(|&b| {
+            if b.is_ascii_graphic() || b == b' ' {
+                b as char
+            } else {
+                '?'
+            }
+        })
+        .collect::<String>()
+        .trim_end()
+        .to_string()
 }
 
 /// What to ask the camera for. The size must be offered exactly; the frame rate may differ by
@@ -86,7 +97,12 @@ pub struct V4l2Options {
 
 impl Default for V4l2Options {
     fn default() -> Self {
-        V4l2Options { width: 640, height: 480, fps: 30, prefer: Format::Mjpg }
+        V4l2Options {
+            width: 640,
+            height: 480,
+            fps: 30,
+            prefer: Format::Mjpg,
+        }
     }
 }
 
@@ -105,7 +121,13 @@ pub struct Negotiated {
 
 impl Negotiated {
     pub fn describe(&self) -> String {
-        format!("{}x{} {} at {} fps", self.width, self.height, fourcc_str(self.fourcc), fmt_fps(self.fps))
+        format!(
+            "{}x{} {} at {} fps",
+            self.width,
+            self.height,
+            fourcc_str(self.fourcc),
+            fmt_fps(self.fps)
+        )
     }
 }
 
@@ -139,7 +161,11 @@ fn clamp_u8(v: i32) -> u8 {
 fn yuv_pixel(y: u8, u: u8, v: u8) -> [u8; 3] {
     let c = K_Y * (y as i32 - 16) + (1 << 15);
     let (d, e) = (u as i32 - 128, v as i32 - 128);
-    [clamp_u8(c + K_RV * e), clamp_u8(c - K_GU * d - K_GV * e), clamp_u8(c + K_BU * d)]
+    [
+        clamp_u8(c + K_RV * e),
+        clamp_u8(c - K_GU * d - K_GV * e),
+        clamp_u8(c + K_BU * d),
+    ]
 }
 
 /// Packed YUYV (Y0 U Y1 V per two pixels, rows without padding) to RGB.
@@ -148,18 +174,28 @@ pub fn yuyv_to_rgb(data: &[u8], width: u32, height: u32) -> Result<RgbImage> {
 }
 
 /// As [`yuyv_to_rgb`] with rows `stride` bytes apart (the driver's `bytesperline`).
-pub fn yuyv_to_rgb_strided(data: &[u8], width: u32, height: u32, stride: usize) -> Result<RgbImage> {
+pub fn yuyv_to_rgb_strided(
+    data: &[u8],
+    width: u32,
+    height: u32,
+    stride: usize,
+) -> Result<RgbImage> {
     if width == 0 || height == 0 || width % 2 != 0 {
         bail!("YUYV frame {width}x{height}: the width must be even and the size nonzero");
     }
     let (w, h) = (width as usize, height as usize);
     let row = w * 2;
     if stride < row {
-        bail!("YUYV frame {width}x{height}: row stride {stride} is shorter than a row ({row} bytes)");
+        bail!(
+            "YUYV frame {width}x{height}: row stride {stride} is shorter than a row ({row} bytes)"
+        );
     }
     let need = stride * (h - 1) + row;
     if data.len() < need {
-        bail!("YUYV frame {width}x{height}: {} bytes, need {need} (a truncated frame)", data.len());
+        bail!(
+            "YUYV frame {width}x{height}: {} bytes, need {need} (a truncated frame)",
+            data.len()
+        );
     }
     let mut out = vec![0u8; w * h * 3];
     for (y, dst) in out.chunks_exact_mut(w * 3).enumerate() {
@@ -186,7 +222,10 @@ pub fn mjpg_to_rgb(data: &[u8]) -> Result<RgbImage> {
 /// standard tables (ITU T.81 Annex K.3) inserted just before the scan.
 pub fn with_default_dht(data: &[u8]) -> Result<Cow<'_, [u8]>> {
     if data.len() < 4 || data[0] != 0xFF || data[1] != 0xD8 {
-        bail!("MJPG frame ({} bytes): no JPEG start-of-image marker", data.len());
+        bail!(
+            "MJPG frame ({} bytes): no JPEG start-of-image marker",
+            data.len()
+        );
     }
     let mut pos = 2;
     while pos + 1 < data.len() {
@@ -231,26 +270,30 @@ const DC_CHROMA_BITS: [u8; 16] = [0, 3, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0
 const DC_VALUES: [u8; 12] = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11];
 const AC_LUMA_BITS: [u8; 16] = [0, 2, 1, 3, 3, 2, 4, 3, 5, 5, 4, 4, 0, 0, 1, 0x7D];
 const AC_LUMA_VALUES: [u8; 162] = [
-    0x01, 0x02, 0x03, 0x00, 0x04, 0x11, 0x05, 0x12, 0x21, 0x31, 0x41, 0x06, 0x13, 0x51, 0x61, 0x07, 0x22, 0x71, 0x14, 0x32,
-    0x81, 0x91, 0xA1, 0x08, 0x23, 0x42, 0xB1, 0xC1, 0x15, 0x52, 0xD1, 0xF0, 0x24, 0x33, 0x62, 0x72, 0x82, 0x09, 0x0A, 0x16,
-    0x17, 0x18, 0x19, 0x1A, 0x25, 0x26, 0x27, 0x28, 0x29, 0x2A, 0x34, 0x35, 0x36, 0x37, 0x38, 0x39, 0x3A, 0x43, 0x44, 0x45,
-    0x46, 0x47, 0x48, 0x49, 0x4A, 0x53, 0x54, 0x55, 0x56, 0x57, 0x58, 0x59, 0x5A, 0x63, 0x64, 0x65, 0x66, 0x67, 0x68, 0x69,
-    0x6A, 0x73, 0x74, 0x75, 0x76, 0x77, 0x78, 0x79, 0x7A, 0x83, 0x84, 0x85, 0x86, 0x87, 0x88, 0x89, 0x8A, 0x92, 0x93, 0x94,
-    0x95, 0x96, 0x97, 0x98, 0x99, 0x9A, 0xA2, 0xA3, 0xA4, 0xA5, 0xA6, 0xA7, 0xA8, 0xA9, 0xAA, 0xB2, 0xB3, 0xB4, 0xB5, 0xB6,
-    0xB7, 0xB8, 0xB9, 0xBA, 0xC2, 0xC3, 0xC4, 0xC5, 0xC6, 0xC7, 0xC8, 0xC9, 0xCA, 0xD2, 0xD3, 0xD4, 0xD5, 0xD6, 0xD7, 0xD8,
-    0xD9, 0xDA, 0xE1, 0xE2, 0xE3, 0xE4, 0xE5, 0xE6, 0xE7, 0xE8, 0xE9, 0xEA, 0xF1, 0xF2, 0xF3, 0xF4, 0xF5, 0xF6, 0xF7, 0xF8,
+    0x01, 0x02, 0x03, 0x00, 0x04, 0x11, 0x05, 0x12, 0x21, 0x31, 0x41, 0x06, 0x13, 0x51, 0x61, 0x07,
+    0x22, 0x71, 0x14, 0x32, 0x81, 0x91, 0xA1, 0x08, 0x23, 0x42, 0xB1, 0xC1, 0x15, 0x52, 0xD1, 0xF0,
+    0x24, 0x33, 0x62, 0x72, 0x82, 0x09, 0x0A, 0x16, 0x17, 0x18, 0x19, 0x1A, 0x25, 0x26, 0x27, 0x28,
+    0x29, 0x2A, 0x34, 0x35, 0x36, 0x37, 0x38, 0x39, 0x3A, 0x43, 0x44, 0x45, 0x46, 0x47, 0x48, 0x49,
+    0x4A, 0x53, 0x54, 0x55, 0x56, 0x57, 0x58, 0x59, 0x5A, 0x63, 0x64, 0x65, 0x66, 0x67, 0x68, 0x69,
+    0x6A, 0x73, 0x74, 0x75, 0x76, 0x77, 0x78, 0x79, 0x7A, 0x83, 0x84, 0x85, 0x86, 0x87, 0x88, 0x89,
+    0x8A, 0x92, 0x93, 0x94, 0x95, 0x96, 0x97, 0x98, 0x99, 0x9A, 0xA2, 0xA3, 0xA4, 0xA5, 0xA6, 0xA7,
+    0xA8, 0xA9, 0xAA, 0xB2, 0xB3, 0xB4, 0xB5, 0xB6, 0xB7, 0xB8, 0xB9, 0xBA, 0xC2, 0xC3, 0xC4, 0xC5,
+    0xC6, 0xC7, 0xC8, 0xC9, 0xCA, 0xD2, 0xD3, 0xD4, 0xD5, 0xD6, 0xD7, 0xD8, 0xD9, 0xDA, 0xE1, 0xE2,
+    0xE3, 0xE4, 0xE5, 0xE6, 0xE7, 0xE8, 0xE9, 0xEA, 0xF1, 0xF2, 0xF3, 0xF4, 0xF5, 0xF6, 0xF7, 0xF8,
     0xF9, 0xFA,
 ];
 const AC_CHROMA_BITS: [u8; 16] = [0, 2, 1, 2, 4, 4, 3, 4, 7, 5, 4, 4, 0, 1, 2, 0x77];
 const AC_CHROMA_VALUES: [u8; 162] = [
-    0x00, 0x01, 0x02, 0x03, 0x11, 0x04, 0x05, 0x21, 0x31, 0x06, 0x12, 0x41, 0x51, 0x07, 0x61, 0x71, 0x13, 0x22, 0x32, 0x81,
-    0x08, 0x14, 0x42, 0x91, 0xA1, 0xB1, 0xC1, 0x09, 0x23, 0x33, 0x52, 0xF0, 0x15, 0x62, 0x72, 0xD1, 0x0A, 0x16, 0x24, 0x34,
-    0xE1, 0x25, 0xF1, 0x17, 0x18, 0x19, 0x1A, 0x26, 0x27, 0x28, 0x29, 0x2A, 0x35, 0x36, 0x37, 0x38, 0x39, 0x3A, 0x43, 0x44,
-    0x45, 0x46, 0x47, 0x48, 0x49, 0x4A, 0x53, 0x54, 0x55, 0x56, 0x57, 0x58, 0x59, 0x5A, 0x63, 0x64, 0x65, 0x66, 0x67, 0x68,
-    0x69, 0x6A, 0x73, 0x74, 0x75, 0x76, 0x77, 0x78, 0x79, 0x7A, 0x82, 0x83, 0x84, 0x85, 0x86, 0x87, 0x88, 0x89, 0x8A, 0x92,
-    0x93, 0x94, 0x95, 0x96, 0x97, 0x98, 0x99, 0x9A, 0xA2, 0xA3, 0xA4, 0xA5, 0xA6, 0xA7, 0xA8, 0xA9, 0xAA, 0xB2, 0xB3, 0xB4,
-    0xB5, 0xB6, 0xB7, 0xB8, 0xB9, 0xBA, 0xC2, 0xC3, 0xC4, 0xC5, 0xC6, 0xC7, 0xC8, 0xC9, 0xCA, 0xD2, 0xD3, 0xD4, 0xD5, 0xD6,
-    0xD7, 0xD8, 0xD9, 0xDA, 0xE2, 0xE3, 0xE4, 0xE5, 0xE6, 0xE7, 0xE8, 0xE9, 0xEA, 0xF2, 0xF3, 0xF4, 0xF5, 0xF6, 0xF7, 0xF8,
+    0x00, 0x01, 0x02, 0x03, 0x11, 0x04, 0x05, 0x21, 0x31, 0x06, 0x12, 0x41, 0x51, 0x07, 0x61, 0x71,
+    0x13, 0x22, 0x32, 0x81, 0x08, 0x14, 0x42, 0x91, 0xA1, 0xB1, 0xC1, 0x09, 0x23, 0x33, 0x52, 0xF0,
+    0x15, 0x62, 0x72, 0xD1, 0x0A, 0x16, 0x24, 0x34, 0xE1, 0x25, 0xF1, 0x17, 0x18, 0x19, 0x1A, 0x26,
+    0x27, 0x28, 0x29, 0x2A, 0x35, 0x36, 0x37, 0x38, 0x39, 0x3A, 0x43, 0x44, 0x45, 0x46, 0x47, 0x48,
+    0x49, 0x4A, 0x53, 0x54, 0x55, 0x56, 0x57, 0x58, 0x59, 0x5A, 0x63, 0x64, 0x65, 0x66, 0x67, 0x68,
+    0x69, 0x6A, 0x73, 0x74, 0x75, 0x76, 0x77, 0x78, 0x79, 0x7A, 0x82, 0x83, 0x84, 0x85, 0x86, 0x87,
+    0x88, 0x89, 0x8A, 0x92, 0x93, 0x94, 0x95, 0x96, 0x97, 0x98, 0x99, 0x9A, 0xA2, 0xA3, 0xA4, 0xA5,
+    0xA6, 0xA7, 0xA8, 0xA9, 0xAA, 0xB2, 0xB3, 0xB4, 0xB5, 0xB6, 0xB7, 0xB8, 0xB9, 0xBA, 0xC2, 0xC3,
+    0xC4, 0xC5, 0xC6, 0xC7, 0xC8, 0xC9, 0xCA, 0xD2, 0xD3, 0xD4, 0xD5, 0xD6, 0xD7, 0xD8, 0xD9, 0xDA,
+    0xE2, 0xE3, 0xE4, 0xE5, 0xE6, 0xE7, 0xE8, 0xE9, 0xEA, 0xF2, 0xF3, 0xF4, 0xF5, 0xF6, 0xF7, 0xF8,
     0xF9, 0xFA,
 ];
 
@@ -262,8 +305,12 @@ const fn default_dht() -> [u8; 4 + 4 * 17 + 12 + 12 + 162 + 162] {
     out[2] = (len >> 8) as u8;
     out[3] = len as u8;
     let mut p = 4;
-    let tables: [(u8, &[u8; 16], &[u8]); 4] =
-        [(0x00, &DC_LUMA_BITS, &DC_VALUES), (0x10, &AC_LUMA_BITS, &AC_LUMA_VALUES), (0x01, &DC_CHROMA_BITS, &DC_VALUES), (0x11, &AC_CHROMA_BITS, &AC_CHROMA_VALUES)];
+    let tables: [(u8, &[u8; 16], &[u8]); 4] = [
+        (0x00, &DC_LUMA_BITS, &DC_VALUES),
+        (0x10, &AC_LUMA_BITS, &AC_LUMA_VALUES),
+        (0x01, &DC_CHROMA_BITS, &DC_VALUES),
+        (0x11, &AC_CHROMA_BITS, &AC_CHROMA_VALUES),
+    ];
     let mut t = 0;
     while t < 4 {
         let (class_id, bits, values) = tables[t];
@@ -307,7 +354,10 @@ pub struct Capture {
 }
 
 impl Capture {
-    pub fn spawn(mut source: Box<dyn FrameSource>, mut sink: impl FnMut(Frame) + Send + 'static) -> Result<Capture> {
+    pub fn spawn(
+        mut source: Box<dyn FrameSource>,
+        mut sink: impl FnMut(Frame) + Send + 'static,
+    ) -> Result<Capture> {
         let name = source.describe();
         let stop = Arc::new(AtomicBool::new(false));
         let error = Arc::new(Mutex::new(None));
@@ -327,7 +377,12 @@ impl Capture {
                 }
             })
             .map_err(|e| anyhow!("{name}: cannot start the capture thread: {e}"))?;
-        Ok(Capture { name, stop, error, handle: Some(handle) })
+        Ok(Capture {
+            name,
+            stop,
+            error,
+            handle: Some(handle),
+        })
     }
 
     /// Why the stream ended, if it did.
@@ -356,7 +411,9 @@ impl Drop for Capture {
 /// look newer than it is. Falls back to the dequeue time when the driver gives no usable stamp.
 pub(crate) fn capture_time(caller_now: u64, mono_now: u64, buf_mono: Option<u64>) -> u64 {
     match buf_mono {
-        Some(t) if t <= mono_now && mono_now - t < 1_000_000_000 => caller_now.saturating_sub(mono_now - t),
+        Some(t) if t <= mono_now && mono_now - t < 1_000_000_000 => {
+            caller_now.saturating_sub(mono_now - t)
+        }
         _ => caller_now,
     }
 }
@@ -389,7 +446,11 @@ impl V4l2Camera {
         let newest: Arc<Mutex<Option<Arc<Frame>>>> = Arc::new(Mutex::new(None));
         let slot = newest.clone();
         let capture = Capture::spawn(source, move |f| *slot.lock().unwrap() = Some(Arc::new(f)))?;
-        Ok(V4l2Camera { desc, newest, capture })
+        Ok(V4l2Camera {
+            desc,
+            newest,
+            capture,
+        })
     }
 
     /// Block until a frame has arrived (start-up only: the control loop uses `latest`).
@@ -403,7 +464,11 @@ impl V4l2Camera {
                 bail!(e);
             }
             if Instant::now() >= deadline {
-                bail!("{}: no frame within {:.1} s", self.desc, timeout.as_secs_f64());
+                bail!(
+                    "{}: no frame within {:.1} s",
+                    self.desc,
+                    timeout.as_secs_f64()
+                );
             }
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -456,9 +521,17 @@ pub(crate) fn describe_offered(offered: &[Offered]) -> String {
                 .map(|s| match s {
                     OfferedSize::Discrete { w, h, fps } if fps.is_empty() => format!("{w}x{h}"),
                     OfferedSize::Discrete { w, h, fps } => {
-                        format!("{w}x{h}@{}", fps.iter().map(|f| fmt_fps(*f)).collect::<Vec<_>>().join("/"))
+                        format!(
+                            "{w}x{h}@{}",
+                            fps.iter()
+                                .map(|f| fmt_fps(*f))
+                                .collect::<Vec<_>>()
+                                .join("/")
+                        )
                     }
-                    OfferedSize::Range { min, max } => format!("{}x{}-{}x{}", min.0, min.1, max.0, max.1),
+                    OfferedSize::Range { min, max } => {
+                        format!("{}x{}-{}x{}", min.0, min.1, max.0, max.1)
+                    }
                 })
                 .collect();
             if sizes.is_empty() {
@@ -487,7 +560,11 @@ mod other {
     }
 
     impl V4l2Stream {
-        pub fn open(path: impl AsRef<Path>, _opts: &V4l2Options, _clock: Clock) -> Result<V4l2Stream> {
+        pub fn open(
+            path: impl AsRef<Path>,
+            _opts: &V4l2Options,
+            _clock: Clock,
+        ) -> Result<V4l2Stream> {
             bail!("{}: V4L2 capture needs Linux", path.as_ref().display())
         }
         pub fn negotiated(&self) -> &Negotiated {
@@ -573,7 +650,10 @@ mod linux {
     }
 
     fn monotonic_ns() -> u64 {
-        let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
         // SAFETY: a valid out-pointer.
         unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
         ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -582,7 +662,9 @@ mod linux {
     fn errno_msg(e: &io::Error) -> String {
         match e.raw_os_error() {
             Some(libc::ENOENT) | Some(libc::ENODEV) | Some(libc::ENXIO) => "no such device".into(),
-            Some(libc::EACCES) | Some(libc::EPERM) => "permission denied (is the user in the `video` group?)".into(),
+            Some(libc::EACCES) | Some(libc::EPERM) => {
+                "permission denied (is the user in the `video` group?)".into()
+            }
             Some(libc::EBUSY) => "device busy (another program is streaming from it)".into(),
             _ => {
                 let s = e.to_string();
@@ -594,14 +676,24 @@ mod linux {
 
     impl V4l2Stream {
         /// Open the device, negotiate a format and start streaming.
-        pub fn open(path: impl AsRef<Path>, opts: &V4l2Options, clock: Clock) -> Result<V4l2Stream> {
+        pub fn open(
+            path: impl AsRef<Path>,
+            opts: &V4l2Options,
+            clock: Clock,
+        ) -> Result<V4l2Stream> {
             let path = path.as_ref().to_path_buf();
             let fail = |msg: String| anyhow!("{}: {msg}", path.display());
-            let c = CString::new(path.as_os_str().as_bytes()).map_err(|_| fail("invalid path".into()))?;
+            let c = CString::new(path.as_os_str().as_bytes())
+                .map_err(|_| fail("invalid path".into()))?;
             // Non-blocking so that DQBUF can drain every finished buffer and report "no more"
             // instead of waiting.
             // SAFETY: a NUL-terminated path.
-            let raw = unsafe { libc::open(c.as_ptr(), libc::O_RDWR | libc::O_NONBLOCK | libc::O_CLOEXEC) };
+            let raw = unsafe {
+                libc::open(
+                    c.as_ptr(),
+                    libc::O_RDWR | libc::O_NONBLOCK | libc::O_CLOEXEC,
+                )
+            };
             if raw < 0 {
                 return Err(fail(errno_msg(&io::Error::last_os_error())));
             }
@@ -616,7 +708,11 @@ mod linux {
                     _ => fail(errno_msg(&e)),
                 });
             }
-            let caps = if cap.capabilities & CAP_DEVICE_CAPS != 0 { cap.device_caps } else { cap.capabilities };
+            let caps = if cap.capabilities & CAP_DEVICE_CAPS != 0 {
+                cap.device_caps
+            } else {
+                cap.capabilities
+            };
             if caps & CAP_VIDEO_CAPTURE == 0 {
                 if caps & CAP_META_CAPTURE != 0 {
                     // UVC cameras expose a metadata node next to the image node.
@@ -632,8 +728,19 @@ mod linux {
             let offered = enumerate(fdr);
             let neg = negotiate(fdr, opts, &offered).map_err(fail)?;
 
-            let mut s = V4l2Stream { path, card, fd, maps: Vec::new(), neg, clock, skip_stale: false, bad_frames: 0, streaming: false };
-            s.start().map_err(|m| anyhow!("{}: {m}", s.path.display()))?;
+            let mut s = V4l2Stream {
+                path,
+                card,
+                fd,
+                maps: Vec::new(),
+                neg,
+                clock,
+                skip_stale: false,
+                bad_frames: 0,
+                streaming: false,
+            };
+            s.start()
+                .map_err(|m| anyhow!("{}: {m}", s.path.display()))?;
             Ok(s)
         }
 
@@ -643,30 +750,50 @@ mod linux {
             req.count = BUFFERS;
             req.type_ = BUF_TYPE_VIDEO_CAPTURE;
             req.memory = MEMORY_MMAP;
-            xioctl(fd, VIDIOC_REQBUFS, &mut req).map_err(|e| format!("cannot allocate buffers: {}", errno_msg(&e)))?;
+            xioctl(fd, VIDIOC_REQBUFS, &mut req)
+                .map_err(|e| format!("cannot allocate buffers: {}", errno_msg(&e)))?;
             if req.count < 2 {
-                return Err(format!("the driver gave {} buffer(s), need at least 2", req.count));
+                return Err(format!(
+                    "the driver gave {} buffer(s), need at least 2",
+                    req.count
+                ));
             }
             for i in 0..req.count {
                 let mut b: Buffer = zeroed();
                 b.index = i;
                 b.type_ = BUF_TYPE_VIDEO_CAPTURE;
                 b.memory = MEMORY_MMAP;
-                xioctl(fd, VIDIOC_QUERYBUF, &mut b).map_err(|e| format!("cannot query buffer {i}: {}", errno_msg(&e)))?;
+                xioctl(fd, VIDIOC_QUERYBUF, &mut b)
+                    .map_err(|e| format!("cannot query buffer {i}: {}", errno_msg(&e)))?;
                 // SAFETY: the offset and length are the driver's for this buffer.
                 let ptr = unsafe {
-                    libc::mmap(std::ptr::null_mut(), b.length as usize, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_SHARED, fd, b.m.offset as libc::off_t)
+                    libc::mmap(
+                        std::ptr::null_mut(),
+                        b.length as usize,
+                        libc::PROT_READ | libc::PROT_WRITE,
+                        libc::MAP_SHARED,
+                        fd,
+                        b.m.offset as libc::off_t,
+                    )
                 };
                 if ptr == libc::MAP_FAILED {
-                    return Err(format!("cannot map buffer {i}: {}", errno_msg(&io::Error::last_os_error())));
+                    return Err(format!(
+                        "cannot map buffer {i}: {}",
+                        errno_msg(&io::Error::last_os_error())
+                    ));
                 }
-                self.maps.push(Mapping { ptr, len: b.length as usize });
+                self.maps.push(Mapping {
+                    ptr,
+                    len: b.length as usize,
+                });
             }
             for i in 0..req.count {
-                self.queue(i).map_err(|e| format!("cannot queue buffer {i}: {}", errno_msg(&e)))?;
+                self.queue(i)
+                    .map_err(|e| format!("cannot queue buffer {i}: {}", errno_msg(&e)))?;
             }
             let mut t = BUF_TYPE_VIDEO_CAPTURE as libc::c_int;
-            xioctl(fd, VIDIOC_STREAMON, &mut t).map_err(|e| format!("cannot start streaming: {}", errno_msg(&e)))?;
+            xioctl(fd, VIDIOC_STREAMON, &mut t)
+                .map_err(|e| format!("cannot start streaming: {}", errno_msg(&e)))?;
             self.streaming = true;
             Ok(())
         }
@@ -697,14 +824,24 @@ mod linux {
         /// Set a control (`V4L2_CID_*`), e.g. the zoom control that DIGIT uses for its LEDs.
         pub fn set_control(&self, id: u32, value: i32) -> Result<()> {
             let mut c = Control { id, value };
-            xioctl(self.fd.as_raw_fd(), VIDIOC_S_CTRL, &mut c)
-                .map_err(|e| anyhow!("{}: cannot set control 0x{id:08x} to {value}: {}", self.path.display(), errno_msg(&e)))
+            xioctl(self.fd.as_raw_fd(), VIDIOC_S_CTRL, &mut c).map_err(|e| {
+                anyhow!(
+                    "{}: cannot set control 0x{id:08x} to {value}: {}",
+                    self.path.display(),
+                    errno_msg(&e)
+                )
+            })
         }
 
         pub fn control(&self, id: u32) -> Result<i32> {
             let mut c = Control { id, value: 0 };
-            xioctl(self.fd.as_raw_fd(), VIDIOC_G_CTRL, &mut c)
-                .map_err(|e| anyhow!("{}: cannot read control 0x{id:08x}: {}", self.path.display(), errno_msg(&e)))?;
+            xioctl(self.fd.as_raw_fd(), VIDIOC_G_CTRL, &mut c).map_err(|e| {
+                anyhow!(
+                    "{}: cannot read control 0x{id:08x}: {}",
+                    self.path.display(),
+                    errno_msg(&e)
+                )
+            })?;
             Ok(c.value)
         }
 
@@ -715,19 +852,33 @@ mod linux {
         fn decode(&self, data: &[u8]) -> Result<RgbImage> {
             match self.neg.format {
                 Format::Mjpg => mjpg_to_rgb(data),
-                Format::Yuyv => yuyv_to_rgb_strided(data, self.neg.width, self.neg.height, self.neg.bytes_per_line as usize),
+                Format::Yuyv => yuyv_to_rgb_strided(
+                    data,
+                    self.neg.width,
+                    self.neg.height,
+                    self.neg.bytes_per_line as usize,
+                ),
             }
         }
     }
 
     impl FrameSource for V4l2Stream {
         fn describe(&self) -> String {
-            format!("{} ({}): {}", self.path.display(), self.card, self.neg.describe())
+            format!(
+                "{} ({}): {}",
+                self.path.display(),
+                self.card,
+                self.neg.describe()
+            )
         }
 
         fn grab(&mut self) -> Result<Option<Frame>> {
             let fd = self.fd.as_raw_fd();
-            let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+            let mut pfd = libc::pollfd {
+                fd,
+                events: libc::POLLIN,
+                revents: 0,
+            };
             // SAFETY: one valid pollfd.
             let r = unsafe { libc::poll(&mut pfd, 1, 100) };
             if r < 0 {
@@ -761,8 +912,14 @@ mod linux {
                     }
                     Err(e) if e.raw_os_error() == Some(libc::EAGAIN) => break,
                     // A queue in error state (the camera was unplugged) answers EIO or ENODEV.
-                    Err(e) if matches!(e.raw_os_error(), Some(libc::ENODEV) | Some(libc::EIO)) => return Err(self.disconnected()),
-                    Err(e) => bail!("{}: cannot dequeue a frame: {}", self.path.display(), errno_msg(&e)),
+                    Err(e) if matches!(e.raw_os_error(), Some(libc::ENODEV) | Some(libc::EIO)) => {
+                        return Err(self.disconnected())
+                    }
+                    Err(e) => bail!(
+                        "{}: cannot dequeue a frame: {}",
+                        self.path.display(),
+                        errno_msg(&e)
+                    ),
                 }
             }
             let Some(b) = newest else {
@@ -776,23 +933,38 @@ mod linux {
             let (caller_now, mono_now) = ((self.clock)(), monotonic_ns());
             let buf_mono = (b.flags & BUF_FLAG_TIMESTAMP_MASK == BUF_FLAG_TIMESTAMP_MONOTONIC
                 && (b.timestamp.tv_sec > 0 || b.timestamp.tv_usec > 0))
-                .then(|| b.timestamp.tv_sec as u64 * 1_000_000_000 + b.timestamp.tv_usec as u64 * 1_000);
+                .then(|| {
+                    b.timestamp.tv_sec as u64 * 1_000_000_000 + b.timestamp.tv_usec as u64 * 1_000
+                });
             let t_ns = capture_time(caller_now, mono_now, buf_mono);
             let map = &self.maps[b.index as usize];
             // SAFETY: the driver filled `bytesused` bytes of this mapping and will not touch it
             // again until it is queued, which happens after the decode.
-            let data = unsafe { std::slice::from_raw_parts(map.ptr as *const u8, (b.bytesused as usize).min(map.len)) };
+            let data = unsafe {
+                std::slice::from_raw_parts(
+                    map.ptr as *const u8,
+                    (b.bytesused as usize).min(map.len),
+                )
+            };
             let decoded = self.decode(data);
             self.queue(b.index).map_err(|_| self.disconnected())?;
             match decoded {
                 Ok(rgb) => {
                     self.bad_frames = 0;
-                    Ok(Some(Frame { seq: b.sequence as u64 + 1, t_ns, rgb }))
+                    Ok(Some(Frame {
+                        seq: b.sequence as u64 + 1,
+                        t_ns,
+                        rgb,
+                    }))
                 }
                 Err(e) => {
                     self.bad_frames += 1;
                     if self.bad_frames >= MAX_BAD_FRAMES {
-                        bail!("{}: {} frames in a row failed to decode ({e})", self.path.display(), self.bad_frames);
+                        bail!(
+                            "{}: {} frames in a row failed to decode ({e})",
+                            self.path.display(),
+                            self.bad_frames
+                        );
                     }
                     Ok(None)
                 }
@@ -835,14 +1007,24 @@ mod linux {
                 }
                 if s.type_ == FRMSIZE_TYPE_DISCRETE {
                     let (w, h) = (s.u[0], s.u[1]);
-                    sizes.push(OfferedSize::Discrete { w, h, fps: enumerate_rates(fd, d.pixelformat, w, h) });
+                    sizes.push(OfferedSize::Discrete {
+                        w,
+                        h,
+                        fps: enumerate_rates(fd, d.pixelformat, w, h),
+                    });
                 } else {
                     // Continuous/stepwise: min_w, max_w, step_w, min_h, max_h, step_h.
-                    sizes.push(OfferedSize::Range { min: (s.u[0], s.u[3]), max: (s.u[1], s.u[4]) });
+                    sizes.push(OfferedSize::Range {
+                        min: (s.u[0], s.u[3]),
+                        max: (s.u[1], s.u[4]),
+                    });
                     break;
                 }
             }
-            out.push(Offered { fourcc: d.pixelformat, sizes });
+            out.push(Offered {
+                fourcc: d.pixelformat,
+                sizes,
+            });
         }
         out
     }
@@ -873,7 +1055,11 @@ mod linux {
     }
 
     /// Try the preferred format, then the other, at the requested size and rate.
-    fn negotiate(fd: RawFd, opts: &V4l2Options, offered: &[Offered]) -> std::result::Result<Negotiated, String> {
+    fn negotiate(
+        fd: RawFd,
+        opts: &V4l2Options,
+        offered: &[Offered],
+    ) -> std::result::Result<Negotiated, String> {
         let (w, h, fps) = (opts.width, opts.height, opts.fps);
         let mut size_ok_rate_not = false;
         for format in [opts.prefer, opts.prefer.other()] {
@@ -908,13 +1094,31 @@ mod linux {
                     size_ok_rate_not = true;
                     continue;
                 }
-                let bytes_per_line = if pix.bytesperline >= w * 2 { pix.bytesperline } else { w * 2 };
-                return Ok(Negotiated { format, fourcc, width: w, height: h, bytes_per_line, fps: actual });
+                let bytes_per_line = if pix.bytesperline >= w * 2 {
+                    pix.bytesperline
+                } else {
+                    w * 2
+                };
+                return Ok(Negotiated {
+                    format,
+                    fourcc,
+                    width: w,
+                    height: h,
+                    bytes_per_line,
+                    fps: actual,
+                });
             }
         }
         let formats = format!("{}/{}", opts.prefer.name(), opts.prefer.other().name());
-        let rate = if size_ok_rate_not { format!(" at {fps} fps") } else { String::new() };
-        Err(format!("cannot set {w}x{h} {formats}{rate} (offered: {})", describe_offered(offered)))
+        let rate = if size_ok_rate_not {
+            format!(" at {fps} fps")
+        } else {
+            String::new()
+        };
+        Err(format!(
+            "cannot set {w}x{h} {formats}{rate} (offered: {})",
+            describe_offered(offered)
+        ))
     }
 
     /// Ask for `fps`; the rate the driver settled on, or None where it cannot set rates.
@@ -928,11 +1132,15 @@ mod linux {
         }
         let mut p: StreamParm = zeroed();
         p.type_ = BUF_TYPE_VIDEO_CAPTURE;
-        p.parm.capture.timeperframe = Fract { numerator: 1, denominator: fps };
+        p.parm.capture.timeperframe = Fract {
+            numerator: 1,
+            denominator: fps,
+        };
         xioctl(fd, VIDIOC_S_PARM, &mut p).ok()?;
         // SAFETY: as above; the driver wrote back what it chose.
         let tpf = unsafe { p.parm.capture.timeperframe };
-        (tpf.numerator > 0 && tpf.denominator > 0).then(|| tpf.denominator as f64 / tpf.numerator as f64)
+        (tpf.numerator > 0 && tpf.denominator > 0)
+            .then(|| tpf.denominator as f64 / tpf.numerator as f64)
     }
 }
 
@@ -943,13 +1151,27 @@ pub(crate) mod sys {
     use std::mem::size_of;
 
     // asm-generic ioctl encoding; powerpc, mips and sparc use 3 direction bits and 13 size bits.
-    #[cfg(not(any(target_arch = "powerpc", target_arch = "powerpc64", target_arch = "mips", target_arch = "mips64", target_arch = "sparc", target_arch = "sparc64")))]
+    #[cfg(not(any(
+        target_arch = "powerpc",
+        target_arch = "powerpc64",
+        target_arch = "mips",
+        target_arch = "mips64",
+        target_arch = "sparc",
+        target_arch = "sparc64"
+    )))]
     mod enc {
         pub const READ: u64 = 2;
         pub const WRITE: u64 = 1;
         pub const DIRSHIFT: u64 = 30;
     }
-    #[cfg(any(target_arch = "powerpc", target_arch = "powerpc64", target_arch = "mips", target_arch = "mips64", target_arch = "sparc", target_arch = "sparc64"))]
+    #[cfg(any(
+        target_arch = "powerpc",
+        target_arch = "powerpc64",
+        target_arch = "mips",
+        target_arch = "mips64",
+        target_arch = "sparc",
+        target_arch = "sparc64"
+    ))]
     mod enc {
         pub const READ: u64 = 2;
         pub const WRITE: u64 = 4;
@@ -1162,7 +1384,9 @@ mod tests {
     use std::path::PathBuf;
 
     fn fixture(name: &str) -> PathBuf {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/v4l2").join(name)
+        PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/v4l2")
+            .join(name)
     }
 
     /// The BT.601 limited-range conversion in floating point, as the standard writes it.
@@ -1205,7 +1429,13 @@ mod tests {
 
     /// A smooth colour pattern (what JPEG reproduces closely) for the MJPG fixture.
     fn synthetic_rgb() -> RgbImage {
-        RgbImage::from_fn(32, 24, |x, y| Rgb([(40 + x * 5) as u8, (60 + y * 6) as u8, (200 - x * 2 - y * 2) as u8]))
+        RgbImage::from_fn(32, 24, |x, y| {
+            Rgb([
+                (40 + x * 5) as u8,
+                (60 + y * 6) as u8,
+                (200 - x * 2 - y * 2) as u8,
+            ])
+        })
     }
 
     fn strip_dht(jpeg: &[u8]) -> Vec<u8> {
@@ -1233,11 +1463,15 @@ mod tests {
         std::fs::create_dir_all(fixture("")).unwrap();
         let yuyv = synthetic_yuyv();
         std::fs::write(fixture("yuyv_32x24.raw"), &yuyv).unwrap();
-        reference_yuyv(&yuyv, 32, 24).save(fixture("yuyv_32x24.png")).unwrap();
+        reference_yuyv(&yuyv, 32, 24)
+            .save(fixture("yuyv_32x24.png"))
+            .unwrap();
         let rgb = synthetic_rgb();
         rgb.save(fixture("mjpg_32x24.png")).unwrap();
         let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90).encode_image(&rgb).unwrap();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+            .encode_image(&rgb)
+            .unwrap();
         std::fs::write(fixture("mjpg_32x24.jpg"), &jpeg).unwrap();
         std::fs::write(fixture("mjpg_32x24_nodht.jpg"), strip_dht(&jpeg)).unwrap();
     }
@@ -1257,13 +1491,20 @@ mod tests {
             }
         }
         // Rounding alone accounts for 0.5.
-        assert!(worst <= 0.51, "worst deviation from the BT.601 formula: {worst}");
+        assert!(
+            worst <= 0.51,
+            "worst deviation from the BT.601 formula: {worst}"
+        );
     }
 
     #[test]
     fn yuyv_fixture_decodes_within_one_level() {
         let data = std::fs::read(fixture("yuyv_32x24.raw")).unwrap();
-        assert_eq!(data, synthetic_yuyv(), "the recorded frame is the documented pattern");
+        assert_eq!(
+            data,
+            synthetic_yuyv(),
+            "the recorded frame is the documented pattern"
+        );
         let want = image::open(fixture("yuyv_32x24.png")).unwrap().into_rgb8();
         let got = yuyv_to_rgb(&data, 32, 24).unwrap();
         assert_eq!(got.dimensions(), (32, 24));
@@ -1289,7 +1530,10 @@ mod tests {
             padded.extend_from_slice(row);
             padded.extend_from_slice(&[0xAA; 8]);
         }
-        assert_eq!(yuyv_to_rgb_strided(&padded, 32, 24, 72).unwrap(), yuyv_to_rgb(&data, 32, 24).unwrap());
+        assert_eq!(
+            yuyv_to_rgb_strided(&padded, 32, 24, 72).unwrap(),
+            yuyv_to_rgb(&data, 32, 24).unwrap()
+        );
         let e = yuyv_to_rgb(&data[..100], 32, 24).unwrap_err().to_string();
         assert!(e.contains("truncated"), "{e}");
         assert!(yuyv_to_rgb(&data, 31, 24).is_err());
@@ -1324,8 +1568,14 @@ mod tests {
         let full = std::fs::read(fixture("mjpg_32x24.jpg")).unwrap();
         let stripped = std::fs::read(fixture("mjpg_32x24_nodht.jpg")).unwrap();
         assert_eq!(stripped, strip_dht(&full));
-        assert!(!stripped.windows(2).any(|w| w == [0xFF, 0xC4]), "the fixture really lacks a DHT segment");
-        assert!(image::load_from_memory_with_format(&stripped, image::ImageFormat::Jpeg).is_err(), "the decoder alone cannot read it");
+        assert!(
+            !stripped.windows(2).any(|w| w == [0xFF, 0xC4]),
+            "the fixture really lacks a DHT segment"
+        );
+        assert!(
+            image::load_from_memory_with_format(&stripped, image::ImageFormat::Jpeg).is_err(),
+            "the decoder alone cannot read it"
+        );
         let fixed = with_default_dht(&stripped).unwrap();
         assert!(matches!(fixed, Cow::Owned(_)));
         // The encoder used the standard tables, so the repaired frame decodes to the same pixels.
@@ -1363,12 +1613,16 @@ mod tests {
     #[test]
     fn missing_device_is_one_line_naming_it() {
         let path = "/dev/video-tacfilm-absent";
-        let e = V4l2Camera::open(path, &V4l2Options::default(), clock()).err().unwrap();
+        let e = V4l2Camera::open(path, &V4l2Options::default(), clock())
+            .err()
+            .unwrap();
         assert_eq!(format!("{e:#}"), format!("{path}: no such device"));
         for n in [7, 63, 255] {
             let p = format!("/dev/video{n}");
             if !Path::new(&p).exists() {
-                let e = V4l2Camera::open(&p, &V4l2Options::default(), clock()).err().unwrap();
+                let e = V4l2Camera::open(&p, &V4l2Options::default(), clock())
+                    .err()
+                    .unwrap();
                 assert_eq!(format!("{e:#}"), format!("{p}: no such device"));
             }
         }
@@ -1376,7 +1630,9 @@ mod tests {
 
     #[test]
     fn a_file_that_is_no_camera_is_one_line() {
-        let e = V4l2Camera::open("/dev/null", &V4l2Options::default(), clock()).err().unwrap();
+        let e = V4l2Camera::open("/dev/null", &V4l2Options::default(), clock())
+            .err()
+            .unwrap();
         assert_eq!(format!("{e:#}"), "/dev/null: not a V4L2 device");
     }
 
@@ -1386,14 +1642,38 @@ mod tests {
             Offered {
                 fourcc: FOURCC_MJPG,
                 sizes: vec![
-                    OfferedSize::Discrete { w: 1280, h: 720, fps: vec![30.0] },
-                    OfferedSize::Discrete { w: 640, h: 480, fps: vec![30.0, 15.0] },
+                    OfferedSize::Discrete {
+                        w: 1280,
+                        h: 720,
+                        fps: vec![30.0],
+                    },
+                    OfferedSize::Discrete {
+                        w: 640,
+                        h: 480,
+                        fps: vec![30.0, 15.0],
+                    },
                 ],
             },
-            Offered { fourcc: FOURCC_YUYV, sizes: vec![OfferedSize::Discrete { w: 640, h: 480, fps: vec![29.97] }] },
-            Offered { fourcc: fourcc(b"GREY"), sizes: vec![OfferedSize::Range { min: (16, 16), max: (1920, 1080) }] },
+            Offered {
+                fourcc: FOURCC_YUYV,
+                sizes: vec![OfferedSize::Discrete {
+                    w: 640,
+                    h: 480,
+                    fps: vec![29.97],
+                }],
+            },
+            Offered {
+                fourcc: fourcc(b"GREY"),
+                sizes: vec![OfferedSize::Range {
+                    min: (16, 16),
+                    max: (1920, 1080),
+                }],
+            },
         ];
-        assert_eq!(describe_offered(&offered), "MJPG 1280x720@30, 640x480@30/15; YUYV 640x480@29.97; GREY 16x16-1920x1080");
+        assert_eq!(
+            describe_offered(&offered),
+            "MJPG 1280x720@30, 640x480@30/15; YUYV 640x480@29.97; GREY 16x16-1920x1080"
+        );
         assert_eq!(describe_offered(&[]), "no formats");
         assert_eq!(fourcc_str(FOURCC_YUYV), "YUYV");
         assert_eq!(fourcc_str(fourcc(b"Y8  ")), "Y8");
@@ -1402,16 +1682,33 @@ mod tests {
     #[test]
     fn capture_time_is_the_driver_stamp_on_the_callers_clock() {
         // Dequeued 3 ms after the driver stamped it: the frame is 3 ms older than "now".
-        assert_eq!(capture_time(10_000_000, 5_000_000_000, Some(4_997_000_000)), 7_000_000);
+        assert_eq!(
+            capture_time(10_000_000, 5_000_000_000, Some(4_997_000_000)),
+            7_000_000
+        );
         // No stamp, a stamp from the future or an implausibly old one: the dequeue time.
         assert_eq!(capture_time(10_000_000, 5_000_000_000, None), 10_000_000);
-        assert_eq!(capture_time(10_000_000, 5_000_000_000, Some(5_000_000_001)), 10_000_000);
-        assert_eq!(capture_time(10_000_000, 5_000_000_000, Some(1_000_000_000)), 10_000_000);
+        assert_eq!(
+            capture_time(10_000_000, 5_000_000_000, Some(5_000_000_001)),
+            10_000_000
+        );
+        assert_eq!(
+            capture_time(10_000_000, 5_000_000_000, Some(1_000_000_000)),
+            10_000_000
+        );
         // Never before the caller's epoch.
         assert_eq!(capture_time(1_000, 5_000_000_000, Some(4_999_000_000)), 0);
     }
 
-    #[cfg(all(target_os = "linux", target_pointer_width = "64", any(target_arch = "x86_64", target_arch = "aarch64", target_arch = "riscv64")))]
+    #[cfg(all(
+        target_os = "linux",
+        target_pointer_width = "64",
+        any(
+            target_arch = "x86_64",
+            target_arch = "aarch64",
+            target_arch = "riscv64"
+        )
+    ))]
     #[test]
     fn ioctl_numbers_and_layouts_match_the_kernel() {
         use std::mem::{offset_of, size_of};
@@ -1466,13 +1763,22 @@ mod tests {
             }
             std::thread::sleep(self.period);
             self.next += 1;
-            Ok(Some(Frame { seq: self.next, t_ns: self.next * 1000, rgb: RgbImage::from_pixel(4, 3, Rgb([self.next as u8, 0, 0])) }))
+            Ok(Some(Frame {
+                seq: self.next,
+                t_ns: self.next * 1000,
+                rgb: RgbImage::from_pixel(4, 3, Rgb([self.next as u8, 0, 0])),
+            }))
         }
     }
 
     #[test]
     fn latest_serves_only_the_newest_frame_without_blocking() {
-        let src = FakeSource { next: 0, total: 200, fail_after: false, period: Duration::from_micros(200) };
+        let src = FakeSource {
+            next: 0,
+            total: 200,
+            fail_after: false,
+            period: Duration::from_micros(200),
+        };
         let mut cam = V4l2Camera::from_source(Box::new(src)).unwrap();
         let first = cam.wait_for_frame(Duration::from_secs(5)).unwrap();
         assert!(first.seq >= 1);
@@ -1481,8 +1787,14 @@ mod tests {
         while last_seq < 200 && Instant::now() < deadline {
             let t = Instant::now();
             let f = cam.latest(0).unwrap().unwrap();
-            assert!(t.elapsed() < Duration::from_millis(250), "latest() must not wait for the device");
-            assert!(f.seq >= last_seq, "never an older frame than the one served before");
+            assert!(
+                t.elapsed() < Duration::from_millis(250),
+                "latest() must not wait for the device"
+            );
+            assert!(
+                f.seq >= last_seq,
+                "never an older frame than the one served before"
+            );
             assert_eq!(f.rgb[(0, 0)][0], f.seq as u8);
             last_seq = f.seq;
             std::thread::sleep(Duration::from_millis(3));
@@ -1495,7 +1807,12 @@ mod tests {
 
     #[test]
     fn a_dead_stream_turns_into_an_error() {
-        let src = FakeSource { next: 0, total: 3, fail_after: true, period: Duration::ZERO };
+        let src = FakeSource {
+            next: 0,
+            total: 3,
+            fail_after: true,
+            period: Duration::ZERO,
+        };
         let mut cam = V4l2Camera::from_source(Box::new(src)).unwrap();
         let deadline = Instant::now() + Duration::from_secs(5);
         let err = loop {
@@ -1527,6 +1844,9 @@ mod tests {
         let now = clk();
         let f1 = cam.latest(now).unwrap().unwrap();
         assert!(f1.seq > f0.seq, "frames keep coming");
-        assert!(f1.t_ns <= clk() && now - f1.t_ns.min(now) < 200_000_000, "fresh and stamped on our clock");
+        assert!(
+            f1.t_ns <= clk() && now - f1.t_ns.min(now) < 200_000_000,
+            "fresh and stamped on our clock"
+        );
     }
 }

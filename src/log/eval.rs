@@ -81,14 +81,24 @@ pub fn evaluate(episodes: &[Episode]) -> Vec<MethodStats> {
     groups
         .into_iter()
         .map(|((task, method), eps)| {
-            let labelled: Vec<&Episode> = eps.iter().copied().filter(|e| e.label.is_some()).collect();
+            let labelled: Vec<&Episode> =
+                eps.iter().copied().filter(|e| e.label.is_some()).collect();
             let n = labelled.len();
             let count = |f: &dyn Fn(&Episode) -> bool| labelled.iter().filter(|e| f(e)).count();
-            let pct = |k: usize| if n == 0 { f64::NAN } else { 100.0 * k as f64 / n as f64 };
+            let pct = |k: usize| {
+                if n == 0 {
+                    f64::NAN
+                } else {
+                    100.0 * k as f64 / n as f64
+                }
+            };
             let successes = count(&|e| e.label.as_ref().is_some_and(|l| l.is_success()));
             let directs = count(&|e| e.label.as_ref().is_some_and(|l| l.direct));
             let forces: Vec<f64> = labelled.iter().filter_map(|e| max_force(e)).collect();
-            let times: Vec<f64> = labelled.iter().filter_map(|e| completion_time_s(e)).collect();
+            let times: Vec<f64> = labelled
+                .iter()
+                .filter_map(|e| completion_time_s(e))
+                .collect();
             let (max_force_mean, max_force_std) = mean_std(&forces);
             let (time_mean_s, time_std_s) = mean_std(&times);
             MethodStats {
@@ -177,7 +187,11 @@ mod tests {
             })
             .collect();
         Episode {
-            meta: Some(EpisodeMeta { task: "t".into(), method: method.into(), ..Default::default() }),
+            meta: Some(EpisodeMeta {
+                task: "t".into(),
+                method: method.into(),
+                ..Default::default()
+            }),
             label,
             observations,
             ..Default::default()
@@ -188,12 +202,26 @@ mod tests {
     fn edge_cases() {
         assert!(evaluate(&[]).is_empty());
         let none = ep("a", None, &[[1.0, 0.0, 0.0]], 1);
-        let empty = ep("a", Some(Label { success: true, ..Default::default() }), &[], 1);
+        let empty = ep(
+            "a",
+            Some(Label {
+                success: true,
+                ..Default::default()
+            }),
+            &[],
+            1,
+        );
         let s = &evaluate(&[none, empty])[0];
-        assert_eq!((s.episodes, s.unlabelled, s.success_pct, s.direct_pct), (2, 1, 100.0, 0.0));
+        assert_eq!(
+            (s.episodes, s.unlabelled, s.success_pct, s.direct_pct),
+            (2, 1, 100.0, 0.0)
+        );
         assert!(s.max_force_mean.is_nan() && s.time_std_s.is_nan());
         let t = markdown_table(&evaluate(&[ep("a|b", None, &[], 1)]));
-        assert!(t.ends_with("| t | a\\|b | 1 | 1 | – | – | – | – |\n"), "{t}");
+        assert!(
+            t.ends_with("| t | a\\|b | 1 | 1 | – | – | – | – |\n"),
+            "{t}"
+        );
         // Torque is not force, and NaN samples do not poison the peak.
         let e = ep("a", None, &[[f64::NAN, 0.0, 0.0], [0.0, -2.0, 0.0]], 1);
         assert_eq!(max_force(&e), Some(2.0));

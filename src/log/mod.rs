@@ -129,7 +129,10 @@ impl EpisodeMeta {
             checkpoint_hash: s("checkpoint_hash"),
             robot: s("robot"),
             hz: m.get("hz").and_then(|v| v.parse().ok()).unwrap_or(f64::NAN),
-            started_unix_ns: m.get("started_unix_ns").and_then(|v| v.parse().ok()).unwrap_or(0),
+            started_unix_ns: m
+                .get("started_unix_ns")
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0),
             extra: m
                 .iter()
                 .filter_map(|(k, v)| k.strip_prefix("extra.").map(|k| (k.to_string(), v.clone())))
@@ -258,7 +261,11 @@ impl Label {
             'n' => (false, false),
             _ => return None,
         };
-        Some(Label { success, direct, note: note.to_string() })
+        Some(Label {
+            success,
+            direct,
+            note: note.to_string(),
+        })
     }
 
     /// Success as the metrics count it: a direct episode is a success even if only `direct`
@@ -283,7 +290,11 @@ impl LabelKind {
             LabelKind::Direct => (true, true),
             LabelKind::Fail => (false, false),
         };
-        Label { success, direct, note: note.to_string() }
+        Label {
+            success,
+            direct,
+            note: note.to_string(),
+        }
     }
 }
 
@@ -339,7 +350,10 @@ pub fn eval_cli(paths: &[PathBuf], json: bool, plot_path: Option<&Path>) -> Resu
                     );
                 }
                 if ep.meta.is_none() {
-                    eprintln!("warning: {}: no episode metadata; grouped as task/method \"?\"", f.display());
+                    eprintln!(
+                        "warning: {}: no episode metadata; grouped as task/method \"?\"",
+                        f.display()
+                    );
                 }
                 episodes.push(ep);
             }
@@ -399,7 +413,10 @@ mod nullable {
     }
 
     pub fn vec<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
-        Ok(Vec::<Option<f64>>::deserialize(d)?.into_iter().map(v).collect())
+        Ok(Vec::<Option<f64>>::deserialize(d)?
+            .into_iter()
+            .map(v)
+            .collect())
     }
 
     pub fn vec2<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Vec<f64>>, D::Error> {
@@ -412,7 +429,8 @@ mod nullable {
     pub fn arr<'de, D: Deserializer<'de>, const N: usize>(d: D) -> Result<[f64; N], D::Error> {
         let x = vec(d)?;
         let n = x.len();
-        x.try_into().map_err(|_| D::Error::invalid_length(n, &format!("an array of {N} numbers").as_str()))
+        x.try_into()
+            .map_err(|_| D::Error::invalid_length(n, &format!("an array of {N} numbers").as_str()))
     }
 }
 
@@ -454,18 +472,36 @@ mod tests {
         assert!(back.q.iter().all(|x| x.is_nan()));
         assert!(back.wrench[1].is_nan() && back.wrench[0] == 1.0);
         assert!(back.gripper_width.is_nan());
-        assert!(serde_json::from_str::<ObservationRecord>(&s.replace("\"q\":[null,", "\"q\":[")).is_err());
+        assert!(
+            serde_json::from_str::<ObservationRecord>(&s.replace("\"q\":[null,", "\"q\":["))
+                .is_err()
+        );
     }
 
     #[test]
     fn operator_keys() {
         assert_eq!(
             Label::from_operator_key('y', ""),
-            Some(Label { success: true, direct: false, note: "".into() })
+            Some(Label {
+                success: true,
+                direct: false,
+                note: "".into()
+            })
         );
-        assert_eq!(Label::from_operator_key('D', "x").map(|l| (l.success, l.direct)), Some((true, true)));
-        assert_eq!(Label::from_operator_key('n', "").map(|l| l.is_success()), Some(false));
+        assert_eq!(
+            Label::from_operator_key('D', "x").map(|l| (l.success, l.direct)),
+            Some((true, true))
+        );
+        assert_eq!(
+            Label::from_operator_key('n', "").map(|l| l.is_success()),
+            Some(false)
+        );
         assert_eq!(Label::from_operator_key('q', ""), None);
-        assert!(Label { success: false, direct: true, note: String::new() }.is_success());
+        assert!(Label {
+            success: false,
+            direct: true,
+            note: String::new()
+        }
+        .is_success());
     }
 }

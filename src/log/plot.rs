@@ -27,13 +27,19 @@ const PALETTE: [[u8; 3]; 8] = [
 ];
 
 fn method_of(ep: &Episode) -> String {
-    ep.meta.as_ref().map_or_else(|| "?".to_string(), |m| m.method.clone())
+    ep.meta
+        .as_ref()
+        .map_or_else(|| "?".to_string(), |m| m.method.clone())
 }
 
 /// Method → colour used by [`plot`], methods sorted by name (colours repeat after eight).
 pub fn legend(episodes: &[Episode]) -> Vec<(String, [u8; 3])> {
     let methods: BTreeSet<String> = episodes.iter().map(method_of).collect();
-    methods.into_iter().enumerate().map(|(i, m)| (m, PALETTE[i % PALETTE.len()])).collect()
+    methods
+        .into_iter()
+        .enumerate()
+        .map(|(i, m)| (m, PALETTE[i % PALETTE.len()]))
+        .collect()
 }
 
 struct Panel {
@@ -58,8 +64,13 @@ impl Panel {
 pub fn plot(episodes: &[Episode], path: &Path) -> Result<()> {
     let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
     let colours = legend(episodes);
-    let colour_of =
-        |method: &str| colours.iter().find(|(m, _)| m == method).map(|(_, c)| *c).unwrap_or([0, 0, 0]);
+    let colour_of = |method: &str| {
+        colours
+            .iter()
+            .find(|(m, _)| m == method)
+            .map(|(_, c)| *c)
+            .unwrap_or([0, 0, 0])
+    };
 
     // Left: force traces.
     type Trace = (Vec<(f64, f64)>, [u8; 3]);
@@ -76,13 +87,36 @@ pub fn plot(episodes: &[Episode], path: &Path) -> Result<()> {
             (pts, colour_of(&method_of(ep)))
         })
         .collect();
-    let tmax = traces.iter().flat_map(|(p, _)| p.iter().map(|q| q.0)).fold(0.0, f64::max).max(1.0);
-    let fmax = traces.iter().flat_map(|(p, _)| p.iter().map(|q| q.1)).fold(0.0, f64::max).max(1.0) * 1.05;
-    let left = Panel { x0: 60, y0: 30, x1: 570, y1: 460, xmax: tmax, ymax: fmax };
+    let tmax = traces
+        .iter()
+        .flat_map(|(p, _)| p.iter().map(|q| q.0))
+        .fold(0.0, f64::max)
+        .max(1.0);
+    let fmax = traces
+        .iter()
+        .flat_map(|(p, _)| p.iter().map(|q| q.1))
+        .fold(0.0, f64::max)
+        .max(1.0)
+        * 1.05;
+    let left = Panel {
+        x0: 60,
+        y0: 30,
+        x1: 570,
+        y1: 460,
+        xmax: tmax,
+        ymax: fmax,
+    };
     grid(&mut img, &left, 10.0, 5.0);
     for (pts, c) in &traces {
         for w in pts.windows(2) {
-            line(&mut img, left.px(w[0].0), left.py(w[0].1), left.px(w[1].0), left.py(w[1].1), *c);
+            line(
+                &mut img,
+                left.px(w[0].0),
+                left.py(w[0].1),
+                left.px(w[1].0),
+                left.py(w[1].1),
+                *c,
+            );
         }
         if let [only] = pts.as_slice() {
             dot(&mut img, left.px(only.0), left.py(only.1), 1, *c);
@@ -100,7 +134,14 @@ pub fn plot(episodes: &[Episode], path: &Path) -> Result<()> {
         .max(1.0)
         * 1.1;
     let n = stats.len().max(1) as f64;
-    let right = Panel { x0: 660, y0: 30, x1: 1170, y1: 460, xmax: n, ymax: top };
+    let right = Panel {
+        x0: 660,
+        y0: 30,
+        x1: 1170,
+        y1: 460,
+        xmax: n,
+        ymax: top,
+    };
     grid(&mut img, &right, f64::INFINITY, 10.0);
     for (i, s) in stats.iter().enumerate() {
         if !s.time_mean_s.is_finite() {
@@ -108,7 +149,10 @@ pub fn plot(episodes: &[Episode], path: &Path) -> Result<()> {
         }
         let c = colour_of(&s.method);
         let x = right.px(i as f64 + 0.5);
-        let (lo, hi) = (right.py(s.time_mean_s - s.time_std_s), right.py(s.time_mean_s + s.time_std_s));
+        let (lo, hi) = (
+            right.py(s.time_mean_s - s.time_std_s),
+            right.py(s.time_mean_s + s.time_std_s),
+        );
         line(&mut img, x, lo, x, hi, c);
         line(&mut img, x - 6, lo, x + 6, lo, c);
         line(&mut img, x - 6, hi, x + 6, hi, c);
@@ -155,7 +199,12 @@ fn axes(img: &mut RgbImage, p: &Panel, label_x: bool) {
     line(img, p.x0, p.y1, p.x1, p.y1, k);
     line(img, p.x0, p.y0, p.x0, p.y1, k);
     // Axis maxima: y at the top-left, x under the right end.
-    text(img, p.x0 - 4 - text_width(&label(p.ymax)), p.y0 - 2, &label(p.ymax));
+    text(
+        img,
+        p.x0 - 4 - text_width(&label(p.ymax)),
+        p.y0 - 2,
+        &label(p.ymax),
+    );
     if label_x {
         let s = label(p.xmax);
         text(img, p.x1 - text_width(&s), p.y1 + 6, &s);
@@ -230,14 +279,21 @@ fn text_width(s: &str) -> i64 {
 
 fn text(img: &mut RgbImage, x: i64, y: i64, s: &str) {
     for (i, ch) in s.chars().enumerate() {
-        let Some((_, rows)) = GLYPHS.iter().find(|(g, _)| *g == ch) else { continue };
+        let Some((_, rows)) = GLYPHS.iter().find(|(g, _)| *g == ch) else {
+            continue;
+        };
         let gx = x + i as i64 * 4 * SCALE;
         for (r, bits) in rows.iter().enumerate() {
             for col in 0..3 {
                 if bits & (0b100 >> col) != 0 {
                     for sy in 0..SCALE {
                         for sx in 0..SCALE {
-                            put(img, gx + col * SCALE + sx, y + r as i64 * SCALE + sy, [0, 0, 0]);
+                            put(
+                                img,
+                                gx + col * SCALE + sx,
+                                y + r as i64 * SCALE + sy,
+                                [0, 0, 0],
+                            );
                         }
                     }
                 }
@@ -270,14 +326,25 @@ mod tests {
                 })
                 .collect();
             Episode {
-                meta: Some(EpisodeMeta { task: "peg".into(), method: method.into(), ..Default::default() }),
-                label: Some(Label { success: true, ..Default::default() }),
+                meta: Some(EpisodeMeta {
+                    task: "peg".into(),
+                    method: method.into(),
+                    ..Default::default()
+                }),
+                label: Some(Label {
+                    success: true,
+                    ..Default::default()
+                }),
                 observations,
                 ..Default::default()
             }
         };
-        let eps =
-            vec![mk("oft", 20.0, 30), mk("tacfilm", 8.0, 12), mk("tacfilm", 6.0, 10), Episode::default()];
+        let eps = vec![
+            mk("oft", 20.0, 30),
+            mk("tacfilm", 8.0, 12),
+            mk("tacfilm", 6.0, 10),
+            Episode::default(),
+        ];
         let dir = std::env::temp_dir().join(format!("tacfilm-log-plot-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("plot.png");
@@ -285,13 +352,17 @@ mod tests {
         let img = image::open(&p).unwrap().to_rgb8();
         assert_eq!(img.dimensions(), (W, H));
         let lg = legend(&eps);
-        assert_eq!(lg.iter().map(|(m, _)| m.as_str()).collect::<Vec<_>>(), ["?", "oft", "tacfilm"]);
+        assert_eq!(
+            lg.iter().map(|(m, _)| m.as_str()).collect::<Vec<_>>(),
+            ["?", "oft", "tacfilm"]
+        );
         for (m, c) in &lg[1..] {
             assert!(img.pixels().any(|p| p.0 == *c), "no pixel in {m}'s colour");
         }
         std::fs::remove_dir_all(&dir).unwrap();
         // Nothing to draw is still a valid (empty) plot.
-        let p2 = std::env::temp_dir().join(format!("tacfilm-log-plot-empty-{}.png", std::process::id()));
+        let p2 =
+            std::env::temp_dir().join(format!("tacfilm-log-plot-empty-{}.png", std::process::id()));
         plot(&[], &p2).unwrap();
         std::fs::remove_file(&p2).unwrap();
     }

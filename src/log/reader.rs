@@ -45,7 +45,11 @@ struct ChannelInfo {
 pub fn read_episode(path: &Path) -> Result<Episode> {
     let buf = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     if !buf.starts_with(mcap::MAGIC) {
-        bail!("{}: not an MCAP file (missing magic; {} bytes)", path.display(), buf.len());
+        bail!(
+            "{}: not an MCAP file (missing magic; {} bytes)",
+            path.display(),
+            buf.len()
+        );
     }
     let mut ep = Episode::default();
     let mut channels: HashMap<u16, ChannelInfo> = HashMap::new();
@@ -70,13 +74,21 @@ pub fn read_episode(path: &Path) -> Result<Episode> {
             Record::Channel(c) => {
                 ep.topics.insert(c.topic.clone());
                 let schema = schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                channels.insert(c.id, ChannelInfo { topic: c.topic, schema });
+                channels.insert(
+                    c.id,
+                    ChannelInfo {
+                        topic: c.topic,
+                        schema,
+                    },
+                );
             }
             Record::Metadata(m) if m.name == METADATA_NAME => {
                 meta_from_record = Some(EpisodeMeta::from_metadata_map(&m.metadata));
             }
             Record::Message { header, data } => {
-                let Some(ch) = channels.get(&header.channel_id) else { continue };
+                let Some(ch) = channels.get(&header.channel_id) else {
+                    continue;
+                };
                 let t = header.log_time;
                 let what = || format!("{}: message on {} at {t} ns", path.display(), ch.topic);
                 if ch.schema == "foxglove.CompressedImage" {
@@ -86,7 +98,9 @@ pub fn read_episode(path: &Path) -> Result<Episode> {
                 match ch.topic.as_str() {
                     topics::EPISODE => ep.meta = Some(parse(&data).with_context(what)?),
                     topics::LABEL => ep.label = Some(parse(&data).with_context(what)?),
-                    topics::OBSERVATION => ep.observations.push((t, parse(&data).with_context(what)?)),
+                    topics::OBSERVATION => {
+                        ep.observations.push((t, parse(&data).with_context(what)?))
+                    }
                     topics::ACTION => ep.actions.push((t, parse(&data).with_context(what)?)),
                     topics::CHUNK => ep.chunks.push((t, parse(&data).with_context(what)?)),
                     topics::FILM => ep.films.push((t, parse(&data).with_context(what)?)),
@@ -135,7 +149,10 @@ pub fn relabel(path: &Path, label: &Label) -> Result<()> {
 }
 
 fn temp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     path.with_file_name(format!(".{name}.relabel-{}.tmp", std::process::id()))
 }
 
@@ -165,7 +182,13 @@ fn rewrite_with_label(buf: &[u8], tmp: &Path, label: &Label) -> Result<()> {
                 w.add_schema_with_id(header.id, &header.name, &header.encoding, &data)?;
             }
             Record::Channel(c) => {
-                w.add_channel_with_id(c.id, c.schema_id, &c.topic, &c.message_encoding, &c.metadata)?;
+                w.add_channel_with_id(
+                    c.id,
+                    c.schema_id,
+                    &c.topic,
+                    &c.message_encoding,
+                    &c.metadata,
+                )?;
                 max_channel_id = max_channel_id.max(c.id);
                 if c.topic == topics::LABEL && c.message_encoding == "json" {
                     label_channel = Some(c.id);
@@ -196,9 +219,14 @@ fn rewrite_with_label(buf: &[u8], tmp: &Path, label: &Label) -> Result<()> {
     let channel = match label_channel {
         Some(id) => id,
         None => {
-            let schema_id =
-                w.add_schema("tacfilm.Label", "jsonschema", &serde_json::to_vec(&schema_label())?)?;
-            let id = max_channel_id.checked_add(1).context("no free channel id")?;
+            let schema_id = w.add_schema(
+                "tacfilm.Label",
+                "jsonschema",
+                &serde_json::to_vec(&schema_label())?,
+            )?;
+            let id = max_channel_id
+                .checked_add(1)
+                .context("no free channel id")?;
             w.add_channel_with_id(id, schema_id, topics::LABEL, "json", &BTreeMap::new())?
         }
     };
@@ -246,14 +274,20 @@ mod tests {
                     let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
                     x == y || (x - y).abs() <= 4.0 * f64::EPSILON * x.abs().max(y.abs())
                 }
-                (Array(x), Array(y)) => x.len() == y.len() && x.iter().zip(y).all(|(x, y)| walk(x, y)),
+                (Array(x), Array(y)) => {
+                    x.len() == y.len() && x.iter().zip(y).all(|(x, y)| walk(x, y))
+                }
                 (Object(x), Object(y)) => {
-                    x.len() == y.len() && x.iter().all(|(k, v)| y.get(k).is_some_and(|w| walk(v, w)))
+                    x.len() == y.len()
+                        && x.iter().all(|(k, v)| y.get(k).is_some_and(|w| walk(v, w)))
                 }
                 _ => a == b,
             }
         }
-        let (va, vb) = (serde_json::to_value(a).unwrap(), serde_json::to_value(b).unwrap());
+        let (va, vb) = (
+            serde_json::to_value(a).unwrap(),
+            serde_json::to_value(b).unwrap(),
+        );
         assert!(walk(&va, &vb), "{a:?}\n!=\n{b:?}");
     }
 
@@ -332,8 +366,16 @@ mod tests {
                     &FilmRecord {
                         chunk: step / 8,
                         towers: vec![
-                            vec![FilmNorm { block: 0, gamma_l2: 1.5, beta_l2: 0.25 }],
-                            vec![FilmNorm { block: 0, gamma_l2: 2.5, beta_l2: 0.5 }],
+                            vec![FilmNorm {
+                                block: 0,
+                                gamma_l2: 1.5,
+                                beta_l2: 0.25,
+                            }],
+                            vec![FilmNorm {
+                                block: 0,
+                                gamma_l2: 2.5,
+                                beta_l2: 0.5,
+                            }],
                         ],
                     },
                 )
@@ -350,9 +392,22 @@ mod tests {
                 },
             )
             .unwrap();
-            log.image("/camera/third_person", t, "camera", "jpeg", &[0xff, 0xd8, step as u8, 0xff, 0xd9])
-                .unwrap();
-            log.image("/digit", t, "digit", "png", &[0x89, b'P', b'N', b'G', step as u8]).unwrap();
+            log.image(
+                "/camera/third_person",
+                t,
+                "camera",
+                "jpeg",
+                &[0xff, 0xd8, step as u8, 0xff, 0xd9],
+            )
+            .unwrap();
+            log.image(
+                "/digit",
+                t,
+                "digit",
+                "png",
+                &[0x89, b'P', b'N', b'G', step as u8],
+            )
+            .unwrap();
         }
     }
 
@@ -364,10 +419,18 @@ mod tests {
         write_steps(&mut log, 0..20);
         log.safety(
             T0 + 3 * STEP_NS,
-            &SafetyEvent { step: 3, kind: "hold".into(), reason: "force 31 N > 30 N".into() },
+            &SafetyEvent {
+                step: 3,
+                kind: "hold".into(),
+                reason: "force 31 N > 30 N".into(),
+            },
         )
         .unwrap();
-        let label = Label { success: true, direct: false, note: "recovered once".into() };
+        let label = Label {
+            success: true,
+            direct: false,
+            note: "recovered once".into(),
+        };
         log.label(T0 + 20 * STEP_NS, &label).unwrap();
         log.finish().unwrap();
 
@@ -420,24 +483,43 @@ mod tests {
         let buf = std::fs::read(&path).unwrap();
         let summary = mcap::Summary::read(&buf).unwrap().expect("summary");
         let schema_of = |topic: &str| {
-            let c = summary.channels.values().find(|c| c.topic == topic).unwrap();
+            let c = summary
+                .channels
+                .values()
+                .find(|c| c.topic == topic)
+                .unwrap();
             assert_eq!(c.message_encoding, "json");
             let s = c.schema.as_ref().unwrap();
             assert_eq!(s.encoding, "jsonschema");
             s.name.clone()
         };
-        assert_eq!(schema_of("/camera/third_person"), "foxglove.CompressedImage");
+        assert_eq!(
+            schema_of("/camera/third_person"),
+            "foxglove.CompressedImage"
+        );
         assert_eq!(schema_of("/digit"), "foxglove.CompressedImage");
         assert_eq!(schema_of("/ee_pose"), "foxglove.PoseInFrame");
         assert_eq!(schema_of("/joint_states"), "foxglove.JointStates");
         assert_eq!(schema_of("/observation"), "tacfilm.Observation");
-        assert_eq!(summary.chunk_indexes.first().map(|c| c.compression.as_str()), Some("zstd"));
+        assert_eq!(
+            summary
+                .chunk_indexes
+                .first()
+                .map(|c| c.compression.as_str()),
+            Some("zstd")
+        );
         let md = &summary.metadata_indexes;
         assert_eq!(md.len(), 1);
         assert_eq!(md[0].name, "episode");
         let rec = mcap::read::metadata(&buf, &md[0]).unwrap();
-        assert_eq!(rec.metadata.get("task").map(String::as_str), Some("circle-peg-3mm"));
-        assert_eq!(rec.metadata.get("extra.operator").map(String::as_str), Some("kb"));
+        assert_eq!(
+            rec.metadata.get("task").map(String::as_str),
+            Some("circle-peg-3mm")
+        );
+        assert_eq!(
+            rec.metadata.get("extra.operator").map(String::as_str),
+            Some("kb")
+        );
 
         let mut seen_image = false;
         let mut seen_pose = false;
@@ -519,7 +601,10 @@ mod tests {
                 assert_close(o, &obs(i as u64));
             }
             for (name, times) in [
-                ("observation", ep.observations.iter().map(|x| x.0).collect::<Vec<_>>()),
+                (
+                    "observation",
+                    ep.observations.iter().map(|x| x.0).collect::<Vec<_>>(),
+                ),
                 ("action", ep.actions.iter().map(|x| x.0).collect()),
                 ("timing", ep.timings.iter().map(|x| x.0).collect()),
             ] {
@@ -538,7 +623,10 @@ mod tests {
         // Any cut at all reads without error and keeps a prefix that grows with the cut.
         let mut last_count = 0;
         let step = (full.len() / 300).max(1);
-        for len in (mcap::MAGIC.len()..full.len()).step_by(step).chain([full.len() - 1]) {
+        for len in (mcap::MAGIC.len()..full.len())
+            .step_by(step)
+            .chain([full.len() - 1])
+        {
             let p = dir.0.join("any.mcap");
             std::fs::write(&p, &full[..len]).unwrap();
             let ep = read_episode(&p).unwrap_or_else(|e| panic!("cut at {len}: {e:#}"));
@@ -559,11 +647,23 @@ mod tests {
         let path = dir.0.join("ep.mcap");
         let mut log = EpisodeLog::create(&path, &meta()).unwrap();
         write_steps(&mut log, 0..12);
-        log.label(T0 + 12 * STEP_NS, &Label { success: false, direct: false, note: "typo".into() }).unwrap();
+        log.label(
+            T0 + 12 * STEP_NS,
+            &Label {
+                success: false,
+                direct: false,
+                note: "typo".into(),
+            },
+        )
+        .unwrap();
         log.finish().unwrap();
         let before = read_episode(&path).unwrap();
 
-        let fixed = Label { success: true, direct: true, note: "first try".into() };
+        let fixed = Label {
+            success: true,
+            direct: true,
+            note: "first try".into(),
+        };
         relabel(&path, &fixed).unwrap();
         let after = read_episode(&path).unwrap();
         assert!(after.complete);
@@ -582,7 +682,13 @@ mod tests {
             .unwrap()
             .map(|m| m.unwrap())
             .filter(|m| m.channel.topic == topics::LABEL)
-            .map(|m| (m.log_time, m.sequence, serde_json::from_slice(&m.data).unwrap()))
+            .map(|m| {
+                (
+                    m.log_time,
+                    m.sequence,
+                    serde_json::from_slice(&m.data).unwrap(),
+                )
+            })
             .collect();
         assert_eq!(labels.len(), 2);
         assert!(!labels[0].2.success);
@@ -602,14 +708,22 @@ mod tests {
         std::fs::write(&p2, &at_kill).unwrap();
         let killed = read_episode(&p2).unwrap();
         assert!(!killed.complete && killed.label.is_none());
-        let fail = Label { success: false, direct: false, note: String::new() };
+        let fail = Label {
+            success: false,
+            direct: false,
+            note: String::new(),
+        };
         relabel(&p2, &fail).unwrap();
         let ep = read_episode(&p2).unwrap();
         assert!(ep.complete);
         assert_eq!(ep.label, Some(fail));
         assert_eq!(ep.observations, killed.observations);
         assert!(ep.topics.contains(topics::LABEL));
-        let stats = mcap::Summary::read(&std::fs::read(&p2).unwrap()).unwrap().unwrap().stats.unwrap();
+        let stats = mcap::Summary::read(&std::fs::read(&p2).unwrap())
+            .unwrap()
+            .unwrap()
+            .stats
+            .unwrap();
         assert_eq!(stats.message_count, count_messages(&at_kill) + 1);
     }
 

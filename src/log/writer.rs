@@ -2,8 +2,8 @@
 //! most about a second.
 
 use super::{
-    topics, ActionRecord, ChunkRecord, EpisodeMeta, FilmRecord, Label, ObservationRecord, SafetyEvent,
-    TimingRecord, METADATA_NAME,
+    topics, ActionRecord, ChunkRecord, EpisodeMeta, FilmRecord, Label, ObservationRecord,
+    SafetyEvent, TimingRecord, METADATA_NAME,
 };
 use anyhow::{bail, Context, Result};
 use base64::Engine as _;
@@ -66,7 +66,11 @@ impl EpisodeLog {
             .with_context(|| format!("starting MCAP in {}", path.display()))?;
         // libfranka/franka_description name the joints `fr3_joint1..7` on an FR3 and
         // `panda_joint1..7` on a Panda/FER; matching them lets Foxglove drive a URDF.
-        let prefix = if meta.robot.to_ascii_lowercase().contains("fr3") { "fr3" } else { "panda" };
+        let prefix = if meta.robot.to_ascii_lowercase().contains("fr3") {
+            "fr3"
+        } else {
+            "panda"
+        };
         let mut log = EpisodeLog {
             path: path.to_path_buf(),
             w,
@@ -82,7 +86,13 @@ impl EpisodeLog {
             name: METADATA_NAME.to_string(),
             metadata: meta.to_metadata_map(),
         })?;
-        log.json(topics::EPISODE, "tacfilm.EpisodeMeta", schema_meta, meta.started_unix_ns, meta)?;
+        log.json(
+            topics::EPISODE,
+            "tacfilm.EpisodeMeta",
+            schema_meta,
+            meta.started_unix_ns,
+            meta,
+        )?;
         log.flush()?;
         Ok(log)
     }
@@ -93,7 +103,14 @@ impl EpisodeLog {
 
     /// A `foxglove.CompressedImage` on `topic`. `format` is `"jpeg"` or `"png"`; `data` is the
     /// encoded image (base64 in the JSON, as Foxglove's JSON schema declares).
-    pub fn image(&mut self, topic: &str, t_ns: u64, frame_id: &str, format: &str, data: &[u8]) -> Result<()> {
+    pub fn image(
+        &mut self,
+        topic: &str,
+        t_ns: u64,
+        frame_id: &str,
+        format: &str,
+        data: &[u8],
+    ) -> Result<()> {
         if format != "jpeg" && format != "png" {
             bail!("image format {format:?} on {topic}: expected \"jpeg\" or \"png\"");
         }
@@ -115,7 +132,13 @@ impl EpisodeLog {
     /// The robot state: `/observation` as recorded, plus the Foxglove views of it
     /// (`/joint_states`, `/ee_pose`) and `/wrench`.
     pub fn observation(&mut self, t_ns: u64, obs: &ObservationRecord) -> Result<()> {
-        self.json(topics::OBSERVATION, "tacfilm.Observation", schema_observation, t_ns, obs)?;
+        self.json(
+            topics::OBSERVATION,
+            "tacfilm.Observation",
+            schema_observation,
+            t_ns,
+            obs,
+        )?;
 
         let (sec, nsec) = split_ns(t_ns);
         let mut joints: Vec<Value> = (0..7)
@@ -126,7 +149,13 @@ impl EpisodeLog {
             joints.push(json!({"name": name, "position": obs.gripper_width / 2.0}));
         }
         let js = json!({"timestamp": {"sec": sec, "nsec": nsec}, "joints": joints});
-        self.json(topics::JOINT_STATES, "foxglove.JointStates", schema_joint_states, t_ns, &js)?;
+        self.json(
+            topics::JOINT_STATES,
+            "foxglove.JointStates",
+            schema_joint_states,
+            t_ns,
+            &js,
+        )?;
 
         let m = &obs.ee_pose;
         let [qx, qy, qz, qw] = quaternion_from_o_t_ee(m);
@@ -138,7 +167,13 @@ impl EpisodeLog {
                 "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
             }
         });
-        self.json(topics::EE_POSE, "foxglove.PoseInFrame", schema_pose_in_frame, t_ns, &pose)?;
+        self.json(
+            topics::EE_POSE,
+            "foxglove.PoseInFrame",
+            schema_pose_in_frame,
+            t_ns,
+            &pose,
+        )?;
 
         let f = &obs.wrench;
         let wrench = json!({
@@ -146,7 +181,13 @@ impl EpisodeLog {
             "torque": [f[3], f[4], f[5]],
             "magnitude": obs.force_magnitude(),
         });
-        self.json(topics::WRENCH, "tacfilm.Wrench", schema_wrench, t_ns, &wrench)
+        self.json(
+            topics::WRENCH,
+            "tacfilm.Wrench",
+            schema_wrench,
+            t_ns,
+            &wrench,
+        )
     }
 
     pub fn action(&mut self, t_ns: u64, a: &ActionRecord) -> Result<()> {
@@ -168,7 +209,13 @@ impl EpisodeLog {
     /// A `"stop"` is flushed at once: it is often followed by the process going down. Holds and
     /// clamps can repeat every step, so they keep the normal cadence.
     pub fn safety(&mut self, t_ns: u64, e: &SafetyEvent) -> Result<()> {
-        self.json(topics::SAFETY, "tacfilm.SafetyEvent", schema_safety, t_ns, e)?;
+        self.json(
+            topics::SAFETY,
+            "tacfilm.SafetyEvent",
+            schema_safety,
+            t_ns,
+            e,
+        )?;
         if e.kind == "stop" {
             self.flush()?;
         }
@@ -183,7 +230,9 @@ impl EpisodeLog {
 
     /// Closes the open chunk and hands everything to the kernel.
     pub fn flush(&mut self) -> Result<()> {
-        self.w.flush().with_context(|| format!("flushing {}", self.path.display()))?;
+        self.w
+            .flush()
+            .with_context(|| format!("flushing {}", self.path.display()))?;
         self.pending_bytes = 0;
         self.window_start_ns = None;
         self.last_flush_wall = Instant::now();
@@ -192,14 +241,17 @@ impl EpisodeLog {
 
     /// Writes the summary and footer and `fsync`s the file.
     pub fn finish(mut self) -> Result<()> {
-        self.w.finish().with_context(|| format!("finishing {}", self.path.display()))?;
+        self.w
+            .finish()
+            .with_context(|| format!("finishing {}", self.path.display()))?;
         let file = self
             .w
             .into_inner()
             .into_inner()
             .map_err(|e| e.into_error())
             .with_context(|| format!("flushing {}", self.path.display()))?;
-        file.sync_all().with_context(|| format!("syncing {}", self.path.display()))?;
+        file.sync_all()
+            .with_context(|| format!("syncing {}", self.path.display()))?;
         Ok(())
     }
 
@@ -216,23 +268,36 @@ impl EpisodeLog {
         self.write(id, t_ns, &data)
     }
 
-    fn channel(&mut self, topic: &str, schema_name: &'static str, schema: fn() -> Value) -> Result<u16> {
+    fn channel(
+        &mut self,
+        topic: &str,
+        schema_name: &'static str,
+        schema: fn() -> Value,
+    ) -> Result<u16> {
         if let Some(&(id, existing)) = self.channels.get(topic) {
             if existing != schema_name {
                 bail!("topic {topic} already carries {existing}, not {schema_name}");
             }
             return Ok(id);
         }
-        let schema_id = self.w.add_schema(schema_name, "jsonschema", &serde_json::to_vec(&schema())?)?;
-        let id = self.w.add_channel(schema_id, topic, "json", &BTreeMap::new())?;
+        let schema_id =
+            self.w
+                .add_schema(schema_name, "jsonschema", &serde_json::to_vec(&schema())?)?;
+        let id = self
+            .w
+            .add_channel(schema_id, topic, "json", &BTreeMap::new())?;
         self.channels.insert(topic.to_string(), (id, schema_name));
         Ok(id)
     }
 
     fn write(&mut self, channel_id: u16, t_ns: u64, data: &[u8]) -> Result<()> {
         let seq = self.sequence.entry(channel_id).or_insert(0);
-        let header =
-            mcap::records::MessageHeader { channel_id, sequence: *seq, log_time: t_ns, publish_time: t_ns };
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence: *seq,
+            log_time: t_ns,
+            publish_time: t_ns,
+        };
         *seq = seq.wrapping_add(1);
         self.w
             .write_to_known_channel(&header, data)
@@ -272,16 +337,36 @@ pub fn quaternion_from_o_t_ee(m: &[f64; 16]) -> [f64; 4] {
     // Shepperd's method: divide by the largest of the four candidates to stay well-conditioned.
     let (x, y, z, w) = if trace > 0.0 {
         let s = (trace + 1.0).sqrt() * 2.0;
-        ((r(2, 1) - r(1, 2)) / s, (r(0, 2) - r(2, 0)) / s, (r(1, 0) - r(0, 1)) / s, 0.25 * s)
+        (
+            (r(2, 1) - r(1, 2)) / s,
+            (r(0, 2) - r(2, 0)) / s,
+            (r(1, 0) - r(0, 1)) / s,
+            0.25 * s,
+        )
     } else if r00 > r11 && r00 > r22 {
         let s = (1.0 + r00 - r11 - r22).sqrt() * 2.0;
-        (0.25 * s, (r(0, 1) + r(1, 0)) / s, (r(0, 2) + r(2, 0)) / s, (r(2, 1) - r(1, 2)) / s)
+        (
+            0.25 * s,
+            (r(0, 1) + r(1, 0)) / s,
+            (r(0, 2) + r(2, 0)) / s,
+            (r(2, 1) - r(1, 2)) / s,
+        )
     } else if r11 > r22 {
         let s = (1.0 + r11 - r00 - r22).sqrt() * 2.0;
-        ((r(0, 1) + r(1, 0)) / s, 0.25 * s, (r(1, 2) + r(2, 1)) / s, (r(0, 2) - r(2, 0)) / s)
+        (
+            (r(0, 1) + r(1, 0)) / s,
+            0.25 * s,
+            (r(1, 2) + r(2, 1)) / s,
+            (r(0, 2) - r(2, 0)) / s,
+        )
     } else {
         let s = (1.0 + r22 - r00 - r11).sqrt() * 2.0;
-        ((r(0, 2) + r(2, 0)) / s, (r(1, 2) + r(2, 1)) / s, 0.25 * s, (r(1, 0) - r(0, 1)) / s)
+        (
+            (r(0, 2) + r(2, 0)) / s,
+            (r(1, 2) + r(2, 1)) / s,
+            0.25 * s,
+            (r(1, 0) - r(0, 1)) / s,
+        )
     };
     let n = (x * x + y * y + z * z + w * w).sqrt();
     let sign = if w < 0.0 { -1.0 } else { 1.0 };
@@ -607,7 +692,9 @@ mod tests {
         // A topic keeps one schema.
         let l = Label::default();
         assert!(log.label(2, &l).is_ok());
-        assert!(log.json("/cam", "tacfilm.Label", schema_label, 3, &l).is_err());
+        assert!(log
+            .json("/cam", "tacfilm.Label", schema_label, 3, &l)
+            .is_err());
         log.finish().unwrap();
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -25,7 +25,10 @@ impl<O: Ops> FilmGen<O> {
             }
             None => z,
         };
-        Ok((self.gamma.fwd(ops, input, Act::None)?, self.beta.fwd(ops, input, Act::None)?))
+        Ok((
+            self.gamma.fwd(ops, input, Act::None)?,
+            self.beta.fwd(ops, input, Act::None)?,
+        ))
     }
 }
 
@@ -69,17 +72,26 @@ impl<O: Ops> FusionModule<O> {
         let z = cfg.tactile.as_ref().map_or(0, |t| t.embed_dim);
         Ok(match &cfg.fusion {
             Fusion::None => FusionModule::None,
-            Fusion::Film { placement, hidden_dim, blocks } => {
+            Fusion::Film {
+                placement,
+                hidden_dim,
+                blocks,
+            } => {
                 let mut gens = Vec::new();
                 for (t, tower) in cfg.towers.iter().enumerate() {
                     let d = tower.embed_dim;
-                    let mut per_block: Vec<Option<FilmGen<O>>> = (0..tower.depth).map(|_| None).collect();
+                    let mut per_block: Vec<Option<FilmGen<O>>> =
+                        (0..tower.depth).map(|_| None).collect();
                     for &n in &blocks[t] {
                         let p = format!("film.{}.blocks.{n}", TOWER_NAMES[t]);
                         let (hidden, last, in_dim) = if *hidden_dim == 0 {
                             (None, format!("{p}.proj"), z)
                         } else {
-                            (Some(l.linear(&format!("{p}.fc1"), z, *hidden_dim, true)?), format!("{p}.fc2"), *hidden_dim)
+                            (
+                                Some(l.linear(&format!("{p}.fc1"), z, *hidden_dim, true)?),
+                                format!("{p}.fc2"),
+                                *hidden_dim,
+                            )
                         };
                         per_block[n] = Some(FilmGen {
                             hidden,
@@ -89,13 +101,26 @@ impl<O: Ops> FusionModule<O> {
                     }
                     gens.push(per_block);
                 }
-                FusionModule::Film { placement: *placement, gens }
+                FusionModule::Film {
+                    placement: *placement,
+                    gens,
+                }
             }
             Fusion::Concat { tokens, hidden_dim } => FusionModule::Concat {
                 tokens: *tokens,
-                proj: super::heads::Mlp2::load(l, "tactile_projector", z, *hidden_dim, cfg.llm.hidden)?,
+                proj: super::heads::Mlp2::load(
+                    l,
+                    "tactile_projector",
+                    z,
+                    *hidden_dim,
+                    cfg.llm.hidden,
+                )?,
             },
-            Fusion::CrossAttn { num_blocks, num_heads, mlp_ratio } => {
+            Fusion::CrossAttn {
+                num_blocks,
+                num_heads,
+                mlp_ratio,
+            } => {
                 let dv: usize = cfg.towers.iter().map(|t| t.embed_dim).sum();
                 let hidden = (dv as f32 * mlp_ratio) as usize;
                 let mut blocks = Vec::new();
@@ -113,7 +138,10 @@ impl<O: Ops> FusionModule<O> {
                         fc2: l.linear(&format!("{p}.mlp.fc2"), hidden, dv, true)?,
                     });
                 }
-                anyhow::ensure!(dv % num_heads == 0, "cross_attn: {dv} channels over {num_heads} heads");
+                anyhow::ensure!(
+                    dv % num_heads == 0,
+                    "cross_attn: {dv} channels over {num_heads} heads"
+                );
                 FusionModule::CrossAttn {
                     tactile_proj: l.linear("cross_attn.tactile_proj", z, dv, true)?,
                     blocks,
@@ -124,7 +152,11 @@ impl<O: Ops> FusionModule<O> {
     }
 
     /// TacFiLM's per-step γ/β from the pooled tactile embedding `z [1, Z]`.
-    pub fn film_params(&self, ops: &O, z: Option<&O::Tensor>) -> Result<Option<FilmParams<O::Tensor>>> {
+    pub fn film_params(
+        &self,
+        ops: &O,
+        z: Option<&O::Tensor>,
+    ) -> Result<Option<FilmParams<O::Tensor>>> {
         let (FusionModule::Film { gens, .. }, Some(z)) = (self, z) else {
             return Ok(None);
         };
@@ -150,8 +182,18 @@ impl<O: Ops> FusionModule<O> {
     }
 
     /// Cross-Attn: one image's fused patches `[N, Dv]` attend to the projected tactile tokens.
-    pub fn cross_attend(&self, ops: &O, x: O::Tensor, tactile_tokens: &O::Tensor) -> Result<O::Tensor> {
-        let FusionModule::CrossAttn { tactile_proj, blocks, num_heads } = self else {
+    pub fn cross_attend(
+        &self,
+        ops: &O,
+        x: O::Tensor,
+        tactile_tokens: &O::Tensor,
+    ) -> Result<O::Tensor> {
+        let FusionModule::CrossAttn {
+            tactile_proj,
+            blocks,
+            num_heads,
+        } = self
+        else {
             return Ok(x);
         };
         let t = tactile_proj.fwd(ops, tactile_tokens, Act::None)?;
@@ -172,17 +214,33 @@ impl<O: Ops> FusionModule<O> {
     }
 
     /// TactileConcat: the extra LLM tokens (1 pooled, or one per tactile patch).
-    pub fn concat_tokens(&self, ops: &O, z: &O::Tensor, tokens: &O::Tensor) -> Result<Option<O::Tensor>> {
+    pub fn concat_tokens(
+        &self,
+        ops: &O,
+        z: &O::Tensor,
+        tokens: &O::Tensor,
+    ) -> Result<Option<O::Tensor>> {
         match self {
-            FusionModule::Concat { tokens: ConcatTokens::Pooled, proj } => Ok(Some(proj.forward(ops, z)?)),
-            FusionModule::Concat { tokens: ConcatTokens::Patches, proj } => Ok(Some(proj.forward(ops, tokens)?)),
+            FusionModule::Concat {
+                tokens: ConcatTokens::Pooled,
+                proj,
+            } => Ok(Some(proj.forward(ops, z)?)),
+            FusionModule::Concat {
+                tokens: ConcatTokens::Patches,
+                proj,
+            } => Ok(Some(proj.forward(ops, tokens)?)),
             _ => Ok(None),
         }
     }
 }
 
 /// Borrow block `i`'s FiLM from the per-step parameters.
-pub fn block_film<T>(params: Option<&FilmParams<T>>, placement: Option<FilmPlacement>, tower: usize, i: usize) -> Option<BlockFilm<'_, T>> {
+pub fn block_film<T>(
+    params: Option<&FilmParams<T>>,
+    placement: Option<FilmPlacement>,
+    tower: usize,
+    i: usize,
+) -> Option<BlockFilm<'_, T>> {
     let (g, b) = params?.get(tower)?.get(i)?.as_ref().map(|(g, b)| (g, b))?;
     Some(match placement? {
         FilmPlacement::PreAttn => BlockFilm::PreAttn(g, b),

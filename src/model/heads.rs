@@ -35,7 +35,13 @@ pub struct Mlp2<O: Ops> {
 }
 
 impl<O: Ops> Mlp2<O> {
-    pub fn load(l: &Loader<'_, O>, prefix: &str, in_dim: usize, hidden: usize, out_dim: usize) -> Result<Self> {
+    pub fn load(
+        l: &Loader<'_, O>,
+        prefix: &str,
+        in_dim: usize,
+        hidden: usize,
+        out_dim: usize,
+    ) -> Result<Self> {
         Ok(Mlp2 {
             fc1: l.linear(&format!("{prefix}.fc1"), in_dim, hidden, true)?,
             fc2: l.linear(&format!("{prefix}.fc2"), hidden, out_dim, true)?,
@@ -60,12 +66,23 @@ pub struct ActionHead<O: Ops> {
 const HEAD_LN_EPS: f32 = 1e-5;
 
 impl<O: Ops> ActionHead<O> {
-    pub fn load(l: &Loader<'_, O>, in_dim: usize, hidden: usize, action_dim: usize) -> Result<Self> {
+    pub fn load(
+        l: &Loader<'_, O>,
+        in_dim: usize,
+        hidden: usize,
+        action_dim: usize,
+    ) -> Result<Self> {
         let p = "action_head.model";
         let mut blocks = Vec::new();
-        while l.store.contains(&format!("{p}.mlp_resnet_blocks.{}.ffn.1.weight", blocks.len())) {
+        while l.store.contains(&format!(
+            "{p}.mlp_resnet_blocks.{}.ffn.1.weight",
+            blocks.len()
+        )) {
             let b = format!("{p}.mlp_resnet_blocks.{}.ffn", blocks.len());
-            blocks.push((l.layernorm(&format!("{b}.0"), hidden, HEAD_LN_EPS)?, l.linear(&format!("{b}.1"), hidden, hidden, true)?));
+            blocks.push((
+                l.layernorm(&format!("{b}.0"), hidden, HEAD_LN_EPS)?,
+                l.linear(&format!("{b}.1"), hidden, hidden, true)?,
+            ));
         }
         Ok(ActionHead {
             ln1: l.layernorm(&format!("{p}.layer_norm1"), in_dim, HEAD_LN_EPS)?,

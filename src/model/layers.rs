@@ -51,7 +51,12 @@ pub struct Norm<O: Ops> {
 
 impl<O: Ops> Norm<O> {
     /// LayerNorm (with bias); `film` fuses TacFiLM's `(1 + γ)`, `β` into the same kernel.
-    pub fn ln(&self, ops: &O, x: &O::Tensor, film: Option<(&O::Tensor, &O::Tensor)>) -> Result<O::Tensor> {
+    pub fn ln(
+        &self,
+        ops: &O,
+        x: &O::Tensor,
+        film: Option<(&O::Tensor, &O::Tensor)>,
+    ) -> Result<O::Tensor> {
         let b = self.b.as_ref().expect("LayerNorm has a bias");
         match film {
             Some((g, be)) => ops.layernorm_film(x, &self.w, b, g, be, self.eps),
@@ -66,7 +71,11 @@ impl<O: Ops> Norm<O> {
 
 impl<'a, O: Ops> Loader<'a, O> {
     pub fn new(ops: &'a O, store: &'a WeightStore) -> Self {
-        Loader { ops, store, merge_lora: false }
+        Loader {
+            ops,
+            store,
+            merge_lora: false,
+        }
     }
 
     /// A `[1, len]` f32 tensor from any stored dtype (biases, norms, LayerScale are small).
@@ -76,14 +85,26 @@ impl<'a, O: Ops> Loader<'a, O> {
     }
 
     /// A tensor of the given stored shape as `[rows, cols]` f32.
-    pub fn tensor(&self, name: &str, shape: &[usize], rows: usize, cols: usize) -> Result<O::Tensor> {
+    pub fn tensor(
+        &self,
+        name: &str,
+        shape: &[usize],
+        rows: usize,
+        cols: usize,
+    ) -> Result<O::Tensor> {
         let v = self.store.f32s(name, shape)?;
         self.ops.upload(&v, rows, cols)
     }
 
     /// `Linear(in→out)` at `{prefix}.weight` (+ `{prefix}.bias`), or a PEFT LoRA layer there
     /// (`{prefix}.base_layer.*`, `{prefix}.lora_A.default.weight`, `{prefix}.lora_B.default.weight`).
-    pub fn linear(&self, prefix: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear<O>> {
+    pub fn linear(
+        &self,
+        prefix: &str,
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+    ) -> Result<Linear<O>> {
         let base = format!("{prefix}.base_layer");
         if !self.store.is_random() && self.store.contains(&format!("{base}.weight")) {
             return self.lora_linear(prefix, &base, in_dim, out_dim, bias);
@@ -91,28 +112,54 @@ impl<'a, O: Ops> Loader<'a, O> {
         self.linear_rows(prefix, in_dim, out_dim, 0, out_dim, bias)
     }
 
-    fn lora_linear(&self, prefix: &str, base: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear<O>> {
+    fn lora_linear(
+        &self,
+        prefix: &str,
+        base: &str,
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+    ) -> Result<Linear<O>> {
         let a_name = format!("{prefix}.lora_A.default.weight");
         let b_name = format!("{prefix}.lora_B.default.weight");
-        let r = self.store.info(&a_name)?.shape.first().copied().unwrap_or(0);
+        let r = self
+            .store
+            .info(&a_name)?
+            .shape
+            .first()
+            .copied()
+            .unwrap_or(0);
         ensure!(r > 0, "{a_name}: empty LoRA rank");
         let a = self.store.linear(&a_name, r, in_dim)?;
         let bm = self.store.linear(&b_name, out_dim, r)?;
         let s = lora_scale(r);
-        let w = self.store.linear(&format!("{base}.weight"), out_dim, in_dim)?;
-        let b = if bias { Some(self.vec(&format!("{base}.bias"), out_dim)?) } else { None };
+        let w = self
+            .store
+            .linear(&format!("{base}.weight"), out_dim, in_dim)?;
+        let b = if bias {
+            Some(self.vec(&format!("{base}.bias"), out_dim)?)
+        } else {
+            None
+        };
         if self.merge_lora {
             // W + s·B·A, in f64, rounded back to the stored dtype.
             let (wv, av, bv) = (w.to_f32(), a.to_f32(), bm.to_f32());
             let mut merged = vec![0f32; out_dim * in_dim];
             for o in 0..out_dim {
                 for i in 0..in_dim {
-                    let d: f64 = (0..r).map(|k| bv[o * r + k] as f64 * av[k * in_dim + i] as f64).sum();
+                    let d: f64 = (0..r)
+                        .map(|k| bv[o * r + k] as f64 * av[k * in_dim + i] as f64)
+                        .sum();
                     merged[o * in_dim + i] = (wv[o * in_dim + i] as f64 + s as f64 * d) as f32;
                 }
             }
             let hw = HostWeight::from_f32(w.dtype, out_dim, in_dim, &merged);
-            return Ok(Linear { w: self.ops.upload_weight(&hw)?, b, out_dim, lora: None });
+            return Ok(Linear {
+                w: self.ops.upload_weight(&hw)?,
+                b,
+                out_dim,
+                lora: None,
+            });
         }
         Ok(Linear {
             w: self.ops.upload_weight(&w)?,
@@ -124,27 +171,53 @@ impl<'a, O: Ops> Loader<'a, O> {
 
     /// Output rows `[r0, r0 + n)` of a `Linear(in→out)`: FiLM generators emit `[γ; β]` stacked
     /// and are loaded as two halves so no column split is needed at run time.
-    pub fn linear_rows(&self, prefix: &str, in_dim: usize, out_dim: usize, r0: usize, n: usize, bias: bool)
-        -> Result<Linear<O>> {
-        let full = self.store.linear(&format!("{prefix}.weight"), out_dim, in_dim)?;
+    pub fn linear_rows(
+        &self,
+        prefix: &str,
+        in_dim: usize,
+        out_dim: usize,
+        r0: usize,
+        n: usize,
+        bias: bool,
+    ) -> Result<Linear<O>> {
+        let full = self
+            .store
+            .linear(&format!("{prefix}.weight"), out_dim, in_dim)?;
         let es = full.dtype.size_bytes();
         let bytes = &full.bytes[r0 * in_dim * es..(r0 + n) * in_dim * es];
-        let w = self.ops.upload_weight(&HostWeight::new(full.dtype, n, in_dim, Cow::Borrowed(bytes))?)?;
+        let w = self.ops.upload_weight(&HostWeight::new(
+            full.dtype,
+            n,
+            in_dim,
+            Cow::Borrowed(bytes),
+        )?)?;
         let b = if bias {
             let v = self.store.f32s(&format!("{prefix}.bias"), &[out_dim])?;
             Some(self.ops.upload(&v[r0..r0 + n], 1, n)?)
         } else {
             None
         };
-        Ok(Linear { w, b, out_dim: n, lora: None })
+        Ok(Linear {
+            w,
+            b,
+            out_dim: n,
+            lora: None,
+        })
     }
 
     /// A Conv2d with kernel = stride = patch, viewed as `[D, C·p·p]`.
     pub fn patch_conv(&self, prefix: &str, d: usize, c: usize, p: usize) -> Result<Linear<O>> {
-        let w = self.store.matrix(&format!("{prefix}.weight"), &[d, c, p, p], d, c * p * p)?;
+        let w = self
+            .store
+            .matrix(&format!("{prefix}.weight"), &[d, c, p, p], d, c * p * p)?;
         let w = self.ops.upload_weight(&w)?;
         let b = Some(self.vec(&format!("{prefix}.bias"), d)?);
-        Ok(Linear { w, b, out_dim: d, lora: None })
+        Ok(Linear {
+            w,
+            b,
+            out_dim: d,
+            lora: None,
+        })
     }
 
     pub fn layernorm(&self, prefix: &str, d: usize, eps: f32) -> Result<Norm<O>> {
@@ -156,7 +229,11 @@ impl<'a, O: Ops> Loader<'a, O> {
     }
 
     pub fn rmsnorm(&self, prefix: &str, d: usize, eps: f32) -> Result<Norm<O>> {
-        Ok(Norm { w: self.vec(&format!("{prefix}.weight"), d)?, b: None, eps })
+        Ok(Norm {
+            w: self.vec(&format!("{prefix}.weight"), d)?,
+            b: None,
+            eps,
+        })
     }
 
     /// The first of `names` that exists (checkpoints name LayerScale `gamma` or `scale_factor`).

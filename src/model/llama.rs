@@ -30,7 +30,11 @@ const PREFIX: &str = "language_model.model.";
 impl<O: Ops> Llama<O> {
     pub fn load(l: &Loader<'_, O>, cfg: &LlamaConfig) -> Result<Self> {
         let (d, kv) = (cfg.hidden, cfg.kv_heads * cfg.head_dim());
-        let embed = l.ops.upload_weight(&l.store.linear(&format!("{PREFIX}embed_tokens.weight"), cfg.vocab, d)?)?;
+        let embed = l.ops.upload_weight(&l.store.linear(
+            &format!("{PREFIX}embed_tokens.weight"),
+            cfg.vocab,
+            d,
+        )?)?;
         let mut layers = Vec::with_capacity(cfg.layers);
         for i in 0..cfg.layers {
             let p = format!("{PREFIX}layers.{i}");
@@ -47,7 +51,12 @@ impl<O: Ops> Llama<O> {
             });
         }
         let norm = l.rmsnorm(&format!("{PREFIX}norm"), d, cfg.rms_eps)?;
-        Ok(Llama { cfg: cfg.clone(), embed, layers, norm })
+        Ok(Llama {
+            cfg: cfg.clone(),
+            embed,
+            layers,
+            norm,
+        })
     }
 
     pub fn embed(&self, ops: &O, ids: &[u32]) -> Result<O::Tensor> {
@@ -58,9 +67,20 @@ impl<O: Ops> Llama<O> {
     pub fn forward(&self, ops: &O, mut x: O::Tensor) -> Result<O::Tensor> {
         let c = &self.cfg;
         let hd = c.head_dim();
-        let attn = AttnParams { num_kv_heads: c.kv_heads, ..AttnParams::new(c.heads, hd) };
-        let rq = RopeParams { num_heads: c.heads, head_dim: hd, theta: c.rope_theta, pos_offset: 0 };
-        let rk = RopeParams { num_heads: c.kv_heads, ..rq };
+        let attn = AttnParams {
+            num_kv_heads: c.kv_heads,
+            ..AttnParams::new(c.heads, hd)
+        };
+        let rq = RopeParams {
+            num_heads: c.heads,
+            head_dim: hd,
+            theta: c.rope_theta,
+            pos_offset: 0,
+        };
+        let rk = RopeParams {
+            num_heads: c.kv_heads,
+            ..rq
+        };
         for layer in &self.layers {
             let h = layer.input_norm.rms(ops, &x)?;
             let q = ops.rope(&layer.q.fwd(ops, &h, Act::None)?, &rq)?;

@@ -53,7 +53,10 @@ pub struct Policy<O: Ops> {
     pub eos_id: u32,
 }
 
-const TOWER_PREFIX: [&str; 2] = ["vision_backbone.featurizer.", "vision_backbone.fused_featurizer."];
+const TOWER_PREFIX: [&str; 2] = [
+    "vision_backbone.featurizer.",
+    "vision_backbone.fused_featurizer.",
+];
 
 impl<O: Ops> Policy<O> {
     pub fn load(ops: &O, store: &WeightStore, cfg: &PolicyConfig) -> Result<Self> {
@@ -61,8 +64,16 @@ impl<O: Ops> Policy<O> {
     }
 
     /// `merge_lora`: fold unmerged LoRA factors into the base weights at load.
-    pub fn load_with(ops: &O, store: &WeightStore, cfg: &PolicyConfig, merge_lora: bool) -> Result<Self> {
-        let l = Loader { merge_lora, ..Loader::new(ops, store) };
+    pub fn load_with(
+        ops: &O,
+        store: &WeightStore,
+        cfg: &PolicyConfig,
+        merge_lora: bool,
+    ) -> Result<Self> {
+        let l = Loader {
+            merge_lora,
+            ..Loader::new(ops, store)
+        };
         // The towers' output is that of their second-to-last block: the last is never run.
         let towers = cfg
             .towers
@@ -71,7 +82,9 @@ impl<O: Ops> Policy<O> {
             .map(|(t, p)| Vit::load(&l, p, t, t.depth - 1, false))
             .collect::<Result<Vec<_>>>()?;
         let tactile = match &cfg.tactile {
-            Some(t) if cfg.fusion != Fusion::None => Some(Vit::load(&l, "tactile.", t, t.depth, true)?),
+            Some(t) if cfg.fusion != Fusion::None => {
+                Some(Vit::load(&l, "tactile.", t, t.depth, true)?)
+            }
             _ => None,
         };
         let vision_dim: usize = cfg.towers.iter().map(|t| t.embed_dim).sum();
@@ -81,7 +94,9 @@ impl<O: Ops> Policy<O> {
         } else {
             None
         };
-        let lang_film = if !store.is_random() && store.contains("vision_backbone.featurizer.blocks.0.scale.weight") {
+        let lang_film = if !store.is_random()
+            && store.contains("vision_backbone.featurizer.blocks.0.scale.weight")
+        {
             ensure!(
                 !matches!(cfg.fusion, Fusion::Film { .. }),
                 "this checkpoint has both tactile FiLM and OFT+'s language FiLM; a policy has one FiLM source"
@@ -128,7 +143,10 @@ impl<O: Ops> Policy<O> {
     pub fn num_patches(&self, num_images: usize) -> usize {
         let per_image = self.cfg.towers[0].num_patches();
         let concat = match &self.cfg.fusion {
-            Fusion::Concat { tokens: crate::checkpoint::config::ConcatTokens::Pooled, .. } => 1,
+            Fusion::Concat {
+                tokens: crate::checkpoint::config::ConcatTokens::Pooled,
+                ..
+            } => 1,
             Fusion::Concat { .. } => self.cfg.tactile.as_ref().map_or(0, |t| t.num_patches()),
             _ => 0,
         };
@@ -144,7 +162,12 @@ impl<O: Ops> Policy<O> {
     /// [`Policy::step`], optionally also returning the L2 norms of every modulated block's γ
     /// and β (`[tower][(block, ‖γ‖, ‖β‖)]`): the per-step tactile bias the paper inspects. The
     /// norms cost one small readback per tower after the chunk.
-    pub fn step_with_film(&self, ops: &O, inp: &StepInputs, film_norms: bool) -> Result<(ActionChunk, Option<Vec<Vec<(usize, f64, f64)>>>)> {
+    pub fn step_with_film(
+        &self,
+        ops: &O,
+        inp: &StepInputs,
+        film_norms: bool,
+    ) -> Result<(ActionChunk, Option<Vec<Vec<(usize, f64, f64)>>>)> {
         self.step_staged(ops, inp, film_norms, &mut |_| Ok(()))
     }
 
@@ -170,9 +193,16 @@ impl<O: Ops> Policy<O> {
         // Touch: tokens and the pooled embedding z.
         let (tactile_tokens, z) = match &self.tactile {
             Some(enc) => {
-                let t = inp.tactile.as_ref().ok_or_else(|| anyhow::anyhow!("this policy needs a tactile frame pair"))?;
+                let t = inp
+                    .tactile
+                    .as_ref()
+                    .ok_or_else(|| anyhow::anyhow!("this policy needs a tactile frame pair"))?;
                 let c = &enc.cfg;
-                ensure!(t.len() == c.in_chans * c.img_size * c.img_size, "tactile input has {} values", t.len());
+                ensure!(
+                    t.len() == c.in_chans * c.img_size * c.img_size,
+                    "tactile input has {} values",
+                    t.len()
+                );
                 let x = ops.upload(t, c.in_chans, c.img_size * c.img_size)?;
                 let tokens = enc.forward(ops, &x, &|_| None)?;
                 let z = ops.mean_tokens(&tokens)?;
@@ -194,13 +224,22 @@ impl<O: Ops> Policy<O> {
                 for tower in gens {
                     let mut v = Vec::new();
                     for (scale, shift) in tower {
-                        v.push(Some((scale.fwd(ops, &a, crate::ops::Act::None)?, shift.fwd(ops, &a, crate::ops::Act::None)?)));
+                        v.push(Some((
+                            scale.fwd(ops, &a, crate::ops::Act::None)?,
+                            shift.fwd(ops, &a, crate::ops::Act::None)?,
+                        )));
                     }
                     params.push(v);
                 }
-                (Some(params), Some(crate::checkpoint::config::FilmPlacement::PostAttn))
+                (
+                    Some(params),
+                    Some(crate::checkpoint::config::FilmPlacement::PostAttn),
+                )
             }
-            None => (self.fusion.film_params(ops, z.as_ref())?, self.fusion.placement()),
+            None => (
+                self.fusion.film_params(ops, z.as_ref())?,
+                self.fusion.placement(),
+            ),
         };
         stage("film")?;
 
@@ -209,9 +248,11 @@ impl<O: Ops> Policy<O> {
         for img in &inp.images {
             let mut feats = Vec::with_capacity(2);
             for (t, tower) in self.towers.iter().enumerate() {
-                let planes = normalize_planes(img, tower.cfg.img_size, &tower.cfg.mean, &tower.cfg.std)?;
+                let planes =
+                    normalize_planes(img, tower.cfg.img_size, &tower.cfg.mean, &tower.cfg.std)?;
                 let x = ops.upload(&planes, 3, tower.cfg.img_size * tower.cfg.img_size)?;
-                feats.push(tower.forward(ops, &x, &|i| block_film(film.as_ref(), placement, t, i))?);
+                feats
+                    .push(tower.forward(ops, &x, &|i| block_film(film.as_ref(), placement, t, i))?);
             }
             let mut f = ops.concat_channels(&[&feats[0], &feats[1]])?;
             if let Some(tok) = &tactile_tokens {
@@ -219,7 +260,11 @@ impl<O: Ops> Policy<O> {
             }
             fused.push(f);
         }
-        let patches = if fused.len() == 1 { fused.pop().unwrap() } else { ops.concat_tokens(&fused.iter().collect::<Vec<_>>())? };
+        let patches = if fused.len() == 1 {
+            fused.pop().unwrap()
+        } else {
+            ops.concat_tokens(&fused.iter().collect::<Vec<_>>())?
+        };
         stage("towers")?;
         let patches = self.projector.forward(ops, &patches)?;
         stage("projector")?;
@@ -227,9 +272,19 @@ impl<O: Ops> Policy<O> {
         // The LLM sequence: [BOS][patches][proprio][concat][prompt][K·A zeros][</s>].
         let mut parts = vec![ops.slice_tokens(&emb, 0, 1)?, patches];
         if let Some(proj) = &self.proprio {
-            let raw = inp.proprio.as_ref().ok_or_else(|| anyhow::anyhow!("this policy needs proprio ({} values)", cfg.proprio_dim))?;
-            ensure!(raw.len() == cfg.proprio_dim, "proprio has {} values, the policy expects {}", raw.len(), cfg.proprio_dim);
-            let bounds = cfg.proprio_bounds.as_ref().ok_or_else(|| anyhow::anyhow!("no proprio statistics"))?;
+            let raw = inp.proprio.as_ref().ok_or_else(|| {
+                anyhow::anyhow!("this policy needs proprio ({} values)", cfg.proprio_dim)
+            })?;
+            ensure!(
+                raw.len() == cfg.proprio_dim,
+                "proprio has {} values, the policy expects {}",
+                raw.len(),
+                cfg.proprio_dim
+            );
+            let bounds = cfg
+                .proprio_bounds
+                .as_ref()
+                .ok_or_else(|| anyhow::anyhow!("no proprio statistics"))?;
             let x = ops.upload(&bounds.normalize(raw), 1, cfg.proprio_dim)?;
             parts.push(proj.forward(ops, &x)?);
         }
@@ -254,36 +309,68 @@ impl<O: Ops> Policy<O> {
         let flat = ops.download(&out)?;
         stage("head")?;
         let normalized: Vec<Vec<f32>> = flat.chunks(a).map(|c| c.to_vec()).collect();
-        let actions = normalized.iter().map(|r| cfg.action_bounds.unnormalize(r)).collect();
+        let actions = normalized
+            .iter()
+            .map(|r| cfg.action_bounds.unnormalize(r))
+            .collect();
         let norms = match (&film, film_norms) {
             (Some(params), true) => Some(film_norm_rows(ops, params)?),
             _ => None,
         };
-        Ok((ActionChunk { normalized, actions }, norms))
+        Ok((
+            ActionChunk {
+                normalized,
+                actions,
+            },
+            norms,
+        ))
     }
 }
 
-fn film_norm_rows<O: Ops>(ops: &O, params: &fusion::FilmParams<O::Tensor>) -> Result<Vec<Vec<(usize, f64, f64)>>> {
+fn film_norm_rows<O: Ops>(
+    ops: &O,
+    params: &fusion::FilmParams<O::Tensor>,
+) -> Result<Vec<Vec<(usize, f64, f64)>>> {
     let l2 = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
     let mut out = Vec::new();
     for tower in params {
-        let blocks: Vec<(usize, &O::Tensor, &O::Tensor)> =
-            tower.iter().enumerate().filter_map(|(i, p)| p.as_ref().map(|(g, b)| (i, g, b))).collect();
+        let blocks: Vec<(usize, &O::Tensor, &O::Tensor)> = tower
+            .iter()
+            .enumerate()
+            .filter_map(|(i, p)| p.as_ref().map(|(g, b)| (i, g, b)))
+            .collect();
         if blocks.is_empty() {
             out.push(Vec::new());
             continue;
         }
-        let g = ops.download(&ops.concat_tokens(&blocks.iter().map(|b| b.1).collect::<Vec<_>>())?)?;
-        let b = ops.download(&ops.concat_tokens(&blocks.iter().map(|b| b.2).collect::<Vec<_>>())?)?;
+        let g =
+            ops.download(&ops.concat_tokens(&blocks.iter().map(|b| b.1).collect::<Vec<_>>())?)?;
+        let b =
+            ops.download(&ops.concat_tokens(&blocks.iter().map(|b| b.2).collect::<Vec<_>>())?)?;
         let d = g.len() / blocks.len();
-        out.push(blocks.iter().enumerate().map(|(j, (i, _, _))| (*i, l2(&g[j * d..(j + 1) * d]), l2(&b[j * d..(j + 1) * d]))).collect());
+        out.push(
+            blocks
+                .iter()
+                .enumerate()
+                .map(|(j, (i, _, _))| (*i, l2(&g[j * d..(j + 1) * d]), l2(&b[j * d..(j + 1) * d])))
+                .collect(),
+        );
     }
     Ok(out)
 }
 
 /// RGB 8-bit HWC → `(x/255 − mean)/std` channel planes `[3, H·W]`.
-pub fn normalize_planes(rgb: &[u8], size: usize, mean: &[f32; 3], std: &[f32; 3]) -> Result<Vec<f32>> {
-    ensure!(rgb.len() == size * size * 3, "image has {} bytes, expected {size}×{size}×3", rgb.len());
+pub fn normalize_planes(
+    rgb: &[u8],
+    size: usize,
+    mean: &[f32; 3],
+    std: &[f32; 3],
+) -> Result<Vec<f32>> {
+    ensure!(
+        rgb.len() == size * size * 3,
+        "image has {} bytes, expected {size}×{size}×3",
+        rgb.len()
+    );
     let n = size * size;
     let mut out = vec![0.0f32; 3 * n];
     for i in 0..n {

@@ -39,7 +39,9 @@ pub struct Vit<O: Ops> {
 /// `f_k = 10000^(−k/nb)`, patch `(r, c)` gets `[sin(r·f), cos(r·f), sin(c·f), cos(c·f)]` cut to D.
 pub fn sinusoidal_positions(grid: usize, d: usize) -> Vec<f32> {
     let nb = d.div_ceil(4);
-    let freqs: Vec<f64> = (0..nb).map(|k| 10000f64.powf(-(k as f64) / nb as f64)).collect();
+    let freqs: Vec<f64> = (0..nb)
+        .map(|k| 10000f64.powf(-(k as f64) / nb as f64))
+        .collect();
     let mut out = Vec::with_capacity(grid * grid * d);
     for r in 0..grid {
         for c in 0..grid {
@@ -58,19 +60,37 @@ impl<O: Ops> Vit<O> {
     /// Load from keys under `prefix` (`…patch_embed.proj`, `…blocks.i.*`). `run_blocks` is how
     /// many blocks the forward uses (the towers stop one before the last); `final_norm` loads
     /// `norm.*` (Sparsh applies it).
-    pub fn load(l: &Loader<'_, O>, prefix: &str, cfg: &VitConfig, run_blocks: usize, final_norm: bool) -> Result<Self> {
+    pub fn load(
+        l: &Loader<'_, O>,
+        prefix: &str,
+        cfg: &VitConfig,
+        run_blocks: usize,
+        final_norm: bool,
+    ) -> Result<Self> {
         let d = cfg.embed_dim;
         let n = cfg.num_patches();
-        let patch = l.patch_conv(&format!("{prefix}patch_embed.proj"), d, cfg.in_chans, cfg.patch_size)?;
+        let patch = l.patch_conv(
+            &format!("{prefix}patch_embed.proj"),
+            d,
+            cfg.in_chans,
+            cfg.patch_size,
+        )?;
         let mut prefix_rows: Vec<f32> = Vec::new();
         if cfg.class_token {
             prefix_rows.extend(l.store.f32s(&format!("{prefix}cls_token"), &[1, 1, d])?);
         }
         if cfg.reg_tokens > 0 {
-            let name = l.first_of(&[format!("{prefix}reg_token"), format!("{prefix}register_tokens")])?;
+            let name = l.first_of(&[
+                format!("{prefix}reg_token"),
+                format!("{prefix}register_tokens"),
+            ])?;
             prefix_rows.extend(l.store.f32s(&name, &[1, cfg.reg_tokens, d])?);
         }
-        let prefix_t = if prefix_rows.is_empty() { None } else { Some(l.ops.upload(&prefix_rows, cfg.num_prefix(), d)?) };
+        let prefix_t = if prefix_rows.is_empty() {
+            None
+        } else {
+            Some(l.ops.upload(&prefix_rows, cfg.num_prefix(), d)?)
+        };
         let pos = match cfg.pos {
             PosEmbed::Learned => l.tensor(&format!("{prefix}pos_embed"), &[1, n, d], n, d)?,
             PosEmbed::Sinusoidal => {
@@ -83,12 +103,20 @@ impl<O: Ops> Vit<O> {
             let p = format!("{prefix}blocks.{i}");
             // OFT+ wraps every block for its language FiLM: the block's own tensors sit under
             // `blocks.i.block.*`.
-            let p = if !l.store.is_random() && l.store.contains(&format!("{p}.block.norm1.weight")) { format!("{p}.block") } else { p };
+            let p = if !l.store.is_random() && l.store.contains(&format!("{p}.block.norm1.weight"))
+            {
+                format!("{p}.block")
+            } else {
+                p
+            };
             let ls = |which: &str| -> Result<Option<O::Tensor>> {
                 if !cfg.layerscale {
                     return Ok(None);
                 }
-                let name = l.first_of(&[format!("{p}.{which}.scale_factor"), format!("{p}.{which}.gamma")])?;
+                let name = l.first_of(&[
+                    format!("{p}.{which}.scale_factor"),
+                    format!("{p}.{which}.gamma"),
+                ])?;
                 Ok(Some(l.vec(&name, d)?))
             };
             blocks.push(VitBlock {
@@ -102,8 +130,19 @@ impl<O: Ops> Vit<O> {
                 ls2: ls("ls2")?,
             });
         }
-        let final_norm = if final_norm { Some(l.layernorm(&format!("{prefix}norm"), d, cfg.ln_eps)?) } else { None };
-        Ok(Vit { cfg: cfg.clone(), patch, prefix: prefix_t, pos, blocks, final_norm })
+        let final_norm = if final_norm {
+            Some(l.layernorm(&format!("{prefix}norm"), d, cfg.ln_eps)?)
+        } else {
+            None
+        };
+        Ok(Vit {
+            cfg: cfg.clone(),
+            patch,
+            prefix: prefix_t,
+            pos,
+            blocks,
+            final_norm,
+        })
     }
 
     /// `img [C, H·W]` (normalised planes) → patch tokens `[N, D]` after the loaded blocks (and
@@ -118,7 +157,14 @@ impl<O: Ops> Vit<O> {
         O::Tensor: 'f,
     {
         let c = &self.cfg;
-        let x = ops.patch_embed(img, c.img_size, c.img_size, c.patch_size, &self.patch.w, self.patch.b.as_ref().unwrap())?;
+        let x = ops.patch_embed(
+            img,
+            c.img_size,
+            c.img_size,
+            c.patch_size,
+            &self.patch.w,
+            self.patch.b.as_ref().unwrap(),
+        )?;
         // Position on the patches only; prefix tokens carry none (timm's no_embed_class).
         let x = ops.residual(&x, &self.pos, None)?;
         let mut x = match &self.prefix {

@@ -24,7 +24,13 @@ struct AttnKernelParams {
 /// Queries per workgroup in `attention.wgsl`.
 const BQ: usize = 32;
 
-pub fn attention(ops: &GpuOps, q: &GpuTensor, k: &GpuTensor, v: &GpuTensor, p: &AttnParams) -> Result<GpuTensor> {
+pub fn attention(
+    ops: &GpuOps,
+    q: &GpuTensor,
+    k: &GpuTensor,
+    v: &GpuTensor,
+    p: &AttnParams,
+) -> Result<GpuTensor> {
     check_attention_shapes((q.rows, q.cols), (k.rows, k.cols), (v.rows, v.cols), p)?;
     let out = ops.alloc(q.rows, p.num_heads * p.head_dim)?;
     let params = AttnKernelParams {

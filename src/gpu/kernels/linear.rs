@@ -58,7 +58,15 @@ fn linear_impl(
     defines.push(("LORA", if lora.is_some() { "1" } else { "0" }.into()));
     let (tm, tn, wx, wy, bk) = TILE;
     if matvec {
-        defines.push(("SUBGROUPS", if ops.has(wgpu::Features::SUBGROUP) { "1" } else { "0" }.into()));
+        defines.push((
+            "SUBGROUPS",
+            if ops.has(wgpu::Features::SUBGROUP) {
+                "1"
+            } else {
+                "0"
+            }
+            .into(),
+        ));
     } else {
         for (name, v) in [("WG_X", wx), ("WG_Y", wy), ("BK", bk)] {
             defines.push((name, v.to_string()));
@@ -96,12 +104,24 @@ fn linear_impl(
                 1,
             ]
         };
-        ops.dispatch(kernel, &defines, bytemuck::bytes_of(&params), &binds, groups)?;
+        ops.dispatch(
+            kernel,
+            &defines,
+            bytemuck::bytes_of(&params),
+            &binds,
+            groups,
+        )?;
     }
     Ok(y)
 }
 
-pub fn linear(ops: &GpuOps, x: &GpuTensor, w: &GpuWeight, b: Option<&GpuTensor>, act: Act) -> Result<GpuTensor> {
+pub fn linear(
+    ops: &GpuOps,
+    x: &GpuTensor,
+    w: &GpuWeight,
+    b: Option<&GpuTensor>,
+    act: Act,
+) -> Result<GpuTensor> {
     linear_impl(ops, x, w, b, act, None)
 }
 
@@ -118,7 +138,13 @@ pub fn lora_linear(
 ) -> Result<GpuTensor> {
     let r = a.rows;
     ensure!(r > 0 && r <= 64, "lora_linear: rank {r} outside 1..=64");
-    ensure!(a.cols == x.cols, "lora_linear: A is [{}, {}], x has {} columns", a.rows, a.cols, x.cols);
+    ensure!(
+        a.cols == x.cols,
+        "lora_linear: A is [{}, {}], x has {} columns",
+        a.rows,
+        a.cols,
+        x.cols
+    );
     ensure!(
         bm.rows == w.rows && bm.cols == r,
         "lora_linear: B is [{}, {}], expected [{}, {r}]",
@@ -126,10 +152,26 @@ pub fn lora_linear(
         bm.cols,
         w.rows
     );
-    ensure!(bm.dtype == w.dtype, "lora_linear: B is {} but W is {}", bm.dtype, w.dtype);
+    ensure!(
+        bm.dtype == w.dtype,
+        "lora_linear: B is {} but W is {}",
+        bm.dtype,
+        w.dtype
+    );
     ensure!(bm.chunks.len() == 1, "lora_linear: B must fit one binding");
     let t = linear_impl(ops, x, a, None, Act::None, None)?;
-    linear_impl(ops, x, w, b, Act::None, Some(Lora { t: &t, b: bm, scale }))
+    linear_impl(
+        ops,
+        x,
+        w,
+        b,
+        Act::None,
+        Some(Lora {
+            t: &t,
+            b: bm,
+            scale,
+        }),
+    )
 }
 
 #[repr(C)]

@@ -19,7 +19,10 @@ pub(crate) fn weight_defines(ops: &GpuOps, dtype: DType) -> Vec<(&'static str, S
         ("W_F32", flag(dtype == DType::F32)),
         ("W_F16", flag(dtype == DType::F16)),
         ("W_BF16", flag(dtype == DType::BF16)),
-        ("NATIVE_F16", flag(dtype == DType::F16 && ops.has(wgpu::Features::SHADER_F16))),
+        (
+            "NATIVE_F16",
+            flag(dtype == DType::F16 && ops.has(wgpu::Features::SHADER_F16)),
+        ),
     ]
 }
 
@@ -46,7 +49,8 @@ pub(crate) fn same_shape(op: &str, a: &GpuTensor, b: &GpuTensor) -> Result<()> {
 }
 
 pub(crate) fn u32_of(v: usize, what: &str) -> Result<u32> {
-    u32::try_from(v).map_err(|_| anyhow::anyhow!("{what} = {v} does not fit the kernels' 32-bit indices"))
+    u32::try_from(v)
+        .map_err(|_| anyhow::anyhow!("{what} = {v} does not fit the kernels' 32-bit indices"))
 }
 
 impl Ops for GpuOps {
@@ -93,7 +97,13 @@ impl Ops for GpuOps {
         self.check_guards(t)
     }
 
-    fn linear(&self, x: &GpuTensor, w: &GpuWeight, b: Option<&GpuTensor>, act: Act) -> Result<GpuTensor> {
+    fn linear(
+        &self,
+        x: &GpuTensor,
+        w: &GpuWeight,
+        b: Option<&GpuTensor>,
+        act: Act,
+    ) -> Result<GpuTensor> {
         linear::linear(self, x, w, b, act)
     }
 
@@ -121,7 +131,13 @@ impl Ops for GpuOps {
         linear::patch_embed(self, img, height, width, patch, w, b)
     }
 
-    fn layernorm(&self, x: &GpuTensor, w: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
+    fn layernorm(
+        &self,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        b: &GpuTensor,
+        eps: f32,
+    ) -> Result<GpuTensor> {
         norm::layernorm(self, x, w, b, None, eps)
     }
 
@@ -141,7 +157,13 @@ impl Ops for GpuOps {
         norm::rmsnorm(self, x, w, eps)
     }
 
-    fn attention(&self, q: &GpuTensor, k: &GpuTensor, v: &GpuTensor, p: &AttnParams) -> Result<GpuTensor> {
+    fn attention(
+        &self,
+        q: &GpuTensor,
+        k: &GpuTensor,
+        v: &GpuTensor,
+        p: &AttnParams,
+    ) -> Result<GpuTensor> {
         attention::attention(self, q, k, v, p)
     }
 
@@ -178,8 +200,17 @@ impl Ops for GpuOps {
     }
 
     fn reshape(&self, x: &GpuTensor, rows: usize, cols: usize) -> Result<GpuTensor> {
-        ensure!(rows * cols == x.rows * x.cols, "reshape: [{}, {}] to [{rows}, {cols}]", x.rows, x.cols);
-        Ok(GpuTensor { rows, cols, ..x.clone() })
+        ensure!(
+            rows * cols == x.rows * x.cols,
+            "reshape: [{}, {}] to [{rows}, {cols}]",
+            x.rows,
+            x.cols
+        );
+        Ok(GpuTensor {
+            rows,
+            cols,
+            ..x.clone()
+        })
     }
 
     fn slice_tokens(&self, x: &GpuTensor, start: usize, len: usize) -> Result<GpuTensor> {

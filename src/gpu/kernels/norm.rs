@@ -26,21 +26,35 @@ pub fn layernorm(
         check_vec("film beta", be, x.cols)?;
     }
     let y = ops.alloc(x.rows, x.cols)?;
-    let params = NormParams { rows: u32_of(x.rows, "rows")?, cols: u32_of(x.cols, "cols")?, eps };
+    let params = NormParams {
+        rows: u32_of(x.rows, "rows")?,
+        cols: u32_of(x.cols, "cols")?,
+        eps,
+    };
     let mut binds = vec![x.read(), w.read(), b.read(), y.write()];
     if let Some((g, be)) = film {
         binds.push(g.read());
         binds.push(be.read());
     }
     let defines = [("FILM", if film.is_some() { "1" } else { "0" }.to_string())];
-    ops.dispatch("layernorm", &defines, bytemuck::bytes_of(&params), &binds, grid(x.rows as u64))?;
+    ops.dispatch(
+        "layernorm",
+        &defines,
+        bytemuck::bytes_of(&params),
+        &binds,
+        grid(x.rows as u64),
+    )?;
     Ok(y)
 }
 
 pub fn rmsnorm(ops: &GpuOps, x: &GpuTensor, w: &GpuTensor, eps: f32) -> Result<GpuTensor> {
     check_vec("rmsnorm weight", w, x.cols)?;
     let y = ops.alloc(x.rows, x.cols)?;
-    let params = NormParams { rows: u32_of(x.rows, "rows")?, cols: u32_of(x.cols, "cols")?, eps };
+    let params = NormParams {
+        rows: u32_of(x.rows, "rows")?,
+        cols: u32_of(x.cols, "cols")?,
+        eps,
+    };
     ops.dispatch(
         "rmsnorm",
         &[],

@@ -17,8 +17,17 @@ struct ActParams {
 pub fn activation(ops: &GpuOps, x: &GpuTensor, act: Act) -> Result<GpuTensor> {
     let count = x.rows * x.cols;
     let y = ops.alloc(x.rows, x.cols)?;
-    let p = ActParams { count: u32_of(count, "elements")?, act: act.code() };
-    ops.dispatch("activation", &[], bytemuck::bytes_of(&p), &[x.read(), y.write()], groups(count))?;
+    let p = ActParams {
+        count: u32_of(count, "elements")?,
+        act: act.code(),
+    };
+    ops.dispatch(
+        "activation",
+        &[],
+        bytemuck::bytes_of(&p),
+        &[x.read(), y.write()],
+        groups(count),
+    )?;
     Ok(y)
 }
 
@@ -45,14 +54,23 @@ struct ChannelParams {
     has_scale: u32,
 }
 
-pub fn residual(ops: &GpuOps, x: &GpuTensor, y: &GpuTensor, scale: Option<&GpuTensor>) -> Result<GpuTensor> {
+pub fn residual(
+    ops: &GpuOps,
+    x: &GpuTensor,
+    y: &GpuTensor,
+    scale: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
     same_shape("residual", x, y)?;
     if let Some(s) = scale {
         check_vec("residual scale", s, x.cols)?;
     }
     let count = x.rows * x.cols;
     let out = ops.alloc(x.rows, x.cols)?;
-    let p = ChannelParams { count: u32_of(count, "elements")?, cols: x.cols as u32, has_scale: scale.is_some() as u32 };
+    let p = ChannelParams {
+        count: u32_of(count, "elements")?,
+        cols: x.cols as u32,
+        has_scale: scale.is_some() as u32,
+    };
     let s = scale.map_or_else(|| ops.dummy(), |s| s.read());
     ops.dispatch(
         "residual",

@@ -62,7 +62,11 @@ pub fn concat_tokens(ops: &GpuOps, parts: &[&GpuTensor]) -> Result<GpuTensor> {
     ensure!(!parts.is_empty(), "concat_tokens: nothing to concatenate");
     let cols = parts[0].cols;
     for p in parts {
-        ensure!(p.cols == cols, "concat_tokens: {} columns vs {cols}", p.cols);
+        ensure!(
+            p.cols == cols,
+            "concat_tokens: {} columns vs {cols}",
+            p.cols
+        );
     }
     let rows = parts.iter().map(|p| p.rows).sum();
     let out = ops.alloc(rows, cols)?;
@@ -106,7 +110,10 @@ pub fn gather_rows(ops: &GpuOps, table: &GpuWeight, ids: &[u32]) -> Result<GpuTe
     ensure!(!ids.is_empty(), "gather_rows: no ids");
     for &id in ids {
         if id as usize >= table.rows {
-            bail!("gather_rows: id {id} outside a table of {} rows", table.rows);
+            bail!(
+                "gather_rows: id {id} outside a table of {} rows",
+                table.rows
+            );
         }
     }
     let id_buf = ops.upload_bytes(bytemuck::cast_slice(ids), 1, ids.len())?;
@@ -115,7 +122,12 @@ pub fn gather_rows(ops: &GpuOps, table: &GpuWeight, ids: &[u32]) -> Result<GpuTe
     u32_of(count, "gathered elements")?;
     let defines = weight_defines(ops, table.dtype);
     for chunk in &table.chunks {
-        let p = [ids.len() as u32, table.cols as u32, chunk.row0 as u32, chunk.rows as u32];
+        let p = [
+            ids.len() as u32,
+            table.cols as u32,
+            chunk.row0 as u32,
+            chunk.rows as u32,
+        ];
         ops.dispatch(
             "gather_rows",
             &defines,
