@@ -208,3 +208,25 @@ fn merged_lora_matches_the_unmerged_reference() {
     eprintln!("cpu oftplus --merge-lora normalized max-abs {e:.2e}");
     assert!(e <= 1e-4, "merged LoRA off by {e:e}");
 }
+
+/// A policy step on the GPU is one submit, and after the first step it creates no buffers
+/// (uploads of the step's images, tactile frames and proprio included).
+#[test]
+fn a_gpu_step_is_one_submit_and_allocates_nothing() {
+    let Some(gpu) = gpu() else { return };
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/film_pre_all");
+    let f = load(&dir);
+    let policy = tacfilm::model::Policy::load(&gpu, &f.ck.store, &f.ck.cfg).unwrap();
+    policy.step(&gpu, &f.inputs).unwrap();
+    policy.step(&gpu, &f.inputs).unwrap();
+    let before = gpu.stats();
+    let chunk = policy.step(&gpu, &f.inputs).unwrap();
+    let after = gpu.stats();
+    assert_eq!(after.submits - before.submits, 1, "submits per step");
+    assert_eq!(
+        after.buffers_created, before.buffers_created,
+        "buffers created in a steady-state step"
+    );
+    assert_eq!(after.pipelines_created, before.pipelines_created);
+    assert!(max_err(&chunk.normalized, &f.expected) <= f.bound);
+}

@@ -32,8 +32,44 @@ fn block(
         .attention(&qkv, &qkv, &qkv, &AttnParams::fused_qkv(2, 16))
         .unwrap();
     let o = gpu.linear(&a, &ws[1], Some(&v[1]), Act::Gelu).unwrap();
-    let y = gpu.residual(x, &o, Some(&v[0])).unwrap();
+    // An upload in the middle of recorded work (as a policy step uploads each image between
+    // the towers' dispatches) must neither force a submit nor disturb what is pending.
+    let (rows, cols) = gpu.shape(&o);
+    let scale = gpu.upload(&vec![0.5; cols], 1, cols).unwrap();
+    let y = gpu.residual(x, &o, Some(&scale)).unwrap();
+    let _ = rows;
     gpu.download(&y).unwrap()
+}
+
+/// The same block on the CPU reference.
+fn block_cpu(x: &[f32], d: usize) -> Vec<f32> {
+    use tacfilm::cpu::CpuOps;
+    let cpu = CpuOps::new();
+    let x = cpu.upload(x, x.len() / d, d).unwrap();
+    let ws = [
+        cpu.upload_weight(&HostWeight::from_f32(
+            DType::BF16,
+            3 * d,
+            d,
+            &vec![0.01; 3 * d * d],
+        ))
+        .unwrap(),
+        cpu.upload_weight(&HostWeight::from_f32(DType::F16, d, d, &vec![0.02; d * d]))
+            .unwrap(),
+    ];
+    let v = [
+        cpu.upload(&vec![1.0; d], 1, d).unwrap(),
+        cpu.upload(&vec![0.0; d], 1, d).unwrap(),
+    ];
+    let h = cpu.layernorm(&x, &v[0], &v[1], 1e-6).unwrap();
+    let qkv = cpu.linear(&h, &ws[0], None, Act::None).unwrap();
+    let a = cpu
+        .attention(&qkv, &qkv, &qkv, &AttnParams::fused_qkv(2, 16))
+        .unwrap();
+    let o = cpu.linear(&a, &ws[1], Some(&v[1]), Act::Gelu).unwrap();
+    let scale = cpu.upload(&vec![0.5; d], 1, d).unwrap();
+    cpu.download(&cpu.residual(&x, &o, Some(&scale)).unwrap())
+        .unwrap()
 }
 
 #[test]
@@ -59,6 +95,13 @@ fn steady_state_creates_no_buffers_or_pipelines() {
         gpu.upload(&vec![0.0; d], 1, d).unwrap(),
     ];
     let first = block(&gpu, &x, &ws, &v);
+    let want = block_cpu(&vec![0.1; 20 * d], d);
+    let err = first
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(err < 1e-5, "GPU block differs from the CPU by {err}");
     let warm = gpu.stats();
     for _ in 0..5 {
         assert_eq!(
@@ -77,7 +120,7 @@ fn steady_state_creates_no_buffers_or_pipelines() {
         "pipelines created in the steady state"
     );
     assert!(after.dispatches > warm.dispatches);
-    // One submit per step (the readback).
+    // One submit per step (the readback), the mid-step upload included.
     assert_eq!(after.submits - warm.submits, 5);
 }
 

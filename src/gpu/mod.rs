@@ -126,9 +126,23 @@ impl Drop for WeightAccount {
     }
 }
 
+/// The stamp of a buffer released while no command was pending.
+const CLEAN: u64 = u64::MAX;
+
+/// Free buffers by size, each stamped with the batch (submit) in which it was last released.
+///
+/// Any free buffer can take a dispatch's output: the GPU runs a batch's commands in order.
+/// An upload is different: a queue write lands before *all* of the next submit's commands, so
+/// its buffer must not be one that the still-unsubmitted batch touched; only buffers released
+/// in an earlier batch qualify. That keeps uploads from forcing a submit.
 #[derive(Default)]
 struct Pool {
-    free: HashMap<u64, Vec<wgpu::Buffer>>,
+    free: HashMap<u64, Vec<(wgpu::Buffer, u64)>>,
+    /// The batch being recorded (incremented by every submit).
+    batch: u64,
+    /// Whether the current batch has recorded any command yet: a buffer released while
+    /// nothing is pending is untouched by it.
+    recording: bool,
     /// Bytes held by buffers the pool created (in use or free).
     held: u64,
     peak: u64,
@@ -137,7 +151,22 @@ struct Pool {
 
 impl Pool {
     fn release(&mut self, cap: u64, buffer: wgpu::Buffer) {
-        self.free.entry(cap).or_default().push(buffer);
+        // Released with nothing pending: usable by an upload right away (stamp 0 < batch is
+        // not enough on the very first batch, hence the explicit "clean" value).
+        let stamp = if self.recording { self.batch } else { CLEAN };
+        self.free.entry(cap).or_default().push((buffer, stamp));
+    }
+
+    fn take(&mut self, cap: u64, for_upload: bool) -> Option<wgpu::Buffer> {
+        let list = self.free.get_mut(&cap)?;
+        let batch = self.batch;
+        let i = if for_upload {
+            list.iter()
+                .position(|(_, stamp)| *stamp == CLEAN || *stamp < batch)?
+        } else {
+            list.len().checked_sub(1)?
+        };
+        Some(list.swap_remove(i).0)
     }
 }
 
@@ -389,6 +418,10 @@ impl GpuOps {
     /// A fresh output tensor. In guard mode it is bracketed by guard regions and pre-filled
     /// with a NaN pattern.
     pub(crate) fn alloc(&self, rows: usize, cols: usize) -> Result<GpuTensor> {
+        self.alloc_for(rows, cols, false)
+    }
+
+    fn alloc_for(&self, rows: usize, cols: usize, for_upload: bool) -> Result<GpuTensor> {
         let bytes = (rows * cols * 4) as u64;
         ensure!(bytes > 0, "empty tensor [{rows}, {cols}]");
         ensure!(
@@ -431,7 +464,7 @@ impl GpuOps {
         }
         let cap = bytes.next_multiple_of(256);
         let mut pool = self.pool.borrow_mut();
-        let buffer = match pool.free.get_mut(&cap).and_then(Vec::pop) {
+        let buffer = match pool.take(cap, for_upload) {
             Some(b) => b,
             None => {
                 pool.created += 1;
@@ -464,6 +497,7 @@ impl GpuOps {
     pub fn trim_pool(&self) {
         let mut pool = self.pool.borrow_mut();
         let freed: u64 = pool.free.iter().map(|(cap, v)| cap * v.len() as u64).sum();
+        // (Stamps no longer matter for dropped buffers.)
         pool.free.clear();
         pool.held -= freed;
         pool.peak = pool.held;
@@ -479,10 +513,8 @@ impl GpuOps {
     }
 
     pub(crate) fn upload_bytes(&self, bytes: &[u8], rows: usize, cols: usize) -> Result<GpuTensor> {
-        // Pending dispatches may still read a pooled buffer that this write would reuse, and
-        // queue writes land before the next submit's commands: submit them first.
-        self.flush()?;
-        let t = self.alloc(rows, cols)?;
+        // A buffer the unsubmitted batch never touched (see `Pool`), so no submit is needed.
+        let t = self.alloc_for(rows, cols, true)?;
         self.dev
             .queue
             .write_buffer(&t.buf.buffer, t.buf.offset, bytes);
@@ -726,6 +758,7 @@ impl GpuOps {
             b.queries.push(kernel);
             (p, i)
         });
+        self.pool.borrow_mut().recording = true;
         let device = &self.dev.device;
         let enc = b.encoder.get_or_insert_with(|| {
             device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
@@ -768,6 +801,11 @@ impl GpuOps {
             enc.copy_buffer_to_buffer(&p.resolve, 0, &p.readback, 0, Some(16 * n_queries as u64));
         }
         self.dev.queue.submit([enc.finish()]);
+        {
+            let mut pool = self.pool.borrow_mut();
+            pool.batch += 1;
+            pool.recording = false;
+        }
         b.slots = 0;
         let names = std::mem::take(&mut b.queries);
         drop(b);
@@ -837,6 +875,7 @@ impl GpuOps {
         });
         {
             let mut b = self.batch.borrow_mut();
+            self.pool.borrow_mut().recording = true;
             let device = &self.dev.device;
             let enc = b.encoder.get_or_insert_with(|| {
                 device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
