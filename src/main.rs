@@ -289,6 +289,11 @@ struct InferArgs {
 }
 
 fn main() {
+    // Mesa's Vulkan loader complains on every adapter query without a runtime dir; give it one
+    // (before any thread exists).
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
+    }
     let cli = Cli::parse();
     let code = match run(cli) {
         Ok(code) => code,
@@ -620,6 +625,15 @@ fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i32> 
         .map(|t| serde_json::json!({"embed_dim": t.embed_dim, "depth": t.depth, "heads": t.num_heads, "mlp_hidden": t.mlp_hidden,
             "patch": t.patch_size, "img_size": t.img_size, "prefix_tokens": t.num_prefix(), "layerscale": t.layerscale}))
         .collect();
+    // OFT+ checkpoints carry their FiLM (language-conditioned) in the vision backbone file.
+    let fusion_name = if ck
+        .store
+        .contains("vision_backbone.featurizer.blocks.0.scale.weight")
+    {
+        "language_film (OFT+, post_attn, every block)".to_string()
+    } else {
+        c.fusion.name()
+    };
     let film_blocks = match &c.fusion {
         tacfilm::checkpoint::config::Fusion::Film { blocks, .. } => serde_json::json!(blocks),
         _ => serde_json::Value::Null,
@@ -629,7 +643,7 @@ fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i32> 
         "llm": {"hidden": c.llm.hidden, "layers": c.llm.layers, "heads": c.llm.heads, "kv_heads": c.llm.kv_heads,
                 "intermediate": c.llm.intermediate, "vocab": c.llm.vocab},
         "tactile_encoder": c.tactile.as_ref().map(|t| serde_json::json!({"kind": "sparsh", "embed_dim": t.embed_dim, "depth": t.depth, "heads": t.num_heads, "patch": t.patch_size, "in_chans": t.in_chans})),
-        "fusion": c.fusion.name(),
+        "fusion": fusion_name,
         "film_blocks": film_blocks,
         "chunk": c.chunk, "action_dim": c.action_dim, "proprio_dim": c.proprio_dim, "num_images": c.num_images,
         "unnorm_key": c.unnorm_key,

@@ -83,3 +83,60 @@ fn an_unknown_adapter_is_a_one_line_error() {
     let last = err.lines().last().unwrap_or("");
     assert!(last.starts_with("error: no adapter matches"), "{err}");
 }
+
+#[test]
+fn inspect_json_describes_a_checkpoint() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/film_pre_all");
+    let out = tacfilm(&["inspect", dir, "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["fusion"], "film (pre_attn)");
+    assert_eq!(
+        (
+            v["chunk"].as_u64(),
+            v["action_dim"].as_u64(),
+            v["num_images"].as_u64()
+        ),
+        (Some(4), Some(3), Some(2))
+    );
+    assert_eq!(v["towers"][0]["prefix_tokens"], 5);
+    assert_eq!(v["film_blocks"][0].as_array().unwrap().len(), 3);
+    let comps: Vec<&str> = v["components"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["component"].as_str().unwrap())
+        .collect();
+    for c in [
+        "featurizer",
+        "fused_featurizer",
+        "projector",
+        "language_model",
+        "action_head",
+        "tactile_encoder",
+        "fusion.film",
+    ] {
+        assert!(comps.contains(&c), "{c} missing from {comps:?}");
+    }
+    let lm = v["components"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["component"] == "language_model")
+        .unwrap();
+    assert!(lm["params"].as_u64().unwrap() > 100_000);
+    let out = tacfilm(&[
+        "inspect",
+        concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/oftplus_langfilm"
+        ),
+        "--json",
+    ]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["fusion"].as_str().unwrap().starts_with("language_film"));
+}
