@@ -115,9 +115,43 @@ fn weights_split_across_bindings() {
     assert_all_pass(&run_quiet(&gpu, &list));
 }
 
+/// The tiled `linear` (what hardware GPUs run) on this adapter too: on CPU adapters the
+/// default is the barrier-free kernel, so the tiled one is forced here.
+#[test]
+fn the_tiled_linear_matches_as_well() {
+    let Some(gpu) = gpu_or_skip(GpuOptions {
+        linear_direct: Some(false),
+        ..env_options()
+    }) else {
+        return;
+    };
+    assert!(!gpu.linear_direct());
+    let mut list = cases(false);
+    list.retain(|c| matches!(c.op(), "linear" | "patch_embed"));
+    assert_all_pass(&run_quiet(&gpu, &list));
+}
+
+/// And the barrier-free one on adapters that would not pick it.
+#[test]
+fn the_direct_linear_matches_as_well() {
+    let Some(gpu) = gpu_or_skip(GpuOptions {
+        linear_direct: Some(true),
+        ..env_options()
+    }) else {
+        return;
+    };
+    let mut list = cases(false);
+    list.retain(|c| matches!(c.op(), "linear" | "patch_embed"));
+    assert_all_pass(&run_quiet(&gpu, &list));
+}
+
 /// Break one kernel on purpose and check that the suite fails for the right reason.
 fn broken(kernel: &str, from: &str, to: &str, filter: &str) -> tacfilm::parity::Report {
-    let gpu = match gpu_or_skip(env_options()) {
+    // A mutation of one linear kernel must run that kernel.
+    let gpu = match gpu_or_skip(GpuOptions {
+        linear_direct: Some(kernel == "linear_direct"),
+        ..env_options()
+    }) {
         Some(g) => g,
         None => panic!("mutation tests need an adapter"),
     };
@@ -219,4 +253,23 @@ fn an_unwritten_output_is_caught_as_nan() {
         .cases
         .iter()
         .all(|c| !c.pass && c.error.as_deref().unwrap_or("").contains("NaN")));
+}
+
+#[test]
+fn an_edge_overrun_in_the_direct_linear_is_caught() {
+    if !has_adapter() {
+        return;
+    }
+    // One row too many is stored at the bottom edge.
+    let r = broken(
+        "linear_direct",
+        "if (gm >= p.m) {",
+        "if (gm > p.m) {",
+        "linear",
+    );
+    assert!(
+        r.cases.iter().any(|c| !c.pass),
+        "a broken barrier-free linear passed: {:?}",
+        r.cases.iter().map(|c| &c.error).collect::<Vec<_>>()
+    );
 }

@@ -194,7 +194,7 @@ fn timestamps_give_per_kernel_times() {
     let times = gpu.take_kernel_times();
     let names: Vec<_> = times.iter().map(|t| t.name.as_str()).collect();
     assert!(
-        names.contains(&"linear") && names.contains(&"activation"),
+        names.iter().any(|n| n.starts_with("linear")) && names.contains(&"activation"),
         "{names:?}"
     );
     assert!(times.iter().all(|t| t.calls == 1 && t.total_ms >= 0.0));

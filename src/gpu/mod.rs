@@ -46,6 +46,9 @@ pub struct GpuOptions {
     /// Keep wgpu's bounds checks in the shaders (slower; off by default because the parity
     /// suite, with guard bytes, is what guards the kernels).
     pub checked_shaders: bool,
+    /// `linear` for M > 8: `Some(true)` the barrier-free kernel, `Some(false)` the tiled one,
+    /// `None` by adapter (barrier-free on CPU adapters, where it is ~2× faster).
+    pub linear_direct: Option<bool>,
 }
 
 impl Default for GpuOptions {
@@ -58,6 +61,7 @@ impl Default for GpuOptions {
             max_binding: None,
             disable_features: wgpu::Features::empty(),
             checked_shaders: std::env::var("TACFILM_SHADER_CHECKS").is_ok_and(|v| v == "1"),
+            linear_direct: None,
         }
     }
 }
@@ -257,6 +261,7 @@ impl WeightChunk {
 
 pub struct GpuOps {
     dev: GpuDevice,
+    linear_direct: Option<bool>,
     guard: bool,
     checked_shaders: bool,
     max_binding: u64,
@@ -331,6 +336,7 @@ impl GpuOps {
         };
         Ok(GpuOps {
             dev,
+            linear_direct: opts.linear_direct,
             guard: opts.guard,
             checked_shaders: opts.checked_shaders,
             max_binding,
@@ -374,6 +380,11 @@ impl GpuOps {
 
     pub fn is_software(&self) -> bool {
         device::is_software(&self.dev.info)
+    }
+
+    /// Whether `linear` (M > 8, no LoRA) uses the barrier-free kernel.
+    pub fn linear_direct(&self) -> bool {
+        self.linear_direct.unwrap_or_else(|| self.is_software())
     }
 
     pub fn stats(&self) -> GpuStats {

@@ -30,6 +30,7 @@ shader_table!(
     "common/grid",
     "linear",
     "linear_matvec",
+    "linear_direct",
     "patch_embed",
     "layernorm",
     "rmsnorm",

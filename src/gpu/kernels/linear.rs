@@ -54,6 +54,8 @@ fn linear_impl(
     u32_of(m * n_total, "linear output elements")?;
     let y = ops.alloc(m, n_total)?;
     let matvec = m <= MATVEC_MAX_M;
+    // CPU adapters run the barrier-free kernel (unless LoRA, which only the tiled one has).
+    let direct = !matvec && lora.is_none() && ops.linear_direct();
     let mut defines = weight_defines(ops, w.dtype);
     defines.push(("LORA", if lora.is_some() { "1" } else { "0" }.into()));
     let (tm, tn, wx, wy, bk) = TILE;
@@ -72,7 +74,13 @@ fn linear_impl(
             defines.push((name, v.to_string()));
         }
     }
-    let kernel = if matvec { "linear_matvec" } else { "linear" };
+    let kernel = if matvec {
+        "linear_matvec"
+    } else if direct {
+        "linear_direct"
+    } else {
+        "linear"
+    };
     for chunk in &w.chunks {
         let params = LinearParams {
             m: m as u32,
@@ -97,6 +105,9 @@ fn linear_impl(
         }
         let groups = if matvec {
             grid(chunk.rows as u64)
+        } else if direct {
+            // 8×8 invocations of 4×4 outputs each.
+            [(chunk.rows as u32).div_ceil(32), (m as u32).div_ceil(32), 1]
         } else {
             [
                 (chunk.rows as u32).div_ceil(tn * wx),
