@@ -1,34 +1,11 @@
-// Y = act(X·Wᵀ + b) [+ s·T·Bᵀ for LoRA], for M > 8.
-// X [M, K] f32, W [N, K] in its stored dtype, Y [M, n_total] f32; this dispatch writes columns
-// [n_offset, n_offset + N) so that a weight split across bindings fills one output.
+// Y = act(X·Wᵀ + b) [+ s·T·Bᵀ for LoRA], for M > 8 (bindings and layout: common/linear_io).
 // Register-blocked: a workgroup of WG_X×WG_Y threads computes a BM×BN tile staged through
 // workgroup memory in steps of BK, each thread 4×4 outputs strided by the workgroup size
 // (coalesced stores, conflict-free shared reads).
 //#include weights
 //#include activations
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    n_total: u32,
-    n_offset: u32,
-    act: u32,
-    has_bias: u32,
-    lora_rank: u32,
-    lora_scale: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<WWord>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> y: array<f32>;
-//#if LORA
-// T = X·Aᵀ [M, r] (computed by a preceding dispatch) and B [n_total, r].
-@group(0) @binding(5) var<storage, read> lora_t: array<f32>;
-@group(0) @binding(6) var<storage, read> lora_b: array<WWord>;
-//#endif
+//#include linear_io
 
 // Each thread owns a 4×4 block of outputs held in four vec4 accumulators (rows
 // lid.y + i·WG_Y, columns lid.x + j·WG_X): fixed-size vectors instead of an indexed array keep
@@ -61,12 +38,7 @@ fn store(gm: u32, col: u32, acc: vec4<f32>) {
             v += bias[out_col];
         }
 //#if LORA
-        var l = 0.0;
-        for (var r = 0u; r < p.lora_rank; r++) {
-            let bi = out_col * p.lora_rank + r;
-            l = fma(lora_t[gm * p.lora_rank + r], w_decode(lora_b[bi / W_PER_WORD], bi % W_PER_WORD), l);
-        }
-        v = fma(p.lora_scale, l, v);
+        v += lora_term(gm, out_col);
 //#endif
         y[gm * p.n_total + out_col] = apply_act(p.act, v);
     }

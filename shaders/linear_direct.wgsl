@@ -5,23 +5,7 @@
 //#include weights
 //#include activations
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    n_total: u32,
-    n_offset: u32,
-    act: u32,
-    has_bias: u32,
-    lora_rank: u32,
-    lora_scale: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<WWord>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> y: array<f32>;
+//#include linear_io
 
 const WG: u32 = 8u;
 

@@ -5,27 +5,7 @@
 //#include activations
 //#include grid
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    n_total: u32,
-    n_offset: u32,
-    act: u32,
-    has_bias: u32,
-    lora_rank: u32,
-    lora_scale: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<WWord>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read_write> y: array<f32>;
-//#if LORA
-@group(0) @binding(5) var<storage, read> lora_t: array<f32>;
-@group(0) @binding(6) var<storage, read> lora_b: array<WWord>;
-//#endif
+//#include linear_io
 
 const WG: u32 = 64u;
 const MAX_M: u32 = 8u;
@@ -95,12 +75,7 @@ fn main(
             v += bias[out_col];
         }
 //#if LORA
-        var l = 0.0;
-        for (var r = 0u; r < p.lora_rank; r++) {
-            let bi = out_col * p.lora_rank + r;
-            l = fma(lora_t[m * p.lora_rank + r], w_decode(lora_b[bi / W_PER_WORD], bi % W_PER_WORD), l);
-        }
-        v = fma(p.lora_scale, l, v);
+        v += lora_term(m, out_col);
 //#endif
         y[m * p.n_total + out_col] = apply_act(p.act, v);
     }

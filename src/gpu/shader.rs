@@ -28,6 +28,7 @@ shader_table!(
     "common/activations",
     "common/weights",
     "common/grid",
+    "common/linear_io",
     "linear",
     "linear_matvec",
     "linear_direct",

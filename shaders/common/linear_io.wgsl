@@ -1,0 +1,37 @@
+// Parameters and bindings shared by the three `linear` kernels (tiled, barrier-free,
+// matrix-vector), matching `LinearParams` in src/gpu/kernels/linear.rs. X [M, K] f32, W [N, K]
+// in its stored dtype (needs `weights` included first), Y [M, n_total] f32; a dispatch writes
+// columns [n_offset, n_offset + N) so that a weight split across bindings fills one output.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    n_total: u32,
+    n_offset: u32,
+    act: u32,
+    has_bias: u32,
+    lora_rank: u32,
+    lora_scale: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> w: array<WWord>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read_write> y: array<f32>;
+//#if LORA
+// T = X·Aᵀ [M, r] (computed by a preceding dispatch) and B [n_total, r].
+@group(0) @binding(5) var<storage, read> lora_t: array<f32>;
+@group(0) @binding(6) var<storage, read> lora_b: array<WWord>;
+
+// s·(T·Bᵀ)[row, col]: the LoRA term of one output.
+fn lora_term(row: u32, col: u32) -> f32 {
+    var l = 0.0;
+    for (var r = 0u; r < p.lora_rank; r++) {
+        let bi = col * p.lora_rank + r;
+        l = fma(lora_t[row * p.lora_rank + r], w_decode(lora_b[bi / W_PER_WORD], bi % W_PER_WORD), l);
+    }
+    return p.lora_scale * l;
+}
+//#endif
