@@ -1,71 +1,118 @@
-// Y = act(X·Wᵀ + b) for CPU-type adapters (lavapipe, SwiftShader, WARP): no workgroup memory
-// and no barriers. Each invocation computes a 4×4 block straight from X and W rows, reading
-// four consecutive K values at a time. Same bindings and output convention as linear.wgsl
-// (no LoRA: lora_linear keeps the tiled kernel).
+// Y = act(X·Wᵀ + b [+ s·T·Bᵀ]) for CPU-type adapters (lavapipe, SwiftShader, WARP): no
+// workgroup memory and no barriers. Each invocation computes a TM × 8 block of Y straight from
+// the rows of X and W.
+//
+// Why this shape: a CPU adapter runs the invocations of a workgroup as SIMD lanes, and a
+// storage-buffer load whose address differs per lane becomes a loop over the lanes. What costs
+// is the number of loads, not the bytes, so
+// - with K a multiple of 4 (QUAD_IO) X and W are bound as arrays of 4-element quads and every
+//   load fetches four K values; otherwise the same loop assembles quads from scalars and a
+//   scalar tail handles the last K % 4 values;
+// - each quad of W is reused for TM rows and each quad of X for 8 columns.
+// Barriers are worse still on these adapters (each one suspends and resumes every invocation),
+// which is why the tiled kernel loses here. Same bindings and output convention as linear.wgsl.
 //#include weights
 //#include activations
 
 //#include linear_io
 
-const WG: u32 = 8u;
+const TM: u32 = {{TM}}u;
 
+//#if QUAD_IO
+fn x_quad(row: u32, q: u32) -> vec4<f32> {
+    return x[row * (p.k / 4u) + q];
+}
+fn w_quad(row: u32, q: u32) -> vec4<f32> {
+    return w_decode4(w[row * (p.k / 4u) + q]);
+}
+//#else
 fn wv(row: u32, k: u32) -> f32 {
     let idx = row * p.k + k;
     return w_decode(w[idx / W_PER_WORD], idx % W_PER_WORD);
 }
+fn x_quad(row: u32, q: u32) -> vec4<f32> {
+    let b = row * p.k + 4u * q;
+    return vec4<f32>(x[b], x[b + 1u], x[b + 2u], x[b + 3u]);
+}
+fn w_quad(row: u32, q: u32) -> vec4<f32> {
+    let k = 4u * q;
+    return vec4<f32>(wv(row, k), wv(row, k + 1u), wv(row, k + 2u), wv(row, k + 3u));
+}
+//#endif
 
-@compute @workgroup_size(WG, WG, 1)
+// Outputs of row i: columns n0..n0+3 in lo[i], n0+4..n0+7 in hi[i].
+fn dots(xi: vec4<f32>, a: vec4<f32>, b: vec4<f32>, c: vec4<f32>, d: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(dot(xi, a), dot(xi, b), dot(xi, c), dot(xi, d));
+}
+
+@compute @workgroup_size(8, 8, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let n0 = gid.x * 4u;
-    let m0 = gid.y * 4u;
+    let n0 = gid.x * 8u;
+    let m0 = gid.y * TM;
     if (n0 >= p.n || m0 >= p.m) {
         return;
     }
     // Rows and columns past the edge repeat the last one: computed, never stored.
-    let r = vec4<u32>(m0, min(m0 + 1u, p.m - 1u), min(m0 + 2u, p.m - 1u), min(m0 + 3u, p.m - 1u));
-    let c = vec4<u32>(n0, min(n0 + 1u, p.n - 1u), min(n0 + 2u, p.n - 1u), min(n0 + 3u, p.n - 1u));
-    var acc0 = vec4<f32>(0.0);
-    var acc1 = vec4<f32>(0.0);
-    var acc2 = vec4<f32>(0.0);
-    var acc3 = vec4<f32>(0.0);
-    var k = 0u;
-    for (; k + 4u <= p.k; k += 4u) {
-        let x0 = vec4<f32>(x[r.x * p.k + k], x[r.x * p.k + k + 1u], x[r.x * p.k + k + 2u], x[r.x * p.k + k + 3u]);
-        let x1 = vec4<f32>(x[r.y * p.k + k], x[r.y * p.k + k + 1u], x[r.y * p.k + k + 2u], x[r.y * p.k + k + 3u]);
-        let x2 = vec4<f32>(x[r.z * p.k + k], x[r.z * p.k + k + 1u], x[r.z * p.k + k + 2u], x[r.z * p.k + k + 3u]);
-        let x3 = vec4<f32>(x[r.w * p.k + k], x[r.w * p.k + k + 1u], x[r.w * p.k + k + 2u], x[r.w * p.k + k + 3u]);
-        let w0 = vec4<f32>(wv(c.x, k), wv(c.x, k + 1u), wv(c.x, k + 2u), wv(c.x, k + 3u));
-        let w1 = vec4<f32>(wv(c.y, k), wv(c.y, k + 1u), wv(c.y, k + 2u), wv(c.y, k + 3u));
-        let w2 = vec4<f32>(wv(c.z, k), wv(c.z, k + 1u), wv(c.z, k + 2u), wv(c.z, k + 3u));
-        let w3 = vec4<f32>(wv(c.w, k), wv(c.w, k + 1u), wv(c.w, k + 2u), wv(c.w, k + 3u));
-        acc0 += vec4<f32>(dot(x0, w0), dot(x0, w1), dot(x0, w2), dot(x0, w3));
-        acc1 += vec4<f32>(dot(x1, w0), dot(x1, w1), dot(x1, w2), dot(x1, w3));
-        acc2 += vec4<f32>(dot(x2, w0), dot(x2, w1), dot(x2, w2), dot(x2, w3));
-        acc3 += vec4<f32>(dot(x3, w0), dot(x3, w1), dot(x3, w2), dot(x3, w3));
+    var rows: array<u32, TM>;
+    for (var i = 0u; i < TM; i++) {
+        rows[i] = min(m0 + i, p.m - 1u);
     }
-    for (; k < p.k; k++) {
-        let wk = vec4<f32>(wv(c.x, k), wv(c.y, k), wv(c.z, k), wv(c.w, k));
-        acc0 += x[r.x * p.k + k] * wk;
-        acc1 += x[r.y * p.k + k] * wk;
-        acc2 += x[r.z * p.k + k] * wk;
-        acc3 += x[r.w * p.k + k] * wk;
+    let last = p.n - 1u;
+    let c0 = n0;
+    let c1 = min(n0 + 1u, last);
+    let c2 = min(n0 + 2u, last);
+    let c3 = min(n0 + 3u, last);
+    let c4 = min(n0 + 4u, last);
+    let c5 = min(n0 + 5u, last);
+    let c6 = min(n0 + 6u, last);
+    let c7 = min(n0 + 7u, last);
+    var lo: array<vec4<f32>, TM>;
+    var hi: array<vec4<f32>, TM>;
+    let quads = p.k / 4u;
+    for (var q = 0u; q < quads; q++) {
+        let w0 = w_quad(c0, q);
+        let w1 = w_quad(c1, q);
+        let w2 = w_quad(c2, q);
+        let w3 = w_quad(c3, q);
+        let w4 = w_quad(c4, q);
+        let w5 = w_quad(c5, q);
+        let w6 = w_quad(c6, q);
+        let w7 = w_quad(c7, q);
+        for (var i = 0u; i < TM; i++) {
+            let xi = x_quad(rows[i], q);
+            lo[i] += dots(xi, w0, w1, w2, w3);
+            hi[i] += dots(xi, w4, w5, w6, w7);
+        }
     }
-    let accs = array<vec4<f32>, 4>(acc0, acc1, acc2, acc3);
-    for (var i = 0u; i < 4u; i++) {
+//#if !QUAD_IO
+    for (var k = 4u * quads; k < p.k; k++) {
+        let wa = vec4<f32>(wv(c0, k), wv(c1, k), wv(c2, k), wv(c3, k));
+        let wb = vec4<f32>(wv(c4, k), wv(c5, k), wv(c6, k), wv(c7, k));
+        for (var i = 0u; i < TM; i++) {
+            let xk = x[rows[i] * p.k + k];
+            lo[i] += xk * wa;
+            hi[i] += xk * wb;
+        }
+    }
+//#endif
+    for (var i = 0u; i < TM; i++) {
         let gm = m0 + i;
         if (gm >= p.m) {
             break;
         }
-        for (var j = 0u; j < 4u; j++) {
+        for (var j = 0u; j < 8u; j++) {
             let gn = n0 + j;
             if (gn >= p.n) {
                 break;
             }
             let out_col = p.n_offset + gn;
-            var v = accs[i][j];
+            var v = select(hi[i][j & 3u], lo[i][j & 3u], j < 4u);
             if (p.has_bias != 0u) {
                 v += bias[out_col];
             }
+//#if LORA
+            v += lora_term(gm, out_col);
+//#endif
             y[gm * p.n_total + out_col] = apply_act(p.act, v);
         }
     }

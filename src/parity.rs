@@ -455,6 +455,22 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
             r: 16,
             dtype,
         });
+        // K a multiple of 4 with M > 8: the barrier-free kernel's quad loads plus LoRA.
+        v.push(Lora {
+            m: 40,
+            k: 64,
+            n: 72,
+            r: 8,
+            dtype,
+        });
+        v.push(Linear {
+            m: 21,
+            k: 36,
+            n: 70,
+            dtype,
+            act: Act::Silu,
+            bias: true,
+        });
         v.push(Lora {
             m: 1,
             k: 256,

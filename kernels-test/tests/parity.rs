@@ -127,22 +127,27 @@ fn the_tiled_linear_matches_as_well() {
     };
     assert!(!gpu.linear_direct());
     let mut list = cases(false);
-    list.retain(|c| matches!(c.op(), "linear" | "patch_embed"));
+    list.retain(|c| matches!(c.op(), "linear" | "lora_linear" | "patch_embed"));
     assert_all_pass(&run_quiet(&gpu, &list));
 }
 
-/// And the barrier-free one on adapters that would not pick it.
+/// And the barrier-free one on adapters that would not pick it, in every row blocking the
+/// tuner may choose.
 #[test]
 fn the_direct_linear_matches_as_well() {
-    let Some(gpu) = gpu_or_skip(GpuOptions {
-        linear_direct: Some(true),
-        ..env_options()
-    }) else {
-        return;
-    };
-    let mut list = cases(false);
-    list.retain(|c| matches!(c.op(), "linear" | "patch_embed"));
-    assert_all_pass(&run_quiet(&gpu, &list));
+    for rows in tacfilm::gpu::DIRECT_ROWS {
+        let Some(gpu) = gpu_or_skip(GpuOptions {
+            linear_direct: Some(true),
+            linear_direct_rows: Some(rows),
+            ..env_options()
+        }) else {
+            return;
+        };
+        assert_eq!(gpu.linear_direct_rows(), rows);
+        let mut list = cases(false);
+        list.retain(|c| matches!(c.op(), "linear" | "lora_linear" | "patch_embed"));
+        assert_all_pass(&run_quiet(&gpu, &list));
+    }
 }
 
 /// Break one kernel on purpose and check that the suite fails for the right reason.

@@ -16,8 +16,14 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
+//#if QUAD_IO
+// K is a multiple of 4: X and W are read four K values per load (see linear_direct.wgsl).
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> w: array<WQuad>;
+//#else
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> w: array<WWord>;
+//#endif
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 //#if LORA

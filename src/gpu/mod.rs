@@ -49,7 +49,13 @@ pub struct GpuOptions {
     /// `linear` for M > 8: `Some(true)` the barrier-free kernel, `Some(false)` the tiled one,
     /// `None` by adapter (barrier-free on CPU adapters, where it is ~2× faster).
     pub linear_direct: Option<bool>,
+    /// Rows of Y per invocation in the barrier-free kernel (one of `DIRECT_ROWS`); `None`
+    /// uses the per-adapter tuning (see `tune`).
+    pub linear_direct_rows: Option<u32>,
 }
+
+/// The row blockings of the barrier-free `linear` kernel; the parity suite checks each.
+pub const DIRECT_ROWS: [u32; 3] = [4, 8, 16];
 
 impl Default for GpuOptions {
     fn default() -> Self {
@@ -62,6 +68,7 @@ impl Default for GpuOptions {
             disable_features: wgpu::Features::empty(),
             checked_shaders: std::env::var("TACFILM_SHADER_CHECKS").is_ok_and(|v| v == "1"),
             linear_direct: None,
+            linear_direct_rows: None,
         }
     }
 }
@@ -262,6 +269,7 @@ impl WeightChunk {
 pub struct GpuOps {
     dev: GpuDevice,
     linear_direct: Option<bool>,
+    direct_rows: Cell<u32>,
     guard: bool,
     checked_shaders: bool,
     max_binding: u64,
@@ -337,6 +345,7 @@ impl GpuOps {
         Ok(GpuOps {
             dev,
             linear_direct: opts.linear_direct,
+            direct_rows: Cell::new(opts.linear_direct_rows.unwrap_or(8)),
             guard: opts.guard,
             checked_shaders: opts.checked_shaders,
             max_binding,
@@ -385,6 +394,11 @@ impl GpuOps {
     /// Whether `linear` (M > 8, no LoRA) uses the barrier-free kernel.
     pub fn linear_direct(&self) -> bool {
         self.linear_direct.unwrap_or_else(|| self.is_software())
+    }
+
+    /// Rows of Y per invocation of the barrier-free `linear` kernel.
+    pub fn linear_direct_rows(&self) -> u32 {
+        self.direct_rows.get()
     }
 
     pub fn stats(&self) -> GpuStats {

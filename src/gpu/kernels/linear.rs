@@ -54,12 +54,16 @@ fn linear_impl(
     u32_of(m * n_total, "linear output elements")?;
     let y = ops.alloc(m, n_total)?;
     let matvec = m <= MATVEC_MAX_M;
-    // CPU adapters run the barrier-free kernel (unless LoRA, which only the tiled one has).
-    let direct = !matvec && lora.is_none() && ops.linear_direct();
+    // CPU adapters run the barrier-free kernel.
+    let direct = !matvec && ops.linear_direct();
     let mut defines = weight_defines(ops, w.dtype);
     defines.push(("LORA", if lora.is_some() { "1" } else { "0" }.into()));
     let (tm, tn, wx, wy, bk) = TILE;
-    if matvec {
+    let direct_tm = ops.linear_direct_rows();
+    if direct {
+        defines.push(("TM", direct_tm.to_string()));
+        defines.push(("QUAD_IO", if k % 4 == 0 { "1" } else { "0" }.into()));
+    } else if matvec {
         defines.push((
             "SUBGROUPS",
             if ops.has(wgpu::Features::SUBGROUP) {
@@ -106,8 +110,12 @@ fn linear_impl(
         let groups = if matvec {
             grid(chunk.rows as u64)
         } else if direct {
-            // 8×8 invocations of 4×4 outputs each.
-            [(chunk.rows as u32).div_ceil(32), (m as u32).div_ceil(32), 1]
+            // 8×8 invocations of TM×8 outputs each.
+            [
+                (chunk.rows as u32).div_ceil(64),
+                (m as u32).div_ceil(8 * direct_tm),
+                1,
+            ]
         } else {
             [
                 (chunk.rows as u32).div_ceil(tn * wx),
