@@ -411,7 +411,8 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
     use Case::*;
     let mut v = Vec::new();
     for dtype in DType::ALL {
-        // M = 1 and M = 8 (matrix-vector path), M = 9 (first tiled), sizes off the 64×64×16
+        // M = 1 and M = 8 (matrix-vector path on GPUs; 1..8 rows per invocation in the
+        // barrier-free kernel), M = 9 (first tiled), sizes off the 64×64×16
         // tile grid, K = 1, and scaled-down model shapes.
         for &(m, k, n) in &[
             (1, 1, 1),

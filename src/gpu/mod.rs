@@ -46,8 +46,9 @@ pub struct GpuOptions {
     /// Keep wgpu's bounds checks in the shaders (slower; off by default because the parity
     /// suite, with guard bytes, is what guards the kernels).
     pub checked_shaders: bool,
-    /// `linear` for M > 8: `Some(true)` the barrier-free kernel, `Some(false)` the tiled one,
-    /// `None` by adapter (barrier-free on CPU adapters, where it is ~2× faster).
+    /// `linear`: `Some(true)` the barrier-free kernel for every M, `Some(false)` the tiled one
+    /// (matrix-vector for M <= 8), `None` by adapter (barrier-free on CPU adapters, where it
+    /// is 3-5× faster).
     pub linear_direct: Option<bool>,
     /// Rows of Y per invocation in the barrier-free kernel (one of `DIRECT_ROWS`); `None`
     /// uses the per-adapter tuning (see `tune`).
@@ -391,7 +392,7 @@ impl GpuOps {
         device::is_software(&self.dev.info)
     }
 
-    /// Whether `linear` (M > 8, no LoRA) uses the barrier-free kernel.
+    /// Whether `linear` uses the barrier-free kernel.
     pub fn linear_direct(&self) -> bool {
         self.linear_direct.unwrap_or_else(|| self.is_software())
     }

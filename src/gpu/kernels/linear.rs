@@ -53,13 +53,14 @@ fn linear_impl(
     u32_of(m * k, "linear input elements")?;
     u32_of(m * n_total, "linear output elements")?;
     let y = ops.alloc(m, n_total)?;
-    let matvec = m <= MATVEC_MAX_M;
-    // CPU adapters run the barrier-free kernel.
-    let direct = !matvec && ops.linear_direct();
+    // CPU adapters run the barrier-free kernel for every M (with at most M rows per
+    // invocation); GPUs the matrix-vector kernel for M <= 8 and the tiled one above.
+    let direct = ops.linear_direct();
+    let matvec = !direct && m <= MATVEC_MAX_M;
     let mut defines = weight_defines(ops, w.dtype);
     defines.push(("LORA", if lora.is_some() { "1" } else { "0" }.into()));
     let (tm, tn, wx, wy, bk) = TILE;
-    let direct_tm = ops.linear_direct_rows();
+    let direct_tm = ops.linear_direct_rows().min((m as u32).next_power_of_two());
     if direct {
         defines.push(("TM", direct_tm.to_string()));
         defines.push(("QUAD_IO", if k % 4 == 0 { "1" } else { "0" }.into()));
