@@ -475,14 +475,24 @@ fn run(cli: Cli) -> Result<i32> {
 
 fn info(json: bool, backend: Option<&str>) -> Result<i32> {
     let backends = device::backends_from_flag_or_env(backend)?;
-    let reports: Vec<_> = device::enumerate(backends)
+    let adapters = device::enumerate(backends);
+    let reports: Vec<_> = adapters.iter().map(device::report).collect();
+    // What `linear` will use on each adapter: the cached tuning, if it was measured already.
+    let tunings: Vec<_> = adapters
         .iter()
-        .map(device::report)
+        .map(|a| {
+            let info = a.get_info();
+            tacfilm::gpu::tune::cache_dir()
+                .and_then(|d| tacfilm::gpu::tune::cached(&d, &info))
+                .map(|(t, path)| serde_json::json!({ "tuning": t, "cache": path }))
+        })
         .collect();
     if json {
         println!(
             "{}",
-            serde_json::to_string_pretty(&serde_json::json!({ "adapters": reports }))?
+            serde_json::to_string_pretty(
+                &serde_json::json!({ "adapters": reports, "linear_tuning": tunings })
+            )?
         );
         return Ok(0);
     }
@@ -490,7 +500,7 @@ fn info(json: bool, backend: Option<&str>) -> Result<i32> {
         println!("no adapters found (a Vulkan driver is needed; the software one: apt-get install mesa-vulkan-drivers libvulkan1)");
         return Ok(1);
     }
-    for r in &reports {
+    for (r, tuning) in reports.iter().zip(&tunings) {
         println!(
             "{} [{}] {}{}",
             r.name,
@@ -521,6 +531,13 @@ fn info(json: bool, backend: Option<&str>) -> Result<i32> {
                 "  subgroup size: {}..{}",
                 r.subgroup_min_size, r.subgroup_max_size
             );
+        }
+        match tuning {
+            Some(t) => println!(
+                "  linear tuning: {} (cached in {})",
+                t["tuning"], t["cache"]
+            ),
+            None => println!("  linear tuning: not measured yet (measured at the first run)"),
         }
     }
     Ok(0)

@@ -117,18 +117,23 @@ fn weights_split_across_bindings() {
 
 /// The tiled `linear` (what hardware GPUs run) on this adapter too: on CPU adapters the
 /// default is the barrier-free kernel, so the tiled one is forced here.
+/// Every workgroup shape the tuner may choose.
 #[test]
 fn the_tiled_linear_matches_as_well() {
-    let Some(gpu) = gpu_or_skip(GpuOptions {
-        linear_direct: Some(false),
-        ..env_options()
-    }) else {
-        return;
-    };
-    assert!(!gpu.linear_direct());
-    let mut list = cases(false);
-    list.retain(|c| matches!(c.op(), "linear" | "lora_linear" | "patch_embed"));
-    assert_all_pass(&run_quiet(&gpu, &list));
+    for shape in tacfilm::gpu::TILED_SHAPES {
+        let Some(gpu) = gpu_or_skip(GpuOptions {
+            linear_direct: Some(false),
+            linear_tiled: Some(shape),
+            ..env_options()
+        }) else {
+            return;
+        };
+        assert!(!gpu.linear_direct());
+        assert_eq!(gpu.tuning().tiled, shape);
+        let mut list = cases(false);
+        list.retain(|c| matches!(c.op(), "linear" | "lora_linear" | "patch_embed"));
+        assert_all_pass(&run_quiet(&gpu, &list));
+    }
 }
 
 /// And the barrier-free one on adapters that would not pick it, in every row blocking the

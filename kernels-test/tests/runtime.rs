@@ -3,7 +3,7 @@
 
 use kernels_test::{env_options, gpu_or_skip};
 use tacfilm::dtype::DType;
-use tacfilm::gpu::{GpuOps, GpuOptions};
+use tacfilm::gpu::{tune, GpuOps, GpuOptions, LinearTuning, TuningSource};
 use tacfilm::ops::{Act, AttnParams, HostWeight, Ops};
 
 fn plain_gpu(opts: GpuOptions) -> Option<GpuOps> {
@@ -13,6 +13,7 @@ fn plain_gpu(opts: GpuOptions) -> Option<GpuOps> {
     Some(
         GpuOps::new(&GpuOptions {
             guard: false,
+            autotune: false,
             ..opts
         })
         .expect("adapter seen a moment ago"),
@@ -198,4 +199,83 @@ fn timestamps_give_per_kernel_times() {
         "{names:?}"
     );
     assert!(times.iter().all(|t| t.calls == 1 && t.total_ms >= 0.0));
+}
+
+#[test]
+fn tuning_is_measured_once_then_read_from_the_cache() {
+    let Some(gpu) = plain_gpu(env_options()) else {
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("tacfilm-tune-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (first, source) = tune::load_or_measure(&gpu, Some(&dir)).unwrap();
+    let path = match source {
+        TuningSource::Measured(p) => p,
+        other => panic!("expected a measurement, got {other:?}"),
+    };
+    assert!(path.starts_with(&dir) && path.exists());
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.contains("timings_ms"), "{text}");
+    let (again, source) = tune::load_or_measure(&gpu, Some(&dir)).unwrap();
+    assert_eq!(again, first);
+    assert_eq!(source, TuningSource::Cached(path.clone()));
+    // A damaged cache is measured afresh, not trusted.
+    std::fs::write(&path, b"{ not json").unwrap();
+    let (_, source) = tune::load_or_measure(&gpu, Some(&dir)).unwrap();
+    assert!(matches!(source, TuningSource::Measured(_)), "{source:?}");
+    // Tuning leaves the ops as it found them.
+    assert_eq!(gpu.tuning(), LinearTuning::default());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Each output's sum runs in the same K order in every blocking of a kernel, so the tuner's
+/// choice can change speed but never a single bit of a result.
+#[test]
+fn every_blocking_gives_bitwise_identical_outputs() {
+    for direct in [true, false] {
+        let Some(gpu) = plain_gpu(GpuOptions {
+            linear_direct: Some(direct),
+            ..env_options()
+        }) else {
+            return;
+        };
+        let mut rng = tacfilm::rng::SplitMix64::new(3);
+        for (m, k, n) in [(37, 100, 70), (130, 33, 65)] {
+            let x = gpu.upload(&rng.vec(m * k, 1.0), m, k).unwrap();
+            let w = gpu
+                .upload_weight(&HostWeight::from_f32(
+                    DType::BF16,
+                    n,
+                    k,
+                    &rng.vec(n * k, 0.1),
+                ))
+                .unwrap();
+            let run = |t: LinearTuning| {
+                gpu.set_tuning(t);
+                let y = gpu.linear(&x, &w, None, Act::None).unwrap();
+                gpu.download(&y).unwrap()
+            };
+            let base = run(LinearTuning::default());
+            let variants: Vec<LinearTuning> = if direct {
+                tacfilm::gpu::DIRECT_ROWS
+                    .iter()
+                    .map(|&direct_rows| LinearTuning {
+                        direct_rows,
+                        ..LinearTuning::default()
+                    })
+                    .collect()
+            } else {
+                tacfilm::gpu::TILED_SHAPES
+                    .iter()
+                    .map(|&tiled| LinearTuning {
+                        tiled,
+                        ..LinearTuning::default()
+                    })
+                    .collect()
+            };
+            for t in variants {
+                assert!(run(t) == base, "{t:?} differs at {m}x{k}x{n}");
+            }
+        }
+    }
 }

@@ -9,6 +9,9 @@
 pub mod device;
 pub mod kernels;
 pub mod shader;
+pub mod tune;
+
+pub use tune::{LinearTuning, TiledShape, TuningSource, DIRECT_ROWS, TILED_SHAPES};
 
 use crate::dtype::DType;
 use crate::ops::HostWeight;
@@ -53,10 +56,12 @@ pub struct GpuOptions {
     /// Rows of Y per invocation in the barrier-free kernel (one of `DIRECT_ROWS`); `None`
     /// uses the per-adapter tuning (see `tune`).
     pub linear_direct_rows: Option<u32>,
+    /// The tiled kernel's workgroup shape (one of `TILED_SHAPES`); `None` as above.
+    pub linear_tiled: Option<TiledShape>,
+    /// Measure the blockings at the first run on an adapter and cache them (`tune`); off in
+    /// guard mode and with `TACFILM_AUTOTUNE=0`, which use the defaults.
+    pub autotune: bool,
 }
-
-/// The row blockings of the barrier-free `linear` kernel; the parity suite checks each.
-pub const DIRECT_ROWS: [u32; 3] = [4, 8, 16];
 
 impl Default for GpuOptions {
     fn default() -> Self {
@@ -70,6 +75,8 @@ impl Default for GpuOptions {
             checked_shaders: std::env::var("TACFILM_SHADER_CHECKS").is_ok_and(|v| v == "1"),
             linear_direct: None,
             linear_direct_rows: None,
+            linear_tiled: None,
+            autotune: std::env::var("TACFILM_AUTOTUNE").map_or(true, |v| v != "0"),
         }
     }
 }
@@ -270,7 +277,8 @@ impl WeightChunk {
 pub struct GpuOps {
     dev: GpuDevice,
     linear_direct: Option<bool>,
-    direct_rows: Cell<u32>,
+    tuning: Cell<LinearTuning>,
+    tuning_source: RefCell<TuningSource>,
     guard: bool,
     checked_shaders: bool,
     max_binding: u64,
@@ -293,6 +301,30 @@ impl GpuOps {
     pub fn new(opts: &GpuOptions) -> Result<GpuOps> {
         let adapter = device::select(&opts.adapter, opts.backends)?;
         Self::with_adapter(adapter, opts)
+    }
+
+    /// Tuning first (cached or measured), then whatever the options fix explicitly.
+    fn apply_tuning_options(&self, opts: &GpuOptions) {
+        if opts.autotune && !opts.guard {
+            match tune::load_or_measure(self, None) {
+                Ok((t, source)) => {
+                    self.tuning.set(t);
+                    *self.tuning_source.borrow_mut() = source;
+                }
+                Err(e) => eprintln!("warning: linear tuning failed, using defaults: {e:#}"),
+            }
+        }
+        let mut t = self.tuning.get();
+        if let Some(r) = opts.linear_direct_rows {
+            t.direct_rows = r;
+        }
+        if let Some(s) = opts.linear_tiled {
+            t.tiled = s;
+        }
+        if opts.linear_direct_rows.is_some() || opts.linear_tiled.is_some() {
+            self.tuning.set(t);
+            *self.tuning_source.borrow_mut() = TuningSource::Options;
+        }
     }
 
     pub fn with_adapter(adapter: wgpu::Adapter, opts: &GpuOptions) -> Result<GpuOps> {
@@ -343,10 +375,11 @@ impl GpuOps {
         } else {
             None
         };
-        Ok(GpuOps {
+        let ops = GpuOps {
             dev,
             linear_direct: opts.linear_direct,
-            direct_rows: Cell::new(opts.linear_direct_rows.unwrap_or(8)),
+            tuning: Cell::new(LinearTuning::default()),
+            tuning_source: RefCell::new(TuningSource::Default),
             guard: opts.guard,
             checked_shaders: opts.checked_shaders,
             max_binding,
@@ -365,7 +398,9 @@ impl GpuOps {
             rope_tables: RefCell::default(),
             stats: RefCell::default(),
             weight_bytes: Rc::new(Cell::new(0)),
-        })
+        };
+        ops.apply_tuning_options(opts);
+        Ok(ops)
     }
 
     pub fn info(&self) -> &wgpu::AdapterInfo {
@@ -399,7 +434,22 @@ impl GpuOps {
 
     /// Rows of Y per invocation of the barrier-free `linear` kernel.
     pub fn linear_direct_rows(&self) -> u32 {
-        self.direct_rows.get()
+        self.tuning.get().direct_rows
+    }
+
+    /// The blockings `linear` uses now, and where they came from.
+    pub fn tuning(&self) -> LinearTuning {
+        self.tuning.get()
+    }
+
+    pub fn tuning_source(&self) -> TuningSource {
+        self.tuning_source.borrow().clone()
+    }
+
+    /// Switch blockings (the tuner, benches). Only `DIRECT_ROWS` / `TILED_SHAPES` values are
+    /// parity-checked.
+    pub fn set_tuning(&self, t: LinearTuning) {
+        self.tuning.set(t);
     }
 
     pub fn stats(&self) -> GpuStats {

@@ -20,9 +20,10 @@ struct LinearParams {
 /// Rows of X up to which the matrix-vector kernel is used (its accumulator array size).
 pub const MATVEC_MAX_M: usize = 8;
 
-/// Tile shape of the register-blocked kernel: (TM, TN, WG_X, WG_Y, BK); TM = TN = 4 is fixed
-/// by the shader's vec4 accumulators.
-const TILE: (u32, u32, u32, u32, u32) = (4, 4, 16, 16, 16);
+/// Outputs per thread of the register-blocked kernel along M and N: fixed by the shader's
+/// vec4 accumulators. The workgroup shape and K step are tuned (`gpu::tune`).
+const TILE_TM: u32 = 4;
+const TILE_TN: u32 = 4;
 
 struct Lora<'a> {
     t: &'a GpuTensor,
@@ -59,8 +60,10 @@ fn linear_impl(
     let matvec = !direct && m <= MATVEC_MAX_M;
     let mut defines = weight_defines(ops, w.dtype);
     defines.push(("LORA", if lora.is_some() { "1" } else { "0" }.into()));
-    let (tm, tn, wx, wy, bk) = TILE;
-    let direct_tm = ops.linear_direct_rows().min((m as u32).next_power_of_two());
+    let tuning = ops.tuning();
+    let (tm, tn) = (TILE_TM, TILE_TN);
+    let (wx, wy, bk) = (tuning.tiled.wg_x, tuning.tiled.wg_y, tuning.tiled.bk);
+    let direct_tm = tuning.direct_rows.min((m as u32).next_power_of_two());
     if direct {
         defines.push(("TM", direct_tm.to_string()));
         defines.push(("QUAD_IO", if k % 4 == 0 { "1" } else { "0" }.into()));

@@ -1,0 +1,270 @@
+//! Per-adapter tuning of `linear`'s blocking: measured once, at the first `GpuOps` made on an
+//! adapter, and cached on disk by adapter and kernel source.
+//!
+//! What is tuned is the one kernel the adapter runs for most of a step: on CPU adapters the
+//! barrier-free kernel's rows per invocation (`DIRECT_ROWS`), on GPUs the tiled kernel's
+//! workgroup shape and K step (`TILED_SHAPES`). Every candidate is in the parity suite, so the
+//! tuner only ever picks between checked kernels. Each output's sum runs in the same order
+//! whatever the blocking, so the choice changes speed, not results.
+//!
+//! The cache lives in `$TACFILM_CACHE_DIR`, else `$XDG_CACHE_HOME/tacfilm`, else
+//! `~/.cache/tacfilm`, one small JSON file per adapter. `TACFILM_AUTOTUNE=0` skips tuning and
+//! uses the defaults; a cache that cannot be written costs a warning and a re-measure next time.
+
+use super::GpuOps;
+use crate::dtype::DType;
+use crate::ops::{Act, HostWeight, Ops};
+use crate::rng::SplitMix64;
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Rows of Y per invocation of the barrier-free kernel.
+pub const DIRECT_ROWS: [u32; 3] = [4, 8, 16];
+
+/// Workgroup shape and K step of the tiled kernel (each thread keeps 4×4 outputs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TiledShape {
+    pub wg_x: u32,
+    pub wg_y: u32,
+    pub bk: u32,
+}
+
+pub const TILED_SHAPES: [TiledShape; 4] = [
+    TiledShape {
+        wg_x: 16,
+        wg_y: 16,
+        bk: 16,
+    },
+    TiledShape {
+        wg_x: 16,
+        wg_y: 16,
+        bk: 32,
+    },
+    TiledShape {
+        wg_x: 16,
+        wg_y: 8,
+        bk: 16,
+    },
+    TiledShape {
+        wg_x: 8,
+        wg_y: 8,
+        bk: 32,
+    },
+];
+
+/// The blockings `linear` uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LinearTuning {
+    pub direct_rows: u32,
+    pub tiled: TiledShape,
+}
+
+impl Default for LinearTuning {
+    fn default() -> Self {
+        LinearTuning {
+            direct_rows: 8,
+            tiled: TILED_SHAPES[0],
+        }
+    }
+}
+
+/// Where the tuning came from, for `tacfilm info` and the bench header.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub enum TuningSource {
+    Default,
+    /// Set through `GpuOptions`.
+    Options,
+    Cached(PathBuf),
+    Measured(PathBuf),
+    /// Measured, but the cache file could not be written.
+    MeasuredUncached,
+}
+
+#[derive(Serialize, Deserialize)]
+struct CacheFile {
+    adapter: String,
+    backend: String,
+    driver: String,
+    key: String,
+    tuning: LinearTuning,
+    /// Candidate label and its median milliseconds on the tuning shape.
+    timings_ms: Vec<(String, f64)>,
+    shape_mkn: [usize; 3],
+}
+
+/// M, K, N of the product timed per candidate: a ViT-sized product small enough that the
+/// whole tuning takes about a second on a CPU adapter.
+const SHAPE: [usize; 3] = [256, 512, 1024];
+
+pub fn cache_dir() -> Option<PathBuf> {
+    let env = |k: &str| {
+        std::env::var_os(k)
+            .filter(|v| !v.is_empty())
+            .map(PathBuf::from)
+    };
+    env("TACFILM_CACHE_DIR")
+        .or_else(|| env("XDG_CACHE_HOME").map(|d| d.join("tacfilm")))
+        .or_else(|| env("HOME").map(|h| h.join(".cache").join("tacfilm")))
+}
+
+fn fnv1a(bytes: &[u8], mut h: u64) -> u64 {
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100_0000_01b3);
+    }
+    h
+}
+
+/// The cache key: the adapter, its driver, this crate's version and the kernel sources, so a
+/// driver update or a changed kernel is measured afresh.
+pub fn cache_key(info: &wgpu::AdapterInfo) -> String {
+    let mut h = 0xcbf2_9ce4_8422_2325;
+    for part in [
+        info.name.as_str(),
+        &format!("{:?}", info.backend),
+        &format!("{}:{}", info.vendor, info.device),
+        info.driver.as_str(),
+        info.driver_info.as_str(),
+        env!("CARGO_PKG_VERSION"),
+    ] {
+        h = fnv1a(part.as_bytes(), h);
+        h = fnv1a(&[0], h);
+    }
+    for name in [
+        "linear",
+        "linear_direct",
+        "common/linear_io",
+        "common/weights",
+    ] {
+        h = fnv1a(super::shader::source(name).unwrap_or("").as_bytes(), h);
+    }
+    format!("{h:016x}")
+}
+
+pub fn cache_path(dir: &Path, info: &wgpu::AdapterInfo) -> PathBuf {
+    dir.join(format!("linear-{}.json", cache_key(info)))
+}
+
+/// The cached tuning for an adapter in `dir`, if any (no measuring). A file that does not
+/// parse, or names a candidate this build does not have, counts as absent.
+pub fn cached(dir: &Path, info: &wgpu::AdapterInfo) -> Option<(LinearTuning, PathBuf)> {
+    let path = cache_path(dir, info);
+    let file: CacheFile = serde_json::from_slice(&std::fs::read(&path).ok()?).ok()?;
+    (file.key == cache_key(info) && valid(&file.tuning)).then_some((file.tuning, path))
+}
+
+fn valid(t: &LinearTuning) -> bool {
+    DIRECT_ROWS.contains(&t.direct_rows) && TILED_SHAPES.contains(&t.tiled)
+}
+
+/// The cached tuning from `dir` (the default cache directory if `None`), or measure it now
+/// and cache it there.
+pub fn load_or_measure(ops: &GpuOps, dir: Option<&Path>) -> Result<(LinearTuning, TuningSource)> {
+    let dir = dir.map(Path::to_path_buf).or_else(cache_dir);
+    if let Some((t, path)) = dir.as_deref().and_then(|d| cached(d, ops.info())) {
+        return Ok((t, TuningSource::Cached(path)));
+    }
+    let (tuning, timings) = measure(ops)?;
+    let info = ops.info();
+    let file = CacheFile {
+        adapter: info.name.clone(),
+        backend: format!("{:?}", info.backend),
+        driver: format!("{} {}", info.driver, info.driver_info),
+        key: cache_key(info),
+        tuning,
+        timings_ms: timings,
+        shape_mkn: SHAPE,
+    };
+    let source = match dir.map(|d| cache_path(&d, info)) {
+        Some(path) => match write_atomic(&path, &serde_json::to_vec_pretty(&file)?) {
+            Ok(()) => TuningSource::Measured(path),
+            Err(e) => {
+                eprintln!("warning: linear tuning not cached: {e:#}");
+                TuningSource::MeasuredUncached
+            }
+        },
+        None => TuningSource::MeasuredUncached,
+    };
+    Ok((tuning, source))
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().context("cache path has no parent")?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    // Unique per process, so two processes tuning at once never interleave one file.
+    let tmp = dir.join(format!(".linear-{}.tmp", std::process::id()));
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+/// Time every candidate of the kernel this adapter runs on `SHAPE` (f32 weights; one
+/// warm-up, the median of three) and keep the fastest.
+fn measure(ops: &GpuOps) -> Result<(LinearTuning, Vec<(String, f64)>)> {
+    let [m, k, n] = SHAPE;
+    let mut rng = SplitMix64::new(7);
+    let x = ops.upload(&rng.vec(m * k, 1.0), m, k)?;
+    let w = ops.upload_weight(&HostWeight::from_f32(
+        DType::F32,
+        n,
+        k,
+        &rng.vec(n * k, 0.05),
+    ))?;
+    let saved = ops.tuning();
+    let time = |t: LinearTuning| -> Result<f64> {
+        ops.set_tuning(t);
+        let mut ms = Vec::new();
+        for rep in 0..4 {
+            let start = Instant::now();
+            let y = ops.linear(&x, &w, None, Act::None)?;
+            ops.sync()?;
+            drop(y);
+            if rep > 0 {
+                ms.push(start.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        ms.sort_by(f64::total_cmp);
+        Ok(ms[ms.len() / 2])
+    };
+    let mut timings = Vec::new();
+    let mut best = (f64::INFINITY, saved);
+    let candidates: Vec<(String, LinearTuning)> = if ops.linear_direct() {
+        DIRECT_ROWS
+            .iter()
+            .map(|&r| {
+                (
+                    format!("direct rows={r}"),
+                    LinearTuning {
+                        direct_rows: r,
+                        ..saved
+                    },
+                )
+            })
+            .collect()
+    } else {
+        TILED_SHAPES
+            .iter()
+            .map(|&s| {
+                (
+                    format!("tiled {}x{} bk={}", s.wg_x, s.wg_y, s.bk),
+                    LinearTuning { tiled: s, ..saved },
+                )
+            })
+            .collect()
+    };
+    let result = (|| {
+        for (label, t) in candidates {
+            let ms = time(t)?;
+            timings.push((label, ms));
+            if ms < best.0 {
+                best = (ms, t);
+            }
+        }
+        Ok::<_, anyhow::Error>(())
+    })();
+    ops.set_tuning(saved);
+    result.context("timing the linear candidates")?;
+    Ok((best.1, timings))
+}
