@@ -1,5 +1,5 @@
 // LayerNorm over each row (biased variance, two passes for accuracy), optionally followed in
-// the same pass by TacFiLM's affine: y = (LN(x)·w + b)·(1 + γ) + β.
+// the same pass by TacFiLM's affine: y = (LN(x)·w + b)·(1 + γ) + β. One workgroup per row.
 //#include grid
 
 struct Params {
@@ -18,6 +18,15 @@ struct Params {
 @group(0) @binding(6) var<storage, read> beta: array<f32>;
 //#endif
 
+//#if SG_REDUCE
+// The adapter's subgroup size is fixed and the workgroup is exactly one subgroup: the row sum
+// is one subgroupAdd, with no workgroup memory and no barrier (barriers are what costs on CPU
+// adapters, where every one suspends and resumes each invocation).
+const WG: u32 = {{WG}}u;
+fn reduce_sum(li: u32, v: f32) -> f32 {
+    return subgroupAdd(v);
+}
+//#else
 const WG: u32 = 256u;
 var<workgroup> red: array<f32, WG>;
 
@@ -34,6 +43,7 @@ fn reduce_sum(li: u32, v: f32) -> f32 {
     workgroupBarrier();
     return total;
 }
+//#endif
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,

@@ -12,8 +12,13 @@ struct Params {
 @group(0) @binding(2) var<storage, read> weight: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 
+//#if SG_REDUCE
+// One subgroup per row (see layernorm.wgsl): the sum is one subgroupAdd, no barrier.
+const WG: u32 = {{WG}}u;
+//#else
 const WG: u32 = 256u;
 var<workgroup> red: array<f32, WG>;
+//#endif
 
 @compute @workgroup_size(WG, 1, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -28,6 +33,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         let v = x[base + c];
         q = fma(v, v, q);
     }
+//#if SG_REDUCE
+    let total = subgroupAdd(q);
+//#else
     red[li] = q;
     workgroupBarrier();
     for (var s = WG / 2u; s > 0u; s >>= 1u) {
@@ -36,7 +44,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         }
         workgroupBarrier();
     }
-    let inv = inverseSqrt(red[0] / f32(p.cols) + p.eps);
+    let total = red[0];
+//#endif
+    let inv = inverseSqrt(total / f32(p.cols) + p.eps);
     for (var c = li; c < p.cols; c += WG) {
         y[base + c] = x[base + c] * inv * weight[c];
     }

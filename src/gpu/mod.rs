@@ -432,6 +432,16 @@ impl GpuOps {
         self.linear_direct.unwrap_or_else(|| self.is_software())
     }
 
+    /// The subgroup size when the adapter has subgroups of one fixed size (lavapipe 8 with
+    /// 256-bit vectors, NVIDIA 32), so that a workgroup of that size is exactly one subgroup.
+    pub fn fixed_subgroup_size(&self) -> Option<u32> {
+        let (lo, hi) = (
+            self.dev.info.subgroup_min_size,
+            self.dev.info.subgroup_max_size,
+        );
+        (self.has(wgpu::Features::SUBGROUP) && lo == hi && (4..=128).contains(&lo)).then_some(lo)
+    }
+
     /// Rows of Y per invocation of the barrier-free `linear` kernel.
     pub fn linear_direct_rows(&self) -> u32 {
         self.tuning.get().direct_rows

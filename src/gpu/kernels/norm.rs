@@ -36,7 +36,8 @@ pub fn layernorm(
         binds.push(g.read());
         binds.push(be.read());
     }
-    let defines = [("FILM", if film.is_some() { "1" } else { "0" }.to_string())];
+    let mut defines = vec![("FILM", if film.is_some() { "1" } else { "0" }.to_string())];
+    defines.extend(reduce_defines(ops));
     ops.dispatch(
         "layernorm",
         &defines,
@@ -45,6 +46,15 @@ pub fn layernorm(
         grid(x.rows as u64),
     )?;
     Ok(y)
+}
+
+/// How a row is summed: by one fixed-size subgroup where the adapter has one (`SG_REDUCE`,
+/// workgroup = subgroup), else a 256-wide workgroup tree through workgroup memory.
+fn reduce_defines(ops: &GpuOps) -> Vec<(&'static str, String)> {
+    match ops.fixed_subgroup_size() {
+        Some(sg) => vec![("SG_REDUCE", "1".into()), ("WG", sg.to_string())],
+        None => vec![("SG_REDUCE", "0".into())],
+    }
 }
 
 pub fn rmsnorm(ops: &GpuOps, x: &GpuTensor, w: &GpuTensor, eps: f32) -> Result<GpuTensor> {
@@ -57,7 +67,7 @@ pub fn rmsnorm(ops: &GpuOps, x: &GpuTensor, w: &GpuTensor, eps: f32) -> Result<G
     };
     ops.dispatch(
         "rmsnorm",
-        &[],
+        &reduce_defines(ops),
         bytemuck::bytes_of(&params),
         &[x.read(), w.read(), y.write()],
         grid(x.rows as u64),
