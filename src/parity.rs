@@ -557,6 +557,12 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
         (65, 65, 2, 2, 128, false, true),
         (70, 70, 2, 2, 64, true, true),
         (257, 257, 4, 4, 64, false, true),
+        // Barrier-free kernel: 3 quads per head, 2 query rows per invocation (hd > 64) with a
+        // causal mask, GQA with a causal offset; hd = 6 runs the tiled kernel on every adapter.
+        (9, 9, 2, 2, 12, true, true),
+        (19, 19, 2, 2, 96, true, true),
+        (5, 12, 4, 2, 16, true, false),
+        (6, 6, 1, 1, 6, false, false),
     ] {
         v.push(Attention {
             lq,

@@ -155,11 +155,29 @@ fn the_direct_linear_matches_as_well() {
     }
 }
 
+/// Both attention kernels on every adapter: CPU adapters default to the barrier-free one.
+#[test]
+fn both_attention_kernels_match() {
+    for direct in [false, true] {
+        let Some(gpu) = gpu_or_skip(GpuOptions {
+            attention_direct: Some(direct),
+            ..env_options()
+        }) else {
+            return;
+        };
+        assert_eq!(gpu.attention_direct(), direct);
+        let mut list = cases(false);
+        list.retain(|c| c.op() == "attention");
+        assert_all_pass(&run_quiet(&gpu, &list));
+    }
+}
+
 /// Break one kernel on purpose and check that the suite fails for the right reason.
 fn broken(kernel: &str, from: &str, to: &str, filter: &str) -> tacfilm::parity::Report {
     // A mutation of one linear kernel must run that kernel.
     let gpu = match gpu_or_skip(GpuOptions {
         linear_direct: Some(kernel == "linear_direct"),
+        attention_direct: Some(kernel == "attention_direct"),
         ..env_options()
     }) {
         Some(g) => g,
@@ -228,23 +246,28 @@ fn a_causal_mask_off_by_one_is_caught() {
     if !has_adapter() {
         return;
     }
-    let r = broken(
-        "attention",
-        "j <= qi + p.causal_offset",
-        "j < qi + p.causal_offset + 2u",
-        "attention",
-    );
-    let failed: Vec<_> = r
-        .cases
-        .iter()
-        .filter(|c| !c.pass)
-        .map(|c| c.shape.clone())
-        .collect();
-    assert!(!failed.is_empty(), "a broken causal mask passed");
-    assert!(
-        failed.iter().all(|s| s.contains("causal=true")),
-        "non-causal cases should be unaffected: {failed:?}"
-    );
+    for kernel in ["attention", "attention_direct"] {
+        let r = broken(
+            kernel,
+            "j <= qi + p.causal_offset",
+            "j < qi + p.causal_offset + 2u",
+            "attention",
+        );
+        let failed: Vec<_> = r
+            .cases
+            .iter()
+            .filter(|c| !c.pass)
+            .map(|c| c.shape.clone())
+            .collect();
+        assert!(
+            !failed.is_empty(),
+            "a broken causal mask passed in {kernel}"
+        );
+        assert!(
+            failed.iter().all(|s| s.contains("causal=true")),
+            "{kernel}: non-causal cases should be unaffected: {failed:?}"
+        );
+    }
 }
 
 #[test]

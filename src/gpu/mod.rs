@@ -53,6 +53,9 @@ pub struct GpuOptions {
     /// (matrix-vector for M <= 8), `None` by adapter (barrier-free on CPU adapters, where it
     /// is 3-5× faster).
     pub linear_direct: Option<bool>,
+    /// `attention`: `Some(true)` the barrier-free kernel (head dims that are multiples of 4),
+    /// `Some(false)` the workgroup-tiled one, `None` by adapter as for `linear_direct`.
+    pub attention_direct: Option<bool>,
     /// Rows of Y per invocation in the barrier-free kernel (one of `DIRECT_ROWS`); `None`
     /// uses the per-adapter tuning (see `tune`).
     pub linear_direct_rows: Option<u32>,
@@ -74,6 +77,7 @@ impl Default for GpuOptions {
             disable_features: wgpu::Features::empty(),
             checked_shaders: std::env::var("TACFILM_SHADER_CHECKS").is_ok_and(|v| v == "1"),
             linear_direct: None,
+            attention_direct: None,
             linear_direct_rows: None,
             linear_tiled: None,
             autotune: std::env::var("TACFILM_AUTOTUNE").map_or(true, |v| v != "0"),
@@ -277,6 +281,7 @@ impl WeightChunk {
 pub struct GpuOps {
     dev: GpuDevice,
     linear_direct: Option<bool>,
+    attention_direct: Option<bool>,
     tuning: Cell<LinearTuning>,
     tuning_source: RefCell<TuningSource>,
     guard: bool,
@@ -378,6 +383,7 @@ impl GpuOps {
         let ops = GpuOps {
             dev,
             linear_direct: opts.linear_direct,
+            attention_direct: opts.attention_direct,
             tuning: Cell::new(LinearTuning::default()),
             tuning_source: RefCell::new(TuningSource::Default),
             guard: opts.guard,
@@ -425,6 +431,11 @@ impl GpuOps {
 
     pub fn is_software(&self) -> bool {
         device::is_software(&self.dev.info)
+    }
+
+    /// Whether `attention` uses the barrier-free kernel (where the head dim allows).
+    pub fn attention_direct(&self) -> bool {
+        self.attention_direct.unwrap_or_else(|| self.is_software())
     }
 
     /// Whether `linear` uses the barrier-free kernel.

@@ -5,6 +5,9 @@
 //! - `//#include NAME` pastes `shaders/common/NAME.wgsl`;
 //! - `//#if FLAG`, `//#else`, `//#endif` keep or drop lines (nestable);
 //! - `{{KEY}}` is replaced by the define's value.
+//! - `//#for V in A..B` … `//#endfor` repeats its lines for V = A..B-1 with `{{V}}` replaced
+//!   (A and B literals or defines; nestable). Source-level unrolling: CPU adapters' compilers
+//!   keep named variables in registers but turn arrays indexed in loops into slow, huge code.
 //! A define whose value is `"1"` counts as a set flag. `NATIVE_F16` also emits `enable f16;`,
 //! which WGSL requires before any declaration.
 
@@ -36,6 +39,7 @@ shader_table!(
     "layernorm",
     "rmsnorm",
     "attention",
+    "attention_direct",
     "rope",
     "activation",
     "silu_mul",
@@ -82,6 +86,7 @@ fn expand(
     if depth > 4 {
         bail!("shader includes nest too deeply");
     }
+    let src = &unroll(src, defines)?;
     let is_set = |flag: &str| defines.iter().any(|(k, v)| *k == flag && v == "1");
     // Stack of (this branch is active, an enclosing branch is active).
     let mut stack: Vec<(bool, bool)> = Vec::new();
@@ -126,6 +131,68 @@ fn expand(
     Ok(())
 }
 
+/// Expand the `//#for` blocks of `src` (outermost first, then their bodies).
+fn unroll(src: &str, defines: &[(&str, String)]) -> Result<String> {
+    if !src.contains("//#for ") {
+        return Ok(src.to_string());
+    }
+    let bound = |b: &str| -> Result<usize> {
+        let b = b.trim();
+        b.parse().or_else(|_| {
+            defines
+                .iter()
+                .find(|(k, _)| *k == b)
+                .and_then(|(_, v)| v.parse().ok())
+                .ok_or_else(|| anyhow!("//#for bound {b} is neither a number nor a numeric define"))
+        })
+    };
+    let lines: Vec<&str> = src.lines().collect();
+    let mut out = String::new();
+    let mut i = 0;
+    while i < lines.len() {
+        let t = lines[i].trim();
+        let Some(head) = t.strip_prefix("//#for ") else {
+            out.push_str(lines[i]);
+            out.push('\n');
+            i += 1;
+            continue;
+        };
+        let (var, range) = head
+            .split_once(" in ")
+            .ok_or_else(|| anyhow!("malformed {t:?}: expected //#for V in A..B"))?;
+        let (a, b) = range
+            .split_once("..")
+            .ok_or_else(|| anyhow!("malformed {t:?}: expected //#for V in A..B"))?;
+        let (a, b) = (bound(a)?, bound(b)?);
+        // Find the matching //#endfor.
+        let mut depth = 1;
+        let mut j = i + 1;
+        while j < lines.len() {
+            let u = lines[j].trim();
+            if u.starts_with("//#for ") {
+                depth += 1;
+            } else if u == "//#endfor" {
+                depth -= 1;
+                if depth == 0 {
+                    break;
+                }
+            }
+            j += 1;
+        }
+        if depth != 0 {
+            bail!("{t:?} without //#endfor");
+        }
+        let mut body = lines[i + 1..j].join("\n");
+        body.push('\n');
+        let key = format!("{{{{{}}}}}", var.trim());
+        for v in a..b {
+            out.push_str(&unroll(&body.replace(&key, &v.to_string()), defines)?);
+        }
+        i = j + 1;
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -140,5 +207,15 @@ mod tests {
         assert_eq!(off, "a\nc\nd\n");
         assert!(preprocess("{{MISSING}}", &[], &none).is_err());
         assert!(preprocess("//#if X\n", &[], &none).is_err());
+    }
+
+    #[test]
+    fn for_blocks_unroll_and_nest() {
+        let none = |_: &str| None;
+        let src = "//#for a in 0..N\n//#for b in 1..3\nv{{a}}_{{b}}\n//#endfor\n//#endfor\nend\n";
+        let out = preprocess(src, &[("N", "2".into())], &none).unwrap();
+        assert_eq!(out, "v0_1\nv0_2\nv1_1\nv1_2\nend\n");
+        assert!(preprocess("//#for a in 0..2\nx\n", &[], &none).is_err());
+        assert!(preprocess("//#for a in 0..M\nx\n//#endfor\n", &[], &none).is_err());
     }
 }

@@ -23,6 +23,16 @@ struct AttnKernelParams {
 
 /// Queries per workgroup in `attention.wgsl`.
 const BQ: usize = 32;
+/// Query rows per invocation of the barrier-free kernel: each K/V load serves this many, but
+/// every row keeps 2·HD/4 vec4 registers live, and past ~32 per invocation the CPU adapters'
+/// compilers take many seconds (hd 128 at 4 rows: 16 s on lavapipe; at 2 rows: 6 s).
+fn direct_rows(head_dim: usize) -> usize {
+    if head_dim <= 64 {
+        4
+    } else {
+        2
+    }
+}
 
 pub fn attention(
     ops: &GpuOps,
@@ -48,12 +58,42 @@ pub fn attention(
         causal_offset: (k.rows - q.rows.min(k.rows)) as u32,
         scale: p.scale,
     };
+    let binds = [q.read(), k.read(), v.read(), out.write()];
+    // The barrier-free kernel reads whole quads: head dim, strides and column offsets must
+    // all be multiples of 4.
+    let aligned = [
+        p.head_dim as u32,
+        params.q_stride,
+        params.k_stride,
+        params.v_stride,
+        params.q_col,
+        params.k_col,
+        params.v_col,
+    ]
+    .iter()
+    .all(|v| v % 4 == 0);
+    if ops.attention_direct() && aligned {
+        let qb = direct_rows(p.head_dim);
+        let defines = [
+            ("HD", p.head_dim.to_string()),
+            ("HQ", (p.head_dim / 4).to_string()),
+            ("QB", qb.to_string()),
+        ];
+        ops.dispatch(
+            "attention_direct",
+            &defines,
+            bytemuck::bytes_of(&params),
+            &binds,
+            [q.rows.div_ceil(8 * qb) as u32, p.num_heads as u32, 1],
+        )?;
+        return Ok(out);
+    }
     let defines = [("HD", p.head_dim.to_string())];
     ops.dispatch(
         "attention",
         &defines,
         bytemuck::bytes_of(&params),
-        &[q.read(), k.read(), v.read(), out.write()],
+        &binds,
         [q.rows.div_ceil(BQ) as u32, p.num_heads as u32, 1],
     )?;
     Ok(out)
