@@ -1,6 +1,7 @@
 // Rotary position embedding, Hugging Face `rotate_half` layout: in each head, channel i pairs
 // with channel i + hd/2. cos/sin come from a host-made table [positions, hd/2] (see
-// `ops::rope_table`): GPU sin/cos are only specified on [-π, π].
+// `ops::rope_table`): GPU sin/cos are only specified on [-π, π]. Columns past num_heads·hd
+// (V in a fused QKV) are copied unchanged by the invocations after the rotated pairs.
 //#include grid
 
 struct Params {
@@ -22,7 +23,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         @builtin(local_invocation_index) li: u32) {
     let half = p.head_dim / 2u;
     let e = flat_group(wid, nwg) * 256u + li;
-    if (e >= p.rows * p.num_heads * half) {
+    let pairs = p.rows * p.num_heads * half;
+    if (e >= pairs) {
+        let rest = p.cols - p.num_heads * p.head_dim;
+        let f = e - pairs;
+        if (rest > 0u && f < p.rows * rest) {
+            let idx = (f / rest) * p.cols + p.num_heads * p.head_dim + f % rest;
+            y[idx] = x[idx];
+        }
         return;
     }
     let i = e % half;

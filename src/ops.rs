@@ -107,7 +107,9 @@ impl AttnParams {
 }
 
 /// Rotary position embedding in the Hugging Face `rotate_half` layout: within each head the
-/// first half of the channels pairs with the second half.
+/// first half of the channels pairs with the second half. The first `num_heads · head_dim`
+/// columns are rotated and any further ones copied unchanged, so a fused `[Q | K | V]`
+/// projection is rotated in one op with Q and K counted as `heads + kv_heads` heads.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RopeParams {
     pub num_heads: usize,

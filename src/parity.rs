@@ -121,6 +121,8 @@ pub enum Case {
         hd: usize,
         theta: f32,
         offset: usize,
+        /// Columns past the rotated heads, copied unchanged (V of a fused QKV).
+        extra: usize,
     },
     Activation {
         rows: usize,
@@ -210,8 +212,8 @@ impl Case {
             Case::Attention { lq, lk, heads, kv_heads, hd, causal, fused } => format!(
                 "lq={lq} lk={lk} heads={heads} kv_heads={kv_heads} hd={hd} causal={causal} fused_qkv={fused}"
             ),
-            Case::Rope { rows, heads, hd, theta, offset } => {
-                format!("rows={rows} heads={heads} hd={hd} theta={theta} offset={offset}")
+            Case::Rope { rows, heads, hd, theta, offset, extra } => {
+                format!("rows={rows} heads={heads} hd={hd} theta={theta} offset={offset} extra={extra}")
             }
             Case::Activation { rows, cols, act } => format!("{rows}x{cols} {}", act.name()),
             Case::SiluMul { rows, cols } | Case::Film { rows, cols } | Case::MeanTokens { rows, cols } => {
@@ -319,8 +321,9 @@ impl Case {
                 hd,
                 theta,
                 offset,
+                extra,
             } => {
-                let x = t(rows, heads * hd, 1.0)?;
+                let x = t(rows, heads * hd + extra, 1.0)?;
                 o.rope(
                     &x,
                     &RopeParams {
@@ -580,6 +583,7 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
         hd: 16,
         theta: 10000.0,
         offset: 0,
+        extra: 0,
     });
     v.push(Rope {
         rows: 33,
@@ -587,6 +591,17 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
         hd: 128,
         theta: 10000.0,
         offset: 5,
+        extra: 0,
+    });
+    // A fused [Q | K | V] with GQA: 3 query + 1 key heads rotated, one V head copied (plus an
+    // odd tail, so the pass-through is not only whole heads).
+    v.push(Rope {
+        rows: 9,
+        heads: 4,
+        hd: 16,
+        theta: 10000.0,
+        offset: 0,
+        extra: 19,
     });
     v.push(Rope {
         rows: 600,
@@ -594,6 +609,7 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
         hd: 64,
         theta: 500000.0,
         offset: 0,
+        extra: 0,
     });
     v.push(SiluMul { rows: 5, cols: 333 });
     v.push(Residual {

@@ -107,8 +107,8 @@ pub fn attention(q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, p: &AttnParams) ->
 pub fn check_rope_shapes(x: (usize, usize), p: &RopeParams) -> Result<()> {
     ensure!(p.head_dim % 2 == 0, "rope: head dim {} is odd", p.head_dim);
     ensure!(
-        x.1 == p.num_heads * p.head_dim,
-        "rope: {} columns, expected {} heads × {}",
+        x.1 >= p.num_heads * p.head_dim,
+        "rope: {} columns, fewer than {} heads × {}",
         x.1,
         p.num_heads,
         p.head_dim

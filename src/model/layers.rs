@@ -169,6 +169,61 @@ impl<'a, O: Ops> Loader<'a, O> {
         })
     }
 
+    /// Several `Linear(in→out_i)` reading the same input as one product, their output rows
+    /// stacked in order (Llama's q/k/v: one pass over the activations instead of three).
+    /// `None` when one of them is a LoRA layer (unmerged LoRA keeps its own product per
+    /// projection) or their dtypes differ; the caller then loads them one by one.
+    pub fn linear_stacked(
+        &self,
+        prefixes: &[&str],
+        in_dim: usize,
+        out_dims: &[usize],
+        bias: bool,
+    ) -> Result<Option<Linear<O>>> {
+        ensure!(
+            prefixes.len() == out_dims.len(),
+            "one output size per prefix"
+        );
+        let lora = prefixes
+            .iter()
+            .any(|p| self.store.contains(&format!("{p}.base_layer.weight")));
+        if lora && !self.store.is_random() {
+            return Ok(None);
+        }
+        let mut parts = Vec::with_capacity(prefixes.len());
+        for (p, &out) in prefixes.iter().zip(out_dims) {
+            parts.push(self.store.linear(&format!("{p}.weight"), out, in_dim)?);
+        }
+        let dtype = parts[0].dtype;
+        if parts.iter().any(|w| w.dtype != dtype) {
+            return Ok(None);
+        }
+        let total: usize = out_dims.iter().sum();
+        let mut bytes = Vec::with_capacity(total * in_dim * dtype.size_bytes());
+        for w in &parts {
+            bytes.extend_from_slice(&w.bytes);
+        }
+        drop(parts);
+        let w =
+            self.ops
+                .upload_weight(&HostWeight::new(dtype, total, in_dim, Cow::Owned(bytes))?)?;
+        let b = if bias {
+            let mut v = Vec::with_capacity(total);
+            for (p, &out) in prefixes.iter().zip(out_dims) {
+                v.extend(self.store.f32s(&format!("{p}.bias"), &[out])?);
+            }
+            Some(self.ops.upload(&v, 1, total)?)
+        } else {
+            None
+        };
+        Ok(Some(Linear {
+            w,
+            b,
+            out_dim: total,
+            lora: None,
+        }))
+    }
+
     /// Output rows `[r0, r0 + n)` of a `Linear(in→out)`: FiLM generators emit `[γ; β]` stacked
     /// and are loaded as two halves so no column split is needed at run time.
     pub fn linear_rows(

@@ -6,11 +6,20 @@ use crate::checkpoint::config::LlamaConfig;
 use crate::ops::{Act, AttnParams, Ops, RopeParams};
 use anyhow::Result;
 
+/// The attention input projections: one stacked `[q; k; v]` product where the weights allow
+/// (plain or merged checkpoints), three where q/k/v carry unmerged LoRA.
+pub enum QkvProj<O: Ops> {
+    Fused(Linear<O>),
+    Split {
+        q: Linear<O>,
+        k: Linear<O>,
+        v: Linear<O>,
+    },
+}
+
 pub struct LlamaLayer<O: Ops> {
     pub input_norm: Norm<O>,
-    pub q: Linear<O>,
-    pub k: Linear<O>,
-    pub v: Linear<O>,
+    pub qkv: QkvProj<O>,
     pub o: Linear<O>,
     pub post_norm: Norm<O>,
     pub gate: Linear<O>,
@@ -38,11 +47,19 @@ impl<O: Ops> Llama<O> {
         let mut layers = Vec::with_capacity(cfg.layers);
         for i in 0..cfg.layers {
             let p = format!("{PREFIX}layers.{i}");
+            let names = ["q_proj", "k_proj", "v_proj"].map(|n| format!("{p}.self_attn.{n}"));
+            let prefixes = names.each_ref().map(String::as_str);
+            let qkv = match l.linear_stacked(&prefixes, d, &[d, kv, kv], false)? {
+                Some(fused) => QkvProj::Fused(fused),
+                None => QkvProj::Split {
+                    q: l.linear(&names[0], d, d, false)?,
+                    k: l.linear(&names[1], d, kv, false)?,
+                    v: l.linear(&names[2], d, kv, false)?,
+                },
+            };
             layers.push(LlamaLayer {
                 input_norm: l.rmsnorm(&format!("{p}.input_layernorm"), d, cfg.rms_eps)?,
-                q: l.linear(&format!("{p}.self_attn.q_proj"), d, d, false)?,
-                k: l.linear(&format!("{p}.self_attn.k_proj"), d, kv, false)?,
-                v: l.linear(&format!("{p}.self_attn.v_proj"), d, kv, false)?,
+                qkv,
                 o: l.linear(&format!("{p}.self_attn.o_proj"), d, d, false)?,
                 post_norm: l.rmsnorm(&format!("{p}.post_attention_layernorm"), d, cfg.rms_eps)?,
                 gate: l.linear(&format!("{p}.mlp.gate_proj"), d, cfg.intermediate, false)?,
@@ -81,12 +98,33 @@ impl<O: Ops> Llama<O> {
             num_heads: c.kv_heads,
             ..rq
         };
+        let rqk = RopeParams {
+            num_heads: c.heads + c.kv_heads,
+            ..rq
+        };
+        let (d, kv) = (c.heads * hd, c.kv_heads * hd);
+        let fused = AttnParams {
+            q_col: 0,
+            k_col: d,
+            v_col: d + kv,
+            ..attn
+        };
         for layer in &self.layers {
             let h = layer.input_norm.rms(ops, &x)?;
-            let q = ops.rope(&layer.q.fwd(ops, &h, Act::None)?, &rq)?;
-            let k = ops.rope(&layer.k.fwd(ops, &h, Act::None)?, &rk)?;
-            let v = layer.v.fwd(ops, &h, Act::None)?;
-            let a = ops.attention(&q, &k, &v, &attn)?;
+            let a = match &layer.qkv {
+                QkvProj::Fused(qkv) => {
+                    // Q and K sit side by side, so one RoPE over heads + kv_heads rotates
+                    // both and copies V; attention reads the three as column views.
+                    let qkv = ops.rope(&qkv.fwd(ops, &h, Act::None)?, &rqk)?;
+                    ops.attention(&qkv, &qkv, &qkv, &fused)?
+                }
+                QkvProj::Split { q, k, v } => {
+                    let q = ops.rope(&q.fwd(ops, &h, Act::None)?, &rq)?;
+                    let k = ops.rope(&k.fwd(ops, &h, Act::None)?, &rk)?;
+                    let v = v.fwd(ops, &h, Act::None)?;
+                    ops.attention(&q, &k, &v, &attn)?
+                }
+            };
             x = ops.residual(&x, &layer.o.fwd(ops, &a, Act::None)?, None)?;
             let h = layer.post_norm.rms(ops, &x)?;
             let g = layer.gate.fwd(ops, &h, Act::None)?;

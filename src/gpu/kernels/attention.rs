@@ -134,7 +134,8 @@ pub fn rope(ops: &GpuOps, x: &GpuTensor, p: &RopeParams) -> Result<GpuTensor> {
         head_dim: p.head_dim as u32,
         pos_offset: p.pos_offset as u32,
     };
-    let count = x.rows * p.num_heads * p.head_dim / 2;
+    // Rotated pairs, then the pass-through columns.
+    let count = x.rows * (p.num_heads * p.head_dim / 2 + (x.cols - p.num_heads * p.head_dim));
     ops.dispatch(
         "rope",
         &[],
