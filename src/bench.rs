@@ -159,7 +159,10 @@ pub struct ModeResult {
     pub fusion_params: u64,
     pub gpu: Option<Timing>,
     pub gpu_stages: Vec<StageTime>,
+    /// Relative to the vision-only policy timed in alternation with this mode.
     pub gpu_overhead_vs_none_pct: Option<f64>,
+    /// That vision-only policy's timing from the same alternation.
+    pub gpu_baseline: Option<Timing>,
     pub actions_per_s: Option<f64>,
     pub peak_device_bytes: Option<u64>,
     pub kernels: Vec<KernelTime>,
@@ -196,6 +199,34 @@ fn count(cfg: &PolicyConfig, inputs: &StepInputs) -> Result<(f64, u64, usize)> {
     Ok((ops.take_flops(), params, seq))
 }
 
+/// Steps of `p` and of the vision-only `base` in alternation, so that both see the same
+/// machine state: on a shared or thermally throttling machine, timing one mode after the other
+/// drifts by more than the fusion overheads being measured. Returns (p, base).
+fn time_paired<O: Ops>(
+    ops: &O,
+    p: &Policy<O>,
+    base: &Policy<O>,
+    inputs: &StepInputs,
+    reps: usize,
+) -> Result<(Timing, Timing)> {
+    p.step(ops, inputs)?;
+    base.step(ops, inputs)?;
+    let (mut tp, mut tb) = (Vec::new(), Vec::new());
+    for rep in 0..reps.max(1) {
+        // Order alternates too (AB, BA, ...), so neither side always follows the other.
+        let mut pair = [(p, &mut tp), (base, &mut tb)];
+        if rep % 2 == 1 {
+            pair.reverse();
+        }
+        for (policy, out) in pair {
+            let s = Instant::now();
+            policy.step(ops, inputs)?;
+            out.push(s.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok((Timing::from_ms(tp), Timing::from_ms(tb)))
+}
+
 fn time_steps<O: Ops>(ops: &O, p: &Policy<O>, inputs: &StepInputs, reps: usize) -> Result<Timing> {
     p.step(ops, inputs)?;
     let mut err = None;
@@ -229,8 +260,18 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
         },
         &inputs,
     )?;
-    let mut none_ms = None;
-    for (name, cfg) in modes(&base)? {
+    let all_modes = modes(&base)?;
+    // The vision-only policy stays loaded: every mode is timed in alternation with it.
+    let store = WeightStore::random(7, DType::BF16);
+    let baseline = match &gpu {
+        Some(g) => {
+            let p = Policy::load(g, &store, &all_modes[0].1)?;
+            let bytes = g.stats().weight_bytes;
+            Some((p, bytes))
+        }
+        None => None,
+    };
+    for (name, cfg) in all_modes.clone() {
         if opts
             .only
             .as_ref()
@@ -247,7 +288,6 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
             },
             &inputs,
         )?;
-        let store = WeightStore::random(7, DType::BF16);
         let mut r = ModeResult {
             mode: name.clone(),
             llm_seq_len: seq,
@@ -258,12 +298,13 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
             gpu: None,
             gpu_stages: Vec::new(),
             gpu_overhead_vs_none_pct: None,
+            gpu_baseline: None,
             actions_per_s: None,
             peak_device_bytes: None,
             kernels: Vec::new(),
             cpu: None,
         };
-        if let Some(g) = &gpu {
+        if let (Some(g), Some((base_p, base_bytes))) = (&gpu, &baseline) {
             g.trim_pool();
             let p = Policy::load(g, &store, &cfg)?;
             // Steady state first (pipelines compiled, pool filled), kernel times from it.
@@ -271,7 +312,7 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
             g.take_kernel_times();
             p.step(g, &inputs)?;
             r.kernels = g.take_kernel_times();
-            let t = time_steps(g, &p, &inputs, opts.reps)?;
+            let (t, t_base) = time_paired(g, &p, base_p, &inputs, opts.reps)?;
             // Stage split: a sync at each stage boundary (the total above has none).
             let mut stages = Vec::new();
             let mut last = Instant::now();
@@ -286,12 +327,13 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
                 Ok(())
             })?;
             let st = g.stats();
-            r.peak_device_bytes = Some(st.weight_bytes + st.pool_peak_bytes);
+            // This mode's weights (the resident baseline's are not counted) plus the pool's
+            // peak, which is the larger of the two policies' activations.
+            r.peak_device_bytes = Some(st.weight_bytes - base_bytes + st.pool_peak_bytes);
             r.actions_per_s = Some(cfg.chunk as f64 / (t.median_ms / 1e3));
-            if name == "none" {
-                none_ms = Some(t.median_ms);
-            }
-            r.gpu_overhead_vs_none_pct = none_ms.map(|n| 100.0 * (t.median_ms - n) / n);
+            r.gpu_overhead_vs_none_pct =
+                Some(100.0 * (t.median_ms - t_base.median_ms) / t_base.median_ms);
+            r.gpu_baseline = Some(t_base);
             r.gpu = Some(t);
             r.gpu_stages = stages;
             drop(p);
@@ -320,14 +362,21 @@ pub fn markdown(r: &BenchReport) -> String {
             r.config, a.name, a.backend, a.driver_info
         ));
     }
-    s.push_str("| mode | LLM tokens | GFLOP | params added | GPU median ms | GPU p99 ms | vs none | actions/s | peak GPU MiB | faer ms | faer ms / GPU ms |\n");
-    s.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("| mode | LLM tokens | GFLOP | GFLOP vs none | params added | GPU median ms | GPU p99 ms | none, same run | vs none | actions/s | peak GPU MiB | faer ms | faer ms / GPU ms |\n");
+    s.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    let none_gflop = r.modes.iter().find(|m| m.mode == "none").map(|m| m.gflop);
     for m in &r.modes {
+        let fl = none_gflop.map_or("–".into(), |n| {
+            format!("{:+.2}%", 100.0 * (m.gflop - n) / n)
+        });
         let g = m.gpu.map_or("–".into(), |t| format!("{:.1}", t.median_ms));
         let p99 = m.gpu.map_or("–".into(), |t| format!("{:.1}", t.p99_ms));
         let ov = m
             .gpu_overhead_vs_none_pct
             .map_or("–".into(), |v| format!("{v:+.1}%"));
+        let base = m
+            .gpu_baseline
+            .map_or("–".into(), |t| format!("{:.1}", t.median_ms));
         let aps = m.actions_per_s.map_or("–".into(), |v| format!("{v:.1}"));
         let mem = m
             .peak_device_bytes
@@ -338,7 +387,7 @@ pub fn markdown(r: &BenchReport) -> String {
             _ => "–".into(),
         };
         s.push_str(&format!(
-            "| {} | {} | {:.2} | {:.2} M | {g} | {p99} | {ov} | {aps} | {mem} | {c} | {ratio} |\n",
+            "| {} | {} | {:.2} | {fl} | {:.2} M | {g} | {p99} | {base} | {ov} | {aps} | {mem} | {c} | {ratio} |\n",
             m.mode,
             m.llm_seq_len,
             m.gflop,

@@ -139,6 +139,10 @@ enum Command {
         /// Skip the faer CPU path.
         #[arg(long)]
         no_cpu: bool,
+        /// Only count FLOPs, parameters and tokens per mode (no GPU, no timing): seconds, at
+        /// any config, on any machine.
+        #[arg(long)]
+        count_only: bool,
         /// Only modes whose name contains this.
         #[arg(long)]
         mode: Option<String>,
@@ -388,14 +392,19 @@ fn run(cli: Cli) -> Result<i32> {
             json,
             quick,
             no_cpu,
+            count_only,
             mode,
             reps,
             markdown,
         } => {
             let opts = tacfilm::bench::BenchOptions {
                 config,
-                gpu: Some(device.options()?),
-                cpu: !no_cpu,
+                gpu: if count_only {
+                    None
+                } else {
+                    Some(device.options()?)
+                },
+                cpu: !no_cpu && !count_only,
                 reps: if quick { 3 } else { reps },
                 only: mode,
             };
@@ -411,7 +420,7 @@ fn run(cli: Cli) -> Result<i32> {
                 println!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", tacfilm::bench::markdown(&report));
-                for m in &report.modes {
+                for m in report.modes.iter().filter(|m| m.gpu.is_some()) {
                     let stages: Vec<String> = m
                         .gpu_stages
                         .iter()

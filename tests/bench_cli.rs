@@ -47,6 +47,11 @@ fn bench_quick_json_runs_every_mode() {
             m["cpu"]["median_ms"].as_f64().unwrap() > 0.0,
             "{name}: no CPU timing"
         );
+        assert!(
+            m["gpu_baseline"]["median_ms"].as_f64().unwrap() > 0.0,
+            "{name}: no vision-only timing from the same alternation"
+        );
+        assert!(m["gpu_overhead_vs_none_pct"].as_f64().is_some());
         assert!(m["gflop"].as_f64().unwrap() > 0.0);
         assert!(m["llm_seq_len"].as_u64().unwrap() > 0);
         assert!(m["peak_device_bytes"].as_u64().unwrap() > 0);
@@ -86,4 +91,34 @@ fn bench_quick_json_runs_every_mode() {
             "no per-kernel times"
         );
     }
+}
+
+/// `--count-only` at the 7B config: FLOPs, parameters and tokens without a device or weights.
+#[test]
+fn bench_count_only_counts_the_7b_modes_without_running_them() {
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args([
+            "bench",
+            "--count-only",
+            "--config",
+            "openvla-7b-sparsh",
+            "--mode",
+            "film_all",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let m = &v["modes"][0];
+    assert_eq!(m["mode"], "film_all");
+    assert!(m["gpu"].is_null() && m["cpu"].is_null());
+    // One 7B step is about 8.7 TFLOP; the vision-only policy is ~7.5 B parameters.
+    let gflop = m["gflop"].as_f64().unwrap();
+    assert!((8000.0..9500.0).contains(&gflop), "{gflop} GFLOP");
+    assert!(m["params"].as_u64().unwrap() > 7_000_000_000);
 }
