@@ -40,7 +40,7 @@ fn store(gm: u32, col: u32, acc: vec4<f32>) {
 //#if LORA
         v += lora_term(gm, out_col);
 //#endif
-        y[gm * p.n_total + out_col] = apply_act(p.act, v);
+        y[gm * p.n_total + out_col] = finish(gm, out_col, v);
     }
 }
 

@@ -113,7 +113,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
 //#if LORA
             v += lora_term(gm, out_col);
 //#endif
-            y[gm * p.n_total + out_col] = apply_act(p.act, v);
+            y[gm * p.n_total + out_col] = finish(gm, out_col, v);
         }
     }
 }

@@ -77,6 +77,6 @@ fn main(
 //#if LORA
         v += lora_term(m, out_col);
 //#endif
-        y[m * p.n_total + out_col] = apply_act(p.act, v);
+        y[m * p.n_total + out_col] = finish(m, out_col, v);
     }
 }

@@ -227,6 +227,21 @@ pub trait Ops {
         scale: f32,
     ) -> Result<Self::Tensor>;
 
+    /// `res + s ⊙ (x·Wᵀ + b)`, `s [1, N]` LayerScale or none: a residual branch's output
+    /// projection with the residual add in its epilogue. The default is `linear` then
+    /// `residual`, which is also the reference the fused GPU kernels are checked against.
+    fn linear_residual(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Weight,
+        b: Option<&Self::Tensor>,
+        res: &Self::Tensor,
+        scale: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor> {
+        let y = self.linear(x, w, b, Act::None)?;
+        self.residual(res, &y, scale)
+    }
+
     /// Conv2d with kernel = stride = `patch`: `img [C, H·W]` (channel planes, row-major),
     /// `W [D, C·patch·patch]` (PyTorch's `[D, C, p, p]` flattened), `b [1, D]` →
     /// `[(H/p)·(W/p), D]`, patches row-major.

@@ -31,7 +31,7 @@ pub fn tolerance(op: &str) -> Tolerance {
         // Dot products of length K in another summation order: relative error grows like
         // √K·2⁻²⁴ (~1e-6 at K = 4096 worst case), NMSE like its square. 1e-9 leaves two orders
         // of margin at K = 11008 while an off-by-one in a tile shows up as NMSE ~1e-2.
-        "linear" | "lora_linear" | "patch_embed" => t(1e-9, 1e-4),
+        "linear" | "lora_linear" | "linear_residual" | "patch_embed" => t(1e-9, 1e-4),
         // Two f32 reductions per row (mean, variance) in a tree instead of a sequential f64 sum.
         "layernorm" | "layernorm_film" | "rmsnorm" => t(1e-10, 2e-5),
         // exp() on GPUs is accurate to a few ulp (Vulkan allows 3 + 2|x| ulp) and the online
@@ -81,6 +81,14 @@ pub enum Case {
         dtype: DType,
         act: Act,
         bias: bool,
+    },
+    /// `res + s ⊙ (x·Wᵀ + b)`: the residual add in the product's epilogue.
+    LinearResidual {
+        m: usize,
+        k: usize,
+        n: usize,
+        dtype: DType,
+        scale: bool,
     },
     Lora {
         m: usize,
@@ -173,6 +181,7 @@ impl Case {
         match self {
             Case::Linear { .. } => "linear",
             Case::Lora { .. } => "lora_linear",
+            Case::LinearResidual { .. } => "linear_residual",
             Case::PatchEmbed { .. } => "patch_embed",
             Case::LayerNorm { film: false, .. } => "layernorm",
             Case::LayerNorm { film: true, .. } => "layernorm_film",
@@ -195,6 +204,7 @@ impl Case {
         match self {
             Case::Linear { dtype, .. }
             | Case::Lora { dtype, .. }
+            | Case::LinearResidual { dtype, .. }
             | Case::PatchEmbed { dtype, .. }
             | Case::GatherRows { dtype, .. } => *dtype,
             _ => DType::F32,
@@ -207,6 +217,7 @@ impl Case {
                 format!("m={m} k={k} n={n} act={} bias={bias}", act.name())
             }
             Case::Lora { m, k, n, r, .. } => format!("m={m} k={k} n={n} r={r}"),
+            Case::LinearResidual { m, k, n, scale, .. } => format!("m={m} k={k} n={n} scale={scale}"),
             Case::PatchEmbed { c, h, w, patch, d, .. } => format!("c={c} {h}x{w} patch={patch} d={d}"),
             Case::LayerNorm { rows, cols, .. } | Case::RmsNorm { rows, cols } => format!("{rows}x{cols}"),
             Case::Attention { lq, lk, heads, kv_heads, hd, causal, fused } => format!(
@@ -247,6 +258,20 @@ impl Case {
                 let b = t(1, n, 0.5)?;
                 let w = weight(o, seed ^ 1, dtype, n, k)?;
                 o.linear(&x, &w, bias.then_some(&b), act)
+            }
+            Case::LinearResidual {
+                m,
+                k,
+                n,
+                dtype,
+                scale,
+            } => {
+                let x = t(m, k, 1.0)?;
+                let b = t(1, n, 0.5)?;
+                let w = weight(o, seed ^ 1, dtype, n, k)?;
+                let res = t(m, n, 1.0)?;
+                let s = t(1, n, 0.3)?;
+                o.linear_residual(&x, &w, Some(&b), &res, scale.then_some(&s))
             }
             Case::Lora { m, k, n, r, dtype } => {
                 let x = t(m, k, 1.0)?;
@@ -459,6 +484,17 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
             r: 16,
             dtype,
         });
+        // The fused residual on each path: M = 1 (matrix-vector on GPUs), odd K, quad K,
+        // with and without LayerScale.
+        for &(m, k, n, scale) in &[(1, 40, 33, true), (19, 37, 70, false), (70, 64, 130, true)] {
+            v.push(LinearResidual {
+                m,
+                k,
+                n,
+                dtype,
+                scale,
+            });
+        }
         // K a multiple of 4 with M > 8: the barrier-free kernel's quad loads plus LoRA.
         v.push(Lora {
             m: 40,

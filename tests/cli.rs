@@ -66,7 +66,7 @@ fn parity_json_has_the_documented_shape() {
     assert!(v["adapter"]["name"].is_string());
     assert_eq!(v["passed"], serde_json::Value::Bool(true));
     let cases = v["cases"].as_array().unwrap();
-    assert_eq!(cases.len(), 3);
+    assert_eq!(cases.len(), 4, "the four rope cases of parity::cases");
     for c in cases {
         for key in ["op", "dtype", "shape", "nmse", "max_abs", "pass"] {
             assert!(c.get(key).is_some(), "case lacks {key}: {c}");

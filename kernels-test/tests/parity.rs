@@ -88,6 +88,14 @@ fn weights_split_across_bindings() {
                 bias: true,
             });
         }
+        // Each chunk's epilogue adds its own columns of the residual.
+        list.push(Case::LinearResidual {
+            m: 20,
+            k: 100,
+            n: 300,
+            dtype,
+            scale: true,
+        });
         // The tiled path (M > 8) with chunks narrower than one 64-column tile.
         list.push(Case::Linear {
             m: 9,
@@ -131,7 +139,12 @@ fn the_tiled_linear_matches_as_well() {
         assert!(!gpu.linear_direct());
         assert_eq!(gpu.tuning().tiled, shape);
         let mut list = cases(false);
-        list.retain(|c| matches!(c.op(), "linear" | "lora_linear" | "patch_embed"));
+        list.retain(|c| {
+            matches!(
+                c.op(),
+                "linear" | "lora_linear" | "linear_residual" | "patch_embed"
+            )
+        });
         assert_all_pass(&run_quiet(&gpu, &list));
     }
 }
@@ -150,7 +163,12 @@ fn the_direct_linear_matches_as_well() {
         };
         assert_eq!(gpu.linear_direct_rows(), rows);
         let mut list = cases(false);
-        list.retain(|c| matches!(c.op(), "linear" | "lora_linear" | "patch_embed"));
+        list.retain(|c| {
+            matches!(
+                c.op(),
+                "linear" | "lora_linear" | "linear_residual" | "patch_embed"
+            )
+        });
         assert_all_pass(&run_quiet(&gpu, &list));
     }
 }

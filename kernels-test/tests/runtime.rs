@@ -279,3 +279,41 @@ fn every_blocking_gives_bitwise_identical_outputs() {
         }
     }
 }
+
+/// The fused residual epilogue uses residual.wgsl's fma, so fusing changes no bit.
+#[test]
+fn the_fused_residual_equals_linear_then_residual_bit_for_bit() {
+    for direct in [true, false] {
+        let Some(gpu) = plain_gpu(GpuOptions {
+            linear_direct: Some(direct),
+            ..env_options()
+        }) else {
+            return;
+        };
+        let mut rng = tacfilm::rng::SplitMix64::new(11);
+        for (m, k, n) in [(1, 48, 40), (33, 64, 70), (20, 37, 19)] {
+            let x = gpu.upload(&rng.vec(m * k, 1.0), m, k).unwrap();
+            let w = gpu
+                .upload_weight(&HostWeight::from_f32(
+                    DType::F16,
+                    n,
+                    k,
+                    &rng.vec(n * k, 0.1),
+                ))
+                .unwrap();
+            let b = gpu.upload(&rng.vec(n, 0.5), 1, n).unwrap();
+            let res = gpu.upload(&rng.vec(m * n, 1.0), m, n).unwrap();
+            let s = gpu.upload(&rng.vec(n, 0.2), 1, n).unwrap();
+            for scale in [None, Some(&s)] {
+                let fused = gpu.linear_residual(&x, &w, Some(&b), &res, scale).unwrap();
+                let y = gpu.linear(&x, &w, Some(&b), Act::None).unwrap();
+                let split = gpu.residual(&res, &y, scale).unwrap();
+                assert!(
+                    gpu.download(&fused).unwrap() == gpu.download(&split).unwrap(),
+                    "direct={direct} {m}x{k}x{n} scale={}",
+                    scale.is_some()
+                );
+            }
+        }
+    }
+}

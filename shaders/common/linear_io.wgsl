@@ -13,6 +13,7 @@ struct Params {
     has_bias: u32,
     lora_rank: u32,
     lora_scale: f32,
+    res_has_scale: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -41,3 +42,23 @@ fn lora_term(row: u32, col: u32) -> f32 {
     return p.lora_scale * l;
 }
 //#endif
+//#if RESIDUAL
+// R [M, n_total] and the optional LayerScale S [1, n_total]: y = R + S ⊙ v.
+@group(0) @binding({{RES_BINDING}}) var<storage, read> res: array<f32>;
+@group(0) @binding({{RES_SCALE_BINDING}}) var<storage, read> res_scale: array<f32>;
+//#endif
+
+// The epilogue every linear kernel ends with: activation, then the residual add if fused
+// (the same fma as residual.wgsl, so fused and unfused results are bit-identical).
+fn finish(row: u32, col: u32, v: f32) -> f32 {
+    let a = apply_act(p.act, v);
+//#if RESIDUAL
+    var s = 1.0;
+    if (p.res_has_scale != 0u) {
+        s = res_scale[col];
+    }
+    return fma(s, a, res[row * p.n_total + col]);
+//#else
+    return a;
+//#endif
+}

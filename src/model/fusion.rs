@@ -206,9 +206,9 @@ impl<O: Ops> FusionModule<O> {
             let k = b.k.fwd(ops, &kv, Act::None)?;
             let v = b.v.fwd(ops, &kv, Act::None)?;
             let a = ops.attention(&q, &k, &v, &p)?;
-            x = ops.residual(&x, &b.out.fwd(ops, &a, Act::None)?, None)?;
+            x = b.out.fwd_residual(ops, &a, &x, None)?;
             let h = b.fc1.fwd(ops, &b.norm_mlp.ln(ops, &x, None)?, Act::Gelu)?;
-            x = ops.residual(&x, &b.fc2.fwd(ops, &h, Act::None)?, None)?;
+            x = b.fc2.fwd_residual(ops, &h, &x, None)?;
         }
         Ok(x)
     }

@@ -38,6 +38,23 @@ impl<O: Ops> Linear<O> {
     }
 }
 
+impl<O: Ops> Linear<O> {
+    /// `res + scale ⊙ self(x)`: an output projection with the residual add fused into it
+    /// (unmerged LoRA runs its product, then the add).
+    pub fn fwd_residual(
+        &self,
+        ops: &O,
+        x: &O::Tensor,
+        res: &O::Tensor,
+        scale: Option<&O::Tensor>,
+    ) -> Result<O::Tensor> {
+        match &self.lora {
+            None => ops.linear_residual(x, &self.w, self.b.as_ref(), res, scale),
+            Some(_) => ops.residual(res, &self.fwd(ops, x, Act::None)?, scale),
+        }
+    }
+}
+
 /// OFT's LoRA scale: `α = min(r, 16)` (α is not stored; r is `lora_A`'s row count).
 pub fn lora_scale(r: usize) -> f32 {
     r.min(16) as f32 / r as f32

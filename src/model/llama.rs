@@ -125,12 +125,12 @@ impl<O: Ops> Llama<O> {
                     ops.attention(&q, &k, &v, &attn)?
                 }
             };
-            x = ops.residual(&x, &layer.o.fwd(ops, &a, Act::None)?, None)?;
+            x = layer.o.fwd_residual(ops, &a, &x, None)?;
             let h = layer.post_norm.rms(ops, &x)?;
             let g = layer.gate.fwd(ops, &h, Act::None)?;
             let u = layer.up.fwd(ops, &h, Act::None)?;
             let m = ops.silu_mul(&g, &u)?;
-            x = ops.residual(&x, &layer.down.fwd(ops, &m, Act::None)?, None)?;
+            x = layer.down.fwd_residual(ops, &m, &x, None)?;
         }
         self.norm.rms(ops, &x)
     }

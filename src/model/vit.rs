@@ -181,15 +181,13 @@ impl<O: Ops> Vit<O> {
             let h = b.norm1.ln(ops, &x, pre)?;
             let qkv = b.qkv.fwd(ops, &h, Act::None)?;
             let a = ops.attention(&qkv, &qkv, &qkv, &attn)?;
-            let a = b.proj.fwd(ops, &a, Act::None)?;
-            x = ops.residual(&x, &a, b.ls1.as_ref())?;
+            x = b.proj.fwd_residual(ops, &a, &x, b.ls1.as_ref())?;
             if let Some(BlockFilm::PostAttn(g, be)) = &f {
                 x = ops.film(&x, g, be)?;
             }
             let h = b.norm2.ln(ops, &x, None)?;
             let m = b.fc1.fwd(ops, &h, c.act)?;
-            let m = b.fc2.fwd(ops, &m, Act::None)?;
-            x = ops.residual(&x, &m, b.ls2.as_ref())?;
+            x = b.fc2.fwd_residual(ops, &m, &x, b.ls2.as_ref())?;
         }
         if let Some(n) = &self.final_norm {
             x = n.ln(ops, &x, None)?;

@@ -15,6 +15,7 @@ struct LinearParams {
     has_bias: u32,
     lora_rank: u32,
     lora_scale: f32,
+    res_has_scale: u32,
 }
 
 /// Rows of X up to which the matrix-vector kernel is used (its accumulator array size).
@@ -31,6 +32,12 @@ struct Lora<'a> {
     scale: f32,
 }
 
+/// A residual add fused into the epilogue: `y = res + scale ⊙ y`.
+struct Residual<'a> {
+    res: &'a GpuTensor,
+    scale: Option<&'a GpuTensor>,
+}
+
 fn linear_impl(
     ops: &GpuOps,
     x: &GpuTensor,
@@ -38,6 +45,7 @@ fn linear_impl(
     bias: Option<&GpuTensor>,
     act: Act,
     lora: Option<Lora<'_>>,
+    residual: Option<Residual<'_>>,
 ) -> Result<GpuTensor> {
     ensure!(
         x.cols == w.cols,
@@ -51,6 +59,17 @@ fn linear_impl(
         check_vec("linear bias", b, w.rows)?;
     }
     let (m, k, n_total) = (x.rows, x.cols, w.rows);
+    if let Some(r) = &residual {
+        ensure!(
+            (r.res.rows, r.res.cols) == (m, n_total),
+            "linear residual is [{}, {}], the product [{m}, {n_total}]",
+            r.res.rows,
+            r.res.cols
+        );
+        if let Some(s) = r.scale {
+            check_vec("linear residual scale", s, n_total)?;
+        }
+    }
     u32_of(m * k, "linear input elements")?;
     u32_of(m * n_total, "linear output elements")?;
     let y = ops.alloc(m, n_total)?;
@@ -60,6 +79,16 @@ fn linear_impl(
     let matvec = !direct && m <= MATVEC_MAX_M;
     let mut defines = weight_defines(ops, w.dtype);
     defines.push(("LORA", if lora.is_some() { "1" } else { "0" }.into()));
+    defines.push((
+        "RESIDUAL",
+        if residual.is_some() { "1" } else { "0" }.into(),
+    ));
+    if residual.is_some() {
+        // Bindings are numbered densely: the residual pair follows LoRA's when present.
+        let first = if lora.is_some() { 7 } else { 5 };
+        defines.push(("RES_BINDING", first.to_string()));
+        defines.push(("RES_SCALE_BINDING", (first + 1).to_string()));
+    }
     let tuning = ops.tuning();
     let (tm, tn) = (TILE_TM, TILE_TN);
     let (wx, wy, bk) = (tuning.tiled.wg_x, tuning.tiled.wg_y, tuning.tiled.bk);
@@ -100,6 +129,7 @@ fn linear_impl(
             has_bias: bias.is_some() as u32,
             lora_rank: lora.as_ref().map_or(0, |l| l.t.cols as u32),
             lora_scale: lora.as_ref().map_or(0.0, |l| l.scale),
+            res_has_scale: residual.as_ref().is_some_and(|r| r.scale.is_some()) as u32,
         };
         let mut binds = vec![
             x.read(),
@@ -110,6 +140,10 @@ fn linear_impl(
         if let Some(l) = &lora {
             binds.push(l.t.read());
             binds.push(l.b.chunks[0].read());
+        }
+        if let Some(r) = &residual {
+            binds.push(r.res.read());
+            binds.push(r.scale.map_or_else(|| ops.dummy(), |s| s.read()));
         }
         let groups = if matvec {
             grid(chunk.rows as u64)
@@ -145,7 +179,19 @@ pub fn linear(
     b: Option<&GpuTensor>,
     act: Act,
 ) -> Result<GpuTensor> {
-    linear_impl(ops, x, w, b, act, None)
+    linear_impl(ops, x, w, b, act, None, None)
+}
+
+/// `res + scale ⊙ (x·Wᵀ + b)` with the residual add in the product's epilogue.
+pub fn linear_residual(
+    ops: &GpuOps,
+    x: &GpuTensor,
+    w: &GpuWeight,
+    b: Option<&GpuTensor>,
+    res: &GpuTensor,
+    scale: Option<&GpuTensor>,
+) -> Result<GpuTensor> {
+    linear_impl(ops, x, w, b, Act::None, None, Some(Residual { res, scale }))
 }
 
 /// LoRA fused into the base product's epilogue: `T = x·Aᵀ` first (a small product), then one
@@ -182,7 +228,7 @@ pub fn lora_linear(
         w.dtype
     );
     ensure!(bm.chunks.len() == 1, "lora_linear: B must fit one binding");
-    let t = linear_impl(ops, x, a, None, Act::None, None)?;
+    let t = linear_impl(ops, x, a, None, Act::None, None, None)?;
     linear_impl(
         ops,
         x,
@@ -194,6 +240,7 @@ pub fn lora_linear(
             b: bm,
             scale,
         }),
+        None,
     )
 }
 

@@ -119,6 +119,17 @@ impl Ops for GpuOps {
         linear::lora_linear(self, x, w, b, a, bm, scale)
     }
 
+    fn linear_residual(
+        &self,
+        x: &GpuTensor,
+        w: &GpuWeight,
+        b: Option<&GpuTensor>,
+        res: &GpuTensor,
+        scale: Option<&GpuTensor>,
+    ) -> Result<GpuTensor> {
+        linear::linear_residual(self, x, w, b, res, scale)
+    }
+
     fn patch_embed(
         &self,
         img: &GpuTensor,
