@@ -90,7 +90,7 @@ fn weights_split_across_bindings() {
         }
         // Each chunk's epilogue adds its own columns of the residual.
         list.push(Case::LinearResidual {
-            m: 20,
+            m: 3,
             k: 100,
             n: 300,
             dtype,
