@@ -1003,6 +1003,10 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
             }
             Err(e) => return Err(e),
         };
+        eprintln!(
+            "policy ready on {d}: warm-up step {:.1} s (compiles the kernels on a cold cache)",
+            w.warmup_ms / 1e3
+        );
         (Some(w), d)
     };
     let method = a.method.clone().unwrap_or_else(|| {

@@ -116,7 +116,7 @@ fn serve<O: Ops>(
     film: bool,
     rx: std::sync::mpsc::Receiver<crate::control::Request>,
     tx: std::sync::mpsc::Sender<crate::control::Response>,
-    ready: &std::sync::mpsc::Sender<Result<String>>,
+    ready: &std::sync::mpsc::Sender<Result<(String, f64)>>,
 ) {
     let policy = match Policy::load_with(ops, &ck.store, &ck.cfg, ck.merge_lora) {
         Ok(p) => p,
@@ -125,7 +125,15 @@ fn serve<O: Ops>(
             return;
         }
     };
-    let _ = ready.send(Ok(ops.describe()));
+    // One step on stand-in inputs of the checkpoint's shapes before the loop starts: it
+    // compiles every pipeline and fills the buffer pool (seconds on a cold shader cache), so
+    // the first real observation is served at steady-state latency.
+    let warm = Instant::now();
+    if let Err(e) = policy.step_with_film(ops, &crate::bench::random_inputs(&ck.cfg), film) {
+        let _ = ready.send(Err(e.context("warm-up step on stand-in inputs")));
+        return;
+    }
+    let _ = ready.send(Ok((ops.describe(), warm.elapsed().as_secs_f64() * 1e3)));
     for req in rx {
         let t = Instant::now();
         let result = policy.step_with_film(ops, &req.inputs, film);
@@ -140,7 +148,8 @@ fn serve<O: Ops>(
     }
 }
 
-/// Start the policy on its own thread; returns once it is loaded (or failed to load).
+/// Start the policy on its own thread; returns once it is loaded and has run one warm-up
+/// step (or failed to).
 pub fn spawn_worker(
     ck: Checkpoint,
     device: DeviceChoice,
@@ -167,13 +176,14 @@ pub fn spawn_worker(
                 }
             },
         })?;
-    let describe = ready_rx
+    let (describe, warmup_ms) = ready_rx
         .recv()
         .map_err(|_| anyhow::anyhow!("the policy thread died while loading"))??;
     Ok((
         crate::control::Worker {
             tx: req_tx,
             rx: resp_rx,
+            warmup_ms,
         },
         describe,
         handle,

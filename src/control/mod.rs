@@ -61,6 +61,8 @@ pub struct Response {
 pub struct Worker {
     pub tx: Sender<Request>,
     pub rx: Receiver<Response>,
+    /// How long the policy's warm-up step took before the worker reported ready.
+    pub warmup_ms: f64,
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize)]
