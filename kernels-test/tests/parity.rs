@@ -153,10 +153,18 @@ fn the_tiled_linear_matches_as_well() {
 /// tuner may choose.
 #[test]
 fn the_direct_linear_matches_as_well() {
-    for rows in tacfilm::gpu::DIRECT_ROWS {
+    // With subgroups the quad-K cases run the shared-X kernel (linear_direct_sg) on adapters
+    // with a fixed subgroup size; without, every case runs linear_direct.
+    let rows = tacfilm::gpu::DIRECT_ROWS;
+    for (rows, disable) in rows
+        .iter()
+        .map(|&r| (r, wgpu::Features::empty()))
+        .chain(rows.iter().map(|&r| (r, wgpu::Features::SUBGROUP)))
+    {
         let Some(gpu) = gpu_or_skip(GpuOptions {
             linear_direct: Some(true),
             linear_direct_rows: Some(rows),
+            disable_features: disable,
             ..env_options()
         }) else {
             return;
@@ -194,7 +202,7 @@ fn both_attention_kernels_match() {
 fn broken(kernel: &str, from: &str, to: &str, filter: &str) -> tacfilm::parity::Report {
     // A mutation of one linear kernel must run that kernel.
     let gpu = match gpu_or_skip(GpuOptions {
-        linear_direct: Some(kernel == "linear_direct"),
+        linear_direct: Some(kernel.starts_with("linear_direct")),
         attention_direct: Some(kernel == "attention_direct"),
         ..env_options()
     }) {
@@ -311,16 +319,22 @@ fn an_edge_overrun_in_the_direct_linear_is_caught() {
     if !has_adapter() {
         return;
     }
-    // One row too many is stored at the bottom edge.
-    let r = broken(
-        "linear_direct",
-        "if (gm >= p.m) {",
-        "if (gm > p.m) {",
-        "linear",
-    );
-    assert!(
-        r.cases.iter().any(|c| !c.pass),
-        "a broken barrier-free linear passed: {:?}",
-        r.cases.iter().map(|c| &c.error).collect::<Vec<_>>()
-    );
+    // One row too many is stored at the bottom edge. The shared-X kernel runs only where a
+    // fixed subgroup fits the default 8 rows per invocation (lavapipe, SwiftShader).
+    let probe = gpu_or_skip(env_options()).unwrap();
+    let sg_runs = probe.fixed_subgroup_size().is_some_and(|s| s <= 8);
+    drop(probe);
+    let kernels: &[&str] = if sg_runs {
+        &["linear_direct", "linear_direct_sg"]
+    } else {
+        &["linear_direct"]
+    };
+    for &kernel in kernels {
+        let r = broken(kernel, "if (gm >= p.m) {", "if (gm > p.m) {", "linear");
+        assert!(
+            r.cases.iter().any(|c| !c.pass),
+            "a broken {kernel} passed: {:?}",
+            r.cases.iter().map(|c| &c.error).collect::<Vec<_>>()
+        );
+    }
 }

@@ -35,6 +35,7 @@ shader_table!(
     "linear",
     "linear_matvec",
     "linear_direct",
+    "linear_direct_sg",
     "patch_embed",
     "layernorm",
     "rmsnorm",

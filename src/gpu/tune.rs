@@ -20,7 +20,9 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Rows of Y per invocation of the barrier-free kernel.
+/// Rows of Y per invocation of the barrier-free kernel. 32 rows would be ~13 % faster again
+/// on lavapipe with shared X loads, but each such pipeline takes seconds longer to compile,
+/// which every first run on a machine would pay.
 pub const DIRECT_ROWS: [u32; 3] = [4, 8, 16];
 
 /// Workgroup shape and K step of the tiled kernel (each thread keeps 4×4 outputs).
@@ -135,6 +137,7 @@ pub fn cache_key(info: &wgpu::AdapterInfo) -> String {
     for name in [
         "linear",
         "linear_direct",
+        "linear_direct_sg",
         "common/linear_io",
         "common/weights",
     ] {

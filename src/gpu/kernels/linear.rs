@@ -93,9 +93,25 @@ fn linear_impl(
     let (tm, tn) = (TILE_TM, TILE_TN);
     let (wx, wy, bk) = (tuning.tiled.wg_x, tuning.tiled.wg_y, tuning.tiled.bk);
     let direct_tm = tuning.direct_rows.min((m as u32).next_power_of_two());
+    // With a fixed subgroup size the X loads are shared across the subgroup (one workgroup =
+    // one subgroup), which needs whole quads and at least one row per lane.
+    let shared_x = ops
+        .fixed_subgroup_size()
+        .filter(|&sg| direct && k % 4 == 0 && direct_tm >= sg && direct_tm % sg == 0);
+    // The plain barrier-free kernel indexes its per-row arrays in a loop, which CPU adapters'
+    // compilers only keep in registers up to ~16 rows; the subgroup kernel is unrolled.
+    let direct_tm = if shared_x.is_some() {
+        direct_tm
+    } else {
+        direct_tm.min(16)
+    };
     if direct {
         defines.push(("TM", direct_tm.to_string()));
         defines.push(("QUAD_IO", if k % 4 == 0 { "1" } else { "0" }.into()));
+        if let Some(sg) = shared_x {
+            defines.push(("SG", sg.to_string()));
+            defines.push(("XS", (direct_tm / sg).to_string()));
+        }
     } else if matvec {
         defines.push((
             "SUBGROUPS",
@@ -113,6 +129,8 @@ fn linear_impl(
     }
     let kernel = if matvec {
         "linear_matvec"
+    } else if shared_x.is_some() {
+        "linear_direct_sg"
     } else if direct {
         "linear_direct"
     } else {
@@ -147,6 +165,13 @@ fn linear_impl(
         }
         let groups = if matvec {
             grid(chunk.rows as u64)
+        } else if let Some(sg) = shared_x {
+            // One subgroup of SG lanes, each TM×8 outputs.
+            [
+                (chunk.rows as u32).div_ceil(8 * sg),
+                (m as u32).div_ceil(direct_tm),
+                1,
+            ]
         } else if direct {
             // 8×8 invocations of TM×8 outputs each.
             [
