@@ -1,10 +1,12 @@
 //! `cargo run --release -p peers -- [--quick] [--json]`: our `linear` and attention against
 //! CubeCL's matmul and a matmul-softmax-matmul attention (burn's wgpu backend), on the same
-//! adapter and shapes, in one process; prints the ratio ours/peer (throughput: > 1 is faster).
+//! adapter and shapes, and against our faer CPU path, in one process; prints the ratios
+//! ours/peer and ours/faer (throughput: > 1 is faster).
 //!
 //! Not a default workspace member: burn takes about ten minutes to build on two cores.
 
 use burn::tensor::{activation::softmax, Distribution, Tensor};
+use tacfilm::cpu::CpuOps;
 use tacfilm::dtype::DType;
 use tacfilm::gpu::{GpuOps, GpuOptions};
 use tacfilm::ops::{Act, AttnParams, HostWeight, Ops};
@@ -16,6 +18,7 @@ fn main() {
     let quick = args.iter().any(|a| a == "--quick");
     let json = args.iter().any(|a| a == "--json");
     let ours = GpuOps::new(&GpuOptions::default()).expect("a GPU adapter");
+    let cpu = CpuOps::new();
     let device: burn::tensor::Device = burn::backend::wgpu::WgpuDevice::default().into();
     let reps = if quick { 3 } else { 10 };
     let real = !ours.is_software();
@@ -32,15 +35,17 @@ fn main() {
     let mut rng = SplitMix64::new(5);
     for &(m, k, n) in &shapes {
         let flop = 2.0 * (m * k * n) as f64;
-        let x = ours.upload(&rng.vec(m * k, 1.0), m, k).unwrap();
-        let w = ours
-            .upload_weight(&HostWeight::from_f32(
-                DType::F32,
-                n,
-                k,
-                &rng.vec(n * k, 0.05),
-            ))
-            .unwrap();
+        let (xh, wh) = (rng.vec(m * k, 1.0), rng.vec(n * k, 0.05));
+        let hw = HostWeight::from_f32(DType::F32, n, k, &wh);
+        let x = ours.upload(&xh, m, k).unwrap();
+        let w = ours.upload_weight(&hw).unwrap();
+        let (xc, wc) = (
+            cpu.upload(&xh, m, k).unwrap(),
+            cpu.upload_weight(&hw).unwrap(),
+        );
+        let t_faer = measure(1, reps, || {
+            std::hint::black_box(cpu.linear(&xc, &wc, None, Act::None).unwrap());
+        });
         // Both sides read the whole result back: that is what forces burn's lazy graph to run
         // the full product (reading a slice of it lets burn shrink the work).
         let t_ours = measure(1, reps, || {
@@ -64,12 +69,18 @@ fn main() {
             flop,
             t_ours.median_ms,
             t_peer.median_ms,
+            t_faer.median_ms,
         ));
     }
     let (l, heads, hd) = (if real { 600 } else { 256 }, if real { 32 } else { 8 }, 64);
     let d = heads * hd;
-    let qkv = ours.upload(&rng.vec(l * 3 * d, 1.0), l, 3 * d).unwrap();
+    let qkv_host = rng.vec(l * 3 * d, 1.0);
+    let qkv = ours.upload(&qkv_host, l, 3 * d).unwrap();
+    let qkv_cpu = cpu.upload(&qkv_host, l, 3 * d).unwrap();
     let p = AttnParams::fused_qkv(heads, hd);
+    let t_faer = measure(1, reps, || {
+        std::hint::black_box(cpu.attention(&qkv_cpu, &qkv_cpu, &qkv_cpu, &p).unwrap());
+    });
     let t_ours = measure(1, reps, || {
         let o = ours.attention(&qkv, &qkv, &qkv, &p).unwrap();
         ours.download(&o).unwrap();
@@ -91,15 +102,18 @@ fn main() {
         4.0 * (l * l * d) as f64,
         t_ours.median_ms,
         t_peer.median_ms,
+        t_faer.median_ms,
     ));
 
     let info = ours.info();
     if json {
         let v: Vec<_> = rows
             .iter()
-            .map(|(op, shape, flop, o, pe)| {
+            .map(|(op, shape, flop, o, pe, fa)| {
                 serde_json::json!({"op": op, "shape": shape, "gflop": flop / 1e9, "ours_ms": o, "peer_ms": pe,
-                    "ours_gflops": flop / (o * 1e6), "peer_gflops": flop / (pe * 1e6), "ratio_ours_over_peer": pe / o})
+                    "faer_ms": fa, "ours_gflops": flop / (o * 1e6), "peer_gflops": flop / (pe * 1e6),
+                    "faer_gflops": flop / (fa * 1e6), "ratio_ours_over_peer": pe / o,
+                    "ratio_ours_over_faer": fa / o})
             })
             .collect();
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({"adapter": info.name, "backend": format!("{:?}", info.backend), "rows": v})).unwrap());
@@ -115,15 +129,17 @@ fn main() {
             }
         );
         println!(
-            "| op | shape | ours ms | ours GFLOP/s | CubeCL ms | CubeCL GFLOP/s | ours/CubeCL |"
+            "| op | shape | ours ms | ours GFLOP/s | CubeCL ms | CubeCL GFLOP/s | ours/CubeCL | faer ms | faer GFLOP/s | ours/faer |"
         );
-        println!("|---|---|---:|---:|---:|---:|---:|");
-        for (op, shape, flop, o, pe) in &rows {
+        println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+        for (op, shape, flop, o, pe, fa) in &rows {
             println!(
-                "| {op} | {shape} | {o:.2} | {:.2} | {pe:.2} | {:.2} | {:.2}× |",
+                "| {op} | {shape} | {o:.2} | {:.2} | {pe:.2} | {:.2} | {:.2}× | {fa:.2} | {:.2} | {:.2}× |",
                 flop / (o * 1e6),
                 flop / (pe * 1e6),
-                pe / o
+                pe / o,
+                flop / (fa * 1e6),
+                fa / o
             );
         }
     }
