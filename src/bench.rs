@@ -173,6 +173,8 @@ pub struct ModeResult {
 pub struct BenchReport {
     pub config: String,
     pub adapter: Option<crate::gpu::device::AdapterReport>,
+    /// The `linear` blocking the GPU ran with, and where it came from (`gpu::tune`).
+    pub linear_tuning: Option<(crate::gpu::LinearTuning, crate::gpu::TuningSource)>,
     pub modes: Vec<ModeResult>,
 }
 
@@ -349,6 +351,7 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
     Ok(BenchReport {
         config: opts.config.clone(),
         adapter: gpu.as_ref().map(|g| g.report()),
+        linear_tuning: gpu.as_ref().map(|g| (g.tuning(), g.tuning_source())),
         modes: out,
     })
 }
@@ -361,6 +364,12 @@ pub fn markdown(r: &BenchReport) -> String {
             "config `{}` on {} ({}, {})\n\n",
             r.config, a.name, a.backend, a.driver_info
         ));
+        if let Some((t, _)) = &r.linear_tuning {
+            s.push_str(&format!(
+                "linear blocking: {} rows per invocation (barrier-free), tiled {}×{} K step {}\n\n",
+                t.direct_rows, t.tiled.wg_x, t.tiled.wg_y, t.tiled.bk
+            ));
+        }
     }
     s.push_str("| mode | LLM tokens | GFLOP | GFLOP vs none | params added | GPU median ms | GPU p99 ms | none, same run | vs none | actions/s | peak GPU MiB | faer ms | faer ms / GPU ms |\n");
     s.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
