@@ -86,17 +86,18 @@ impl Ops for CountOps {
         self.add((q.0 * k.0 * p.num_heads) as f64 * (4.0 * p.head_dim as f64 + 5.0));
         Ok((q.0, p.num_heads * p.head_dim))
     }
-    fn rope(&self, x: &T, _p: &RopeParams) -> Result<T> {
-        self.add(3.0 * (x.0 * x.1) as f64);
+    fn rope(&self, x: &T, p: &RopeParams) -> Result<T> {
+        // Only the rotated heads (a fused QKV's V columns are copied).
+        self.add(3.0 * (x.0 * p.num_heads * p.head_dim) as f64);
         Ok(*x)
     }
     fn activation(&self, x: &T, _a: Act) -> Result<T> {
         self.add(8.0 * (x.0 * x.1) as f64);
         Ok(*x)
     }
-    fn silu_mul(&self, g: &T, _u: &T) -> Result<T> {
-        self.add(6.0 * (g.0 * g.1) as f64);
-        Ok(*g)
+    fn silu_mul(&self, gu: &T) -> Result<T> {
+        self.add(6.0 * (gu.0 * gu.1 / 2) as f64);
+        Ok((gu.0, gu.1 / 2))
     }
     fn residual(&self, x: &T, _y: &T, _s: Option<&T>) -> Result<T> {
         self.add(2.0 * (x.0 * x.1) as f64);

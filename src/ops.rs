@@ -289,7 +289,9 @@ pub trait Ops {
     // ---- element-wise --------------------------------------------------------------------
     fn activation(&self, x: &Self::Tensor, act: Act) -> Result<Self::Tensor>;
     /// SwiGLU: `silu(gate)·up`.
-    fn silu_mul(&self, gate: &Self::Tensor, up: &Self::Tensor) -> Result<Self::Tensor>;
+    /// `gu [M, 2I]`, the gate and up projections side by side (one stacked product) →
+    /// `silu(gate)·up [M, I]`.
+    fn silu_mul(&self, gu: &Self::Tensor) -> Result<Self::Tensor>;
     /// Residual add `x + s⊙y`, with `s [1, cols]` a per-channel scale (LayerScale) or none.
     fn residual(
         &self,

@@ -364,9 +364,9 @@ impl Case {
                 o.activation(&x, act)
             }
             Case::SiluMul { rows, cols } => {
-                let g = t(rows, cols, 6.0)?;
-                let u = t(rows, cols, 1.0)?;
-                o.silu_mul(&g, &u)
+                // `cols` outputs from gate and up side by side.
+                let gu = t(rows, 2 * cols, 4.0)?;
+                o.silu_mul(&gu)
             }
             Case::Residual { rows, cols, scale } => {
                 let x = t(rows, cols, 1.0)?;
@@ -648,6 +648,7 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
         extra: 0,
     });
     v.push(SiluMul { rows: 5, cols: 333 });
+    v.push(SiluMul { rows: 40, cols: 64 });
     v.push(Residual {
         rows: 7,
         cols: 129,

@@ -191,8 +191,8 @@ impl Ops for CpuOps {
         activation(x, act)
     }
 
-    fn silu_mul(&self, g: &CpuTensor, u: &CpuTensor) -> Result<CpuTensor> {
-        silu_mul(g, u)
+    fn silu_mul(&self, gu: &CpuTensor) -> Result<CpuTensor> {
+        silu_mul(gu)
     }
 
     fn residual(&self, x: &CpuTensor, y: &CpuTensor, s: Option<&CpuTensor>) -> Result<CpuTensor> {

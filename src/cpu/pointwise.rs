@@ -23,15 +23,23 @@ pub fn activation(x: &CpuTensor, act: Act) -> Result<CpuTensor> {
     CpuTensor::new(data, x.rows, x.cols)
 }
 
-pub fn silu_mul(gate: &CpuTensor, up: &CpuTensor) -> Result<CpuTensor> {
-    same_shape("silu_mul", gate, up)?;
-    let data = gate
-        .data
-        .iter()
-        .zip(&up.data)
-        .map(|(&g, &u)| (Act::Silu.apply_f64(g as f64) * u as f64) as f32)
-        .collect();
-    CpuTensor::new(data, gate.rows, gate.cols)
+pub fn silu_mul(gu: &CpuTensor) -> Result<CpuTensor> {
+    ensure!(
+        gu.cols % 2 == 0,
+        "silu_mul: {} columns is not gate and up side by side",
+        gu.cols
+    );
+    let i = gu.cols / 2;
+    let mut data = Vec::with_capacity(gu.rows * i);
+    for row in gu.data.chunks_exact(gu.cols) {
+        let (g, u) = row.split_at(i);
+        data.extend(
+            g.iter()
+                .zip(u)
+                .map(|(&g, &u)| (Act::Silu.apply_f64(g as f64) * u as f64) as f32),
+        );
+    }
+    CpuTensor::new(data, gu.rows, i)
 }
 
 pub fn residual(x: &CpuTensor, y: &CpuTensor, scale: Option<&CpuTensor>) -> Result<CpuTensor> {

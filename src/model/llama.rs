@@ -17,13 +17,19 @@ pub enum QkvProj<O: Ops> {
     },
 }
 
+/// The SwiGLU input projections: one stacked `[gate; up]` product where the weights allow,
+/// else two products joined side by side for `silu_mul`.
+pub enum GateUpProj<O: Ops> {
+    Fused(Linear<O>),
+    Split { gate: Linear<O>, up: Linear<O> },
+}
+
 pub struct LlamaLayer<O: Ops> {
     pub input_norm: Norm<O>,
     pub qkv: QkvProj<O>,
     pub o: Linear<O>,
     pub post_norm: Norm<O>,
-    pub gate: Linear<O>,
-    pub up: Linear<O>,
+    pub gate_up: GateUpProj<O>,
     pub down: Linear<O>,
 }
 
@@ -57,13 +63,22 @@ impl<O: Ops> Llama<O> {
                     v: l.linear(&names[2], d, kv, false)?,
                 },
             };
+            let names = ["gate_proj", "up_proj"].map(|n| format!("{p}.mlp.{n}"));
+            let prefixes = names.each_ref().map(String::as_str);
+            let inter = cfg.intermediate;
+            let gate_up = match l.linear_stacked(&prefixes, d, &[inter, inter], false)? {
+                Some(fused) => GateUpProj::Fused(fused),
+                None => GateUpProj::Split {
+                    gate: l.linear(&names[0], d, inter, false)?,
+                    up: l.linear(&names[1], d, inter, false)?,
+                },
+            };
             layers.push(LlamaLayer {
                 input_norm: l.rmsnorm(&format!("{p}.input_layernorm"), d, cfg.rms_eps)?,
                 qkv,
                 o: l.linear(&format!("{p}.self_attn.o_proj"), d, d, false)?,
                 post_norm: l.rmsnorm(&format!("{p}.post_attention_layernorm"), d, cfg.rms_eps)?,
-                gate: l.linear(&format!("{p}.mlp.gate_proj"), d, cfg.intermediate, false)?,
-                up: l.linear(&format!("{p}.mlp.up_proj"), d, cfg.intermediate, false)?,
+                gate_up,
                 down: l.linear(&format!("{p}.mlp.down_proj"), cfg.intermediate, d, false)?,
             });
         }
@@ -127,9 +142,15 @@ impl<O: Ops> Llama<O> {
             };
             x = layer.o.fwd_residual(ops, &a, &x, None)?;
             let h = layer.post_norm.rms(ops, &x)?;
-            let g = layer.gate.fwd(ops, &h, Act::None)?;
-            let u = layer.up.fwd(ops, &h, Act::None)?;
-            let m = ops.silu_mul(&g, &u)?;
+            let gu = match &layer.gate_up {
+                GateUpProj::Fused(gu) => gu.fwd(ops, &h, Act::None)?,
+                GateUpProj::Split { gate, up } => {
+                    let g = gate.fwd(ops, &h, Act::None)?;
+                    let u = up.fwd(ops, &h, Act::None)?;
+                    ops.concat_channels(&[&g, &u])?
+                }
+            };
+            let m = ops.silu_mul(&gu)?;
             x = layer.down.fwd_residual(ops, &m, &x, None)?;
         }
         self.norm.rms(ops, &x)

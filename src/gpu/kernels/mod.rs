@@ -186,8 +186,8 @@ impl Ops for GpuOps {
         pointwise::activation(self, x, act)
     }
 
-    fn silu_mul(&self, g: &GpuTensor, u: &GpuTensor) -> Result<GpuTensor> {
-        pointwise::silu_mul(self, g, u)
+    fn silu_mul(&self, gu: &GpuTensor) -> Result<GpuTensor> {
+        pointwise::silu_mul(self, gu)
     }
 
     fn residual(&self, x: &GpuTensor, y: &GpuTensor, s: Option<&GpuTensor>) -> Result<GpuTensor> {

@@ -31,16 +31,21 @@ pub fn activation(ops: &GpuOps, x: &GpuTensor, act: Act) -> Result<GpuTensor> {
     Ok(y)
 }
 
-pub fn silu_mul(ops: &GpuOps, gate: &GpuTensor, up: &GpuTensor) -> Result<GpuTensor> {
-    same_shape("silu_mul", gate, up)?;
-    let count = gate.rows * gate.cols;
-    let y = ops.alloc(gate.rows, gate.cols)?;
-    let p = [u32_of(count, "elements")?];
+pub fn silu_mul(ops: &GpuOps, gu: &GpuTensor) -> Result<GpuTensor> {
+    anyhow::ensure!(
+        gu.cols % 2 == 0,
+        "silu_mul: {} columns is not gate and up side by side",
+        gu.cols
+    );
+    let half = gu.cols / 2;
+    let count = gu.rows * half;
+    let y = ops.alloc(gu.rows, half)?;
+    let p = [u32_of(count, "elements")?, half as u32];
     ops.dispatch(
         "silu_mul",
         &[],
         bytemuck::cast_slice(&p),
-        &[gate.read(), up.read(), y.write()],
+        &[gu.read(), y.write()],
         groups(count),
     )?;
     Ok(y)
