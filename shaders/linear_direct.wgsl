@@ -18,32 +18,7 @@
 
 const TM: u32 = {{TM}}u;
 
-//#if QUAD_IO
-fn x_quad(row: u32, q: u32) -> vec4<f32> {
-    return x[row * (p.k / 4u) + q];
-}
-fn w_quad(row: u32, q: u32) -> vec4<f32> {
-    return w_decode4(w[row * (p.k / 4u) + q]);
-}
-//#else
-fn wv(row: u32, k: u32) -> f32 {
-    let idx = row * p.k + k;
-    return w_decode(w[idx / W_PER_WORD], idx % W_PER_WORD);
-}
-fn x_quad(row: u32, q: u32) -> vec4<f32> {
-    let b = row * p.k + 4u * q;
-    return vec4<f32>(x[b], x[b + 1u], x[b + 2u], x[b + 3u]);
-}
-fn w_quad(row: u32, q: u32) -> vec4<f32> {
-    let k = 4u * q;
-    return vec4<f32>(wv(row, k), wv(row, k + 1u), wv(row, k + 2u), wv(row, k + 3u));
-}
-//#endif
-
-// Outputs of row i: columns n0..n0+3 in lo[i], n0+4..n0+7 in hi[i].
-fn dots(xi: vec4<f32>, a: vec4<f32>, b: vec4<f32>, c: vec4<f32>, d: vec4<f32>) -> vec4<f32> {
-    return vec4<f32>(dot(xi, a), dot(xi, b), dot(xi, c), dot(xi, d));
-}
+//#include direct_io
 
 @compute @workgroup_size(8, 8, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {

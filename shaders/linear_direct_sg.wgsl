@@ -15,15 +15,7 @@
 const TM: u32 = {{TM}}u;
 const SG: u32 = {{SG}}u;
 
-fn x_quad(row: u32, q: u32) -> vec4<f32> {
-    return x[row * (p.k / 4u) + q];
-}
-fn w_quad(row: u32, q: u32) -> vec4<f32> {
-    return w_decode4(w[row * (p.k / 4u) + q]);
-}
-fn dots(xi: vec4<f32>, a: vec4<f32>, b: vec4<f32>, c: vec4<f32>, d: vec4<f32>) -> vec4<f32> {
-    return vec4<f32>(dot(xi, a), dot(xi, b), dot(xi, c), dot(xi, d));
-}
+//#include direct_io
 
 @compute @workgroup_size(SG, 1, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {

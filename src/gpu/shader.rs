@@ -32,6 +32,7 @@ shader_table!(
     "common/weights",
     "common/grid",
     "common/linear_io",
+    "common/direct_io",
     "linear",
     "linear_matvec",
     "linear_direct",

@@ -139,6 +139,7 @@ pub fn cache_key(info: &wgpu::AdapterInfo) -> String {
         "linear_direct",
         "linear_direct_sg",
         "common/linear_io",
+        "common/direct_io",
         "common/weights",
     ] {
         h = fnv1a(super::shader::source(name).unwrap_or("").as_bytes(), h);
