@@ -3,21 +3,7 @@
 // in tiles of BKV staged through workgroup memory. Specialised per head dimension HD (<= 128).
 // q/k/v are column views (q_col, k_col, v_col) into possibly fused projections.
 
-struct Params {
-    lq: u32,
-    lk: u32,
-    num_heads: u32,
-    group: u32,          // query heads per kv head
-    q_stride: u32,
-    k_stride: u32,
-    v_stride: u32,
-    q_col: u32,
-    k_col: u32,
-    v_col: u32,
-    causal: u32,
-    causal_offset: u32,  // key j visible to query i when j <= i + causal_offset
-    scale: f32,
-}
+//#include attention_params
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<f32>;

@@ -8,21 +8,7 @@
 // each K or V quad serves QB queries. Requires HD, every row stride and every column offset to
 // be multiples of 4 (the wrapper runs attention.wgsl otherwise).
 
-struct Params {
-    lq: u32,
-    lk: u32,
-    num_heads: u32,
-    group: u32,          // query heads per kv head
-    q_stride: u32,
-    k_stride: u32,
-    v_stride: u32,
-    q_col: u32,
-    k_col: u32,
-    v_col: u32,
-    causal: u32,
-    causal_offset: u32,  // key j visible to query i when j <= i + causal_offset
-    scale: f32,
-}
+//#include attention_params
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;

@@ -33,6 +33,7 @@ shader_table!(
     "common/grid",
     "common/linear_io",
     "common/direct_io",
+    "common/attention_params",
     "linear",
     "linear_matvec",
     "linear_direct",
