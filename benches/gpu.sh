@@ -46,6 +46,8 @@ log "linear at the real shapes"
 TACFILM_BENCH_JSON="$out/kernels.json" timeout 120 cargo bench --bench kernels -- --real > "$out/kernels.md" 2>&1
 { echo; echo "## Kernels"; echo; cat "$out/kernels.md"; } >> "$out/summary.md"
 
+# Each mode is stepped in alternation with a resident vision-only policy: two 7B policies
+# (~31 GB of bf16 weights) are on the card at once.
 log "bench: openvla-7b-sparsh, every fusion mode"
 timeout 240 ./target/release/tacfilm bench --config openvla-7b-sparsh --no-cpu --reps 5 --json \
   --markdown "$out/bench-7b.md" > "$out/bench-7b.json"
