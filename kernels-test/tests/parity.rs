@@ -123,9 +123,21 @@ fn weights_split_across_bindings() {
     assert_all_pass(&run_quiet(&gpu, &list));
 }
 
-/// The tiled `linear` (what hardware GPUs run) on this adapter too: on CPU adapters the
-/// default is the barrier-free kernel, so the tiled one is forced here.
-/// Every workgroup shape the tuner may choose.
+/// Every case that runs one of the `linear` kernels.
+fn product_cases() -> Vec<Case> {
+    let mut list = cases(false);
+    list.retain(|c| {
+        matches!(
+            c.op(),
+            "linear" | "lora_linear" | "linear_residual" | "patch_embed"
+        )
+    });
+    list
+}
+
+/// The tiled `linear` (what hardware GPUs run) on this adapter too, in every workgroup shape
+/// the tuner may choose: on CPU adapters the default is the barrier-free kernel, so the tiled
+/// one is forced here.
 #[test]
 fn the_tiled_linear_matches_as_well() {
     for shape in tacfilm::gpu::TILED_SHAPES {
@@ -138,14 +150,7 @@ fn the_tiled_linear_matches_as_well() {
         };
         assert!(!gpu.linear_direct());
         assert_eq!(gpu.tuning().tiled, shape);
-        let mut list = cases(false);
-        list.retain(|c| {
-            matches!(
-                c.op(),
-                "linear" | "lora_linear" | "linear_residual" | "patch_embed"
-            )
-        });
-        assert_all_pass(&run_quiet(&gpu, &list));
+        assert_all_pass(&run_quiet(&gpu, &product_cases()));
     }
 }
 
@@ -170,14 +175,7 @@ fn the_direct_linear_matches_as_well() {
             return;
         };
         assert_eq!(gpu.linear_direct_rows(), rows);
-        let mut list = cases(false);
-        list.retain(|c| {
-            matches!(
-                c.op(),
-                "linear" | "lora_linear" | "linear_residual" | "patch_embed"
-            )
-        });
-        assert_all_pass(&run_quiet(&gpu, &list));
+        assert_all_pass(&run_quiet(&gpu, &product_cases()));
     }
 }
 
