@@ -189,11 +189,13 @@ struct RunArgs {
     prompt: String,
     #[arg(long, default_value = "episode.mcap")]
     log: PathBuf,
+    /// Control rate (Hz), 1 to 100.
     #[arg(long, default_value_t = 10.0)]
     hz: f64,
     /// Actions of each chunk to execute (default: the whole chunk).
-    #[arg(long)]
-    execute_steps: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    execute_steps: Option<u32>,
+    /// Episode length limit (s), at most a day.
     #[arg(long, default_value_t = 60.0)]
     max_seconds: f64,
     /// ee_delta | ee_abs
@@ -213,6 +215,10 @@ struct RunArgs {
     /// Hold when a sensor's newest frame is older than this (ms).
     #[arg(long)]
     stale_ms: Option<f64>,
+    /// Accept safety limits beyond the arm's published envelope (force over 100 N, speed over
+    /// 1.7 m/s or 2.5 rad/s, sensors staler than 1 s); the overrides are written to the log.
+    #[arg(long)]
+    override_envelope: bool,
     /// (franka) Run the robot's automatic error recovery on connect.
     #[arg(long)]
     recover_errors: bool,
@@ -225,7 +231,7 @@ struct RunArgs {
     #[arg(long)]
     method: Option<String>,
     /// The operator's verdict, when not asked interactively: y (success), d (direct), n (fail).
-    #[arg(long)]
+    #[arg(long, value_parser = ["y", "d", "n"])]
     label: Option<String>,
     /// (record) The operator's device: spacemouse (found by vendor id), spacemouse:/dev/hidrawN,
     /// or scripted (a fixed motion, for dry runs).
@@ -302,11 +308,33 @@ fn main() {
     let code = match run(cli) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", one_line(&e));
             1
         }
     };
     std::process::exit(code);
+}
+
+/// An error and its causes on one line. Some libraries' messages already include their source
+/// (the image crate's do) or span lines: a cause the line already holds is not repeated, and
+/// line breaks become spaces, so every error is one line a log or a script can take.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let msg = cause
+            .to_string()
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ");
+        if msg.is_empty() || line.contains(&msg) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&msg);
+    }
+    line
 }
 
 fn run(cli: Cli) -> Result<i32> {
@@ -465,6 +493,7 @@ fn run(cli: Cli) -> Result<i32> {
                 safety: None,
                 max_force: None,
                 stale_ms: None,
+                override_envelope: false,
                 task: "demo".into(),
                 method: None,
                 label: Some("n".into()),
@@ -859,10 +888,26 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         limits.stale_ms = s;
     }
     anyhow::ensure!(
-        a.hz > 0.0 && a.hz <= 100.0,
-        "--hz {} outside (0, 100]",
+        (1.0..=100.0).contains(&a.hz),
+        "--hz {}: the control rate must be between 1 and 100 Hz",
         a.hz
     );
+    anyhow::ensure!(
+        a.max_seconds > 0.0 && a.max_seconds <= 86_400.0,
+        "--max-seconds {}: must be positive and at most a day (86400 s)",
+        a.max_seconds
+    );
+    // The limits are checked before anything connects or loads: a run that would not be
+    // guarded never starts.
+    let guard = safety::SafetyGuard::new(limits, a.hz, a.override_envelope).map_err(|e| {
+        let from = a.safety.as_ref().map_or(String::new(), |p| {
+            format!(" (from {} and the flags)", p.display())
+        });
+        anyhow::anyhow!("{e:#}{from}")
+    })?;
+    for o in &guard.overrides {
+        eprintln!("warning: safety limit beyond the arm's envelope (--override-envelope): {o}");
+    }
 
     // Devices first: an unreachable robot or a missing sensor fails before the model loads.
     // One clock for devices and the log: UNIX time in ns (so Foxglove shows wall-clock times),
@@ -1028,6 +1073,11 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         extra: [
             ("device".to_string(), describe.clone()),
             ("action_space".to_string(), a.action_space.clone()),
+            (
+                "safety_limits".to_string(),
+                serde_json::to_string(&guard.limits)?,
+            ),
+            ("envelope_overrides".to_string(), guard.overrides.join("; ")),
         ]
         .into_iter()
         .collect(),
@@ -1040,7 +1090,7 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     }
     let loop_cfg = LoopConfig {
         hz: a.hz,
-        execute_steps: a.execute_steps,
+        execute_steps: a.execute_steps.map(|n| n as usize),
         max_seconds: a.max_seconds,
         action_space,
         img_size: cfg.towers[0].img_size,
@@ -1054,7 +1104,6 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         num_images: cfg.num_images,
         prompt_ids,
     };
-    let guard = safety::SafetyGuard::new(limits, a.hz);
     let what = if record {
         "recording".to_string()
     } else {
@@ -1106,12 +1155,20 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     };
     let label = match a.label.as_deref() {
         Some(l) => Some(l.to_string()),
-        None if std::io::IsTerminal::is_terminal(&std::io::stdin()) => {
+        None if std::io::IsTerminal::is_terminal(&std::io::stdin()) => loop {
+            // Asked until the answer is one of the three (or skipped): the episode has run, a
+            // typo must not lose its label or leave its log unfinished.
             eprint!("outcome? [y] success  [d] direct success  [n] failure  (enter to skip): ");
             let mut line = String::new();
-            std::io::stdin().read_line(&mut line)?;
-            Some(line.trim().to_string()).filter(|s| !s.is_empty())
-        }
+            if std::io::stdin().read_line(&mut line).unwrap_or(0) == 0 {
+                break None;
+            }
+            match line.trim() {
+                "" => break None,
+                l @ ("y" | "d" | "n") => break Some(l.to_string()),
+                other => eprintln!("{other:?} is not y, d or n"),
+            }
+        },
         None => None,
     };
     if let Some(l) = label {

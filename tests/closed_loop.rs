@@ -441,3 +441,176 @@ fn ctrl_c_stops_the_arm_and_finishes_the_log() {
     );
     assert!(ep.observations.len() < 100, "the run went on after Ctrl-C");
 }
+
+/// A run that must be refused before it connects: the robot is an unreachable address, so a
+/// refusal that names the limit (and not the host) was made first.
+fn refused_before_connecting(extra: &[&str], expect: &str) {
+    let log = tmp(&format!("refused-{}.mcap", expect.replace(['/', ' '], "_")));
+    let _ = std::fs::remove_file(&log);
+    let mut args = vec!["--robot", "franka://127.0.0.9", "--max-seconds", "1"];
+    args.extend(extra);
+    let out = run(&log, &args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{extra:?} ran: {}", text(&out));
+    assert!(
+        err.contains(expect) && !err.contains("127.0.0.9"),
+        "{extra:?}: {err}"
+    );
+    assert!(!log.exists(), "{extra:?} created its log");
+}
+
+#[test]
+fn invalid_safety_limits_are_refused_before_connecting() {
+    let toml = |name: &str, body: &str| {
+        let p = tmp(name);
+        std::fs::write(&p, body).unwrap();
+        p.to_str().unwrap().to_string()
+    };
+    for (body, expect) in [
+        ("max_step_translation = -0.5", "max_step_translation"),
+        ("max_step_rotation = -0.05", "max_step_rotation"),
+        ("max_force = nan", "max_force"),
+        ("max_force = inf", "max_force"),
+        (
+            "workspace_min = [0.75, -0.35, 0.05]\nworkspace_max = [0.25, 0.35, 0.65]",
+            "workspace x",
+        ),
+        ("workspace_min = [nan, -0.35, 0.05]", "finite"),
+        ("workspace_max = [16.0, 0.35, 0.65]", "reach"),
+        ("max_speed = 5.0", "--override-envelope"),
+    ] {
+        let f = toml(
+            &format!("limits-{}.toml", expect.replace(['-', ' '], "_")),
+            body,
+        );
+        refused_before_connecting(&["--safety", &f], expect);
+    }
+    for value in ["nan", "inf", "-1", "0"] {
+        refused_before_connecting(&[&format!("--max-force={value}")], "max_force");
+    }
+    // Beyond the envelope: refused without the override, whatever the flag's value.
+    refused_before_connecting(&["--max-force", "1e9"], "--override-envelope");
+    refused_before_connecting(&["--stale-ms", "nan"], "stale_ms");
+}
+
+#[test]
+fn limits_beyond_the_envelope_run_with_the_override_and_are_logged() {
+    let log = tmp("override.mcap");
+    let out = run(
+        &log,
+        &[
+            "--max-force",
+            "150",
+            "--override-envelope",
+            "--max-seconds",
+            "1",
+            "--label",
+            "n",
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(
+        text(&out).contains("beyond the arm's envelope"),
+        "{}",
+        text(&out)
+    );
+    let meta = read_episode(&log).unwrap().meta.unwrap();
+    assert!(
+        meta.extra["envelope_overrides"].contains("max_force 150 N"),
+        "{:?}",
+        meta.extra
+    );
+    let limits: serde_json::Value = serde_json::from_str(&meta.extra["safety_limits"]).unwrap();
+    assert_eq!(limits["max_force"], 150.0);
+}
+
+#[test]
+fn force_stops_the_arm_while_the_loop_still_waits_for_its_first_chunk() {
+    let log = tmp("force-holding.mcap");
+    let out = run(&log, &["--max-seconds", "4", "--sim-inject-force", "0:100"]);
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out));
+    let ep = read_episode(&log).unwrap();
+    assert!(ep.complete);
+    let (_, first) = &ep.safety[0];
+    assert_eq!(first.kind, "stop", "{:?}", ep.safety);
+    assert!(first.reason.contains("external force 100.0 N"), "{first:?}");
+    assert_eq!(first.step, 0, "{first:?}");
+    assert!(
+        !ep.safety.iter().any(|(_, e)| e.kind == "hold"),
+        "{:?}",
+        ep.safety
+    );
+    assert!(ep.actions.is_empty(), "an action was logged under 100 N");
+}
+
+#[test]
+fn a_non_finite_robot_state_stops_the_arm() {
+    let log = tmp("nan-state.mcap");
+    let out = run(&log, &["--max-seconds", "4", "--sim-inject-force", "3:nan"]);
+    assert_eq!(out.status.code(), Some(3), "{}", text(&out));
+    let ep = read_episode(&log).unwrap();
+    assert!(ep.complete);
+    assert!(
+        ep.safety
+            .iter()
+            .any(|(_, e)| e.kind == "stop" && e.reason.contains("non-finite")),
+        "{:?}",
+        ep.safety
+    );
+    assert!(ep
+        .actions
+        .iter()
+        .all(|(_, a)| a.target_pose.iter().all(|v| v.is_finite())));
+}
+
+#[test]
+fn bad_loop_flags_are_refused_before_the_episode_runs() {
+    for (args, expect) in [
+        (&["--max-seconds", "nan"][..], "--max-seconds"),
+        (&["--max-seconds", "inf"], "--max-seconds"),
+        (&["--max-seconds", "1e300"], "--max-seconds"),
+        (&["--max-seconds=-1"], "--max-seconds"),
+        (&["--hz", "0.01"], "--hz"),
+        (&["--hz", "nan"], "--hz"),
+        (&["--label", "maybe"], "--label"),
+        (&["--execute-steps", "0"], "--execute-steps"),
+    ] {
+        let log = tmp("bad-flag.mcap");
+        let _ = std::fs::remove_file(&log);
+        let t0 = std::time::Instant::now();
+        let mut a = vec!["--robot", "franka://127.0.0.9"];
+        a.extend(args);
+        if !args.contains(&"--max-seconds") {
+            a.extend(["--max-seconds", "1"]);
+        }
+        let out = run(&log, &a);
+        assert!(!out.status.success(), "{args:?} ran");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(expect) && !err.contains("127.0.0.9"),
+            "{args:?}: {err}"
+        );
+        assert!(!log.exists(), "{args:?} created its log");
+        assert!(
+            t0.elapsed().as_secs() < 30,
+            "{args:?} took {:?}",
+            t0.elapsed()
+        );
+    }
+}
+
+#[test]
+fn an_overlong_prompt_is_a_clear_error_at_once() {
+    for n in [131_000usize, 100_000, 20_000] {
+        let prompt = "a".repeat(n);
+        let log = tmp("long-prompt.mcap");
+        let t0 = std::time::Instant::now();
+        let out = run(&log, &["--max-seconds", "1", "--prompt", &prompt]);
+        assert!(!out.status.success(), "{n}-character prompt ran");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("prompt") && err.contains("context"), "{err}");
+        assert!(err.lines().count() <= 2, "{err}");
+        assert!(t0.elapsed().as_secs() < 30, "{:?}", t0.elapsed());
+        assert!(!log.exists());
+    }
+}

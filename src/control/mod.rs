@@ -13,7 +13,7 @@ use crate::log::{
     TimingRecord,
 };
 use crate::model::{ActionChunk, StepInputs};
-use anyhow::{anyhow, Result};
+use anyhow::Result;
 use safety::{SafetyGuard, Verdict};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, TryRecvError};
@@ -293,9 +293,13 @@ pub fn run_episode(
     let execute = |len: usize| cfg.execute_steps.unwrap_or(len).min(len).max(1);
     let (stop_reason, fault) = loop {
         // Keep the rate: sleep to the next tick; if late, skip ahead rather than bunch up.
-        let now_i = Instant::now();
-        if next_tick > now_i {
-            std::thread::sleep(next_tick - now_i);
+        // The wait is sliced so that Ctrl-C ends even a slow loop's period at once.
+        loop {
+            let now_i = Instant::now();
+            if next_tick <= now_i || interrupted.load(Ordering::SeqCst) {
+                break;
+            }
+            std::thread::sleep((next_tick - now_i).min(Duration::from_millis(10)));
         }
         next_tick += period;
         if next_tick < Instant::now() {
@@ -321,6 +325,19 @@ pub fn run_episode(
             Ok(s) => s,
             Err(e) => break (format!("robot error: {e:#}"), true),
         };
+        // Force and a state that cannot be trusted stop the arm at every step, whatever the
+        // action state (waiting for a chunk, an overrun and a stale sensor included).
+        if let Some(why) = guard.state_fault(&state) {
+            log.safety(
+                now,
+                &SafetyEvent {
+                    step: steps,
+                    kind: "stop".into(),
+                    reason: why.clone(),
+                },
+            )?;
+            break (why, true);
+        }
         let cam = camera.latest(now)?;
         let wr = match wrist.as_mut() {
             Some(w) => w.latest(now)?,
@@ -389,9 +406,22 @@ pub fn run_episode(
                 pending = None;
                 last_inference_ms = resp.inference_ms;
                 inference.push(resp.inference_ms);
-                let (chunk, film) = resp
-                    .result
-                    .map_err(|e| anyhow!("inference failed: {e:#}"))?;
+                let (chunk, film) = match resp.result {
+                    Ok(r) if !r.0.actions.is_empty() => r,
+                    Ok(_) => break ("the policy returned an empty action chunk".into(), true),
+                    Err(e) => {
+                        let why = format!("inference failed: {e:#}");
+                        log.safety(
+                            now,
+                            &SafetyEvent {
+                                step: steps,
+                                kind: "stop".into(),
+                                reason: why.clone(),
+                            },
+                        )?;
+                        break (why, true);
+                    }
+                };
                 log.chunk(
                     now,
                     &ChunkRecord {
@@ -524,11 +554,14 @@ pub fn run_episode(
             ),
         };
         let verdict = if action.is_none() {
-            Verdict::Hold(if steps == 0 || chunks_done == 0 {
-                "waiting for the first chunk".into()
-            } else {
-                "inference overrun: no action ready".into()
-            })
+            guard.hold(
+                &state,
+                if steps == 0 || chunks_done == 0 {
+                    "waiting for the first chunk".into()
+                } else {
+                    "inference overrun: no action ready".into()
+                },
+            )
         } else {
             guard.check(&state, &target, newest_age_ms)
         };

@@ -115,3 +115,118 @@ pub trait TactileSensor {
     /// Frame `t` and frame `t − stride` of the sensor stream.
     fn pair(&mut self, now_ns: u64, stride: usize) -> Result<Option<(Frame, Frame)>>;
 }
+
+/// Unit quaternion `[w, x, y, z]` of a rotation matrix (Shepperd's method: the largest of the
+/// four candidates is computed first, so it is accurate at every angle, 180° included).
+pub fn quat_from_rotation(r: &[[f64; 3]; 3]) -> [f64; 4] {
+    let tr = r[0][0] + r[1][1] + r[2][2];
+    let q = if tr > r[0][0].max(r[1][1]).max(r[2][2]) {
+        let s = (1.0 + tr).max(0.0).sqrt() * 2.0;
+        [
+            0.25 * s,
+            (r[2][1] - r[1][2]) / s,
+            (r[0][2] - r[2][0]) / s,
+            (r[1][0] - r[0][1]) / s,
+        ]
+    } else if r[0][0] >= r[1][1] && r[0][0] >= r[2][2] {
+        let s = (1.0 + r[0][0] - r[1][1] - r[2][2]).max(0.0).sqrt() * 2.0;
+        [
+            (r[2][1] - r[1][2]) / s,
+            0.25 * s,
+            (r[0][1] + r[1][0]) / s,
+            (r[0][2] + r[2][0]) / s,
+        ]
+    } else if r[1][1] >= r[2][2] {
+        let s = (1.0 - r[0][0] + r[1][1] - r[2][2]).max(0.0).sqrt() * 2.0;
+        [
+            (r[0][2] - r[2][0]) / s,
+            (r[0][1] + r[1][0]) / s,
+            0.25 * s,
+            (r[1][2] + r[2][1]) / s,
+        ]
+    } else {
+        let s = (1.0 - r[0][0] - r[1][1] + r[2][2]).max(0.0).sqrt() * 2.0;
+        [
+            (r[1][0] - r[0][1]) / s,
+            (r[0][2] + r[2][0]) / s,
+            (r[1][2] + r[2][1]) / s,
+            0.25 * s,
+        ]
+    };
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    q.map(|v| v / n)
+}
+
+/// The rotation matrix of a (not necessarily normalised) quaternion `[w, x, y, z]`.
+pub fn rotation_from_quat(q: &[f64; 4]) -> [[f64; 3]; 3] {
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let [w, x, y, z] = q.map(|v| v / n);
+    [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - w * z),
+            2.0 * (x * z + w * y),
+        ],
+        [
+            2.0 * (x * y + w * z),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - w * x),
+        ],
+        [
+            2.0 * (x * z - w * y),
+            2.0 * (y * z + w * x),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ]
+}
+
+/// The rotation a fraction `s` of the way from `a` to `b` along the shortest geodesic
+/// (quaternion slerp). Every result is a proper rotation, whatever `s` and the angle.
+pub fn rotation_slerp(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3], s: f64) -> [[f64; 3]; 3] {
+    let qa = quat_from_rotation(a);
+    let mut qb = quat_from_rotation(b);
+    let mut dot: f64 = qa.iter().zip(&qb).map(|(x, y)| x * y).sum();
+    // q and −q are the same rotation: take the hemisphere of the short way round.
+    if dot < 0.0 {
+        qb = qb.map(|v| -v);
+        dot = -dot;
+    }
+    let q = if dot > 0.9995 {
+        // Nearly equal: linear interpolation, renormalised by rotation_from_quat.
+        std::array::from_fn(|i| qa[i] + s * (qb[i] - qa[i]))
+    } else {
+        let th = dot.min(1.0).acos();
+        let (wa, wb) = (((1.0 - s) * th).sin(), (s * th).sin());
+        std::array::from_fn(|i| (wa * qa[i] + wb * qb[i]) / th.sin())
+    };
+    rotation_from_quat(&q)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quaternions_round_trip_at_every_angle_and_slerp_is_geodesic() {
+        for (r, p, y) in [
+            (0.0, 0.0, 0.0),
+            (0.3, -0.2, 1.1),
+            (std::f64::consts::PI, 0.0, 0.0),
+            (0.0, 3.1, 0.2),
+            (0.0, 0.0, -3.14159),
+        ] {
+            let m = rpy_matrix(r, p, y);
+            let back = rotation_from_quat(&quat_from_rotation(&m));
+            for i in 0..3 {
+                for j in 0..3 {
+                    assert!((back[i][j] - m[i][j]).abs() < 1e-12, "{r} {p} {y}");
+                }
+            }
+            let id = rpy_matrix(0.0, 0.0, 0.0);
+            let total = rotation_angle(&id, &m);
+            let half = rotation_slerp(&id, &m, 0.5);
+            assert!((rotation_angle(&id, &half) - total / 2.0).abs() < 1e-9);
+            assert!((rotation_angle(&half, &m) - total / 2.0).abs() < 1e-9);
+        }
+    }
+}

@@ -88,10 +88,12 @@ impl SimRobot {
         let dt = (now.saturating_sub(w.last_ns)) as f64 * 1e-9;
         w.last_ns = now;
         if !w.stopped {
+            // First-order tracking: the position straight towards the target, the orientation
+            // along the geodesic (a slerp), so the pose stays a rigid transform at every step.
             let a = 1.0 - (-dt / self.cfg.tau).exp();
-            for i in 0..16 {
-                w.pose[i] += a * (w.target[i] - w.pose[i]);
-            }
+            let (p, q) = (pose_translation(&w.pose), pose_translation(&w.target));
+            let r = super::rotation_slerp(&pose_rotation(&w.pose), &pose_rotation(&w.target), a);
+            w.pose = pose_from(r, std::array::from_fn(|i| p[i] + a * (q[i] - p[i])));
         }
         let z = w.pose[14];
         let pen = (self.cfg.surface_z - z).max(0.0);
@@ -324,4 +326,51 @@ impl TactileSensor for SyntheticTactile {
 /// Rotation/translation of a pose, for tests.
 pub fn pose_parts(p: &Pose) -> ([[f64; 3]; 3], [f64; 3]) {
     (pose_rotation(p), pose_translation(p))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::{matmul3, rotation_angle, rpy_matrix};
+
+    fn orthonormality_error(r: &[[f64; 3]; 3]) -> f64 {
+        let mut e: f64 = 0.0;
+        for i in 0..3 {
+            for j in 0..3 {
+                let d: f64 = (0..3).map(|k| r[i][k] * r[j][k]).sum();
+                e = e.max((d - f64::from(i == j)).abs());
+            }
+        }
+        e
+    }
+
+    #[test]
+    fn tracking_a_rotated_target_keeps_the_pose_a_rotation() {
+        let t = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let tc = t.clone();
+        let mut sim = SimRobot::new(
+            SimConfig::default(),
+            Arc::new(move || tc.load(std::sync::atomic::Ordering::SeqCst)),
+        );
+        let home = home_pose();
+        // A half turn about the tool axis: entry-wise interpolation passes through a matrix of
+        // rank 1 on the way (the x and y columns shrink towards zero).
+        let r = matmul3(&pose_rotation(&home), &rpy_matrix(0.0, 0.0, 3.0));
+        sim.command(&pose_from(r, pose_translation(&home)), 0.0)
+            .unwrap();
+        let mut last = f64::INFINITY;
+        for step in 1..=40 {
+            t.store(step * 20_000_000, std::sync::atomic::Ordering::SeqCst);
+            let s = sim.read().unwrap();
+            let rs = pose_rotation(&s.o_t_ee);
+            assert!(orthonormality_error(&rs) < 1e-9, "step {step}: {rs:?}");
+            let left = rotation_angle(&rs, &r);
+            assert!(
+                left <= last + 1e-12,
+                "step {step}: moving away from the target"
+            );
+            last = left;
+        }
+        assert!(last < 1e-3, "{last}");
+    }
 }
