@@ -48,6 +48,28 @@ impl Checkpoint {
     /// Prompt ids: the checkpoint's tokenizer, or for random weights a stand-in id per byte of
     /// the prompt (BOS first, `▁` = 29871 last) so that the sequence has the real length.
     pub fn prompt_ids(&self, instruction: &str) -> Result<Vec<u32>> {
+        let proprio = self.cfg.proprio_bounds.is_some();
+        let budget = crate::model::max_prompt_tokens(&self.cfg, self.cfg.num_images, proprio);
+        // Bytes first, before the tokenizer sees the text: no Llama token is longer than 16
+        // bytes, so a prompt over 16 bytes per token of budget cannot fit, and tokenizing a
+        // huge one only costs time.
+        anyhow::ensure!(
+            instruction.len() <= 16 * budget.max(1),
+            "the prompt is {} bytes; the model's context leaves room for {budget} prompt tokens",
+            instruction.len()
+        );
+        let ids = self.prompt_ids_unchecked(instruction)?;
+        anyhow::ensure!(
+            ids.len() <= budget,
+            "the prompt is {} tokens; with the images, proprio and action slots the model's \
+             context of {} tokens leaves {budget}",
+            ids.len(),
+            crate::model::LLM_CONTEXT
+        );
+        Ok(ids)
+    }
+
+    fn prompt_ids_unchecked(&self, instruction: &str) -> Result<Vec<u32>> {
         match &self.tokenizer {
             Some(t) => t.ids(instruction),
             None => {

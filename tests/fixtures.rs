@@ -230,3 +230,51 @@ fn a_gpu_step_is_one_submit_and_allocates_nothing() {
     assert_eq!(after.pipelines_created, before.pipelines_created);
     assert!(max_err(&chunk.normalized, &f.expected) <= f.bound);
 }
+
+/// Non-finite numbers never become an action, on either backend: a NaN or Inf in the proprio
+/// or the tactile input, or statistics that turn a finite head output into an infinite action,
+/// end the step with an error instead of a chunk.
+fn non_finite_inputs_give_no_chunk<O: tacfilm::ops::Ops>(ops: &O, backend: &str) {
+    let dir = fixtures()
+        .into_iter()
+        .find(|d| d.ends_with("film_pre_all"))
+        .expect("the film_pre_all fixture");
+    let mut f = load(&dir);
+    let clean = f.inputs.clone();
+    let mut cases: Vec<(&str, StepInputs)> = Vec::new();
+    for v in [f32::NAN, f32::INFINITY] {
+        let mut i = clean.clone();
+        i.proprio.as_mut().unwrap()[0] = v;
+        cases.push(("proprio", i));
+        let mut i = clean.clone();
+        i.tactile.as_mut().unwrap()[7] = v;
+        cases.push(("tactile", i));
+    }
+    for (what, inputs) in &cases {
+        let e = load_and_step(ops, &f.ck, inputs)
+            .err()
+            .unwrap_or_else(|| panic!("{backend}: a non-finite {what} gave a chunk"));
+        assert!(
+            format!("{e:#}").contains("non-finite"),
+            "{backend} {what}: {e:#}"
+        );
+    }
+    // Statistics that overflow when un-normalising (set in memory, past the loader's checks).
+    f.ck.cfg.action_bounds.hi[0] = f32::MAX;
+    f.ck.cfg.action_bounds.lo[0] = -f32::MAX;
+    let e = load_and_step(ops, &f.ck, &clean)
+        .err()
+        .unwrap_or_else(|| panic!("{backend}: overflowing statistics gave a chunk"));
+    assert!(format!("{e:#}").contains("non-finite"), "{backend}: {e:#}");
+}
+
+#[test]
+fn non_finite_inputs_give_no_chunk_on_the_cpu() {
+    non_finite_inputs_give_no_chunk(&CpuOps::new(), "cpu");
+}
+
+#[test]
+fn non_finite_inputs_give_no_chunk_on_the_gpu() {
+    let Some(gpu) = gpu() else { return };
+    non_finite_inputs_give_no_chunk(&gpu, "gpu");
+}

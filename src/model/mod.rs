@@ -9,7 +9,7 @@ pub mod vit;
 use crate::checkpoint::config::{Fusion, PolicyConfig};
 use crate::checkpoint::WeightStore;
 use crate::ops::Ops;
-use anyhow::{ensure, Result};
+use anyhow::{bail, ensure, Result};
 use fusion::{block_film, FusionModule};
 use heads::{ActionHead, Mlp2, Projector};
 use layers::Loader;
@@ -141,16 +141,13 @@ impl<O: Ops> Policy<O> {
 
     /// Tokens in front of the prompt text: image patches, the proprio token, concat tokens.
     pub fn num_patches(&self, num_images: usize) -> usize {
-        let per_image = self.cfg.towers[0].num_patches();
-        let concat = match &self.cfg.fusion {
-            Fusion::Concat {
-                tokens: crate::checkpoint::config::ConcatTokens::Pooled,
-                ..
-            } => 1,
-            Fusion::Concat { .. } => self.cfg.tactile.as_ref().map_or(0, |t| t.num_patches()),
-            _ => 0,
-        };
-        num_images * per_image + self.proprio.is_some() as usize + concat
+        tokens_before_prompt(&self.cfg, num_images, self.proprio.is_some())
+    }
+
+    /// The most prompt tokens (BOS and the final `▁` included) a step with `num_images` images
+    /// can take.
+    pub fn max_prompt_tokens(&self, num_images: usize) -> usize {
+        max_prompt_tokens(&self.cfg, num_images, self.proprio.is_some())
     }
 
     /// One policy step: observation → action chunk. On the GPU everything up to the chunk is
@@ -203,6 +200,7 @@ impl<O: Ops> Policy<O> {
                     "tactile input has {} values",
                     t.len()
                 );
+                ensure_finite("the tactile input", t)?;
                 let x = ops.upload(t, c.in_chans, c.img_size * c.img_size)?;
                 let tokens = enc.forward(ops, &x, &|_| None)?;
                 let z = ops.mean_tokens(&tokens)?;
@@ -213,6 +211,19 @@ impl<O: Ops> Policy<O> {
         stage("tactile")?;
         let p = &inp.prompt_ids;
         ensure!(p.len() >= 2, "prompt has no tokens after BOS");
+        let max_prompt = self.max_prompt_tokens(inp.images.len());
+        ensure!(
+            p.len() <= max_prompt,
+            "the prompt is {} tokens; with the images, proprio and action slots the model's \
+             context of {LLM_CONTEXT} tokens leaves {max_prompt}",
+            p.len()
+        );
+        if let Some(&id) = p.iter().find(|&&id| id as usize >= cfg.llm.vocab) {
+            bail!(
+                "prompt token id {id} is outside the vocabulary of {}",
+                cfg.llm.vocab
+            );
+        }
         let emb = self.llm.embed(ops, p)?;
         let eos = self.llm.embed(ops, &[self.eos_id])?;
         let (film, placement) = match &self.lang_film {
@@ -285,7 +296,10 @@ impl<O: Ops> Policy<O> {
                 .proprio_bounds
                 .as_ref()
                 .ok_or_else(|| anyhow::anyhow!("no proprio statistics"))?;
-            let x = ops.upload(&bounds.normalize(raw), 1, cfg.proprio_dim)?;
+            ensure_finite("the proprio input", raw)?;
+            let normalized = bounds.normalize(raw);
+            ensure_finite("the normalised proprio", &normalized)?;
+            let x = ops.upload(&normalized, 1, cfg.proprio_dim)?;
             parts.push(proj.forward(ops, &x)?);
         }
         if let (Some(z), Some(tok)) = (&z, &tactile_tokens) {
@@ -308,11 +322,21 @@ impl<O: Ops> Policy<O> {
         let out = self.head.forward(ops, &rows)?;
         let flat = ops.download(&out)?;
         stage("head")?;
+        ensure!(
+            flat.len() == k * a && k > 0 && a > 0,
+            "the action head returned {} values for a chunk of {k} × {a}",
+            flat.len()
+        );
+        // A NaN anywhere upstream must not become an action: stop here, on either backend.
+        ensure_finite("the action chunk", &flat)?;
         let normalized: Vec<Vec<f32>> = flat.chunks(a).map(|c| c.to_vec()).collect();
-        let actions = normalized
+        let actions: Vec<Vec<f32>> = normalized
             .iter()
             .map(|r| cfg.action_bounds.unnormalize(r))
             .collect();
+        for r in &actions {
+            ensure_finite("the unnormalised action chunk", r)?;
+        }
         let norms = match (&film, film_norms) {
             (Some(params), true) => Some(film_norm_rows(ops, params)?),
             _ => None,
@@ -324,6 +348,38 @@ impl<O: Ops> Policy<O> {
             },
             norms,
         ))
+    }
+}
+
+/// Llama-2's context length (OpenVLA's language backbone): the longest sequence a step runs.
+pub const LLM_CONTEXT: usize = 4096;
+
+/// Tokens in front of the prompt text for `cfg`: image patches, the proprio token, concat tokens.
+pub fn tokens_before_prompt(cfg: &PolicyConfig, num_images: usize, proprio: bool) -> usize {
+    let per_image = cfg.towers[0].num_patches();
+    let concat = match &cfg.fusion {
+        Fusion::Concat {
+            tokens: crate::checkpoint::config::ConcatTokens::Pooled,
+            ..
+        } => 1,
+        Fusion::Concat { .. } => cfg.tactile.as_ref().map_or(0, |t| t.num_patches()),
+        _ => 0,
+    };
+    num_images * per_image + proprio as usize + concat
+}
+
+/// The most prompt tokens (BOS and the final `▁` included) that fit: Llama-2's context less
+/// every other token of the sequence (patches, proprio, concat, the K·A action slots, `</s>`).
+pub fn max_prompt_tokens(cfg: &PolicyConfig, num_images: usize, proprio: bool) -> usize {
+    LLM_CONTEXT.saturating_sub(
+        tokens_before_prompt(cfg, num_images, proprio) + cfg.chunk * cfg.action_dim + 1,
+    )
+}
+
+fn ensure_finite(what: &str, v: &[f32]) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(i) => bail!("{what} has a non-finite value ({} at index {i})", v[i]),
+        None => Ok(()),
     }
 }
 
