@@ -4,8 +4,28 @@ use anyhow::{anyhow, ensure, Context, Result};
 use image::{imageops::FilterType, RgbImage};
 use std::path::Path;
 
+/// The largest side of an image we accept: 4× an 8K camera's width, and a quarter of what the
+/// JPEG format (and so OFT's resize round trip) can hold.
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
-    let img = image::open(path).with_context(|| format!("reading image {}", path.display()))?;
+    let what = || format!("reading image {}", path.display());
+    let mut reader = image::ImageReader::open(path)
+        .with_context(what)?
+        .with_guessed_format()
+        .with_context(what)?;
+    // The side limit is checked from the header, before any pixel is decoded or allocated.
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| match e {
+        image::ImageError::Limits(_) => anyhow::anyhow!(
+            "reading image {}: larger than {MAX_IMAGE_SIDE} px on a side",
+            path.display()
+        ),
+        e => anyhow::anyhow!("{}: {e}", what()),
+    })?;
     Ok(img.to_rgb8())
 }
 
@@ -13,6 +33,12 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
 /// otherwise JPEG encode/decode at quality 95 (as its RLDS builder stored frames) and a
 /// Lanczos3 resize. Different JPEG and resampling libraries agree only approximately.
 pub fn camera_image(img: &RgbImage, size: usize, center_crop: bool) -> Result<Vec<u8>> {
+    ensure!(
+        (1..=MAX_IMAGE_SIDE).contains(&img.width()) && (1..=MAX_IMAGE_SIDE).contains(&img.height()),
+        "camera image is {}×{} px: each side must be 1 to {MAX_IMAGE_SIDE} px",
+        img.width(),
+        img.height()
+    );
     let mut img = img.clone();
     if img.width() as usize != size || img.height() as usize != size {
         let mut jpeg = Vec::new();

@@ -140,3 +140,56 @@ fn inspect_json_describes_a_checkpoint() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["fusion"].as_str().unwrap().starts_with("language_film"));
 }
+
+#[test]
+fn bad_images_are_one_line_errors_naming_the_file() {
+    let dir = std::env::temp_dir().join(format!("tacfilm-cli-img-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("truncated.jpg");
+    std::fs::write(&bad, b"\xff\xd8\xff\xe0garbage").unwrap();
+    // A valid PNG header of 70000 × 1 px: wider than a JPEG can hold.
+    let wide = dir.join("wide.png");
+    let chunk = |t: &[u8], d: &[u8]| {
+        let mut c = (d.len() as u32).to_be_bytes().to_vec();
+        c.extend(t);
+        c.extend(d);
+        let mut crc = !0u32;
+        for &b in t.iter().chain(d) {
+            crc ^= b as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 != 0 {
+                    (crc >> 1) ^ 0xEDB8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        c.extend((!crc).to_be_bytes());
+        c
+    };
+    let mut ihdr = 70000u32.to_be_bytes().to_vec();
+    ihdr.extend(1u32.to_be_bytes());
+    ihdr.extend([8, 2, 0, 0, 0]);
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    png.extend(chunk(b"IHDR", &ihdr));
+    std::fs::write(&wide, png).unwrap();
+    for (path, expect) in [(&bad, "Jpeg"), (&wide, "16384 px")] {
+        let out = tacfilm(&[
+            "infer",
+            "--random-weights",
+            "tiny-tacfilm",
+            "--device",
+            "cpu",
+            "--image",
+            path.to_str().unwrap(),
+        ]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+        assert_eq!(lines.len(), 1, "{err}");
+        assert!(
+            lines[0].contains(path.to_str().unwrap()) && lines[0].contains(expect),
+            "{err}"
+        );
+    }
+}
