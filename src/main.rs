@@ -869,7 +869,8 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     use std::sync::atomic::AtomicBool;
     use std::sync::Arc;
     use tacfilm::control::{self, safety, ActionSpace, LoopConfig};
-    use tacfilm::io::sim::{SimConfig, SimRobot, SyntheticCamera, SyntheticTactile};
+    use tacfilm::io::sim::SimConfig;
+    use tacfilm::io::sources;
     use tacfilm::runtime::{checkpoint_hash, spawn_worker, DeviceChoice};
 
     let action_space = match a.action_space.as_str() {
@@ -910,16 +911,7 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     }
 
     // Devices first: an unreachable robot or a missing sensor fails before the model loads.
-    // One clock for devices and the log: UNIX time in ns (so Foxglove shows wall-clock times),
-    // advanced by the monotonic clock (so steps are never reordered by a clock adjustment).
-    let start = std::time::Instant::now();
-    let unix0 = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64);
-    let clock: Arc<dyn Fn() -> u64 + Send + Sync> =
-        Arc::new(move || unix0 + start.elapsed().as_nanos() as u64);
-    // The robot: the built-in sim or a Franka over FCI (connects now: an unreachable host
-    // fails before anything else starts).
+    let clock = tacfilm::io::clock::run_clock();
     let mut sim_cfg = SimConfig {
         fail_at_step: a.sim_fail_at_step,
         ..SimConfig::default()
@@ -930,20 +922,12 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
             .ok_or_else(|| anyhow::anyhow!("--sim-inject-force STEP:NEWTONS"))?;
         sim_cfg.inject_force = Some((s.parse()?, f.parse()?));
     }
-    let sim = SimRobot::new(sim_cfg, clock.clone());
-    let world = sim.world.clone();
-    let mut robot: Box<dyn tacfilm::io::Robot> = if a.robot == "sim" {
-        Box::new(sim)
-    } else if a.robot.starts_with("franka://") {
-        let opts = tacfilm::io::franka::FrankaOptions {
-            recover_errors: a.recover_errors,
-            gripper: !a.no_gripper,
-            ..Default::default()
-        };
-        Box::new(tacfilm::io::franka::connect(&a.robot, &opts)?)
-    } else {
-        anyhow::bail!("--robot {:?}: expected franka://HOST or sim", a.robot);
+    let franka_opts = tacfilm::io::franka::FrankaOptions {
+        recover_errors: a.recover_errors,
+        gripper: !a.no_gripper,
+        ..Default::default()
     };
+    let (mut robot, world) = sources::robot(&a.robot, sim_cfg, &franka_opts, clock.clone())?;
     let mut teleop: Option<Box<dyn control::Teleop>> = None;
     if record {
         let gains = tacfilm::io::spacemouse::TeleopGains {
@@ -951,20 +935,7 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
             rotation: a.teleop_rotation_gain,
             ..Default::default()
         };
-        teleop = Some(match a.teleop.as_str() {
-            "scripted" => Box::new(control::ScriptedTeleop),
-            "spacemouse" => Box::new(control::SpaceMouseTeleop::new(
-                tacfilm::io::spacemouse::SpaceMouse::open("auto")?,
-                gains,
-            )),
-            s if s.starts_with("spacemouse:") => Box::new(control::SpaceMouseTeleop::new(
-                tacfilm::io::spacemouse::SpaceMouse::open(&s["spacemouse:".len()..])?,
-                gains,
-            )),
-            other => anyhow::bail!(
-                "--teleop {other:?}: expected spacemouse, spacemouse:/dev/hidrawN or scripted"
-            ),
-        });
+        teleop = Some(sources::teleop(&a.teleop, gains)?);
     }
     let ov = ConfigOverrides::default();
     // Recording needs no policy: the tiny config only sizes the sensors' inputs.
@@ -989,45 +960,23 @@ fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         checkpoint_hash(&ck)
     };
     let cam_size = (cfg.towers[0].img_size as u32).max(64);
-    let camera_src = |spec: &str, wrist: bool| -> Result<Box<dyn tacfilm::io::Camera>> {
-        Ok(match spec {
-            "synthetic" => Box::new(SyntheticCamera::new(world.clone(), cam_size, 30.0, wrist)),
-            s if s.starts_with("replay:") => Box::new(tacfilm::io::replay::ReplayCamera::open(
-                std::path::Path::new(&s["replay:".len()..]),
-                if wrist {
-                    "/camera/wrist"
-                } else {
-                    "/camera/third_person"
-                },
-            )?),
-            s if s.starts_with("v4l2:") => Box::new(tacfilm::io::v4l2::V4l2Camera::open(
-                std::path::Path::new(&s["v4l2:".len()..]),
-                &tacfilm::io::v4l2::V4l2Options::default(),
-                clock.clone(),
-            )?),
-            s => anyhow::bail!(
-                "camera source {s:?}: expected v4l2:/dev/videoN, replay:FILE.mcap or synthetic"
-            ),
-        })
-    };
-    let mut camera = camera_src(&a.camera, false)?;
+    let mut camera = sources::camera(&a.camera, false, &world, cam_size, &clock)?;
     let wrist_spec = a
         .wrist_camera
         .clone()
         .or_else(|| (cfg.num_images > 1).then(|| a.camera.clone()));
-    let mut wrist = wrist_spec.map(|w| camera_src(&w, true)).transpose()?;
-    let mut tactile: Option<Box<dyn tacfilm::io::TactileSensor>> = match (&cfg.tactile, a.tactile.as_str()) {
-        (None, _) if !record => None,
-        (_, "synthetic") => {
-            let mut t = SyntheticTactile::new(world.clone(), 60.0);
-            t.stop_after = a.sim_tactile_stop_after;
-            Some(Box::new(t))
-        }
-        (_, s) if s.starts_with("replay:") => Some(Box::new(tacfilm::io::replay::ReplayTactile::open(std::path::Path::new(&s["replay:".len()..]))?)),
-        (_, s) if s.starts_with("digit:") || s.starts_with("v4l2:") => {
-            Some(Box::new(tacfilm::io::digit::Digit::open(s, &tacfilm::io::digit::DigitOptions::default(), clock.clone())?))
-        }
-        (_, s) => anyhow::bail!("tactile source {s:?}: expected digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic"),
+    let mut wrist = wrist_spec
+        .map(|w| sources::camera(&w, true, &world, cam_size, &clock))
+        .transpose()?;
+    // Recording logs touch whatever the policy it feeds will use.
+    let mut tactile = match &cfg.tactile {
+        None if !record => None,
+        _ => Some(sources::tactile(
+            &a.tactile,
+            &world,
+            a.sim_tactile_stop_after,
+            &clock,
+        )?),
     };
 
     let device = match a.device.as_str() {

@@ -3,6 +3,7 @@
 //! guard, and everything logged. The arm is left stopped on every exit path.
 
 pub mod safety;
+pub mod schedule;
 
 use crate::io::{
     matmul3, pose_from, pose_rotation, pose_translation, rpy_matrix, Camera, Pose, Robot,
@@ -15,6 +16,7 @@ use crate::log::{
 use crate::model::{ActionChunk, StepInputs};
 use anyhow::Result;
 use safety::{SafetyGuard, Verdict};
+use schedule::{ChunkScheduler, Delivery};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, TryRecvError};
 use std::sync::Arc;
@@ -280,17 +282,11 @@ pub fn run_episode(
     let period = Duration::from_secs_f64(1.0 / cfg.hz);
     let t0 = Instant::now();
     let mut next_tick = t0;
-    let (mut steps, mut chunks_done, mut holds, mut clamps) = (0u64, 0u64, 0u64, 0u64);
+    let (mut steps, mut holds, mut clamps) = (0u64, 0u64, 0u64);
     let (mut periods, mut latencies, mut inference) = (Vec::new(), Vec::new(), Vec::new());
     let mut last_step_ns: Option<u64> = None;
-    // The chunk being executed: (id, actions, next index) and the one being inferred.
-    let mut current: Option<(u64, Vec<Vec<f32>>, usize)> = None;
-    let mut pending: Option<u64> = None;
-    let mut ready: Option<(u64, Vec<Vec<f32>>)> = None;
-    let mut next_id = 0u64;
-    let mut last_inference_ms = 0.0f64;
+    let mut schedule = ChunkScheduler::new(cfg.hz, cfg.execute_steps);
     let mut last_image_seq = [0u64; 3];
-    let execute = |len: usize| cfg.execute_steps.unwrap_or(len).min(len).max(1);
     let (stop_reason, fault) = loop {
         // Keep the rate: sleep to the next tick; if late, skip ahead rather than bunch up.
         // The wait is sliced so that Ctrl-C ends even a slow loop's period at once.
@@ -393,9 +389,7 @@ pub fn run_episode(
 
         // Collect a finished chunk (a teleoperated episode has no policy).
         if let Some(op) = teleop.as_mut() {
-            let a = op.action(steps)?;
-            current = Some((u64::MAX, vec![a], 0));
-            chunks_done = chunks_done.max(1);
+            schedule.teleop(op.action(steps)?);
         }
         let polled = match worker {
             Some(w) => w.rx.try_recv(),
@@ -403,8 +397,6 @@ pub fn run_episode(
         };
         match polled {
             Ok(resp) => {
-                pending = None;
-                last_inference_ms = resp.inference_ms;
                 inference.push(resp.inference_ms);
                 let (chunk, film) = match resp.result {
                     Ok(r) if !r.0.actions.is_empty() => r,
@@ -461,29 +453,25 @@ pub fn run_episode(
                         },
                     )?;
                 }
-                ready = Some((resp.chunk, chunk.actions));
+                if let Delivery::Discarded(why) =
+                    schedule.deliver(resp.chunk, chunk.actions, resp.inference_ms)
+                {
+                    log.safety(
+                        now,
+                        &SafetyEvent {
+                            step: steps,
+                            kind: "discard".into(),
+                            reason: why,
+                        },
+                    )?;
+                }
             }
             Err(TryRecvError::Empty) => {}
             Err(TryRecvError::Disconnected) => break ("inference worker exited".to_string(), true),
         }
-        if current
-            .as_ref()
-            .is_none_or(|(_, a, i)| *i >= execute(a.len()))
-        {
-            if let Some((id, acts)) = ready.take() {
-                current = Some((id, acts, 0));
-                chunks_done += 1;
-            }
-        }
         // Start the next inference early enough to arrive when the current chunk runs out.
-        let remaining = current
-            .as_ref()
-            .map_or(0, |(_, a, i)| execute(a.len()).saturating_sub(*i));
-        let lead = ((last_inference_ms / 1e3) * cfg.hz).ceil() as usize + 1;
-        if let (Some(worker), true) = (
-            worker,
-            pending.is_none() && ready.is_none() && remaining <= lead,
-        ) {
+        schedule.switch_if_done();
+        if let (Some(worker), true) = (worker, schedule.wants_request()) {
             if let (Some(c), true) = (&cam, newest_age_ms.is_finite()) {
                 let mut images = vec![crate::preprocess::camera_image(
                     &c.rgb,
@@ -517,53 +505,26 @@ pub fn run_episode(
                         .then(|| proprio_from_state(&state, cfg.proprio_dim)),
                     prompt_ids: cfg.prompt_ids.clone(),
                 };
-                if worker
-                    .tx
-                    .send(Request {
-                        chunk: next_id,
-                        inputs,
-                    })
-                    .is_err()
-                {
+                let chunk = schedule.requested();
+                if worker.tx.send(Request { chunk, inputs }).is_err() {
                     break ("inference worker exited".to_string(), true);
                 }
-                pending = Some(next_id);
-                next_id += 1;
             }
         }
 
         // Act.
-        let action = current.as_mut().and_then(|(id, acts, i)| {
-            if *i < execute(acts.len()) {
-                *i += 1;
-                Some((*id, *i - 1, acts[*i - 1].clone()))
-            } else {
-                None
+        let (action, verdict) = match schedule.next_action() {
+            Ok(a) => {
+                let (target, gripper) = action_target(cfg.action_space, &state, &a.action);
+                let verdict = guard.check(&state, &target, newest_age_ms);
+                (Some((a, gripper)), verdict)
             }
-        });
-        let (target, gripper, chunk_id, index) = match &action {
-            Some((id, i, a)) => {
-                let (t, g) = action_target(cfg.action_space, &state, a);
-                (t, g, *id, *i)
-            }
-            None => (
-                state.o_t_ee,
-                if state.gripper_closed { 1.0 } else { 0.0 },
-                u64::MAX,
-                0,
-            ),
+            Err(idle) => (None, guard.hold(&state, idle.reason().into())),
         };
-        let verdict = if action.is_none() {
-            guard.hold(
-                &state,
-                if steps == 0 || chunks_done == 0 {
-                    "waiting for the first chunk".into()
-                } else {
-                    "inference overrun: no action ready".into()
-                },
-            )
-        } else {
-            guard.check(&state, &target, newest_age_ms)
+        let gripper = match &action {
+            Some((_, g)) => *g,
+            None if state.gripper_closed => 1.0,
+            None => 0.0,
         };
         let held = !matches!(verdict, Verdict::Execute { .. });
         let result = match &verdict {
@@ -613,11 +574,11 @@ pub fn run_episode(
             now,
             &ActionRecord {
                 step: steps,
-                chunk: chunk_id,
-                index_in_chunk: index as u32,
-                action: action
-                    .as_ref()
-                    .map_or_else(Vec::new, |(_, _, a)| a.iter().map(|&v| v as f64).collect()),
+                chunk: action.as_ref().map_or(u64::MAX, |(a, _)| a.chunk),
+                index_in_chunk: action.as_ref().map_or(0, |(a, _)| a.index as u32),
+                action: action.as_ref().map_or_else(Vec::new, |(a, _)| {
+                    a.action.iter().map(|&v| v as f64).collect()
+                }),
                 target_pose: cmd_target,
                 gripper,
                 held,
@@ -652,7 +613,7 @@ pub fn run_episode(
     drop(robot);
     Ok(RunSummary {
         steps,
-        chunks: chunks_done,
+        chunks: schedule.chunks_started(),
         seconds: t0.elapsed().as_secs_f64(),
         stop_reason,
         fault,

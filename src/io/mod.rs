@@ -1,12 +1,16 @@
 //! The devices a policy step reads and commands, behind small traits so that the real
 //! drivers, replayed logs and synthetic sources are interchangeable.
 
+pub mod clock;
 pub mod digit;
 pub mod franka;
 pub mod replay;
 pub mod sim;
+pub mod sources;
 pub mod spacemouse;
 pub mod v4l2;
+
+pub use clock::Clock;
 
 use anyhow::Result;
 use image::RgbImage;

@@ -60,12 +60,12 @@ pub fn home_pose() -> Pose {
 pub struct SimRobot {
     pub cfg: SimConfig,
     pub world: Arc<Mutex<SimWorld>>,
-    clock: Arc<dyn Fn() -> u64 + Send + Sync>,
+    clock: super::Clock,
 }
 
 impl SimRobot {
     /// `clock` gives monotonic ns: the simulation integrates over real elapsed time.
-    pub fn new(cfg: SimConfig, clock: Arc<dyn Fn() -> u64 + Send + Sync>) -> Self {
+    pub fn new(cfg: SimConfig, clock: super::Clock) -> Self {
         let home = home_pose();
         let world = SimWorld {
             pose: home,

@@ -19,8 +19,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// Monotonic nanoseconds on the caller's clock (the control loop's time base).
-pub type Clock = Arc<dyn Fn() -> u64 + Send + Sync>;
+pub use super::clock::Clock;
 
 /// The pixel formats this driver decodes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -611,7 +611,7 @@ fn schema_safety() -> Value {
         "type": "object",
         "properties": {
             "step": {"type": "integer"},
-            "kind": {"type": "string", "enum": ["hold", "stop", "clamp"]},
+            "kind": {"type": "string", "enum": ["hold", "stop", "clamp", "discard"]},
             "reason": {"type": "string"}
         },
         "required": ["step", "kind", "reason"]

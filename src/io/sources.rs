@@ -1,0 +1,115 @@
+//! Device spec strings (`--robot`, `--camera`, `--tactile`, `--teleop`) to devices.
+//!
+//! | spec | device |
+//! |---|---|
+//! | `sim` | the built-in simulated arm ([`super::sim::SimRobot`]) |
+//! | `franka://HOST` | a Franka over FCI (connects at once: an unreachable host fails here) |
+//! | `synthetic` | a camera or DIGIT-like sensor drawn from the sim's state |
+//! | `replay:FILE.mcap` | the frames of a recorded episode |
+//! | `v4l2:/dev/videoN` | a V4L2 camera (or a DIGIT by its node) |
+//! | `digit:SERIAL` | a DIGIT found by its serial |
+//! | `spacemouse`, `spacemouse:/dev/hidrawN`, `scripted` | the operator's device when recording |
+
+use super::sim::{SimConfig, SimRobot, SimWorld, SyntheticCamera, SyntheticTactile};
+use super::{Camera, Clock, Robot, TactileSensor};
+use anyhow::{bail, Result};
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+
+/// The robot of `spec`. The sim is always built, since the synthetic sensors draw its world:
+/// with a real robot they draw a world that stays still.
+pub fn robot(
+    spec: &str,
+    sim: SimConfig,
+    franka: &super::franka::FrankaOptions,
+    clock: Clock,
+) -> Result<(Box<dyn Robot>, Arc<Mutex<SimWorld>>)> {
+    let sim = SimRobot::new(sim, clock);
+    let world = sim.world.clone();
+    let robot: Box<dyn Robot> = if spec == "sim" {
+        Box::new(sim)
+    } else if spec.starts_with("franka://") {
+        Box::new(super::franka::connect(spec, franka)?)
+    } else {
+        bail!("--robot {spec:?}: expected franka://HOST or sim");
+    };
+    Ok((robot, world))
+}
+
+/// The camera of `spec`; `wrist` picks the wrist view of a synthetic or replayed camera.
+pub fn camera(
+    spec: &str,
+    wrist: bool,
+    world: &Arc<Mutex<SimWorld>>,
+    synthetic_size: u32,
+    clock: &Clock,
+) -> Result<Box<dyn Camera>> {
+    Ok(match spec {
+        "synthetic" => Box::new(SyntheticCamera::new(
+            world.clone(),
+            synthetic_size,
+            30.0,
+            wrist,
+        )),
+        s if s.starts_with("replay:") => Box::new(super::replay::ReplayCamera::open(
+            Path::new(&s["replay:".len()..]),
+            if wrist {
+                "/camera/wrist"
+            } else {
+                "/camera/third_person"
+            },
+        )?),
+        s if s.starts_with("v4l2:") => Box::new(super::v4l2::V4l2Camera::open(
+            Path::new(&s["v4l2:".len()..]),
+            &super::v4l2::V4l2Options::default(),
+            clock.clone(),
+        )?),
+        s => bail!("camera source {s:?}: expected v4l2:/dev/videoN, replay:FILE.mcap or synthetic"),
+    })
+}
+
+/// The tactile sensor of `spec`. `synthetic_stop_after` is the sim's fault injection: the
+/// synthetic sensor stops sending after that many frames.
+pub fn tactile(
+    spec: &str,
+    world: &Arc<Mutex<SimWorld>>,
+    synthetic_stop_after: Option<u64>,
+    clock: &Clock,
+) -> Result<Box<dyn TactileSensor>> {
+    Ok(match spec {
+        "synthetic" => {
+            let mut t = SyntheticTactile::new(world.clone(), 60.0);
+            t.stop_after = synthetic_stop_after;
+            Box::new(t)
+        }
+        s if s.starts_with("replay:") => Box::new(super::replay::ReplayTactile::open(Path::new(
+            &s["replay:".len()..],
+        ))?),
+        s if s.starts_with("digit:") || s.starts_with("v4l2:") => Box::new(
+            super::digit::Digit::open(s, &super::digit::DigitOptions::default(), clock.clone())?,
+        ),
+        s => bail!(
+            "tactile source {s:?}: expected digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic"
+        ),
+    })
+}
+
+/// The operator's device for `record`.
+pub fn teleop(
+    spec: &str,
+    gains: super::spacemouse::TeleopGains,
+) -> Result<Box<dyn crate::control::Teleop>> {
+    use super::spacemouse::SpaceMouse;
+    use crate::control::{ScriptedTeleop, SpaceMouseTeleop};
+    Ok(match spec {
+        "scripted" => Box::new(ScriptedTeleop),
+        "spacemouse" => Box::new(SpaceMouseTeleop::new(SpaceMouse::open("auto")?, gains)),
+        s if s.starts_with("spacemouse:") => Box::new(SpaceMouseTeleop::new(
+            SpaceMouse::open(&s["spacemouse:".len()..])?,
+            gains,
+        )),
+        other => {
+            bail!("--teleop {other:?}: expected spacemouse, spacemouse:/dev/hidrawN or scripted")
+        }
+    })
+}
