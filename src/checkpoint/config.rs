@@ -141,38 +141,87 @@ impl LlamaConfig {
     }
 
     /// `text_config` may be sparse: OFT builds it with `LlamaConfig(**text_config)`, so a
-    /// missing field takes transformers' default.
+    /// missing field takes transformers' default; a field that is present must be valid.
     pub fn from_json(v: &Value) -> Result<Self> {
+        let empty = Value::Object(Default::default());
+        let v = if v.is_null() { &empty } else { v };
+        let c = Self::parse(&Obj::root("config.json", "text_config", v)?)?;
+        c.validate("config.json: text_config")?;
+        Ok(c)
+    }
+
+    fn parse(o: &Obj<'_>) -> Result<Self> {
         let d = LlamaConfig {
             vocab: 32000,
             ..Self::llama2_7b()
         };
-        let u = |k: &str, def: usize| v.get(k).and_then(Value::as_u64).map_or(def, |x| x as usize);
-        let f = |k: &str, def: f32| v.get(k).and_then(Value::as_f64).map_or(def, |x| x as f32);
-        let heads = u("num_attention_heads", d.heads);
-        let c = LlamaConfig {
-            hidden: u("hidden_size", d.hidden),
-            layers: u("num_hidden_layers", d.layers),
+        let heads = o.usize_or("num_attention_heads", d.heads)?;
+        if let Some(n) = o.get("max_position_embeddings") {
+            // Not used (RoPE is computed for the positions a step has), but a config that
+            // gets it wrong is not one to trust.
+            let n = as_usize(n, &o.at("max_position_embeddings"))?;
+            check_size(&o.at("max_position_embeddings"), n, 1, MAX_POSITIONS)?;
+        }
+        Ok(LlamaConfig {
+            hidden: o.usize_or("hidden_size", d.hidden)?,
+            layers: o.usize_or("num_hidden_layers", d.layers)?,
             heads,
-            kv_heads: u("num_key_value_heads", heads),
-            intermediate: u("intermediate_size", d.intermediate),
-            rms_eps: f("rms_norm_eps", d.rms_eps),
-            rope_theta: f("rope_theta", d.rope_theta),
-            vocab: u("vocab_size", d.vocab),
-        };
+            kv_heads: o.usize_or("num_key_value_heads", heads)?,
+            intermediate: o.usize_or("intermediate_size", d.intermediate)?,
+            rms_eps: o.f64_or("rms_norm_eps", d.rms_eps as f64)? as f32,
+            rope_theta: o.f64_or("rope_theta", d.rope_theta as f64)? as f32,
+            vocab: o.usize_or("vocab_size", d.vocab)?,
+        })
+    }
+
+    /// Sizes, divisibility and float ranges; `at` is `file: text_config` for the messages,
+    /// which use the field names of `config.json`.
+    fn validate(&self, at: &str) -> Result<()> {
+        let f = |k: &str| format!("{at}.{k}");
+        check_size(&f("hidden_size"), self.hidden, 1, MAX_HIDDEN)?;
+        check_size(&f("num_hidden_layers"), self.layers, 1, MAX_LAYERS)?;
+        check_size(&f("num_attention_heads"), self.heads, 1, self.hidden)?;
         ensure!(
-            c.hidden % c.heads == 0,
-            "text_config: hidden_size {} is not a multiple of {} heads",
-            c.hidden,
-            c.heads
+            self.hidden % self.heads == 0,
+            "{} = {} is not a multiple of num_attention_heads = {}",
+            f("hidden_size"),
+            self.hidden,
+            self.heads
+        );
+        check_size(&f("num_key_value_heads"), self.kv_heads, 1, self.heads)?;
+        ensure!(
+            self.heads % self.kv_heads == 0,
+            "{} = {} does not divide num_attention_heads = {}",
+            f("num_key_value_heads"),
+            self.kv_heads,
+            self.heads
         );
         ensure!(
-            c.heads % c.kv_heads == 0,
-            "text_config: {} heads over {} kv heads",
-            c.heads,
-            c.kv_heads
+            self.head_dim() % 2 == 0,
+            "{}: the head dim hidden_size / num_attention_heads = {} / {} = {} must be even \
+             (RoPE rotates channel pairs)",
+            at,
+            self.hidden,
+            self.heads,
+            self.head_dim()
         );
-        Ok(c)
+        check_size(
+            &f("intermediate_size"),
+            self.intermediate,
+            1,
+            MAX_MLP_HIDDEN,
+        )?;
+        // BOS = 1 and EOS = 2 are embedded by id; the stand-in prompt ids start at 3.
+        check_size(&f("vocab_size"), self.vocab, 4, MAX_VOCAB)?;
+        check_eps(&f("rms_norm_eps"), self.rms_eps)?;
+        check_float(
+            &f("rope_theta"),
+            self.rope_theta,
+            MIN_ROPE_THETA,
+            MAX_ROPE_THETA,
+            false,
+        )?;
+        Ok(())
     }
 
     pub fn head_dim(&self) -> usize {
@@ -266,40 +315,157 @@ pub struct Bounds {
 }
 
 impl Bounds {
-    fn from_json(v: &Value, norm: Normalization, what: &str) -> Result<Self> {
-        let (lo_k, hi_k) = match norm {
-            Normalization::BoundsQ99 => ("q01", "q99"),
-            Normalization::Bounds => ("min", "max"),
-        };
-        let vec = |k: &str| -> Result<Vec<f32>> {
-            v.get(k)
-                .and_then(Value::as_array)
-                .ok_or_else(|| anyhow!("dataset statistics: {what} has no `{k}`"))?
+    /// One side of a statistics entry; `at` is `file: key.action`. Every array that is present
+    /// (`mean`, `std`, `min`, `max`, `q01`, `q99`) is checked, not only the two bounds used, so
+    /// that a corrupt file is refused whichever normalisation reads it.
+    fn from_json(v: &Value, norm: Normalization, at: &str) -> Result<Self> {
+        let o = v
+            .as_object()
+            .ok_or_else(|| anyhow!("{at} = {} is not an object", show(v)))?;
+        let (lo_k, hi_k) = norm.keys();
+        let path = path_of(at);
+        let mut arrays: Vec<(&str, Vec<f64>)> = Vec::new();
+        for k in STAT_KEYS {
+            let Some(a) = o.get(k) else { continue };
+            let a = a
+                .as_array()
+                .ok_or_else(|| anyhow!("{at}.{k} = {} is not an array", show(a)))?;
+            let vals = a
                 .iter()
-                .map(|x| {
+                .enumerate()
+                .map(|(i, x)| {
                     x.as_f64()
-                        .map(|x| x as f32)
-                        .ok_or_else(|| anyhow!("dataset statistics: {what}.{k} is not numeric"))
+                        .filter(|x| x.is_finite() && x.abs() <= MAX_STAT)
+                        .ok_or_else(|| {
+                            anyhow!(
+                                "{at}.{k}[{i}] = {} is not a finite value within ±{MAX_STAT:e}",
+                                show(x)
+                            )
+                        })
                 })
-                .collect()
+                .collect::<Result<Vec<f64>>>()?;
+            arrays.push((k, vals));
+        }
+        let get = |k: &str| arrays.iter().find(|(n, _)| *n == k).map(|(_, v)| v);
+        let lo = get(lo_k).ok_or_else(|| anyhow!("{at} has no `{lo_k}`"))?;
+        let hi = get(hi_k).ok_or_else(|| anyhow!("{at} has no `{hi_k}`"))?;
+        let n = lo.len();
+        ensure!(n > 0, "{at}.{lo_k} is empty");
+        for (k, a) in &arrays {
+            ensure!(
+                a.len() == n,
+                "{at}.{k} has {} values but {lo_k} has {n}",
+                a.len()
+            );
+        }
+        // Orderings the data implies. The bounds used must satisfy lo ≤ hi exactly (an
+        // inverted pair flips the sign of the unnormalised action and can make hi − lo + 1e-8
+        // zero); the others get a little slack for values rounded when the file was written.
+        let slack = |a: f64, b: f64| 1e-6 * (1.0 + a.abs().max(b.abs()));
+        for i in 0..n {
+            ensure!(
+                lo[i] <= hi[i],
+                "{at}.{lo_k}[{i}] = {} is above {path}.{hi_k}[{i}] = {}",
+                lo[i],
+                hi[i]
+            );
+            let chain = ["min", "q01", "q99", "max"];
+            for (j, a) in chain.iter().enumerate() {
+                for b in &chain[j + 1..] {
+                    if let (Some(x), Some(y)) = (get(a), get(b)) {
+                        ensure!(
+                            x[i] <= y[i] + slack(x[i], y[i]),
+                            "{at}.{a}[{i}] = {} is above {path}.{b}[{i}] = {}",
+                            x[i],
+                            y[i]
+                        );
+                    }
+                }
+            }
+            if let (Some(m), Some(mn), Some(mx)) = (get("mean"), get("min"), get("max")) {
+                ensure!(
+                    m[i] >= mn[i] - slack(m[i], mn[i]) && m[i] <= mx[i] + slack(m[i], mx[i]),
+                    "{at}.mean[{i}] = {} is outside {path}.min[{i}] = {} .. max[{i}] = {}",
+                    m[i],
+                    mn[i],
+                    mx[i]
+                );
+            }
+            if let Some(s) = get("std") {
+                // No supported normalisation divides by std (both use bounds), so std = 0 is
+                // valid for a dim that never moves; it must not be negative, and it cannot be
+                // 0 while the samples span a range.
+                ensure!(s[i] >= 0.0, "{at}.std[{i}] = {} is negative", s[i]);
+                if let (Some(mn), Some(mx)) = (get("min"), get("max")) {
+                    ensure!(
+                        s[i] > 0.0 || mx[i] - mn[i] <= slack(mn[i], mx[i]),
+                        "{at}.std[{i}] = 0 but {path}.min[{i}] = {} < max[{i}] = {}: the \
+                         statistics contradict each other",
+                        mn[i],
+                        mx[i]
+                    );
+                }
+            }
+        }
+        let mask = match o.get("mask") {
+            None => vec![true; n],
+            Some(m) => {
+                let m = m
+                    .as_array()
+                    .ok_or_else(|| anyhow!("{at}.mask = {} is not an array", show(m)))?;
+                ensure!(
+                    m.len() == n,
+                    "{at}.mask has {} entries for {n} dims",
+                    m.len()
+                );
+                m.iter()
+                    .enumerate()
+                    .map(|(i, b)| {
+                        b.as_bool().ok_or_else(|| {
+                            anyhow!("{at}.mask[{i}] = {} is not true or false", show(b))
+                        })
+                    })
+                    .collect::<Result<_>>()?
+            }
         };
-        let lo = vec(lo_k)?;
-        let hi = vec(hi_k)?;
-        ensure!(
-            lo.len() == hi.len(),
-            "dataset statistics: {what}.{lo_k} and {hi_k} differ in length"
-        );
-        let mask = match v.get("mask").and_then(Value::as_array) {
-            Some(m) => m.iter().map(|b| b.as_bool().unwrap_or(true)).collect(),
-            None => vec![true; lo.len()],
+        let b = Bounds {
+            lo: lo.iter().map(|&x| x as f32).collect(),
+            hi: hi.iter().map(|&x| x as f32).collect(),
+            mask,
         };
+        b.validate(at, norm)?;
+        Ok(b)
+    }
+
+    /// The stored bounds: one value per dim in each, finite, within ±1e6, lo ≤ hi. A dim with
+    /// lo == hi is accepted: OFT's `+ 1e-8` keeps the division finite, `unnormalize` gives the
+    /// constant back and `normalize` saturates at ±1, as in training.
+    pub fn validate(&self, at: &str, norm: Normalization) -> Result<()> {
+        let (lo_k, hi_k) = norm.keys();
+        let path = path_of(at);
+        let n = self.lo.len();
+        ensure!(n > 0, "{at}.{lo_k} is empty");
         ensure!(
-            mask.len() == lo.len(),
-            "dataset statistics: {what}.mask has {} entries for {} dims",
-            mask.len(),
-            lo.len()
+            self.hi.len() == n && self.mask.len() == n,
+            "{at}: {lo_k} has {n} values, {hi_k} {} and mask {}",
+            self.hi.len(),
+            self.mask.len()
         );
-        Ok(Bounds { lo, hi, mask })
+        for i in 0..n {
+            for (k, x) in [(lo_k, self.lo[i]), (hi_k, self.hi[i])] {
+                ensure!(
+                    x.is_finite() && x.abs() as f64 <= MAX_STAT,
+                    "{at}.{k}[{i}] = {x} is not a finite value within ±{MAX_STAT:e}"
+                );
+            }
+            ensure!(
+                self.lo[i] <= self.hi[i],
+                "{at}.{lo_k}[{i}] = {} is above {path}.{hi_k}[{i}] = {}",
+                self.lo[i],
+                self.hi[i]
+            );
+        }
+        Ok(())
     }
 
     /// OFT's `normalize_proprio`: `clip(where(mask, 2·(p − lo)/(hi − lo + 1e-8) − 1, p), −1, 1)`.
@@ -361,200 +527,651 @@ pub fn platform(name: &str) -> Result<(usize, usize, usize, Normalization)> {
     })
 }
 
+// ---- limits ----
+//
+// Upper bounds on every size and float a config may give. Each sits well above every
+// published model (OpenVLA-OFT 7B: Llama-2 with hidden 4096, 32 layers, 32 heads and a vocab
+// of 32064; chunks of K = 8..25 actions of up to 14 values; DINOv2-L and SigLIP-so400m at
+// 224 px; the largest open LLMs: hidden 16384, 126 layers, vocab 256000), so that no real
+// checkpoint is refused, and low enough that products of them cannot overflow and that no
+// config alone sizes an allocation no device could hold.
+
+/// Channels of the LLM and of a ViT (Llama-3 405B: 16384).
+const MAX_HIDDEN: usize = 65536;
+/// Transformer blocks (Llama-3 405B: 126).
+const MAX_LAYERS: usize = 1024;
+/// MLP hidden width (Llama-3 405B: 53248).
+const MAX_MLP_HIDDEN: usize = 4 * MAX_HIDDEN;
+/// Vocabulary (Gemma: 256000).
+const MAX_VOCAB: usize = 1 << 24;
+/// `max_position_embeddings` (the longest published context: 10M tokens).
+const MAX_POSITIONS: usize = 1 << 24;
+/// Image side in pixels (the towers run at 224; 4096 is a 4K frame).
+const MAX_IMG: usize = 4096;
+/// Tokens of one ViT, and of the LLM sequence before the prompt text. OFT on ALOHA (three
+/// 224-px images of 256 patches and 25 × 14 action tokens) needs about 1100.
+const MAX_TOKENS: usize = 8192;
+/// Register tokens (DINOv2: 4, Sparsh: 1).
+const MAX_REG_TOKENS: usize = 64;
+/// Actions per chunk (OFT: 8 on LIBERO, 25 on ALOHA).
+const MAX_CHUNK: usize = 1024;
+/// Values per action (ALOHA: 14, two 7-dof arms).
+const MAX_ACTION_DIM: usize = 64;
+/// Proprio values (ALOHA: 14).
+const MAX_PROPRIO_DIM: usize = 1024;
+/// Camera images per step (ALOHA: 3).
+const MAX_IMAGES: usize = 8;
+/// Elements of one activation, rows × channels: 1 GiB in f32, a fraction of any card the
+/// policy runs on and about 40 times the 7B model's largest (≈ 600 tokens × 11008).
+const MAX_ACTIVATION: usize = 1 << 28;
+/// Parameters: 2^36 ≈ 6.9e10 is 128 GiB in bf16, more than one card holds; OFT 7B with a
+/// Sparsh-base TacFiLM has ≈ 7.7e9.
+const MAX_PARAMS: u64 = 1 << 36;
+/// |value| of a dataset statistic. Actions and proprio are metres, radians, gripper widths or
+/// joint positions (|x| ≲ 10); even millimetres or encoder ticks stay far below 1e6, and at
+/// that size hi − lo and 0.5·(x + 1)·(hi − lo) + lo stay finite in f32 with a step (0.06 at
+/// 1e6) still fine against the range. 1e39 is past f32 altogether.
+const MAX_STAT: f64 = 1e6;
+/// LayerNorm / RMSNorm eps. Published values run from 1e-12 (BERT) to 1e-5; 1e-20 is still a
+/// normal f32, so `mean(x²) + eps` of an all-zero row stays positive. Above 0.1 the eps would
+/// swamp the variance of unit-scale activations.
+const MIN_EPS: f32 = 1e-20;
+const MAX_EPS: f32 = 0.1;
+/// RoPE base (published: 1e4 to a few 1e9). It must exceed 1 for the frequencies
+/// θ^(−2i/d) to fall with the channel index.
+const MIN_ROPE_THETA: f32 = 1.0;
+const MAX_ROPE_THETA: f32 = 1e12;
+/// `mlp_ratio` of the tactile encoder and the cross-attention blocks (published: 4).
+const MAX_MLP_RATIO: f64 = 64.0;
+/// A tower's per-channel pixel mean and std, applied to x/255 ∈ [0, 1] (ImageNet
+/// 0.485 / 0.229, SigLIP 0.5 / 0.5). The image is divided by the std.
+const MAX_PIXEL_MEAN: f32 = 1e3;
+const MIN_PIXEL_STD: f32 = 1e-3;
+const MAX_PIXEL_STD: f32 = 1e3;
+/// Tactile input channels: the runtime feeds the (current, previous) RGB frame pair.
+const TACTILE_CHANS: usize = 6;
+/// `frame_stride` must reach back within the tactile frame ring.
+const MAX_FRAME_STRIDE: usize = crate::io::digit::RING_LEN - 1;
+
+const STAT_KEYS: [&str; 6] = ["mean", "std", "min", "max", "q01", "q99"];
+const TOWER_NAMES: [&str; 2] = ["featurizer", "fused_featurizer"];
+
+impl Normalization {
+    /// The statistics this normalisation reads as (lo, hi).
+    fn keys(self) -> (&'static str, &'static str) {
+        match self {
+            Normalization::BoundsQ99 => ("q01", "q99"),
+            Normalization::Bounds => ("min", "max"),
+        }
+    }
+}
+
+// ---- reading JSON ----
+
 fn read_json(path: &Path) -> Result<Value> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{} is not valid JSON", path.display()))
 }
 
-fn usize_of(v: &Value, k: &str, what: &str) -> Result<usize> {
-    v.get(k)
-        .and_then(Value::as_u64)
-        .map(|x| x as usize)
-        .ok_or_else(|| anyhow!("{what}: `{k}` missing or not an integer"))
+/// A JSON value for an error line: compact, cut at 40 characters.
+fn show(v: &Value) -> String {
+    let s = match v.as_f64() {
+        // `1e39`, not serde's `1e+39`.
+        Some(x) if v.is_f64() => num(x),
+        _ => v.to_string(),
+    };
+    if s.chars().count() > 40 {
+        format!("{}…", s.chars().take(40).collect::<String>())
+    } else {
+        s
+    }
 }
 
-fn act_of(s: &str) -> Result<Act> {
+/// The field path of a `file: path` location.
+fn path_of(at: &str) -> &str {
+    at.split_once(": ").map_or(at, |(_, p)| p)
+}
+
+fn as_usize(v: &Value, at: &str) -> Result<usize> {
+    v.as_u64()
+        .and_then(|x| usize::try_from(x).ok())
+        .ok_or_else(|| anyhow!("{at} = {} is not a non-negative integer", show(v)))
+}
+
+fn as_f64(v: &Value, at: &str) -> Result<f64> {
+    v.as_f64()
+        .ok_or_else(|| anyhow!("{at} = {} is not a number", show(v)))
+}
+
+/// A JSON object being read. A missing field takes its documented default; a field that is
+/// present must have the right type (`null` included), never silently falling back.
+struct Obj<'a> {
+    map: &'a serde_json::Map<String, Value>,
+    file: String,
+    path: String,
+}
+
+impl<'a> Obj<'a> {
+    fn root(file: &str, path: &str, v: &'a Value) -> Result<Self> {
+        let map = v.as_object().ok_or_else(|| {
+            if path.is_empty() {
+                anyhow!("{file} is not a JSON object")
+            } else {
+                anyhow!("{file}: {path} = {} is not an object", show(v))
+            }
+        })?;
+        Ok(Obj {
+            map,
+            file: file.to_string(),
+            path: path.to_string(),
+        })
+    }
+
+    fn name(&self, k: &str) -> String {
+        if self.path.is_empty() {
+            k.to_string()
+        } else {
+            format!("{}.{k}", self.path)
+        }
+    }
+
+    /// `file: path.k`, the location of field `k` in error lines.
+    fn at(&self, k: &str) -> String {
+        format!("{}: {}", self.file, self.name(k))
+    }
+
+    /// `file: path`, this object's location.
+    fn here(&self) -> String {
+        format!("{}: {}", self.file, self.path)
+    }
+
+    fn get(&self, k: &str) -> Option<&'a Value> {
+        self.map.get(k)
+    }
+
+    fn child(&self, k: &str) -> Result<Option<Obj<'a>>> {
+        self.get(k)
+            .map(|v| Obj::root(&self.file, &self.name(k), v))
+            .transpose()
+    }
+
+    fn usize_opt(&self, k: &str) -> Result<Option<usize>> {
+        self.get(k).map(|v| as_usize(v, &self.at(k))).transpose()
+    }
+
+    fn usize_or(&self, k: &str, def: usize) -> Result<usize> {
+        Ok(self.usize_opt(k)?.unwrap_or(def))
+    }
+
+    fn usize_req(&self, k: &str) -> Result<usize> {
+        self.usize_opt(k)?
+            .ok_or_else(|| anyhow!("{}: `{}` is missing", self.file, self.name(k)))
+    }
+
+    fn f64_or(&self, k: &str, def: f64) -> Result<f64> {
+        Ok(self
+            .get(k)
+            .map(|v| as_f64(v, &self.at(k)))
+            .transpose()?
+            .unwrap_or(def))
+    }
+
+    fn bool_or(&self, k: &str, def: bool) -> Result<bool> {
+        match self.get(k) {
+            None => Ok(def),
+            Some(v) => v
+                .as_bool()
+                .ok_or_else(|| anyhow!("{} = {} is not true or false", self.at(k), show(v))),
+        }
+    }
+
+    fn str_opt(&self, k: &str) -> Result<Option<&'a str>> {
+        self.get(k)
+            .map(|v| {
+                v.as_str()
+                    .ok_or_else(|| anyhow!("{} = {} is not a string", self.at(k), show(v)))
+            })
+            .transpose()
+    }
+
+    fn str_or(&self, k: &str, def: &'a str) -> Result<&'a str> {
+        Ok(self.str_opt(k)?.unwrap_or(def))
+    }
+
+    fn array(&self, k: &str) -> Result<Option<&'a Vec<Value>>> {
+        self.get(k)
+            .map(|v| {
+                v.as_array()
+                    .ok_or_else(|| anyhow!("{} = {} is not an array", self.at(k), show(v)))
+            })
+            .transpose()
+    }
+}
+
+// ---- checks ----
+
+fn check_size(at: &str, x: usize, lo: usize, hi: usize) -> Result<()> {
+    ensure!(x >= lo, "{at} = {x} must be at least {lo}");
+    ensure!(x <= hi, "{at} = {x} is above the limit of {hi}");
+    Ok(())
+}
+
+/// `x` for an error line: plain, or in exponent form when very small or large.
+fn num<T: Copy + Into<f64> + std::fmt::Display + std::fmt::LowerExp>(x: T) -> String {
+    let a = x.into().abs();
+    if a == 0.0 || !a.is_finite() || (1e-3..1e5).contains(&a) {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
+/// Finite and within `lo ..= hi` (`lo` itself excluded unless `lo_inclusive`), compared in
+/// the field's own precision.
+fn check_float<T>(at: &str, x: T, lo: T, hi: T, lo_inclusive: bool) -> Result<()>
+where
+    T: Copy + PartialOrd + Into<f64> + std::fmt::Display + std::fmt::LowerExp,
+{
+    let above_lo = if lo_inclusive { x >= lo } else { x > lo };
+    ensure!(
+        x.into().is_finite() && above_lo && x <= hi,
+        "{at} = {} must be finite and in {}{}, {}]",
+        num(x),
+        if lo_inclusive { "[" } else { "(" },
+        num(lo),
+        num(hi)
+    );
+    Ok(())
+}
+
+fn check_eps(at: &str, x: f32) -> Result<()> {
+    check_float(at, x, MIN_EPS, MAX_EPS, true)
+}
+
+/// A sum of products that turns into "overflowed" instead of wrapping.
+#[derive(Clone, Copy)]
+struct Count(Option<u64>);
+
+impl Count {
+    fn zero() -> Self {
+        Count(Some(0))
+    }
+
+    fn add(self, factors: &[usize]) -> Self {
+        let p = factors
+            .iter()
+            .try_fold(1u64, |p, &x| p.checked_mul(x as u64));
+        Count(self.0.zip(p).and_then(|(a, p)| a.checked_add(p)))
+    }
+
+    fn times(self, x: usize) -> Self {
+        Count(self.0.and_then(|a| a.checked_mul(x as u64)))
+    }
+
+    fn plus(self, o: Count) -> Self {
+        Count(self.0.zip(o.0).and_then(|(a, b)| a.checked_add(b)))
+    }
+
+    /// The count, or an error line: `what` describes it with the count filled in, and
+    /// the limit is appended.
+    fn at_most(self, max: u64, what: impl FnOnce(String) -> String) -> Result<u64> {
+        match self.0 {
+            Some(n) if n <= max => Ok(n),
+            Some(n) => bail!("{}, above the limit of {max}", what(n.to_string())),
+            None => bail!(
+                "{}, above the limit of {max}",
+                what("more than 2^64".into())
+            ),
+        }
+    }
+}
+
+/// The `tacfilm.json` names of a ViT's fields and what its role requires.
+struct VitKeys {
+    reg: &'static str,
+    /// Towers stop one block before the last, so they need two.
+    min_depth: usize,
+    in_chans: usize,
+}
+
+const TOWER_KEYS: VitKeys = VitKeys {
+    reg: "reg_tokens",
+    min_depth: 2,
+    in_chans: 3,
+};
+
+const TACTILE_KEYS: VitKeys = VitKeys {
+    reg: "num_register_tokens",
+    min_depth: 1,
+    in_chans: TACTILE_CHANS,
+};
+
+impl VitConfig {
+    /// Tokens one image gives: the patch grid plus class and register tokens.
+    fn tokens(&self) -> Count {
+        let grid = self.img_size / self.patch_size.max(1);
+        Count::zero().add(&[grid, grid]).add(&[self.num_prefix()])
+    }
+
+    fn params(&self) -> Count {
+        let (d, m) = (self.embed_dim, self.mlp_hidden);
+        Count::zero()
+            .add(&[self.in_chans, self.patch_size, self.patch_size, d])
+            .add(&[d])
+            .plus(self.tokens().times(d))
+            .add(&[self.depth, 4, d, d])
+            .add(&[self.depth, 2, d, m])
+            .add(&[self.depth, 10, d])
+            .add(&[self.depth, m])
+    }
+
+    /// `at` is `file: path` of the ViT's section; the messages use its field names.
+    fn validate(&self, at: &str, keys: &VitKeys) -> Result<()> {
+        let f = |k: &str| format!("{at}.{k}");
+        check_size(&f("embed_dim"), self.embed_dim, 1, MAX_HIDDEN)?;
+        check_size(&f("depth"), self.depth, keys.min_depth, MAX_LAYERS)?;
+        check_size(&f("num_heads"), self.num_heads, 1, self.embed_dim)?;
+        ensure!(
+            self.embed_dim % self.num_heads == 0,
+            "{} = {} does not divide embed_dim = {}",
+            f("num_heads"),
+            self.num_heads,
+            self.embed_dim
+        );
+        check_size(&f("mlp_hidden"), self.mlp_hidden, 1, MAX_MLP_HIDDEN)?;
+        check_size(&f("img_size"), self.img_size, 1, MAX_IMG)?;
+        check_size(&f("patch_size"), self.patch_size, 1, self.img_size)?;
+        ensure!(
+            self.img_size % self.patch_size == 0,
+            "{} = {} is not a multiple of patch_size = {}",
+            f("img_size"),
+            self.img_size,
+            self.patch_size
+        );
+        ensure!(
+            self.in_chans == keys.in_chans,
+            "{} = {} but the runtime feeds {} channels",
+            f("in_chans"),
+            self.in_chans,
+            keys.in_chans
+        );
+        check_size(&f(keys.reg), self.reg_tokens, 0, MAX_REG_TOKENS)?;
+        let tokens = self.tokens().at_most(MAX_TOKENS as u64, |n| {
+            format!(
+                "{at}: img_size {} in patches of {} gives {n} tokens",
+                self.img_size, self.patch_size
+            )
+        })? as usize;
+        let widest = self.embed_dim.max(self.mlp_hidden).max(3 * self.embed_dim);
+        Count::zero()
+            .add(&[tokens, widest])
+            .at_most(MAX_ACTIVATION as u64, |n| {
+                format!("{at}: {tokens} tokens × {widest} channels is an activation of {n} values")
+            })?;
+        check_eps(&f("ln_eps"), self.ln_eps)?;
+        for c in 0..3 {
+            check_float(
+                &format!("{}[{c}]", f("mean")),
+                self.mean[c],
+                -MAX_PIXEL_MEAN,
+                MAX_PIXEL_MEAN,
+                true,
+            )?;
+            check_float(
+                &format!("{}[{c}]", f("std")),
+                self.std[c],
+                MIN_PIXEL_STD,
+                MAX_PIXEL_STD,
+                true,
+            )?;
+        }
+        Ok(())
+    }
+}
+
+fn act_of(s: &str, at: &str) -> Result<Act> {
     Ok(match s {
         "gelu" => Act::Gelu,
         "gelu_tanh" | "gelu_pytorch_tanh" => Act::GeluTanh,
-        other => bail!("unknown activation {other:?} (gelu, gelu_tanh)"),
+        other => bail!("{at} = {other:?} is not an activation (gelu, gelu_tanh)"),
     })
 }
 
-fn tower_from_json(v: &Value, i: usize) -> Result<VitConfig> {
-    let what = format!("tacfilm.json vision_towers[{i}]");
+fn tower_from_json(o: &Obj<'_>, i: usize) -> Result<VitConfig> {
     let defaults = if i == 0 {
         dinov2_large()
     } else {
         siglip_so400m()
     };
     let triple = |k: &str, def: [f32; 3]| -> Result<[f32; 3]> {
-        match v.get(k).and_then(Value::as_array) {
+        match o.array(k)? {
             None => Ok(def),
-            Some(a) if a.len() == 3 => Ok([0, 1, 2].map(|j| a[j].as_f64().unwrap_or(0.0) as f32)),
-            Some(_) => bail!("{what}: `{k}` needs 3 values"),
+            Some(a) if a.len() == 3 => {
+                let mut out = [0.0; 3];
+                for (j, x) in a.iter().enumerate() {
+                    out[j] = as_f64(x, &format!("{}[{j}]", o.at(k)))? as f32;
+                }
+                Ok(out)
+            }
+            Some(a) => bail!("{} needs 3 values, has {}", o.at(k), a.len()),
         }
     };
-    Ok(VitConfig {
-        embed_dim: usize_of(v, "embed_dim", &what)?,
-        depth: usize_of(v, "depth", &what)?,
-        num_heads: usize_of(v, "num_heads", &what)?,
-        mlp_hidden: usize_of(v, "mlp_hidden", &what)?,
-        patch_size: usize_of(v, "patch_size", &what)?,
-        img_size: usize_of(v, "img_size", &what)?,
+    let c = VitConfig {
+        embed_dim: o.usize_req("embed_dim")?,
+        depth: o.usize_req("depth")?,
+        num_heads: o.usize_req("num_heads")?,
+        mlp_hidden: o.usize_req("mlp_hidden")?,
+        patch_size: o.usize_req("patch_size")?,
+        img_size: o.usize_req("img_size")?,
         in_chans: 3,
-        class_token: v
-            .get("class_token")
-            .and_then(Value::as_bool)
-            .unwrap_or(defaults.class_token),
-        reg_tokens: v
-            .get("reg_tokens")
-            .and_then(Value::as_u64)
-            .map_or(defaults.reg_tokens, |x| x as usize),
-        layerscale: v
-            .get("layerscale")
-            .and_then(Value::as_bool)
-            .unwrap_or(defaults.layerscale),
-        act: act_of(v.get("act").and_then(Value::as_str).unwrap_or("gelu"))?,
+        class_token: o.bool_or("class_token", defaults.class_token)?,
+        reg_tokens: o.usize_or("reg_tokens", defaults.reg_tokens)?,
+        layerscale: o.bool_or("layerscale", defaults.layerscale)?,
+        act: act_of(o.str_or("act", "gelu")?, &o.at("act"))?,
         pos: PosEmbed::Learned,
         ln_eps: 1e-6,
         mean: triple("mean", defaults.mean)?,
         std: triple("std", defaults.std)?,
-    })
+    };
+    c.validate(&o.here(), &TOWER_KEYS)?;
+    Ok(c)
 }
 
 fn towers_from_timm_ids(ids: &[Value]) -> Result<Vec<VitConfig>> {
     ids.iter()
-        .map(|id| {
-            let id = id.as_str().unwrap_or("");
+        .enumerate()
+        .map(|(i, v)| {
+            let at = format!("config.json: timm_model_ids[{i}]");
+            let id = v
+                .as_str()
+                .ok_or_else(|| anyhow!("{at} = {} is not a string", show(v)))?;
             if id.starts_with("vit_large_patch14_reg4_dinov2") {
                 Ok(dinov2_large())
             } else if id.starts_with("vit_so400m_patch14_siglip_224") {
                 Ok(siglip_so400m())
             } else {
-                bail!("config.json: vision tower {id:?} is not known; describe it in tacfilm.json `vision_towers`")
+                bail!("{at}: vision tower {id:?} is not known; describe it in tacfilm.json `vision_towers`")
             }
         })
         .collect()
 }
 
-fn tactile_from_json(v: &Value) -> Result<(VitConfig, usize)> {
-    let what = "tacfilm.json tactile_encoder";
-    let kind = v.get("kind").and_then(Value::as_str).unwrap_or("sparsh");
+fn tactile_from_json(o: &Obj<'_>) -> Result<(VitConfig, usize)> {
+    let kind = o.str_or("kind", "sparsh")?;
     if kind != "sparsh" {
         bail!(
-            "{what}: kind {kind:?} is not supported (only \"sparsh\"; T3 is not implemented yet)"
+            "{}: kind {kind:?} is not supported (only \"sparsh\"; T3 is not implemented yet)",
+            o.here()
         );
     }
-    let d = usize_of(v, "embed_dim", what)?;
-    let ratio = v.get("mlp_ratio").and_then(Value::as_f64).unwrap_or(4.0);
+    let d = o.usize_req("embed_dim")?;
+    check_size(&o.at("embed_dim"), d, 1, MAX_HIDDEN)?;
+    let ratio = o.f64_or("mlp_ratio", 4.0)?;
+    check_float(&o.at("mlp_ratio"), ratio, 0.0, MAX_MLP_RATIO, false)?;
+    // timm: int(dim * mlp_ratio).
+    let mlp_hidden = (d as f64 * ratio) as usize;
+    ensure!(
+        mlp_hidden >= 1,
+        "{} = {ratio} leaves no MLP channel for embed_dim = {d}",
+        o.at("mlp_ratio")
+    );
     let cfg = VitConfig {
         embed_dim: d,
-        depth: usize_of(v, "depth", what)?,
-        num_heads: usize_of(v, "num_heads", what)?,
-        mlp_hidden: (d as f64 * ratio) as usize,
-        patch_size: usize_of(v, "patch_size", what)?,
-        img_size: usize_of(v, "img_size", what)?,
-        in_chans: v
-            .get("in_chans")
-            .and_then(Value::as_u64)
-            .map_or(6, |x| x as usize),
-        reg_tokens: v
-            .get("num_register_tokens")
-            .and_then(Value::as_u64)
-            .map_or(1, |x| x as usize),
-        layerscale: v.get("layerscale").and_then(Value::as_bool).unwrap_or(true),
+        depth: o.usize_req("depth")?,
+        num_heads: o.usize_req("num_heads")?,
+        mlp_hidden,
+        patch_size: o.usize_req("patch_size")?,
+        img_size: o.usize_req("img_size")?,
+        in_chans: o.usize_or("in_chans", TACTILE_CHANS)?,
+        reg_tokens: o.usize_or("num_register_tokens", 1)?,
+        layerscale: o.bool_or("layerscale", true)?,
         ..sparsh_base()
     };
-    let stride = v
-        .get("frame_stride")
-        .and_then(Value::as_u64)
-        .map_or(5, |x| x as usize);
+    cfg.validate(&o.here(), &TACTILE_KEYS)?;
+    let stride = o.usize_or("frame_stride", 5)?;
+    check_size(&o.at("frame_stride"), stride, 1, MAX_FRAME_STRIDE)?;
     Ok((cfg, stride))
 }
 
-fn fusion_from_json(t: &Value, towers: &[VitConfig]) -> Result<Fusion> {
-    let mode = t.get("fusion").and_then(Value::as_str).unwrap_or("none");
+/// Section `k` of `t`, or an empty one (every field at its default) where it is absent.
+fn section<'a>(t: &Obj<'a>, k: &str, empty: &'a Value) -> Result<Obj<'a>> {
+    Ok(match t.child(k)? {
+        Some(o) => o,
+        None => Obj::root(&t.file, k, empty)?,
+    })
+}
+
+fn fusion_from_json(t: &Obj<'_>, towers: &[VitConfig]) -> Result<Fusion> {
+    let empty = Value::Object(Default::default());
+    let mode = t.str_or("fusion", "none")?;
     Ok(match mode {
         "none" => Fusion::None,
         "film" => {
             let f = t
-                .get("film")
-                .ok_or_else(|| anyhow!("tacfilm.json: fusion \"film\" needs a `film` section"))?;
-            let placement = match f
-                .get("placement")
-                .and_then(Value::as_str)
-                .unwrap_or("pre_attn")
-            {
+                .child("film")?
+                .ok_or_else(|| anyhow!("{}: fusion \"film\" needs a `film` section", t.file))?;
+            let placement = match f.str_or("placement", "pre_attn")? {
                 "pre_attn" => FilmPlacement::PreAttn,
                 "post_attn" => FilmPlacement::PostAttn,
-                other => bail!("tacfilm.json: film placement {other:?} (pre_attn, post_attn)"),
+                other => bail!("{} = {other:?} (pre_attn, post_attn)", f.at("placement")),
             };
-            let blocks_v = f
-                .get("blocks")
-                .cloned()
-                .unwrap_or(Value::String("all".into()));
-            let mut blocks = Vec::new();
-            for (i, (tower, name)) in towers
-                .iter()
-                .zip(["featurizer", "fused_featurizer"])
-                .enumerate()
-            {
-                let spec = if blocks_v.is_object() {
-                    blocks_v.get(name).cloned().unwrap_or(Value::Array(vec![]))
-                } else {
-                    blocks_v.clone()
-                };
-                let list = match &spec {
-                    Value::String(p) => film_preset(p, tower.depth)?,
-                    Value::Array(a) => a
-                        .iter()
-                        .map(|x| {
-                            x.as_u64().map(|x| x as usize).ok_or_else(|| {
-                                anyhow!("tacfilm.json: film.blocks.{name} has a non-integer")
-                            })
-                        })
-                        .collect::<Result<_>>()?,
-                    _ => bail!("tacfilm.json: film.blocks.{name} must be a preset name or a list"),
-                };
-                for &b in &list {
+            let default_blocks = Value::String("all".into());
+            let blocks_v = f.get("blocks").unwrap_or(&default_blocks);
+            if let Value::Object(m) = blocks_v {
+                for k in m.keys() {
                     ensure!(
-                        b < tower.depth,
-                        "tacfilm.json: FiLM block {b} of tower {i} ({name}) is past its depth {}",
-                        tower.depth
+                        TOWER_NAMES.contains(&k.as_str()),
+                        "{}: {k:?} is not a tower (featurizer, fused_featurizer)",
+                        f.at("blocks")
                     );
                 }
+            }
+            let no_blocks = Value::Array(vec![]);
+            let mut blocks = Vec::new();
+            for (tower, name) in towers.iter().zip(TOWER_NAMES) {
+                let (spec, at) = match blocks_v {
+                    Value::Object(m) => (
+                        m.get(name).unwrap_or(&no_blocks),
+                        f.at(&format!("blocks.{name}")),
+                    ),
+                    other => (other, f.at("blocks")),
+                };
+                let list = match spec {
+                    Value::String(p) => film_preset(p, tower.depth).with_context(|| at.clone())?,
+                    Value::Array(a) => a
+                        .iter()
+                        .enumerate()
+                        .map(|(j, x)| as_usize(x, &format!("{at}[{j}]")))
+                        .collect::<Result<_>>()?,
+                    other => bail!("{at} = {} must be a preset name or a list", show(other)),
+                };
                 blocks.push(list);
             }
             Fusion::Film {
                 placement,
-                hidden_dim: f.get("hidden_dim").and_then(Value::as_u64).unwrap_or(0) as usize,
+                hidden_dim: f.usize_or("hidden_dim", 0)?,
                 blocks,
             }
         }
         "concat" => {
-            let c = t.get("concat").cloned().unwrap_or(Value::Null);
-            let tokens = match c.get("tokens").and_then(Value::as_str).unwrap_or("pooled") {
+            let c = section(t, "concat", &empty)?;
+            let tokens = match c.str_or("tokens", "pooled")? {
                 "pooled" => ConcatTokens::Pooled,
                 "patches" => ConcatTokens::Patches,
-                other => bail!("tacfilm.json: concat tokens {other:?} (pooled, patches)"),
+                other => bail!("{} = {other:?} (pooled, patches)", c.at("tokens")),
             };
             Fusion::Concat {
                 tokens,
-                hidden_dim: c.get("hidden_dim").and_then(Value::as_u64).unwrap_or(4096) as usize,
+                hidden_dim: c.usize_or("hidden_dim", 4096)?,
             }
         }
         "cross_attn" => {
-            let c = t.get("cross_attn").cloned().unwrap_or(Value::Null);
+            let c = section(t, "cross_attn", &empty)?;
+            let ratio = c.f64_or("mlp_ratio", 4.0)?;
+            check_float(&c.at("mlp_ratio"), ratio, 0.0, MAX_MLP_RATIO, false)?;
             Fusion::CrossAttn {
-                num_blocks: c.get("num_blocks").and_then(Value::as_u64).unwrap_or(6) as usize,
-                num_heads: c.get("num_heads").and_then(Value::as_u64).unwrap_or(17) as usize,
-                mlp_ratio: c.get("mlp_ratio").and_then(Value::as_f64).unwrap_or(4.0) as f32,
+                num_blocks: c.usize_or("num_blocks", 6)?,
+                num_heads: c.usize_or("num_heads", 17)?,
+                mlp_ratio: ratio as f32,
             }
         }
-        other => bail!("tacfilm.json: unknown fusion {other:?} (none, film, concat, cross_attn)"),
+        other => bail!(
+            "{} = {other:?} is not a fusion (none, film, concat, cross_attn)",
+            t.at("fusion")
+        ),
     })
+}
+
+/// One entry of the statistics: `action`, optional `proprio`, and the counts.
+fn stats_entry(entry: &Value, norm: Normalization, at: &str) -> Result<(Bounds, Option<Bounds>)> {
+    let o = entry
+        .as_object()
+        .ok_or_else(|| anyhow!("{at} = {} is not an object", show(entry)))?;
+    for k in ["num_transitions", "num_trajectories"] {
+        if let Some(v) = o.get(k) {
+            as_usize(v, &format!("{at}.{k}"))?;
+        }
+    }
+    let action = o
+        .get("action")
+        .ok_or_else(|| anyhow!("{at} has no `action`"))?;
+    let action = Bounds::from_json(action, norm, &format!("{at}.action"))?;
+    let proprio = o
+        .get("proprio")
+        .map(|p| Bounds::from_json(p, norm, &format!("{at}.proprio")))
+        .transpose()?;
+    Ok((action, proprio))
+}
+
+/// Where a config's parts were read from, for the error lines of the checks.
+struct Names {
+    config: String,
+    tacfilm: String,
+    towers: String,
+    /// `file: path` of the statistics entry in use.
+    stats: String,
+}
+
+impl Names {
+    fn files(unnorm_key: &str) -> Self {
+        Names {
+            config: "config.json".into(),
+            tacfilm: "tacfilm.json".into(),
+            towers: "tacfilm.json: vision_towers".into(),
+            stats: format!("dataset_statistics.json: {unnorm_key}"),
+        }
+    }
+
+    fn preset(name: &str) -> Self {
+        let n = format!("built-in config {name:?}");
+        Names {
+            config: n.clone(),
+            tacfilm: n.clone(),
+            towers: format!("{n}: vision_towers"),
+            stats: format!("{n}: statistics"),
+        }
+    }
 }
 
 /// Overrides for checkpoints without `tacfilm.json` (plain OpenVLA-OFT).
@@ -565,64 +1182,101 @@ pub struct ConfigOverrides {
 }
 
 impl PolicyConfig {
+    /// Reads the checkpoint's config and statistics and checks every value: one error line
+    /// naming the file and field for the first that is missing, mistyped or out of range.
     pub fn load(dir: &Path, ov: &ConfigOverrides) -> Result<Self> {
-        let config = read_json(&dir.join("config.json"))?;
+        let config_v = read_json(&dir.join("config.json"))?;
+        let config = Obj::root("config.json", "", &config_v)?;
         let tacfilm_path = dir.join("tacfilm.json");
-        let t = if tacfilm_path.exists() {
+        let t_v = if tacfilm_path.exists() {
             Some(read_json(&tacfilm_path)?)
         } else {
             None
         };
-        let towers = match t
+        let t = t_v
             .as_ref()
-            .and_then(|t| t.get("vision_towers"))
-            .and_then(Value::as_array)
-        {
-            Some(list) => list
+            .map(|v| Obj::root("tacfilm.json", "", v))
+            .transpose()?;
+        let mut names = Names::files("");
+
+        // Each part is checked as soon as it is read: later parts are sized by earlier ones.
+        let empty = Value::Object(Default::default());
+        let text_config = section(&config, "text_config", &empty)?;
+        let llm = LlamaConfig::parse(&text_config)?;
+        llm.validate(&text_config.here())?;
+        // Not used by the runtime, but still numbers a sound checkpoint gets right.
+        for (k, lo, hi) in [
+            ("llm_max_length", 1, MAX_POSITIONS),
+            ("n_action_bins", 1, 1 << 16),
+            ("pad_to_multiple_of", 0, 1 << 16),
+        ] {
+            if let Some(n) = config.usize_opt(k)? {
+                check_size(&config.at(k), n, lo, hi)?;
+            }
+        }
+
+        let towers = match t.as_ref().map(|t| t.array("vision_towers")).transpose()? {
+            Some(Some(list)) => list
                 .iter()
                 .enumerate()
-                .map(|(i, v)| tower_from_json(v, i))
+                .map(|(i, v)| {
+                    tower_from_json(
+                        &Obj::root("tacfilm.json", &format!("vision_towers[{i}]"), v)?,
+                        i,
+                    )
+                })
                 .collect::<Result<Vec<_>>>()?,
-            None => {
-                let ids = config
-                    .get("timm_model_ids")
-                    .and_then(Value::as_array)
-                    .ok_or_else(|| anyhow!("config.json: no `timm_model_ids` and tacfilm.json has no `vision_towers`"))?;
+            _ => {
+                names.towers = "config.json: timm_model_ids".into();
+                let ids = config.array("timm_model_ids")?.ok_or_else(|| {
+                    anyhow!(
+                        "config.json: no `timm_model_ids` and tacfilm.json has no `vision_towers`"
+                    )
+                })?;
                 towers_from_timm_ids(ids)?
             }
         };
         ensure!(
             towers.len() == 2,
-            "expected a fused backbone of two towers, found {}",
+            "{}: expected a fused backbone of two towers, found {}",
+            names.towers,
             towers.len()
         );
-        ensure!(
-            towers[0].img_size == towers[1].img_size
-                && towers[0].patch_size == towers[1].patch_size,
-            "the two towers must share image and patch size so their patch grids line up"
-        );
-        let llm = LlamaConfig::from_json(config.get("text_config").unwrap_or(&Value::Null))?;
+        if let Some(sizes) = config.array("image_sizes")? {
+            ensure!(
+                sizes.len() == towers.len(),
+                "config.json: image_sizes has {} entries for {} towers",
+                sizes.len(),
+                towers.len()
+            );
+            for (i, (v, tower)) in sizes.iter().zip(&towers).enumerate() {
+                let at = format!("config.json: image_sizes[{i}]");
+                let s = as_usize(v, &at)?;
+                ensure!(
+                    s == tower.img_size,
+                    "{at} = {s} but {}[{i}].img_size = {}",
+                    names.towers,
+                    tower.img_size
+                );
+            }
+        }
+
         let (chunk, action_dim, proprio_dim, normalization, num_images, unnorm_key);
         match &t {
             Some(t) => {
-                chunk = usize_of(t, "num_actions_chunk", "tacfilm.json")?;
-                action_dim = usize_of(t, "action_dim", "tacfilm.json")?;
-                proprio_dim = t.get("proprio_dim").and_then(Value::as_u64).unwrap_or(0) as usize;
-                normalization = match t
-                    .get("normalization")
-                    .and_then(Value::as_str)
-                    .unwrap_or("bounds_q99")
-                {
+                chunk = t.usize_req("num_actions_chunk")?;
+                action_dim = t.usize_req("action_dim")?;
+                proprio_dim = t.usize_or("proprio_dim", 0)?;
+                normalization = match t.str_or("normalization", "bounds_q99")? {
                     "bounds_q99" => Normalization::BoundsQ99,
                     "bounds" => Normalization::Bounds,
-                    other => bail!("tacfilm.json: normalization {other:?} (bounds_q99, bounds)"),
+                    other => bail!("{} = {other:?} (bounds_q99, bounds)", t.at("normalization")),
                 };
-                num_images = t.get("num_images").and_then(Value::as_u64).unwrap_or(1) as usize;
-                unnorm_key = ov.unnorm_key.clone().or_else(|| {
-                    t.get("unnorm_key")
-                        .and_then(Value::as_str)
-                        .map(String::from)
-                });
+                num_images = t.usize_or("num_images", 1)?;
+                unnorm_key = match &ov.unnorm_key {
+                    Some(k) => Some(k.clone()),
+                    None => t.str_opt("unnorm_key")?.map(String::from),
+                };
             }
             None => {
                 let p = ov.platform.as_deref().ok_or_else(|| {
@@ -631,79 +1285,30 @@ impl PolicyConfig {
                         dir.display()
                     )
                 })?;
+                names.tacfilm = format!("--platform {p}");
                 (chunk, action_dim, proprio_dim, normalization) = platform(p)?;
                 num_images = 1;
                 unnorm_key = ov.unnorm_key.clone();
             }
         }
-        let (tactile, frame_stride) = match t.as_ref().and_then(|t| t.get("tactile_encoder")) {
-            Some(v) => {
-                let (c, s) = tactile_from_json(v)?;
-                (Some(c), s)
-            }
-            None => (None, 5),
-        };
+        let (tactile, frame_stride) =
+            match t.as_ref().map(|t| t.child("tactile_encoder")).transpose()? {
+                Some(Some(o)) => {
+                    let (c, s) = tactile_from_json(&o)?;
+                    (Some(c), s)
+                }
+                _ => (None, 5),
+            };
         let fusion = match &t {
             Some(t) => fusion_from_json(t, &towers)?,
             None => Fusion::None,
         };
-        ensure!(
-            fusion == Fusion::None || tactile.is_some(),
-            "tacfilm.json: fusion {} needs a `tactile_encoder`",
-            fusion.name()
-        );
-        // dataset_statistics.json wins over config.json's norm_stats.
-        let stats_path = dir.join("dataset_statistics.json");
-        let stats = if stats_path.exists() {
-            read_json(&stats_path)?
-        } else {
-            config.get("norm_stats").cloned().ok_or_else(|| {
-                anyhow!(
-                    "{}: no dataset_statistics.json and no norm_stats",
-                    dir.display()
-                )
-            })?
+        let empty_bounds = Bounds {
+            lo: vec![],
+            hi: vec![],
+            mask: vec![],
         };
-        let obj = stats
-            .as_object()
-            .ok_or_else(|| anyhow!("dataset statistics must be an object"))?;
-        let key = match unnorm_key {
-            Some(k) => k,
-            None if obj.len() == 1 => obj.keys().next().unwrap().clone(),
-            None => bail!(
-                "dataset statistics has {} entries ({}); choose one with --unnorm-key",
-                obj.len(),
-                obj.keys().cloned().collect::<Vec<_>>().join(", ")
-            ),
-        };
-        let entry = obj
-            .get(&key)
-            .ok_or_else(|| anyhow!("dataset statistics has no entry {key:?}"))?;
-        let action_bounds = Bounds::from_json(
-            entry
-                .get("action")
-                .ok_or_else(|| anyhow!("dataset statistics {key:?} has no `action`"))?,
-            normalization,
-            "action",
-        )?;
-        ensure!(
-            action_bounds.lo.len() == action_dim,
-            "dataset statistics {key:?}: action has {} dims but the policy outputs {action_dim}",
-            action_bounds.lo.len()
-        );
-        let proprio_bounds = match entry.get("proprio") {
-            Some(p) if proprio_dim > 0 => {
-                let b = Bounds::from_json(p, normalization, "proprio")?;
-                ensure!(
-                    b.lo.len() == proprio_dim,
-                    "dataset statistics {key:?}: proprio has {} dims, expected {proprio_dim}",
-                    b.lo.len()
-                );
-                Some(b)
-            }
-            _ => None,
-        };
-        Ok(PolicyConfig {
+        let mut cfg = PolicyConfig {
             towers,
             llm,
             chunk,
@@ -711,13 +1316,328 @@ impl PolicyConfig {
             proprio_dim,
             num_images,
             normalization,
-            unnorm_key: key,
+            unnorm_key: String::new(),
             tactile,
             frame_stride,
             fusion,
-            action_bounds,
-            proprio_bounds,
-        })
+            action_bounds: empty_bounds,
+            proprio_bounds: None,
+        };
+        cfg.validate_shape(&names)?;
+
+        // dataset_statistics.json wins over config.json's norm_stats.
+        let stats_path = dir.join("dataset_statistics.json");
+        let own;
+        let (stats, stats_file, stats_prefix) = if stats_path.exists() {
+            own = read_json(&stats_path)?;
+            (&own, "dataset_statistics.json", "")
+        } else {
+            let s = config.get("norm_stats").ok_or_else(|| {
+                anyhow!(
+                    "{}: no dataset_statistics.json and no norm_stats",
+                    dir.display()
+                )
+            })?;
+            (s, "config.json", "norm_stats.")
+        };
+        let obj = stats.as_object().ok_or_else(|| {
+            if stats_prefix.is_empty() {
+                anyhow!("{stats_file} is not a JSON object")
+            } else {
+                anyhow!("{stats_file}: norm_stats is not an object")
+            }
+        })?;
+        let key = match unnorm_key {
+            Some(k) => k,
+            None if obj.len() == 1 => obj.keys().next().unwrap().clone(),
+            None => bail!(
+                "{stats_file}: {} entries ({}); choose one with --unnorm-key",
+                obj.len(),
+                obj.keys().cloned().collect::<Vec<_>>().join(", ")
+            ),
+        };
+        let entry = obj
+            .get(&key)
+            .ok_or_else(|| anyhow!("{stats_file}: no entry {key:?}"))?;
+        names.stats = format!("{stats_file}: {stats_prefix}{key}");
+        let (action_bounds, proprio_bounds) = stats_entry(entry, normalization, &names.stats)?;
+        // The copy in config.json is shadowed, but a corrupt one is still a corrupt checkpoint.
+        if stats_prefix.is_empty() {
+            if let Some(e) = config
+                .get("norm_stats")
+                .and_then(Value::as_object)
+                .and_then(|m| m.get(&key))
+            {
+                stats_entry(e, normalization, &format!("config.json: norm_stats.{key}"))?;
+            }
+        }
+        ensure!(
+            action_bounds.lo.len() == action_dim,
+            "{}.action has {} dims but {}: action_dim = {action_dim}",
+            names.stats,
+            action_bounds.lo.len(),
+            names.tacfilm
+        );
+        let proprio_bounds = match proprio_bounds {
+            Some(b) if proprio_dim > 0 => {
+                ensure!(
+                    b.lo.len() == proprio_dim,
+                    "{}.proprio has {} dims but {}: proprio_dim = {proprio_dim}",
+                    names.stats,
+                    b.lo.len(),
+                    names.tacfilm
+                );
+                Some(b)
+            }
+            _ => None,
+        };
+        cfg.unnorm_key = key;
+        cfg.action_bounds = action_bounds;
+        cfg.proprio_bounds = proprio_bounds;
+        cfg.validate_as(&names)?;
+        Ok(cfg)
+    }
+
+    /// Every size, ratio, eps and statistic in range, the shapes divisible as the model needs,
+    /// and the products (tokens, activations, parameters) within what a device can hold. The
+    /// one check for loaded checkpoints and the built-in configs alike.
+    pub fn validate(&self) -> Result<()> {
+        self.validate_as(&Names::files(&self.unnorm_key))
+    }
+
+    fn validate_as(&self, n: &Names) -> Result<()> {
+        self.validate_shape(n)?;
+        let at = format!("{}.action", n.stats);
+        self.action_bounds.validate(&at, self.normalization)?;
+        ensure!(
+            self.action_bounds.lo.len() == self.action_dim,
+            "{at} has {} dims but {}: action_dim = {}",
+            self.action_bounds.lo.len(),
+            n.tacfilm,
+            self.action_dim
+        );
+        if let Some(b) = &self.proprio_bounds {
+            let at = format!("{}.proprio", n.stats);
+            b.validate(&at, self.normalization)?;
+            ensure!(
+                b.lo.len() == self.proprio_dim,
+                "{at} has {} dims but {}: proprio_dim = {}",
+                b.lo.len(),
+                n.tacfilm,
+                self.proprio_dim
+            );
+        }
+        Ok(())
+    }
+
+    /// Everything but the statistics.
+    fn validate_shape(&self, n: &Names) -> Result<()> {
+        let tac = |k: &str| format!("{}: {k}", n.tacfilm);
+        ensure!(
+            self.towers.len() == 2,
+            "{}: expected a fused backbone of two towers, found {}",
+            n.towers,
+            self.towers.len()
+        );
+        for (i, t) in self.towers.iter().enumerate() {
+            t.validate(&format!("{}[{i}]", n.towers), &TOWER_KEYS)?;
+        }
+        let (a, b) = (&self.towers[0], &self.towers[1]);
+        ensure!(
+            a.img_size == b.img_size && a.patch_size == b.patch_size,
+            "{}: the two towers must share img_size and patch_size so their patch grids line \
+             up ({} / {} against {} / {})",
+            n.towers,
+            a.img_size,
+            a.patch_size,
+            b.img_size,
+            b.patch_size
+        );
+        let llm_at = format!("{}: text_config", n.config);
+        self.llm.validate(&llm_at)?;
+        check_size(&tac("num_actions_chunk"), self.chunk, 1, MAX_CHUNK)?;
+        check_size(&tac("action_dim"), self.action_dim, 1, MAX_ACTION_DIM)?;
+        check_size(&tac("proprio_dim"), self.proprio_dim, 0, MAX_PROPRIO_DIM)?;
+        check_size(&tac("num_images"), self.num_images, 1, MAX_IMAGES)?;
+        if let Some(t) = &self.tactile {
+            t.validate(&tac("tactile_encoder"), &TACTILE_KEYS)?;
+        }
+        check_size(
+            &tac("tactile_encoder.frame_stride"),
+            self.frame_stride,
+            1,
+            MAX_FRAME_STRIDE,
+        )?;
+        let z = self.tactile.as_ref().map_or(0, |t| t.embed_dim);
+        let dv: usize = self.towers.iter().map(|t| t.embed_dim).sum();
+        let d = self.llm.hidden;
+        let mut fusion_params = Count::zero();
+        match &self.fusion {
+            Fusion::None => {}
+            Fusion::Film {
+                hidden_dim, blocks, ..
+            } => {
+                check_size(&tac("film.hidden_dim"), *hidden_dim, 0, MAX_HIDDEN)?;
+                ensure!(
+                    blocks.len() == self.towers.len(),
+                    "{}: FiLM block lists for {} towers, the backbone has {}",
+                    tac("film.blocks"),
+                    blocks.len(),
+                    self.towers.len()
+                );
+                for ((tower, list), name) in self.towers.iter().zip(blocks).zip(TOWER_NAMES) {
+                    let at = tac(&format!("film.blocks.{name}"));
+                    let mut seen = vec![false; tower.depth];
+                    for &b in list {
+                        ensure!(
+                            b < tower.depth,
+                            "{at}: FiLM block {b} is past the tower's depth {}",
+                            tower.depth
+                        );
+                        ensure!(!seen[b], "{at}: block {b} is listed twice");
+                        seen[b] = true;
+                    }
+                    fusion_params = if *hidden_dim == 0 {
+                        fusion_params.add(&[list.len(), z + 1, 2, tower.embed_dim])
+                    } else {
+                        fusion_params.add(&[list.len(), z + 1, *hidden_dim]).add(&[
+                            list.len(),
+                            *hidden_dim + 1,
+                            2,
+                            tower.embed_dim,
+                        ])
+                    };
+                }
+            }
+            Fusion::Concat { hidden_dim, .. } => {
+                check_size(&tac("concat.hidden_dim"), *hidden_dim, 1, MAX_HIDDEN)?;
+                fusion_params = fusion_params
+                    .add(&[z + 1, *hidden_dim])
+                    .add(&[*hidden_dim + 1, d]);
+            }
+            Fusion::CrossAttn {
+                num_blocks,
+                num_heads,
+                mlp_ratio,
+            } => {
+                check_size(&tac("cross_attn.num_blocks"), *num_blocks, 1, MAX_LAYERS)?;
+                check_size(&tac("cross_attn.num_heads"), *num_heads, 1, dv)?;
+                ensure!(
+                    dv % num_heads == 0,
+                    "{} = {num_heads} does not divide the {dv} fused vision channels",
+                    tac("cross_attn.num_heads")
+                );
+                check_float(
+                    &tac("cross_attn.mlp_ratio"),
+                    *mlp_ratio,
+                    0.0,
+                    MAX_MLP_RATIO as f32,
+                    false,
+                )?;
+                // As the model sizes it.
+                let hidden = (dv as f32 * mlp_ratio) as usize;
+                ensure!(
+                    (1..=MAX_MLP_HIDDEN).contains(&hidden),
+                    "{} = {mlp_ratio} gives an MLP of {hidden} channels over {dv}, outside \
+                     1..={MAX_MLP_HIDDEN}",
+                    tac("cross_attn.mlp_ratio")
+                );
+                fusion_params = fusion_params.add(&[*num_blocks, 4, dv + 1, dv]).add(&[
+                    *num_blocks,
+                    2,
+                    dv + 1,
+                    hidden,
+                ]);
+            }
+        }
+        ensure!(
+            self.fusion == Fusion::None || self.tactile.is_some(),
+            "{}: fusion {} needs a `tactile_encoder`",
+            n.tacfilm,
+            self.fusion.name()
+        );
+
+        // The LLM sequence before the prompt: [BOS][patches][proprio][concat][K·A][</s>].
+        let grid = |t: &VitConfig| t.img_size / t.patch_size;
+        let concat = match (&self.fusion, &self.tactile) {
+            (
+                Fusion::Concat {
+                    tokens: ConcatTokens::Patches,
+                    ..
+                },
+                Some(t),
+            ) => grid(t) * grid(t),
+            (Fusion::Concat { .. }, _) => 1,
+            _ => 0,
+        };
+        let seq = Count::zero()
+            .add(&[self.num_images, grid(a), grid(a)])
+            .add(&[self.chunk, self.action_dim])
+            .add(&[2 + (self.proprio_dim > 0) as usize + concat])
+            .at_most(MAX_TOKENS as u64, |c| {
+                format!(
+                    "{}: {} image(s) of {} patches and num_actions_chunk × action_dim = {} × {} \
+                     action tokens give an LLM sequence of {c} tokens",
+                    n.tacfilm,
+                    self.num_images,
+                    grid(a) * grid(a),
+                    self.chunk,
+                    self.action_dim
+                )
+            })? as usize;
+        let llm = &self.llm;
+        let qkv = (llm.heads + 2 * llm.kv_heads) * llm.head_dim();
+        // Q, K and V side by side; the MLP's gate and up halves are as wide each.
+        let (wide_k, wide) = [
+            ("hidden_size", qkv.max(d)),
+            ("intermediate_size", llm.intermediate),
+        ]
+        .into_iter()
+        .max_by_key(|&(_, w)| w)
+        .unwrap();
+        Count::zero()
+            .add(&[seq, wide])
+            .at_most(MAX_ACTIVATION as u64, |c| {
+                format!(
+                    "{llm_at}: {wide_k} gives {wide} channels over a sequence of {seq} tokens \
+                     (num_actions_chunk × action_dim = {} × {} of them), an activation of {c} values",
+                    self.chunk, self.action_dim
+                )
+            })?;
+
+        // Parameters, each part and the whole.
+        let llm_params = Count::zero()
+            .add(&[llm.vocab, d])
+            .add(&[llm.layers, d, qkv])
+            .add(&[llm.layers, d, d])
+            .add(&[llm.layers, 3, d, llm.intermediate])
+            .add(&[llm.layers, 2, d])
+            .add(&[d]);
+        llm_params.at_most(MAX_PARAMS, |c| format!("{llm_at} describes {c} parameters"))?;
+        let mut total = llm_params.plus(fusion_params);
+        for (i, t) in self.towers.iter().chain(&self.tactile).enumerate() {
+            let p = t.params();
+            let at = if i < self.towers.len() {
+                format!("{}[{i}]", n.towers)
+            } else {
+                tac("tactile_encoder")
+            };
+            p.at_most(MAX_PARAMS, |c| format!("{at} describes {c} parameters"))?;
+            total = total.plus(p);
+        }
+        // Projector (fused GELU MLP v → 4v → d → d), action head, proprio projector.
+        total = total
+            .add(&[dv + 1, 4, dv])
+            .add(&[4, dv + 1, d])
+            .add(&[d + 1, d])
+            .add(&[self.action_dim, d, d])
+            .add(&[3, d + 1, d])
+            .add(&[d + 1, self.action_dim])
+            .add(&[self.proprio_dim + d + 2, d]);
+        total.at_most(MAX_PARAMS, |c| {
+            format!("{} and {} describe {c} parameters", n.config, n.tacfilm)
+        })?;
+        Ok(())
     }
 }
 
@@ -827,12 +1747,133 @@ impl PolicyConfig {
         }
     }
 
-    /// Named random-weight configurations.
+    /// Named random-weight configurations, checked as a loaded config is.
     pub fn named(name: &str) -> Result<Self> {
-        match name {
-            "openvla-7b-sparsh" => Ok(Self::openvla_7b_sparsh()),
-            "tiny-tacfilm" => Ok(Self::tiny_tacfilm()),
+        let c = match name {
+            "openvla-7b-sparsh" => Self::openvla_7b_sparsh(),
+            "tiny-tacfilm" => Self::tiny_tacfilm(),
             other => bail!("unknown model config {other:?} (openvla-7b-sparsh, tiny-tacfilm)"),
+        };
+        c.validate_as(&Names::preset(name))?;
+        Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_built_in_configs_pass_validation() {
+        for name in ["tiny-tacfilm", "openvla-7b-sparsh"] {
+            PolicyConfig::named(name).unwrap().validate().unwrap();
         }
+        let small = crate::bench::small_config();
+        small.validate().unwrap();
+        for (mode, c) in crate::bench::modes(&small).unwrap() {
+            c.validate().unwrap_or_else(|e| panic!("{mode}: {e:#}"));
+        }
+    }
+
+    #[test]
+    fn validate_refuses_what_would_divide_by_zero_or_overflow() {
+        let base = PolicyConfig::tiny_tacfilm();
+        let cases: Vec<(PolicyConfig, &str)> = vec![
+            (
+                PolicyConfig {
+                    llm: LlamaConfig {
+                        heads: 0,
+                        ..base.llm.clone()
+                    },
+                    ..base.clone()
+                },
+                "text_config.num_attention_heads = 0",
+            ),
+            (
+                PolicyConfig {
+                    chunk: 0,
+                    ..base.clone()
+                },
+                "num_actions_chunk = 0",
+            ),
+            (
+                PolicyConfig {
+                    chunk: usize::MAX,
+                    ..base.clone()
+                },
+                "num_actions_chunk",
+            ),
+            (
+                PolicyConfig {
+                    frame_stride: 0,
+                    ..base.clone()
+                },
+                "frame_stride = 0",
+            ),
+            (
+                PolicyConfig {
+                    tactile: base
+                        .tactile
+                        .clone()
+                        .map(|t| VitConfig { patch_size: 0, ..t }),
+                    ..base.clone()
+                },
+                "tactile_encoder.patch_size = 0",
+            ),
+            (
+                PolicyConfig {
+                    llm: LlamaConfig {
+                        rope_theta: 0.0,
+                        ..base.llm.clone()
+                    },
+                    ..base.clone()
+                },
+                "rope_theta = 0",
+            ),
+            (
+                PolicyConfig {
+                    llm: LlamaConfig {
+                        rms_eps: f32::NAN,
+                        ..base.llm.clone()
+                    },
+                    ..base.clone()
+                },
+                "rms_norm_eps = NaN",
+            ),
+            (
+                PolicyConfig {
+                    action_bounds: Bounds {
+                        lo: base.action_bounds.hi.clone(),
+                        hi: base.action_bounds.lo.clone(),
+                        mask: base.action_bounds.mask.clone(),
+                    },
+                    ..base.clone()
+                },
+                "action.q01[0]",
+            ),
+        ];
+        for (c, want) in cases {
+            let e = format!("{:#}", c.validate().unwrap_err());
+            assert!(e.contains(want), "{want}: {e}");
+        }
+    }
+
+    #[test]
+    fn counts_overflow_into_an_error() {
+        let c = Count::zero().add(&[usize::MAX, usize::MAX]);
+        let e = c.at_most(10, |n| format!("x: {n} things")).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "x: more than 2^64 things, above the limit of 10"
+        );
+        assert_eq!(Count::zero().add(&[3, 4]).add(&[5]).0, Some(17));
+    }
+
+    #[test]
+    fn floats_print_as_written() {
+        assert_eq!(show(&serde_json::json!(1e39)), "1e39");
+        assert_eq!(show(&serde_json::json!(0.25)), "0.25");
+        assert_eq!(show(&serde_json::json!("NaN")), "\"NaN\"");
+        assert_eq!(show(&Value::Null), "null");
     }
 }
