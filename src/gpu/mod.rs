@@ -8,6 +8,7 @@
 
 pub mod device;
 pub mod kernels;
+mod params;
 pub mod shader;
 pub mod tune;
 

@@ -1,25 +1,8 @@
 use crate::cpu::{check_attention_shapes, check_rope_shapes};
+use crate::gpu::params::{AttnKernelParams, RopeKernelParams};
 use crate::gpu::{grid, GpuOps, GpuTensor};
 use crate::ops::{rope_table, AttnParams, RopeParams};
 use anyhow::Result;
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct AttnKernelParams {
-    lq: u32,
-    lk: u32,
-    num_heads: u32,
-    group: u32,
-    q_stride: u32,
-    k_stride: u32,
-    v_stride: u32,
-    q_col: u32,
-    k_col: u32,
-    v_col: u32,
-    causal: u32,
-    causal_offset: u32,
-    scale: f32,
-}
 
 /// Queries per workgroup in `attention.wgsl`.
 const BQ: usize = 32;
@@ -97,16 +80,6 @@ pub fn attention(
         [q.rows.div_ceil(BQ) as u32, p.num_heads as u32, 1],
     )?;
     Ok(out)
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct RopeKernelParams {
-    rows: u32,
-    cols: u32,
-    num_heads: u32,
-    head_dim: u32,
-    pos_offset: u32,
 }
 
 pub fn rope(ops: &GpuOps, x: &GpuTensor, p: &RopeParams) -> Result<GpuTensor> {

@@ -1,22 +1,8 @@
 use super::{check_vec, u32_of, weight_defines};
+use crate::gpu::params::{LinearParams, PatchParams};
 use crate::gpu::{grid, GpuOps, GpuTensor, GpuWeight};
 use crate::ops::Act;
 use anyhow::{ensure, Result};
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct LinearParams {
-    m: u32,
-    n: u32,
-    k: u32,
-    n_total: u32,
-    n_offset: u32,
-    act: u32,
-    has_bias: u32,
-    lora_rank: u32,
-    lora_scale: f32,
-    res_has_scale: u32,
-}
 
 /// Rows of X up to which the matrix-vector kernel is used (its accumulator array size).
 pub const MATVEC_MAX_M: usize = 8;
@@ -267,18 +253,6 @@ pub fn lora_linear(
         }),
         None,
     )
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct PatchParams {
-    channels: u32,
-    height: u32,
-    width: u32,
-    patch_size: u32,
-    grid_w: u32,
-    row_len: u32,
-    total: u32,
 }
 
 /// Patch gather (`patch_embed.wgsl`) followed by `linear` with the bias.

@@ -1,14 +1,7 @@
 use super::{check_vec, u32_of};
+use crate::gpu::params::NormParams;
 use crate::gpu::{grid, GpuOps, GpuTensor};
 use anyhow::Result;
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct NormParams {
-    rows: u32,
-    cols: u32,
-    eps: f32,
-}
 
 /// LayerNorm, with TacFiLM's `(1 + γ)`, `β` fused in when `film` is given.
 pub fn layernorm(

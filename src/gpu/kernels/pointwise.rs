@@ -1,17 +1,11 @@
 use super::{check_vec, same_shape, u32_of};
+use crate::gpu::params::{ActParams, ChannelParams};
 use crate::gpu::{grid, GpuOps, GpuTensor};
 use crate::ops::Act;
 use anyhow::Result;
 
 fn groups(count: usize) -> [u32; 3] {
     grid(count.div_ceil(256) as u64)
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ActParams {
-    count: u32,
-    act: u32,
 }
 
 pub fn activation(ops: &GpuOps, x: &GpuTensor, act: Act) -> Result<GpuTensor> {
@@ -49,14 +43,6 @@ pub fn silu_mul(ops: &GpuOps, gu: &GpuTensor) -> Result<GpuTensor> {
         groups(count),
     )?;
     Ok(y)
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct ChannelParams {
-    count: u32,
-    cols: u32,
-    has_scale: u32,
 }
 
 pub fn residual(

@@ -1,4 +1,5 @@
 use super::{u32_of, weight_defines};
+use crate::gpu::params::CopyParams;
 use crate::gpu::{grid, GpuOps, GpuTensor, GpuWeight};
 use anyhow::{bail, ensure, Result};
 
@@ -13,19 +14,6 @@ pub fn mean_tokens(ops: &GpuOps, x: &GpuTensor) -> Result<GpuTensor> {
         grid(x.cols.div_ceil(256) as u64),
     )?;
     Ok(y)
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct CopyParams {
-    rows: u32,
-    cols: u32,
-    src_stride: u32,
-    src_row0: u32,
-    src_col0: u32,
-    dst_stride: u32,
-    dst_row0: u32,
-    dst_col0: u32,
 }
 
 /// `dst[dst_row0.., dst_col0..] = src[src_row0.., src_col0..]` over a rows×cols block.
