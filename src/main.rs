@@ -475,36 +475,26 @@ fn run(cli: Cli) -> Result<i32> {
             if log.exists() {
                 std::fs::remove_file(&log)?;
             }
+            // The demo is `run` with its defaults and the built-in small model: parsed from
+            // the same flags, so a default changed in RunArgs changes here too.
+            let m = <RunArgs as clap::Args>::augment_args(clap::Command::new("demo"))
+                .try_get_matches_from([
+                    "demo",
+                    "--random-weights",
+                    "tiny-tacfilm",
+                    "--robot",
+                    "sim",
+                    "--task",
+                    "demo",
+                    "--label",
+                    "n",
+                ])?;
             let args = RunArgs {
-                ckpt: None,
-                random_weights: Some("tiny-tacfilm".into()),
-                robot: "sim".into(),
-                camera: "synthetic".into(),
-                wrist_camera: None,
-                tactile: "synthetic".into(),
-                prompt: "insert the peg into the hole".into(),
                 log,
-                hz: 10.0,
-                execute_steps: None,
                 max_seconds: seconds,
-                action_space: "ee_delta".into(),
                 device,
                 gpu,
-                safety: None,
-                max_force: None,
-                stale_ms: None,
-                override_envelope: false,
-                task: "demo".into(),
-                method: None,
-                label: Some("n".into()),
-                teleop: "scripted".into(),
-                recover_errors: false,
-                no_gripper: false,
-                teleop_translation_gain: 0.01,
-                teleop_rotation_gain: 0.04,
-                sim_inject_force: None,
-                sim_tactile_stop_after: None,
-                sim_fail_at_step: None,
+                ..<RunArgs as clap::FromArgMatches>::from_arg_matches(&m)?
             };
             run_loop(&args, false)
         }
@@ -652,19 +642,7 @@ fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i32> 
         },
     )?;
     let c = &ck.cfg;
-    let parts = [
-        ("featurizer", "vision_backbone.featurizer."),
-        ("fused_featurizer", "vision_backbone.fused_featurizer."),
-        ("projector", "projector."),
-        ("language_model", "language_model."),
-        ("action_head", "action_head."),
-        ("proprio_projector", "proprio_projector."),
-        ("tactile_encoder", "tactile."),
-        ("fusion.film", "film."),
-        ("fusion.tactile_projector", "tactile_projector."),
-        ("fusion.cross_attn", "cross_attn."),
-    ];
-    let comps: Vec<_> = parts
+    let comps: Vec<_> = tacfilm::model::names::COMPONENTS
         .iter()
         .filter_map(|(name, prefix)| {
             let (bytes, params) = ck.store.totals(prefix);
@@ -681,10 +659,7 @@ fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i32> 
             "patch": t.patch_size, "img_size": t.img_size, "prefix_tokens": t.num_prefix(), "layerscale": t.layerscale}))
         .collect();
     // OFT+ checkpoints carry their FiLM (language-conditioned) in the vision backbone file.
-    let fusion_name = if ck
-        .store
-        .contains("vision_backbone.featurizer.blocks.0.scale.weight")
-    {
+    let fusion_name = if tacfilm::model::names::has_language_film(&ck.store) {
         "language_film (OFT+, post_attn, every block)".to_string()
     } else {
         c.fusion.name()

@@ -3,6 +3,7 @@
 pub mod fusion;
 pub mod heads;
 pub mod layers;
+pub mod names;
 pub mod llama;
 pub mod vit;
 
@@ -53,10 +54,7 @@ pub struct Policy<O: Ops> {
     pub eos_id: u32,
 }
 
-const TOWER_PREFIX: [&str; 2] = [
-    "vision_backbone.featurizer.",
-    "vision_backbone.fused_featurizer.",
-];
+use names::TOWER_PREFIX;
 
 impl<O: Ops> Policy<O> {
     pub fn load(ops: &O, store: &WeightStore, cfg: &PolicyConfig) -> Result<Self> {
@@ -94,9 +92,7 @@ impl<O: Ops> Policy<O> {
         } else {
             None
         };
-        let lang_film = if !store.is_random()
-            && store.contains("vision_backbone.featurizer.blocks.0.scale.weight")
-        {
+        let lang_film = if names::has_language_film(store) {
             ensure!(
                 !matches!(cfg.fusion, Fusion::Film { .. }),
                 "this checkpoint has both tactile FiLM and OFT+'s language FiLM; a policy has one FiLM source"
