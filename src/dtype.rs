@@ -103,6 +103,61 @@ impl DType {
         }
     }
 
+    /// Index of the first NaN or ±Inf among little-endian values of this dtype, if any.
+    /// Only the exponent bits are looked at (all ones means NaN or Inf in all three formats),
+    /// in blocks that compile to vector code, and large tensors are scanned in parallel: a
+    /// multi-gigabyte checkpoint is checked at memory bandwidth.
+    pub fn first_non_finite(self, bytes: &[u8]) -> Option<usize> {
+        let es = self.size_bytes();
+        // Elements per parallel task, and per vectorised block inside a task.
+        const TASK: usize = 1 << 20;
+        const BLOCK: usize = 1 << 10;
+        let any_in = |b: &[u8]| -> bool {
+            match self {
+                // Aligned words where possible (mapped tensors usually are), bytes otherwise.
+                DType::F32 => {
+                    let m = 0x7f80_0000u32;
+                    match bytemuck::try_cast_slice::<u8, u32>(b) {
+                        Ok(w) => w.iter().fold(false, |a, &x| a | (u32::from_le(x) & m == m)),
+                        Err(_) => b
+                            .chunks_exact(4)
+                            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                            .fold(false, |a, x| a | (x & m == m)),
+                    }
+                }
+                DType::F16 | DType::BF16 => {
+                    let m = if self == DType::F16 {
+                        0x7c00u16
+                    } else {
+                        0x7f80u16
+                    };
+                    match bytemuck::try_cast_slice::<u8, u16>(b) {
+                        Ok(w) => w.iter().fold(false, |a, &x| a | (u16::from_le(x) & m == m)),
+                        Err(_) => b
+                            .chunks_exact(2)
+                            .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                            .fold(false, |a, x| a | (x & m == m)),
+                    }
+                }
+            }
+        };
+        let scan = |b: &[u8]| -> Option<usize> {
+            let block = b.chunks(BLOCK * es).position(any_in)?;
+            let start = block * BLOCK * es;
+            let end = (start + BLOCK * es).min(b.len());
+            let at = b[start..end].chunks_exact(es).position(|c| any_in(c))?;
+            Some(block * BLOCK + at)
+        };
+        if bytes.len() <= TASK * es {
+            return scan(bytes);
+        }
+        use rayon::prelude::*;
+        bytes
+            .par_chunks(TASK * es)
+            .enumerate()
+            .find_map_first(|(i, c)| scan(c).map(|j| i * TASK + j))
+    }
+
     pub fn decode(self, bytes: &[u8]) -> Vec<f32> {
         let mut out = vec![0.0; bytes.len() / self.size_bytes()];
         self.decode_into(bytes, &mut out);

@@ -2,18 +2,29 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
 
 fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/film_pre_all")
+    fixture_named("film_pre_all")
+}
+
+fn fixture_named(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
 }
 
 /// A private copy of a fixture checkpoint to break.
 fn copy_fixture(tag: &str) -> PathBuf {
+    copy_fixture_from(&fixture(), tag)
+}
+
+fn copy_fixture_from(src: &Path, tag: &str) -> PathBuf {
     let dst = std::env::temp_dir().join(format!("tacfilm-bad-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dst);
     std::fs::create_dir_all(&dst).unwrap();
-    for e in std::fs::read_dir(fixture()).unwrap().flatten() {
+    for e in std::fs::read_dir(src).unwrap().flatten() {
         std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
     }
     dst
@@ -21,7 +32,12 @@ fn copy_fixture(tag: &str) -> PathBuf {
 
 /// Run `tacfilm infer` on the CPU and return the error line.
 fn infer_error(dir: &Path) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+    infer_error_within(dir, Duration::from_secs(120))
+}
+
+/// [`infer_error`], failing (instead of hanging) if the run takes longer than `limit`.
+fn infer_error_within(dir: &Path, limit: Duration) -> String {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
         .args(["infer", dir.to_str().unwrap(), "--device", "cpu", "--image"])
         .arg(dir.join("image0.png"))
         .arg("--image")
@@ -33,8 +49,20 @@ fn infer_error(dir: &Path) -> String {
             dir.join("tactile_prev.png").to_str().unwrap(),
         ])
         .args(["--proprio", "0.1,0.2,0.3,0.4,0.5"])
-        .output()
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
         .unwrap();
+    let start = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("tacfilm infer on {} hung for {limit:?}", dir.display());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(!out.status.success(), "a broken checkpoint ran: {stderr}");
     assert_ne!(out.status.code(), Some(101), "panicked: {stderr}");
@@ -205,4 +233,265 @@ fn a_pickle_that_wants_to_run_code_is_refused() {
         "{e}"
     );
     assert!(!marker_path.exists(), "the pickle's code ran");
+}
+
+/// Overwrite element `at` of tensor `key` in a safetensors file with `bits` (little-endian).
+fn poke_safetensors(path: &Path, key: &str, at: usize, bits: &[u8]) {
+    let mut bytes = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let start = header[key]["data_offsets"][0].as_u64().unwrap() as usize;
+    let pos = 8 + n + start + at * bits.len();
+    bytes[pos..pos + bits.len()].copy_from_slice(bits);
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn a_nan_weight_is_refused_with_file_and_tensor() {
+    let dir = copy_fixture("nan");
+    let key = "projector.fc3.weight";
+    poke_safetensors(
+        &dir.join("model-00001-of-00002.safetensors"),
+        key,
+        17,
+        &f32::NAN.to_le_bytes(),
+    );
+    let e = infer_error(&dir);
+    assert!(
+        e.contains("model-00001-of-00002.safetensors")
+            && e.contains(&format!("`{key}`"))
+            && e.contains("NaN"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_inf_in_a_bf16_weight_is_refused() {
+    let dir = copy_fixture_from(&fixture_named("film_pre_all_bf16"), "inf-bf16");
+    let key = "language_model.model.layers.0.mlp.down_proj.weight";
+    poke_safetensors(
+        &dir.join("model-00001-of-00002.safetensors"),
+        key,
+        5,
+        &0xff80u16.to_le_bytes(),
+    );
+    let e = infer_error(&dir);
+    assert!(
+        e.contains("model-00001-of-00002.safetensors")
+            && e.contains(&format!("`{key}`"))
+            && e.contains("-Inf"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_nan_in_a_pt_weight_is_refused() {
+    let dir = copy_fixture("nan-pt");
+    let head = dir.join("action_head--100_checkpoint.pt");
+    let mut bytes = std::fs::read(&head).unwrap();
+    // Every storage of the action head filled with 0xff: NaN in f32, f16 and bf16 alike. The
+    // zip's checksums are rewritten by copying through a writer.
+    let mut src = zip::ZipArchive::new(std::io::Cursor::new(bytes.clone())).unwrap();
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    for i in 0..src.len() {
+        let mut f = src.by_index(i).unwrap();
+        let name = f.name().to_string();
+        let mut data = Vec::new();
+        std::io::Read::read_to_end(&mut f, &mut data).unwrap();
+        if name.contains("/data/") {
+            data.fill(0xff);
+        }
+        w.start_file(name, opts).unwrap();
+        w.write_all(&data).unwrap();
+    }
+    bytes = w.finish().unwrap().into_inner();
+    std::fs::write(&head, bytes).unwrap();
+    let e = infer_error(&dir);
+    assert!(
+        e.contains("action_head--100_checkpoint.pt")
+            && e.contains("`action_head.")
+            && e.contains("NaN"),
+        "{e}"
+    );
+}
+
+/// Point the weight_map entry of `key` (or of every key, for `None`) at `target`.
+fn edit_index(dir: &Path, key: Option<&str>, target: &str) {
+    let path = dir.join("model.safetensors.index.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    for (k, val) in v["weight_map"].as_object_mut().unwrap() {
+        if key.is_none_or(|key| key == k) {
+            *val = serde_json::json!(target);
+        }
+    }
+    std::fs::write(&path, v.to_string()).unwrap();
+}
+
+const FC3: &str = "projector.fc3.weight";
+
+#[test]
+fn an_index_entry_naming_dev_zero_is_refused() {
+    let dir = copy_fixture("dev-zero");
+    edit_index(&dir, Some(FC3), "/dev/zero");
+    let e = infer_error_within(&dir, Duration::from_secs(30));
+    assert!(
+        e.contains("model.safetensors.index.json") && e.contains("/dev/zero"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_index_entry_escaping_the_directory_is_refused() {
+    // A valid shard, but in another directory reached through `..`.
+    let dir = copy_fixture("dotdot");
+    let other = copy_fixture("dotdot-other");
+    let name = other.file_name().unwrap().to_str().unwrap().to_string();
+    edit_index(
+        &dir,
+        None,
+        &format!("../{name}/model-00001-of-00002.safetensors"),
+    );
+    let e = infer_error(&dir);
+    let _ = std::fs::remove_dir_all(&other);
+    assert!(
+        e.contains("model.safetensors.index.json") && e.contains("outside"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_shard_symlinked_out_of_the_directory_is_refused() {
+    let dir = copy_fixture("symlink");
+    let other = copy_fixture("symlink-other");
+    let shard = dir.join("model-00002-of-00002.safetensors");
+    std::fs::remove_file(&shard).unwrap();
+    std::os::unix::fs::symlink(other.join("model-00002-of-00002.safetensors"), &shard).unwrap();
+    let e = infer_error(&dir);
+    let _ = std::fs::remove_dir_all(&other);
+    assert!(
+        e.contains("model-00002-of-00002.safetensors") && e.contains("outside"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_symlink_inside_the_directory_is_followed() {
+    // Hugging Face caches link snapshot files to blobs; links that stay inside are fine.
+    let dir = copy_fixture("symlink-inside");
+    std::fs::create_dir(dir.join("blobs")).unwrap();
+    let shard = dir.join("model-00002-of-00002.safetensors");
+    std::fs::rename(&shard, dir.join("blobs/abc123")).unwrap();
+    std::os::unix::fs::symlink("blobs/abc123", &shard).unwrap();
+    let files = tacfilm::checkpoint::CheckpointFiles::find(&dir).unwrap();
+    files.load_store().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn mkfifo(path: &Path) {
+    let c = std::ffi::CString::new(path.as_os_str().as_encoded_bytes()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
+}
+
+#[test]
+fn a_fifo_shard_is_refused_without_blocking() {
+    let dir = copy_fixture("fifo");
+    mkfifo(&dir.join("model-00003-of-00002.safetensors"));
+    edit_index(&dir, Some(FC3), "model-00003-of-00002.safetensors");
+    let e = infer_error_within(&dir, Duration::from_secs(30));
+    assert!(
+        e.contains("model-00003-of-00002.safetensors") && e.contains("not a regular file"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_fifo_component_is_refused_without_blocking() {
+    let dir = copy_fixture("fifo-pt");
+    // The newest step wins, so this is the projector the finder picks.
+    mkfifo(&dir.join("proprio_projector--200_checkpoint.pt"));
+    let e = infer_error_within(&dir, Duration::from_secs(30));
+    assert!(
+        e.contains("proprio_projector--200_checkpoint.pt") && e.contains("not a regular file"),
+        "{e}"
+    );
+}
+
+#[test]
+fn index_read_errors_name_the_index() {
+    let dir = copy_fixture("index-utf8");
+    std::fs::write(
+        dir.join("model.safetensors.index.json"),
+        b"{\"weight_map\": \xff}",
+    )
+    .unwrap();
+    let e = infer_error(&dir);
+    assert!(e.contains("model.safetensors.index.json"), "{e}");
+}
+
+/// A safetensors file from a raw header and data section.
+fn raw_safetensors(path: &Path, header: &str, header_len: Option<u64>, data: &[u8]) {
+    let mut b = header_len
+        .unwrap_or(header.len() as u64)
+        .to_le_bytes()
+        .to_vec();
+    b.extend_from_slice(header.as_bytes());
+    b.extend_from_slice(data);
+    std::fs::write(path, b).unwrap();
+}
+
+#[test]
+fn hostile_safetensors_headers_are_reported() {
+    let dir = std::env::temp_dir().join(format!("tacfilm-bad-st-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("fusion.safetensors");
+    let t = |offsets: &str, shape: &str| {
+        format!(r#"{{"a":{{"dtype":"F32","shape":{shape},"data_offsets":{offsets}}}}}"#)
+    };
+    let two = |a: &str, b: &str| {
+        format!(
+            r#"{{"a":{{"dtype":"F32","shape":[2],"data_offsets":{a}}},"b":{{"dtype":"F32","shape":[2],"data_offsets":{b}}}}}"#
+        )
+    };
+    let cases: Vec<(String, Option<u64>, usize)> = vec![
+        // header length larger than the file
+        (t("[0,8]", "[2]"), Some(1 << 40), 8),
+        (t("[0,8]", "[2]"), Some(u64::MAX), 8),
+        // data offsets past the end
+        (t("[0,800]", "[200]"), None, 8),
+        (t("[8,16]", "[2]"), None, 8),
+        // overlapping ranges, and a gap between two
+        (two("[0,8]", "[4,12]"), None, 12),
+        (two("[0,8]", "[12,20]"), None, 20),
+        // a shape whose byte count overflows
+        (
+            t("[0,8]", "[4611686018427387904,4611686018427387904]"),
+            None,
+            8,
+        ),
+        (t("[0,8]", "[4611686018427387904]"), None, 8),
+        // truncated header
+        (t("[0,8]", "[2]")[..20].to_string(), None, 0),
+    ];
+    for (header, len, data) in cases {
+        raw_safetensors(&path, &header, len, &vec![0u8; data]);
+        let mut s = tacfilm::checkpoint::WeightStore::new();
+        let e = format!("{:#}", s.add_safetensors(&path, "").unwrap_err());
+        assert!(
+            e.contains("fusion.safetensors") && !e.contains('\n'),
+            "{header}: {e}"
+        );
+    }
+    // Shorter than the 8-byte length, and empty.
+    for len in [0, 5] {
+        std::fs::write(&path, vec![1u8; len]).unwrap();
+        let mut s = tacfilm::checkpoint::WeightStore::new();
+        let e = format!("{:#}", s.add_safetensors(&path, "").unwrap_err());
+        assert!(e.contains("fusion.safetensors"), "{e}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

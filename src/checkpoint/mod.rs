@@ -24,11 +24,108 @@ pub struct CheckpointFiles {
     pub tokenizer: PathBuf,
 }
 
+/// Largest safetensors file accepted. They are memory-mapped, not read, so this only stops
+/// absurd sizes (a 7B checkpoint in f32 is 30 GB).
+pub const MAX_SAFETENSORS_BYTES: u64 = 1 << 40;
+/// Largest `.pt` file accepted. Mapped too, but its tensors are copied out of it.
+pub const MAX_PT_BYTES: u64 = 64 << 30;
+/// Largest JSON file accepted (the shard index, the tokenizer).
+pub const MAX_JSON_BYTES: u64 = 256 << 20;
+
+/// `path` (symlinks followed) must be a regular file of at most `max` bytes. Checked before
+/// opening: opening a FIFO blocks forever, and a device such as `/dev/zero` reads until memory
+/// runs out. Returns the size.
+pub fn check_regular_file(path: &Path, max: u64) -> Result<u64> {
+    let m = std::fs::metadata(path).with_context(|| format!("cannot open {}", path.display()))?;
+    if !m.is_file() {
+        use std::os::unix::fs::FileTypeExt;
+        let t = m.file_type();
+        let kind = if t.is_dir() {
+            "a directory"
+        } else if t.is_fifo() {
+            "a FIFO"
+        } else if t.is_char_device() || t.is_block_device() {
+            "a device"
+        } else if t.is_socket() {
+            "a socket"
+        } else {
+            "something else"
+        };
+        bail!("{} is not a regular file (it is {kind})", path.display());
+    }
+    if m.len() > max {
+        bail!(
+            "{} is {} bytes, more than the {max} accepted for a checkpoint file",
+            path.display(),
+            m.len()
+        );
+    }
+    Ok(m.len())
+}
+
+/// The directories a checkpoint's files may live in, canonicalised: the checkpoint directory,
+/// and for a Hugging Face hub snapshot (`<repo>/snapshots/<rev>`, whose files are links to
+/// `<repo>/blobs/<sha>`) that repo's `blobs` directory.
+struct Roots(Vec<PathBuf>);
+
+impl Roots {
+    fn of(dir: &Path) -> Result<Self> {
+        let canon = dir
+            .canonicalize()
+            .with_context(|| format!("cannot resolve {}", dir.display()))?;
+        let mut roots = vec![canon.clone()];
+        let snapshot = |p: &Path| {
+            p.parent()
+                .filter(|s| s.file_name().is_some_and(|n| n == "snapshots"))
+                .and_then(Path::parent)
+                .map(|repo| repo.join("blobs"))
+        };
+        // Both the path as given and the resolved one: the snapshot directory may be a link.
+        for blobs in [snapshot(dir), snapshot(&canon)].into_iter().flatten() {
+            if let Ok(b) = blobs.canonicalize() {
+                roots.push(b);
+            }
+        }
+        Ok(Roots(roots))
+    }
+
+    /// `path` resolved must lie inside one of the roots (no `..` or symlink escapes) and be a
+    /// regular file of at most `max` bytes. `what` says where the name came from, for errors.
+    fn check(&self, path: &Path, max: u64, what: &str) -> Result<()> {
+        let canon = path.canonicalize().with_context(|| {
+            format!(
+                "{what}: {} does not exist or cannot be resolved",
+                path.display()
+            )
+        })?;
+        if !self.0.iter().any(|r| canon.starts_with(r)) {
+            bail!(
+                "{what}: {} resolves to {}, outside the checkpoint directory {}",
+                path.display(),
+                canon.display(),
+                self.0[0].display()
+            );
+        }
+        check_regular_file(path, max).with_context(|| what.to_string())?;
+        Ok(())
+    }
+}
+
+fn max_bytes_for(path: &Path) -> u64 {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("safetensors") => MAX_SAFETENSORS_BYTES,
+        Some("json") => MAX_JSON_BYTES,
+        _ => MAX_PT_BYTES,
+    }
+}
+
 /// `<stem>--<step>_checkpoint.pt` (or `.safetensors`): the newest step wins.
 fn find_component(dir: &Path, stem: &str) -> Result<Option<PathBuf>> {
     let mut found: Vec<(u64, PathBuf)> = Vec::new();
     for e in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
-        let p = e?.path();
+        let p = e
+            .with_context(|| format!("listing {}", dir.display()))?
+            .path();
         let name = p
             .file_name()
             .and_then(|n| n.to_str())
@@ -50,59 +147,75 @@ fn find_component(dir: &Path, stem: &str) -> Result<Option<PathBuf>> {
 }
 
 impl CheckpointFiles {
+    /// Every file found is checked to be a regular file inside `dir` (symlinks resolved; see
+    /// [`Roots`]) and of a sane size, before anything opens it.
     pub fn find(dir: &Path) -> Result<Self> {
         if !dir.is_dir() {
             bail!("{} is not a checkpoint directory", dir.display());
         }
+        let roots = Roots::of(dir)?;
+        let component = |p: PathBuf| -> Result<PathBuf> {
+            roots.check(&p, max_bytes_for(&p), &dir.display().to_string())?;
+            Ok(p)
+        };
         let index = dir.join("model.safetensors.index.json");
-        let model_shards = if index.exists() {
-            let text = std::fs::read_to_string(&index)?;
-            let v: serde_json::Value = serde_json::from_str(&text)
-                .with_context(|| format!("{} is not valid JSON", index.display()))?;
+        // symlink_metadata: a dangling link or a FIFO under the index's name still "exists".
+        let model_shards = if std::fs::symlink_metadata(&index).is_ok() {
+            let what = index.display().to_string();
+            roots.check(&index, MAX_JSON_BYTES, &what)?;
+            let text =
+                std::fs::read_to_string(&index).with_context(|| format!("cannot read {what}"))?;
+            let v: serde_json::Value =
+                serde_json::from_str(&text).with_context(|| format!("{what} is not valid JSON"))?;
             let map = v
                 .get("weight_map")
                 .and_then(|m| m.as_object())
-                .ok_or_else(|| anyhow!("{}: no weight_map", index.display()))?;
-            let mut shards: Vec<String> = map
-                .values()
-                .filter_map(|s| s.as_str().map(String::from))
-                .collect();
+                .ok_or_else(|| anyhow!("{what}: no weight_map"))?;
+            let mut shards: Vec<String> = Vec::new();
+            for (key, s) in map {
+                let s = s.as_str().ok_or_else(|| {
+                    anyhow!("{what}: weight_map entry `{key}` is not a file name")
+                })?;
+                shards.push(s.to_string());
+            }
             shards.sort();
             shards.dedup();
-            shards.into_iter().map(|s| dir.join(s)).collect()
-        } else if dir.join("model.safetensors").exists() {
-            vec![dir.join("model.safetensors")]
+            let mut paths = Vec::with_capacity(shards.len());
+            for s in shards {
+                let p = dir.join(&s);
+                if std::fs::symlink_metadata(&p).is_err() {
+                    bail!("{what}: shard {s} listed in the index is missing");
+                }
+                roots.check(&p, MAX_SAFETENSORS_BYTES, &what)?;
+                paths.push(p);
+            }
+            paths
+        } else if std::fs::symlink_metadata(dir.join("model.safetensors")).is_ok() {
+            vec![component(dir.join("model.safetensors"))?]
         } else {
             bail!("{}: no model.safetensors(.index.json)", dir.display());
         };
-        for s in &model_shards {
-            if !s.exists() {
-                bail!(
-                    "{}: shard {} listed in the index is missing",
-                    dir.display(),
-                    s.display()
-                );
-            }
-        }
         let action_head = find_component(dir, "action_head")?
             .ok_or_else(|| anyhow!("{}: no action_head--<step>_checkpoint.pt", dir.display()))?;
+        let action_head = component(action_head)?;
+        let found = |p: Option<PathBuf>| p.map(component).transpose();
         let opt = |name: &str| {
             let p = dir.join(name);
-            p.exists().then_some(p)
+            found(std::fs::symlink_metadata(&p).is_ok().then_some(p))
         };
         let tokenizer = dir.join("tokenizer.json");
-        if !tokenizer.exists() {
+        if std::fs::symlink_metadata(&tokenizer).is_err() {
             bail!("{}: no tokenizer.json", dir.display());
         }
         Ok(CheckpointFiles {
             dir: dir.to_path_buf(),
             model_shards,
             action_head,
-            proprio_projector: find_component(dir, "proprio_projector")?,
-            tactile_encoder: opt("tactile_encoder.safetensors"),
-            fusion: opt("fusion.safetensors"),
-            vision_backbone: find_component(dir, "vision_backbone")?,
-            tokenizer,
+            proprio_projector: found(find_component(dir, "proprio_projector")?)?,
+            tactile_encoder: opt("tactile_encoder.safetensors")?,
+            fusion: opt("fusion.safetensors")?,
+            vision_backbone: found(find_component(dir, "vision_backbone")?)?,
+            tokenizer: component(tokenizer)?,
         })
     }
 

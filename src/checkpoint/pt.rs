@@ -54,9 +54,14 @@ pub fn read_pt(path: &Path) -> Result<BTreeMap<String, PtTensor>> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| path.display().to_string());
-    let bytes =
-        std::fs::read(path).map_err(|e| anyhow!("{what}: cannot read {}: {e}", path.display()))?;
-    read_pt_bytes(&bytes, &what)
+    let cannot = |e: &dyn std::fmt::Display| anyhow!("{what}: cannot read {}: {e}", path.display());
+    // A FIFO would block the open and a device would read forever: refuse both first.
+    super::check_regular_file(path, super::MAX_PT_BYTES).map_err(|e| cannot(&e))?;
+    let file = std::fs::File::open(path).map_err(|e| cannot(&e))?;
+    // Mapped, not read: the storages of a stored (uncompressed) archive are used in place.
+    // SAFETY: read-only, and a checkpoint is not rewritten under a running policy.
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| cannot(&e))?;
+    read_pt_bytes(&map, &what)
 }
 
 /// [`read_pt`] on an in-memory file; `what` names it in errors.
@@ -69,22 +74,82 @@ type Res<T> = std::result::Result<T, String>;
 
 const NOT_ZIP: &str = "not a PyTorch zip archive (legacy or truncated file)";
 /// data.pkl of a state dict is a few hundred bytes per tensor; anything near this is not one.
-const MAX_PICKLE_BYTES: u64 = 256 << 20;
+const MAX_PICKLE_BYTES: u64 = 64 << 20;
+/// Values the interpreter may push (about 30 per tensor in a state dict). Each costs a few
+/// dozen bytes, and one pickle byte can push one, so this bounds memory, not the file size.
+const MAX_PUSHES: u64 = 1 << 23;
 /// Nesting of dicts/lists below the root that we are willing to walk.
 const MAX_DEPTH: usize = 64;
 /// Values visited while flattening. Containers can be shared through the memo, so a tiny
 /// pickle can describe an exponentially large tree; this bounds the walk.
 const MAX_VISITS: usize = 1 << 22;
+/// Longest tensor name, and the most bytes all names may add up to (real ones are < 200 each).
+const MAX_NAME_BYTES: usize = 4096;
+const MAX_TOTAL_NAME_BYTES: u64 = 64 << 20;
+/// Bytes of keys and names the walk may build. Visits alone do not bound the work: a few
+/// kilobytes of memo-shared dicts with long keys build gigabytes of names.
+const MAX_NAME_WORK: u64 = 256 << 20;
 /// Shared storages and stride-0 (expanded) views let the output exceed the bytes in the file.
-/// Legitimate checkpoints stay far below this factor; a corrupted shape does not.
-const MAX_AMPLIFICATION: u64 = 16;
+/// Legitimate checkpoints stay far below this factor (tied weights: 2x); a corrupted shape
+/// does not.
+const MAX_AMPLIFICATION: u64 = 4;
 const AMPLIFICATION_SLACK: u64 = 64 << 20;
+/// Compressed members may inflate to at most this many times the archive's size (plus the
+/// slack) in total. torch.save stores members uncompressed; weights deflate by ~1.1x, while a
+/// deflate bomb reaches 1000x.
+const MAX_INFLATE_RATIO: u64 = 32;
+const INFLATE_SLACK: u64 = 64 << 20;
+
+/// Bytes that compressed zip members may still inflate to.
+struct InflateBudget {
+    left: u64,
+    total: u64,
+}
+
+impl InflateBudget {
+    fn new(archive_len: usize) -> Self {
+        let total = (archive_len as u64)
+            .saturating_mul(MAX_INFLATE_RATIO)
+            .saturating_add(INFLATE_SLACK);
+        InflateBudget { left: total, total }
+    }
+
+    /// Refuse `declared` bytes if over budget, before inflating anything.
+    fn reserve(&mut self, name: &str, declared: u64) -> Res<()> {
+        if declared > self.left {
+            return Err(format!(
+                "{name} would inflate to {declared} bytes, past the {} bytes compressed members of this file may inflate to in all ({MAX_INFLATE_RATIO}x its size + {INFLATE_SLACK}): refusing a zip bomb",
+                self.total
+            ));
+        }
+        self.left -= declared;
+        Ok(())
+    }
+}
+
+/// Inflate a compressed member of `declared` size (already reserved), counting the bytes that
+/// actually come out: a size field can lie.
+fn inflate(f: &mut impl Read, name: &str, declared: u64) -> Res<Vec<u8>> {
+    let mut buf = Vec::new();
+    buf.try_reserve_exact(usize::try_from(declared).map_err(|_| format!("{name}: too large"))?)
+        .map_err(|_| format!("{name}: cannot allocate {declared} bytes"))?;
+    f.take(declared.saturating_add(1))
+        .read_to_end(&mut buf)
+        .map_err(|e| format!("cannot read {name}: {e}"))?;
+    if buf.len() as u64 > declared {
+        return Err(format!(
+            "{name} inflates to more than its declared {declared} bytes: refusing a corrupt or hostile zip"
+        ));
+    }
+    Ok(buf)
+}
 
 // ---------------------------------------------------------------------------------------------
 // Archive
 
 fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
     let mut zip = zip::ZipArchive::new(Cursor::new(bytes)).map_err(|_| NOT_ZIP.to_string())?;
+    let mut budget = InflateBudget::new(bytes.len());
 
     // The top-level folder is named after whatever the file was called when saved, so find
     // data.pkl by suffix; prefer the shallowest one if an archive somehow holds several.
@@ -99,7 +164,7 @@ fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
     // Torch before 1.10 wrote no byteorder entry; those files are little-endian.
     let byteorder_name = format!("{prefix}byteorder");
     if zip.index_for_name(&byteorder_name).is_some() {
-        let order = read_entry(&mut zip, &byteorder_name, 64)?;
+        let order = read_entry(&mut zip, &byteorder_name, 64, &mut budget)?;
         match String::from_utf8_lossy(&order).trim() {
             "little" => {}
             "big" => return Err("checkpoint was saved on a big-endian machine; only little-endian files are supported".into()),
@@ -107,15 +172,14 @@ fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
         }
     }
 
-    let pickle = read_entry(&mut zip, &pkl_name, MAX_PICKLE_BYTES)?;
+    let pickle = read_entry(&mut zip, &pkl_name, MAX_PICKLE_BYTES, &mut budget)?;
     let mut unpickler = Unpickler::new(&pickle);
     let root = unpickler.run()?;
 
     let mut named = Vec::new();
-    let mut visits = 0usize;
     match &root {
         Value::Dict(_) | Value::List(_) | Value::Tuple(_) => {
-            flatten(&root, "", 0, &mut visits, &mut named)?;
+            Walk::new(&mut named).visit(&root, 0)?;
         }
         Value::Tensor(_) => return Err("the pickle holds a single tensor, not a state dict".into()),
         other => {
@@ -132,22 +196,12 @@ fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
         prefix,
         cache: HashMap::new(),
         total_bytes: 0,
+        budget,
     };
     let mut out = BTreeMap::new();
     let mut out_bytes = 0u64;
     for (name, tensor) in named {
-        let t = materialize(&name, &tensor, &mut storages)?;
-        out_bytes += t.data.len() as u64;
-        let limit = storages
-            .total_bytes
-            .saturating_mul(MAX_AMPLIFICATION)
-            .saturating_add(AMPLIFICATION_SLACK);
-        if out_bytes > limit {
-            return Err(format!(
-                "tensors add up to {out_bytes} bytes from {} bytes of storage (more than {MAX_AMPLIFICATION}x): refusing a corrupted or hostile file",
-                storages.total_bytes
-            ));
-        }
+        let t = materialize(&name, &tensor, &mut storages, &mut out_bytes)?;
         if out.insert(name.clone(), t).is_some() {
             return Err(format!("two tensors are both named `{name}`"));
         }
@@ -156,7 +210,12 @@ fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
     Ok(out)
 }
 
-fn read_entry(zip: &mut zip::ZipArchive<Cursor<&[u8]>>, name: &str, limit: u64) -> Res<Vec<u8>> {
+fn read_entry(
+    zip: &mut zip::ZipArchive<Cursor<&[u8]>>,
+    name: &str,
+    limit: u64,
+    budget: &mut InflateBudget,
+) -> Res<Vec<u8>> {
     let mut f = zip
         .by_name(name)
         .map_err(|e| format!("cannot open {name}: {e}"))?;
@@ -166,16 +225,12 @@ fn read_entry(zip: &mut zip::ZipArchive<Cursor<&[u8]>>, name: &str, limit: u64) 
             f.size()
         ));
     }
-    let mut buf = Vec::new();
-    // `take` guards against a size field that understates the real content.
-    (&mut f)
-        .take(limit + 1)
-        .read_to_end(&mut buf)
-        .map_err(|e| format!("cannot read {name}: {e}"))?;
-    if buf.len() as u64 > limit {
-        return Err(format!("{name} is larger than the {limit} bytes allowed"));
+    if f.compression() != zip::CompressionMethod::Stored {
+        budget.reserve(name, f.size())?;
     }
-    Ok(buf)
+    // Read through the zip's reader, which checks the CRC; `inflate` counts what comes out.
+    let size = f.size();
+    inflate(&mut f, name, size)
 }
 
 enum StorageData {
@@ -192,12 +247,13 @@ struct Storages<'a> {
     cache: HashMap<String, StorageData>,
     /// Sum of the sizes of every distinct storage loaded so far.
     total_bytes: u64,
+    budget: InflateBudget,
 }
 
 impl<'a> Storages<'a> {
-    /// The raw bytes of storage `key`. `expected` (from the pickle) caps how much a compressed
-    /// entry may inflate to; the caller checks the exact length.
-    fn get(&mut self, key: &str, expected: u64) -> Res<&[u8]> {
+    /// The raw bytes of storage `key`, which the pickle says are `expected` bytes long, and
+    /// the size of all storages loaded so far.
+    fn get(&mut self, key: &str, expected: u64) -> Res<(&[u8], u64)> {
         if !self.cache.contains_key(key) {
             let data = self.load(key, expected)?;
             self.total_bytes += match &data {
@@ -206,10 +262,11 @@ impl<'a> Storages<'a> {
             };
             self.cache.insert(key.to_string(), data);
         }
-        Ok(match &self.cache[key] {
+        let data: &[u8] = match &self.cache[key] {
             StorageData::Range(a, b) => &self.bytes[*a..*b],
             StorageData::Owned(v) => v,
-        })
+        };
+        Ok((data, self.total_bytes))
     }
 
     fn load(&mut self, key: &str, expected: u64) -> Res<StorageData> {
@@ -221,31 +278,48 @@ impl<'a> Storages<'a> {
             }
             Err(e) => return Err(format!("cannot open tensor storage data/{key}: {e}")),
         };
+        let what = format!("tensor storage data/{key}");
         if f.compression() == zip::CompressionMethod::Stored
             && !f.encrypted()
             && f.compressed_size() == f.size()
         {
             let start = usize::try_from(f.data_start()).ok();
             let len = usize::try_from(f.size()).ok();
-            match (start, len) {
+            let (start, end) = match (start, len) {
                 (Some(start), Some(len))
                     if start
                         .checked_add(len)
                         .is_some_and(|end| end <= self.bytes.len()) =>
                 {
-                    Ok(StorageData::Range(start, start + len))
+                    (start, start + len)
                 }
-                _ => Err(format!(
-                    "tensor storage data/{key} runs past the end of the file (truncated?)"
-                )),
+                _ => return Err(format!("{what} runs past the end of the file (truncated?)")),
+            };
+            // The bytes are used in place, but read once through the zip's reader so the CRC
+            // is checked: a local header that lies about where the data starts, or a flipped
+            // bit, is caught here instead of becoming wrong weights.
+            let mut sink = vec![0u8; 1 << 16];
+            loop {
+                match f.read(&mut sink) {
+                    Ok(0) => break,
+                    Ok(_) => {}
+                    Err(e) => return Err(format!(
+                        "{what} fails its checksum ({e}): corrupt file, or a zip header that lies"
+                    )),
+                }
             }
+            Ok(StorageData::Range(start, end))
         } else {
-            let mut buf = Vec::new();
-            (&mut f)
-                .take(expected.saturating_add(1))
-                .read_to_end(&mut buf)
-                .map_err(|e| format!("cannot read tensor storage data/{key}: {e}"))?;
-            Ok(StorageData::Owned(buf))
+            // The exact length is known from the pickle; refuse a different size before
+            // inflating anything, and count what actually comes out.
+            if f.size() != expected {
+                return Err(format!(
+                    "storage data/{key} has {} bytes but the tensor needs {expected}",
+                    f.size()
+                ));
+            }
+            self.budget.reserve(&what, expected)?;
+            inflate(&mut f, &what, expected).map(StorageData::Owned)
         }
     }
 }
@@ -494,6 +568,8 @@ struct Unpickler<'p> {
     /// Stack heights at each open MARK; pops may not reach below the innermost one.
     marks: Vec<usize>,
     memo: HashMap<u32, Value>,
+    /// Values pushed so far, bounded by [`MAX_PUSHES`].
+    pushes: u64,
 }
 
 // Mutable containers reach each other only through the memo, so emptying every memoised
@@ -530,6 +606,7 @@ impl<'p> Unpickler<'p> {
             stack: Vec::new(),
             marks: Vec::new(),
             memo: HashMap::new(),
+            pushes: 0,
         }
     }
 
@@ -641,6 +718,7 @@ impl<'p> Unpickler<'p> {
     }
 
     fn push(&mut self, v: Value) {
+        self.pushes += 1;
         self.stack.push(v);
     }
 
@@ -699,6 +777,11 @@ impl<'p> Unpickler<'p> {
 
     fn run(&mut self) -> Res<Value> {
         loop {
+            if self.pushes > MAX_PUSHES {
+                return Err(format!(
+                    "the pickle builds more than {MAX_PUSHES} values: refusing (a state dict needs a few dozen per tensor)"
+                ));
+            }
             let at = self.pos;
             let Some(&op) = self.data.get(self.pos) else {
                 return Err("pickle ends without STOP (truncated data.pkl)".into());
@@ -1047,14 +1130,6 @@ impl<'p> Unpickler<'p> {
 // ---------------------------------------------------------------------------------------------
 // Flattening and materialisation
 
-fn join(prefix: &str, key: &str) -> String {
-    if prefix.is_empty() {
-        key.to_string()
-    } else {
-        format!("{prefix}.{key}")
-    }
-}
-
 fn key_string(k: &Value, prefix: &str) -> Res<String> {
     match k {
         Value::Str(s) => Ok(s.to_string()),
@@ -1064,60 +1139,149 @@ fn key_string(k: &Value, prefix: &str) -> Res<String> {
         other => Err(format!(
             "dict key of type {} under `{}` cannot name a tensor",
             other.kind(),
-            if prefix.is_empty() { "<root>" } else { prefix }
+            if prefix.is_empty() {
+                "<root>".to_string()
+            } else {
+                short(prefix)
+            }
         )),
     }
 }
 
-fn flatten(
-    v: &Value,
-    prefix: &str,
-    depth: usize,
-    visits: &mut usize,
-    out: &mut Vec<(String, Rc<TensorRef>)>,
-) -> Res<()> {
-    *visits += 1;
-    if *visits > MAX_VISITS {
-        return Err(format!(
-            "the pickle describes more than {MAX_VISITS} values (shared containers?): refusing"
-        ));
+/// The start of a possibly huge name, for error messages.
+fn short(name: &str) -> String {
+    const KEEP: usize = 80;
+    if name.len() <= KEEP {
+        return name.to_string();
     }
-    if depth > MAX_DEPTH {
-        return Err(format!(
-            "containers nested more than {MAX_DEPTH} deep under `{prefix}` (or a reference cycle)"
-        ));
+    let mut end = KEEP;
+    while !name.is_char_boundary(end) {
+        end -= 1;
     }
-    match v {
-        Value::Tensor(t) => out.push((prefix.to_string(), t.clone())),
-        Value::Dict(d) => {
-            let d = d.try_borrow().map_err(|_| "dict is busy".to_string())?;
-            // A later SETITEM for the same key replaces the earlier value, as in Python.
-            let mut entries: BTreeMap<String, &Value> = BTreeMap::new();
-            for (k, v) in &d.0 {
-                entries.insert(key_string(k, prefix)?, v);
-            }
-            for (k, v) in entries {
-                flatten(v, &join(prefix, &k), depth + 1, visits, out)?;
-            }
-        }
-        Value::List(l) => {
-            let l = l.try_borrow().map_err(|_| "list is busy".to_string())?;
-            for (i, v) in l.0.iter().enumerate() {
-                flatten(v, &join(prefix, &i.to_string()), depth + 1, visits, out)?;
-            }
-        }
-        Value::Tuple(t) => {
-            for (i, v) in t.0.iter().enumerate() {
-                flatten(v, &join(prefix, &i.to_string()), depth + 1, visits, out)?;
-            }
-        }
-        // Storages only appear inside tensors; anything else is a non-tensor leaf.
-        _ => {}
-    }
-    Ok(())
+    format!("{}...", &name[..end])
 }
 
-fn materialize(name: &str, t: &TensorRef, storages: &mut Storages) -> Res<PtTensor> {
+/// Flattening of the pickled containers into named tensors. The name is built in one buffer
+/// (a key is appended on the way down and cut off on the way up), and everything the walk does
+/// is bounded: visits, depth, the bytes of keys and names it builds, and the names it emits.
+struct Walk<'a> {
+    path: String,
+    visits: usize,
+    work: u64,
+    name_bytes: u64,
+    out: &'a mut Vec<(String, Rc<TensorRef>)>,
+}
+
+impl<'a> Walk<'a> {
+    fn new(out: &'a mut Vec<(String, Rc<TensorRef>)>) -> Self {
+        Walk {
+            path: String::new(),
+            visits: 0,
+            work: 0,
+            name_bytes: 0,
+            out,
+        }
+    }
+
+    fn spend(&mut self, bytes: usize) -> Res<()> {
+        // +1: an empty key still costs a step.
+        self.work += bytes as u64 + 1;
+        if self.work > MAX_NAME_WORK {
+            return Err(format!(
+                "building the tensor names takes more than {MAX_NAME_WORK} bytes (containers shared through the memo, or very long keys): refusing"
+            ));
+        }
+        Ok(())
+    }
+
+    fn visit(&mut self, v: &Value, depth: usize) -> Res<()> {
+        self.visits += 1;
+        if self.visits > MAX_VISITS {
+            return Err(format!(
+                "the pickle describes more than {MAX_VISITS} values (shared containers?): refusing"
+            ));
+        }
+        if depth > MAX_DEPTH {
+            return Err(format!(
+                "containers nested more than {MAX_DEPTH} deep under `{}` (or a reference cycle)",
+                short(&self.path)
+            ));
+        }
+        match v {
+            Value::Tensor(t) => {
+                if self.path.len() > MAX_NAME_BYTES {
+                    return Err(format!(
+                        "a tensor name is longer than {MAX_NAME_BYTES} bytes (`{}`, {} bytes): refusing",
+                        short(&self.path),
+                        self.path.len()
+                    ));
+                }
+                self.spend(self.path.len())?;
+                self.name_bytes += self.path.len() as u64;
+                if self.name_bytes > MAX_TOTAL_NAME_BYTES {
+                    return Err(format!(
+                        "the tensor names add up to more than {MAX_TOTAL_NAME_BYTES} bytes ({} tensors so far; containers shared through the memo?): refusing",
+                        self.out.len()
+                    ));
+                }
+                self.out.push((self.path.clone(), t.clone()));
+            }
+            Value::Dict(d) => {
+                let d = d.try_borrow().map_err(|_| "dict is busy".to_string())?;
+                // A later SETITEM for the same key replaces the earlier value, as in Python.
+                let mut entries: BTreeMap<String, &Value> = BTreeMap::new();
+                for (k, v) in &d.0 {
+                    let k = key_string(k, &self.path)?;
+                    self.spend(k.len())?;
+                    entries.insert(k, v);
+                }
+                for (k, v) in entries {
+                    self.child(&k, v, depth)?;
+                }
+            }
+            Value::List(l) => {
+                let l = l.try_borrow().map_err(|_| "list is busy".to_string())?;
+                for (i, v) in l.0.iter().enumerate() {
+                    self.child(&i.to_string(), v, depth)?;
+                }
+            }
+            Value::Tuple(t) => {
+                for (i, v) in t.0.iter().enumerate() {
+                    self.child(&i.to_string(), v, depth)?;
+                }
+            }
+            // Storages only appear inside tensors; anything else is a non-tensor leaf.
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn child(&mut self, key: &str, v: &Value, depth: usize) -> Res<()> {
+        // Leaves that cannot hold a tensor cost nothing: no name is built for them.
+        if !matches!(
+            v,
+            Value::Tensor(_) | Value::Dict(_) | Value::List(_) | Value::Tuple(_)
+        ) {
+            return Ok(());
+        }
+        self.spend(key.len())?;
+        let len = self.path.len();
+        if len > 0 {
+            self.path.push('.');
+        }
+        self.path.push_str(key);
+        let r = self.visit(v, depth + 1);
+        self.path.truncate(len);
+        r
+    }
+}
+
+fn materialize(
+    name: &str,
+    t: &TensorRef,
+    storages: &mut Storages,
+    out_bytes: &mut u64,
+) -> Res<PtTensor> {
     let s = &t.storage;
     let dtype = match &s.kind {
         StorageKind::Float(d) => *d,
@@ -1131,7 +1295,7 @@ fn materialize(name: &str, t: &TensorRef, storages: &mut Storages) -> Res<PtTens
     let key = &*s.key;
     let overflow = || format!("tensor `{name}`: size overflows");
     let expected = s.numel.checked_mul(es as u64).ok_or_else(overflow)?;
-    let src = storages.get(key, expected)?;
+    let (src, storage_total) = storages.get(key, expected)?;
     if src.len() as u64 != expected {
         return Err(format!(
             "storage data/{key} has {} bytes but the tensor needs {expected} ({} {} elements)",
@@ -1187,6 +1351,18 @@ fn materialize(name: &str, t: &TensorRef, storages: &mut Storages) -> Res<PtTens
         .map(|&(n, st)| (n as usize, st as usize))
         .collect();
 
+    // Bound the copies before making this one: shared storages and stride-0 views let a small
+    // file describe far more tensor bytes than it holds.
+    *out_bytes = out_bytes.saturating_add(nbytes as u64);
+    let limit = storage_total
+        .saturating_mul(MAX_AMPLIFICATION)
+        .saturating_add(AMPLIFICATION_SLACK);
+    if *out_bytes > limit {
+        return Err(format!(
+            "tensors add up to {} bytes (at `{name}`) from {} bytes of storage (more than {MAX_AMPLIFICATION}x): refusing a corrupted or hostile file",
+            *out_bytes, storage_total
+        ));
+    }
     let mut data = Vec::new();
     data.try_reserve_exact(nbytes)
         .map_err(|_| format!("tensor `{name}`: cannot allocate {nbytes} bytes"))?;
@@ -1272,10 +1448,17 @@ mod tests {
         fn int(&mut self, v: i32) -> &mut Self {
             self.op(b'J').raw(&v.to_le_bytes())
         }
+        /// BININT where it fits, else an 8-byte LONG1 (how pickle writes big ints).
+        fn long(&mut self, v: i64) -> &mut Self {
+            match i32::try_from(v) {
+                Ok(v) => self.int(v),
+                Err(_) => self.op(0x8a).op(8).raw(&v.to_le_bytes()),
+            }
+        }
         fn ints(&mut self, v: &[i64]) -> &mut Self {
             self.op(b'(');
             for &x in v {
-                self.int(x as i32);
+                self.long(x);
             }
             self.op(b't')
         }
@@ -1287,8 +1470,8 @@ mod tests {
             &mut self,
             class: &str,
             key: &str,
-            storage_numel: i32,
-            offset: i32,
+            storage_numel: i64,
+            offset: i64,
             shape: &[i64],
             stride: &[i64],
         ) -> &mut Self {
@@ -1298,10 +1481,10 @@ mod tests {
                 .global("torch", class)
                 .str(key)
                 .str("cpu")
-                .int(storage_numel)
+                .long(storage_numel)
                 .op(b't')
                 .op(b'Q');
-            self.int(offset)
+            self.long(offset)
                 .ints(shape)
                 .ints(stride)
                 .op(0x89)
@@ -1342,7 +1525,11 @@ mod tests {
     }
 
     fn err(bytes: &[u8]) -> String {
-        let e = read_pt_bytes(bytes, "head.pt").unwrap_err().to_string();
+        let e = match read_pt_bytes(bytes, "head.pt") {
+            // Not the map itself: a hostile file can name gigabytes of tensors.
+            Ok(m) => panic!("accepted, {} tensors", m.len()),
+            Err(e) => e.to_string(),
+        };
         assert!(e.starts_with("head.pt: "), "{e}");
         assert!(!e.contains('\n'), "{e}");
         e
@@ -1796,5 +1983,236 @@ mod tests {
                 assert_eq!(got_values, values, "{file} {name}");
             }
         }
+    }
+
+    /// Byte offset of the zip header with `sig` whose name (at `name_at`) is `name`.
+    fn header_of(file: &[u8], sig: &[u8; 4], name_at: usize, name: &str) -> usize {
+        (0..file.len() - name_at - name.len())
+            .find(|&i| {
+                &file[i..i + 4] == sig
+                    && &file[i + name_at..i + name_at + name.len()] == name.as_bytes()
+            })
+            .unwrap_or_else(|| panic!("no header for {name}"))
+    }
+
+    fn local_header(file: &[u8], name: &str) -> usize {
+        header_of(file, b"PK\x03\x04", 30, name)
+    }
+
+    fn central_header(file: &[u8], name: &str) -> usize {
+        header_of(file, b"PK\x01\x02", 46, name)
+    }
+
+    #[test]
+    fn overlong_names_are_refused() {
+        let long = "k".repeat(5000);
+        let mut p = P::new();
+        p.ordered_dict().op(b'(');
+        p.str(&long).tensor("FloatStorage", "0", 1, 0, &[1], &[1]);
+        let file = zip_pt(&p.op(b'u').stop(), &[("0", f32s(&[1.0]))]);
+        let e = err(&file);
+        assert!(e.contains("longer than") && e.len() < 600, "{e}");
+        // Short keys nested into a long name are refused the same way.
+        let mut p = P::new();
+        p.op(b'}').op(b'q').op(0).op(b'(');
+        p.str("w").tensor("FloatStorage", "0", 1, 0, &[1], &[1]);
+        p.op(b'u');
+        for i in 1..60u8 {
+            p.op(b'}')
+                .op(b'(')
+                .str(&"n".repeat(100))
+                .op(b'h')
+                .op(i - 1)
+                .op(b'u')
+                .op(b'q')
+                .op(i);
+        }
+        let e = err(&zip_pt(&p.stop(), &[("0", f32s(&[1.0]))]));
+        assert!(e.contains("longer than"), "{e}");
+    }
+
+    /// Three levels of 64 keys of 1 KiB, each level sharing the one below through the memo:
+    /// 70 KB of pickle naming 262144 tensors with 3 KiB names (800 MB of names).
+    #[test]
+    fn shared_subtrees_cannot_blow_up_names() {
+        let key = |i: u8| format!("{i:03}{}", "k".repeat(1021));
+        let mut p = P::new();
+        for i in 0..64u8 {
+            p.str(&key(i)).op(b'q').op(i).op(b'0');
+        }
+        p.op(b'}').op(b'q').op(100).op(b'(');
+        for i in 0..64u8 {
+            p.op(b'h')
+                .op(i)
+                .tensor("FloatStorage", "0", 1, 0, &[1], &[1]);
+        }
+        p.op(b'u');
+        for level in 0..2u8 {
+            p.op(b'}').op(b'q').op(101 + level).op(b'(');
+            for i in 0..64u8 {
+                p.op(b'h').op(i).op(b'h').op(100 + level);
+            }
+            p.op(b'u');
+        }
+        let pkl = p.stop();
+        assert!(pkl.len() < 100_000, "{}", pkl.len());
+        let t = std::time::Instant::now();
+        let e = err(&zip_pt(&pkl, &[("0", f32s(&[1.0]))]));
+        assert!(e.contains("refusing"), "{e}");
+        assert!(t.elapsed().as_secs_f64() < 2.0, "{:?}", t.elapsed());
+    }
+
+    /// Each dict holds the previous one under two 1 KiB keys: 2^22 visits with names of up
+    /// to 22 KiB, and no tensor at the bottom to stop at.
+    #[test]
+    fn exponential_sharing_with_long_keys_is_refused_quickly() {
+        let mut p = P::new();
+        p.op(b'}').op(b'q').op(0);
+        for i in 1..23u8 {
+            p.op(b'}')
+                .op(b'(')
+                .str(&"a".repeat(1000))
+                .op(b'h')
+                .op(i - 1)
+                .str(&"b".repeat(1000))
+                .op(b'h')
+                .op(i - 1)
+                .op(b'u')
+                .op(b'q')
+                .op(i);
+        }
+        let t = std::time::Instant::now();
+        let e = err(&zip_pt(&p.stop(), &[]));
+        assert!(e.contains("refusing"), "{e}");
+        assert!(t.elapsed().as_secs_f64() < 2.0, "{:?}", t.elapsed());
+    }
+
+    /// 1 GiB of zeros deflated to about 1 MB, as storage "0" of `n` f32 elements.
+    fn deflate_bomb(numel: i64) -> Vec<u8> {
+        static BOMB: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+        let entry = BOMB.get_or_init(|| {
+            let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
+            let opts = zip::write::SimpleFileOptions::default()
+                .compression_method(zip::CompressionMethod::Deflated)
+                .compression_level(Some(1));
+            w.start_file("archive/data/0", opts).unwrap();
+            let zeros = vec![0u8; 1 << 20];
+            for _ in 0..1024 {
+                w.write_all(&zeros).unwrap();
+            }
+            w.finish().unwrap().into_inner()
+        });
+        let mut p = P::new();
+        p.ordered_dict().op(b'(');
+        p.str("w")
+            .tensor("FloatStorage", "0", numel, 0, &[numel], &[1]);
+        let pkl = p.op(b'u').stop();
+        // Copy the deflated entry into an archive with the pickle.
+        let mut src = zip::ZipArchive::new(Cursor::new(entry.as_slice())).unwrap();
+        let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
+        let opts = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        w.start_file("archive/data.pkl", opts).unwrap();
+        w.write_all(&pkl).unwrap();
+        w.raw_copy_file(src.by_index_raw(0).unwrap()).unwrap();
+        w.finish().unwrap().into_inner()
+    }
+
+    #[test]
+    fn deflate_bombs_are_refused() {
+        let file = deflate_bomb(1 << 28);
+        assert!(file.len() < 8 << 20, "{}", file.len());
+        let t = std::time::Instant::now();
+        let e = err(&file);
+        assert!(e.contains("data/0") && e.contains("inflate"), "{e}");
+        assert!(t.elapsed().as_secs_f64() < 1.0, "{:?}", t.elapsed());
+    }
+
+    #[test]
+    fn lying_declared_sizes_are_refused() {
+        // The zip says 4096 bytes, the pickle 1 GiB: the entry's size must match the pickle's.
+        let mut file = deflate_bomb(1 << 28);
+        let c = central_header(&file, "archive/data/0");
+        let l = local_header(&file, "archive/data/0");
+        file[c + 24..c + 28].copy_from_slice(&4096u32.to_le_bytes());
+        file[l + 22..l + 26].copy_from_slice(&4096u32.to_le_bytes());
+        let t = std::time::Instant::now();
+        let e = err(&file);
+        assert!(e.contains("data/0") && e.contains("4096"), "{e}");
+        assert!(t.elapsed().as_secs_f64() < 1.0, "{:?}", t.elapsed());
+        // Both say 4096 bytes but the entry inflates to 1 GiB: counted, not trusted.
+        let mut file = deflate_bomb(1024);
+        let c = central_header(&file, "archive/data/0");
+        let l = local_header(&file, "archive/data/0");
+        file[c + 24..c + 28].copy_from_slice(&4096u32.to_le_bytes());
+        file[l + 22..l + 26].copy_from_slice(&4096u32.to_le_bytes());
+        let e = err(&file);
+        assert!(e.contains("data/0") && e.contains("more than"), "{e}");
+    }
+
+    #[test]
+    fn lying_local_headers_and_corrupt_storages_are_refused() {
+        let file = basic_file();
+        let l = local_header(&file, "archive/data/0");
+        // A longer extra field in the local header moves the data start by 4 bytes.
+        let mut f = file.clone();
+        let extra = u16::from_le_bytes([f[l + 28], f[l + 29]]) + 4;
+        f[l + 28..l + 30].copy_from_slice(&extra.to_le_bytes());
+        let e = err(&f);
+        assert!(e.contains("data/0") && e.contains("checksum"), "{e}");
+        // A flipped bit in the stored bytes.
+        let m = read_pt_bytes(&file, "head.pt").unwrap();
+        assert_eq!(m["fc.weight"].to_f32()[0], 1.0);
+        let mut f = file.clone();
+        let at =
+            l + 30 + "archive/data/0".len() + u16::from_le_bytes([f[l + 28], f[l + 29]]) as usize;
+        f[at + 1] ^= 0x10;
+        let e = err(&f);
+        assert!(e.contains("data/0") && e.contains("checksum"), "{e}");
+        // A local header that is not one.
+        let mut f = file.clone();
+        f[l + 1] = b'X';
+        let e = err(&f);
+        assert!(e.contains("data/0"), "{e}");
+    }
+
+    #[test]
+    fn huge_shapes_strides_offsets_and_counts_are_refused() {
+        let big = 1i64 << 62;
+        let cases: [(i64, i64, &[i64], &[i64], &str); 7] = [
+            (4, 0, &[big, 8], &[8, 1], "overflows"),
+            (4, 0, &[2, 2], &[i64::MAX, 1], "needs"),
+            (4, big, &[1], &[1], "needs"),
+            (4, 4, &[1], &[1], "needs"),
+            (4, 3, &[2], &[1], "needs"),
+            (big, 0, &[1], &[1], "overflows"),
+            (
+                i64::MAX,
+                0,
+                &[i64::MAX, i64::MAX, 0],
+                &[1, 1, 1],
+                "overflows",
+            ),
+        ];
+        for (numel, offset, shape, stride, want) in cases {
+            let mut p = P::new();
+            p.ordered_dict().op(b'(');
+            p.str("blk.w")
+                .tensor("FloatStorage", "0", numel, offset, shape, stride);
+            let file = zip_pt(&p.op(b'u').stop(), &[("0", f32s(&[1.0, 2.0, 3.0, 4.0]))]);
+            let e = err(&file);
+            assert!(
+                e.contains(want) && e.contains("`blk.w`"),
+                "{shape:?} {stride:?} {offset}: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn value_floods_are_refused() {
+        let mut p = P::new();
+        p.raw(&vec![b'N'; 1 << 24]);
+        let e = err(&zip_pt(&p.stop(), &[]));
+        assert!(e.contains("values"), "{e}");
     }
 }

@@ -9,6 +9,7 @@ use memmap2::Mmap;
 use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 /// Where a tensor's bytes live.
 #[derive(Clone, Debug)]
@@ -25,11 +26,27 @@ pub struct TensorInfo {
     pub shape: Vec<usize>,
     source: Source,
     file: usize,
+    /// Set once the values were found finite, so a tensor read twice is scanned once.
+    finite: OnceLock<()>,
 }
 
 impl TensorInfo {
+    fn new(dtype: DType, shape: Vec<usize>, source: Source, file: usize) -> Self {
+        TensorInfo {
+            dtype,
+            shape,
+            source,
+            file,
+            finite: OnceLock::new(),
+        }
+    }
+
+    /// Element count (saturating: the readers refuse shapes whose byte count overflows).
     pub fn numel(&self) -> usize {
-        self.shape.iter().product()
+        self.shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .unwrap_or(usize::MAX)
     }
 }
 
@@ -64,8 +81,13 @@ impl WeightStore {
     /// Memory-map a safetensors file and register its tensors under `prefix`. The header and
     /// every tensor's byte range are validated now, so a truncated file fails here with its name.
     pub fn add_safetensors(&mut self, path: &Path, prefix: &str) -> Result<usize> {
+        // Before opening: opening a FIFO blocks, and mapping a device is not reading a file.
+        super::check_regular_file(path, super::MAX_SAFETENSORS_BYTES)?;
         let file =
             std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+        if !file.metadata().is_ok_and(|m| m.is_file()) {
+            bail!("{}: not a regular file", path.display());
+        }
         // SAFETY: the map is read-only and the file is not modified while we hold it (a
         // checkpoint is not rewritten under a running policy).
         let map =
@@ -87,12 +109,12 @@ impl WeightStore {
             let key = format!("{prefix}{name}");
             self.tensors.insert(
                 key,
-                TensorInfo {
+                TensorInfo::new(
                     dtype,
-                    shape: view.shape().to_vec(),
-                    source: Source::Mapped(map_idx, off, data.len()),
-                    file: file_idx,
-                },
+                    view.shape().to_vec(),
+                    Source::Mapped(map_idx, off, data.len()),
+                    file_idx,
+                ),
             );
             n += 1;
         }
@@ -119,12 +141,12 @@ impl WeightStore {
             self.owned.push(t.data);
             self.tensors.insert(
                 name,
-                TensorInfo {
-                    dtype: t.dtype,
-                    shape: t.shape,
-                    source: Source::Owned(self.owned.len() - 1),
-                    file: file_idx,
-                },
+                TensorInfo::new(
+                    t.dtype,
+                    t.shape,
+                    Source::Owned(self.owned.len() - 1),
+                    file_idx,
+                ),
             );
         }
         Ok(n)
@@ -146,12 +168,7 @@ impl WeightStore {
         }
         self.tensors.insert(
             name.to_string(),
-            TensorInfo {
-                dtype,
-                shape,
-                source: Source::Owned(self.owned.len() - 1),
-                file: 0,
-            },
+            TensorInfo::new(dtype, shape, Source::Owned(self.owned.len() - 1), 0),
         );
     }
 
@@ -279,8 +296,8 @@ impl WeightStore {
                 want
             );
         }
-        let need = t.numel() * t.dtype.size_bytes();
-        if self.bytes(t).len() != need {
+        let need = t.numel().checked_mul(t.dtype.size_bytes());
+        if need != Some(self.bytes(t).len()) {
             bail!(
                 "weight `{name}` in {}: {} bytes for shape {:?} {}",
                 self.file_name(t),
@@ -289,6 +306,36 @@ impl WeightStore {
                 t.dtype
             );
         }
+        Ok(())
+    }
+
+    /// Refuse NaN and ±Inf. They do not fail loudly downstream: a ReLU turns NaN into 0 and
+    /// the policy emits a constant, plausible action chunk. Every accessor that hands weights
+    /// to a backend (CPU or GPU upload) goes through here; the scan is parallel and reads
+    /// only exponent bits, and each tensor is scanned once.
+    fn check_finite(&self, name: &str, t: &TensorInfo) -> Result<()> {
+        if t.finite.get().is_some() {
+            return Ok(());
+        }
+        let bytes = self.bytes(t);
+        if let Some(i) = t.dtype.first_non_finite(bytes) {
+            let es = t.dtype.size_bytes();
+            let v = t.dtype.decode(&bytes[i * es..(i + 1) * es])[0];
+            let what = if v.is_nan() {
+                "NaN"
+            } else if v > 0.0 {
+                "+Inf"
+            } else {
+                "-Inf"
+            };
+            bail!(
+                "weight `{name}` in {} holds {what} at element {i} (shape {:?} {}): refusing a corrupt checkpoint",
+                self.file_name(t),
+                t.shape,
+                t.dtype
+            );
+        }
+        let _ = t.finite.set(());
         Ok(())
     }
 
@@ -319,6 +366,7 @@ impl WeightStore {
         }
         let t = self.info(name)?;
         self.check_shape(name, t, shape)?;
+        self.check_finite(name, t)?;
         debug_assert_eq!(rows * cols, t.numel());
         HostWeight::new(t.dtype, rows, cols, Cow::Borrowed(self.bytes(t)))
     }
@@ -342,6 +390,7 @@ impl WeightStore {
         }
         let t = self.info(name)?;
         self.check_shape(name, t, shape)?;
+        self.check_finite(name, t)?;
         Ok(t.dtype.decode(self.bytes(t)))
     }
 
@@ -351,7 +400,10 @@ impl WeightStore {
             .iter()
             .filter(|(k, _)| k.starts_with(prefix))
             .fold((0, 0), |(b, n), (_, t)| {
-                (b + t.numel() * t.dtype.size_bytes(), n + t.numel())
+                (
+                    b.saturating_add(t.numel().saturating_mul(t.dtype.size_bytes())),
+                    n.saturating_add(t.numel()),
+                )
             })
     }
 
@@ -365,5 +417,154 @@ impl WeightStore {
         v.sort_by_key(|d| d.name());
         v.dedup();
         v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_value(dtype: DType, at: usize, bits: u32) -> WeightStore {
+        let es = dtype.size_bytes();
+        let mut bytes = dtype.encode(&[0.5, -1.0, 2.0, 0.0, 3.0, 1e-3]);
+        bytes[at * es..(at + 1) * es].copy_from_slice(&bits.to_le_bytes()[..es]);
+        let mut s = WeightStore::new();
+        s.insert("blk.0.fc.weight", dtype, vec![2, 3], bytes);
+        s
+    }
+
+    #[test]
+    fn non_finite_weights_are_refused_by_every_accessor() {
+        let cases = [
+            (DType::F32, f32::NAN.to_bits(), "NaN"),
+            (DType::F32, f32::INFINITY.to_bits(), "+Inf"),
+            (DType::F32, f32::NEG_INFINITY.to_bits(), "-Inf"),
+            (DType::F32, 0x7f80_0001, "NaN"),
+            (DType::F16, 0x7c00, "+Inf"),
+            (DType::F16, 0xfe00, "NaN"),
+            (DType::BF16, 0x7f80, "+Inf"),
+            (DType::BF16, 0xff80, "-Inf"),
+            (DType::BF16, 0x7fc1, "NaN"),
+        ];
+        for (dtype, bits, what) in cases {
+            for at in [0, 4, 5] {
+                let s = with_value(dtype, at, bits);
+                let errs = [
+                    s.linear("blk.0.fc.weight", 2, 3).map(|_| ()),
+                    s.matrix("blk.0.fc.weight", &[2, 3], 1, 6).map(|_| ()),
+                    s.f32s("blk.0.fc.weight", &[2, 3]).map(|_| ()),
+                ];
+                for e in errs {
+                    let e = e.expect_err("a non-finite weight was accepted").to_string();
+                    assert!(
+                        e.contains("`blk.0.fc.weight`")
+                            && e.contains("<generated>")
+                            && e.contains(what)
+                            && e.contains(&format!("element {at}"))
+                            && !e.contains('\n'),
+                        "{dtype} {bits:#x}: {e}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn finite_extremes_are_accepted() {
+        for (dtype, bits) in [
+            (DType::F32, f32::MAX.to_bits()),
+            (DType::F32, f32::MIN.to_bits()),
+            (DType::F32, 1),
+            (DType::F32, 0x8000_0000),
+            (DType::F16, 0x7bff),
+            (DType::F16, 0xfbff),
+            (DType::F16, 0x0001),
+            (DType::BF16, 0x7f7f),
+            (DType::BF16, 0xff7f),
+            (DType::BF16, 0x0001),
+        ] {
+            let s = with_value(dtype, 2, bits);
+            s.linear("blk.0.fc.weight", 2, 3).unwrap();
+            s.f32s("blk.0.fc.weight", &[2, 3]).unwrap();
+        }
+    }
+
+    #[test]
+    fn random_stores_are_not_checked() {
+        for dtype in DType::ALL {
+            for s in [
+                WeightStore::random(7, dtype),
+                WeightStore::shapes_only(dtype),
+            ] {
+                let w = s.linear("blk.0.fc.weight", 64, 32).unwrap();
+                assert!(w.to_f32().iter().all(|v| v.is_finite()));
+                s.f32s("blk.0.norm.weight", &[32]).unwrap();
+            }
+        }
+    }
+
+    /// `cargo test --release --lib finiteness_check_throughput -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn finiteness_check_throughput() {
+        for dtype in DType::ALL {
+            let n = (1usize << 30) / dtype.size_bytes();
+            let bytes = dtype.encode(&vec![0.25f32; n]);
+            let t = std::time::Instant::now();
+            for _ in 0..3 {
+                assert_eq!(dtype.first_non_finite(std::hint::black_box(&bytes)), None);
+            }
+            let s = t.elapsed().as_secs_f64() / 3.0;
+            eprintln!(
+                "{dtype}: 1 GiB checked in {:.1} ms ({:.1} GB/s)",
+                s * 1e3,
+                1.0737 / s
+            );
+        }
+        // Through the store, on a mapped 1 GiB bf16 file (16 tensors of [4096, 8192]), next to
+        // copying the same bytes once (the least an upload does).
+        let dir = std::env::temp_dir().join(format!("tacfilm-finite-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("big.safetensors");
+        let data = DType::BF16.encode(&vec![0.25f32; 4096 * 8192]);
+        let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = (0..16)
+            .map(|i| {
+                let v = safetensors::tensor::TensorView::new(
+                    safetensors::Dtype::BF16,
+                    vec![4096, 8192],
+                    &data,
+                )
+                .unwrap();
+                (format!("w{i}"), v)
+            })
+            .collect();
+        safetensors::serialize_to_file(views, None, &path).unwrap();
+        let mut s = WeightStore::new();
+        s.add_safetensors(&path, "").unwrap();
+        let copy = |s: &WeightStore| {
+            let t = std::time::Instant::now();
+            let mut sum = 0usize;
+            for i in 0..16 {
+                let info = s.info(&format!("w{i}")).unwrap();
+                sum += std::hint::black_box(s.bytes(info).to_vec()).len();
+            }
+            assert_eq!(sum, 1 << 30);
+            t.elapsed().as_secs_f64() * 1e3
+        };
+        let check = |s: &WeightStore| {
+            let t = std::time::Instant::now();
+            for i in 0..16 {
+                s.linear(&format!("w{i}"), 4096, 8192).unwrap();
+            }
+            t.elapsed().as_secs_f64() * 1e3
+        };
+        copy(&s); // page the file in
+        let c = copy(&s);
+        let first = check(&s);
+        let again = check(&s);
+        eprintln!(
+            "store, 1 GiB bf16 mapped: copy {c:.1} ms, finiteness check {first:.1} ms (again: {again:.2} ms, cached)"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
