@@ -2,9 +2,7 @@
 //! total, with the work it does (FLOPs, sequence length, parameters the fusion adds), memory
 //! and per-kernel GPU time; the same configs on the faer CPU path beside it.
 
-use crate::checkpoint::config::{
-    film_preset, ConcatTokens, FilmPlacement, Fusion, PolicyConfig, VitConfig,
-};
+use crate::checkpoint::config::{film_preset, ConcatTokens, FilmPlacement, Fusion, PolicyConfig};
 use crate::checkpoint::WeightStore;
 use crate::cpu::CpuOps;
 use crate::dtype::DType;
@@ -16,56 +14,6 @@ use crate::timing::{measure, Timing};
 use anyhow::Result;
 use serde::Serialize;
 use std::time::Instant;
-
-/// A config for benches between the demo model and the 7B one: ViT-B-sized towers, a 1B-ish
-/// decoder, Sparsh-small.
-pub fn small_config() -> PolicyConfig {
-    let mut c = PolicyConfig::tiny_tacfilm();
-    let dino = VitConfig {
-        embed_dim: 384,
-        depth: 12,
-        num_heads: 6,
-        mlp_hidden: 1536,
-        img_size: 224,
-        ..c.towers[0].clone()
-    };
-    let siglip = VitConfig {
-        embed_dim: 384,
-        depth: 12,
-        num_heads: 6,
-        mlp_hidden: 1536,
-        img_size: 224,
-        ..c.towers[1].clone()
-    };
-    c.towers = vec![dino, siglip];
-    c.llm = crate::checkpoint::config::LlamaConfig {
-        hidden: 1024,
-        layers: 8,
-        heads: 16,
-        kv_heads: 16,
-        intermediate: 2816,
-        vocab: 32064,
-        ..c.llm
-    };
-    c.tactile = Some(VitConfig {
-        embed_dim: 384,
-        depth: 12,
-        num_heads: 6,
-        mlp_hidden: 1536,
-        img_size: 224,
-        ..c.tactile.clone().unwrap()
-    });
-    c.num_images = 2;
-    c
-}
-
-pub fn config(name: &str) -> Result<PolicyConfig> {
-    match name {
-        "tiny" => Ok(PolicyConfig::tiny_tacfilm()),
-        "small" => Ok(small_config()),
-        other => PolicyConfig::named(other),
-    }
-}
 
 /// The fusion modes the paper compares, on a base config.
 pub fn modes(base: &PolicyConfig) -> Result<Vec<(String, PolicyConfig)>> {
@@ -119,29 +67,6 @@ pub fn modes(base: &PolicyConfig) -> Result<Vec<(String, PolicyConfig)>> {
 }
 
 /// Stand-in inputs of the right shapes.
-pub fn random_inputs(cfg: &PolicyConfig) -> StepInputs {
-    let size = cfg.towers[0].img_size;
-    let mut rng = crate::rng::SplitMix64::new(3);
-    let images = (0..cfg.num_images)
-        .map(|_| (0..size * size * 3).map(|_| rng.below(256) as u8).collect())
-        .collect();
-    let tactile = cfg.tactile.as_ref().map(|t| {
-        (0..t.in_chans * t.img_size * t.img_size)
-            .map(|_| (rng.uniform() + 1.0) / 2.0)
-            .collect()
-    });
-    // A typical OFT prompt is about 20 tokens.
-    let mut prompt_ids = vec![1u32];
-    prompt_ids.extend((0..18).map(|i| 3 + i * 7 % (cfg.llm.vocab as u32 - 3)));
-    prompt_ids.push(29871 % cfg.llm.vocab as u32);
-    StepInputs {
-        images,
-        tactile,
-        proprio: Some(vec![0.0; cfg.proprio_dim]),
-        prompt_ids,
-    }
-}
-
 #[derive(Clone, Debug, Serialize)]
 pub struct StageTime {
     pub stage: String,
@@ -244,10 +169,10 @@ fn time_steps<O: Ops>(ops: &O, p: &Policy<O>, inputs: &StepInputs, reps: usize) 
 }
 
 pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchReport> {
-    let base = config(&opts.config)?;
-    let inputs = random_inputs(&base);
+    let base = PolicyConfig::named(&opts.config)?;
+    let inputs = StepInputs::stand_in(&base);
     let gpu = match &opts.gpu {
-        Some(g) => Some(GpuOps::new(&GpuOptions {
+        Some(g) => Some(GpuOps::tuned(&GpuOptions {
             profile: true,
             ..g.clone()
         })?),

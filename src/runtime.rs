@@ -151,7 +151,7 @@ fn serve<O: Ops>(
     // compiles every pipeline and fills the buffer pool (seconds on a cold shader cache), so
     // the first real observation is served at steady-state latency.
     let warm = Instant::now();
-    if let Err(e) = policy.step_with_film(ops, &crate::bench::random_inputs(&ck.cfg), film) {
+    if let Err(e) = policy.step_with_film(ops, &StepInputs::stand_in(&ck.cfg), film) {
         let _ = ready.send(Err(e.context("warm-up step on stand-in inputs")));
         return;
     }
@@ -191,7 +191,7 @@ pub fn spawn_worker(
                 resp_tx,
                 &ready_tx,
             ),
-            DeviceChoice::Gpu(opts) => match crate::gpu::GpuOps::new(&opts) {
+            DeviceChoice::Gpu(opts) => match crate::gpu::GpuOps::tuned(&opts) {
                 Ok(ops) => serve(&ops, &ck, film_norms, req_rx, resp_tx, &ready_tx),
                 Err(e) => {
                     let _ = ready_tx.send(Err(e));

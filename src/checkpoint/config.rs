@@ -1676,6 +1676,48 @@ impl PolicyConfig {
         }
     }
 
+    /// A config for benches between the demo model and the 7B one: ViT-B-sized towers, a 1B-ish
+    /// decoder, Sparsh-small.
+    pub fn small() -> Self {
+        let mut c = Self::tiny_tacfilm();
+        let dino = VitConfig {
+            embed_dim: 384,
+            depth: 12,
+            num_heads: 6,
+            mlp_hidden: 1536,
+            img_size: 224,
+            ..c.towers[0].clone()
+        };
+        let siglip = VitConfig {
+            embed_dim: 384,
+            depth: 12,
+            num_heads: 6,
+            mlp_hidden: 1536,
+            img_size: 224,
+            ..c.towers[1].clone()
+        };
+        c.towers = vec![dino, siglip];
+        c.llm = LlamaConfig {
+            hidden: 1024,
+            layers: 8,
+            heads: 16,
+            kv_heads: 16,
+            intermediate: 2816,
+            vocab: 32064,
+            ..c.llm
+        };
+        c.tactile = Some(VitConfig {
+            embed_dim: 384,
+            depth: 12,
+            num_heads: 6,
+            mlp_hidden: 1536,
+            img_size: 224,
+            ..c.tactile.clone().unwrap()
+        });
+        c.num_images = 2;
+        c
+    }
+
     /// A small TacFiLM with the real structure (two towers with DINOv2's and SigLIP's
     /// features, Sparsh, FiLM on every block, chunk 8 × 7 end-effector deltas, proprio 8): the
     /// built-in model of `tacfilm demo`, fast enough for a 10 Hz loop on the software adapter.
@@ -1751,8 +1793,11 @@ impl PolicyConfig {
     pub fn named(name: &str) -> Result<Self> {
         let c = match name {
             "openvla-7b-sparsh" => Self::openvla_7b_sparsh(),
-            "tiny-tacfilm" => Self::tiny_tacfilm(),
-            other => bail!("unknown model config {other:?} (openvla-7b-sparsh, tiny-tacfilm)"),
+            "tiny-tacfilm" | "tiny" => Self::tiny_tacfilm(),
+            "small" => Self::small(),
+            other => {
+                bail!("unknown model config {other:?} (openvla-7b-sparsh, tiny-tacfilm, small)")
+            }
         };
         c.validate_as(&Names::preset(name))?;
         Ok(c)
@@ -1768,7 +1813,7 @@ mod tests {
         for name in ["tiny-tacfilm", "openvla-7b-sparsh"] {
             PolicyConfig::named(name).unwrap().validate().unwrap();
         }
-        let small = crate::bench::small_config();
+        let small = PolicyConfig::small();
         small.validate().unwrap();
         for (mode, c) in crate::bench::modes(&small).unwrap() {
             c.validate().unwrap_or_else(|e| panic!("{mode}: {e:#}"));

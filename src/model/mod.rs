@@ -3,8 +3,8 @@
 pub mod fusion;
 pub mod heads;
 pub mod layers;
-pub mod names;
 pub mod llama;
+pub mod names;
 pub mod vit;
 
 use crate::checkpoint::config::{Fusion, PolicyConfig};
@@ -28,6 +28,33 @@ pub struct StepInputs {
     pub proprio: Option<Vec<f32>>,
     /// Prompt token ids `P` (BOS first, ending in the `▁` token).
     pub prompt_ids: Vec<u32>,
+}
+
+impl StepInputs {
+    /// Seeded stand-in inputs of `cfg`'s shapes (random pixels and touch, zero proprio, a
+    /// 20-token prompt): the worker's warm-up step and the bench run on them.
+    pub fn stand_in(cfg: &PolicyConfig) -> Self {
+        let size = cfg.towers[0].img_size;
+        let mut rng = crate::rng::SplitMix64::new(3);
+        let images = (0..cfg.num_images)
+            .map(|_| (0..size * size * 3).map(|_| rng.below(256) as u8).collect())
+            .collect();
+        let tactile = cfg.tactile.as_ref().map(|t| {
+            (0..t.in_chans * t.img_size * t.img_size)
+                .map(|_| (rng.uniform() + 1.0) / 2.0)
+                .collect()
+        });
+        // A typical OFT prompt is about 20 tokens.
+        let mut prompt_ids = vec![1u32];
+        prompt_ids.extend((0..18).map(|i| 3 + i * 7 % (cfg.llm.vocab as u32 - 3)));
+        prompt_ids.push(29871 % cfg.llm.vocab as u32);
+        Self {
+            images,
+            tactile,
+            proprio: Some(vec![0.0; cfg.proprio_dim]),
+            prompt_ids,
+        }
+    }
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
