@@ -32,7 +32,7 @@ fn main() {
         adapter: AdapterChoice::from_flag_or_env(None),
         ..Default::default()
     };
-    let gpu = match GpuOps::new(&opts) {
+    let gpu = match GpuOps::tuned(&opts) {
         Ok(g) => g,
         Err(e) => {
             eprintln!("no GPU adapter: {e:#}");

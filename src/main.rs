@@ -375,7 +375,7 @@ fn run(cli: Cli) -> Result<i32> {
             let r = match device.as_str() {
                 "cpu" => tacfilm::offline::replay(&CpuOps::new(), &ck, &episode, perturb)?,
                 "gpu" => tacfilm::offline::replay(
-                    &GpuOps::new(&gpu.options()?)?,
+                    &GpuOps::tuned(&gpu.options()?)?,
                     &ck,
                     &episode,
                     perturb,
@@ -798,7 +798,7 @@ fn infer(a: &InferArgs) -> Result<i32> {
             (c, t, tacfilm::ops::Ops::describe(&ops))
         }
         "gpu" => {
-            let ops = GpuOps::new(&a.gpu.options()?)?;
+            let ops = GpuOps::tuned(&a.gpu.options()?)?;
             let (c, t) = load_and_step(&ops, &ck, &inputs)?;
             let s = ops.stats();
             eprintln!(

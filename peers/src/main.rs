@@ -17,7 +17,7 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick");
     let json = args.iter().any(|a| a == "--json");
-    let ours = GpuOps::new(&GpuOptions::default()).expect("a GPU adapter");
+    let ours = GpuOps::tuned(&GpuOptions::default()).expect("a GPU adapter");
     let cpu = CpuOps::new();
     let device: burn::tensor::Device = burn::backend::wgpu::WgpuDevice::default().into();
     let reps = if quick { 3 } else { 10 };

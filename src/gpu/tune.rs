@@ -1,5 +1,8 @@
-//! Per-adapter tuning of `linear`'s blocking: measured once, at the first `GpuOps` made on an
-//! adapter, and cached on disk by adapter and kernel source.
+//! Per-adapter tuning of `linear`'s blocking: measured once, at the first `GpuOps::autotune`
+//! on an adapter, and cached on disk by adapter and kernel source. Tuning is always an explicit
+//! step (`GpuOps::autotune`, or `GpuOps::tuned` = `new` + `autotune`): `GpuOps::new` does no
+//! timing and no disk I/O, so the parity suite, guard mode and tests that want the defaults
+//! never pay for it.
 //!
 //! What is tuned is the one kernel the adapter runs for most of a step: on CPU adapters the
 //! barrier-free kernel's rows per invocation (`DIRECT_ROWS`), on GPUs the tiled kernel's
@@ -11,12 +14,13 @@
 //! `~/.cache/tacfilm`, one small JSON file per adapter. `TACFILM_AUTOTUNE=0` skips tuning and
 //! uses the defaults; a cache that cannot be written costs a warning and a re-measure next time.
 
-use super::GpuOps;
+use super::{GpuOps, GpuOptions};
 use crate::dtype::DType;
 use crate::ops::{Act, HostWeight, Ops};
 use crate::rng::SplitMix64;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
+use std::cell::{Cell, RefCell};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -82,6 +86,83 @@ pub enum TuningSource {
     Measured(PathBuf),
     /// Measured, but the cache file could not be written.
     MeasuredUncached,
+}
+
+/// The blockings a `GpuOps` uses now, where they came from, and what its options fix.
+pub(super) struct TuningState {
+    current: Cell<LinearTuning>,
+    source: RefCell<TuningSource>,
+    /// Whether `autotune` may read the cache or measure: `GpuOptions::autotune`, never in
+    /// guard mode.
+    enabled: bool,
+    /// `GpuOptions::linear_direct_rows` / `linear_tiled`: win over any tuning.
+    direct_rows: Option<u32>,
+    tiled: Option<TiledShape>,
+}
+
+impl TuningState {
+    /// The defaults, with what the options fix on top.
+    pub(super) fn new(opts: &GpuOptions) -> TuningState {
+        let state = TuningState {
+            current: Cell::new(LinearTuning::default()),
+            source: RefCell::new(TuningSource::Default),
+            enabled: opts.autotune && !opts.guard,
+            direct_rows: opts.linear_direct_rows,
+            tiled: opts.linear_tiled,
+        };
+        state.apply(LinearTuning::default(), TuningSource::Default);
+        state
+    }
+
+    /// Use `t` (from `source`) with the fixed blockings on top; a fixed one makes the source
+    /// `Options`.
+    fn apply(&self, mut t: LinearTuning, source: TuningSource) {
+        if let Some(r) = self.direct_rows {
+            t.direct_rows = r;
+        }
+        if let Some(s) = self.tiled {
+            t.tiled = s;
+        }
+        let fixed = self.direct_rows.is_some() || self.tiled.is_some();
+        self.current.set(t);
+        *self.source.borrow_mut() = if fixed { TuningSource::Options } else { source };
+    }
+
+    pub(super) fn get(&self) -> LinearTuning {
+        self.current.get()
+    }
+
+    pub(super) fn set(&self, t: LinearTuning) {
+        self.current.set(t);
+    }
+
+    pub(super) fn source(&self) -> TuningSource {
+        self.source.borrow().clone()
+    }
+}
+
+impl GpuOps {
+    /// Tune `linear`'s blocking for this adapter: the cached choice, else measured now (about
+    /// a second on a CPU adapter) and cached. Does nothing when `GpuOptions::autotune` is off
+    /// or in guard mode; blockings the options fix stay as fixed. A failure costs a warning
+    /// and leaves the defaults. Returns where the blockings in use came from.
+    pub fn autotune(&self) -> TuningSource {
+        if self.tuning.enabled {
+            match load_or_measure(self, None) {
+                Ok((t, source)) => self.tuning.apply(t, source),
+                Err(e) => eprintln!("warning: linear tuning failed, using defaults: {e:#}"),
+            }
+        }
+        self.tuning_source()
+    }
+
+    /// `GpuOps::new` then `autotune`: for the callers that run the model for speed (the
+    /// runtime's policy worker, `tacfilm step` / `replay`, the benches).
+    pub fn tuned(opts: &GpuOptions) -> Result<GpuOps> {
+        let ops = GpuOps::new(opts)?;
+        ops.autotune();
+        Ok(ops)
+    }
 }
 
 #[derive(Serialize, Deserialize)]
