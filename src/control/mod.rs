@@ -54,7 +54,7 @@ pub struct Request {
 
 pub struct Response {
     pub chunk: u64,
-    pub result: Result<(ActionChunk, Option<Vec<Vec<(usize, f64, f64)>>>)>,
+    pub result: Result<(ActionChunk, Option<crate::model::FilmNorms>)>,
     pub inference_ms: f64,
 }
 
@@ -437,10 +437,10 @@ pub fn run_episode(
                         .iter()
                         .map(|t| {
                             t.iter()
-                                .map(|&(b, g, be)| FilmNorm {
-                                    block: b as u32,
-                                    gamma_l2: g,
-                                    beta_l2: be,
+                                .map(|n| FilmNorm {
+                                    block: n.block as u32,
+                                    gamma_l2: n.gamma_l2,
+                                    beta_l2: n.beta_l2,
                                 })
                                 .collect()
                         })

@@ -187,7 +187,7 @@ impl<O: Ops> Policy<O> {
         ops: &O,
         inp: &StepInputs,
         film_norms: bool,
-    ) -> Result<(ActionChunk, Option<Vec<Vec<(usize, f64, f64)>>>)> {
+    ) -> Result<(ActionChunk, Option<FilmNorms>)> {
         self.step_staged(ops, inp, film_norms, &mut |_| Ok(()))
     }
 
@@ -199,7 +199,7 @@ impl<O: Ops> Policy<O> {
         inp: &StepInputs,
         film_norms: bool,
         stage: &mut dyn FnMut(&'static str) -> Result<()>,
-    ) -> Result<(ActionChunk, Option<Vec<Vec<(usize, f64, f64)>>>)> {
+    ) -> Result<(ActionChunk, Option<FilmNorms>)> {
         let cfg = &self.cfg;
         let (k, a, d) = (cfg.chunk, cfg.action_dim, cfg.llm.hidden);
         ensure!(!inp.images.is_empty(), "no camera image");
@@ -406,10 +406,20 @@ fn ensure_finite(what: &str, v: &[f32]) -> Result<()> {
     }
 }
 
-fn film_norm_rows<O: Ops>(
-    ops: &O,
-    params: &fusion::FilmParams<O::Tensor>,
-) -> Result<Vec<Vec<(usize, f64, f64)>>> {
+/// The size of one modulated block's FiLM parameters in a step: the per-step tactile bias the
+/// paper inspects.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct BlockFilmNorm {
+    pub block: usize,
+    /// ‖γ‖₂ and ‖β‖₂ over the block's channels.
+    pub gamma_l2: f64,
+    pub beta_l2: f64,
+}
+
+/// Per tower, the norms of every modulated block.
+pub type FilmNorms = Vec<Vec<BlockFilmNorm>>;
+
+fn film_norm_rows<O: Ops>(ops: &O, params: &fusion::FilmParams<O::Tensor>) -> Result<FilmNorms> {
     let l2 = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
     let mut out = Vec::new();
     for tower in params {
@@ -431,7 +441,11 @@ fn film_norm_rows<O: Ops>(
             blocks
                 .iter()
                 .enumerate()
-                .map(|(j, (i, _, _))| (*i, l2(&g[j * d..(j + 1) * d]), l2(&b[j * d..(j + 1) * d])))
+                .map(|(j, (i, _, _))| BlockFilmNorm {
+                    block: *i,
+                    gamma_l2: l2(&g[j * d..(j + 1) * d]),
+                    beta_l2: l2(&b[j * d..(j + 1) * d]),
+                })
                 .collect(),
         );
     }
