@@ -145,7 +145,7 @@ impl DType {
             let block = b.chunks(BLOCK * es).position(any_in)?;
             let start = block * BLOCK * es;
             let end = (start + BLOCK * es).min(b.len());
-            let at = b[start..end].chunks_exact(es).position(|c| any_in(c))?;
+            let at = b[start..end].chunks_exact(es).position(&any_in)?;
             Some(block * BLOCK + at)
         };
         if bytes.len() <= TASK * es {

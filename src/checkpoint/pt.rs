@@ -303,9 +303,11 @@ impl<'a> Storages<'a> {
                 match f.read(&mut sink) {
                     Ok(0) => break,
                     Ok(_) => {}
-                    Err(e) => return Err(format!(
+                    Err(e) => {
+                        return Err(format!(
                         "{what} fails its checksum ({e}): corrupt file, or a zip header that lies"
-                    )),
+                    ))
+                    }
                 }
             }
             Ok(StorageData::Range(start, end))
@@ -2179,7 +2181,9 @@ mod tests {
     #[test]
     fn huge_shapes_strides_offsets_and_counts_are_refused() {
         let big = 1i64 << 62;
-        let cases: [(i64, i64, &[i64], &[i64], &str); 7] = [
+        // (storage numel, offset, shape, stride, expected error)
+        type Case<'a> = (i64, i64, &'a [i64], &'a [i64], &'a str);
+        let cases: [Case; 7] = [
             (4, 0, &[big, 8], &[8, 1], "overflows"),
             (4, 0, &[2, 2], &[i64::MAX, 1], "needs"),
             (4, big, &[1], &[1], "needs"),
