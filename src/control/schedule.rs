@@ -181,7 +181,10 @@ mod tests {
         assert!(s.wants_request());
         assert_eq!(s.next_action(), Err(Idle::WaitingForFirstChunk));
         let id = s.requested();
-        assert!(!s.wants_request(), "a second request while one is in flight");
+        assert!(
+            !s.wants_request(),
+            "a second request while one is in flight"
+        );
         assert_eq!(s.next_action(), Err(Idle::WaitingForFirstChunk));
         assert_eq!(s.deliver(id, chunk(id, 4), 50.0), Delivery::Queued);
         let a = s.next_action().unwrap();
@@ -237,14 +240,23 @@ mod tests {
     #[test]
     fn a_chunk_that_was_not_requested_is_discarded() {
         let mut s = ChunkScheduler::new(10.0, None);
-        assert!(matches!(s.deliver(7, chunk(7, 3), 10.0), Delivery::Discarded(_)));
+        assert!(matches!(
+            s.deliver(7, chunk(7, 3), 10.0),
+            Delivery::Discarded(_)
+        ));
         let a = s.requested();
         // A reply to an older request arriving late changes nothing.
-        assert!(matches!(s.deliver(a + 5, chunk(9, 3), 10.0), Delivery::Discarded(_)));
+        assert!(matches!(
+            s.deliver(a + 5, chunk(9, 3), 10.0),
+            Delivery::Discarded(_)
+        ));
         assert_eq!(s.pending(), Some(a));
         assert_eq!(s.next_action(), Err(Idle::WaitingForFirstChunk));
         // An empty chunk is no chunk.
-        assert!(matches!(s.deliver(a, Vec::new(), 10.0), Delivery::Discarded(_)));
+        assert!(matches!(
+            s.deliver(a, Vec::new(), 10.0),
+            Delivery::Discarded(_)
+        ));
         assert_eq!(s.next_action(), Err(Idle::WaitingForFirstChunk));
     }
 
