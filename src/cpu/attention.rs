@@ -1,50 +1,12 @@
 use super::CpuTensor;
+use crate::ops::check::{self, Dims};
 use crate::ops::{rope_table, AttnParams, RopeParams};
-use anyhow::{ensure, Result};
+use anyhow::Result;
 use faer::{linalg::matmul::matmul, Accum, Mat, MatRef, Par};
-
-pub fn check_attention_shapes(
-    (lq, qc): (usize, usize),
-    (lk, kc): (usize, usize),
-    (lv, vc): (usize, usize),
-    p: &AttnParams,
-) -> Result<()> {
-    let (h, hk, hd) = (p.num_heads, p.num_kv_heads, p.head_dim);
-    ensure!(
-        h > 0 && hk > 0 && h % hk == 0,
-        "attention: {h} heads over {hk} kv heads"
-    );
-    ensure!(
-        hd > 0 && hd <= 128,
-        "attention: head dim {hd} not in 1..=128"
-    );
-    ensure!(
-        p.q_col + h * hd <= qc,
-        "attention: q needs columns up to {}, has {qc}",
-        p.q_col + h * hd
-    );
-    ensure!(
-        p.k_col + hk * hd <= kc,
-        "attention: k needs columns up to {}, has {kc}",
-        p.k_col + hk * hd
-    );
-    ensure!(
-        p.v_col + hk * hd <= vc,
-        "attention: v needs columns up to {}, has {vc}",
-        p.v_col + hk * hd
-    );
-    ensure!(lk == lv && lk > 0, "attention: {lk} keys but {lv} values");
-    ensure!(lq > 0, "attention: no queries");
-    ensure!(
-        !p.causal || lk >= lq,
-        "attention: causal mask needs Lk >= Lq"
-    );
-    Ok(())
-}
 
 /// Softmax attention per head with faer products; masked keys get weight exactly zero.
 pub fn attention(q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, p: &AttnParams) -> Result<CpuTensor> {
-    check_attention_shapes((q.rows, q.cols), (k.rows, k.cols), (v.rows, v.cols), p)?;
+    check::attention(q.dims(), k.dims(), v.dims(), p)?;
     let (lq, lk, hd) = (q.rows, k.rows, p.head_dim);
     let group = p.num_heads / p.num_kv_heads;
     let offset = lk - lq.min(lk);
@@ -104,21 +66,9 @@ pub fn attention(q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, p: &AttnParams) ->
     Ok(out)
 }
 
-pub fn check_rope_shapes(x: (usize, usize), p: &RopeParams) -> Result<()> {
-    ensure!(p.head_dim % 2 == 0, "rope: head dim {} is odd", p.head_dim);
-    ensure!(
-        x.1 >= p.num_heads * p.head_dim,
-        "rope: {} columns, fewer than {} heads × {}",
-        x.1,
-        p.num_heads,
-        p.head_dim
-    );
-    Ok(())
-}
-
 /// HF `rotate_half` RoPE: `out = x·cos + rotate_half(x)·sin` per head.
 pub fn rope(x: &CpuTensor, p: &RopeParams) -> Result<CpuTensor> {
-    check_rope_shapes((x.rows, x.cols), p)?;
+    check::rope(x.dims(), p)?;
     let half = p.head_dim / 2;
     let (cos, sin) = rope_table(p.theta, p.head_dim, p.pos_offset + x.rows);
     let mut out = x.clone();

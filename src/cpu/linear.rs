@@ -1,6 +1,7 @@
-use super::{check_vec, CpuTensor, CpuWeight};
+use super::{CpuTensor, CpuWeight};
+use crate::ops::check::{self, Dims};
 use crate::ops::Act;
-use anyhow::{ensure, Result};
+use anyhow::Result;
 use faer::{linalg::matmul::matmul, Accum, MatMut, MatRef, Par};
 
 /// Rows of a weight widened to f32 at a time: bounds the scratch memory for 16-bit weights.
@@ -38,24 +39,9 @@ fn epilogue(out: &mut [f32], n: usize, b: Option<&CpuTensor>, act: Act) {
     }
 }
 
-fn check_linear(x: &CpuTensor, w: &CpuWeight, b: Option<&CpuTensor>) -> Result<()> {
-    ensure!(
-        x.cols == w.cols,
-        "linear: x is [{}, {}] but W is [{}, {}]",
-        x.rows,
-        x.cols,
-        w.rows,
-        w.cols
-    );
-    if let Some(b) = b {
-        check_vec("linear bias", b, w.rows)?;
-    }
-    Ok(())
-}
-
 /// `act(x·Wᵀ + b)`.
 pub fn linear(x: &CpuTensor, w: &CpuWeight, b: Option<&CpuTensor>, act: Act) -> Result<CpuTensor> {
-    check_linear(x, w, b)?;
+    check::linear(x.dims(), w.dims(), b.map(Dims::dims))?;
     let mut out = vec![0.0f32; x.rows * w.rows];
     matmul_wt(x, w, &mut out, w.rows, false);
     epilogue(&mut out, w.rows, b, act);
@@ -71,22 +57,8 @@ pub fn lora_linear(
     bm: &CpuWeight,
     scale: f32,
 ) -> Result<CpuTensor> {
-    check_linear(x, w, b)?;
+    check::lora(x.dims(), w.dims(), b.map(Dims::dims), a.dims(), bm.dims())?;
     let r = a.rows;
-    ensure!(
-        a.cols == x.cols,
-        "lora_linear: A is [{}, {}], x has {} columns",
-        a.rows,
-        a.cols,
-        x.cols
-    );
-    ensure!(
-        bm.rows == w.rows && bm.cols == r,
-        "lora_linear: B is [{}, {}], expected [{}, {r}]",
-        bm.rows,
-        bm.cols,
-        w.rows
-    );
     let mut t = vec![0.0f32; x.rows * r];
     matmul_wt(x, a, &mut t, r, false);
     for v in &mut t {
@@ -100,23 +72,10 @@ pub fn lora_linear(
     CpuTensor::new(out, x.rows, w.rows)
 }
 
-/// Gather non-overlapping patches into rows `[C·p·p]` in PyTorch's `[C, p, p]` order.
-pub(crate) fn im2col(
-    img: &CpuTensor,
-    height: usize,
-    width: usize,
-    patch: usize,
-) -> Result<CpuTensor> {
+/// Gather non-overlapping patches into rows `[C·p·p]` in PyTorch's `[C, p, p]` order; the
+/// shapes are those `check::patch_embed` accepts.
+fn im2col(img: &CpuTensor, height: usize, width: usize, patch: usize) -> Result<CpuTensor> {
     let c = img.rows;
-    ensure!(
-        img.cols == height * width,
-        "patch_embed: image has {} pixels per channel, expected {height}×{width}",
-        img.cols
-    );
-    ensure!(
-        patch > 0 && height % patch == 0 && width % patch == 0,
-        "patch_embed: {height}×{width} is not a multiple of patch {patch}"
-    );
     let (gh, gw) = (height / patch, width / patch);
     let kk = c * patch * patch;
     let mut cols = vec![0.0f32; gh * gw * kk];
@@ -145,14 +104,7 @@ pub fn patch_embed(
     w: &CpuWeight,
     b: &CpuTensor,
 ) -> Result<CpuTensor> {
+    check::patch_embed(img.dims(), height, width, patch, w.dims(), b.dims())?;
     let cols = im2col(img, height, width, patch)?;
-    ensure!(
-        w.cols == cols.cols,
-        "patch_embed: W is [{}, {}] but {} channels × {patch}² = {}",
-        w.rows,
-        w.cols,
-        img.rows,
-        cols.cols
-    );
     linear(&cols, w, Some(b), Act::None)
 }

@@ -1,6 +1,7 @@
 //! The CPU reference backend. Matrix products go through faer; everything else is plain Rust
-//! written to be obviously the math in `model.md`. Each `pub fn` here has a GPU twin of the same
-//! name in `crate::gpu::kernels` and a WGSL file in `shaders/`.
+//! written to be obviously the math in `model.md`. Each `pub fn` here is the reference for the
+//! [`Ops`] method of the same name, and checks its shapes with [`crate::ops::check`] as the GPU
+//! backend does.
 
 mod attention;
 mod linear;
@@ -8,15 +9,16 @@ mod norm;
 mod pointwise;
 mod tokens;
 
-pub use attention::{attention, check_attention_shapes, check_rope_shapes, rope};
+pub use attention::{attention, rope};
 pub use linear::{linear, lora_linear, patch_embed};
 pub use norm::{layernorm, layernorm_film, rmsnorm};
 pub use pointwise::{activation, film, residual, silu_mul};
 pub use tokens::{concat_channels, concat_tokens, gather_rows, mean_tokens, slice_tokens};
 
 use crate::dtype::DType;
+use crate::ops::check::{self, Dims, Shape};
 use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
-use anyhow::{ensure, Result};
+use anyhow::Result;
 
 /// A row-major f32 matrix on the host.
 #[derive(Clone, Debug, PartialEq)]
@@ -28,12 +30,7 @@ pub struct CpuTensor {
 
 impl CpuTensor {
     pub fn new(data: Vec<f32>, rows: usize, cols: usize) -> Result<Self> {
-        ensure!(
-            data.len() == rows * cols,
-            "tensor [{rows}, {cols}] needs {} values, got {}",
-            rows * cols,
-            data.len()
-        );
+        check::values(data.len(), rows, cols)?;
         Ok(CpuTensor { rows, cols, data })
     }
 
@@ -47,6 +44,12 @@ impl CpuTensor {
 
     pub fn row(&self, r: usize) -> &[f32] {
         &self.data[r * self.cols..(r + 1) * self.cols]
+    }
+}
+
+impl Dims for CpuTensor {
+    fn dims(&self) -> Shape {
+        (self.rows, self.cols)
     }
 }
 
@@ -67,6 +70,12 @@ impl CpuWeight {
         let start = r0 * self.cols * es;
         self.dtype
             .decode(&self.bytes[start..start + n * self.cols * es])
+    }
+}
+
+impl Dims for CpuWeight {
+    fn dims(&self) -> Shape {
+        (self.rows, self.cols)
     }
 }
 
@@ -216,12 +225,7 @@ impl Ops for CpuOps {
     }
 
     fn reshape(&self, x: &CpuTensor, rows: usize, cols: usize) -> Result<CpuTensor> {
-        ensure!(
-            rows * cols == x.rows * x.cols,
-            "reshape: [{}, {}] to [{rows}, {cols}]",
-            x.rows,
-            x.cols
-        );
+        check::reshape(x.dims(), rows, cols)?;
         CpuTensor::new(x.data.clone(), rows, cols)
     }
 
@@ -238,15 +242,4 @@ fn rayon_threads() -> usize {
     std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1)
-}
-
-/// Check that a per-channel vector matches `cols`.
-pub(crate) fn check_vec(name: &str, v: &CpuTensor, cols: usize) -> Result<()> {
-    ensure!(
-        v.rows == 1 && v.cols == cols,
-        "{name}: expected [1, {cols}], got [{}, {}]",
-        v.rows,
-        v.cols
-    );
-    Ok(())
 }

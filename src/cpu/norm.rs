@@ -1,4 +1,5 @@
-use super::{check_vec, CpuTensor};
+use super::CpuTensor;
+use crate::ops::check::{self, Dims};
 use anyhow::Result;
 
 /// Mean and 1/σ of one row, accumulated in f64 so the reference is not the weak side.
@@ -11,8 +12,7 @@ fn moments(row: &[f32], eps: f32) -> (f64, f64) {
 
 /// `LN(x)·w + b` over each row (biased variance, as PyTorch).
 pub fn layernorm(x: &CpuTensor, w: &CpuTensor, b: &CpuTensor, eps: f32) -> Result<CpuTensor> {
-    check_vec("layernorm weight", w, x.cols)?;
-    check_vec("layernorm bias", b, x.cols)?;
+    check::layernorm(x.dims(), w.dims(), b.dims())?;
     let mut out = CpuTensor::zeros(x.rows, x.cols);
     for r in 0..x.rows {
         let row = x.row(r);
@@ -34,8 +34,7 @@ pub fn layernorm_film(
     beta: &CpuTensor,
     eps: f32,
 ) -> Result<CpuTensor> {
-    check_vec("film gamma", gamma, x.cols)?;
-    check_vec("film beta", beta, x.cols)?;
+    check::layernorm_film(x.dims(), w.dims(), b.dims(), gamma.dims(), beta.dims())?;
     let mut out = layernorm(x, w, b, eps)?;
     for row in out.data.chunks_exact_mut(x.cols) {
         for c in 0..x.cols {
@@ -47,7 +46,7 @@ pub fn layernorm_film(
 
 /// Llama's RMSNorm: `x / sqrt(mean(x²) + eps) · w`.
 pub fn rmsnorm(x: &CpuTensor, w: &CpuTensor, eps: f32) -> Result<CpuTensor> {
-    check_vec("rmsnorm weight", w, x.cols)?;
+    check::rmsnorm(x.dims(), w.dims())?;
     let mut out = CpuTensor::zeros(x.rows, x.cols);
     for r in 0..x.rows {
         let row = x.row(r);

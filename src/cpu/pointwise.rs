@@ -1,20 +1,10 @@
-use super::{check_vec, CpuTensor};
+use super::CpuTensor;
+use crate::ops::check::{self, Dims};
 use crate::ops::Act;
-use anyhow::{ensure, Result};
-
-fn same_shape(op: &str, a: &CpuTensor, b: &CpuTensor) -> Result<()> {
-    ensure!(
-        a.rows == b.rows && a.cols == b.cols,
-        "{op}: shapes [{}, {}] and [{}, {}] differ",
-        a.rows,
-        a.cols,
-        b.rows,
-        b.cols
-    );
-    Ok(())
-}
+use anyhow::Result;
 
 pub fn activation(x: &CpuTensor, act: Act) -> Result<CpuTensor> {
+    check::activation(x.dims())?;
     let data = x
         .data
         .iter()
@@ -24,12 +14,7 @@ pub fn activation(x: &CpuTensor, act: Act) -> Result<CpuTensor> {
 }
 
 pub fn silu_mul(gu: &CpuTensor) -> Result<CpuTensor> {
-    ensure!(
-        gu.cols % 2 == 0,
-        "silu_mul: {} columns is not gate and up side by side",
-        gu.cols
-    );
-    let i = gu.cols / 2;
+    let (_, i) = check::silu_mul(gu.dims())?;
     let mut data = Vec::with_capacity(gu.rows * i);
     for row in gu.data.chunks_exact(gu.cols) {
         let (g, u) = row.split_at(i);
@@ -43,10 +28,7 @@ pub fn silu_mul(gu: &CpuTensor) -> Result<CpuTensor> {
 }
 
 pub fn residual(x: &CpuTensor, y: &CpuTensor, scale: Option<&CpuTensor>) -> Result<CpuTensor> {
-    same_shape("residual", x, y)?;
-    if let Some(s) = scale {
-        check_vec("residual scale", s, x.cols)?;
-    }
+    check::residual(x.dims(), y.dims(), scale.map(Dims::dims))?;
     let mut out = x.clone();
     for (i, o) in out.data.iter_mut().enumerate() {
         let s = scale.map_or(1.0, |s| s.data[i % x.cols]);
@@ -56,8 +38,7 @@ pub fn residual(x: &CpuTensor, y: &CpuTensor, scale: Option<&CpuTensor>) -> Resu
 }
 
 pub fn film(x: &CpuTensor, gamma: &CpuTensor, beta: &CpuTensor) -> Result<CpuTensor> {
-    check_vec("film gamma", gamma, x.cols)?;
-    check_vec("film beta", beta, x.cols)?;
+    check::film(x.dims(), gamma.dims(), beta.dims())?;
     let mut out = x.clone();
     for (i, o) in out.data.iter_mut().enumerate() {
         let c = i % x.cols;

@@ -6,10 +6,106 @@
 //! Per-channel vectors (biases, norm weights, FiLM γ/β, LayerScale) are `[1, cols]` tensors.
 //! Matrices that come from checkpoints are [`Ops::Weight`]s, kept in their stored dtype and laid
 //! out as PyTorch does (`Linear(a→b)` stores `[b, a]`).
+//!
+//! [`check`] holds every op's shape contract; both backends run it before they compute.
+
+pub mod check;
 
 use crate::dtype::DType;
 use anyhow::Result;
 use std::borrow::Cow;
+
+/// The ops that compute (every [`Ops`] method but data movement and `reshape`), for what is
+/// said per op: parity tolerances, reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum OpKind {
+    Linear,
+    LoraLinear,
+    LinearResidual,
+    PatchEmbed,
+    LayerNorm,
+    LayerNormFilm,
+    RmsNorm,
+    Attention,
+    Rope,
+    Activation,
+    SiluMul,
+    Residual,
+    Film,
+    MeanTokens,
+    ConcatTokens,
+    ConcatChannels,
+    SliceTokens,
+    GatherRows,
+}
+
+impl OpKind {
+    pub const ALL: [OpKind; 18] = [
+        OpKind::Linear,
+        OpKind::LoraLinear,
+        OpKind::LinearResidual,
+        OpKind::PatchEmbed,
+        OpKind::LayerNorm,
+        OpKind::LayerNormFilm,
+        OpKind::RmsNorm,
+        OpKind::Attention,
+        OpKind::Rope,
+        OpKind::Activation,
+        OpKind::SiluMul,
+        OpKind::Residual,
+        OpKind::Film,
+        OpKind::MeanTokens,
+        OpKind::ConcatTokens,
+        OpKind::ConcatChannels,
+        OpKind::SliceTokens,
+        OpKind::GatherRows,
+    ];
+
+    /// The name of the [`Ops`] method.
+    pub fn name(self) -> &'static str {
+        match self {
+            OpKind::Linear => "linear",
+            OpKind::LoraLinear => "lora_linear",
+            OpKind::LinearResidual => "linear_residual",
+            OpKind::PatchEmbed => "patch_embed",
+            OpKind::LayerNorm => "layernorm",
+            OpKind::LayerNormFilm => "layernorm_film",
+            OpKind::RmsNorm => "rmsnorm",
+            OpKind::Attention => "attention",
+            OpKind::Rope => "rope",
+            OpKind::Activation => "activation",
+            OpKind::SiluMul => "silu_mul",
+            OpKind::Residual => "residual",
+            OpKind::Film => "film",
+            OpKind::MeanTokens => "mean_tokens",
+            OpKind::ConcatTokens => "concat_tokens",
+            OpKind::ConcatChannels => "concat_channels",
+            OpKind::SliceTokens => "slice_tokens",
+            OpKind::GatherRows => "gather_rows",
+        }
+    }
+}
+
+impl std::fmt::Display for OpKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for OpKind {
+    type Err = anyhow::Error;
+
+    /// The op named exactly so; any other name is an error.
+    fn from_str(s: &str) -> Result<OpKind> {
+        OpKind::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| {
+                let names: Vec<_> = OpKind::ALL.iter().map(|k| k.name()).collect();
+                anyhow::anyhow!("no op named {s:?} (ops: {})", names.join(", "))
+            })
+    }
+}
 
 /// An activation fused into the epilogue of `linear`, or applied on its own by [`Ops::activation`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -182,8 +278,14 @@ impl<'a> HostWeight<'a> {
     }
 }
 
-/// The ops a policy step is made of. Every method is a kernel with its own WGSL file on the GPU
-/// and a reference function of the same name on the CPU.
+/// The ops a policy step is made of. On the CPU each method is a reference function of the same
+/// name in [`crate::cpu`] (`linear_residual` is the default below). On the GPU each is a wrapper
+/// in `gpu::kernels` over one or more WGSL files in `shaders/`: most have a file of their own;
+/// `linear`, `lora_linear` and `linear_residual` share the `linear*.wgsl` variants (picked by
+/// shape and adapter), `layernorm_film` is `layernorm.wgsl` with FiLM switched on,
+/// `patch_embed` is a gather then `linear`, the concats and `slice_tokens` share
+/// `copy_block.wgsl`, and `reshape` runs no kernel. Both backends check shapes with
+/// [`check`] first, so a bad shape is the same error on either.
 pub trait Ops {
     type Tensor;
     type Weight;
@@ -238,6 +340,13 @@ pub trait Ops {
         res: &Self::Tensor,
         scale: Option<&Self::Tensor>,
     ) -> Result<Self::Tensor> {
+        check::linear_residual(
+            self.shape(x),
+            self.weight_shape(w),
+            b.map(|b| self.shape(b)),
+            self.shape(res),
+            scale.map(|s| self.shape(s)),
+        )?;
         let y = self.linear(x, w, b, Act::None)?;
         self.residual(res, &y, scale)
     }

@@ -1,6 +1,6 @@
-use crate::cpu::{check_attention_shapes, check_rope_shapes};
 use crate::gpu::params::{AttnKernelParams, RopeKernelParams};
 use crate::gpu::{grid, GpuOps, GpuTensor};
+use crate::ops::check::{self, Dims};
 use crate::ops::{rope_table, AttnParams, RopeParams};
 use anyhow::Result;
 
@@ -24,7 +24,7 @@ pub fn attention(
     v: &GpuTensor,
     p: &AttnParams,
 ) -> Result<GpuTensor> {
-    check_attention_shapes((q.rows, q.cols), (k.rows, k.cols), (v.rows, v.cols), p)?;
+    check::attention(q.dims(), k.dims(), v.dims(), p)?;
     let out = ops.alloc(q.rows, p.num_heads * p.head_dim)?;
     let params = AttnKernelParams {
         lq: q.rows as u32,
@@ -83,7 +83,7 @@ pub fn attention(
 }
 
 pub fn rope(ops: &GpuOps, x: &GpuTensor, p: &RopeParams) -> Result<GpuTensor> {
-    check_rope_shapes((x.rows, x.cols), p)?;
+    check::rope(x.dims(), p)?;
     let needed = p.pos_offset + x.rows;
     // The cos/sin table is uploaded once per (theta, head dim) and regrown only when a longer
     // sequence arrives, so steady-state steps upload nothing.

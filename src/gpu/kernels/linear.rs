@@ -1,6 +1,7 @@
-use super::{check_vec, u32_of, weight_defines};
+use super::{u32_of, weight_defines};
 use crate::gpu::params::{LinearParams, PatchParams};
 use crate::gpu::{grid, GpuOps, GpuTensor, GpuWeight};
+use crate::ops::check::{self, Dims};
 use crate::ops::Act;
 use anyhow::{ensure, Result};
 
@@ -24,6 +25,7 @@ struct Residual<'a> {
     scale: Option<&'a GpuTensor>,
 }
 
+/// The product with its epilogue; the callers have checked the shapes.
 fn linear_impl(
     ops: &GpuOps,
     x: &GpuTensor,
@@ -33,29 +35,7 @@ fn linear_impl(
     lora: Option<Lora<'_>>,
     residual: Option<Residual<'_>>,
 ) -> Result<GpuTensor> {
-    ensure!(
-        x.cols == w.cols,
-        "linear: x is [{}, {}] but W is [{}, {}]",
-        x.rows,
-        x.cols,
-        w.rows,
-        w.cols
-    );
-    if let Some(b) = bias {
-        check_vec("linear bias", b, w.rows)?;
-    }
     let (m, k, n_total) = (x.rows, x.cols, w.rows);
-    if let Some(r) = &residual {
-        ensure!(
-            (r.res.rows, r.res.cols) == (m, n_total),
-            "linear residual is [{}, {}], the product [{m}, {n_total}]",
-            r.res.rows,
-            r.res.cols
-        );
-        if let Some(s) = r.scale {
-            check_vec("linear residual scale", s, n_total)?;
-        }
-    }
     u32_of(m * k, "linear input elements")?;
     u32_of(m * n_total, "linear output elements")?;
     let y = ops.alloc(m, n_total)?;
@@ -190,6 +170,7 @@ pub fn linear(
     b: Option<&GpuTensor>,
     act: Act,
 ) -> Result<GpuTensor> {
+    check::linear(x.dims(), w.dims(), b.map(Dims::dims))?;
     linear_impl(ops, x, w, b, act, None, None)
 }
 
@@ -202,6 +183,13 @@ pub fn linear_residual(
     res: &GpuTensor,
     scale: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
+    check::linear_residual(
+        x.dims(),
+        w.dims(),
+        b.map(Dims::dims),
+        res.dims(),
+        scale.map(Dims::dims),
+    )?;
     linear_impl(ops, x, w, b, Act::None, None, Some(Residual { res, scale }))
 }
 
@@ -216,22 +204,10 @@ pub fn lora_linear(
     bm: &GpuWeight,
     scale: f32,
 ) -> Result<GpuTensor> {
+    check::lora(x.dims(), w.dims(), b.map(Dims::dims), a.dims(), bm.dims())?;
+    // This backend's limits: the epilogue's rank bound, one dtype and one binding for B.
     let r = a.rows;
     ensure!(r > 0 && r <= 64, "lora_linear: rank {r} outside 1..=64");
-    ensure!(
-        a.cols == x.cols,
-        "lora_linear: A is [{}, {}], x has {} columns",
-        a.rows,
-        a.cols,
-        x.cols
-    );
-    ensure!(
-        bm.rows == w.rows && bm.cols == r,
-        "lora_linear: B is [{}, {}], expected [{}, {r}]",
-        bm.rows,
-        bm.cols,
-        w.rows
-    );
     ensure!(
         bm.dtype == w.dtype,
         "lora_linear: B is {} but W is {}",
@@ -265,23 +241,9 @@ pub fn patch_embed(
     w: &GpuWeight,
     b: &GpuTensor,
 ) -> Result<GpuTensor> {
+    check::patch_embed(img.dims(), height, width, patch, w.dims(), b.dims())?;
     let c = img.rows;
-    ensure!(
-        img.cols == height * width,
-        "patch_embed: image has {} pixels per channel, expected {height}×{width}",
-        img.cols
-    );
-    ensure!(
-        patch > 0 && height % patch == 0 && width % patch == 0,
-        "patch_embed: {height}×{width} is not a multiple of patch {patch}"
-    );
     let row_len = c * patch * patch;
-    ensure!(
-        w.cols == row_len,
-        "patch_embed: W is [{}, {}] but {c} channels × {patch}² = {row_len}",
-        w.rows,
-        w.cols
-    );
     let (gh, gw) = (height / patch, width / patch);
     let cols = ops.alloc(gh * gw, row_len)?;
     let total = gh * gw * row_len;

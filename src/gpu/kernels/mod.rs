@@ -1,5 +1,6 @@
-//! Thin wrappers, one per WGSL kernel: check shapes, fill the kernel's params, bind, dispatch.
-//! Each function has a CPU twin of the same name in `crate::cpu`.
+//! Thin wrappers over the WGSL kernels: check the op's shapes (`crate::ops::check`, as the CPU
+//! backend does) and this backend's own limits, fill the kernel's params, bind, dispatch. Each
+//! op has a CPU twin of the same name in `crate::cpu`.
 
 mod attention;
 mod linear;
@@ -9,8 +10,9 @@ mod tokens;
 
 use super::{GpuOps, GpuTensor, GpuWeight};
 use crate::dtype::DType;
+use crate::ops::check::{self, Dims, Shape};
 use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
-use anyhow::{ensure, Result};
+use anyhow::Result;
 
 /// Defines that pick a weight dtype's decode path in `shaders/common/weights.wgsl`.
 pub(crate) fn weight_defines(ops: &GpuOps, dtype: DType) -> Vec<(&'static str, String)> {
@@ -26,26 +28,16 @@ pub(crate) fn weight_defines(ops: &GpuOps, dtype: DType) -> Vec<(&'static str, S
     ]
 }
 
-pub(crate) fn check_vec(name: &str, v: &GpuTensor, cols: usize) -> Result<()> {
-    ensure!(
-        v.rows == 1 && v.cols == cols,
-        "{name}: expected [1, {cols}], got [{}, {}]",
-        v.rows,
-        v.cols
-    );
-    Ok(())
+impl Dims for GpuTensor {
+    fn dims(&self) -> Shape {
+        (self.rows, self.cols)
+    }
 }
 
-pub(crate) fn same_shape(op: &str, a: &GpuTensor, b: &GpuTensor) -> Result<()> {
-    ensure!(
-        a.rows == b.rows && a.cols == b.cols,
-        "{op}: shapes [{}, {}] and [{}, {}] differ",
-        a.rows,
-        a.cols,
-        b.rows,
-        b.cols
-    );
-    Ok(())
+impl Dims for GpuWeight {
+    fn dims(&self) -> Shape {
+        (self.rows, self.cols)
+    }
 }
 
 pub(crate) fn u32_of(v: usize, what: &str) -> Result<u32> {
@@ -63,12 +55,7 @@ impl Ops for GpuOps {
     }
 
     fn upload(&self, data: &[f32], rows: usize, cols: usize) -> Result<GpuTensor> {
-        ensure!(
-            data.len() == rows * cols,
-            "tensor [{rows}, {cols}] needs {} values, got {}",
-            rows * cols,
-            data.len()
-        );
+        check::values(data.len(), rows, cols)?;
         self.upload_bytes(bytemuck::cast_slice(data), rows, cols)
     }
 
@@ -211,12 +198,7 @@ impl Ops for GpuOps {
     }
 
     fn reshape(&self, x: &GpuTensor, rows: usize, cols: usize) -> Result<GpuTensor> {
-        ensure!(
-            rows * cols == x.rows * x.cols,
-            "reshape: [{}, {}] to [{rows}, {cols}]",
-            x.rows,
-            x.cols
-        );
+        check::reshape(x.dims(), rows, cols)?;
         Ok(GpuTensor {
             rows,
             cols,

@@ -1,6 +1,7 @@
-use super::{check_vec, u32_of};
+use super::u32_of;
 use crate::gpu::params::NormParams;
 use crate::gpu::{grid, GpuOps, GpuTensor};
+use crate::ops::check::{self, Dims};
 use anyhow::Result;
 
 /// LayerNorm, with TacFiLM's `(1 + γ)`, `β` fused in when `film` is given.
@@ -12,12 +13,10 @@ pub fn layernorm(
     film: Option<(&GpuTensor, &GpuTensor)>,
     eps: f32,
 ) -> Result<GpuTensor> {
-    check_vec("layernorm weight", w, x.cols)?;
-    check_vec("layernorm bias", b, x.cols)?;
-    if let Some((g, be)) = film {
-        check_vec("film gamma", g, x.cols)?;
-        check_vec("film beta", be, x.cols)?;
-    }
+    match film {
+        Some((g, be)) => check::layernorm_film(x.dims(), w.dims(), b.dims(), g.dims(), be.dims()),
+        None => check::layernorm(x.dims(), w.dims(), b.dims()),
+    }?;
     let y = ops.alloc(x.rows, x.cols)?;
     let params = NormParams {
         rows: u32_of(x.rows, "rows")?,
@@ -51,7 +50,7 @@ fn reduce_defines(ops: &GpuOps) -> Vec<(&'static str, String)> {
 }
 
 pub fn rmsnorm(ops: &GpuOps, x: &GpuTensor, w: &GpuTensor, eps: f32) -> Result<GpuTensor> {
-    check_vec("rmsnorm weight", w, x.cols)?;
+    check::rmsnorm(x.dims(), w.dims())?;
     let y = ops.alloc(x.rows, x.cols)?;
     let params = NormParams {
         rows: u32_of(x.rows, "rows")?,

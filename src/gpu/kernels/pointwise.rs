@@ -1,6 +1,7 @@
-use super::{check_vec, same_shape, u32_of};
+use super::u32_of;
 use crate::gpu::params::{ActParams, ChannelParams};
 use crate::gpu::{grid, GpuOps, GpuTensor};
+use crate::ops::check::{self, Dims};
 use crate::ops::Act;
 use anyhow::Result;
 
@@ -9,6 +10,7 @@ fn groups(count: usize) -> [u32; 3] {
 }
 
 pub fn activation(ops: &GpuOps, x: &GpuTensor, act: Act) -> Result<GpuTensor> {
+    check::activation(x.dims())?;
     let count = x.rows * x.cols;
     let y = ops.alloc(x.rows, x.cols)?;
     let p = ActParams {
@@ -26,12 +28,7 @@ pub fn activation(ops: &GpuOps, x: &GpuTensor, act: Act) -> Result<GpuTensor> {
 }
 
 pub fn silu_mul(ops: &GpuOps, gu: &GpuTensor) -> Result<GpuTensor> {
-    anyhow::ensure!(
-        gu.cols % 2 == 0,
-        "silu_mul: {} columns is not gate and up side by side",
-        gu.cols
-    );
-    let half = gu.cols / 2;
+    let (_, half) = check::silu_mul(gu.dims())?;
     let count = gu.rows * half;
     let y = ops.alloc(gu.rows, half)?;
     let p = [u32_of(count, "elements")?, half as u32];
@@ -51,10 +48,7 @@ pub fn residual(
     y: &GpuTensor,
     scale: Option<&GpuTensor>,
 ) -> Result<GpuTensor> {
-    same_shape("residual", x, y)?;
-    if let Some(s) = scale {
-        check_vec("residual scale", s, x.cols)?;
-    }
+    check::residual(x.dims(), y.dims(), scale.map(Dims::dims))?;
     let count = x.rows * x.cols;
     let out = ops.alloc(x.rows, x.cols)?;
     let p = ChannelParams {
@@ -74,8 +68,7 @@ pub fn residual(
 }
 
 pub fn film(ops: &GpuOps, x: &GpuTensor, gamma: &GpuTensor, beta: &GpuTensor) -> Result<GpuTensor> {
-    check_vec("film gamma", gamma, x.cols)?;
-    check_vec("film beta", beta, x.cols)?;
+    check::film(x.dims(), gamma.dims(), beta.dims())?;
     let count = x.rows * x.cols;
     let y = ops.alloc(x.rows, x.cols)?;
     let p = [u32_of(count, "elements")?, x.cols as u32];

@@ -1,9 +1,11 @@
 use super::{u32_of, weight_defines};
 use crate::gpu::params::CopyParams;
 use crate::gpu::{grid, GpuOps, GpuTensor, GpuWeight};
-use anyhow::{bail, ensure, Result};
+use crate::ops::check::{self, Dims};
+use anyhow::{ensure, Result};
 
 pub fn mean_tokens(ops: &GpuOps, x: &GpuTensor) -> Result<GpuTensor> {
+    check::mean_tokens(x.dims())?;
     let y = ops.alloc(1, x.cols)?;
     let p = [u32_of(x.rows, "rows")?, u32_of(x.cols, "cols")?];
     ops.dispatch(
@@ -47,16 +49,7 @@ fn copy_block(
 }
 
 pub fn concat_tokens(ops: &GpuOps, parts: &[&GpuTensor]) -> Result<GpuTensor> {
-    ensure!(!parts.is_empty(), "concat_tokens: nothing to concatenate");
-    let cols = parts[0].cols;
-    for p in parts {
-        ensure!(
-            p.cols == cols,
-            "concat_tokens: {} columns vs {cols}",
-            p.cols
-        );
-    }
-    let rows = parts.iter().map(|p| p.rows).sum();
+    let (rows, cols) = check::concat_tokens(parts.iter().map(|p| p.dims()))?;
     let out = ops.alloc(rows, cols)?;
     let mut r0 = 0;
     for p in parts {
@@ -67,12 +60,7 @@ pub fn concat_tokens(ops: &GpuOps, parts: &[&GpuTensor]) -> Result<GpuTensor> {
 }
 
 pub fn concat_channels(ops: &GpuOps, parts: &[&GpuTensor]) -> Result<GpuTensor> {
-    ensure!(!parts.is_empty(), "concat_channels: nothing to concatenate");
-    let rows = parts[0].rows;
-    for p in parts {
-        ensure!(p.rows == rows, "concat_channels: {} rows vs {rows}", p.rows);
-    }
-    let cols = parts.iter().map(|p| p.cols).sum();
+    let (rows, cols) = check::concat_channels(parts.iter().map(|p| p.dims()))?;
     let out = ops.alloc(rows, cols)?;
     let mut c0 = 0;
     for p in parts {
@@ -83,27 +71,16 @@ pub fn concat_channels(ops: &GpuOps, parts: &[&GpuTensor]) -> Result<GpuTensor> 
 }
 
 pub fn slice_tokens(ops: &GpuOps, x: &GpuTensor, start: usize, len: usize) -> Result<GpuTensor> {
-    ensure!(
-        start + len <= x.rows,
-        "slice_tokens: rows [{start}, {}) outside [0, {})",
-        start + len,
-        x.rows
-    );
+    check::slice_tokens(x.dims(), start, len)?;
     let out = ops.alloc(len, x.cols)?;
     copy_block(ops, x, (start, 0), &out, (0, 0), (len, x.cols))?;
     Ok(out)
 }
 
 pub fn gather_rows(ops: &GpuOps, table: &GpuWeight, ids: &[u32]) -> Result<GpuTensor> {
+    check::gather_rows(table.dims(), ids)?;
+    // This backend has no empty tensors.
     ensure!(!ids.is_empty(), "gather_rows: no ids");
-    for &id in ids {
-        if id as usize >= table.rows {
-            bail!(
-                "gather_rows: id {id} outside a table of {} rows",
-                table.rows
-            );
-        }
-    }
     let id_buf = ops.upload_bytes(bytemuck::cast_slice(ids), 1, ids.len())?;
     let out = ops.alloc(ids.len(), table.cols)?;
     let count = ids.len() * table.cols;
