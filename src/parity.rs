@@ -9,7 +9,7 @@
 use crate::cpu::CpuOps;
 use crate::dtype::DType;
 use crate::gpu::GpuOps;
-use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
+use crate::ops::{Act, AttnParams, HostWeight, OpKind, Ops, RopeParams};
 use crate::rng::SplitMix64;
 use anyhow::Result;
 use serde::Serialize;
@@ -24,29 +24,31 @@ pub struct Tolerance {
 
 /// The per-op thresholds, all in one place. Both backends compute with the same (widened)
 /// weight values, so what remains is f32 rounding in a different order, and the accuracy of the
-/// GPU's transcendental functions.
-pub fn tolerance(op: &str) -> Tolerance {
+/// GPU's transcendental functions. The match is exhaustive, so a new op must be given its own;
+/// an op known only by name goes through `OpKind::from_str`, which refuses unknown names.
+pub fn tolerance(op: OpKind) -> Tolerance {
+    use OpKind::*;
     let t = |nmse, max_abs| Tolerance { nmse, max_abs };
     match op {
         // Dot products of length K in another summation order: relative error grows like
         // √K·2⁻²⁴ (~1e-6 at K = 4096 worst case), NMSE like its square. 1e-9 leaves two orders
         // of margin at K = 11008 while an off-by-one in a tile shows up as NMSE ~1e-2.
-        "linear" | "lora_linear" | "linear_residual" | "patch_embed" => t(1e-9, 1e-4),
+        Linear | LoraLinear | LinearResidual | PatchEmbed => t(1e-9, 1e-4),
         // Two f32 reductions per row (mean, variance) in a tree instead of a sequential f64 sum.
-        "layernorm" | "layernorm_film" | "rmsnorm" => t(1e-10, 2e-5),
+        LayerNorm | LayerNormFilm | RmsNorm => t(1e-10, 2e-5),
         // exp() on GPUs is accurate to a few ulp (Vulkan allows 3 + 2|x| ulp) and the online
         // softmax rescales the running sum once per key tile.
-        "attention" => t(1e-10, 2e-5),
+        Attention => t(1e-10, 2e-5),
         // erf is a 1.2e-7-relative fit (WGSL has none); tanh/exp come from the driver.
-        "activation" => t(1e-10, 1e-5),
+        Activation => t(1e-10, 1e-5),
         // One exp() per element in silu; the rest is a multiply-add.
-        "silu_mul" => t(1e-12, 2e-6),
+        SiluMul => t(1e-12, 2e-6),
         // Same cos/sin table on both sides: only the rounding of two products and a sum.
-        "rope" | "residual" | "film" => t(1e-12, 1e-6),
+        Rope | Residual | Film => t(1e-12, 1e-6),
         // An f32 sum over at most a few hundred rows against an f64 one.
-        "mean_tokens" => t(1e-12, 1e-6),
+        MeanTokens => t(1e-12, 1e-6),
         // Pure data movement and exact widening: must be bit-identical.
-        _ => t(0.0, 0.0),
+        ConcatTokens | ConcatChannels | SliceTokens | GatherRows => t(0.0, 0.0),
     }
 }
 
@@ -177,27 +179,33 @@ pub enum Case {
 }
 
 impl Case {
-    pub fn op(&self) -> &'static str {
+    /// The op the case runs.
+    pub fn kind(&self) -> OpKind {
         match self {
-            Case::Linear { .. } => "linear",
-            Case::Lora { .. } => "lora_linear",
-            Case::LinearResidual { .. } => "linear_residual",
-            Case::PatchEmbed { .. } => "patch_embed",
-            Case::LayerNorm { film: false, .. } => "layernorm",
-            Case::LayerNorm { film: true, .. } => "layernorm_film",
-            Case::RmsNorm { .. } => "rmsnorm",
-            Case::Attention { .. } => "attention",
-            Case::Rope { .. } => "rope",
-            Case::Activation { .. } => "activation",
-            Case::SiluMul { .. } => "silu_mul",
-            Case::Residual { .. } => "residual",
-            Case::Film { .. } => "film",
-            Case::MeanTokens { .. } => "mean_tokens",
-            Case::ConcatTokens { .. } => "concat_tokens",
-            Case::ConcatChannels { .. } => "concat_channels",
-            Case::SliceTokens { .. } => "slice_tokens",
-            Case::GatherRows { .. } => "gather_rows",
+            Case::Linear { .. } => OpKind::Linear,
+            Case::Lora { .. } => OpKind::LoraLinear,
+            Case::LinearResidual { .. } => OpKind::LinearResidual,
+            Case::PatchEmbed { .. } => OpKind::PatchEmbed,
+            Case::LayerNorm { film: false, .. } => OpKind::LayerNorm,
+            Case::LayerNorm { film: true, .. } => OpKind::LayerNormFilm,
+            Case::RmsNorm { .. } => OpKind::RmsNorm,
+            Case::Attention { .. } => OpKind::Attention,
+            Case::Rope { .. } => OpKind::Rope,
+            Case::Activation { .. } => OpKind::Activation,
+            Case::SiluMul { .. } => OpKind::SiluMul,
+            Case::Residual { .. } => OpKind::Residual,
+            Case::Film { .. } => OpKind::Film,
+            Case::MeanTokens { .. } => OpKind::MeanTokens,
+            Case::ConcatTokens { .. } => OpKind::ConcatTokens,
+            Case::ConcatChannels { .. } => OpKind::ConcatChannels,
+            Case::SliceTokens { .. } => OpKind::SliceTokens,
+            Case::GatherRows { .. } => OpKind::GatherRows,
         }
+    }
+
+    /// The op's name (its [`Ops`] method).
+    pub fn op(&self) -> &'static str {
+        self.kind().name()
     }
 
     pub fn dtype(&self) -> DType {
@@ -786,7 +794,7 @@ pub fn compare(got: &[f32], reference: &[f32]) -> (f64, f64, bool) {
 
 /// Run one case on both backends and judge it.
 pub fn check_case(gpu: &GpuOps, cpu: &CpuOps, case: &Case, seed: u64) -> CaseResult {
-    let tol = tolerance(case.op());
+    let tol = tolerance(case.kind());
     let mut res = CaseResult {
         op: case.op().to_string(),
         dtype: case.dtype().to_string(),
@@ -852,5 +860,48 @@ pub fn run(gpu: &GpuOps, cases: &[Case], mut progress: impl FnMut(&CaseResult)) 
         adapter: gpu.report(),
         cases: results,
         passed,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every op's thresholds, pinned: a change here is a change of what parity accepts.
+    #[test]
+    fn tolerances_are_as_documented() {
+        let pinned = |op: OpKind| match op.name() {
+            "linear" | "lora_linear" | "linear_residual" | "patch_embed" => (1e-9, 1e-4),
+            "layernorm" | "layernorm_film" | "rmsnorm" | "attention" => (1e-10, 2e-5),
+            "activation" => (1e-10, 1e-5),
+            "silu_mul" => (1e-12, 2e-6),
+            "rope" | "residual" | "film" | "mean_tokens" => (1e-12, 1e-6),
+            "concat_tokens" | "concat_channels" | "slice_tokens" | "gather_rows" => (0.0, 0.0),
+            other => panic!("no pinned tolerance for {other}"),
+        };
+        for op in OpKind::ALL {
+            let t = tolerance(op);
+            assert_eq!((t.nmse, t.max_abs), pinned(op), "{op}");
+        }
+    }
+
+    #[test]
+    fn op_names_parse_and_a_misspelled_one_is_an_error() {
+        for op in OpKind::ALL {
+            assert_eq!(op.name().parse::<OpKind>().unwrap(), op);
+        }
+        for bad in ["", "linera", "Linear", "layernorm ", "reshape"] {
+            let e = bad.parse::<OpKind>().unwrap_err();
+            assert!(format!("{e}").contains("no op named"), "{bad:?}: {e}");
+        }
+    }
+
+    /// Every op has cases in the suite the tests run.
+    #[test]
+    fn every_op_has_a_case() {
+        let list = cases(false);
+        for op in OpKind::ALL {
+            assert!(list.iter().any(|c| c.kind() == op), "no case for {op}");
+        }
     }
 }
