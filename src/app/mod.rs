@@ -1,0 +1,27 @@
+//! One module per command; `main.rs` parses the flags and calls in here.
+
+pub mod bench;
+pub mod infer;
+pub mod info;
+pub mod inspect;
+pub mod label;
+pub mod parity;
+pub mod replay;
+pub mod run;
+
+use anyhow::Result;
+use std::path::PathBuf;
+use tacfilm::checkpoint::config::ConfigOverrides;
+use tacfilm::runtime::Checkpoint;
+
+pub fn open_checkpoint(
+    ckpt: Option<&PathBuf>,
+    random: Option<&str>,
+    ov: &ConfigOverrides,
+) -> Result<Checkpoint> {
+    match (ckpt, random) {
+        (_, Some(name)) => Checkpoint::random(name, 0x7AC),
+        (Some(dir), None) => Checkpoint::open(dir, ov),
+        (None, None) => anyhow::bail!("give a checkpoint directory or --random-weights NAME"),
+    }
+}
