@@ -38,8 +38,11 @@
 //! # Reading a log that lost its footer
 //!
 //! [`read_episode`] always scans the file linearly, stops quietly at a truncated tail, and sets
-//! [`Episode::complete`] to `false` when there is no footer. To repair such a file for other
-//! tools, either:
+//! [`Episode::complete`] to `false` when there is no footer. A damaged file (a flipped byte, a
+//! corrupt length, garbage) costs only the chunks the damage touched: every length is checked
+//! against the file before anything is allocated, a chunk failing its CRC is skipped, and the
+//! scan picks up again at the next intact record ([`Episode::report`] says what was lost). Only
+//! regular files are read. To repair such a file for other tools, either:
 //! - `mcap recover episode.mcap -o fixed.mcap` (the `mcap` CLI from foxglove/mcap), or
 //! - `tacfilm label episode.mcap --success|--direct|--fail`: [`relabel`] rewrites every message
 //!   it can read into a complete file, with the label added.
@@ -55,7 +58,7 @@ mod writer;
 
 pub use eval::{completion_time_s, evaluate, markdown_table, max_force, MethodStats};
 pub use plot::{legend, plot};
-pub use reader::{read_episode, relabel, Episode};
+pub use reader::{read_episode, relabel, Episode, ReadReport};
 pub use writer::{quaternion_from_o_t_ee, EpisodeLog};
 
 use anyhow::{bail, Context, Result};
@@ -235,7 +238,7 @@ pub struct TimingRecord {
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
 pub struct SafetyEvent {
     pub step: u64,
-    /// `"hold"`, `"stop"` or `"clamp"`.
+    /// `"hold"`, `"stop"`, `"clamp"` or `"discard"` (an inferred chunk that was not used).
     pub kind: String,
     pub reason: String,
 }
@@ -299,7 +302,9 @@ impl LabelKind {
 }
 
 /// `tacfilm label LOG --success|--direct|--fail [--note TEXT]`: rewrites the log with the
-/// label added (the latest label wins). Returns the process exit code.
+/// label added (the latest label wins). Returns the process exit code. A damaged log is rewritten
+/// with everything that could be read from it (see [`relabel`]); the original stays in place
+/// until the new file is complete, checked and synced.
 pub fn label_cli(path: &Path, kind: LabelKind, note: Option<&str>) -> Result<i32> {
     let label = kind.to_label(note.unwrap_or(""));
     let before = read_episode(path).with_context(|| format!("reading {}", path.display()))?;
@@ -318,7 +323,16 @@ pub fn label_cli(path: &Path, kind: LabelKind, note: Option<&str>) -> Result<i32
         ),
         None => eprintln!("{}: labelled {verdict}", path.display()),
     }
-    if !before.complete {
+    let r = &before.report;
+    if r.damaged() {
+        eprintln!(
+            "{}: the log was damaged ({}); it was rewritten complete with the {} message(s) that \
+             could be read",
+            path.display(),
+            r.describe(),
+            r.messages + r.orphan_messages
+        );
+    } else if !before.complete {
         eprintln!(
             "{}: the log had no footer (the run was interrupted); it was rewritten complete",
             path.display()
@@ -328,22 +342,32 @@ pub fn label_cli(path: &Path, kind: LabelKind, note: Option<&str>) -> Result<i32
 }
 
 /// `tacfilm eval LOG... [--json] [--plot F]`: prints the metrics table (markdown, or JSON with
-/// `--json`) on stdout. Directories are searched recursively for `*.mcap`. Unreadable files are
-/// reported on stderr and make the exit code 1; the table still covers the rest.
+/// `--json`) on stdout. Directories are searched recursively for `*.mcap` (see
+/// [`collect_logs`]). Unreadable files are reported on stderr and make the exit code 1; the
+/// table still covers the rest.
 pub fn eval_cli(paths: &[PathBuf], json: bool, plot_path: Option<&Path>) -> Result<i32> {
-    let mut files = Vec::new();
-    for p in paths {
-        collect_mcaps(p, &mut files)?;
+    let (files, walk_errors) = collect_logs(paths);
+    for e in &walk_errors {
+        eprintln!("error: {e:#}");
     }
     if files.is_empty() {
         bail!("no .mcap files in {:?}", paths);
     }
     let mut episodes = Vec::with_capacity(files.len());
-    let mut failed = 0usize;
+    let mut failed = walk_errors.len();
     for f in &files {
-        match read_episode(f) {
+        // `read_episode` already turns a panic into an error; this also covers the code here.
+        let read = std::panic::catch_unwind(|| read_episode(f))
+            .unwrap_or_else(|_| Err(anyhow::anyhow!("{}: reading the log panicked", f.display())));
+        match read {
             Ok(ep) => {
-                if !ep.complete {
+                if ep.report.damaged() {
+                    eprintln!(
+                        "warning: {}: damaged ({}); using what could be read",
+                        f.display(),
+                        ep.report.describe()
+                    );
+                } else if !ep.complete {
                     eprintln!(
                         "warning: {}: no footer (interrupted run); using what was written",
                         f.display()
@@ -379,23 +403,97 @@ pub fn eval_cli(paths: &[PathBuf], json: bool, plot_path: Option<&Path>) -> Resu
     Ok(if failed > 0 { 1 } else { 0 })
 }
 
-fn collect_mcaps(p: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-    if p.is_dir() {
-        let mut entries: Vec<PathBuf> = std::fs::read_dir(p)
-            .with_context(|| format!("listing {}", p.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .collect();
-        entries.sort();
-        for e in entries {
-            if e.is_dir() || e.extension().is_some_and(|x| x == "mcap") {
-                collect_mcaps(&e, out)?;
-            }
-        }
-    } else {
-        // Named files are taken whatever their extension: the user asked for them.
-        out.push(p.to_path_buf());
+/// Directory levels [`collect_logs`] descends at most.
+pub const MAX_LOG_DIR_DEPTH: usize = 32;
+
+/// The log files named by `paths`: files as given (whatever their extension), directories
+/// searched recursively for `*.mcap`, in sorted order. Symlinks are followed, but each directory
+/// is entered once (by device and inode), so symlink loops end, and each file is listed once
+/// (by device and inode, i.e. its canonical identity), however many paths lead to it. Depth is
+/// bounded by [`MAX_LOG_DIR_DEPTH`]. Also returns the directories that could not be listed and
+/// the paths that could not be examined; a path that does not exist is listed as a file so that
+/// reading it reports the error.
+pub fn collect_logs(paths: &[PathBuf]) -> (Vec<PathBuf>, Vec<anyhow::Error>) {
+    let mut w = LogWalk::default();
+    for p in paths {
+        w.visit(p, 0);
     }
-    Ok(())
+    (w.files, w.errors)
+}
+
+#[derive(Default)]
+struct LogWalk {
+    files: Vec<PathBuf>,
+    errors: Vec<anyhow::Error>,
+    dirs_seen: std::collections::HashSet<(u64, u64)>,
+    files_seen: std::collections::HashSet<(u64, u64)>,
+    paths_seen: std::collections::HashSet<PathBuf>,
+}
+
+impl LogWalk {
+    fn visit(&mut self, p: &Path, depth: usize) {
+        // `metadata` follows symlinks and does not open the file: a FIFO does not block here.
+        let md = match std::fs::metadata(p) {
+            Ok(md) => md,
+            Err(_) => {
+                // Dangling link, missing file, no permission: reading it reports why.
+                if self.paths_seen.insert(p.to_path_buf()) {
+                    self.files.push(p.to_path_buf());
+                }
+                return;
+            }
+        };
+        let id = file_id(&md);
+        if md.is_dir() {
+            if depth > MAX_LOG_DIR_DEPTH {
+                self.errors.push(anyhow::anyhow!(
+                    "{}: more than {MAX_LOG_DIR_DEPTH} directory levels deep; not searched",
+                    p.display()
+                ));
+                return;
+            }
+            if let Some(id) = id {
+                if !self.dirs_seen.insert(id) {
+                    return; // a loop, or a second path to a directory already searched
+                }
+            }
+            let mut entries: Vec<PathBuf> = match std::fs::read_dir(p) {
+                Ok(rd) => rd.filter_map(|e| e.ok().map(|e| e.path())).collect(),
+                Err(e) => {
+                    self.errors
+                        .push(anyhow::Error::new(e).context(format!("listing {}", p.display())));
+                    return;
+                }
+            };
+            entries.sort();
+            for e in entries {
+                let is_dir = std::fs::metadata(&e).is_ok_and(|m| m.is_dir());
+                if is_dir || e.extension().is_some_and(|x| x == "mcap") {
+                    self.visit(&e, depth + 1);
+                }
+            }
+            return;
+        }
+        // Named files are taken whatever their extension: the user asked for them.
+        let new = match id {
+            Some(id) => self.files_seen.insert(id),
+            None => self.paths_seen.insert(p.to_path_buf()),
+        };
+        if new {
+            self.files.push(p.to_path_buf());
+        }
+    }
+}
+
+#[cfg(unix)]
+fn file_id(md: &std::fs::Metadata) -> Option<(u64, u64)> {
+    use std::os::unix::fs::MetadataExt;
+    Some((md.dev(), md.ino()))
+}
+
+#[cfg(not(unix))]
+fn file_id(_: &std::fs::Metadata) -> Option<(u64, u64)> {
+    None
 }
 
 /// serde_json writes non-finite floats as `null`. A NaN in a log is exactly what one wants to
