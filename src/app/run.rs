@@ -11,9 +11,10 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     use std::sync::atomic::AtomicBool;
     use std::sync::Arc;
     use tacfilm::control::{self, safety, ActionSpace, LoopConfig};
+    use tacfilm::control::{spawn_worker, DeviceChoice};
     use tacfilm::io::sim::SimConfig;
     use tacfilm::io::sources;
-    use tacfilm::runtime::{checkpoint_hash, spawn_worker, DeviceChoice};
+    use tacfilm::runtime::checkpoint_hash;
 
     let action_space = match a.action_space.as_str() {
         "ee_delta" => ActionSpace::EeDelta,

@@ -4,6 +4,7 @@
 
 pub mod safety;
 pub mod schedule;
+pub mod worker;
 
 use crate::io::{
     matmul3, pose_from, pose_rotation, pose_translation, rpy_matrix, Camera, Pose, Robot,
@@ -13,14 +14,15 @@ use crate::log::{
     ActionRecord, ChunkRecord, EpisodeLog, FilmNorm, FilmRecord, ObservationRecord, SafetyEvent,
     TimingRecord,
 };
-use crate::model::{ActionChunk, StepInputs};
+use crate::model::StepInputs;
 use anyhow::Result;
 use safety::{SafetyGuard, Verdict};
 use schedule::{ChunkScheduler, Delivery};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, Sender, TryRecvError};
+use std::sync::mpsc::TryRecvError;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+pub use worker::{spawn_worker, DeviceChoice, Request, Response, Worker};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ActionSpace {
@@ -44,27 +46,6 @@ pub struct LoopConfig {
     pub proprio_dim: usize,
     pub num_images: usize,
     pub prompt_ids: Vec<u32>,
-}
-
-/// One inference request and its answer, across the worker thread.
-pub struct Request {
-    pub chunk: u64,
-    pub inputs: StepInputs,
-}
-
-pub struct Response {
-    pub chunk: u64,
-    pub result: Result<(ActionChunk, Option<crate::model::FilmNorms>)>,
-    pub inference_ms: f64,
-}
-
-/// The policy running on its own thread (GPU backends are not shared across threads, and the
-/// control loop must keep its rate while a chunk is inferred).
-pub struct Worker {
-    pub tx: Sender<Request>,
-    pub rx: Receiver<Response>,
-    /// How long the policy's warm-up step took before the worker reported ready.
-    pub warmup_ms: f64,
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize)]
