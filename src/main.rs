@@ -22,11 +22,11 @@ struct Cli {
 
 #[derive(Args, Clone)]
 struct DeviceArgs {
-    /// auto | software | a substring of the adapter name (default: $TACFILM_ADAPTER or auto)
-    #[arg(long)]
+    /// auto | software | a substring of the adapter name (default: auto)
+    #[arg(long, env = "TACFILM_ADAPTER")]
     adapter: Option<String>,
-    /// vulkan | metal | dx12 | gl | all (default: $TACFILM_BACKEND, $WGPU_BACKEND or all)
-    #[arg(long)]
+    /// The graphics API (default: $WGPU_BACKEND, else all).
+    #[arg(long, env = "TACFILM_BACKEND", value_parser = ["vulkan", "metal", "dx12", "gl", "all"])]
     backend: Option<String>,
 }
 
@@ -62,9 +62,11 @@ enum Command {
     /// Run the policy once on the given observation and print the action chunk.
     Infer(InferArgs),
     /// Closed loop on a robot: observe, infer chunks, execute them under the safety guard, log.
+    #[command(args_override_self = true)]
     Run(RunArgs),
     /// Record demonstrations by teleoperation (SpaceMouse), in the same log layout as `run`.
-    Record(RunArgs),
+    #[command(args_override_self = true)]
+    Record(RecordArgs),
     /// Ten seconds of closed loop on the built-in simulated arm with synthetic sensors and a
     /// small built-in TacFiLM (random weights: it shows the loop, not a skill).
     Demo(DemoArgs),
@@ -79,6 +81,9 @@ enum Command {
         /// Write force-over-time and completion-time plots to this PNG.
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// Write one row per episode as CSV to this file (`-`: stdout, the table to stderr).
+        #[arg(long)]
+        csv: Option<PathBuf>,
     },
     /// Label an episode log after the fact (the latest label wins).
     Label(LabelArgs),
@@ -101,13 +106,13 @@ enum Command {
     },
 }
 
+/// What `run` and `record` share: the devices, the loop, the safety limits and the log.
 #[derive(Args, Clone)]
-struct RunArgs {
-    /// Checkpoint directory (omit with --random-weights).
-    ckpt: Option<PathBuf>,
-    /// Seeded random weights of a named config instead: tiny-tacfilm, openvla-7b-sparsh.
-    #[arg(long)]
-    random_weights: Option<String>,
+struct LoopArgs {
+    /// A run configuration: any of this command's flags as TOML keys (`max_seconds = 30`,
+    /// `robot = "franka://172.16.0.2"`); flags given on the command line override it.
+    #[arg(long, value_name = "FILE.toml")]
+    config: Option<PathBuf>,
     /// franka://HOST[?fci=5|10] or sim
     #[arg(long, default_value = "sim")]
     robot: String,
@@ -126,20 +131,12 @@ struct RunArgs {
     /// Control rate (Hz), 1 to 100.
     #[arg(long, default_value_t = 10.0)]
     hz: f64,
-    /// Actions of each chunk to execute (default: the whole chunk).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
-    execute_steps: Option<u32>,
     /// Episode length limit (s), at most a day.
     #[arg(long, default_value_t = 60.0)]
     max_seconds: f64,
-    /// ee_delta | ee_abs
-    #[arg(long, default_value = "ee_delta")]
-    action_space: String,
-    /// gpu | cpu
-    #[arg(long, default_value = "gpu")]
-    device: String,
-    #[command(flatten)]
-    gpu: DeviceArgs,
+    /// What an action means: deltas of the measured end-effector pose, or absolute poses.
+    #[arg(long, value_enum, default_value = "ee_delta")]
+    action_space: ActionSpaceArg,
     /// Safety limits from a TOML file (fields of SafetyLimits; flags below override).
     #[arg(long)]
     safety: Option<PathBuf>,
@@ -164,19 +161,12 @@ struct RunArgs {
     task: String,
     #[arg(long)]
     method: Option<String>,
-    /// The operator's verdict, when not asked interactively: y (success), d (direct), n (fail).
-    #[arg(long, value_parser = ["y", "d", "n"])]
-    label: Option<String>,
-    /// (record) The operator's device: spacemouse (found by vendor id), spacemouse:/dev/hidrawN,
-    /// or scripted (a fixed motion, for dry runs).
-    #[arg(long, default_value = "spacemouse")]
-    teleop: String,
-    /// (record) Translation gain: metres per step at full deflection.
-    #[arg(long, default_value_t = 0.01)]
-    teleop_translation_gain: f64,
-    /// (record) Rotation gain: radians per step at full deflection.
-    #[arg(long, default_value_t = 0.04)]
-    teleop_rotation_gain: f64,
+    /// The outcome, when not asked at the terminal (y, d and n are accepted too).
+    #[arg(long, value_enum)]
+    label: Option<Outcome>,
+    /// Print the episode summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
     /// Simulator fault injection: STEP:NEWTONS adds a pressing force from that step on.
     #[arg(long, hide = true)]
     sim_inject_force: Option<String>,
@@ -186,6 +176,74 @@ struct RunArgs {
     /// Simulator fault injection: the robot reports a reflex from this step on.
     #[arg(long, hide = true)]
     sim_fail_at_step: Option<u64>,
+}
+
+#[derive(Args, Clone)]
+struct RunArgs {
+    /// Checkpoint directory (omit with --random-weights).
+    ckpt: Option<PathBuf>,
+    /// Seeded random weights of a named config instead: tiny-tacfilm, small-tacfilm,
+    /// openvla-7b-sparsh.
+    #[arg(long)]
+    random_weights: Option<String>,
+    /// Actions of each chunk to execute (default: the whole chunk).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    execute_steps: Option<u32>,
+    /// Where the policy runs.
+    #[arg(long, value_enum, default_value = "gpu")]
+    device: DeviceKind,
+    #[command(flatten)]
+    gpu: DeviceArgs,
+    #[command(flatten)]
+    lp: LoopArgs,
+}
+
+#[derive(Args, Clone)]
+struct RecordArgs {
+    /// The operator's device: spacemouse (found by vendor id), spacemouse:/dev/hidrawN,
+    /// or scripted (a fixed motion, for dry runs).
+    #[arg(long, default_value = "spacemouse")]
+    teleop: String,
+    /// Translation gain: metres per step at full deflection.
+    #[arg(long, default_value_t = 0.01)]
+    teleop_translation_gain: f64,
+    /// Rotation gain: radians per step at full deflection.
+    #[arg(long, default_value_t = 0.04)]
+    teleop_rotation_gain: f64,
+    #[command(flatten)]
+    lp: LoopArgs,
+}
+
+/// Where a policy runs.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum DeviceKind {
+    Gpu,
+    Cpu,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum ActionSpaceArg {
+    /// `[dx, dy, dz, droll, dpitch, dyaw, gripper]` relative to the measured pose (OFT/LIBERO).
+    #[value(name = "ee_delta")]
+    EeDelta,
+    /// `[x, y, z, roll, pitch, yaw, gripper]` in the base frame.
+    #[value(name = "ee_abs")]
+    EeAbs,
+}
+
+/// An episode's outcome: the one vocabulary of `run --label`, `record --label`, `label` and the
+/// outcome prompt.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum Outcome {
+    /// The peg went in.
+    #[value(alias = "y")]
+    Success,
+    /// The peg went in at the first attempt, without search.
+    #[value(alias = "d")]
+    Direct,
+    /// It did not.
+    #[value(alias = "n")]
+    Fail,
 }
 
 #[derive(Args)]
@@ -212,9 +270,9 @@ struct InferArgs {
     /// Proprio, comma-separated.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     proprio: Option<Vec<f32>>,
-    /// gpu | cpu
-    #[arg(long, default_value = "gpu")]
-    device: String,
+    /// Where the policy runs.
+    #[arg(long, value_enum, default_value = "gpu")]
+    device: DeviceKind,
     #[command(flatten)]
     gpu: DeviceArgs,
     /// libero | aloha | bridge (checkpoints without tacfilm.json)
@@ -238,40 +296,59 @@ struct DemoArgs {
     seconds: f64,
     #[arg(long, default_value = "tacfilm-demo.mcap")]
     log: PathBuf,
-    /// gpu | cpu (gpu falls back to cpu when no adapter is found)
-    #[arg(long, default_value = "gpu")]
-    device: String,
+    /// Where the policy runs (gpu falls back to cpu when no adapter is found).
+    #[arg(long, value_enum, default_value = "gpu")]
+    device: DeviceKind,
     #[command(flatten)]
     gpu: DeviceArgs,
+    /// Print the episode summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
 struct LabelArgs {
+    /// The episode log to label.
     log: PathBuf,
-    #[arg(long, group = "verdict")]
+    /// The outcome (y, d and n are accepted too).
+    #[arg(value_enum, required_unless_present_any = ["success", "direct", "fail"])]
+    outcome: Option<Outcome>,
+    /// Same as the outcome `success`.
+    #[arg(long, hide = true, conflicts_with_all = ["outcome", "direct", "fail"])]
     success: bool,
-    #[arg(long, group = "verdict")]
+    /// Same as the outcome `direct`.
+    #[arg(long, hide = true, conflicts_with_all = ["outcome", "fail"])]
     direct: bool,
-    #[arg(long, group = "verdict")]
+    /// Same as the outcome `fail`.
+    #[arg(long, hide = true, conflicts_with = "outcome")]
     fail: bool,
+    /// A free-text note stored with the label.
     #[arg(long)]
     note: Option<String>,
+    /// Print what was written as JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
 struct ReplayArgs {
+    /// The recorded episode (.mcap).
+    episode: PathBuf,
     /// Checkpoint directory (omit with --random-weights).
-    #[arg(long)]
     ckpt: Option<PathBuf>,
+    /// The checkpoint as a flag, as before it was positional.
+    #[arg(long = "ckpt", hide = true, conflicts_with = "ckpt")]
+    ckpt_flag: Option<PathBuf>,
+    /// Seeded random weights of a named config instead: tiny-tacfilm, small-tacfilm,
+    /// openvla-7b-sparsh.
     #[arg(long)]
     random_weights: Option<String>,
-    episode: PathBuf,
     /// dim=0.8 (80 % dimmer camera) or freeze=0.5 (half of the frames update)
     #[arg(long)]
     perturb: Option<String>,
-    /// gpu | cpu
-    #[arg(long, default_value = "gpu")]
-    device: String,
+    /// Where the policy runs.
+    #[arg(long, value_enum, default_value = "gpu")]
+    device: DeviceKind,
     #[command(flatten)]
     gpu: DeviceArgs,
     #[arg(long)]
@@ -280,8 +357,8 @@ struct ReplayArgs {
 
 #[derive(Args)]
 struct BenchArgs {
-    /// tiny | small | openvla-7b-sparsh
-    #[arg(long, default_value = "tiny")]
+    /// tiny-tacfilm | small-tacfilm | openvla-7b-sparsh
+    #[arg(long, default_value = "tiny-tacfilm")]
     config: String,
     #[command(flatten)]
     device: DeviceArgs,
@@ -313,7 +390,15 @@ fn main() {
     if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
         std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
     }
-    let cli = Cli::parse();
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    let argv = match app::config::expand(argv, &<Cli as clap::CommandFactory>::command()) {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("error: {}", one_line(&e));
+            std::process::exit(2);
+        }
+    };
+    let cli = Cli::parse_from(argv);
     let code = match run(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -361,10 +446,15 @@ fn run(cli: Cli) -> Result<i32> {
             platform,
         } => app::inspect::inspect(&ckpt, json, platform),
         Command::Infer(args) => app::infer::infer(&args),
-        Command::Run(args) => app::run::run_loop(&args, false),
-        Command::Record(args) => app::run::run_loop(&args, true),
+        Command::Run(args) => app::run::run(&args),
+        Command::Record(args) => app::run::record(&args),
         Command::Replay(args) => app::replay::replay(args),
-        Command::Eval { logs, json, plot } => tacfilm::log::eval_cli(&logs, json, plot.as_deref()),
+        Command::Eval {
+            logs,
+            json,
+            plot,
+            csv,
+        } => tacfilm::log::eval_cli(&logs, json, plot.as_deref(), csv.as_deref()),
         Command::Label(args) => app::label::label(args),
         Command::Bench(args) => app::bench::bench(args),
         Command::Demo(args) => app::run::demo(args),

@@ -580,7 +580,7 @@ fn bad_loop_flags_are_refused_before_the_episode_runs() {
         let t0 = std::time::Instant::now();
         let mut a = vec!["--robot", "franka://127.0.0.9"];
         a.extend(args);
-        if !args.contains(&"--max-seconds") {
+        if !args.iter().any(|a| a.starts_with("--max-seconds")) {
             a.extend(["--max-seconds", "1"]);
         }
         let out = run(&log, &a);

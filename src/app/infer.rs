@@ -1,7 +1,7 @@
 //! `tacfilm infer`: one policy step on a given observation.
 
 use super::open_checkpoint;
-use crate::InferArgs;
+use crate::{DeviceKind, InferArgs};
 use anyhow::Result;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
@@ -65,13 +65,13 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
         proprio,
         prompt_ids: ck.prompt_ids(&a.prompt)?,
     };
-    let (chunk, timing, device) = match a.device.as_str() {
-        "cpu" => {
+    let (chunk, timing, device) = match a.device {
+        DeviceKind::Cpu => {
             let ops = CpuOps::new();
             let (c, t) = load_and_step(&ops, &ck, &inputs)?;
             (c, t, tacfilm::ops::Ops::describe(&ops))
         }
-        "gpu" => {
+        DeviceKind::Gpu => {
             let ops = GpuOps::tuned(&a.gpu.options()?)?;
             let (c, t) = load_and_step(&ops, &ck, &inputs)?;
             let s = ops.stats();
@@ -82,7 +82,6 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
             );
             (c, t, tacfilm::ops::Ops::describe(&ops))
         }
-        other => anyhow::bail!("--device {other:?}: expected gpu or cpu"),
     };
     if a.json {
         let doc = serde_json::json!({

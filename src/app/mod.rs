@@ -1,6 +1,7 @@
 //! One module per command; `main.rs` parses the flags and calls in here.
 
 pub mod bench;
+pub mod config;
 pub mod infer;
 pub mod info;
 pub mod inspect;

@@ -1,7 +1,7 @@
 //! `tacfilm replay`: a policy on a recorded episode, per-step L1 against its actions.
 
 use super::open_checkpoint;
-use crate::ReplayArgs;
+use crate::{DeviceKind, ReplayArgs};
 use anyhow::Result;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
@@ -10,6 +10,7 @@ use tacfilm::gpu::GpuOps;
 pub fn replay(args: ReplayArgs) -> Result<i32> {
     let ReplayArgs {
         ckpt,
+        ckpt_flag,
         random_weights,
         episode,
         perturb,
@@ -21,17 +22,17 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
         Some(p) => tacfilm::offline::Perturbation::parse(p)?,
         None => tacfilm::offline::Perturbation::None,
     };
+    let ckpt = ckpt.or(ckpt_flag);
     let ck = open_checkpoint(
         ckpt.as_ref(),
         random_weights.as_deref(),
         &ConfigOverrides::default(),
     )?;
-    let r = match device.as_str() {
-        "cpu" => tacfilm::offline::replay(&CpuOps::new(), &ck, &episode, perturb)?,
-        "gpu" => {
+    let r = match device {
+        DeviceKind::Cpu => tacfilm::offline::replay(&CpuOps::new(), &ck, &episode, perturb)?,
+        DeviceKind::Gpu => {
             tacfilm::offline::replay(&GpuOps::tuned(&gpu.options()?)?, &ck, &episode, perturb)?
         }
-        other => anyhow::bail!("--device {other:?}: expected gpu or cpu"),
     };
     if json {
         println!("{}", serde_json::to_string_pretty(&r)?);

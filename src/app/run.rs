@@ -2,12 +2,26 @@
 //! demonstrations, and the built-in demo.
 
 use super::open_checkpoint;
-use crate::{DemoArgs, RunArgs};
+use crate::{ActionSpaceArg, DemoArgs, DeviceKind, LoopArgs, Outcome, RecordArgs, RunArgs};
 use anyhow::Result;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::runtime::Checkpoint;
 
-pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
+/// What drives the arm: a policy (`run`) or an operator (`record`).
+pub enum Driver<'a> {
+    Policy(&'a RunArgs),
+    Teleop(&'a RecordArgs),
+}
+
+pub fn run(args: &RunArgs) -> Result<i32> {
+    run_loop(&args.lp, Driver::Policy(args))
+}
+
+pub fn record(args: &RecordArgs) -> Result<i32> {
+    run_loop(&args.lp, Driver::Teleop(args))
+}
+
+pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     use std::sync::atomic::AtomicBool;
     use std::sync::Arc;
     use tacfilm::control::{self, safety, ActionSpace, LoopConfig};
@@ -16,11 +30,14 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     use tacfilm::io::sources;
     use tacfilm::runtime::checkpoint_hash;
 
-    let action_space = match a.action_space.as_str() {
-        "ee_delta" => ActionSpace::EeDelta,
-        "ee_abs" => ActionSpace::EeAbs,
-        other => anyhow::bail!("--action-space {other:?}: expected ee_delta or ee_abs"),
+    let record = matches!(driver, Driver::Teleop(_));
+    let action_space = match a.action_space {
+        ActionSpaceArg::EeDelta => ActionSpace::EeDelta,
+        ActionSpaceArg::EeAbs => ActionSpace::EeAbs,
     };
+    // Outputs before anything else: a log that exists (or a folder that cannot take it) fails
+    // now, not after the model has loaded and the robot has connected.
+    tacfilm::log::check_new_log_path(&a.log)?;
     let mut limits = match &a.safety {
         Some(p) => safety::SafetyLimits::from_toml_file(p)?,
         None => safety::SafetyLimits::default(),
@@ -72,30 +89,28 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     };
     let (mut robot, world) = sources::robot(&a.robot, sim_cfg, &franka_opts, clock.clone())?;
     let mut teleop: Option<Box<dyn control::Teleop>> = None;
-    if record {
+    if let Driver::Teleop(r) = &driver {
         let gains = tacfilm::io::spacemouse::TeleopGains {
-            translation: a.teleop_translation_gain,
-            rotation: a.teleop_rotation_gain,
+            translation: r.teleop_translation_gain,
+            rotation: r.teleop_rotation_gain,
             ..Default::default()
         };
-        teleop = Some(sources::teleop(&a.teleop, gains)?);
+        teleop = Some(sources::teleop(&r.teleop, gains)?);
     }
     let ov = ConfigOverrides::default();
     // Recording needs no policy: the tiny config only sizes the sensors' inputs.
-    let ck = if record {
-        Checkpoint::random("tiny-tacfilm", 0)?
-    } else {
-        open_checkpoint(a.ckpt.as_ref(), a.random_weights.as_deref(), &ov)?
+    let ck = match &driver {
+        Driver::Teleop(_) => Checkpoint::random("tiny-tacfilm", 0)?,
+        Driver::Policy(p) => open_checkpoint(p.ckpt.as_ref(), p.random_weights.as_deref(), &ov)?,
     };
     let cfg = ck.cfg.clone();
     let prompt_ids = ck.prompt_ids(&a.prompt)?;
-    let ck_name = if record {
-        "teleop".to_string()
-    } else {
-        a.ckpt.as_ref().map_or_else(
-            || format!("random:{}", a.random_weights.clone().unwrap_or_default()),
-            |p| p.display().to_string(),
-        )
+    let ck_name = match &driver {
+        Driver::Teleop(_) => "teleop".to_string(),
+        Driver::Policy(p) => p.ckpt.as_ref().map_or_else(
+            || format!("random:{}", p.random_weights.clone().unwrap_or_default()),
+            |c| c.display().to_string(),
+        ),
     };
     let hash = if record {
         String::new()
@@ -122,10 +137,15 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         )?),
     };
 
-    let device = match a.device.as_str() {
-        "cpu" => DeviceChoice::Cpu,
-        "gpu" => DeviceChoice::Gpu(a.gpu.options()?),
-        other => anyhow::bail!("--device {other:?}: expected gpu or cpu"),
+    let (device, random_weights) = match &driver {
+        Driver::Policy(p) => (
+            match p.device {
+                DeviceKind::Cpu => DeviceChoice::Cpu,
+                DeviceKind::Gpu => DeviceChoice::Gpu(p.gpu.options()?),
+            },
+            p.random_weights.clone(),
+        ),
+        Driver::Teleop(_) => (DeviceChoice::Cpu, None),
     };
     let is_demo = a.task == "demo";
     let (worker, describe) = if let Some(t) = &teleop {
@@ -135,7 +155,7 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
             Ok(w) => w,
             Err(e) if is_demo && matches!(device, DeviceChoice::Gpu(_)) => {
                 eprintln!("no GPU available ({e:#}); running the demo on the CPU");
-                let ck = open_checkpoint(None, a.random_weights.as_deref(), &ov)?;
+                let ck = open_checkpoint(None, random_weights.as_deref(), &ov)?;
                 spawn_worker(ck, DeviceChoice::Cpu, true)?
             }
             Err(e) => return Err(e),
@@ -164,7 +184,11 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
         started_unix_ns: clock(),
         extra: [
             ("device".to_string(), describe.clone()),
-            ("action_space".to_string(), a.action_space.clone()),
+            (
+                "action_space".to_string(),
+                clap::ValueEnum::to_possible_value(&a.action_space)
+                    .map_or_else(String::new, |v| v.get_name().to_string()),
+            ),
             (
                 "safety_limits".to_string(),
                 serde_json::to_string(&guard.limits)?,
@@ -182,7 +206,10 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
     }
     let loop_cfg = LoopConfig {
         hz: a.hz,
-        execute_steps: a.execute_steps.map(|n| n as usize),
+        execute_steps: match &driver {
+            Driver::Policy(p) => p.execute_steps.map(|n| n as usize),
+            Driver::Teleop(_) => None,
+        },
         max_seconds: a.max_seconds,
         action_space,
         img_size: cfg.towers[0].img_size,
@@ -245,36 +272,17 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
             return Err(e);
         }
     };
-    let label = match a.label.as_deref() {
-        Some(l) => Some(l.to_string()),
-        None if std::io::IsTerminal::is_terminal(&std::io::stdin()) => loop {
-            // Asked until the answer is one of the three (or skipped): the episode has run, a
-            // typo must not lose its label or leave its log unfinished.
-            eprint!("outcome? [y] success  [d] direct success  [n] failure  (enter to skip): ");
-            let mut line = String::new();
-            if std::io::stdin().read_line(&mut line).unwrap_or(0) == 0 {
-                break None;
-            }
-            match line.trim() {
-                "" => break None,
-                l @ ("y" | "d" | "n") => break Some(l.to_string()),
-                other => eprintln!("{other:?} is not y, d or n"),
-            }
-        },
+    let label = match a.label {
+        Some(l) => Some(l),
+        None if std::io::IsTerminal::is_terminal(&std::io::stdin()) => ask_outcome(&interrupted),
         None => None,
     };
     if let Some(l) = label {
-        let (success, direct) = match l.as_str() {
-            "y" => (true, false),
-            "d" => (true, true),
-            "n" => (false, false),
-            other => anyhow::bail!("label {other:?}: expected y, d or n"),
-        };
         log.label(
             clock(),
             &tacfilm::log::Label {
-                success,
-                direct,
+                success: l != Outcome::Fail,
+                direct: l == Outcome::Direct,
                 note: String::new(),
             },
         )?;
@@ -286,6 +294,15 @@ pub fn run_loop(a: &RunArgs, record: bool) -> Result<i32> {
             x.p50, x.p99, x.max
         )
     };
+    if a.json {
+        let doc = serde_json::json!({
+            "log": a.log,
+            "label": label.map(|l| clap::ValueEnum::to_possible_value(&l).map(|v| v.get_name().to_string())),
+            "summary": summary,
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+        return Ok(if summary.fault { 3 } else { 0 });
+    }
     println!(
         "{} steps, {} chunks in {:.1} s; stopped: {}",
         summary.steps, summary.chunks, summary.seconds, summary.stop_reason
@@ -307,6 +324,7 @@ pub fn demo(args: DemoArgs) -> Result<i32> {
         log,
         device,
         gpu,
+        json,
     } = args;
     // The demo's log is its own output: a rerun replaces it (`run` never overwrites).
     if log.exists() {
@@ -326,12 +344,51 @@ pub fn demo(args: DemoArgs) -> Result<i32> {
             "--label",
             "n",
         ])?;
-    let args = RunArgs {
-        log,
-        max_seconds: seconds,
-        device,
-        gpu,
-        ..<RunArgs as clap::FromArgMatches>::from_arg_matches(&m)?
-    };
-    run_loop(&args, false)
+    let mut args = <RunArgs as clap::FromArgMatches>::from_arg_matches(&m)?;
+    args.lp.log = log;
+    args.lp.max_seconds = seconds;
+    args.lp.json = json;
+    args.device = device;
+    args.gpu = gpu;
+    run(&args)
+}
+
+/// Asks for the outcome at the terminal until the answer is one of the outcomes or empty (the
+/// episode has run: a typo must not lose its label). Ctrl-C at the prompt skips the label and
+/// ends the program, with the log still finished.
+fn ask_outcome(interrupted: &std::sync::atomic::AtomicBool) -> Option<Outcome> {
+    use std::sync::atomic::Ordering;
+    interrupted.store(false, Ordering::SeqCst);
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || loop {
+        let mut line = String::new();
+        let n = std::io::stdin().read_line(&mut line).unwrap_or(0);
+        if tx.send((n, line)).is_err() || n == 0 {
+            break;
+        }
+    });
+    loop {
+        eprint!("outcome? [y] success  [d] direct  [n] fail  (enter to skip): ");
+        let (n, line) = loop {
+            if interrupted.load(Ordering::SeqCst) {
+                eprintln!();
+                return None;
+            }
+            match rx.recv_timeout(std::time::Duration::from_millis(50)) {
+                Ok(got) => break got,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
+                Err(_) => return None,
+            }
+        };
+        if n == 0 || line.trim().is_empty() {
+            return None;
+        }
+        match <Outcome as clap::ValueEnum>::from_str(line.trim(), true) {
+            Ok(o) => return Some(o),
+            Err(_) => eprintln!(
+                "{:?} is not one of success (y), direct (d), fail (n)",
+                line.trim()
+            ),
+        }
+    }
 }

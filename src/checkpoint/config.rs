@@ -2,7 +2,10 @@
 
 use crate::ops::Act;
 use anyhow::{anyhow, bail, ensure, Context, Result};
+use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
+use serde::Deserialize;
 use serde_json::Value;
+use std::marker::PhantomData;
 use std::path::Path;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -644,8 +647,9 @@ fn as_f64(v: &Value, at: &str) -> Result<f64> {
         .ok_or_else(|| anyhow!("{at} = {} is not a number", show(v)))
 }
 
-/// A JSON object being read. A missing field takes its documented default; a field that is
-/// present must have the right type (`null` included), never silently falling back.
+/// A JSON object of `config.json` being read: OpenVLA-OFT's file, so keys this runtime does not
+/// use are passed over. A missing field takes its documented default; a field that is present
+/// must have the right type (`null` included), never silently falling back.
 struct Obj<'a> {
     map: &'a serde_json::Map<String, Value>,
     file: String,
@@ -704,39 +708,12 @@ impl<'a> Obj<'a> {
         Ok(self.usize_opt(k)?.unwrap_or(def))
     }
 
-    fn usize_req(&self, k: &str) -> Result<usize> {
-        self.usize_opt(k)?
-            .ok_or_else(|| anyhow!("{}: `{}` is missing", self.file, self.name(k)))
-    }
-
     fn f64_or(&self, k: &str, def: f64) -> Result<f64> {
         Ok(self
             .get(k)
             .map(|v| as_f64(v, &self.at(k)))
             .transpose()?
             .unwrap_or(def))
-    }
-
-    fn bool_or(&self, k: &str, def: bool) -> Result<bool> {
-        match self.get(k) {
-            None => Ok(def),
-            Some(v) => v
-                .as_bool()
-                .ok_or_else(|| anyhow!("{} = {} is not true or false", self.at(k), show(v))),
-        }
-    }
-
-    fn str_opt(&self, k: &str) -> Result<Option<&'a str>> {
-        self.get(k)
-            .map(|v| {
-                v.as_str()
-                    .ok_or_else(|| anyhow!("{} = {} is not a string", self.at(k), show(v)))
-            })
-            .transpose()
-    }
-
-    fn str_or(&self, k: &str, def: &'a str) -> Result<&'a str> {
-        Ok(self.str_opt(k)?.unwrap_or(def))
     }
 
     fn array(&self, k: &str) -> Result<Option<&'a Vec<Value>>> {
@@ -747,6 +724,339 @@ impl<'a> Obj<'a> {
             })
             .transpose()
     }
+}
+
+// ---- tacfilm.json ----
+//
+// The one file of the checkpoint this project defines, so it is read strictly: every key must
+// be one of the schema's (a typo such as `placment` is an error naming the key, where it is
+// and the keys allowed there, never a silently defaulted field), every value present must have
+// its type (`null` included), and only an absent key takes its documented default. The values
+// are range-checked afterwards, with the other files. `config.json` and
+// `dataset_statistics.json` belong to OpenVLA-OFT and are read leniently above.
+
+/// `tacfilm.json` as written (the schema of `reference/model.md` §1).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TacfilmJson {
+    #[serde(default, deserialize_with = "text")]
+    fusion: Option<String>,
+    #[serde(deserialize_with = "req_uint")]
+    num_actions_chunk: usize,
+    #[serde(deserialize_with = "req_uint")]
+    action_dim: usize,
+    #[serde(default, deserialize_with = "uint")]
+    proprio_dim: Option<usize>,
+    #[serde(default, deserialize_with = "uint")]
+    num_images: Option<usize>,
+    #[serde(default, deserialize_with = "text")]
+    normalization: Option<String>,
+    #[serde(default, deserialize_with = "text")]
+    unnorm_key: Option<String>,
+    #[serde(default, deserialize_with = "object")]
+    tactile_encoder: Option<TactileJson>,
+    #[serde(default, deserialize_with = "objects")]
+    vision_towers: Option<Vec<TowerJson>>,
+    #[serde(default, deserialize_with = "object")]
+    film: Option<FilmJson>,
+    #[serde(default, deserialize_with = "object")]
+    concat: Option<ConcatJson>,
+    #[serde(default, deserialize_with = "object")]
+    cross_attn: Option<CrossAttnJson>,
+}
+
+/// One entry of `vision_towers` (featurizer first, then fused_featurizer).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TowerJson {
+    #[serde(deserialize_with = "req_uint")]
+    embed_dim: usize,
+    #[serde(deserialize_with = "req_uint")]
+    depth: usize,
+    #[serde(deserialize_with = "req_uint")]
+    num_heads: usize,
+    #[serde(deserialize_with = "req_uint")]
+    mlp_hidden: usize,
+    #[serde(deserialize_with = "req_uint")]
+    patch_size: usize,
+    #[serde(deserialize_with = "req_uint")]
+    img_size: usize,
+    #[serde(default, deserialize_with = "flag")]
+    class_token: Option<bool>,
+    #[serde(default, deserialize_with = "uint")]
+    reg_tokens: Option<usize>,
+    #[serde(default, deserialize_with = "flag")]
+    layerscale: Option<bool>,
+    #[serde(default, deserialize_with = "text")]
+    act: Option<String>,
+    #[serde(default, deserialize_with = "nums")]
+    mean: Option<Vec<f64>>,
+    #[serde(default, deserialize_with = "nums")]
+    std: Option<Vec<f64>>,
+}
+
+/// `tactile_encoder`. `img_mean` / `img_std` are T3's input statistics.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TactileJson {
+    #[serde(default, deserialize_with = "text")]
+    kind: Option<String>,
+    #[serde(deserialize_with = "req_uint")]
+    embed_dim: usize,
+    #[serde(deserialize_with = "req_uint")]
+    depth: usize,
+    #[serde(deserialize_with = "req_uint")]
+    num_heads: usize,
+    #[serde(deserialize_with = "req_uint")]
+    patch_size: usize,
+    #[serde(deserialize_with = "req_uint")]
+    img_size: usize,
+    #[serde(default, deserialize_with = "uint")]
+    in_chans: Option<usize>,
+    #[serde(default, deserialize_with = "number")]
+    mlp_ratio: Option<f64>,
+    #[serde(default, deserialize_with = "uint")]
+    num_register_tokens: Option<usize>,
+    #[serde(default, deserialize_with = "flag")]
+    layerscale: Option<bool>,
+    #[serde(default, deserialize_with = "uint")]
+    frame_stride: Option<usize>,
+    #[serde(default, deserialize_with = "nums")]
+    img_mean: Option<Vec<f64>>,
+    #[serde(default, deserialize_with = "nums")]
+    img_std: Option<Vec<f64>>,
+}
+
+/// `film`. `blocks` is a preset name, one list for both towers, or a list per tower; it is
+/// read as JSON and checked against the towers' depths.
+#[derive(Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FilmJson {
+    #[serde(default, deserialize_with = "text")]
+    placement: Option<String>,
+    #[serde(default, deserialize_with = "json")]
+    blocks: Option<Value>,
+    #[serde(default, deserialize_with = "uint")]
+    hidden_dim: Option<usize>,
+}
+
+#[derive(Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ConcatJson {
+    #[serde(default, deserialize_with = "text")]
+    tokens: Option<String>,
+    #[serde(default, deserialize_with = "uint")]
+    hidden_dim: Option<usize>,
+}
+
+#[derive(Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CrossAttnJson {
+    #[serde(default, deserialize_with = "uint")]
+    num_blocks: Option<usize>,
+    #[serde(default, deserialize_with = "uint")]
+    num_heads: Option<usize>,
+    #[serde(default, deserialize_with = "number")]
+    mlp_ratio: Option<f64>,
+}
+
+/// Reads and type-checks `tacfilm.json`; one line naming the file and the field on the first
+/// unknown key, missing key or mistyped value.
+fn read_tacfilm(path: &Path) -> Result<TacfilmJson> {
+    let v = read_json(path)?;
+    ensure!(v.is_object(), "tacfilm.json is not a JSON object");
+    serde_path_to_error::deserialize(v).map_err(|e| schema_error("tacfilm.json", &e))
+}
+
+/// `file: …` for a failed typed read, from the field path and serde's message: an unknown
+/// key with the keys allowed where it is, a missing key, or `path = value is not …`.
+fn schema_error(file: &str, e: &serde_path_to_error::Error<serde_json::Error>) -> anyhow::Error {
+    let path = e.path().to_string();
+    // `.` is serde_path_to_error's name for the top level.
+    let path = (path != ".").then_some(path);
+    let msg = e.inner().to_string();
+    if let Some((field, allowed)) = msg
+        .strip_prefix("unknown field `")
+        .and_then(|r| r.split_once("`, "))
+    {
+        // The path may end in the unknown key itself; the place is the section holding it.
+        let section = path.as_deref().filter(|p| *p != field).map(|p| {
+            p.strip_suffix(field)
+                .and_then(|s| s.strip_suffix('.'))
+                .unwrap_or(p)
+        });
+        let place = section.map_or("at the top level".to_string(), |p| format!("at {p}"));
+        let allowed = allowed.replace('`', "");
+        return anyhow!("{file}: unknown field {field:?} {place} ({allowed})");
+    }
+    if let Some(field) = msg
+        .strip_prefix("missing field `")
+        .and_then(|r| r.strip_suffix('`'))
+    {
+        let name = path.map_or(field.to_string(), |p| format!("{p}.{field}"));
+        return anyhow!("{file}: `{name}` is missing");
+    }
+    match path {
+        // The field deserializers below write `= value is not …`.
+        Some(p) if msg.starts_with("= ") => anyhow!("{file}: {p} {msg}"),
+        Some(p) => anyhow!("{file}: {p}: {msg}"),
+        None => anyhow!("{file}: {msg}"),
+    }
+}
+
+/// The error of a value of the wrong type, `= value is not what`; the path goes in front.
+fn not_a<E: de::Error>(what: &str, v: &Value) -> E {
+    E::custom(format_args!("= {} is not {what}", show(v)))
+}
+
+/// A scalar field: read as JSON, then converted, or refused naming what it should have been.
+fn leaf<'de, D, T>(d: D, what: &str, f: impl FnOnce(&Value) -> Option<T>) -> Result<T, D::Error>
+where
+    D: Deserializer<'de>,
+{
+    let v = Value::deserialize(d)?;
+    f(&v).ok_or_else(|| not_a(what, &v))
+}
+
+fn req_uint<'de, D: Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
+    leaf(d, "a non-negative integer", |v| {
+        v.as_u64().and_then(|x| usize::try_from(x).ok())
+    })
+}
+
+// The optional fields: `#[serde(default)]` gives `None` where the key is absent; a key that is
+// present must hold its type, so `null` is refused rather than taken as absent.
+
+fn uint<'de, D: Deserializer<'de>>(d: D) -> Result<Option<usize>, D::Error> {
+    req_uint(d).map(Some)
+}
+
+fn number<'de, D: Deserializer<'de>>(d: D) -> Result<Option<f64>, D::Error> {
+    Num::deserialize(d).map(|n| Some(n.0))
+}
+
+fn flag<'de, D: Deserializer<'de>>(d: D) -> Result<Option<bool>, D::Error> {
+    leaf(d, "true or false", Value::as_bool).map(Some)
+}
+
+fn text<'de, D: Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
+    leaf(d, "a string", |v| v.as_str().map(String::from)).map(Some)
+}
+
+fn json<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Value>, D::Error> {
+    Value::deserialize(d).map(Some)
+}
+
+fn nums<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<f64>>, D::Error> {
+    let v: Vec<Num> = d.deserialize_any(ListOf(PhantomData))?;
+    Ok(Some(v.into_iter().map(|n| n.0).collect()))
+}
+
+fn object<'de, D: Deserializer<'de>, T: Deserialize<'de>>(d: D) -> Result<Option<T>, D::Error> {
+    d.deserialize_any(ObjectOf(PhantomData)).map(Some)
+}
+
+fn objects<'de, D, T>(d: D) -> Result<Option<Vec<T>>, D::Error>
+where
+    D: Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    let v: Vec<Section<T>> = d.deserialize_any(ListOf(PhantomData))?;
+    Ok(Some(v.into_iter().map(|o| o.0).collect()))
+}
+
+/// A number, as an element of a list.
+struct Num(f64);
+
+impl<'de> Deserialize<'de> for Num {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        leaf(d, "a number", Value::as_f64).map(Num)
+    }
+}
+
+/// A section, as an element of a list.
+struct Section<T>(T);
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for Section<T> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        d.deserialize_any(ObjectOf(PhantomData)).map(Section)
+    }
+}
+
+/// Refuses every JSON scalar for a field that must be `$what` (an object or an array).
+macro_rules! refuse_scalars {
+    ($what:expr) => {
+        fn visit_bool<E: de::Error>(self, x: bool) -> Result<Self::Value, E> {
+            Err(not_a($what, &Value::from(x)))
+        }
+        fn visit_i64<E: de::Error>(self, x: i64) -> Result<Self::Value, E> {
+            Err(not_a($what, &Value::from(x)))
+        }
+        fn visit_u64<E: de::Error>(self, x: u64) -> Result<Self::Value, E> {
+            Err(not_a($what, &Value::from(x)))
+        }
+        fn visit_f64<E: de::Error>(self, x: f64) -> Result<Self::Value, E> {
+            Err(not_a($what, &Value::from(x)))
+        }
+        fn visit_str<E: de::Error>(self, x: &str) -> Result<Self::Value, E> {
+            Err(not_a($what, &Value::from(x)))
+        }
+        fn visit_unit<E: de::Error>(self) -> Result<Self::Value, E> {
+            Err(not_a($what, &Value::Null))
+        }
+        fn visit_none<E: de::Error>(self) -> Result<Self::Value, E> {
+            Err(not_a($what, &Value::Null))
+        }
+    };
+}
+
+/// A JSON object read as the section `T` (never an array read field by field, which serde's
+/// derive would otherwise accept).
+struct ObjectOf<T>(PhantomData<T>);
+
+impl<'de, T: Deserialize<'de>> Visitor<'de> for ObjectOf<T> {
+    type Value = T;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("an object")
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<T, A::Error> {
+        T::deserialize(de::value::MapAccessDeserializer::new(map))
+    }
+
+    fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<T, A::Error> {
+        let v = Value::deserialize(de::value::SeqAccessDeserializer::new(seq))?;
+        Err(not_a("an object", &v))
+    }
+
+    refuse_scalars!("an object");
+}
+
+/// A JSON array of `T`, each element's position in the path of its errors.
+struct ListOf<T>(PhantomData<T>);
+
+impl<'de, T: Deserialize<'de>> Visitor<'de> for ListOf<T> {
+    type Value = Vec<T>;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("an array")
+    }
+
+    fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<T>, A::Error> {
+        let mut out = Vec::new();
+        while let Some(x) = seq.next_element()? {
+            out.push(x);
+        }
+        Ok(out)
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<Vec<T>, A::Error> {
+        let v = Value::deserialize(de::value::MapAccessDeserializer::new(map))?;
+        Err(not_a("an array", &v))
+    }
+
+    refuse_scalars!("an array");
 }
 
 // ---- checks ----
@@ -938,43 +1248,38 @@ fn act_of(s: &str, at: &str) -> Result<Act> {
     })
 }
 
-fn tower_from_json(o: &Obj<'_>, i: usize) -> Result<VitConfig> {
+fn tower_from(t: &TowerJson, i: usize) -> Result<VitConfig> {
+    let at = format!("tacfilm.json: vision_towers[{i}]");
     let defaults = if i == 0 {
         dinov2_large()
     } else {
         siglip_so400m()
     };
-    let triple = |k: &str, def: [f32; 3]| -> Result<[f32; 3]> {
-        match o.array(k)? {
+    let triple = |k: &str, a: &Option<Vec<f64>>, def: [f32; 3]| -> Result<[f32; 3]> {
+        match a {
             None => Ok(def),
-            Some(a) if a.len() == 3 => {
-                let mut out = [0.0; 3];
-                for (j, x) in a.iter().enumerate() {
-                    out[j] = as_f64(x, &format!("{}[{j}]", o.at(k)))? as f32;
-                }
-                Ok(out)
-            }
-            Some(a) => bail!("{} needs 3 values, has {}", o.at(k), a.len()),
+            Some(a) if a.len() == 3 => Ok([a[0] as f32, a[1] as f32, a[2] as f32]),
+            Some(a) => bail!("{at}.{k} needs 3 values, has {}", a.len()),
         }
     };
     let c = VitConfig {
-        embed_dim: o.usize_req("embed_dim")?,
-        depth: o.usize_req("depth")?,
-        num_heads: o.usize_req("num_heads")?,
-        mlp_hidden: o.usize_req("mlp_hidden")?,
-        patch_size: o.usize_req("patch_size")?,
-        img_size: o.usize_req("img_size")?,
+        embed_dim: t.embed_dim,
+        depth: t.depth,
+        num_heads: t.num_heads,
+        mlp_hidden: t.mlp_hidden,
+        patch_size: t.patch_size,
+        img_size: t.img_size,
         in_chans: 3,
-        class_token: o.bool_or("class_token", defaults.class_token)?,
-        reg_tokens: o.usize_or("reg_tokens", defaults.reg_tokens)?,
-        layerscale: o.bool_or("layerscale", defaults.layerscale)?,
-        act: act_of(o.str_or("act", "gelu")?, &o.at("act"))?,
+        class_token: t.class_token.unwrap_or(defaults.class_token),
+        reg_tokens: t.reg_tokens.unwrap_or(defaults.reg_tokens),
+        layerscale: t.layerscale.unwrap_or(defaults.layerscale),
+        act: act_of(t.act.as_deref().unwrap_or("gelu"), &format!("{at}.act"))?,
         pos: PosEmbed::Learned,
         ln_eps: 1e-6,
-        mean: triple("mean", defaults.mean)?,
-        std: triple("std", defaults.std)?,
+        mean: triple("mean", &t.mean, defaults.mean)?,
+        std: triple("std", &t.std, defaults.std)?,
     };
-    c.validate(&o.here(), &TOWER_KEYS)?;
+    c.validate(&at, &TOWER_KEYS)?;
     Ok(c)
 }
 
@@ -997,40 +1302,48 @@ fn towers_from_timm_ids(ids: &[Value]) -> Result<Vec<VitConfig>> {
         .collect()
 }
 
-fn tactile_from_json(o: &Obj<'_>) -> Result<(VitConfig, usize)> {
-    let kind = o.str_or("kind", "sparsh")?;
+fn tactile_from(t: &TactileJson) -> Result<(VitConfig, usize)> {
+    let at = |k: &str| format!("tacfilm.json: tactile_encoder.{k}");
+    let kind = t.kind.as_deref().unwrap_or("sparsh");
     if kind != "sparsh" {
         bail!(
-            "{}: kind {kind:?} is not supported (only \"sparsh\"; T3 is not implemented yet)",
-            o.here()
+            "tacfilm.json: tactile_encoder: kind {kind:?} is not supported (only \"sparsh\"; T3 \
+             is not implemented yet)"
         );
     }
-    let d = o.usize_req("embed_dim")?;
-    check_size(&o.at("embed_dim"), d, 1, MAX_HIDDEN)?;
-    let ratio = o.f64_or("mlp_ratio", 4.0)?;
-    check_float(&o.at("mlp_ratio"), ratio, 0.0, MAX_MLP_RATIO, false)?;
+    for (k, v) in [("img_mean", &t.img_mean), ("img_std", &t.img_std)] {
+        ensure!(
+            v.is_none(),
+            "{} is T3's input normalisation; kind \"sparsh\" feeds the frames as they are",
+            at(k)
+        );
+    }
+    let d = t.embed_dim;
+    check_size(&at("embed_dim"), d, 1, MAX_HIDDEN)?;
+    let ratio = t.mlp_ratio.unwrap_or(4.0);
+    check_float(&at("mlp_ratio"), ratio, 0.0, MAX_MLP_RATIO, false)?;
     // timm: int(dim * mlp_ratio).
     let mlp_hidden = (d as f64 * ratio) as usize;
     ensure!(
         mlp_hidden >= 1,
         "{} = {ratio} leaves no MLP channel for embed_dim = {d}",
-        o.at("mlp_ratio")
+        at("mlp_ratio")
     );
     let cfg = VitConfig {
         embed_dim: d,
-        depth: o.usize_req("depth")?,
-        num_heads: o.usize_req("num_heads")?,
+        depth: t.depth,
+        num_heads: t.num_heads,
         mlp_hidden,
-        patch_size: o.usize_req("patch_size")?,
-        img_size: o.usize_req("img_size")?,
-        in_chans: o.usize_or("in_chans", TACTILE_CHANS)?,
-        reg_tokens: o.usize_or("num_register_tokens", 1)?,
-        layerscale: o.bool_or("layerscale", true)?,
+        patch_size: t.patch_size,
+        img_size: t.img_size,
+        in_chans: t.in_chans.unwrap_or(TACTILE_CHANS),
+        reg_tokens: t.num_register_tokens.unwrap_or(1),
+        layerscale: t.layerscale.unwrap_or(true),
         ..sparsh_base()
     };
-    cfg.validate(&o.here(), &TACTILE_KEYS)?;
-    let stride = o.usize_or("frame_stride", 5)?;
-    check_size(&o.at("frame_stride"), stride, 1, MAX_FRAME_STRIDE)?;
+    cfg.validate("tacfilm.json: tactile_encoder", &TACTILE_KEYS)?;
+    let stride = t.frame_stride.unwrap_or(5);
+    check_size(&at("frame_stride"), stride, 1, MAX_FRAME_STRIDE)?;
     Ok((cfg, stride))
 }
 
@@ -1042,28 +1355,31 @@ fn section<'a>(t: &Obj<'a>, k: &str, empty: &'a Value) -> Result<Obj<'a>> {
     })
 }
 
-fn fusion_from_json(t: &Obj<'_>, towers: &[VitConfig]) -> Result<Fusion> {
-    let empty = Value::Object(Default::default());
-    let mode = t.str_or("fusion", "none")?;
-    Ok(match mode {
+fn fusion_from(t: &TacfilmJson, towers: &[VitConfig]) -> Result<Fusion> {
+    let tac = |k: &str| format!("tacfilm.json: {k}");
+    Ok(match t.fusion.as_deref().unwrap_or("none") {
         "none" => Fusion::None,
         "film" => {
             let f = t
-                .child("film")?
-                .ok_or_else(|| anyhow!("{}: fusion \"film\" needs a `film` section", t.file))?;
-            let placement = match f.str_or("placement", "pre_attn")? {
+                .film
+                .as_ref()
+                .ok_or_else(|| anyhow!("tacfilm.json: fusion \"film\" needs a `film` section"))?;
+            let placement = match f.placement.as_deref().unwrap_or("pre_attn") {
                 "pre_attn" => FilmPlacement::PreAttn,
                 "post_attn" => FilmPlacement::PostAttn,
-                other => bail!("{} = {other:?} (pre_attn, post_attn)", f.at("placement")),
+                other => bail!(
+                    "{} = {other:?} (pre_attn, post_attn)",
+                    tac("film.placement")
+                ),
             };
             let default_blocks = Value::String("all".into());
-            let blocks_v = f.get("blocks").unwrap_or(&default_blocks);
+            let blocks_v = f.blocks.as_ref().unwrap_or(&default_blocks);
             if let Value::Object(m) = blocks_v {
                 for k in m.keys() {
                     ensure!(
                         TOWER_NAMES.contains(&k.as_str()),
                         "{}: {k:?} is not a tower (featurizer, fused_featurizer)",
-                        f.at("blocks")
+                        tac("film.blocks")
                     );
                 }
             }
@@ -1073,9 +1389,9 @@ fn fusion_from_json(t: &Obj<'_>, towers: &[VitConfig]) -> Result<Fusion> {
                 let (spec, at) = match blocks_v {
                     Value::Object(m) => (
                         m.get(name).unwrap_or(&no_blocks),
-                        f.at(&format!("blocks.{name}")),
+                        tac(&format!("film.blocks.{name}")),
                     ),
-                    other => (other, f.at("blocks")),
+                    other => (other, tac("film.blocks")),
                 };
                 let list = match spec {
                     Value::String(p) => film_preset(p, tower.depth).with_context(|| at.clone())?,
@@ -1090,35 +1406,41 @@ fn fusion_from_json(t: &Obj<'_>, towers: &[VitConfig]) -> Result<Fusion> {
             }
             Fusion::Film {
                 placement,
-                hidden_dim: f.usize_or("hidden_dim", 0)?,
+                hidden_dim: f.hidden_dim.unwrap_or(0),
                 blocks,
             }
         }
         "concat" => {
-            let c = section(t, "concat", &empty)?;
-            let tokens = match c.str_or("tokens", "pooled")? {
+            let c = t.concat.clone().unwrap_or_default();
+            let tokens = match c.tokens.as_deref().unwrap_or("pooled") {
                 "pooled" => ConcatTokens::Pooled,
                 "patches" => ConcatTokens::Patches,
-                other => bail!("{} = {other:?} (pooled, patches)", c.at("tokens")),
+                other => bail!("{} = {other:?} (pooled, patches)", tac("concat.tokens")),
             };
             Fusion::Concat {
                 tokens,
-                hidden_dim: c.usize_or("hidden_dim", 4096)?,
+                hidden_dim: c.hidden_dim.unwrap_or(4096),
             }
         }
         "cross_attn" => {
-            let c = section(t, "cross_attn", &empty)?;
-            let ratio = c.f64_or("mlp_ratio", 4.0)?;
-            check_float(&c.at("mlp_ratio"), ratio, 0.0, MAX_MLP_RATIO, false)?;
+            let c = t.cross_attn.clone().unwrap_or_default();
+            let ratio = c.mlp_ratio.unwrap_or(4.0);
+            check_float(
+                &tac("cross_attn.mlp_ratio"),
+                ratio,
+                0.0,
+                MAX_MLP_RATIO,
+                false,
+            )?;
             Fusion::CrossAttn {
-                num_blocks: c.usize_or("num_blocks", 6)?,
-                num_heads: c.usize_or("num_heads", 17)?,
+                num_blocks: c.num_blocks.unwrap_or(6),
+                num_heads: c.num_heads.unwrap_or(17),
                 mlp_ratio: ratio as f32,
             }
         }
         other => bail!(
             "{} = {other:?} is not a fusion (none, film, concat, cross_attn)",
-            t.at("fusion")
+            tac("fusion")
         ),
     })
 }
@@ -1188,15 +1510,11 @@ impl PolicyConfig {
         let config_v = read_json(&dir.join("config.json"))?;
         let config = Obj::root("config.json", "", &config_v)?;
         let tacfilm_path = dir.join("tacfilm.json");
-        let t_v = if tacfilm_path.exists() {
-            Some(read_json(&tacfilm_path)?)
+        let t = if tacfilm_path.exists() {
+            Some(read_tacfilm(&tacfilm_path)?)
         } else {
             None
         };
-        let t = t_v
-            .as_ref()
-            .map(|v| Obj::root("tacfilm.json", "", v))
-            .transpose()?;
         let mut names = Names::files("");
 
         // Each part is checked as soon as it is read: later parts are sized by earlier ones.
@@ -1215,18 +1533,13 @@ impl PolicyConfig {
             }
         }
 
-        let towers = match t.as_ref().map(|t| t.array("vision_towers")).transpose()? {
-            Some(Some(list)) => list
+        let towers = match t.as_ref().and_then(|t| t.vision_towers.as_ref()) {
+            Some(list) => list
                 .iter()
                 .enumerate()
-                .map(|(i, v)| {
-                    tower_from_json(
-                        &Obj::root("tacfilm.json", &format!("vision_towers[{i}]"), v)?,
-                        i,
-                    )
-                })
+                .map(|(i, v)| tower_from(v, i))
                 .collect::<Result<Vec<_>>>()?,
-            _ => {
+            None => {
                 names.towers = "config.json: timm_model_ids".into();
                 let ids = config.array("timm_model_ids")?.ok_or_else(|| {
                     anyhow!(
@@ -1264,19 +1577,16 @@ impl PolicyConfig {
         let (chunk, action_dim, proprio_dim, normalization, num_images, unnorm_key);
         match &t {
             Some(t) => {
-                chunk = t.usize_req("num_actions_chunk")?;
-                action_dim = t.usize_req("action_dim")?;
-                proprio_dim = t.usize_or("proprio_dim", 0)?;
-                normalization = match t.str_or("normalization", "bounds_q99")? {
+                chunk = t.num_actions_chunk;
+                action_dim = t.action_dim;
+                proprio_dim = t.proprio_dim.unwrap_or(0);
+                normalization = match t.normalization.as_deref().unwrap_or("bounds_q99") {
                     "bounds_q99" => Normalization::BoundsQ99,
                     "bounds" => Normalization::Bounds,
-                    other => bail!("{} = {other:?} (bounds_q99, bounds)", t.at("normalization")),
+                    other => bail!("tacfilm.json: normalization = {other:?} (bounds_q99, bounds)"),
                 };
-                num_images = t.usize_or("num_images", 1)?;
-                unnorm_key = match &ov.unnorm_key {
-                    Some(k) => Some(k.clone()),
-                    None => t.str_opt("unnorm_key")?.map(String::from),
-                };
+                num_images = t.num_images.unwrap_or(1);
+                unnorm_key = ov.unnorm_key.clone().or_else(|| t.unnorm_key.clone());
             }
             None => {
                 let p = ov.platform.as_deref().ok_or_else(|| {
@@ -1291,16 +1601,15 @@ impl PolicyConfig {
                 unnorm_key = ov.unnorm_key.clone();
             }
         }
-        let (tactile, frame_stride) =
-            match t.as_ref().map(|t| t.child("tactile_encoder")).transpose()? {
-                Some(Some(o)) => {
-                    let (c, s) = tactile_from_json(&o)?;
-                    (Some(c), s)
-                }
-                _ => (None, 5),
-            };
+        let (tactile, frame_stride) = match t.as_ref().and_then(|t| t.tactile_encoder.as_ref()) {
+            Some(o) => {
+                let (c, s) = tactile_from(o)?;
+                (Some(c), s)
+            }
+            None => (None, 5),
+        };
         let fusion = match &t {
-            Some(t) => fusion_from_json(t, &towers)?,
+            Some(t) => fusion_from(t, &towers)?,
             None => Fusion::None,
         };
         let empty_bounds = Bounds {
@@ -1793,11 +2102,14 @@ impl PolicyConfig {
     pub fn named(name: &str) -> Result<Self> {
         let c = match name {
             "openvla-7b-sparsh" => Self::openvla_7b_sparsh(),
-            "tiny-tacfilm" | "tiny" => Self::tiny_tacfilm(),
-            "small" => Self::small(),
-            other => {
-                bail!("unknown model config {other:?} (openvla-7b-sparsh, tiny-tacfilm, small)")
+            "tiny-tacfilm" => Self::tiny_tacfilm(),
+            "small-tacfilm" => Self::small(),
+            old @ ("tiny" | "small") => {
+                bail!("model config {old:?} is now called \"{old}-tacfilm\"")
             }
+            other => bail!(
+                "unknown model config {other:?} (tiny-tacfilm, small-tacfilm, openvla-7b-sparsh)"
+            ),
         };
         c.validate_as(&Names::preset(name))?;
         Ok(c)

@@ -56,10 +56,13 @@ mod plot;
 mod reader;
 mod writer;
 
-pub use eval::{completion_time_s, evaluate, markdown_table, max_force, MethodStats};
-pub use plot::{legend, plot};
+pub use eval::{
+    completion_time_s, evaluate, markdown_table, max_force, write_csv, EpisodeRow, MethodStats,
+    CSV_COLUMNS,
+};
+pub use plot::{legend, plot, plot_size, PLOT_HEADER_HEIGHT, PLOT_ROW_HEIGHT, PLOT_WIDTH};
 pub use reader::{read_episode, relabel, Episode, ReadReport};
-pub use writer::{quaternion_from_o_t_ee, EpisodeLog};
+pub use writer::{check_new_log_path, quaternion_from_o_t_ee, EpisodeLog};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -341,11 +344,18 @@ pub fn label_cli(path: &Path, kind: LabelKind, note: Option<&str>) -> Result<i32
     Ok(0)
 }
 
-/// `tacfilm eval LOG... [--json] [--plot F]`: prints the metrics table (markdown, or JSON with
-/// `--json`) on stdout. Directories are searched recursively for `*.mcap` (see
-/// [`collect_logs`]). Unreadable files are reported on stderr and make the exit code 1; the
-/// table still covers the rest.
-pub fn eval_cli(paths: &[PathBuf], json: bool, plot_path: Option<&Path>) -> Result<i32> {
+/// `tacfilm eval LOG... [--json] [--plot F.png] [--csv F.csv|-]`: prints the metrics table
+/// (markdown, or JSON with `--json`) on stdout. Directories are searched recursively for
+/// `*.mcap` (see [`collect_logs`]). Unreadable files are reported on stderr and make the exit
+/// code 1; the table still covers the rest. `plot_path` gets the comparison figure ([`plot`]);
+/// `csv_path` gets one row per episode read ([`EpisodeRow`], [`write_csv`]); with `-` the CSV
+/// goes to stdout and the table to stderr, so that stdout is the CSV alone.
+pub fn eval_cli(
+    paths: &[PathBuf],
+    json: bool,
+    plot_path: Option<&Path>,
+    csv_path: Option<&Path>,
+) -> Result<i32> {
     let (files, walk_errors) = collect_logs(paths);
     for e in &walk_errors {
         eprintln!("error: {e:#}");
@@ -354,6 +364,7 @@ pub fn eval_cli(paths: &[PathBuf], json: bool, plot_path: Option<&Path>) -> Resu
         bail!("no .mcap files in {:?}", paths);
     }
     let mut episodes = Vec::with_capacity(files.len());
+    let mut rows = Vec::with_capacity(files.len());
     let mut failed = walk_errors.len();
     for f in &files {
         // `read_episode` already turns a panic into an error; this also covers the code here.
@@ -379,6 +390,9 @@ pub fn eval_cli(paths: &[PathBuf], json: bool, plot_path: Option<&Path>) -> Resu
                         f.display()
                     );
                 }
+                if csv_path.is_some() {
+                    rows.push(EpisodeRow::new(f, &ep));
+                }
                 episodes.push(ep);
             }
             Err(e) => {
@@ -388,10 +402,26 @@ pub fn eval_cli(paths: &[PathBuf], json: bool, plot_path: Option<&Path>) -> Resu
         }
     }
     let stats = evaluate(&episodes);
-    if json {
-        println!("{}", serde_json::to_string_pretty(&stats)?);
+    let report = if json {
+        format!("{}\n", serde_json::to_string_pretty(&stats)?)
     } else {
-        print!("{}", markdown_table(&stats));
+        markdown_table(&stats)
+    };
+    match csv_path {
+        Some(p) if p == Path::new("-") => {
+            eprint!("{report}");
+            let stdout = std::io::stdout();
+            write_csv(&rows, stdout.lock()).context("writing the CSV to stdout")?;
+        }
+        Some(p) => {
+            print!("{report}");
+            let file =
+                std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?;
+            write_csv(&rows, std::io::BufWriter::new(file))
+                .with_context(|| format!("writing {}", p.display()))?;
+            eprintln!("{} episode rows written to {}", rows.len(), p.display());
+        }
+        None => print!("{report}"),
     }
     if let Some(out) = plot_path {
         plot(&episodes, out)?;

@@ -42,6 +42,37 @@ pub struct EpisodeLog {
     pending_bytes: usize,
 }
 
+/// Fails unless `path` can become a new episode log: it must not exist (a log is never
+/// overwritten) and its folder must exist and take a new file. Commands check this before they
+/// load a model or connect a robot, so a bad path costs nothing.
+pub fn check_new_log_path(path: &Path) -> Result<()> {
+    anyhow::ensure!(
+        std::fs::symlink_metadata(path).is_err(),
+        "episode log {} exists already (a log is never overwritten: give another --log)",
+        path.display()
+    );
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    anyhow::ensure!(
+        dir.is_dir(),
+        "episode log {}: the folder {} does not exist",
+        path.display(),
+        dir.display()
+    );
+    // Probe with the real name, then remove it: permissions, read-only mounts and name limits
+    // all answer here.
+    OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(path)
+        .with_context(|| format!("episode log {} cannot be created", path.display()))?;
+    std::fs::remove_file(path)
+        .with_context(|| format!("removing the probe of {}", path.display()))?;
+    Ok(())
+}
+
 impl EpisodeLog {
     /// Creates the file (refusing to overwrite an existing one: each file is a rollout that
     /// cannot be re-run) and writes the metadata and the `/episode` message, flushed, so even an
