@@ -193,3 +193,215 @@ fn bad_images_are_one_line_errors_naming_the_file() {
         );
     }
 }
+
+fn tmpdir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("tacfilm-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn sim_run(extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["run", "--random-weights", "tiny-tacfilm", "--device", "cpu"];
+    args.extend(extra);
+    tacfilm(&args)
+}
+
+#[test]
+fn choice_flags_are_checked_when_parsed() {
+    for (args, expect) in [
+        (
+            &["run", "--device", "gpuu"][..],
+            "possible values: gpu, cpu",
+        ),
+        (&["run", "--action-space", "joint"], "ee_delta"),
+        (&["infer", "--device", "tpu"], "possible values: gpu, cpu"),
+        (&["run", "--backend", "cuda"], "vulkan"),
+        (&["run", "--label", "maybe"], "success"),
+    ] {
+        let out = tacfilm(args);
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(expect), "{args:?}: {err}");
+    }
+    // The environment variables are clap's, so --help names them.
+    let help = String::from_utf8_lossy(&tacfilm(&["run", "--help"]).stdout).to_string();
+    assert!(
+        help.contains("TACFILM_ADAPTER") && help.contains("TACFILM_BACKEND"),
+        "{help}"
+    );
+}
+
+#[test]
+fn an_existing_log_fails_before_anything_loads_or_connects() {
+    let d = tmpdir("exists");
+    let log = d.join("taken.mcap");
+    std::fs::write(&log, b"an earlier episode").unwrap();
+    // A 7B random model would take minutes to build: the refusal must come first.
+    let out = tacfilm(&[
+        "run",
+        "--random-weights",
+        "openvla-7b-sparsh",
+        "--device",
+        "cpu",
+        "--robot",
+        "franka://127.0.0.9",
+        "--log",
+        log.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("exists already") && !err.contains("policy ready"),
+        "{err}"
+    );
+    assert!(!err.contains("127.0.0.9"), "{err}");
+    assert_eq!(std::fs::read(&log).unwrap(), b"an earlier episode");
+    let missing = d.join("no/such/folder/x.mcap");
+    let out = sim_run(&["--log", missing.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("does not exist"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_run_configuration_file_sets_flags_strictly_and_the_command_line_wins() {
+    let d = tmpdir("runconf");
+    let conf = d.join("setup.toml");
+    std::fs::write(
+        &conf,
+        "robot = \"sim\"\nmax_seconds = 30\nlabel = \"direct\"\ntask = \"peg-2mm\"\njson = true\n",
+    )
+    .unwrap();
+    let log = d.join("ep.mcap");
+    let out = sim_run(&[
+        "--config",
+        conf.to_str().unwrap(),
+        "--max-seconds",
+        "1",
+        "--log",
+        log.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["summary"]["seconds"].as_f64().unwrap() < 5.0, "{v}");
+    assert_eq!(v["label"], "direct", "{v}");
+    let ep = tacfilm::log::read_episode(&log).unwrap();
+    assert_eq!(ep.meta.unwrap().task, "peg-2mm");
+    assert!(ep.label.unwrap().direct);
+    // A typo'd key is refused with the file and the key named, before anything runs.
+    std::fs::write(&conf, "max_secnds = 30\n").unwrap();
+    let out = sim_run(&["--config", conf.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("setup.toml") && err.contains("max_secnds"),
+        "{err}"
+    );
+    std::fs::write(&conf, "override_envelope = \"yes\"\n").unwrap();
+    let out = sim_run(&["--config", conf.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("override_envelope"),
+        "{err}"
+    );
+}
+
+#[test]
+fn record_takes_only_its_own_flags() {
+    let help = String::from_utf8_lossy(&tacfilm(&["record", "--help"]).stdout).to_string();
+    assert!(help.contains("--teleop"), "{help}");
+    for flag in [
+        "--random-weights",
+        "--device",
+        "--execute-steps",
+        "--adapter",
+    ] {
+        assert!(!help.contains(flag), "record --help lists {flag}");
+    }
+    let out = tacfilm(&["record", "--random-weights", "tiny-tacfilm"]);
+    assert_eq!(out.status.code(), Some(2));
+    let help = String::from_utf8_lossy(&tacfilm(&["run", "--help"]).stdout).to_string();
+    assert!(!help.contains("--teleop"), "run --help lists --teleop");
+}
+
+#[test]
+fn json_summaries_from_record_demo_and_label() {
+    let d = tmpdir("json");
+    let log = d.join("rec.mcap");
+    let out = tacfilm(&[
+        "record",
+        "--teleop",
+        "scripted",
+        "--max-seconds",
+        "1",
+        "--label",
+        "y",
+        "--json",
+        "--log",
+        log.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["summary"]["steps"].as_u64().unwrap() > 0, "{v}");
+    assert_eq!(v["label"], "success");
+    let out = tacfilm(&["label", log.to_str().unwrap(), "fail", "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (v["outcome"].as_str(), v["success"].as_bool()),
+        (Some("fail"), Some(false))
+    );
+    assert!(
+        !tacfilm::log::read_episode(&log)
+            .unwrap()
+            .label
+            .unwrap()
+            .success
+    );
+    // The old flag spelling still works.
+    let out = tacfilm(&["label", log.to_str().unwrap(), "--direct"]);
+    assert!(out.status.success());
+    assert!(
+        tacfilm::log::read_episode(&log)
+            .unwrap()
+            .label
+            .unwrap()
+            .direct
+    );
+    let demo_log = d.join("demo.mcap");
+    let out = tacfilm(&[
+        "demo",
+        "--seconds",
+        "1",
+        "--device",
+        "cpu",
+        "--json",
+        "--log",
+        demo_log.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(
+        v["summary"]["period_ms"]["p50"].as_f64().unwrap() > 0.0,
+        "{v}"
+    );
+}
