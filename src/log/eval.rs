@@ -32,8 +32,10 @@
 //! with no episodes to average is NaN (`null` in JSON, `–` in the table).
 
 use super::Episode;
+use anyhow::Result;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::path::Path;
 
 /// One row of the results table.
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
@@ -164,6 +166,117 @@ pub fn markdown_table(stats: &[MethodStats]) -> String {
     out
 }
 
+/// One episode as a row of `tacfilm eval --csv` (columns in field order, header from the
+/// field names). Empty optional fields are empty cells.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct EpisodeRow {
+    /// The log file as given (or found under a given directory).
+    pub path: String,
+    /// From the episode metadata; `"?"` without it, as in [`evaluate`].
+    pub task: String,
+    pub method: String,
+    /// `success` (recovered), `direct` (first attempt), `fail` or `unlabelled`.
+    pub label: String,
+    /// Observations logged: one per control step.
+    pub steps: u64,
+    /// Log time from the first to the last runtime record of any kind (observations,
+    /// actions, chunks, FiLM norms, timings, safety events; not the label, which can be written
+    /// later); empty when there are none.
+    pub duration_s: Option<f64>,
+    /// [`max_force`]: the peak ‖force‖ in N; empty without observations.
+    pub max_force_n: Option<f64>,
+    /// [`completion_time_s`]: first to last observation, the time [`evaluate`] averages over
+    /// labelled episodes; empty without observations.
+    pub completion_s: Option<f64>,
+    /// Why the runtime ended the episode: the reason of the last `stop` safety event (its
+    /// `episode end: ` prefix dropped); empty when the log has none (e.g. a killed run).
+    pub stop_reason: String,
+    /// The log ends with its footer and nothing in it was damaged.
+    pub complete: bool,
+}
+
+impl EpisodeRow {
+    pub fn new(path: &Path, ep: &Episode) -> EpisodeRow {
+        let (task, method) = match &ep.meta {
+            Some(m) => (m.task.clone(), m.method.clone()),
+            None => ("?".to_string(), "?".to_string()),
+        };
+        let label = match &ep.label {
+            None => "unlabelled",
+            Some(l) if l.direct => "direct",
+            Some(l) if l.is_success() => "success",
+            Some(_) => "fail",
+        };
+        let times = ep
+            .observations
+            .iter()
+            .map(|r| r.0)
+            .chain(ep.actions.iter().map(|r| r.0))
+            .chain(ep.chunks.iter().map(|r| r.0))
+            .chain(ep.films.iter().map(|r| r.0))
+            .chain(ep.timings.iter().map(|r| r.0))
+            .chain(ep.safety.iter().map(|r| r.0));
+        let span = times.fold(None, |acc: Option<(u64, u64)>, t| {
+            Some(acc.map_or((t, t), |(lo, hi)| (lo.min(t), hi.max(t))))
+        });
+        let stop_reason = ep
+            .safety
+            .iter()
+            .rev()
+            .find(|(_, e)| e.kind == "stop")
+            .map(|(_, e)| {
+                e.reason
+                    .strip_prefix("episode end: ")
+                    .unwrap_or(&e.reason)
+                    .to_string()
+            })
+            .unwrap_or_default();
+        EpisodeRow {
+            path: path.display().to_string(),
+            task,
+            method,
+            label: label.to_string(),
+            steps: ep.observations.len() as u64,
+            duration_s: span.map(|(lo, hi)| (hi - lo) as f64 / 1e9),
+            max_force_n: max_force(ep),
+            completion_s: completion_time_s(ep),
+            stop_reason,
+            complete: ep.complete,
+        }
+    }
+}
+
+/// Writes `rows` as CSV (RFC 4180: comma-separated, a header row, fields with commas, quotes
+/// or line breaks quoted with `"` and inner quotes doubled).
+pub fn write_csv<W: std::io::Write>(rows: &[EpisodeRow], w: W) -> Result<()> {
+    let mut out = csv::WriterBuilder::new()
+        .terminator(csv::Terminator::CRLF)
+        .from_writer(w);
+    if rows.is_empty() {
+        // `serialize` writes the header with the first row; say the columns anyway.
+        out.write_record(CSV_COLUMNS)?;
+    }
+    for r in rows {
+        out.serialize(r)?;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+/// The CSV header of [`write_csv`].
+pub const CSV_COLUMNS: [&str; 10] = [
+    "path",
+    "task",
+    "method",
+    "label",
+    "steps",
+    "duration_s",
+    "max_force_n",
+    "completion_s",
+    "stop_reason",
+    "complete",
+];
+
 #[cfg(test)]
 mod tests {
     use super::super::{EpisodeMeta, Label, ObservationRecord};
@@ -229,5 +342,81 @@ mod tests {
         let mut anon = ep("a", None, &[], 1);
         anon.meta = None;
         assert_eq!(evaluate(&[anon])[0].method, "?");
+    }
+
+    #[test]
+    fn episode_rows() {
+        use super::super::SafetyEvent;
+        let lab = |success, direct| {
+            Some(Label {
+                success,
+                direct,
+                ..Default::default()
+            })
+        };
+        let mut e = ep(
+            "a",
+            lab(false, true),
+            &[[3.0, 4.0, 0.0], [1.0, 0.0, 0.0]],
+            500_000_000,
+        );
+        e.safety = vec![
+            (
+                100,
+                SafetyEvent {
+                    step: 0,
+                    kind: "stop".into(),
+                    reason: "force limit".into(),
+                },
+            ),
+            (
+                2_000_000_005,
+                SafetyEvent {
+                    step: 2,
+                    kind: "stop".into(),
+                    reason: "episode end: time limit of 2 s reached".into(),
+                },
+            ),
+            (
+                2_000_000_006,
+                SafetyEvent {
+                    step: 2,
+                    kind: "hold".into(),
+                    reason: "x".into(),
+                },
+            ),
+        ];
+        let r = EpisodeRow::new(Path::new("d/e.mcap"), &e);
+        assert_eq!(
+            r,
+            EpisodeRow {
+                path: "d/e.mcap".into(),
+                task: "t".into(),
+                method: "a".into(),
+                label: "direct".into(),
+                steps: 2,
+                duration_s: Some((2_000_000_006 - 5) as f64 / 1e9),
+                max_force_n: Some(5.0),
+                completion_s: Some(0.5),
+                stop_reason: "time limit of 2 s reached".into(),
+                complete: false,
+            }
+        );
+        let labels: Vec<String> = [lab(true, false), lab(false, false), None]
+            .into_iter()
+            .map(|l| EpisodeRow::new(Path::new("x"), &ep("a", l, &[], 1)).label)
+            .collect();
+        assert_eq!(labels, ["success", "fail", "unlabelled"]);
+        let bare = EpisodeRow::new(Path::new("x"), &Episode::default());
+        assert_eq!(
+            (bare.task.as_str(), bare.duration_s, bare.max_force_n),
+            ("?", None, None)
+        );
+        let mut out = Vec::new();
+        write_csv(&[], &mut out).unwrap();
+        assert_eq!(
+            String::from_utf8(out).unwrap(),
+            CSV_COLUMNS.join(",") + "\r\n"
+        );
     }
 }

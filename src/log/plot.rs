@@ -1,20 +1,35 @@
-//! A quick-look PNG of a set of episodes, drawn pixel by pixel (no plotting dependency).
+//! The paper's comparison figure as a PNG, drawn with `plotters` (bitmap backend).
 //!
-//! Left panel: ‖force‖ over time since each episode's first observation, one line per episode,
-//! coloured by method. Right panel: for each (task, method) row of [`evaluate`], completion time
-//! mean (square) ± std (bar), same colours, in the table's order. Light grid lines are every
-//! 5 N / 10 s (left) and 10 s (right) when that gives at most 20 lines, else a coarser 1-2-5
-//! step; the axis maxima are printed at the top and right ends of the axes. [`legend`] gives the
-//! method colours (`tacfilm eval --plot` prints them).
+//! One row of four panels per task (tasks sorted by name, as in [`evaluate`]), the task name in
+//! each panel's title:
+//!
+//! 1. **force over time**: ‖force‖ (N) against seconds since the episode's first observation,
+//!    one line per episode (labelled or not), coloured by method, with a legend naming each
+//!    method and its episode count;
+//! 2. **success / direct (%)**: one bar per method for each of the two rates;
+//! 3. **completion time (s)**: mean per method, whisker ± std;
+//! 4. **max force (N)**: mean of the per-episode peak per method, whisker ± std.
+//!
+//! Panels 2–4 are [`evaluate`]'s numbers (labelled episodes only), printed above each bar. A
+//! header strip names the methods in their colours once more. Colours are per method over the
+//! whole figure ([`legend`]). Text uses DejaVu Sans, compiled in (the `dejavu` crate), so the
+//! plot needs no system fonts.
 
-use super::{eval::evaluate, Episode};
-use anyhow::{Context, Result};
-use image::{Rgb, RgbImage};
+use super::{eval::evaluate, Episode, MethodStats};
+use anyhow::{anyhow, Context, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 use std::collections::BTreeSet;
 use std::path::Path;
 
-const W: u32 = 1200;
-const H: u32 = 500;
+/// Figure width in pixels.
+pub const PLOT_WIDTH: u32 = 1600;
+/// Height of the header strip (title and method legend).
+pub const PLOT_HEADER_HEIGHT: u32 = 44;
+/// Height of one task's row of panels.
+pub const PLOT_ROW_HEIGHT: u32 = 420;
+
 const PALETTE: [[u8; 3]; 8] = [
     [31, 119, 180],
     [255, 127, 14],
@@ -26,10 +41,18 @@ const PALETTE: [[u8; 3]; 8] = [
     [127, 127, 127],
 ];
 
+const FONT: &str = "sans-serif";
+
 fn method_of(ep: &Episode) -> String {
     ep.meta
         .as_ref()
         .map_or_else(|| "?".to_string(), |m| m.method.clone())
+}
+
+fn task_of(ep: &Episode) -> String {
+    ep.meta
+        .as_ref()
+        .map_or_else(|| "?".to_string(), |m| m.task.clone())
 }
 
 /// Method → colour used by [`plot`], methods sorted by name (colours repeat after eight).
@@ -42,39 +65,209 @@ pub fn legend(episodes: &[Episode]) -> Vec<(String, [u8; 3])> {
         .collect()
 }
 
-struct Panel {
-    x0: i64,
-    y0: i64,
-    x1: i64,
-    y1: i64,
-    xmax: f64,
-    ymax: f64,
+/// Width and height in pixels of the PNG that [`plot`] writes for these episodes: a header and
+/// one row per task (one empty row when there are no episodes).
+pub fn plot_size(episodes: &[Episode]) -> (u32, u32) {
+    let tasks = episodes.iter().map(task_of).collect::<BTreeSet<_>>().len();
+    (
+        PLOT_WIDTH,
+        PLOT_HEADER_HEIGHT + PLOT_ROW_HEIGHT * tasks.max(1) as u32,
+    )
 }
 
-impl Panel {
-    fn px(&self, x: f64) -> i64 {
-        self.x0 + ((x / self.xmax).clamp(0.0, 1.0) * (self.x1 - self.x0) as f64).round() as i64
-    }
-    fn py(&self, y: f64) -> i64 {
-        self.y1 - ((y / self.ymax).clamp(0.0, 1.0) * (self.y1 - self.y0) as f64).round() as i64
-    }
+/// Makes DejaVu Sans (regular and bold) the `sans-serif` family of plotters' text renderer.
+fn register_fonts() -> Result<()> {
+    static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    DONE.get_or_init(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular())
+            .and_then(|_| {
+                plotters::style::register_font(FONT, FontStyle::Bold, dejavu::sans::bold())
+            })
+            .map_err(|_| "the embedded DejaVu Sans font does not parse".to_string())
+    })
+    .clone()
+    .map_err(|e| anyhow!(e))
 }
 
-/// Writes the two-panel PNG to `path`.
+/// plotters' errors borrow nothing but are not all `Send + Sync`; keep their text.
+fn de<E: std::fmt::Display>(e: E) -> anyhow::Error {
+    anyhow!("drawing the plot: {e}")
+}
+
+/// Writes the figure to `path` as PNG.
 pub fn plot(episodes: &[Episode], path: &Path) -> Result<()> {
-    let mut img = RgbImage::from_pixel(W, H, Rgb([255, 255, 255]));
-    let colours = legend(episodes);
-    let colour_of = |method: &str| {
-        colours
-            .iter()
-            .find(|(m, _)| m == method)
-            .map(|(_, c)| *c)
-            .unwrap_or([0, 0, 0])
-    };
+    register_fonts()?;
+    let (w, h) = plot_size(episodes);
+    let mut buf = vec![0u8; w as usize * h as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        draw(&root, episodes)?;
+        root.present().map_err(de)?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
+    img.save_with_format(path, image::ImageFormat::Png)
+        .with_context(|| format!("writing plot {}", path.display()))
+}
 
-    // Left: force traces.
-    type Trace = (Vec<(f64, f64)>, [u8; 3]);
-    let traces: Vec<Trace> = episodes
+fn colour(c: [u8; 3]) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
+}
+
+fn draw(root: &DrawingArea<BitMapBackend, Shift>, episodes: &[Episode]) -> Result<()> {
+    root.fill(&WHITE).map_err(de)?;
+    let colours: Vec<(String, RGBColor)> = legend(episodes)
+        .into_iter()
+        .map(|(m, c)| (m, colour(c)))
+        .collect();
+    let (header, body) = root.split_vertically(PLOT_HEADER_HEIGHT);
+    draw_header(&header, episodes, &colours)?;
+
+    let mut tasks: Vec<String> = episodes
+        .iter()
+        .map(task_of)
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    if tasks.is_empty() {
+        tasks.push("no episodes".to_string());
+    }
+    let stats = evaluate(episodes);
+    let rows = body.split_evenly((tasks.len(), 1));
+    for (row, task) in rows.iter().zip(&tasks) {
+        let eps: Vec<&Episode> = episodes.iter().filter(|e| task_of(e) == *task).collect();
+        let task_stats: Vec<&MethodStats> = stats.iter().filter(|s| s.task == *task).collect();
+        let panels = row.split_evenly((1, 4));
+        draw_forces(root, &panels[0], task, &eps, &colours)?;
+        let bar_colours: Vec<RGBColor> = task_stats
+            .iter()
+            .map(|s| lookup(&colours, &s.method))
+            .collect();
+        let names: Vec<String> = task_stats.iter().map(|s| s.method.clone()).collect();
+        // Success and direct: two groups, one bar per method in each.
+        let rates: Vec<Vec<(f64, f64)>> = vec![
+            task_stats.iter().map(|s| (s.success_pct, 0.0)).collect(),
+            task_stats.iter().map(|s| (s.direct_pct, 0.0)).collect(),
+        ];
+        draw_bars(
+            root,
+            &panels[1],
+            &BarPanel {
+                title: format!("{task}: success / direct"),
+                y_desc: "labelled episodes (%)",
+                x_desc: "outcome",
+                groups: vec!["success".into(), "direct".into()],
+                values: rates,
+                colours: bar_colours.clone(),
+                colour_per_bar: true,
+                y_max: Some(100.0),
+                decimals: 1,
+            },
+        )?;
+        // Time and force: one group per method, one bar each.
+        let per_method = |f: &dyn Fn(&MethodStats) -> (f64, f64)| -> Vec<Vec<(f64, f64)>> {
+            task_stats.iter().map(|s| vec![f(s)]).collect()
+        };
+        draw_bars(
+            root,
+            &panels[2],
+            &BarPanel {
+                title: format!("{task}: completion time"),
+                y_desc: "time (s), mean ± std",
+                x_desc: "method",
+                groups: names.clone(),
+                values: per_method(&|s| (s.time_mean_s, s.time_std_s)),
+                colours: bar_colours.clone(),
+                colour_per_bar: false,
+                y_max: None,
+                decimals: 1,
+            },
+        )?;
+        draw_bars(
+            root,
+            &panels[3],
+            &BarPanel {
+                title: format!("{task}: max force"),
+                y_desc: "peak ‖F‖ (N), mean ± std",
+                x_desc: "method",
+                groups: names,
+                values: per_method(&|s| (s.max_force_mean, s.max_force_std)),
+                colours: bar_colours,
+                colour_per_bar: false,
+                y_max: None,
+                decimals: 2,
+            },
+        )?;
+    }
+    Ok(())
+}
+
+fn lookup(colours: &[(String, RGBColor)], method: &str) -> RGBColor {
+    colours
+        .iter()
+        .find(|(m, _)| m == method)
+        .map_or(BLACK, |(_, c)| *c)
+}
+
+fn draw_header(
+    area: &DrawingArea<BitMapBackend, Shift>,
+    episodes: &[Episode],
+    colours: &[(String, RGBColor)],
+) -> Result<()> {
+    let title = format!(
+        "tacfilm eval: {} episode{}",
+        episodes.len(),
+        if episodes.len() == 1 { "" } else { "s" }
+    );
+    let style = TextStyle::from((FONT, 22).into_font().style(FontStyle::Bold))
+        .pos(Pos::new(HPos::Left, VPos::Center));
+    let y = PLOT_HEADER_HEIGHT as i32 / 2;
+    area.draw(&Text::new(title.clone(), (16, y), style.clone()))
+        .map_err(de)?;
+    let (tw, _) = area.estimate_text_size(&title, &style).map_err(de)?;
+    let mut x = 16 + tw as i32 + 40;
+    let label = TextStyle::from((FONT, 17)).pos(Pos::new(HPos::Left, VPos::Center));
+    for (method, c) in colours {
+        area.draw(&Rectangle::new([(x, y - 8), (x + 24, y + 8)], c.filled()))
+            .map_err(de)?;
+        area.draw(&Text::new(method.clone(), (x + 32, y), label.clone()))
+            .map_err(de)?;
+        let (mw, _) = area.estimate_text_size(method, &label).map_err(de)?;
+        x += 32 + mw as i32 + 28;
+    }
+    area.draw(&PathElement::new(
+        vec![
+            (0, PLOT_HEADER_HEIGHT as i32 - 1),
+            (PLOT_WIDTH as i32, PLOT_HEADER_HEIGHT as i32 - 1),
+        ],
+        RGBColor(200, 200, 200),
+    ))
+    .map_err(de)?;
+    Ok(())
+}
+
+/// A tick label: no trailing zeros ("20", "2.5", "0.25").
+fn tick(v: &f64) -> String {
+    let s = format!("{v:.2}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    if s == "-0" {
+        "0".to_string()
+    } else {
+        s.to_string()
+    }
+}
+
+fn caption_style() -> TextStyle<'static> {
+    TextStyle::from((FONT, 19).into_font().style(FontStyle::Bold))
+}
+
+fn draw_forces(
+    root: &DrawingArea<BitMapBackend, Shift>,
+    area: &DrawingArea<BitMapBackend, Shift>,
+    task: &str,
+    eps: &[&Episode],
+    colours: &[(String, RGBColor)],
+) -> Result<()> {
+    let traces: Vec<(String, Vec<(f64, f64)>)> = eps
         .iter()
         .map(|ep| {
             let t0 = ep.observations.iter().map(|(t, _)| *t).min().unwrap_or(0);
@@ -84,222 +277,235 @@ pub fn plot(episodes: &[Episode], path: &Path) -> Result<()> {
                 .map(|(t, o)| ((t - t0) as f64 / 1e9, o.force_magnitude()))
                 .filter(|(_, f)| f.is_finite())
                 .collect();
-            (pts, colour_of(&method_of(ep)))
+            (method_of(ep), pts)
         })
         .collect();
     let tmax = traces
         .iter()
-        .flat_map(|(p, _)| p.iter().map(|q| q.0))
+        .flat_map(|(_, p)| p.iter().map(|q| q.0))
         .fold(0.0, f64::max)
         .max(1.0);
+    // Headroom above the highest trace for the legend (about one line per method).
+    let methods = traces.iter().map(|(m, _)| m).collect::<BTreeSet<_>>().len();
     let fmax = traces
         .iter()
-        .flat_map(|(p, _)| p.iter().map(|q| q.1))
+        .flat_map(|(_, p)| p.iter().map(|q| q.1))
         .fold(0.0, f64::max)
         .max(1.0)
-        * 1.05;
-    let left = Panel {
-        x0: 60,
-        y0: 30,
-        x1: 570,
-        y1: 460,
-        xmax: tmax,
-        ymax: fmax,
-    };
-    grid(&mut img, &left, 10.0, 5.0);
-    for (pts, c) in &traces {
-        for w in pts.windows(2) {
-            line(
-                &mut img,
-                left.px(w[0].0),
-                left.py(w[0].1),
-                left.px(w[1].0),
-                left.py(w[1].1),
-                *c,
-            );
-        }
-        if let [only] = pts.as_slice() {
-            dot(&mut img, left.px(only.0), left.py(only.1), 1, *c);
-        }
-    }
-    axes(&mut img, &left, true);
-
-    // Right: completion time per (task, method).
-    let stats = evaluate(episodes);
-    let top = stats
-        .iter()
-        .filter(|s| s.time_mean_s.is_finite())
-        .map(|s| s.time_mean_s + s.time_std_s)
-        .fold(0.0, f64::max)
-        .max(1.0)
-        * 1.1;
-    let n = stats.len().max(1) as f64;
-    let right = Panel {
-        x0: 660,
-        y0: 30,
-        x1: 1170,
-        y1: 460,
-        xmax: n,
-        ymax: top,
-    };
-    grid(&mut img, &right, f64::INFINITY, 10.0);
-    for (i, s) in stats.iter().enumerate() {
-        if !s.time_mean_s.is_finite() {
-            continue;
-        }
-        let c = colour_of(&s.method);
-        let x = right.px(i as f64 + 0.5);
-        let (lo, hi) = (
-            right.py(s.time_mean_s - s.time_std_s),
-            right.py(s.time_mean_s + s.time_std_s),
-        );
-        line(&mut img, x, lo, x, hi, c);
-        line(&mut img, x - 6, lo, x + 6, lo, c);
-        line(&mut img, x - 6, hi, x + 6, hi, c);
-        dot(&mut img, x, right.py(s.time_mean_s), 4, c);
-    }
-    // Its x axis is the row index, not a quantity.
-    axes(&mut img, &right, false);
-
-    img.save_with_format(path, image::ImageFormat::Png)
-        .with_context(|| format!("writing plot {}", path.display()))
-}
-
-/// A step from {1, 2, 5}·10ᵏ, at least `preferred`, giving at most 20 lines up to `max`.
-fn grid_step(preferred: f64, max: f64) -> f64 {
-    let mut step = preferred;
-    let mut k = 0;
-    while max / step > 20.0 {
-        k += 1;
-        step = [1.0, 2.0, 5.0][k % 3] * 10f64.powi((k / 3) as i32) * preferred;
-    }
-    step
-}
-
-fn grid(img: &mut RgbImage, p: &Panel, xstep: f64, ystep: f64) {
-    let g = [225, 225, 225];
-    if xstep.is_finite() {
-        let step = grid_step(xstep, p.xmax);
-        let mut x = step;
-        while x < p.xmax {
-            line(img, p.px(x), p.y0, p.px(x), p.y1, g);
-            x += step;
-        }
-    }
-    let step = grid_step(ystep, p.ymax);
-    let mut y = step;
-    while y < p.ymax {
-        line(img, p.x0, p.py(y), p.x1, p.py(y), g);
-        y += step;
-    }
-}
-
-fn axes(img: &mut RgbImage, p: &Panel, label_x: bool) {
-    let k = [0, 0, 0];
-    line(img, p.x0, p.y1, p.x1, p.y1, k);
-    line(img, p.x0, p.y0, p.x0, p.y1, k);
-    // Axis maxima: y at the top-left, x under the right end.
-    text(
-        img,
-        p.x0 - 4 - text_width(&label(p.ymax)),
-        p.y0 - 2,
-        &label(p.ymax),
-    );
-    if label_x {
-        let s = label(p.xmax);
-        text(img, p.x1 - text_width(&s), p.y1 + 6, &s);
-    }
-}
-
-fn label(x: f64) -> String {
-    if x >= 100.0 {
-        format!("{x:.0}")
-    } else {
-        format!("{x:.1}")
-    }
-}
-
-fn put(img: &mut RgbImage, x: i64, y: i64, c: [u8; 3]) {
-    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
-        img.put_pixel(x as u32, y as u32, Rgb(c));
-    }
-}
-
-fn dot(img: &mut RgbImage, x: i64, y: i64, r: i64, c: [u8; 3]) {
-    for dy in -r..=r {
-        for dx in -r..=r {
-            put(img, x + dx, y + dy, c);
-        }
-    }
-}
-
-/// Bresenham.
-fn line(img: &mut RgbImage, mut x0: i64, mut y0: i64, x1: i64, y1: i64, c: [u8; 3]) {
-    let dx = (x1 - x0).abs();
-    let dy = -(y1 - y0).abs();
-    let sx = if x0 < x1 { 1 } else { -1 };
-    let sy = if y0 < y1 { 1 } else { -1 };
-    let mut err = dx + dy;
-    loop {
-        put(img, x0, y0, c);
-        if x0 == x1 && y0 == y1 {
-            break;
-        }
-        let e2 = 2 * err;
-        if e2 >= dy {
-            err += dy;
-            x0 += sx;
-        }
-        if e2 <= dx {
-            err += dx;
-            y0 += sy;
-        }
-    }
-}
-
-/// 3×5 digits and '.', drawn at 2× scale.
-const GLYPHS: [(char, [u8; 5]); 11] = [
-    ('0', [0b111, 0b101, 0b101, 0b101, 0b111]),
-    ('1', [0b010, 0b110, 0b010, 0b010, 0b111]),
-    ('2', [0b111, 0b001, 0b111, 0b100, 0b111]),
-    ('3', [0b111, 0b001, 0b111, 0b001, 0b111]),
-    ('4', [0b101, 0b101, 0b111, 0b001, 0b001]),
-    ('5', [0b111, 0b100, 0b111, 0b001, 0b111]),
-    ('6', [0b111, 0b100, 0b111, 0b101, 0b111]),
-    ('7', [0b111, 0b001, 0b010, 0b010, 0b010]),
-    ('8', [0b111, 0b101, 0b111, 0b101, 0b111]),
-    ('9', [0b111, 0b101, 0b111, 0b001, 0b111]),
-    ('.', [0b000, 0b000, 0b000, 0b000, 0b010]),
-];
-const SCALE: i64 = 2;
-
-fn text_width(s: &str) -> i64 {
-    s.chars().count() as i64 * 4 * SCALE
-}
-
-fn text(img: &mut RgbImage, x: i64, y: i64, s: &str) {
-    for (i, ch) in s.chars().enumerate() {
-        let Some((_, rows)) = GLYPHS.iter().find(|(g, _)| *g == ch) else {
-            continue;
+        * (1.08 + 0.08 * methods as f64);
+    let mut chart = ChartBuilder::on(area)
+        .caption(format!("{task}: force over time"), caption_style())
+        .margin(12)
+        .x_label_area_size(46)
+        .y_label_area_size(62)
+        .build_cartesian_2d(0f64..tmax, 0f64..fmax)
+        .map_err(de)?;
+    chart
+        .configure_mesh()
+        .x_desc("time since first observation (s)")
+        .y_desc("‖F‖ (N)")
+        .x_labels(8)
+        .y_labels(8)
+        .x_label_formatter(&tick)
+        .y_label_formatter(&tick)
+        .max_light_lines(2)
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .light_line_style(RGBColor(240, 240, 240))
+        .bold_line_style(RGBColor(215, 215, 215))
+        .draw()
+        .map_err(de)?;
+    let width = if traces.len() > 12 { 1 } else { 2 };
+    let mut labelled = BTreeSet::new();
+    for (method, pts) in &traces {
+        let c = lookup(colours, method);
+        let style = c.mix(0.85).stroke_width(width);
+        let anno = if let [only] = pts.as_slice() {
+            chart
+                .draw_series(std::iter::once(Circle::new(*only, 3, c.filled())))
+                .map_err(de)?
+        } else {
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), style))
+                .map_err(de)?
         };
-        let gx = x + i as i64 * 4 * SCALE;
-        for (r, bits) in rows.iter().enumerate() {
-            for col in 0..3 {
-                if bits & (0b100 >> col) != 0 {
-                    for sy in 0..SCALE {
-                        for sx in 0..SCALE {
-                            put(
-                                img,
-                                gx + col * SCALE + sx,
-                                y + r as i64 * SCALE + sy,
-                                [0, 0, 0],
-                            );
-                        }
-                    }
-                }
-            }
+        if !pts.is_empty() && labelled.insert(method.clone()) {
+            let n = traces
+                .iter()
+                .filter(|(m, p)| m == method && !p.is_empty())
+                .count();
+            anno.label(format!(
+                "{method} ({n} episode{})",
+                if n == 1 { "" } else { "s" }
+            ))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], c.stroke_width(3)));
         }
     }
+    if labelled.is_empty() {
+        let (x, y) = chart.backend_coord(&(tmax / 2.0, fmax / 2.0));
+        root.draw(&Text::new(
+            "no observations",
+            (x, y),
+            TextStyle::from((FONT, 16))
+                .color(&RGBColor(120, 120, 120))
+                .pos(Pos::new(HPos::Center, VPos::Center)),
+        ))
+        .map_err(de)?;
+    } else {
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.9))
+            .border_style(RGBColor(160, 160, 160))
+            .label_font((FONT, 14))
+            .draw()
+            .map_err(de)?;
+    }
+    Ok(())
+}
+
+struct BarPanel {
+    title: String,
+    y_desc: &'static str,
+    x_desc: &'static str,
+    /// Category names along x.
+    groups: Vec<String>,
+    /// Per group, per bar: (value, whisker half-length; 0 for none). NaN values draw no bar.
+    values: Vec<Vec<(f64, f64)>>,
+    /// Bar colours: indexed by the bar's place in its group, or by the group.
+    colours: Vec<RGBColor>,
+    colour_per_bar: bool,
+    y_max: Option<f64>,
+    decimals: usize,
+}
+
+fn draw_bars(
+    root: &DrawingArea<BitMapBackend, Shift>,
+    area: &DrawingArea<BitMapBackend, Shift>,
+    p: &BarPanel,
+) -> Result<()> {
+    let n_groups = p.groups.len().max(1);
+    let top = p
+        .values
+        .iter()
+        .flatten()
+        .filter(|(v, _)| v.is_finite())
+        .map(|(v, e)| v + if e.is_finite() { *e } else { 0.0 })
+        .fold(0.0, f64::max);
+    let y_max = p.y_max.unwrap_or(top).max(top).max(1.0) * 1.12;
+    let mut chart = ChartBuilder::on(area)
+        .caption(&p.title, caption_style())
+        .margin(12)
+        .x_label_area_size(46)
+        .y_label_area_size(62)
+        .build_cartesian_2d(0f64..n_groups as f64, 0f64..y_max)
+        .map_err(de)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(0)
+        .y_labels(8)
+        .y_label_formatter(&tick)
+        .max_light_lines(2)
+        .x_desc(p.x_desc)
+        .y_desc(p.y_desc)
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .light_line_style(RGBColor(240, 240, 240))
+        .bold_line_style(RGBColor(215, 215, 215))
+        .draw()
+        .map_err(de)?;
+
+    let value_style = TextStyle::from((FONT, 13)).pos(Pos::new(HPos::Center, VPos::Bottom));
+    let name_style = TextStyle::from((FONT, 14)).pos(Pos::new(HPos::Center, VPos::Top));
+    // Pixels per data unit along x, to size the labels under the groups.
+    let group_px = {
+        let (a, _) = chart.backend_coord(&(0.0, 0.0));
+        let (b, _) = chart.backend_coord(&(1.0, 0.0));
+        (b - a).max(1)
+    };
+    for (g, (name, bars)) in p.groups.iter().zip(&p.values).enumerate() {
+        let k = bars.len().max(1) as f64;
+        let slot = 0.8 / k;
+        for (i, (v, e)) in bars.iter().enumerate() {
+            let c = p
+                .colours
+                .get(if p.colour_per_bar { i } else { g })
+                .copied()
+                .unwrap_or(BLACK);
+            let x0 = g as f64 + 0.1 + slot * i as f64 + slot * 0.08;
+            let x1 = g as f64 + 0.1 + slot * (i + 1) as f64 - slot * 0.08;
+            let xc = (x0 + x1) / 2.0;
+            if !v.is_finite() {
+                chart
+                    .draw_series(std::iter::once(Text::new(
+                        "n/a",
+                        (xc, 0.0),
+                        value_style.clone().color(&RGBColor(120, 120, 120)),
+                    )))
+                    .map_err(de)?;
+                continue;
+            }
+            chart
+                .draw_series(std::iter::once(Rectangle::new(
+                    [(x0, 0.0), (x1, *v)],
+                    c.mix(0.9).filled(),
+                )))
+                .map_err(de)?;
+            let mut label_y = *v;
+            if e.is_finite() && *e > 0.0 {
+                let (lo, hi) = ((v - e).max(0.0), v + e);
+                let cap = (x1 - x0) * 0.25;
+                let whisker = BLACK.stroke_width(2);
+                chart
+                    .draw_series([
+                        PathElement::new(vec![(xc, lo), (xc, hi)], whisker),
+                        PathElement::new(vec![(xc - cap, hi), (xc + cap, hi)], whisker),
+                        PathElement::new(vec![(xc - cap, lo), (xc + cap, lo)], whisker),
+                    ])
+                    .map_err(de)?;
+                label_y = hi;
+            }
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    format!("{:.*}", p.decimals, v),
+                    (xc, label_y),
+                    value_style.clone(),
+                )))
+                .map_err(de)?;
+        }
+        // The group's name under the axis, shortened to its slot's width.
+        let (x, y) = chart.backend_coord(&(g as f64 + 0.5, 0.0));
+        let text = fit(root, name, &name_style, group_px as u32 - 4)?;
+        root.draw(&Text::new(text, (x, y + 6), name_style.clone()))
+            .map_err(de)?;
+    }
+    Ok(())
+}
+
+/// `s`, or its longest prefix with "…" that fits in `max_px`.
+fn fit(
+    root: &DrawingArea<BitMapBackend, Shift>,
+    s: &str,
+    style: &TextStyle,
+    max_px: u32,
+) -> Result<String> {
+    let width = |t: &str| {
+        root.estimate_text_size(t, style)
+            .map(|(w, _)| w)
+            .map_err(de)
+    };
+    if width(s)? <= max_px {
+        return Ok(s.to_string());
+    }
+    let chars: Vec<char> = s.chars().collect();
+    for n in (1..chars.len()).rev() {
+        let t: String = chars[..n].iter().collect::<String>() + "…";
+        if width(&t)? <= max_px {
+            return Ok(t);
+        }
+    }
+    Ok("…".to_string())
 }
 
 #[cfg(test)]
@@ -307,42 +513,44 @@ mod tests {
     use super::super::{EpisodeMeta, Label, ObservationRecord};
     use super::*;
 
+    fn mk(task: &str, method: &str, peak: f64, secs: u64) -> Episode {
+        let observations = (0..=secs * 10)
+            .map(|i| {
+                let f = peak * (i as f64 / (secs * 10) as f64);
+                let o = ObservationRecord {
+                    step: i,
+                    q: [0.0; 7],
+                    dq: [0.0; 7],
+                    ee_pose: [0.0; 16],
+                    wrench: [f, 0.0, 0.0, 0.0, 0.0, 0.0],
+                    gripper_width: 0.0,
+                    gripper_closed: true,
+                };
+                (i * 100_000_000, o)
+            })
+            .collect();
+        Episode {
+            meta: Some(EpisodeMeta {
+                task: task.into(),
+                method: method.into(),
+                ..Default::default()
+            }),
+            label: Some(Label {
+                success: peak < 10.0,
+                ..Default::default()
+            }),
+            observations,
+            ..Default::default()
+        }
+    }
+
     #[test]
     fn writes_a_png_with_method_colours() {
-        let mk = |method: &str, peak: f64, secs: u64| {
-            let observations = (0..=secs * 10)
-                .map(|i| {
-                    let f = peak * (i as f64 / (secs * 10) as f64);
-                    let o = ObservationRecord {
-                        step: i,
-                        q: [0.0; 7],
-                        dq: [0.0; 7],
-                        ee_pose: [0.0; 16],
-                        wrench: [f, 0.0, 0.0, 0.0, 0.0, 0.0],
-                        gripper_width: 0.0,
-                        gripper_closed: true,
-                    };
-                    (i * 100_000_000, o)
-                })
-                .collect();
-            Episode {
-                meta: Some(EpisodeMeta {
-                    task: "peg".into(),
-                    method: method.into(),
-                    ..Default::default()
-                }),
-                label: Some(Label {
-                    success: true,
-                    ..Default::default()
-                }),
-                observations,
-                ..Default::default()
-            }
-        };
         let eps = vec![
-            mk("oft", 20.0, 30),
-            mk("tacfilm", 8.0, 12),
-            mk("tacfilm", 6.0, 10),
+            mk("peg", "oft", 20.0, 30),
+            mk("peg", "tacfilm", 8.0, 12),
+            mk("peg", "tacfilm", 6.0, 10),
+            mk("usb", "a-method-with-a-very-long-name-indeed", 6.0, 10),
             Episode::default(),
         ];
         let dir = std::env::temp_dir().join(format!("tacfilm-log-plot-{}", std::process::id()));
@@ -350,13 +558,23 @@ mod tests {
         let p = dir.join("plot.png");
         plot(&eps, &p).unwrap();
         let img = image::open(&p).unwrap().to_rgb8();
-        assert_eq!(img.dimensions(), (W, H));
+        // Three tasks: "?", "peg", "usb".
+        assert_eq!(img.dimensions(), plot_size(&eps));
+        assert_eq!(
+            plot_size(&eps),
+            (PLOT_WIDTH, PLOT_HEADER_HEIGHT + 3 * PLOT_ROW_HEIGHT)
+        );
         let lg = legend(&eps);
         assert_eq!(
             lg.iter().map(|(m, _)| m.as_str()).collect::<Vec<_>>(),
-            ["?", "oft", "tacfilm"]
+            [
+                "?",
+                "a-method-with-a-very-long-name-indeed",
+                "oft",
+                "tacfilm"
+            ]
         );
-        for (m, c) in &lg[1..] {
+        for (m, c) in &lg {
             assert!(img.pixels().any(|p| p.0 == *c), "no pixel in {m}'s colour");
         }
         std::fs::remove_dir_all(&dir).unwrap();
@@ -364,13 +582,11 @@ mod tests {
         let p2 =
             std::env::temp_dir().join(format!("tacfilm-log-plot-empty-{}.png", std::process::id()));
         plot(&[], &p2).unwrap();
+        let img = image::open(&p2).unwrap().to_rgb8();
+        assert_eq!(
+            img.dimensions(),
+            (PLOT_WIDTH, PLOT_HEADER_HEIGHT + PLOT_ROW_HEIGHT)
+        );
         std::fs::remove_file(&p2).unwrap();
-    }
-
-    #[test]
-    fn grid_steps() {
-        assert_eq!(grid_step(5.0, 30.0), 5.0);
-        assert_eq!(grid_step(5.0, 150.0), 10.0);
-        assert_eq!(grid_step(10.0, 900.0), 50.0);
     }
 }
