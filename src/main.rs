@@ -156,6 +156,11 @@ struct LoopArgs {
     /// (franka) No gripper is attached (or it is not to be used).
     #[arg(long)]
     no_gripper: bool,
+    /// (franka) Run without realtime scheduling. By default, as libfranka does, the control
+    /// thread must get SCHED_FIFO on a realtime kernel; without one (a workstation, a
+    /// simulator) give this. The choice is written to the log.
+    #[arg(long)]
+    no_realtime: bool,
     /// Task and method names for `tacfilm eval`.
     #[arg(long, default_value = "task")]
     task: String,

@@ -221,7 +221,7 @@ fn bad_devices_are_one_line_errors() {
         ("--tactile", "digit:D00000", "D00000"),
     ] {
         let log = tmp("bad.mcap");
-        let out = run(&log, &[flag, value, "--max-seconds", "1"]);
+        let out = run(&log, &[flag, value, "--max-seconds", "1", "--no-realtime"]);
         assert!(!out.status.success(), "{flag} {value} ran");
         let err = String::from_utf8_lossy(&out.stderr);
         let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
@@ -613,4 +613,21 @@ fn an_overlong_prompt_is_a_clear_error_at_once() {
         assert!(t0.elapsed().as_secs() < 30, "{:?}", t0.elapsed());
         assert!(!log.exists());
     }
+}
+
+#[test]
+fn a_franka_run_demands_realtime_scheduling_unless_told_not_to() {
+    if std::fs::read_to_string("/sys/kernel/realtime").is_ok_and(|v| v.trim() == "1") {
+        eprintln!("this machine has a realtime kernel: nothing to refuse");
+        return;
+    }
+    let log = tmp("realtime.mcap");
+    let out = run(
+        &log,
+        &["--robot", "franka://127.0.0.9", "--max-seconds", "1"],
+    );
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--no-realtime"), "{err}");
+    assert!(!log.exists());
 }

@@ -31,6 +31,17 @@ const READY: [f64; 7] = [
 /// One simulator serves one client: the tests that use it take turns.
 static SIM_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
+/// A test that cannot run says so where it is seen: straight to the process's stderr, which
+/// the test harness does not capture (it captures only the print macros), so `cargo test` shows
+/// the line beside the test's `ok`.
+fn skipped(why: &str) {
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED: {why} (install it with tools/franka-sim.sh --install-only; under CI=true this fails)"
+    );
+}
+
 fn ci() -> bool {
     std::env::var("CI").is_ok_and(|v| v == "true")
 }
@@ -183,7 +194,7 @@ fn franka_driver_against_the_fci_simulator() {
                 !ci(),
                 "CI=true and the FCI simulator is unavailable: {reason}"
             );
-            println!("SKIPPED: FCI simulator unavailable: {reason}");
+            skipped(&format!("FCI simulator unavailable: {reason}"));
             return;
         }
     };
@@ -429,7 +440,7 @@ fn tacfilm_run_drives_the_simulated_fr3() {
                 !ci(),
                 "CI=true and the FCI simulator is unavailable: {reason}"
             );
-            println!("SKIPPED: FCI simulator unavailable: {reason}");
+            skipped(&format!("FCI simulator unavailable: {reason}"));
             return;
         }
     };
@@ -453,6 +464,7 @@ fn tacfilm_run_drives_the_simulated_fr3() {
             "--robot",
             "franka://127.0.0.1",
             "--no-gripper",
+            "--no-realtime",
         ])
         .args([
             "--camera",
@@ -526,12 +538,12 @@ fn tacfilm_run_survives_the_simulator_dying() {
                 !ci(),
                 "CI=true and the FCI simulator is unavailable: {reason}"
             );
-            println!("SKIPPED: FCI simulator unavailable: {reason}");
+            skipped(&format!("FCI simulator unavailable: {reason}"));
             return;
         }
     };
     let Some(mut child) = sim.child.take() else {
-        println!("SKIPPED: the simulator was started outside this test; not killing it");
+        skipped("the simulator was started outside this test; not killing it");
         return;
     };
     {
@@ -553,6 +565,7 @@ fn tacfilm_run_survives_the_simulator_dying() {
             "--robot",
             "franka://127.0.0.1",
             "--no-gripper",
+            "--no-realtime",
         ])
         .args(["--max-seconds", "20", "--log"])
         .arg(&log)

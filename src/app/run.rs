@@ -85,6 +85,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     let franka_opts = tacfilm::io::franka::FrankaOptions {
         recover_errors: a.recover_errors,
         gripper: !a.no_gripper,
+        realtime: !a.no_realtime,
         ..Default::default()
     };
     let (mut robot, world) = sources::robot(&a.robot, sim_cfg, &franka_opts, clock.clone())?;
@@ -194,6 +195,16 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
                 serde_json::to_string(&guard.limits)?,
             ),
             ("envelope_overrides".to_string(), guard.overrides.join("; ")),
+            (
+                "realtime".to_string(),
+                if !a.robot.starts_with("franka://") {
+                    "not applicable".to_string()
+                } else if a.no_realtime {
+                    "off (--no-realtime)".to_string()
+                } else {
+                    "enforced".to_string()
+                },
+            ),
         ]
         .into_iter()
         .collect(),

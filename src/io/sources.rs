@@ -29,7 +29,14 @@ pub fn robot(
     let robot: Box<dyn Robot> = if spec == "sim" {
         Box::new(sim)
     } else if spec.starts_with("franka://") {
-        Box::new(super::franka::connect(spec, franka)?)
+        let robot = super::franka::connect(spec, franka).map_err(|e| {
+            if franka.realtime && format!("{e:#}").contains("realtime") {
+                e.context("realtime scheduling is required by default; on a machine without a realtime kernel, pass --no-realtime")
+            } else {
+                e
+            }
+        })?;
+        Box::new(robot)
     } else {
         bail!("--robot {spec:?}: expected franka://HOST or sim");
     };
