@@ -2,6 +2,7 @@
 
 pub mod config;
 pub mod pt;
+pub mod random;
 pub mod store;
 
 pub use config::PolicyConfig;

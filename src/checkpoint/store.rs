@@ -2,6 +2,7 @@
 //! stored dtype until a backend uploads them.
 
 use super::pt;
+use super::random::{Init, RandomWeights};
 use crate::dtype::DType;
 use crate::ops::HostWeight;
 use anyhow::{anyhow, bail, Context, Result};
@@ -52,9 +53,9 @@ impl TensorInfo {
 
 #[derive(Default)]
 pub struct WeightStore {
-    /// Serve any requested tensor with seeded random values of the requested shape and dtype
+    /// Serve any requested tensor with invented values of the requested shape and dtype
     /// (`--random-weights`: real shapes without downloading a checkpoint).
-    random: Option<(u64, DType)>,
+    random: Option<RandomWeights>,
     maps: Vec<Mmap>,
     owned: Vec<Vec<u8>>,
     files: Vec<PathBuf>,
@@ -160,7 +161,7 @@ impl WeightStore {
         }
     }
 
-    /// Register a host tensor (random weights, tests).
+    /// Register a host tensor (tests).
     pub fn insert(&mut self, name: &str, dtype: DType, shape: Vec<usize>, bytes: Vec<u8>) {
         self.owned.push(bytes);
         if self.files.is_empty() {
@@ -172,11 +173,12 @@ impl WeightStore {
         );
     }
 
-    /// A store that invents every tensor it is asked for (see `random`). Optional parts are
-    /// present, and the action head has OFT's two residual blocks.
+    /// A store that invents every tensor it is asked for, from `seed` and the tensor's name
+    /// (see [`RandomWeights`]). Which optional parts it has is the model's declaration (see
+    /// [`WeightStore::has`]).
     pub fn random(seed: u64, dtype: DType) -> Self {
         WeightStore {
-            random: Some((seed, dtype)),
+            random: Some(RandomWeights::seeded(seed, dtype)),
             ..Default::default()
         }
     }
@@ -185,7 +187,7 @@ impl WeightStore {
     /// parameters and FLOPs without paying for random generation.
     pub fn shapes_only(dtype: DType) -> Self {
         WeightStore {
-            random: Some((u64::MAX, dtype)),
+            random: Some(RandomWeights::zeros(dtype)),
             ..Default::default()
         }
     }
@@ -194,55 +196,14 @@ impl WeightStore {
         self.random.is_some()
     }
 
-    pub fn contains(&self, name: &str) -> bool {
-        if self.random.is_some() {
-            return !name.contains("mlp_resnet_blocks.")
-                || name.contains("mlp_resnet_blocks.0.")
-                || name.contains("mlp_resnet_blocks.1.");
-        }
-        self.tensors.contains_key(name)
-    }
-
-    /// Seeded values for a random-weights tensor: matrices U(±1/√fan_in), norm weights ≈ 1,
-    /// LayerScale ≈ 0.1, everything else small.
-    fn invent(&self, name: &str, shape: &[usize]) -> Vec<f32> {
-        let (seed, _) = self.random.expect("random store");
-        let h = name.bytes().fold(seed ^ 0xcbf2_9ce4_8422_2325, |h, b| {
-            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
-        });
-        let mut rng = crate::rng::SplitMix64::new(h);
-        let n: usize = shape.iter().product();
-        let fan_in = if shape.len() >= 2 {
-            shape[1..].iter().product::<usize>()
-        } else {
-            1
-        };
-        if shape.len() >= 2 && name.ends_with("weight") {
-            // Large matrices in parallel blocks, each seeded from the name and block index.
-            use rayon::prelude::*;
-            const BLOCK: usize = 1 << 20;
-            let scale = 1.0 / (fan_in as f32).sqrt();
-            let mut out = vec![0.0f32; n];
-            out.par_chunks_mut(BLOCK).enumerate().for_each(|(i, c)| {
-                let mut r = crate::rng::SplitMix64::new(h ^ (i as u64).wrapping_mul(0x9E37_79B9));
-                for v in c.iter_mut() {
-                    *v = r.uniform() * scale;
-                }
-            });
-            out
-        } else if name.ends_with("norm.weight")
-            || name.contains("norm1.weight")
-            || name.contains("norm2.weight")
-            || name.contains("layernorm.weight")
-            || name.contains("layer_norm") && name.ends_with("weight")
-            || name.contains("ffn.0.weight")
-            || name.contains("norm_") && name.ends_with("weight")
-        {
-            rng.vec(n, 0.1).into_iter().map(|v| 1.0 + v).collect()
-        } else if name.contains(".ls1.") || name.contains(".ls2.") {
-            rng.vec(n, 0.05).into_iter().map(|v| 0.1 + v).collect()
-        } else {
-            rng.vec(n, 0.02)
+    /// Whether the checkpoint holds the tensor `key`: how the model finds which of its
+    /// optional parts (and which of a tensor's alternative names) a checkpoint has. A random
+    /// store holds no tensors of its own and answers `generated`, the model's declaration of
+    /// whether a generated checkpoint has that part.
+    pub fn has(&self, key: &str, generated: bool) -> bool {
+        match self.random {
+            Some(_) => generated,
+            None => self.tensors.contains_key(key),
         }
     }
 
@@ -348,21 +309,8 @@ impl WeightStore {
         rows: usize,
         cols: usize,
     ) -> Result<HostWeight<'_>> {
-        if let Some((seed, dtype)) = self.random {
-            if seed == u64::MAX {
-                return HostWeight::new(
-                    dtype,
-                    rows,
-                    cols,
-                    Cow::Owned(vec![0u8; rows * cols * dtype.size_bytes()]),
-                );
-            }
-            return Ok(HostWeight::from_f32(
-                dtype,
-                rows,
-                cols,
-                &self.invent(name, shape),
-            ));
+        if let Some(r) = &self.random {
+            return Ok(r.matrix(name, shape, rows, cols));
         }
         let t = self.info(name)?;
         self.check_shape(name, t, shape)?;
@@ -376,17 +324,11 @@ impl WeightStore {
         self.matrix(name, &[out_dim, in_dim], out_dim, in_dim)
     }
 
-    /// Any tensor of the given shape, widened to f32.
-    pub fn f32s(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
-        if let Some((seed, dtype)) = self.random {
-            if seed == u64::MAX {
-                return Ok(vec![0.0; shape.iter().product()]);
-            }
-            return Ok(self
-                .invent(name, shape)
-                .into_iter()
-                .map(|v| dtype.round_trip(v))
-                .collect());
+    /// Any tensor of the given shape, widened to f32. `init` says how a random store draws it
+    /// (a norm's weight, LayerScale, a bias); stored tensors are read as they are.
+    pub fn f32s(&self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>> {
+        if let Some(r) = &self.random {
+            return Ok(r.f32s(name, shape, init));
         }
         let t = self.info(name)?;
         self.check_shape(name, t, shape)?;
@@ -452,7 +394,7 @@ mod tests {
                 let errs = [
                     s.linear("blk.0.fc.weight", 2, 3).map(|_| ()),
                     s.matrix("blk.0.fc.weight", &[2, 3], 1, 6).map(|_| ()),
-                    s.f32s("blk.0.fc.weight", &[2, 3]).map(|_| ()),
+                    s.f32s("blk.0.fc.weight", &[2, 3], Init::Small).map(|_| ()),
                 ];
                 for e in errs {
                     let e = e.expect_err("a non-finite weight was accepted").to_string();
@@ -485,7 +427,7 @@ mod tests {
         ] {
             let s = with_value(dtype, 2, bits);
             s.linear("blk.0.fc.weight", 2, 3).unwrap();
-            s.f32s("blk.0.fc.weight", &[2, 3]).unwrap();
+            s.f32s("blk.0.fc.weight", &[2, 3], Init::Small).unwrap();
         }
     }
 
@@ -498,7 +440,7 @@ mod tests {
             ] {
                 let w = s.linear("blk.0.fc.weight", 64, 32).unwrap();
                 assert!(w.to_f32().iter().all(|v| v.is_finite()));
-                s.f32s("blk.0.norm.weight", &[32]).unwrap();
+                s.f32s("blk.0.norm.weight", &[32], Init::Norm).unwrap();
             }
         }
     }

@@ -1,11 +1,14 @@
 //! How touch enters the policy: TacFiLM (FiLM on ViT blocks), the TactileConcat baseline
 //! (extra LLM tokens) and the Cross-Attn baseline (vision patches attend to tactile tokens).
+//! Beside TacFiLM, OFT+'s language FiLM: the same modulation of the tower blocks, from the
+//! prompt instead of touch.
 
 use super::layers::{Linear, Loader, Norm};
+use super::names::{Optional, CROSS_ATTN, FILM, TACTILE_PROJECTOR, TOWER_NAMES, TOWER_PREFIX};
 use super::vit::BlockFilm;
 use crate::checkpoint::config::{ConcatTokens, FilmPlacement, Fusion, PolicyConfig};
 use crate::ops::{Act, AttnParams, Ops};
-use anyhow::Result;
+use anyhow::{ensure, Result};
 
 /// `z → (γ, β)` for one block: `proj` (hidden 0) or `fc2(GELU(fc1(z)))`, its output rows split
 /// into the γ half and the β half at load time.
@@ -65,8 +68,6 @@ pub enum FusionModule<O: Ops> {
 /// γ/β of every modulated block for one step: `[tower][block]`.
 pub type FilmParams<T> = Vec<Vec<Option<(T, T)>>>;
 
-const TOWER_NAMES: [&str; 2] = ["featurizer", "fused_featurizer"];
-
 impl<O: Ops> FusionModule<O> {
     pub fn load(l: &Loader<'_, O>, cfg: &PolicyConfig) -> Result<Self> {
         let z = cfg.tactile.as_ref().map_or(0, |t| t.embed_dim);
@@ -83,7 +84,7 @@ impl<O: Ops> FusionModule<O> {
                     let mut per_block: Vec<Option<FilmGen<O>>> =
                         (0..tower.depth).map(|_| None).collect();
                     for &n in &blocks[t] {
-                        let p = format!("film.{}.blocks.{n}", TOWER_NAMES[t]);
+                        let p = format!("{FILM}{}.blocks.{n}", TOWER_NAMES[t]);
                         let (hidden, last, in_dim) = if *hidden_dim == 0 {
                             (None, format!("{p}.proj"), z)
                         } else {
@@ -110,7 +111,7 @@ impl<O: Ops> FusionModule<O> {
                 tokens: *tokens,
                 proj: super::heads::Mlp2::load(
                     l,
-                    "tactile_projector",
+                    TACTILE_PROJECTOR,
                     z,
                     *hidden_dim,
                     cfg.llm.hidden,
@@ -125,7 +126,7 @@ impl<O: Ops> FusionModule<O> {
                 let hidden = (dv as f32 * mlp_ratio) as usize;
                 let mut blocks = Vec::new();
                 for i in 0..*num_blocks {
-                    let p = format!("cross_attn.blocks.{i}");
+                    let p = format!("{CROSS_ATTN}blocks.{i}");
                     blocks.push(CrossBlock {
                         norm_q: l.layernorm(&format!("{p}.norm_q"), dv, 1e-5)?,
                         norm_kv: l.layernorm(&format!("{p}.norm_kv"), dv, 1e-5)?,
@@ -138,12 +139,12 @@ impl<O: Ops> FusionModule<O> {
                         fc2: l.linear(&format!("{p}.mlp.fc2"), hidden, dv, true)?,
                     });
                 }
-                anyhow::ensure!(
+                ensure!(
                     dv % num_heads == 0,
                     "cross_attn: {dv} channels over {num_heads} heads"
                 );
                 FusionModule::CrossAttn {
-                    tactile_proj: l.linear("cross_attn.tactile_proj", z, dv, true)?,
+                    tactile_proj: l.linear(&format!("{CROSS_ATTN}tactile_proj"), z, dv, true)?,
                     blocks,
                     num_heads: *num_heads,
                 }
@@ -231,6 +232,67 @@ impl<O: Ops> FusionModule<O> {
             } => Ok(Some(proj.forward(ops, tokens)?)),
             _ => Ok(None),
         }
+    }
+}
+
+/// OFT+'s language FiLM: per tower, per run block, `(scale, shift)` from the mean prompt
+/// embedding to γ and β, applied after attention.
+pub struct LanguageFilm<O: Ops> {
+    gens: Vec<Vec<(Linear<O>, Linear<O>)>>,
+}
+
+impl<O: Ops> LanguageFilm<O> {
+    /// Where it applies in a block.
+    pub const PLACEMENT: FilmPlacement = FilmPlacement::PostAttn;
+
+    /// `None` unless the checkpoint has one ([`Optional::language_film`]). The towers run all
+    /// blocks but their last, so those are the blocks loaded.
+    pub fn load(l: &Loader<'_, O>, cfg: &PolicyConfig) -> Result<Option<Self>> {
+        if !l.has(&Optional::language_film()) {
+            return Ok(None);
+        }
+        ensure!(
+            !matches!(cfg.fusion, Fusion::Film { .. }),
+            "this checkpoint has both tactile FiLM and OFT+'s language FiLM; a policy has one FiLM source"
+        );
+        let d = cfg.llm.hidden;
+        let mut gens = Vec::new();
+        for (t, p) in cfg.towers.iter().zip(TOWER_PREFIX) {
+            let mut blocks = Vec::new();
+            for n in 0..t.depth - 1 {
+                let b = format!("{p}blocks.{n}");
+                blocks.push((
+                    l.linear(&format!("{b}.scale"), d, t.embed_dim, true)?,
+                    l.linear(&format!("{b}.shift"), d, t.embed_dim, true)?,
+                ));
+            }
+            gens.push(blocks);
+        }
+        Ok(Some(LanguageFilm { gens }))
+    }
+
+    /// This step's γ/β of every loaded block, from the prompt's input embeddings `emb` (BOS,
+    /// prompt, `▁`) and that of `</s>`: their mean over every non-action position, taken
+    /// before the action slots are zeroed.
+    pub fn params(
+        &self,
+        ops: &O,
+        emb: &O::Tensor,
+        eos: &O::Tensor,
+    ) -> Result<FilmParams<O::Tensor>> {
+        let a = ops.mean_tokens(&ops.concat_tokens(&[emb, eos])?)?;
+        let mut params = Vec::new();
+        for tower in &self.gens {
+            let mut v = Vec::new();
+            for (scale, shift) in tower {
+                v.push(Some((
+                    scale.fwd(ops, &a, Act::None)?,
+                    shift.fwd(ops, &a, Act::None)?,
+                )));
+            }
+            params.push(v);
+        }
+        Ok(params)
     }
 }
 

@@ -2,6 +2,7 @@
 //! L1 regression action head.
 
 use super::layers::{Linear, Loader, Norm};
+use super::names::{Optional, ACTION_HEAD_MODEL, PROJECTOR};
 use crate::ops::{Act, Ops};
 use anyhow::Result;
 
@@ -15,9 +16,9 @@ pub struct Projector<O: Ops> {
 impl<O: Ops> Projector<O> {
     pub fn load(l: &Loader<'_, O>, vision_dim: usize, llm_dim: usize) -> Result<Self> {
         Ok(Projector {
-            fc1: l.linear("projector.fc1", vision_dim, 4 * vision_dim, true)?,
-            fc2: l.linear("projector.fc2", 4 * vision_dim, llm_dim, true)?,
-            fc3: l.linear("projector.fc3", llm_dim, llm_dim, true)?,
+            fc1: l.linear(&format!("{PROJECTOR}fc1"), vision_dim, 4 * vision_dim, true)?,
+            fc2: l.linear(&format!("{PROJECTOR}fc2"), 4 * vision_dim, llm_dim, true)?,
+            fc3: l.linear(&format!("{PROJECTOR}fc3"), llm_dim, llm_dim, true)?,
         })
     }
 
@@ -35,6 +36,7 @@ pub struct Mlp2<O: Ops> {
 }
 
 impl<O: Ops> Mlp2<O> {
+    /// From `{prefix}fc1.*` and `{prefix}fc2.*` (`prefix` ends in `.`).
     pub fn load(
         l: &Loader<'_, O>,
         prefix: &str,
@@ -43,8 +45,8 @@ impl<O: Ops> Mlp2<O> {
         out_dim: usize,
     ) -> Result<Self> {
         Ok(Mlp2 {
-            fc1: l.linear(&format!("{prefix}.fc1"), in_dim, hidden, true)?,
-            fc2: l.linear(&format!("{prefix}.fc2"), hidden, out_dim, true)?,
+            fc1: l.linear(&format!("{prefix}fc1"), in_dim, hidden, true)?,
+            fc2: l.linear(&format!("{prefix}fc2"), hidden, out_dim, true)?,
         })
     }
 
@@ -72,24 +74,21 @@ impl<O: Ops> ActionHead<O> {
         hidden: usize,
         action_dim: usize,
     ) -> Result<Self> {
-        let p = "action_head.model";
+        let p = ACTION_HEAD_MODEL;
         let mut blocks = Vec::new();
-        while l.store.contains(&format!(
-            "{p}.mlp_resnet_blocks.{}.ffn.1.weight",
-            blocks.len()
-        )) {
-            let b = format!("{p}.mlp_resnet_blocks.{}.ffn", blocks.len());
+        while l.has(&Optional::head_block(blocks.len())) {
+            let b = format!("{p}mlp_resnet_blocks.{}.ffn", blocks.len());
             blocks.push((
                 l.layernorm(&format!("{b}.0"), hidden, HEAD_LN_EPS)?,
                 l.linear(&format!("{b}.1"), hidden, hidden, true)?,
             ));
         }
         Ok(ActionHead {
-            ln1: l.layernorm(&format!("{p}.layer_norm1"), in_dim, HEAD_LN_EPS)?,
-            fc1: l.linear(&format!("{p}.fc1"), in_dim, hidden, true)?,
+            ln1: l.layernorm(&format!("{p}layer_norm1"), in_dim, HEAD_LN_EPS)?,
+            fc1: l.linear(&format!("{p}fc1"), in_dim, hidden, true)?,
             blocks,
-            ln2: l.layernorm(&format!("{p}.layer_norm2"), hidden, HEAD_LN_EPS)?,
-            fc2: l.linear(&format!("{p}.fc2"), hidden, action_dim, true)?,
+            ln2: l.layernorm(&format!("{p}layer_norm2"), hidden, HEAD_LN_EPS)?,
+            fc2: l.linear(&format!("{p}fc2"), hidden, action_dim, true)?,
         })
     }
 

@@ -1,5 +1,7 @@
 //! Building blocks shared by every part of the policy, generic over the op interface.
 
+use super::names::Optional;
+use crate::checkpoint::random::Init;
 use crate::checkpoint::WeightStore;
 use crate::ops::{Act, HostWeight, Ops};
 use anyhow::{ensure, Result};
@@ -95,9 +97,16 @@ impl<'a, O: Ops> Loader<'a, O> {
         }
     }
 
-    /// A `[1, len]` f32 tensor from any stored dtype (biases, norms, LayerScale are small).
-    pub fn vec(&self, name: &str, len: usize) -> Result<O::Tensor> {
-        let v = self.store.f32s(name, &[len])?;
+    /// Whether the checkpoint has an optional part (a random store answers from the part's
+    /// declaration).
+    pub fn has(&self, part: &Optional) -> bool {
+        part.present_in(self.store)
+    }
+
+    /// A `[1, len]` f32 tensor from any stored dtype (biases, norms, LayerScale are small);
+    /// `init` says what kind of tensor it is, for random weights to draw it so.
+    pub fn vec(&self, name: &str, len: usize, init: Init) -> Result<O::Tensor> {
+        let v = self.store.f32s(name, &[len], init)?;
         self.ops.upload(&v, 1, len)
     }
 
@@ -108,8 +117,9 @@ impl<'a, O: Ops> Loader<'a, O> {
         shape: &[usize],
         rows: usize,
         cols: usize,
+        init: Init,
     ) -> Result<O::Tensor> {
-        let v = self.store.f32s(name, shape)?;
+        let v = self.store.f32s(name, shape, init)?;
         self.ops.upload(&v, rows, cols)
     }
 
@@ -122,8 +132,8 @@ impl<'a, O: Ops> Loader<'a, O> {
         out_dim: usize,
         bias: bool,
     ) -> Result<Linear<O>> {
-        let base = format!("{prefix}.base_layer");
-        if !self.store.is_random() && self.store.contains(&format!("{base}.weight")) {
+        if self.has(&Optional::lora(prefix)) {
+            let base = format!("{prefix}.base_layer");
             return self.lora_linear(prefix, &base, in_dim, out_dim, bias);
         }
         self.linear_rows(prefix, in_dim, out_dim, 0, out_dim, bias)
@@ -154,7 +164,7 @@ impl<'a, O: Ops> Loader<'a, O> {
             .store
             .linear(&format!("{base}.weight"), out_dim, in_dim)?;
         let b = if bias {
-            Some(self.vec(&format!("{base}.bias"), out_dim)?)
+            Some(self.vec(&format!("{base}.bias"), out_dim, Init::Small)?)
         } else {
             None
         };
@@ -201,10 +211,7 @@ impl<'a, O: Ops> Loader<'a, O> {
             prefixes.len() == out_dims.len(),
             "one output size per prefix"
         );
-        let lora = prefixes
-            .iter()
-            .any(|p| self.store.contains(&format!("{p}.base_layer.weight")));
-        if lora && !self.store.is_random() {
+        if prefixes.iter().any(|p| self.has(&Optional::lora(p))) {
             return Ok(None);
         }
         let mut parts = Vec::with_capacity(prefixes.len());
@@ -227,7 +234,7 @@ impl<'a, O: Ops> Loader<'a, O> {
         let b = if bias {
             let mut v = Vec::with_capacity(total);
             for (p, &out) in prefixes.iter().zip(out_dims) {
-                v.extend(self.store.f32s(&format!("{p}.bias"), &[out])?);
+                v.extend(self.store.f32s(&format!("{p}.bias"), &[out], Init::Small)?);
             }
             Some(self.ops.upload(&v, 1, total)?)
         } else {
@@ -264,7 +271,9 @@ impl<'a, O: Ops> Loader<'a, O> {
             Cow::Borrowed(bytes),
         )?)?;
         let b = if bias {
-            let v = self.store.f32s(&format!("{prefix}.bias"), &[out_dim])?;
+            let v = self
+                .store
+                .f32s(&format!("{prefix}.bias"), &[out_dim], Init::Small)?;
             Some(self.ops.upload(&v[r0..r0 + n], 1, n)?)
         } else {
             None
@@ -283,7 +292,7 @@ impl<'a, O: Ops> Loader<'a, O> {
             .store
             .matrix(&format!("{prefix}.weight"), &[d, c, p, p], d, c * p * p)?;
         let w = self.ops.upload_weight(&w)?;
-        let b = Some(self.vec(&format!("{prefix}.bias"), d)?);
+        let b = Some(self.vec(&format!("{prefix}.bias"), d, Init::Small)?);
         Ok(Linear {
             w,
             b,
@@ -294,15 +303,15 @@ impl<'a, O: Ops> Loader<'a, O> {
 
     pub fn layernorm(&self, prefix: &str, d: usize, eps: f32) -> Result<Norm<O>> {
         Ok(Norm {
-            w: self.vec(&format!("{prefix}.weight"), d)?,
-            b: Some(self.vec(&format!("{prefix}.bias"), d)?),
+            w: self.vec(&format!("{prefix}.weight"), d, Init::Norm)?,
+            b: Some(self.vec(&format!("{prefix}.bias"), d, Init::Small)?),
             eps,
         })
     }
 
     pub fn rmsnorm(&self, prefix: &str, d: usize, eps: f32) -> Result<Norm<O>> {
         Ok(Norm {
-            w: self.vec(&format!("{prefix}.weight"), d)?,
+            w: self.vec(&format!("{prefix}.weight"), d, Init::Norm)?,
             b: None,
             eps,
         })
@@ -310,8 +319,8 @@ impl<'a, O: Ops> Loader<'a, O> {
 
     /// The first of `names` that exists (checkpoints name LayerScale `gamma` or `scale_factor`).
     pub fn first_of(&self, names: &[String]) -> Result<String> {
-        for n in names {
-            if self.store.contains(n) {
+        for (i, n) in names.iter().enumerate() {
+            if self.has(&Optional::alias(n, i)) {
                 return Ok(n.clone());
             }
         }

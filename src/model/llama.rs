@@ -2,6 +2,7 @@
 //! RoPE in the HF `rotate_half` layout, SwiGLU, RMSNorm. `lm_head` is never needed.
 
 use super::layers::{Linear, Loader, Norm};
+use super::names::LLAMA as PREFIX;
 use crate::checkpoint::config::LlamaConfig;
 use crate::ops::{Act, AttnParams, Ops, RopeParams};
 use anyhow::Result;
@@ -39,8 +40,6 @@ pub struct Llama<O: Ops> {
     pub layers: Vec<LlamaLayer<O>>,
     pub norm: Norm<O>,
 }
-
-const PREFIX: &str = "language_model.model.";
 
 impl<O: Ops> Llama<O> {
     pub fn load(l: &Loader<'_, O>, cfg: &LlamaConfig) -> Result<Self> {

@@ -11,7 +11,7 @@ use crate::checkpoint::config::{Fusion, PolicyConfig};
 use crate::checkpoint::WeightStore;
 use crate::ops::Ops;
 use anyhow::{bail, ensure, Result};
-use fusion::{block_film, FusionModule};
+use fusion::{block_film, FusionModule, LanguageFilm};
 use heads::{ActionHead, Mlp2, Projector};
 use layers::Loader;
 use llama::Llama;
@@ -74,14 +74,13 @@ pub struct Policy<O: Ops> {
     proprio: Option<Mlp2<O>>,
     llm: Llama<O>,
     head: ActionHead<O>,
-    /// OFT+'s language FiLM: per tower, per block, `(scale, shift)` from the mean prompt
-    /// embedding to γ and β (applied after attention).
-    lang_film: Option<Vec<Vec<(layers::Linear<O>, layers::Linear<O>)>>>,
+    /// OFT+'s language FiLM, where the checkpoint has one (never beside TacFiLM).
+    lang_film: Option<LanguageFilm<O>>,
     /// The `</s>` id that ends the sequence.
     pub eos_id: u32,
 }
 
-use names::TOWER_PREFIX;
+use names::{Optional, PROPRIO_PROJECTOR, TACTILE_ENCODER, TOWER_PREFIX};
 
 impl<O: Ops> Policy<O> {
     pub fn load(ops: &O, store: &WeightStore, cfg: &PolicyConfig) -> Result<Self> {
@@ -108,38 +107,18 @@ impl<O: Ops> Policy<O> {
             .collect::<Result<Vec<_>>>()?;
         let tactile = match &cfg.tactile {
             Some(t) if cfg.fusion != Fusion::None => {
-                Some(Vit::load(&l, "tactile.", t, t.depth, true)?)
+                Some(Vit::load(&l, TACTILE_ENCODER, t, t.depth, true)?)
             }
             _ => None,
         };
         let vision_dim: usize = cfg.towers.iter().map(|t| t.embed_dim).sum();
         let d = cfg.llm.hidden;
-        let proprio = if cfg.proprio_dim > 0 && store.contains("proprio_projector.fc1.weight") {
-            Some(Mlp2::load(&l, "proprio_projector", cfg.proprio_dim, d, d)?)
+        let proprio = if cfg.proprio_dim > 0 && l.has(&Optional::proprio_projector()) {
+            Some(Mlp2::load(&l, PROPRIO_PROJECTOR, cfg.proprio_dim, d, d)?)
         } else {
             None
         };
-        let lang_film = if names::has_language_film(store) {
-            ensure!(
-                !matches!(cfg.fusion, Fusion::Film { .. }),
-                "this checkpoint has both tactile FiLM and OFT+'s language FiLM; a policy has one FiLM source"
-            );
-            let mut per_tower = Vec::new();
-            for (t, p) in cfg.towers.iter().zip(TOWER_PREFIX) {
-                let mut blocks = Vec::new();
-                for n in 0..t.depth - 1 {
-                    let b = format!("{p}blocks.{n}");
-                    blocks.push((
-                        l.linear(&format!("{b}.scale"), d, t.embed_dim, true)?,
-                        l.linear(&format!("{b}.shift"), d, t.embed_dim, true)?,
-                    ));
-                }
-                per_tower.push(blocks);
-            }
-            Some(per_tower)
-        } else {
-            None
-        };
+        let lang_film = LanguageFilm::load(&l, cfg)?;
         Ok(Policy {
             cfg: cfg.clone(),
             lang_film,
@@ -250,26 +229,10 @@ impl<O: Ops> Policy<O> {
         let emb = self.llm.embed(ops, p)?;
         let eos = self.llm.embed(ops, &[self.eos_id])?;
         let (film, placement) = match &self.lang_film {
-            Some(gens) => {
-                // OFT+: the mean input embedding over every non-action position (BOS, prompt,
-                // `▁`, `</s>`), taken before the action slots are zeroed.
-                let a = ops.mean_tokens(&ops.concat_tokens(&[&emb, &eos])?)?;
-                let mut params = Vec::new();
-                for tower in gens {
-                    let mut v = Vec::new();
-                    for (scale, shift) in tower {
-                        v.push(Some((
-                            scale.fwd(ops, &a, crate::ops::Act::None)?,
-                            shift.fwd(ops, &a, crate::ops::Act::None)?,
-                        )));
-                    }
-                    params.push(v);
-                }
-                (
-                    Some(params),
-                    Some(crate::checkpoint::config::FilmPlacement::PostAttn),
-                )
-            }
+            Some(lf) => (
+                Some(lf.params(ops, &emb, &eos)?),
+                Some(LanguageFilm::<O>::PLACEMENT),
+            ),
             None => (
                 self.fusion.film_params(ops, z.as_ref())?,
                 self.fusion.placement(),

@@ -2,7 +2,9 @@
 //! (prefix tokens, LayerScale, position embedding, activation, which blocks run).
 
 use super::layers::{Linear, Loader, Norm};
+use super::names::Optional;
 use crate::checkpoint::config::{PosEmbed, VitConfig};
+use crate::checkpoint::random::Init;
 use crate::ops::{Act, AttnParams, Ops};
 use anyhow::Result;
 
@@ -77,14 +79,18 @@ impl<O: Ops> Vit<O> {
         )?;
         let mut prefix_rows: Vec<f32> = Vec::new();
         if cfg.class_token {
-            prefix_rows.extend(l.store.f32s(&format!("{prefix}cls_token"), &[1, 1, d])?);
+            prefix_rows.extend(l.store.f32s(
+                &format!("{prefix}cls_token"),
+                &[1, 1, d],
+                Init::Small,
+            )?);
         }
         if cfg.reg_tokens > 0 {
             let name = l.first_of(&[
                 format!("{prefix}reg_token"),
                 format!("{prefix}register_tokens"),
             ])?;
-            prefix_rows.extend(l.store.f32s(&name, &[1, cfg.reg_tokens, d])?);
+            prefix_rows.extend(l.store.f32s(&name, &[1, cfg.reg_tokens, d], Init::Small)?);
         }
         let prefix_t = if prefix_rows.is_empty() {
             None
@@ -92,7 +98,9 @@ impl<O: Ops> Vit<O> {
             Some(l.ops.upload(&prefix_rows, cfg.num_prefix(), d)?)
         };
         let pos = match cfg.pos {
-            PosEmbed::Learned => l.tensor(&format!("{prefix}pos_embed"), &[1, n, d], n, d)?,
+            PosEmbed::Learned => {
+                l.tensor(&format!("{prefix}pos_embed"), &[1, n, d], n, d, Init::Small)?
+            }
             PosEmbed::Sinusoidal => {
                 let grid = cfg.img_size / cfg.patch_size;
                 l.ops.upload(&sinusoidal_positions(grid, d), n, d)?
@@ -103,8 +111,7 @@ impl<O: Ops> Vit<O> {
             let p = format!("{prefix}blocks.{i}");
             // OFT+ wraps every block for its language FiLM: the block's own tensors sit under
             // `blocks.i.block.*`.
-            let p = if !l.store.is_random() && l.store.contains(&format!("{p}.block.norm1.weight"))
-            {
+            let p = if l.has(&Optional::wrapped_block(&p)) {
                 format!("{p}.block")
             } else {
                 p
@@ -117,7 +124,7 @@ impl<O: Ops> Vit<O> {
                     format!("{p}.{which}.scale_factor"),
                     format!("{p}.{which}.gamma"),
                 ])?;
-                Ok(Some(l.vec(&name, d)?))
+                Ok(Some(l.vec(&name, d, Init::LayerScale)?))
             };
             blocks.push(VitBlock {
                 norm1: l.layernorm(&format!("{p}.norm1"), d, cfg.ln_eps)?,
