@@ -7,8 +7,10 @@ use crate::dtype::DType;
 use crate::model::{ActionChunk, Policy, StepInputs};
 use crate::ops::Ops;
 use crate::preprocess::PromptTokenizer;
-use anyhow::Result;
-use std::path::Path;
+use anyhow::{Context, Result};
+use sha2::{Digest as _, Sha256};
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 pub struct Checkpoint {
@@ -18,10 +20,15 @@ pub struct Checkpoint {
     pub files: Option<CheckpointFiles>,
     /// Fold unmerged LoRA into the base weights at load (`--merge-lora`).
     pub merge_lora: bool,
+    /// Random weights: the preset and the seed they were drawn from.
+    pub preset: Option<(String, u64)>,
 }
 
 impl Checkpoint {
+    /// `dir` is a checkpoint directory, or a Hugging Face repo id (`org/name[@revision]`) found
+    /// in the local hub cache; a path that exists wins over a repo id spelt the same.
     pub fn open(dir: &Path, ov: &ConfigOverrides) -> Result<Self> {
+        let dir = &crate::checkpoint::hub::resolve(dir)?;
         let files = CheckpointFiles::find(dir)?;
         let cfg = PolicyConfig::load(dir, ov)?;
         let store = files.load_store()?;
@@ -32,6 +39,7 @@ impl Checkpoint {
             tokenizer,
             files: Some(files),
             merge_lora: false,
+            preset: None,
         })
     }
 
@@ -42,6 +50,7 @@ impl Checkpoint {
             tokenizer: None,
             files: None,
             merge_lora: false,
+            preset: Some((name.to_string(), seed)),
         })
     }
 
@@ -125,17 +134,239 @@ pub fn load_and_step<O: Ops>(
     ))
 }
 
-/// A short hash of a checkpoint's config and weight index, to tie logs to the weights.
+/// The checkpoint's content hash, `sha256:<64 hex>`, that ties a log to the weights it ran:
+/// the SHA-256 of [`checkpoint_manifest`]'s lines. Only SHA-256 and the manifest's fixed text
+/// go into it, so it is the same on every platform and Rust release, and two checkpoints that
+/// differ in any file the runtime reads whole (or in the layout or sampled bytes of a large
+/// shard) hash differently. Should a file have gone since the checkpoint was opened, the
+/// value says so instead of posing as a hash.
 pub fn checkpoint_hash(ck: &Checkpoint) -> String {
-    use std::hash::{Hash, Hasher};
-    let mut h = std::collections::hash_map::DefaultHasher::new();
-    format!("{:?}", ck.cfg).hash(&mut h);
-    if let Some(f) = &ck.files {
-        for p in f.model_shards.iter().chain([&f.action_head]) {
-            if let Ok(m) = std::fs::metadata(p) {
-                (p.file_name(), m.len()).hash(&mut h);
+    match checkpoint_manifest(ck) {
+        Ok(lines) => {
+            let mut h = Sha256::new();
+            for l in &lines {
+                h.update(l.as_bytes());
+                h.update(b"\n");
             }
+            format!("sha256:{}", hex(&h.finalize()))
+        }
+        Err(e) => format!("unhashed ({e:#})"),
+    }
+}
+
+/// Files up to this size are hashed whole. Larger safetensors (the multi-GB shards) are
+/// hashed by their header, which pins every tensor's name, dtype, shape and offset, and by
+/// the first and last [`SAMPLE_BYTES`] of their payload; larger `.pt` files are still hashed
+/// whole, as the runtime copies their tensors out anyway.
+const WHOLE_BYTES: u64 = 64 << 20;
+const SAMPLE_BYTES: u64 = 1 << 20;
+/// The safetensors crate's own limit on a header.
+const MAX_HEADER_BYTES: u64 = 100 << 20;
+
+/// What the content hash covers, one line per file in a fixed order:
+/// `<role> <file name> <bytes> <how>:<sha256 hex>`, `how` being `sha256` (the whole file) or
+/// `header+samples` (a large safetensors file), which is followed by ` <key>=<value>` for each
+/// hash the file's `__metadata__` stores. Names are the files' own, not their paths, so a
+/// checkpoint copied elsewhere, or read from a hub cache, gives the same lines. Random weights
+/// give their preset and seed.
+pub fn checkpoint_manifest(ck: &Checkpoint) -> Result<Vec<String>> {
+    let mut lines = vec!["tacfilm checkpoint manifest v1".to_string()];
+    let Some(f) = &ck.files else {
+        let (name, seed) = ck
+            .preset
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("a checkpoint with neither files nor a preset"))?;
+        lines.push(format!("random-weights {name:?} seed {seed}"));
+        return Ok(lines);
+    };
+    let mut files: Vec<(&str, PathBuf)> = Vec::new();
+    // The JSON files PolicyConfig::load reads, where present.
+    for (role, name) in [
+        ("config", "config.json"),
+        ("tacfilm", "tacfilm.json"),
+        ("statistics", "dataset_statistics.json"),
+        ("index", "model.safetensors.index.json"),
+    ] {
+        let p = f.dir.join(name);
+        if std::fs::symlink_metadata(&p).is_ok() {
+            files.push((role, p));
         }
     }
-    format!("{:016x}", h.finish())
+    files.extend(f.model_shards.iter().map(|p| ("shard", p.clone())));
+    files.push(("action_head", f.action_head.clone()));
+    for (role, p) in [
+        ("proprio_projector", &f.proprio_projector),
+        ("vision_backbone", &f.vision_backbone),
+        ("tactile_encoder", &f.tactile_encoder),
+        ("fusion", &f.fusion),
+    ] {
+        files.extend(p.iter().map(|p| (role, p.clone())));
+    }
+    files.push(("tokenizer", f.tokenizer.clone()));
+    for (role, p) in files {
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let what = || format!("hashing {}", p.display());
+        let (size, how, digest, meta) = file_digest(&p, WHOLE_BYTES).with_context(what)?;
+        let mut line = format!("{role} {name} {size} {how}:{digest}");
+        for (k, v) in meta {
+            line.push_str(&format!(" {k}={v}"));
+        }
+        lines.push(line);
+    }
+    Ok(lines)
+}
+
+type Digest = (u64, &'static str, String, Vec<(String, String)>);
+
+/// Size, method, SHA-256 and the stored hashes of one file (see [`checkpoint_manifest`]).
+fn file_digest(path: &Path, whole_bytes: u64) -> Result<Digest> {
+    let mut file = std::fs::File::open(path)?;
+    let size = file.metadata()?.len();
+    let is_safetensors = path.extension().is_some_and(|e| e == "safetensors");
+    let mut h = Sha256::new();
+    if size <= whole_bytes || !is_safetensors {
+        std::io::copy(&mut file, &mut h)?;
+        return Ok((size, "sha256", hex(&h.finalize()), Vec::new()));
+    }
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len)?;
+    let n = u64::from_le_bytes(len);
+    anyhow::ensure!(
+        n <= MAX_HEADER_BYTES && 8 + n <= size,
+        "a safetensors header of {n} bytes in a file of {size}"
+    );
+    let mut header = vec![0u8; n as usize];
+    file.read_exact(&mut header)?;
+    h.update(len);
+    h.update(&header);
+    // The payload's first and last bytes (they overlap for a short payload; that is fine).
+    let payload = size - 8 - n;
+    let take = payload.min(SAMPLE_BYTES);
+    for start in [8 + n, size - take] {
+        file.seek(SeekFrom::Start(start))?;
+        std::io::copy(&mut (&mut file).take(take), &mut h)?;
+    }
+    Ok((
+        size,
+        "header+samples",
+        hex(&h.finalize()),
+        stored_hashes(&header),
+    ))
+}
+
+/// The entries of a safetensors header's `__metadata__` that hold a hash of the file, by key
+/// (`sha256`, `content_hash`, `checksum`, ...), sorted.
+fn stored_hashes(header: &[u8]) -> Vec<(String, String)> {
+    let Ok(v) = serde_json::from_slice::<serde_json::Value>(header) else {
+        return Vec::new();
+    };
+    let Some(meta) = v.get("__metadata__").and_then(|m| m.as_object()) else {
+        return Vec::new();
+    };
+    let mut out: Vec<(String, String)> = meta
+        .iter()
+        .filter(|(k, _)| {
+            let k = k.to_ascii_lowercase();
+            ["hash", "sha", "checksum", "digest"]
+                .iter()
+                .any(|w| k.contains(w))
+        })
+        .filter_map(|(k, v)| {
+            let v = v.as_str()?;
+            // Printable and without spaces, so the manifest stays one field per value.
+            let ok = |s: &str| {
+                !s.is_empty() && s.len() <= 256 && s.bytes().all(|b| b.is_ascii_graphic())
+            };
+            (ok(k) && ok(v)).then(|| (k.clone(), v.to_string()))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn temp(tag: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("tacfilm-hash-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    /// A safetensors file: one u8 tensor of `payload` bytes, with `meta` as `__metadata__`.
+    fn safetensors(path: &Path, payload: &[u8], meta: &str) {
+        let header = format!(
+            r#"{{"__metadata__":{meta},"t":{{"dtype":"U8","shape":[{}],"data_offsets":[0,{}]}}}}"#,
+            payload.len(),
+            payload.len()
+        );
+        let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
+        bytes.extend_from_slice(header.as_bytes());
+        bytes.extend_from_slice(payload);
+        std::fs::write(path, bytes).unwrap();
+    }
+
+    #[test]
+    fn sha256_is_the_standard_one() {
+        let d = temp("std");
+        let p = d.join("abc.json");
+        std::fs::write(&p, "abc").unwrap();
+        let (size, how, digest, _) = file_digest(&p, WHOLE_BYTES).unwrap();
+        assert_eq!((size, how), (3, "sha256"));
+        assert_eq!(
+            digest,
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn large_shards_are_hashed_by_header_samples_and_stored_hashes() {
+        let d = temp("large");
+        let p = d.join("model.safetensors");
+        let mut payload: Vec<u8> = (0..3 * SAMPLE_BYTES).map(|i| (i % 251) as u8).collect();
+        safetensors(&p, &payload, r#"{"format":"pt","sha256":"00ab"}"#);
+        let small = 1024;
+        let (_, how, a, meta) = file_digest(&p, small).unwrap();
+        assert_eq!(how, "header+samples");
+        assert_eq!(meta, vec![("sha256".to_string(), "00ab".to_string())]);
+        // A byte inside the sampled head or tail changes it; one in the middle, which is not
+        // read, does not (that is the price of not reading the shard whole).
+        for (i, changes) in [
+            (10, true),
+            (payload.len() - 10, true),
+            (payload.len() / 2, false),
+        ] {
+            payload[i] ^= 1;
+            safetensors(&p, &payload, r#"{"format":"pt","sha256":"00ab"}"#);
+            let (_, _, b, _) = file_digest(&p, small).unwrap();
+            assert_eq!(a != b, changes, "byte {i}");
+            payload[i] ^= 1;
+        }
+        // The header counts: another stored hash, another digest.
+        safetensors(&p, &payload, r#"{"format":"pt","sha256":"00ac"}"#);
+        assert_ne!(file_digest(&p, small).unwrap().2, a);
+        // Whole below the limit.
+        assert_eq!(file_digest(&p, u64::MAX).unwrap().1, "sha256");
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn random_weights_hash_their_preset_and_seed() {
+        let ck = |name: &str, seed| Checkpoint::random(name, seed).unwrap();
+        let a = checkpoint_hash(&ck("tiny-tacfilm", 1));
+        assert!(a.starts_with("sha256:") && a.len() == 7 + 64, "{a}");
+        assert_eq!(a, checkpoint_hash(&ck("tiny-tacfilm", 1)));
+        assert_ne!(a, checkpoint_hash(&ck("tiny-tacfilm", 2)));
+        assert_ne!(a, checkpoint_hash(&ck("openvla-7b-sparsh", 1)));
+    }
 }

@@ -1,6 +1,7 @@
 //! Checkpoint loading: the published OpenVLA-OFT directory layout plus the TacFiLM files.
 
 pub mod config;
+pub mod hub;
 pub mod pt;
 pub mod random;
 pub mod store;
