@@ -18,6 +18,12 @@ use tacfilm::gpu::GpuOptions;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// More log output (-v info, -vv debug, -vvv trace); RUST_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// Errors only.
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    quiet: bool,
 }
 
 #[derive(Args, Clone)]
@@ -91,6 +97,13 @@ enum Command {
     Replay(ReplayArgs),
     /// Time one policy step per fusion mode (random weights) on the GPU and the faer CPU path.
     Bench(BenchArgs),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell) on stdout.
+    Completions { shell: clap_complete::Shell },
+    /// Write the man pages (tacfilm.1 and one per command) into a folder.
+    Man {
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+    },
     /// Check every GPU kernel against the CPU reference on this adapter and driver.
     Parity {
         #[command(flatten)]
@@ -404,6 +417,18 @@ fn main() {
         }
     };
     let cli = Cli::parse_from(argv);
+    // Warnings by default, so wgpu's and naga's are seen; RUST_LOG, when set, wins.
+    let level = match (cli.quiet, cli.verbose) {
+        (true, _) => log::LevelFilter::Error,
+        (_, 0) => log::LevelFilter::Warn,
+        (_, 1) => log::LevelFilter::Info,
+        (_, 2) => log::LevelFilter::Debug,
+        _ => log::LevelFilter::Trace,
+    };
+    env_logger::Builder::new()
+        .filter_level(level)
+        .parse_env("RUST_LOG")
+        .init();
     let code = match run(cli) {
         Ok(code) => code,
         Err(e) => {
@@ -451,6 +476,17 @@ fn run(cli: Cli) -> Result<i32> {
             platform,
         } => app::inspect::inspect(&ckpt, json, platform),
         Command::Infer(args) => app::infer::infer(&args),
+        Command::Completions { shell } => {
+            let mut cmd = <Cli as clap::CommandFactory>::command();
+            clap_complete::generate(shell, &mut cmd, "tacfilm", &mut std::io::stdout());
+            Ok(0)
+        }
+        Command::Man { out } => {
+            let cmd = <Cli as clap::CommandFactory>::command();
+            clap_mangen::generate_to(cmd, &out)?;
+            eprintln!("man pages written to {}", out.display());
+            Ok(0)
+        }
         Command::Run(args) => app::run::run(&args),
         Command::Record(args) => app::run::record(&args),
         Command::Replay(args) => app::replay::replay(args),

@@ -405,3 +405,48 @@ fn json_summaries_from_record_demo_and_label() {
         "{v}"
     );
 }
+
+#[test]
+fn completions_and_man_pages_generate() {
+    for shell in ["bash", "zsh", "fish"] {
+        let out = tacfilm(&["completions", shell]);
+        assert!(out.status.success(), "{shell}");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            text.contains("tacfilm") && text.contains("override-envelope"),
+            "{shell}"
+        );
+    }
+    let d = tmpdir("man");
+    let out = tacfilm(&["man", "--out", d.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let page = std::fs::read_to_string(d.join("tacfilm-run.1")).unwrap();
+    assert!(
+        page.contains(".TH") && page.contains("max\\-force"),
+        "{page}"
+    );
+    assert!(d.join("tacfilm.1").exists());
+}
+
+#[test]
+fn verbosity_flags_reach_the_logger() {
+    // -q and -v are global: accepted after the subcommand too; -q and -v together are refused.
+    let stderr = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+            .args(args)
+            .env_remove("RUST_LOG")
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{args:?}");
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    // wgpu logs its adapter enumeration at debug: seen with -vv, not by default or with -q.
+    assert!(stderr(&["info", "-vv"]).contains("DEBUG"));
+    assert!(!stderr(&["info"]).contains("DEBUG"));
+    assert!(!stderr(&["-q", "info"]).contains("DEBUG"));
+    assert_eq!(tacfilm(&["info", "-q", "-v"]).status.code(), Some(2));
+}
