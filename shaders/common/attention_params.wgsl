@@ -1,5 +1,5 @@
 // The parameters both attention kernels take (attention.wgsl, attention_direct.wgsl),
-// matching `AttnKernelParams` in src/gpu/kernels/attention.rs.
+// matching `AttnKernelParams` in src/gpu/params.rs (the layout test there checks both).
 
 struct Params {
     lq: u32,

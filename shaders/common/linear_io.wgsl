@@ -1,5 +1,5 @@
 // Parameters and bindings shared by the three `linear` kernels (tiled, barrier-free,
-// matrix-vector), matching `LinearParams` in src/gpu/kernels/linear.rs. X [M, K] f32, W [N, K]
+// matrix-vector), matching `LinearParams` in src/gpu/params.rs. X [M, K] f32, W [N, K]
 // in its stored dtype (needs `weights` included first), Y [M, n_total] f32; a dispatch writes
 // columns [n_offset, n_offset + N) so that a weight split across bindings fills one output.
 
