@@ -69,6 +69,10 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
         DeviceKind::Cpu => {
             let ops = CpuOps::new();
             let (c, t) = load_and_step(&ops, &ck, &inputs)?;
+            // TACFILM_CPU_PROFILE=1: time per op over the two steps load_and_step runs.
+            if let Some(table) = ops.profile_report(2) {
+                eprint!("{table}");
+            }
             (c, t, tacfilm::ops::Ops::describe(&ops))
         }
         DeviceKind::Gpu => {

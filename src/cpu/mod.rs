@@ -7,6 +7,7 @@ mod attention;
 mod linear;
 mod norm;
 mod pointwise;
+pub mod profile;
 mod tokens;
 
 pub use attention::{attention, rope};
@@ -80,12 +81,39 @@ impl Dims for CpuWeight {
 }
 
 /// The CPU backend: eager, every call computes at once.
-#[derive(Default)]
-pub struct CpuOps;
+pub struct CpuOps {
+    profile: Option<profile::Profile>,
+}
+
+impl Default for CpuOps {
+    fn default() -> Self {
+        Self::new()
+    }
+}
 
 impl CpuOps {
+    /// Profiled when `TACFILM_CPU_PROFILE` is set (see [`profile`]).
     pub fn new() -> Self {
-        CpuOps
+        Self::with_profile(profile::enabled_by_env())
+    }
+
+    pub fn with_profile(on: bool) -> Self {
+        CpuOps {
+            profile: on.then(profile::Profile::default),
+        }
+    }
+
+    /// The per-op table (see [`profile::Profile::report`]) when profiling is on.
+    pub fn profile_report(&self, steps: usize) -> Option<String> {
+        self.profile.as_ref().map(|p| p.report(steps))
+    }
+
+    pub fn profile(&self) -> Option<&profile::Profile> {
+        self.profile.as_ref()
+    }
+
+    fn prof(&self, op: &'static str) -> Option<profile::Guard<'_>> {
+        self.profile.as_ref().map(|p| p.time(op))
     }
 }
 
@@ -98,10 +126,12 @@ impl Ops for CpuOps {
     }
 
     fn upload(&self, data: &[f32], rows: usize, cols: usize) -> Result<CpuTensor> {
+        let _t = self.prof("upload");
         CpuTensor::new(data.to_vec(), rows, cols)
     }
 
     fn download(&self, t: &CpuTensor) -> Result<Vec<f32>> {
+        let _t = self.prof("download");
         Ok(t.data.clone())
     }
 
@@ -110,6 +140,7 @@ impl Ops for CpuOps {
     }
 
     fn upload_weight(&self, w: &HostWeight<'_>) -> Result<CpuWeight> {
+        let _t = self.prof("upload_weight");
         Ok(CpuWeight {
             dtype: w.dtype,
             rows: w.rows,
@@ -129,6 +160,7 @@ impl Ops for CpuOps {
         b: Option<&CpuTensor>,
         act: Act,
     ) -> Result<CpuTensor> {
+        let _t = self.prof("linear");
         linear(x, w, b, act)
     }
 
@@ -141,6 +173,7 @@ impl Ops for CpuOps {
         bm: &CpuWeight,
         scale: f32,
     ) -> Result<CpuTensor> {
+        let _t = self.prof("lora_linear");
         lora_linear(x, w, b, a, bm, scale)
     }
 
@@ -153,6 +186,7 @@ impl Ops for CpuOps {
         w: &CpuWeight,
         b: &CpuTensor,
     ) -> Result<CpuTensor> {
+        let _t = self.prof("patch_embed");
         patch_embed(img, height, width, patch, w, b)
     }
 
@@ -163,6 +197,7 @@ impl Ops for CpuOps {
         b: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
+        let _t = self.prof("layernorm");
         layernorm(x, w, b, eps)
     }
 
@@ -175,10 +210,12 @@ impl Ops for CpuOps {
         be: &CpuTensor,
         eps: f32,
     ) -> Result<CpuTensor> {
+        let _t = self.prof("layernorm_film");
         layernorm_film(x, w, b, g, be, eps)
     }
 
     fn rmsnorm(&self, x: &CpuTensor, w: &CpuTensor, eps: f32) -> Result<CpuTensor> {
+        let _t = self.prof("rmsnorm");
         rmsnorm(x, w, eps)
     }
 
@@ -189,51 +226,63 @@ impl Ops for CpuOps {
         v: &CpuTensor,
         p: &AttnParams,
     ) -> Result<CpuTensor> {
+        let _t = self.prof("attention");
         attention(q, k, v, p)
     }
 
     fn rope(&self, x: &CpuTensor, p: &RopeParams) -> Result<CpuTensor> {
+        let _t = self.prof("rope");
         rope(x, p)
     }
 
     fn activation(&self, x: &CpuTensor, act: Act) -> Result<CpuTensor> {
+        let _t = self.prof("activation");
         activation(x, act)
     }
 
     fn silu_mul(&self, gu: &CpuTensor) -> Result<CpuTensor> {
+        let _t = self.prof("silu_mul");
         silu_mul(gu)
     }
 
     fn residual(&self, x: &CpuTensor, y: &CpuTensor, s: Option<&CpuTensor>) -> Result<CpuTensor> {
+        let _t = self.prof("residual");
         residual(x, y, s)
     }
 
     fn film(&self, x: &CpuTensor, g: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
+        let _t = self.prof("film");
         film(x, g, b)
     }
 
     fn mean_tokens(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        let _t = self.prof("mean_tokens");
         mean_tokens(x)
     }
 
     fn concat_tokens(&self, parts: &[&CpuTensor]) -> Result<CpuTensor> {
+        let _t = self.prof("concat_tokens");
         concat_tokens(parts)
     }
 
     fn concat_channels(&self, parts: &[&CpuTensor]) -> Result<CpuTensor> {
+        let _t = self.prof("concat_channels");
         concat_channels(parts)
     }
 
     fn reshape(&self, x: &CpuTensor, rows: usize, cols: usize) -> Result<CpuTensor> {
+        let _t = self.prof("reshape");
         check::reshape(x.dims(), rows, cols)?;
         CpuTensor::new(x.data.clone(), rows, cols)
     }
 
     fn slice_tokens(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor> {
+        let _t = self.prof("slice_tokens");
         slice_tokens(x, start, len)
     }
 
     fn gather_rows(&self, table: &CpuWeight, ids: &[u32]) -> Result<CpuTensor> {
+        let _t = self.prof("gather_rows");
         gather_rows(table, ids)
     }
 }

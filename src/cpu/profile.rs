@@ -1,0 +1,187 @@
+//! Per-op timing of the CPU backend, switched on with `TACFILM_CPU_PROFILE=1`.
+//!
+//! Each [`crate::ops::Ops`] call of a profiled [`super::CpuOps`] adds its wall time and the
+//! process's CPU time (user + system, all threads: `CLOCK_PROCESS_CPUTIME_ID`) to its op's
+//! entry. Ops run one after the other on the calling thread and the rayon workers only run
+//! work an op hands them, so CPU time over wall time within an op is the number of cores that
+//! op kept busy (spinning workers waiting for work count as busy, as they do for any profiler
+//! reading the kernel's accounting).
+
+use std::collections::BTreeMap;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// The environment variable that turns profiling on (any value but `0` or empty).
+pub const ENV: &str = "TACFILM_CPU_PROFILE";
+
+pub fn enabled_by_env() -> bool {
+    std::env::var_os(ENV).is_some_and(|v| !v.is_empty() && v != "0")
+}
+
+/// CPU time used by the whole process so far (all threads).
+pub fn process_cpu() -> Duration {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid out-pointer; the clock id is a constant Linux and macOS know.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return Duration::ZERO;
+    }
+    Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
+}
+
+#[derive(Clone, Copy, Default, Debug)]
+pub struct Entry {
+    pub calls: u64,
+    pub wall: Duration,
+    pub cpu: Duration,
+}
+
+/// Time per op name since the profile was made.
+#[derive(Debug)]
+pub struct Profile {
+    start: Instant,
+    cpu0: Duration,
+    entries: Mutex<BTreeMap<&'static str, Entry>>,
+}
+
+impl Default for Profile {
+    fn default() -> Self {
+        Profile {
+            start: Instant::now(),
+            cpu0: process_cpu(),
+            entries: Mutex::new(BTreeMap::new()),
+        }
+    }
+}
+
+/// Ops that are part of loading, not of a step: reported apart from the step's ops.
+const LOAD_OPS: [&str; 1] = ["upload_weight"];
+
+/// Adds the time from its creation to its drop to `op`'s entry.
+pub struct Guard<'a> {
+    profile: &'a Profile,
+    op: &'static str,
+    wall0: Instant,
+    cpu0: Duration,
+}
+
+impl Drop for Guard<'_> {
+    fn drop(&mut self) {
+        let wall = self.wall0.elapsed();
+        let cpu = process_cpu().saturating_sub(self.cpu0);
+        let mut e = self.profile.entries.lock().unwrap_or_else(|p| p.into_inner());
+        let en = e.entry(self.op).or_default();
+        en.calls += 1;
+        en.wall += wall;
+        en.cpu += cpu;
+    }
+}
+
+impl Profile {
+    pub fn time(&self, op: &'static str) -> Guard<'_> {
+        Guard {
+            profile: self,
+            op,
+            wall0: Instant::now(),
+            cpu0: process_cpu(),
+        }
+    }
+
+    pub fn entries(&self) -> BTreeMap<&'static str, Entry> {
+        self.entries
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+    }
+
+    /// A markdown table of the step ops, slowest first, with calls and milliseconds divided by
+    /// `steps` (the number of policy steps the profile covers), each op's share of the ops'
+    /// total and the cores it kept busy; then the load ops and the whole process since the
+    /// profile began.
+    pub fn report(&self, steps: usize) -> String {
+        let steps = steps.max(1) as f64;
+        let entries = self.entries();
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        let busy = |e: &Entry| {
+            if e.wall.is_zero() {
+                0.0
+            } else {
+                e.cpu.as_secs_f64() / e.wall.as_secs_f64()
+            }
+        };
+        let mut step: Vec<(&str, Entry)> = entries
+            .iter()
+            .filter(|(k, _)| !LOAD_OPS.contains(k))
+            .map(|(k, v)| (*k, *v))
+            .collect();
+        step.sort_by(|a, b| b.1.wall.cmp(&a.1.wall));
+        let total = step.iter().fold(Entry::default(), |mut t, (_, e)| {
+            t.calls += e.calls;
+            t.wall += e.wall;
+            t.cpu += e.cpu;
+            t
+        });
+        let mut s = format!(
+            "cpu profile: per step, mean of {steps} steps\n\
+             | op | calls | ms | share | cores busy |\n|---|---:|---:|---:|---:|\n"
+        );
+        for (name, e) in &step {
+            s += &format!(
+                "| {name} | {:.0} | {:.1} | {:.1}% | {:.2} |\n",
+                e.calls as f64 / steps,
+                ms(e.wall) / steps,
+                100.0 * e.wall.as_secs_f64() / total.wall.as_secs_f64().max(1e-12),
+                busy(e)
+            );
+        }
+        s += &format!(
+            "| **total** | {:.0} | {:.1} | 100% | {:.2} |\n",
+            total.calls as f64 / steps,
+            ms(total.wall) / steps,
+            busy(&total)
+        );
+        for name in LOAD_OPS {
+            if let Some(e) = entries.get(name) {
+                s += &format!(
+                    "load: {name} {} calls, {:.1} ms, {:.2} cores busy\n",
+                    e.calls,
+                    ms(e.wall),
+                    busy(e)
+                );
+            }
+        }
+        let wall = self.start.elapsed();
+        let cpu = process_cpu().saturating_sub(self.cpu0);
+        s += &format!(
+            "process since the backend was made: wall {:.1} ms, cpu {:.1} ms, {:.2} cores busy \
+             ({} threads)\n",
+            ms(wall),
+            ms(cpu),
+            cpu.as_secs_f64() / wall.as_secs_f64().max(1e-12),
+            rayon::current_num_threads()
+        );
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counts_calls_and_time() {
+        let p = Profile::default();
+        for _ in 0..3 {
+            let _g = p.time("rope");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let e = p.entries()["rope"];
+        assert_eq!(e.calls, 3);
+        assert!(e.wall >= Duration::from_millis(3));
+        let r = p.report(1);
+        assert!(r.contains("| rope | 3 |"), "{r}");
+    }
+}
