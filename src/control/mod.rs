@@ -238,6 +238,18 @@ impl Teleop for ScriptedTeleop {
     }
 }
 
+/// Logs one intervention of the guard (or of the loop) with its reason.
+fn safety_event(log: &mut EpisodeLog, now: u64, step: u64, kind: &str, reason: &str) -> Result<()> {
+    log.safety(
+        now,
+        &SafetyEvent {
+            step,
+            kind: kind.into(),
+            reason: reason.into(),
+        },
+    )
+}
+
 /// Run one episode. `clock` is the monotonic ns clock the devices share.
 pub fn run_episode(
     cfg: &LoopConfig,
@@ -305,14 +317,7 @@ pub fn run_episode(
         // Force and a state that cannot be trusted stop the arm at every step, whatever the
         // action state (waiting for a chunk, an overrun and a stale sensor included).
         if let Some(why) = guard.state_fault(&state) {
-            log.safety(
-                now,
-                &SafetyEvent {
-                    step: steps,
-                    kind: "stop".into(),
-                    reason: why.clone(),
-                },
-            )?;
+            safety_event(log, now, steps, "stop", &why)?;
             break (why, true);
         }
         let cam = camera.latest(now)?;
@@ -384,14 +389,7 @@ pub fn run_episode(
                     Ok(_) => break ("the policy returned an empty action chunk".into(), true),
                     Err(e) => {
                         let why = format!("inference failed: {e:#}");
-                        log.safety(
-                            now,
-                            &SafetyEvent {
-                                step: steps,
-                                kind: "stop".into(),
-                                reason: why.clone(),
-                            },
-                        )?;
+                        safety_event(log, now, steps, "stop", &why)?;
                         break (why, true);
                     }
                 };
@@ -437,14 +435,7 @@ pub fn run_episode(
                 if let Delivery::Discarded(why) =
                     schedule.deliver(resp.chunk, chunk.actions, resp.inference_ms)
                 {
-                    log.safety(
-                        now,
-                        &SafetyEvent {
-                            step: steps,
-                            kind: "discard".into(),
-                            reason: why,
-                        },
-                    )?;
+                    safety_event(log, now, steps, "discard", &why)?;
                 }
             }
             Err(TryRecvError::Empty) => {}
@@ -512,38 +503,17 @@ pub fn run_episode(
             Verdict::Execute { target, clamped } => {
                 if let Some(why) = clamped {
                     clamps += 1;
-                    log.safety(
-                        now,
-                        &SafetyEvent {
-                            step: steps,
-                            kind: "clamp".into(),
-                            reason: why.clone(),
-                        },
-                    )?;
+                    safety_event(log, now, steps, "clamp", why)?;
                 }
                 robot.0.command(target, gripper)
             }
             Verdict::Hold(why) => {
                 holds += 1;
-                log.safety(
-                    now,
-                    &SafetyEvent {
-                        step: steps,
-                        kind: "hold".into(),
-                        reason: why.clone(),
-                    },
-                )?;
+                safety_event(log, now, steps, "hold", why)?;
                 robot.0.hold()
             }
             Verdict::Stop(why) => {
-                log.safety(
-                    now,
-                    &SafetyEvent {
-                        step: steps,
-                        kind: "stop".into(),
-                        reason: why.clone(),
-                    },
-                )?;
+                safety_event(log, now, steps, "stop", why)?;
                 break (why.clone(), true);
             }
         };
@@ -583,13 +553,12 @@ pub fn run_episode(
     };
     let now = clock();
     let _ = robot.0.stop();
-    log.safety(
+    safety_event(
+        log,
         now,
-        &SafetyEvent {
-            step: steps,
-            kind: "stop".into(),
-            reason: format!("episode end: {stop_reason}"),
-        },
+        steps,
+        "stop",
+        &format!("episode end: {stop_reason}"),
     )?;
     drop(robot);
     Ok(RunSummary {
