@@ -631,3 +631,20 @@ fn a_franka_run_demands_realtime_scheduling_unless_told_not_to() {
     assert!(err.contains("--no-realtime"), "{err}");
     assert!(!log.exists());
 }
+
+#[test]
+fn non_finite_or_absurd_teleop_gains_are_refused_before_connecting() {
+    for gain in ["nan", "inf", "0", "5"] {
+        let log = tmp("gain.mcap");
+        let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+            .args(["record", "--teleop", "scripted", "--robot", "franka://127.0.0.9"])
+            .arg(format!("--teleop-translation-gain={gain}"))
+            .arg("--log")
+            .arg(&log)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "gain {gain} ran");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--teleop-translation-gain") && !err.contains("127.0.0.9"), "{err}");
+    }
+}

@@ -38,6 +38,20 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     // Outputs before anything else: a log that exists (or a folder that cannot take it) fails
     // now, not after the model has loaded and the robot has connected.
     tacfilm::log::check_new_log_path(&a.log)?;
+    if let Driver::Teleop(r) = &driver {
+        // At full deflection a gain is one step's motion: positive, finite, and within the
+        // guard's own per-step limits would be typical; beyond 0.1 m or 0.5 rad per step it is
+        // surely a typo (the guard clamps it either way).
+        for (flag, v, max) in [
+            ("--teleop-translation-gain", r.teleop_translation_gain, 0.1),
+            ("--teleop-rotation-gain", r.teleop_rotation_gain, 0.5),
+        ] {
+            anyhow::ensure!(
+                v.is_finite() && v > 0.0 && v <= max,
+                "{flag} {v}: must be positive and at most {max} per step"
+            );
+        }
+    }
     let mut limits = match &a.safety {
         Some(p) => safety::SafetyLimits::from_toml_file(p)?,
         None => safety::SafetyLimits::default(),
