@@ -13,7 +13,16 @@ use tacfilm::gpu::GpuOptions;
 #[command(
     name = "tacfilm",
     version,
-    about = "Tactile-conditioned VLA policies on any GPU"
+    about = "Tactile-conditioned VLA policies on any GPU",
+    after_help = concat!(
+        "Examples:\n",
+        "  tacfilm demo --device cpu\n",
+        "  tacfilm run ./my-ckpt --robot franka://172.16.0.2 --camera v4l2:/dev/video0 \\\n",
+        "      --tactile digit:D20001 --task peg-1mm --label y\n",
+        "  tacfilm eval runs/ --plot cmp.png --csv -\n",
+        "\n",
+        "`tacfilm <COMMAND> --help` shows each command's flags and examples.",
+    )
 )]
 struct Cli {
     #[command(subcommand)]
@@ -21,14 +30,18 @@ struct Cli {
     /// More log output (-v info, -vv debug, -vvv trace); RUST_LOG overrides.
     #[arg(short, long, global = true, action = clap::ArgAction::Count)]
     verbose: u8,
-    /// Errors only.
+    /// Errors only (no warnings); RUST_LOG overrides.
     #[arg(short, long, global = true, conflicts_with = "verbose")]
     quiet: bool,
 }
 
 #[derive(Args, Clone)]
 struct DeviceArgs {
-    /// auto | software | a substring of the adapter name (default: auto)
+    /// The GPU adapter: auto, software, or part of its name (default: auto).
+    ///
+    /// auto takes a discrete GPU, else an integrated one, else the software adapter; software
+    /// takes the CPU adapter (lavapipe/llvmpipe, SwiftShader, WARP); any other text takes the
+    /// first adapter whose name contains it, ignoring case. `tacfilm info` lists the adapters.
     #[arg(long, env = "TACFILM_ADAPTER")]
     adapter: Option<String>,
     /// The graphics API (default: $WGPU_BACKEND, else all).
@@ -49,39 +62,103 @@ impl DeviceArgs {
 #[derive(Subcommand)]
 enum Command {
     /// List every adapter with its backend, type, driver, features and limits.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm info\n",
+        "  tacfilm info --backend vulkan --json\n",
+    ))]
     Info {
+        /// Print the adapters and their cached matmul tuning as JSON on stdout.
         #[arg(long)]
         json: bool,
-        /// vulkan | metal | dx12 | gl | all
+        /// Only the adapters of this graphics API: vulkan, metal, dx12, gl or all.
+        ///
+        /// Default: $TACFILM_BACKEND, else $WGPU_BACKEND, else all.
         #[arg(long)]
         backend: Option<String>,
     },
     /// Describe a checkpoint: towers, dims, fusion, chunk, parameters and bytes per component.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm inspect ./my-ckpt\n",
+        "  tacfilm inspect moojink/openvla-7b-oft-finetuned-libero-spatial --platform libero --json\n",
+    ))]
     Inspect {
-        /// Checkpoint directory (as published: config.json, safetensors shards, .pt heads, ...).
+        /// Checkpoint: a directory, or a Hugging Face repo id org/name[@revision] (cached).
+        ///
+        /// A directory as published: config.json, safetensors shards, .pt heads,
+        /// dataset_statistics.json, tacfilm.json. A repo id `org/name` or `org/name@revision`
+        /// (a branch, tag or commit; default: main) is resolved offline from the local Hugging
+        /// Face cache ($HF_HUB_CACHE, else $HF_HOME/hub, else $XDG_CACHE_HOME/huggingface/hub,
+        /// else ~/.cache/huggingface/hub) and never downloaded; a path that exists wins over a
+        /// repo id of the same spelling.
         ckpt: PathBuf,
+        /// Print the description as JSON on stdout.
         #[arg(long)]
         json: bool,
+        /// For a checkpoint without tacfilm.json: libero, aloha or bridge.
+        ///
+        /// Sets the chunk, the action and proprio dims and the normalisation that OpenVLA-OFT
+        /// uses on that platform (libero: 8 actions of 7, aloha: 25 of 14, bridge: 5 of 7). A
+        /// checkpoint with tacfilm.json declares these itself, and the flag is ignored.
         #[arg(long)]
         platform: Option<String>,
     },
     /// Run the policy once on the given observation and print the action chunk.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm infer ./my-ckpt --prompt \"insert the peg\" --image cam.png \\\n",
+        "      --tactile touch.png --tactile-prev touch-prev.png --json\n",
+        "  tacfilm infer --random-weights openvla-7b-sparsh --device cpu\n",
+    ))]
     Infer(InferArgs),
     /// Closed loop on a robot: observe, infer chunks, execute them under the safety guard, log.
-    #[command(args_override_self = true)]
+    #[command(
+        args_override_self = true,
+        after_help = concat!(
+            "Examples:\n",
+            "  # A Franka with a USB camera and a DIGIT; the outcome given up front\n",
+            "  tacfilm run ./my-ckpt --robot franka://172.16.0.2 --camera v4l2:/dev/video0 \\\n",
+            "      --tactile digit:D20001 --task peg-1mm --label y\n",
+            "  # The devices and limits of a lab's file, at most 30 s\n",
+            "  tacfilm run ./my-ckpt --config lab.toml --max-seconds 30\n",
+            "  # A dry run on the simulated arm, without a checkpoint\n",
+            "  tacfilm run --random-weights tiny-tacfilm --device cpu --log dry-run.mcap\n",
+        )
+    )]
     Run(RunArgs),
     /// Record demonstrations by teleoperation (SpaceMouse), in the same log layout as `run`.
-    #[command(args_override_self = true)]
+    #[command(
+        args_override_self = true,
+        after_help = concat!(
+            "Examples:\n",
+            "  tacfilm record --teleop spacemouse --log demo-01.mcap\n",
+            "  tacfilm record --config lab.toml --log demo-02.mcap --label success\n",
+            "  # A dry run: a fixed motion on the simulated arm\n",
+            "  tacfilm record --teleop scripted --max-seconds 5 --log dry-run.mcap --label n\n",
+        )
+    )]
     Record(RecordArgs),
     /// Ten seconds of closed loop on the built-in simulated arm with synthetic sensors and a
     /// small built-in TacFiLM (random weights: it shows the loop, not a skill).
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm demo --device cpu\n",
+        "  tacfilm demo --seconds 30 --log demo.mcap --json\n",
+    ))]
     Demo(DemoArgs),
     /// The paper's metrics per task and method from episode logs: success %, direct %,
     /// max force, completion time.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm eval runs/ --plot cmp.png --csv -\n",
+        "  tacfilm eval runs/peg-1mm/ episode.mcap --json\n",
+    ))]
     Eval {
-        /// Episode logs (.mcap) or directories of them.
+        /// Episode logs (.mcap) or directories, searched recursively for *.mcap.
         #[arg(required = true)]
         logs: Vec<PathBuf>,
+        /// Print the table per task and method as JSON on stdout.
         #[arg(long)]
         json: bool,
         /// Write force-over-time and completion-time plots to this PNG.
@@ -92,28 +169,65 @@ enum Command {
         csv: Option<PathBuf>,
     },
     /// Label an episode log after the fact (the latest label wins).
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm label episode.mcap y\n",
+        "  tacfilm label runs/ep-07.mcap fail --note \"slipped at the chamfer\" --json\n",
+    ))]
     Label(LabelArgs),
     /// Run a policy on a recorded episode and report per-step L1 error against its actions.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm replay demo-01.mcap ./my-ckpt --perturb dim=0.8\n",
+        "  tacfilm replay demo-01.mcap --random-weights tiny-tacfilm --device cpu --json\n",
+    ))]
     Replay(ReplayArgs),
     /// Time one policy step per fusion mode (random weights) on the GPU and the faer CPU path.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm bench --quick\n",
+        "  tacfilm bench --count-only --config openvla-7b-sparsh\n",
+        "  tacfilm bench --config small-tacfilm --mode film --reps 20 --markdown bench.md\n",
+    ))]
     Bench(BenchArgs),
     /// Print a shell completion script (bash, zsh, fish, elvish, powershell) on stdout.
-    Completions { shell: clap_complete::Shell },
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm completions bash > ~/.local/share/bash-completion/completions/tacfilm\n",
+        "  tacfilm completions zsh > ~/.zfunc/_tacfilm\n",
+    ))]
+    Completions {
+        /// The shell the script is for.
+        shell: clap_complete::Shell,
+    },
     /// Write the man pages (tacfilm.1 and one per command) into a folder.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm man\n",
+        "  # Where man finds them (the folder must exist)\n",
+        "  tacfilm man --out ~/.local/share/man/man1\n",
+    ))]
     Man {
+        /// The folder to write the pages into (it must exist).
         #[arg(long, default_value = ".")]
         out: PathBuf,
     },
     /// Check every GPU kernel against the CPU reference on this adapter and driver.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm parity\n",
+        "  tacfilm parity --adapter software --op linear --json\n",
+    ))]
     Parity {
         #[command(flatten)]
         device: DeviceArgs,
+        /// Print every case and the verdict as JSON on stdout (exit status 1 if one fails).
         #[arg(long)]
         json: bool,
-        /// Add the full model shapes (default: on a hardware GPU only).
+        /// Also the full model shapes on the software adapter (a hardware GPU always runs them).
         #[arg(long)]
         real_shapes: bool,
-        /// Only the cases whose op name contains this.
+        /// Only the cases whose op name contains this (linear, attention, rope, film, ...).
         #[arg(long)]
         op: Option<String>,
     },
@@ -122,45 +236,68 @@ enum Command {
 /// What `run` and `record` share: the devices, the loop, the safety limits and the log.
 #[derive(Args, Clone)]
 struct LoopArgs {
-    /// A run configuration: any of this command's flags as TOML keys (`max_seconds = 30`,
-    /// `robot = "franka://172.16.0.2"`); flags given on the command line override it.
+    /// Take flags from a TOML file; flags given on the command line override it.
+    ///
+    /// Its keys are this command's flags in snake case (`max_seconds = 30`,
+    /// `robot = "franka://172.16.0.2"`, `no_realtime = true`); a key that is not one of them is
+    /// an error. The checkpoint is not a flag: give it on the command line.
     #[arg(long, value_name = "FILE.toml")]
     config: Option<PathBuf>,
-    /// franka://HOST[?fci=5|10] or sim
+    /// The arm: franka://HOST[?fci=5|10], or sim (the built-in simulated arm).
+    ///
+    /// franka:// connects over FCI at once, so an unreachable host fails before anything loads;
+    /// fci=5 is Panda/FER, fci=10 is FR3, and without it the version is negotiated.
     #[arg(long, default_value = "sim")]
     robot: String,
-    /// v4l2:/dev/videoN, replay:FILE.mcap or synthetic
+    /// Third-person camera: v4l2:/dev/videoN, replay:FILE.mcap or synthetic.
+    ///
+    /// synthetic draws the simulated arm's scene; replay: plays a recorded episode's frames.
     #[arg(long, default_value = "synthetic")]
     camera: String,
+    /// Wrist camera, as --camera (default: none, or --camera's wrist view for two-view policies).
+    ///
+    /// Without it a policy that takes two views reads the --camera source a second time as
+    /// its wrist view (synthetic and replay: sources have one), and a one-view policy gets none.
     #[arg(long)]
     wrist_camera: Option<String>,
-    /// digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic
+    /// Tactile sensor: digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic.
+    ///
+    /// Opened only when the policy uses touch (always when recording).
     #[arg(long, default_value = "synthetic")]
     tactile: String,
+    /// The language instruction given to the policy, and logged with the episode.
     #[arg(long, default_value = "insert the peg into the hole")]
     prompt: String,
+    /// The episode log to write (.mcap); an existing file is an error, before anything connects.
     #[arg(long, default_value = "episode.mcap")]
     log: PathBuf,
     /// Control rate (Hz), 1 to 100.
     #[arg(long, default_value_t = 10.0)]
     hz: f64,
-    /// Episode length limit (s), at most a day.
+    /// Episode length limit (s), at most a day (86400 s).
     #[arg(long, default_value_t = 60.0)]
     max_seconds: f64,
     /// What an action means: deltas of the measured end-effector pose, or absolute poses.
     #[arg(long, value_enum, default_value = "ee_delta")]
     action_space: ActionSpaceArg,
-    /// Safety limits from a TOML file (fields of SafetyLimits; flags below override).
+    /// Safety limits from a TOML file (the --max-force and --stale-ms flags override it).
+    ///
+    /// Its keys are the fields of SafetyLimits, each optional: workspace_min and workspace_max
+    /// (m, base frame), max_step_translation (m), max_step_rotation (rad), max_speed (m/s),
+    /// max_force (N), stale_ms (ms). Default: the built-in limits (30 N, 250 ms, 0.1 m/s,
+    /// 0.01 m and 0.05 rad per step).
     #[arg(long)]
     safety: Option<PathBuf>,
-    /// Stop when the external force exceeds this (N).
+    /// Stop when the external force exceeds this (N; default: 30, or the --safety file's).
     #[arg(long)]
     max_force: Option<f64>,
-    /// Hold when a sensor's newest frame is older than this (ms).
+    /// Hold when a sensor's newest frame is older than this (ms; default: 250, or --safety's).
     #[arg(long)]
     stale_ms: Option<f64>,
-    /// Accept safety limits beyond the arm's published envelope (force over 100 N, speed over
-    /// 1.7 m/s or 2.5 rad/s, sensors staler than 1 s); the overrides are written to the log.
+    /// Accept safety limits beyond the arm's published envelope (written to the log).
+    ///
+    /// The envelope: force up to 100 N, speed up to 1.7 m/s and 2.5 rad/s, sensors at most 1 s
+    /// stale. Each limit beyond it is written to the episode log.
     #[arg(long)]
     override_envelope: bool,
     /// (franka) Run the robot's automatic error recovery on connect.
@@ -169,17 +306,25 @@ struct LoopArgs {
     /// (franka) No gripper is attached (or it is not to be used).
     #[arg(long)]
     no_gripper: bool,
-    /// (franka) Run without realtime scheduling. By default, as libfranka does, the control
-    /// thread must get SCHED_FIFO on a realtime kernel; without one (a workstation, a
-    /// simulator) give this. The choice is written to the log.
+    /// (franka) Run without realtime scheduling (the choice is written to the log).
+    ///
+    /// By default, as libfranka does, the control thread must get SCHED_FIFO on a realtime
+    /// kernel; without one (a workstation, a simulator) give this.
     #[arg(long)]
     no_realtime: bool,
-    /// Task and method names for `tacfilm eval`.
+    /// The task's name, logged with the episode; `tacfilm eval` groups by it.
     #[arg(long, default_value = "task")]
     task: String,
+    /// The method's name, logged with the episode; `tacfilm eval` groups by it.
+    ///
+    /// Default: the policy's fusion mode (film (pre_attn), concat (pooled), ...), or teleop when
+    /// recording.
     #[arg(long)]
     method: Option<String>,
-    /// The outcome, when not asked at the terminal (y, d and n are accepted too).
+    /// The outcome, instead of asking at the terminal after the episode (y, d and n too).
+    ///
+    /// Default: asked when stdin is a terminal; otherwise the episode stays unlabelled (label it
+    /// later with `tacfilm label`).
     #[arg(long, value_enum)]
     label: Option<Outcome>,
     /// Print the episode summary as JSON on stdout.
@@ -198,16 +343,24 @@ struct LoopArgs {
 
 #[derive(Args, Clone)]
 struct RunArgs {
-    /// Checkpoint directory (omit with --random-weights).
+    /// Checkpoint directory or Hugging Face repo id org/name[@revision] (omit with --random-weights).
+    ///
+    /// A directory as published: config.json, safetensors shards, .pt heads,
+    /// dataset_statistics.json, tacfilm.json. A repo id `org/name` or `org/name@revision`
+    /// (a branch, tag or commit; default: main) is resolved offline from the local Hugging
+    /// Face cache ($HF_HUB_CACHE, else $HF_HOME/hub, else $XDG_CACHE_HOME/huggingface/hub,
+    /// else ~/.cache/huggingface/hub) and never downloaded; a path that exists wins over a
+    /// repo id of the same spelling.
     ckpt: Option<PathBuf>,
-    /// Seeded random weights of a named config instead: tiny-tacfilm, small-tacfilm,
-    /// openvla-7b-sparsh.
+    /// Seeded random weights instead: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
+    ///
+    /// The loop runs as with a checkpoint, but the policy has no skill.
     #[arg(long)]
     random_weights: Option<String>,
-    /// Actions of each chunk to execute (default: the whole chunk).
+    /// Actions of each chunk to execute before the next inference, 1 to 4096 (default: all).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
     execute_steps: Option<u32>,
-    /// Where the policy runs.
+    /// Where the policy runs: gpu (wgpu, on the --adapter) or cpu (faer).
     #[arg(long, value_enum, default_value = "gpu")]
     device: DeviceKind,
     #[command(flatten)]
@@ -218,14 +371,16 @@ struct RunArgs {
 
 #[derive(Args, Clone)]
 struct RecordArgs {
-    /// The operator's device: spacemouse (found by vendor id), spacemouse:/dev/hidrawN,
-    /// or scripted (a fixed motion, for dry runs).
+    /// The operator's device: spacemouse, spacemouse:/dev/hidrawN or scripted.
+    ///
+    /// spacemouse finds a 3Dconnexion SpaceMouse by its USB vendor id; spacemouse:/dev/hidrawN
+    /// opens that node; scripted plays a fixed motion, for dry runs.
     #[arg(long, default_value = "spacemouse")]
     teleop: String,
-    /// Translation gain: metres per step at full deflection.
+    /// Translation gain: metres per step at full deflection (m).
     #[arg(long, default_value_t = 0.01)]
     teleop_translation_gain: f64,
-    /// Rotation gain: radians per step at full deflection.
+    /// Rotation gain: radians per step at full deflection (rad).
     #[arg(long, default_value_t = 0.04)]
     teleop_rotation_gain: f64,
     #[command(flatten)]
@@ -266,52 +421,84 @@ enum Outcome {
 
 #[derive(Args)]
 struct InferArgs {
-    /// Checkpoint directory (omit with --random-weights).
+    /// Checkpoint directory or Hugging Face repo id org/name[@revision] (omit with --random-weights).
+    ///
+    /// A directory as published: config.json, safetensors shards, .pt heads,
+    /// dataset_statistics.json, tacfilm.json. A repo id `org/name` or `org/name@revision`
+    /// (a branch, tag or commit; default: main) is resolved offline from the local Hugging
+    /// Face cache ($HF_HUB_CACHE, else $HF_HOME/hub, else $XDG_CACHE_HOME/huggingface/hub,
+    /// else ~/.cache/huggingface/hub) and never downloaded; a path that exists wins over a
+    /// repo id of the same spelling.
     ckpt: Option<PathBuf>,
-    /// Real model shapes with seeded random weights instead of a checkpoint: openvla-7b-sparsh.
+    /// Seeded random weights instead: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
+    ///
+    /// openvla-7b-sparsh has the real OpenVLA-OFT + Sparsh shapes. Images, tactile frames and
+    /// proprio may then be left out: stand-ins of the right shapes are used.
     #[arg(long)]
     random_weights: Option<String>,
+    /// The language instruction given to the policy.
     #[arg(long, default_value = "pick up the peg and insert it")]
     prompt: String,
-    /// Camera image(s), third-person first (PNG/JPEG, any size).
+    /// A camera image (PNG/JPEG, any size); repeat for each view, third-person first.
+    ///
+    /// Each is resized to the vision tower's input as OpenVLA-OFT does at evaluation time.
     #[arg(long = "image")]
     images: Vec<PathBuf>,
-    /// Current tactile frame.
+    /// The current tactile frame (PNG/JPEG); needs --tactile-prev.
     #[arg(long)]
     tactile: Option<PathBuf>,
-    /// Tactile frame `frame_stride` frames earlier.
+    /// The tactile frame `frame_stride` frames before --tactile (PNG/JPEG).
+    ///
+    /// The stride is the checkpoint's (tacfilm.json's tactile_encoder.frame_stride, default 5).
     #[arg(long)]
     tactile_prev: Option<PathBuf>,
-    /// No-contact background frame; without it the frames are taken as background-subtracted.
+    /// A no-contact background frame to subtract (default: the frames are already subtracted).
     #[arg(long)]
     tactile_bg: Option<PathBuf>,
-    /// Proprio, comma-separated.
+    /// Proprio in robot units, comma-separated (normalised with the checkpoint's statistics).
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     proprio: Option<Vec<f32>>,
-    /// Where the policy runs.
+    /// Where the policy runs: gpu (wgpu, on the --adapter) or cpu (faer).
     #[arg(long, value_enum, default_value = "gpu")]
     device: DeviceKind,
     #[command(flatten)]
     gpu: DeviceArgs,
-    /// libero | aloha | bridge (checkpoints without tacfilm.json)
+    /// For a checkpoint without tacfilm.json: libero, aloha or bridge.
+    ///
+    /// Sets the chunk, the action and proprio dims and the normalisation that OpenVLA-OFT
+    /// uses on that platform (libero: 8 actions of 7, aloha: 25 of 14, bridge: 5 of 7). A
+    /// checkpoint with tacfilm.json declares these itself, and the flag is ignored.
     #[arg(long)]
     platform: Option<String>,
+    /// Which entry of the checkpoint's dataset statistics un-normalises the actions.
+    ///
+    /// A key of dataset_statistics.json (or of config.json's norm_stats), e.g. the training
+    /// dataset's name. Default: the key tacfilm.json names, else the only entry; statistics
+    /// with several entries and no default need this.
     #[arg(long)]
     unnorm_key: Option<String>,
-    /// Centre-crop 0.9 of the area (checkpoints trained with crop augmentation).
+    /// Centre-crop 0.9 of the image area (checkpoints trained with crop augmentation).
+    ///
+    /// The crop (side √0.9, centred) is resized back to the tower's input, as OpenVLA-OFT
+    /// evaluates policies trained with random-crop augmentation.
     #[arg(long)]
     center_crop: bool,
     /// Fold unmerged LoRA weights (OFT+ vision backbones) into the base weights at load.
+    ///
+    /// Without it the LoRA factors are kept apart and applied at every step.
     #[arg(long)]
     merge_lora: bool,
+    /// Print the action chunk (robot units and normalised), timings and device as JSON.
     #[arg(long)]
     json: bool,
 }
 
 #[derive(Args)]
 struct DemoArgs {
+    /// How long the demo runs (s).
     #[arg(long, default_value_t = 10.0)]
     seconds: f64,
+    /// The episode log to write (.mcap); a rerun replaces it.
     #[arg(long, default_value = "tacfilm-demo.mcap")]
     log: PathBuf,
     /// Where the policy runs (gpu falls back to cpu when no adapter is found).
@@ -350,51 +537,68 @@ struct LabelArgs {
 
 #[derive(Args)]
 struct ReplayArgs {
-    /// The recorded episode (.mcap).
+    /// The recorded episode (.mcap): the policy sees its observations and is scored on its actions.
     episode: PathBuf,
-    /// Checkpoint directory (omit with --random-weights).
+    /// Checkpoint directory or Hugging Face repo id org/name[@revision] (omit with --random-weights).
+    ///
+    /// A directory as published: config.json, safetensors shards, .pt heads,
+    /// dataset_statistics.json, tacfilm.json. A repo id `org/name` or `org/name@revision`
+    /// (a branch, tag or commit; default: main) is resolved offline from the local Hugging
+    /// Face cache ($HF_HUB_CACHE, else $HF_HOME/hub, else $XDG_CACHE_HOME/huggingface/hub,
+    /// else ~/.cache/huggingface/hub) and never downloaded; a path that exists wins over a
+    /// repo id of the same spelling.
     ckpt: Option<PathBuf>,
     /// The checkpoint as a flag, as before it was positional.
     #[arg(long = "ckpt", hide = true, conflicts_with = "ckpt")]
     ckpt_flag: Option<PathBuf>,
-    /// Seeded random weights of a named config instead: tiny-tacfilm, small-tacfilm,
-    /// openvla-7b-sparsh.
+    /// Seeded random weights instead: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
     #[arg(long)]
     random_weights: Option<String>,
-    /// dim=0.8 (80 % dimmer camera) or freeze=0.5 (half of the frames update)
+    /// A camera perturbation: dim=F or freeze=F, F in [0, 1) (default: none).
+    ///
+    /// dim=0.8: the images 80 % dimmer; freeze=0.5: only half of the camera frames update
+    /// (every other one repeats the previous). The tactile frames are left as recorded.
     #[arg(long)]
     perturb: Option<String>,
-    /// Where the policy runs.
+    /// Where the policy runs: gpu (wgpu, on the --adapter) or cpu (faer).
     #[arg(long, value_enum, default_value = "gpu")]
     device: DeviceKind,
     #[command(flatten)]
     gpu: DeviceArgs,
+    /// Print the per-step L1 errors and their mean as JSON on stdout.
     #[arg(long)]
     json: bool,
 }
 
 #[derive(Args)]
 struct BenchArgs {
-    /// tiny-tacfilm | small-tacfilm | openvla-7b-sparsh
+    /// The model config to time: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
     #[arg(long, default_value = "tiny-tacfilm")]
     config: String,
     #[command(flatten)]
     device: DeviceArgs,
+    /// Print the report as JSON on stdout (and no progress lines).
     #[arg(long)]
     json: bool,
-    /// Fewer repetitions; finishes in under a minute on the software adapter.
+    /// 3 repetitions, whatever --reps says; under a minute on the software adapter.
     #[arg(long)]
     quick: bool,
     /// Skip the faer CPU path.
     #[arg(long)]
     no_cpu: bool,
-    /// Only count FLOPs, parameters and tokens per mode (no GPU, no timing): seconds, at
-    /// any config, on any machine.
+    /// Only count FLOPs, parameters and tokens per mode: no GPU, no timing.
+    ///
+    /// Needs no GPU and no weights, so it runs at any config (openvla-7b-sparsh too) on any
+    /// machine.
     #[arg(long)]
     count_only: bool,
-    /// Only modes whose name contains this.
+    /// Only the fusion modes whose name contains this (none, film_all, concat_pooled, ...).
+    ///
+    /// The modes: none, film_all, film_early, film_middle, film_late, concat_pooled,
+    /// concat_patches, cross_attn.
     #[arg(long)]
     mode: Option<String>,
+    /// Timed steps per mode on the GPU, each paired with the vision-only policy (CPU: at most 3).
     #[arg(long, default_value_t = 10)]
     reps: usize,
     /// Also write the markdown table to this file.

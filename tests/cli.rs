@@ -450,3 +450,160 @@ fn verbosity_flags_reach_the_logger() {
     assert!(!stderr(&["-q", "info"]).contains("DEBUG"));
     assert_eq!(tacfilm(&["info", "-q", "-v"]).status.code(), Some(2));
 }
+
+/// The subcommands `tacfilm --help` lists (without `help`).
+fn subcommands() -> Vec<String> {
+    let help = String::from_utf8_lossy(&tacfilm(&["--help"]).stdout).to_string();
+    section(&help, "Commands")
+        .iter()
+        .filter(|l| l.starts_with("  ") && !l.starts_with("   "))
+        .filter_map(|l| l.split_whitespace().next().map(String::from))
+        .filter(|c| c != "help")
+        .collect()
+}
+
+/// The lines of a help text's section (`Options:`, `Examples:`, ...), up to the next heading.
+fn section<'a>(help: &'a str, heading: &str) -> Vec<&'a str> {
+    let is_heading = |l: &str| !l.is_empty() && !l.starts_with(' ') && l.ends_with(':');
+    help.lines()
+        .skip_while(|l| *l != format!("{heading}:"))
+        .skip(1)
+        .take_while(|l| !is_heading(l))
+        .collect()
+}
+
+/// Each argument of a help text (`--robot <ROBOT>`, `[CKPT]`, ...) and its description: the
+/// text after it on the same line, or on the next, deeper-indented one. clap's own notes
+/// (`[default: ...]`, `[env: ...]`, `[possible values: ...]`) are not descriptions.
+fn described_args(help: &str) -> Vec<(String, String)> {
+    let indent = |l: &str| l.len() - l.trim_start().len();
+    let mut out = Vec::new();
+    for heading in ["Arguments", "Options"] {
+        let lines = section(help, heading);
+        for (i, line) in lines.iter().enumerate() {
+            let t = line.trim_start();
+            if indent(line) > 6 || !(t.starts_with('-') || t.starts_with('[') || t.starts_with('<'))
+            {
+                continue;
+            }
+            let (spec, same) = t.split_once("  ").unwrap_or((t, ""));
+            let next = lines
+                .get(i + 1)
+                .filter(|n| indent(n) > 6)
+                .map_or("", |n| n.trim());
+            let desc = [same.trim(), next]
+                .into_iter()
+                .find(|d| !d.is_empty() && !d.starts_with('['))
+                .unwrap_or("");
+            out.push((spec.to_string(), desc.to_string()));
+        }
+    }
+    out
+}
+
+/// The `--long` flags of a help text's Options section.
+fn long_flags(help: &str) -> std::collections::BTreeSet<String> {
+    described_args(help)
+        .iter()
+        .flat_map(|(spec, _)| {
+            spec.split([' ', ','])
+                .filter(|w| w.starts_with("--"))
+                .map(|w| w.trim_end_matches("...").to_string())
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// The example invocations of a help text: the `tacfilm ...` lines of its Examples section,
+/// with `\` continuation lines joined.
+fn examples(help: &str) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    let mut continued = false;
+    for line in section(help, "Examples") {
+        let t = line.trim();
+        let (body, more) = match t.strip_suffix('\\') {
+            Some(b) => (b.trim_end(), true),
+            None => (t, false),
+        };
+        if continued {
+            let last = out.last_mut().unwrap();
+            last.push(' ');
+            last.push_str(body);
+        } else if body.starts_with("tacfilm ") {
+            out.push(body.to_string());
+        }
+        continued = more && (continued || body.starts_with("tacfilm "));
+    }
+    out
+}
+
+#[test]
+fn every_command_documents_every_flag_and_shows_working_examples() {
+    let commands = subcommands();
+    for c in [
+        "info",
+        "inspect",
+        "infer",
+        "run",
+        "record",
+        "demo",
+        "eval",
+        "label",
+        "replay",
+        "bench",
+        "completions",
+        "man",
+        "parity",
+    ] {
+        assert!(
+            commands.iter().any(|x| x == c),
+            "--help lacks {c}: {commands:?}"
+        );
+    }
+    let mut flags_of = std::collections::BTreeMap::new();
+    let mut helps = Vec::new();
+    for c in &commands {
+        for h in ["-h", "--help"] {
+            let out = tacfilm(&[c.as_str(), h]);
+            assert!(out.status.success(), "{c} {h}");
+            let help = String::from_utf8_lossy(&out.stdout).to_string();
+            let args = described_args(&help);
+            assert!(
+                args.iter().any(|(s, _)| s.starts_with("-h, --help")),
+                "{c} {h}: {help}"
+            );
+            for (spec, desc) in &args {
+                assert!(
+                    !desc.is_empty(),
+                    "{c} {h}: {spec} has no description:\n{help}"
+                );
+            }
+            assert!(
+                !examples(&help).is_empty(),
+                "{c} {h}: no `tacfilm {c} ...` under Examples:\n{help}"
+            );
+            if h == "--help" {
+                flags_of.insert(c.clone(), long_flags(&help));
+                helps.push((c.clone(), help));
+            }
+        }
+    }
+    let top = String::from_utf8_lossy(&tacfilm(&["--help"]).stdout).to_string();
+    helps.push((String::new(), top));
+    for (c, help) in &helps {
+        for ex in examples(help) {
+            let words: Vec<&str> = ex.split_whitespace().collect();
+            let cmd = words[1];
+            assert!(c.is_empty() || cmd == c, "{c}'s example runs {cmd}: {ex}");
+            let flags = &flags_of[cmd];
+            for w in &words[2..] {
+                if let Some(flag) = w.strip_prefix("--").map(|f| f.split('=').next().unwrap()) {
+                    assert!(
+                        flags.contains(&format!("--{flag}")),
+                        "{ex}: {cmd} has no --{flag} ({flags:?})"
+                    );
+                }
+            }
+        }
+    }
+}
