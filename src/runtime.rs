@@ -105,6 +105,96 @@ pub struct InferTiming {
     pub step_ms: f64,
 }
 
+/// A load's progress on stderr, in bytes of weights read and handed to the backend: a bar with
+/// rate and ETA, drawn only when stderr is a terminal, then one summary line (`loaded 14.2
+/// GiB in 38 s (380 MiB/s)`), also when it is not, for loads over [`LoadBar::SUMMARY_BYTES`]
+/// (so that small test checkpoints stay quiet).
+pub struct LoadBar {
+    bar: indicatif::ProgressBar,
+    start: Instant,
+}
+
+impl Default for LoadBar {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl LoadBar {
+    pub const SUMMARY_BYTES: u64 = 64 << 20;
+
+    pub fn new() -> Self {
+        let bar = indicatif::ProgressBar::new(0);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "loading weights {bar:30} {bytes}/{total_bytes} {binary_bytes_per_sec} eta {eta}",
+            )
+            .expect("static template"),
+        );
+        if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        }
+        LoadBar {
+            bar,
+            start: Instant::now(),
+        }
+    }
+
+    /// Clear the bar; after a load that succeeded, print the summary.
+    pub fn finish(&self, loaded: bool) {
+        self.bar.finish_and_clear();
+        let bytes = self.bar.position();
+        if loaded && bytes > Self::SUMMARY_BYTES {
+            eprintln!(
+                "{}",
+                load_summary(bytes, self.start.elapsed().as_secs_f64())
+            );
+        }
+    }
+}
+
+impl crate::model::LoadObserver for LoadBar {
+    fn begin(&self, total_bytes: u64) {
+        self.bar.set_length(total_bytes);
+        self.bar.reset_elapsed();
+    }
+
+    fn uploaded(&self, _name: &str, bytes: u64) {
+        self.bar.inc(bytes);
+    }
+}
+
+/// `loaded 14.2 GiB in 38 s (380 MiB/s)`.
+pub fn load_summary(bytes: u64, secs: f64) -> String {
+    let time = if secs >= 10.0 {
+        format!("{secs:.0} s")
+    } else {
+        format!("{secs:.1} s")
+    };
+    let rate = if secs > 0.0 {
+        format!(" ({}/s)", binary_size(bytes as f64 / secs))
+    } else {
+        String::new()
+    };
+    format!("loaded {} in {time}{rate}", binary_size(bytes as f64))
+}
+
+/// Bytes in binary units: one decimal below 100 of a unit, none above.
+fn binary_size(bytes: f64) -> String {
+    const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
+    let mut v = bytes;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < UNITS.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 || v >= 100.0 {
+        format!("{v:.0} {}", UNITS[u])
+    } else {
+        format!("{v:.1} {}", UNITS[u])
+    }
+}
+
 /// Load the policy on `ops`, run one step to warm up and one timed step.
 pub fn load_and_step<O: Ops>(
     ops: &O,
@@ -112,7 +202,10 @@ pub fn load_and_step<O: Ops>(
     inputs: &StepInputs,
 ) -> Result<(ActionChunk, InferTiming)> {
     let t0 = Instant::now();
-    let policy = Policy::load_with(ops, &ck.store, &ck.cfg, ck.merge_lora)?;
+    let bar = LoadBar::new();
+    let policy = Policy::load_observed(ops, &ck.store, &ck.cfg, ck.merge_lora, &bar);
+    bar.finish(policy.is_ok());
+    let policy = policy?;
     let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
     let first = policy.step(ops, inputs)?;
@@ -313,6 +406,20 @@ mod tests {
         bytes.extend_from_slice(header.as_bytes());
         bytes.extend_from_slice(payload);
         std::fs::write(path, bytes).unwrap();
+    }
+
+    #[test]
+    fn load_summary_reads_as_one_line() {
+        let gib = 1u64 << 30;
+        assert_eq!(
+            load_summary(gib * 142 / 10, 38.25),
+            "loaded 14.2 GiB in 38 s (380 MiB/s)"
+        );
+        assert_eq!(
+            load_summary(100 << 20, 0.5),
+            "loaded 100 MiB in 0.5 s (200 MiB/s)"
+        );
+        assert_eq!(load_summary(512, 0.0), "loaded 512 B in 0.0 s");
     }
 
     #[test]

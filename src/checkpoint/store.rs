@@ -237,6 +237,26 @@ impl WeightStore {
         })
     }
 
+    /// The bytes tensor `name` takes in its stored dtype: what reading it for an upload costs
+    /// (the load's progress counts these). A random store answers for the tensor of `shape`
+    /// it would generate.
+    pub fn tensor_bytes(&self, name: &str, shape: &[usize]) -> Result<u64> {
+        let (numel, dtype) = match &self.random {
+            Some(r) => (
+                shape
+                    .iter()
+                    .try_fold(1usize, |a, &d| a.checked_mul(d))
+                    .unwrap_or(usize::MAX),
+                r.dtype(),
+            ),
+            None => {
+                let t = self.info(name)?;
+                (t.numel(), t.dtype)
+            }
+        };
+        Ok((numel as u64).saturating_mul(dtype.size_bytes() as u64))
+    }
+
     fn bytes(&self, t: &TensorInfo) -> &[u8] {
         match t.source {
             Source::Mapped(m, off, len) => &self.maps[m][off..off + len],

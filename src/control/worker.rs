@@ -44,7 +44,10 @@ fn serve<O: Ops>(
     tx: std::sync::mpsc::Sender<Response>,
     ready: &std::sync::mpsc::Sender<Result<(String, f64)>>,
 ) {
-    let policy = match Policy::load_with(ops, &ck.store, &ck.cfg, ck.merge_lora) {
+    let bar = crate::runtime::LoadBar::new();
+    let policy = Policy::load_observed(ops, &ck.store, &ck.cfg, ck.merge_lora, &bar);
+    bar.finish(policy.is_ok());
+    let policy = match policy {
         Ok(p) => p,
         Err(e) => {
             let _ = ready.send(Err(e));

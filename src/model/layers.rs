@@ -2,15 +2,234 @@
 
 use super::names::Optional;
 use crate::checkpoint::random::Init;
+use crate::checkpoint::store::TensorInfo;
 use crate::checkpoint::WeightStore;
+use crate::dtype::DType;
 use crate::ops::{Act, HostWeight, Ops};
 use anyhow::{ensure, Result};
 use std::borrow::Cow;
+use std::cell::Cell;
 
-/// Uploads named checkpoint tensors to a backend, checking their shapes.
-pub struct Loader<'a, O: Ops> {
-    pub ops: &'a O,
+/// Told how a load goes, in bytes of checkpoint tensors (their stored dtype; a random store's
+/// are those it generates): first what the whole load will read, then each tensor's bytes
+/// once they have been read and handed to the backend. Both backends load through the same
+/// [`Loader`], so they report the same.
+pub trait LoadObserver {
+    /// Before the first tensor: the bytes the load will read, in all.
+    fn begin(&self, _total_bytes: u64) {}
+    /// After an upload: the bytes of the tensor `name` it carried.
+    fn uploaded(&self, name: &str, bytes: u64);
+}
+
+/// What a load has read and uploaded, shared by a [`Loader`]'s reader and uploader: reads
+/// leave their bytes pending, the next upload hands them on to the observer.
+pub struct Tally<'a> {
+    /// Sizing the load: count every read, read nothing, report nothing.
+    plan: bool,
+    pending: Cell<u64>,
+    /// The first tensor read since the last upload (what the observer is told it was).
+    pending_name: Cell<Option<String>>,
+    done: Cell<u64>,
+    observer: Option<&'a dyn LoadObserver>,
+}
+
+impl<'a> Tally<'a> {
+    fn new(plan: bool, observer: Option<&'a dyn LoadObserver>) -> Self {
+        Tally {
+            plan,
+            pending: Cell::new(0),
+            pending_name: Cell::new(None),
+            done: Cell::new(0),
+            observer,
+        }
+    }
+
+    /// For the pass that sizes a load up front (over [`crate::flops::CountOps`]): the reader
+    /// reads no bytes and generates no values, it only adds up the sizes.
+    pub fn planning() -> Self {
+        Self::new(true, None)
+    }
+
+    /// For a real load, reporting to `observer`.
+    pub fn observed(observer: &'a dyn LoadObserver) -> Self {
+        Self::new(false, Some(observer))
+    }
+
+    /// Bytes read and uploaded so far.
+    pub fn done(&self) -> u64 {
+        self.done.get()
+    }
+
+    fn read(&self, name: &str, bytes: u64) {
+        self.pending.set(self.pending.get() + bytes);
+        if self.observer.is_some() {
+            let first = self.pending_name.take();
+            self.pending_name
+                .set(Some(first.unwrap_or_else(|| name.to_string())));
+        }
+    }
+
+    fn uploaded(&self) {
+        let bytes = self.pending.replace(0);
+        let name = self.pending_name.take();
+        if bytes == 0 {
+            return;
+        }
+        self.done.set(self.done.get() + bytes);
+        if let Some(o) = self.observer {
+            o.uploaded(name.as_deref().unwrap_or(""), bytes);
+        }
+    }
+}
+
+/// The [`Loader`]'s view of the [`WeightStore`]: the same accessors, each counting the bytes
+/// it reads into the loader's [`Tally`] (everything else derefs to the store).
+#[derive(Clone, Copy)]
+pub struct Reader<'a> {
     pub store: &'a WeightStore,
+    tally: Option<&'a Tally<'a>>,
+}
+
+impl<'a> std::ops::Deref for Reader<'a> {
+    type Target = WeightStore;
+    fn deref(&self) -> &WeightStore {
+        self.store
+    }
+}
+
+impl<'a> Reader<'a> {
+    fn planning(&self) -> bool {
+        self.tally.is_some_and(|t| t.plan)
+    }
+
+    /// Count `part = (n, of)` of tensor `name`'s bytes (rows `n` of `of` are used).
+    fn count(&self, name: &str, shape: &[usize], part: Option<(usize, usize)>) -> Result<()> {
+        if let Some(t) = self.tally {
+            let all = self.store.tensor_bytes(name, shape)?;
+            let bytes = match part {
+                Some((n, of)) if of > 0 => all / of as u64 * n as u64,
+                _ => all,
+            };
+            t.read(name, bytes);
+        }
+        Ok(())
+    }
+
+    /// [`WeightStore::matrix`], counted.
+    pub fn matrix(
+        &self,
+        name: &str,
+        shape: &[usize],
+        rows: usize,
+        cols: usize,
+    ) -> Result<HostWeight<'a>> {
+        self.matrix_part(name, shape, rows, cols, None)
+    }
+
+    fn matrix_part(
+        &self,
+        name: &str,
+        shape: &[usize],
+        rows: usize,
+        cols: usize,
+        part: Option<(usize, usize)>,
+    ) -> Result<HostWeight<'a>> {
+        let w = if self.planning() {
+            // Calloc'd and never touched: the sizing pass costs no memory traffic.
+            let dtype = self.stored_dtype(name);
+            HostWeight {
+                dtype,
+                rows,
+                cols,
+                bytes: Cow::Owned(vec![0u8; rows * cols * dtype.size_bytes()]),
+            }
+        } else {
+            self.store.matrix(name, shape, rows, cols)?
+        };
+        self.count(name, shape, part)?;
+        Ok(w)
+    }
+
+    /// [`WeightStore::linear`], counted.
+    pub fn linear(&self, name: &str, out_dim: usize, in_dim: usize) -> Result<HostWeight<'a>> {
+        self.matrix(name, &[out_dim, in_dim], out_dim, in_dim)
+    }
+
+    /// [`WeightStore::f32s`], counted.
+    pub fn f32s(&self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>> {
+        self.f32s_part(name, shape, init, None)
+    }
+
+    fn f32s_part(
+        &self,
+        name: &str,
+        shape: &[usize],
+        init: Init,
+        part: Option<(usize, usize)>,
+    ) -> Result<Vec<f32>> {
+        let v = if self.planning() {
+            vec![0.0; shape.iter().product()]
+        } else {
+            self.store.f32s(name, shape, init)?
+        };
+        self.count(name, shape, part)?;
+        Ok(v)
+    }
+
+    /// [`WeightStore::info`] (metadata only: nothing is read, nothing counted).
+    pub fn info(&self, name: &str) -> Result<&'a TensorInfo> {
+        self.store.info(name)
+    }
+
+    /// The dtype a stored tensor is uploaded in, for the sizing pass. The sizing backend looks
+    /// at shapes only, so a random store's tensors (all of one dtype) may say any.
+    fn stored_dtype(&self, name: &str) -> DType {
+        self.store.info(name).map_or(DType::BF16, |t| t.dtype)
+    }
+}
+
+/// The [`Loader`]'s view of the backend: uploads hand the bytes read for them on to the
+/// loader's [`Tally`] (everything else derefs to the backend).
+pub struct Uploader<'a, O: Ops> {
+    pub ops: &'a O,
+    tally: Option<&'a Tally<'a>>,
+}
+
+impl<'a, O: Ops> std::ops::Deref for Uploader<'a, O> {
+    type Target = O;
+    fn deref(&self) -> &O {
+        self.ops
+    }
+}
+
+impl<'a, O: Ops> Uploader<'a, O> {
+    fn done(&self) {
+        if let Some(t) = self.tally {
+            t.uploaded();
+        }
+    }
+
+    /// [`Ops::upload`], counted.
+    pub fn upload(&self, data: &[f32], rows: usize, cols: usize) -> Result<O::Tensor> {
+        let t = self.ops.upload(data, rows, cols)?;
+        self.done();
+        Ok(t)
+    }
+
+    /// [`Ops::upload_weight`], counted.
+    pub fn upload_weight(&self, w: &HostWeight<'_>) -> Result<O::Weight> {
+        let t = self.ops.upload_weight(w)?;
+        self.done();
+        Ok(t)
+    }
+}
+
+/// Uploads named checkpoint tensors to a backend, checking their shapes. With a [`Tally`]
+/// (see [`Loader::counted`]) every tensor it reads is counted, in the one place both backends
+/// go through.
+pub struct Loader<'a, O: Ops> {
+    pub ops: Uploader<'a, O>,
+    pub store: Reader<'a>,
     /// Fold unmerged LoRA factors into their base weight at load (`--merge-lora`) instead of
     /// running them through `lora_linear` every step.
     pub merge_lora: bool,
@@ -90,9 +309,18 @@ impl<O: Ops> Norm<O> {
 
 impl<'a, O: Ops> Loader<'a, O> {
     pub fn new(ops: &'a O, store: &'a WeightStore) -> Self {
+        Self::with_tally(ops, store, None)
+    }
+
+    /// A loader that counts every tensor it reads into `tally` (see [`LoadObserver`]).
+    pub fn counted(ops: &'a O, store: &'a WeightStore, tally: &'a Tally<'a>) -> Self {
+        Self::with_tally(ops, store, Some(tally))
+    }
+
+    fn with_tally(ops: &'a O, store: &'a WeightStore, tally: Option<&'a Tally<'a>>) -> Self {
         Loader {
-            ops,
-            store,
+            ops: Uploader { ops, tally },
+            store: Reader { store, tally },
             merge_lora: false,
         }
     }
@@ -100,7 +328,7 @@ impl<'a, O: Ops> Loader<'a, O> {
     /// Whether the checkpoint has an optional part (a random store answers from the part's
     /// declaration).
     pub fn has(&self, part: &Optional) -> bool {
-        part.present_in(self.store)
+        part.present_in(self.store.store)
     }
 
     /// A `[1, len]` f32 tensor from any stored dtype (biases, norms, LayerScale are small);
@@ -168,6 +396,15 @@ impl<'a, O: Ops> Loader<'a, O> {
         } else {
             None
         };
+        if self.merge_lora && self.store.planning() {
+            // Sizing: A, B and W were counted; the merged W is uploaded in their place.
+            return Ok(Linear {
+                w: self.ops.upload_weight(&w)?,
+                b,
+                out_dim,
+                lora: None,
+            });
+        }
         if self.merge_lora {
             // W + s·B·A, in f64, rounded back to the stored dtype.
             let (wv, av, bv) = (w.to_f32(), a.to_f32(), bm.to_f32());
@@ -214,19 +451,30 @@ impl<'a, O: Ops> Loader<'a, O> {
         if prefixes.iter().any(|p| self.has(&Optional::lora(p))) {
             return Ok(None);
         }
+        // Dtypes from the metadata, before anything is read (and counted) for nothing.
+        let names: Vec<String> = prefixes.iter().map(|p| format!("{p}.weight")).collect();
+        let first = self.store.stored_dtype(&names[0]);
+        if names.iter().any(|n| self.store.stored_dtype(n) != first) {
+            return Ok(None);
+        }
         let mut parts = Vec::with_capacity(prefixes.len());
-        for (p, &out) in prefixes.iter().zip(out_dims) {
-            parts.push(self.store.linear(&format!("{p}.weight"), out, in_dim)?);
+        for (n, &out) in names.iter().zip(out_dims) {
+            parts.push(self.store.linear(n, out, in_dim)?);
         }
         let dtype = parts[0].dtype;
         if parts.iter().any(|w| w.dtype != dtype) {
             return Ok(None);
         }
         let total: usize = out_dims.iter().sum();
-        let mut bytes = Vec::with_capacity(total * in_dim * dtype.size_bytes());
-        for w in &parts {
-            bytes.extend_from_slice(&w.bytes);
-        }
+        let bytes = if self.store.planning() {
+            vec![0u8; total * in_dim * dtype.size_bytes()]
+        } else {
+            let mut bytes = Vec::with_capacity(total * in_dim * dtype.size_bytes());
+            for w in &parts {
+                bytes.extend_from_slice(&w.bytes);
+            }
+            bytes
+        };
         drop(parts);
         let w =
             self.ops
@@ -259,9 +507,15 @@ impl<'a, O: Ops> Loader<'a, O> {
         n: usize,
         bias: bool,
     ) -> Result<Linear<O>> {
-        let full = self
-            .store
-            .linear(&format!("{prefix}.weight"), out_dim, in_dim)?;
+        // Only the rows used are counted: both halves of a generator add up to it once.
+        let part = Some((n, out_dim));
+        let full = self.store.matrix_part(
+            &format!("{prefix}.weight"),
+            &[out_dim, in_dim],
+            out_dim,
+            in_dim,
+            part,
+        )?;
         let es = full.dtype.size_bytes();
         let bytes = &full.bytes[r0 * in_dim * es..(r0 + n) * in_dim * es];
         let w = self.ops.upload_weight(&HostWeight::new(
@@ -271,9 +525,9 @@ impl<'a, O: Ops> Loader<'a, O> {
             Cow::Borrowed(bytes),
         )?)?;
         let b = if bias {
-            let v = self
-                .store
-                .f32s(&format!("{prefix}.bias"), &[out_dim], Init::Small)?;
+            let v =
+                self.store
+                    .f32s_part(&format!("{prefix}.bias"), &[out_dim], Init::Small, part)?;
             Some(self.ops.upload(&v[r0..r0 + n], 1, n)?)
         } else {
             None

@@ -13,7 +13,8 @@ use crate::ops::Ops;
 use anyhow::{bail, ensure, Result};
 use fusion::{block_film, FusionModule, LanguageFilm};
 use heads::{ActionHead, Mlp2, Projector};
-use layers::Loader;
+pub use layers::LoadObserver;
+use layers::{Loader, Tally};
 use llama::Llama;
 use vit::Vit;
 
@@ -94,41 +95,79 @@ impl<O: Ops> Policy<O> {
         cfg: &PolicyConfig,
         merge_lora: bool,
     ) -> Result<Self> {
-        let l = Loader {
-            merge_lora,
-            ..Loader::new(ops, store)
-        };
+        Self::build(
+            &Loader {
+                merge_lora,
+                ..Loader::new(ops, store)
+            },
+            cfg,
+        )
+    }
+
+    /// [`Policy::load_with`], telling `observer` the bytes the load will read before the first
+    /// tensor, then each tensor's bytes as it is uploaded. The total comes from the same load
+    /// code run first over a backend that uploads nothing, reading no tensor's bytes (so a
+    /// missing weight also fails there, before any upload).
+    pub fn load_observed(
+        ops: &O,
+        store: &WeightStore,
+        cfg: &PolicyConfig,
+        merge_lora: bool,
+        observer: &dyn LoadObserver,
+    ) -> Result<Self> {
+        let plan = Tally::planning();
+        Policy::build(
+            &Loader {
+                merge_lora,
+                ..Loader::counted(&crate::flops::CountOps::default(), store, &plan)
+            },
+            cfg,
+        )?;
+        observer.begin(plan.done());
+        let tally = Tally::observed(observer);
+        let policy = Self::build(
+            &Loader {
+                merge_lora,
+                ..Loader::counted(ops, store, &tally)
+            },
+            cfg,
+        )?;
+        debug_assert_eq!(tally.done(), plan.done(), "the load read what was planned");
+        Ok(policy)
+    }
+
+    fn build(l: &Loader<'_, O>, cfg: &PolicyConfig) -> Result<Self> {
         // The towers' output is that of their second-to-last block: the last is never run.
         let towers = cfg
             .towers
             .iter()
             .zip(TOWER_PREFIX)
-            .map(|(t, p)| Vit::load(&l, p, t, t.depth - 1, false))
+            .map(|(t, p)| Vit::load(l, p, t, t.depth - 1, false))
             .collect::<Result<Vec<_>>>()?;
         let tactile = match &cfg.tactile {
             Some(t) if cfg.fusion != Fusion::None => {
-                Some(Vit::load(&l, TACTILE_ENCODER, t, t.depth, true)?)
+                Some(Vit::load(l, TACTILE_ENCODER, t, t.depth, true)?)
             }
             _ => None,
         };
         let vision_dim: usize = cfg.towers.iter().map(|t| t.embed_dim).sum();
         let d = cfg.llm.hidden;
         let proprio = if cfg.proprio_dim > 0 && l.has(&Optional::proprio_projector()) {
-            Some(Mlp2::load(&l, PROPRIO_PROJECTOR, cfg.proprio_dim, d, d)?)
+            Some(Mlp2::load(l, PROPRIO_PROJECTOR, cfg.proprio_dim, d, d)?)
         } else {
             None
         };
-        let lang_film = LanguageFilm::load(&l, cfg)?;
+        let lang_film = LanguageFilm::load(l, cfg)?;
         Ok(Policy {
             cfg: cfg.clone(),
             lang_film,
             towers,
             tactile,
-            fusion: FusionModule::load(&l, cfg)?,
-            projector: Projector::load(&l, vision_dim, d)?,
+            fusion: FusionModule::load(l, cfg)?,
+            projector: Projector::load(l, vision_dim, d)?,
             proprio,
-            llm: Llama::load(&l, &cfg.llm)?,
-            head: ActionHead::load(&l, cfg.action_dim * d, d, cfg.action_dim)?,
+            llm: Llama::load(l, &cfg.llm)?,
+            head: ActionHead::load(l, cfg.action_dim * d, d, cfg.action_dim)?,
             eos_id: 2,
         })
     }
