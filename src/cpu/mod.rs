@@ -3,6 +3,7 @@
 //! [`Ops`] method of the same name, and checks its shapes with [`crate::ops::check`] as the GPU
 //! backend does.
 
+pub mod backward;
 mod attention;
 mod linear;
 mod norm;

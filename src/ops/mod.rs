@@ -9,6 +9,7 @@
 //!
 //! [`check`] holds every op's shape contract; both backends run it before they compute.
 
+pub mod backward;
 pub mod check;
 
 use crate::dtype::DType;
