@@ -131,7 +131,10 @@ pub fn replay<O: Ops>(
         .into_iter()
         .next()
         .map(|(_, i)| i);
-    let policy = Policy::load_with(ops, &ck.store, cfg, ck.merge_lora)?;
+    let bar = crate::runtime::LoadBar::new();
+    let policy = Policy::load_observed(ops, &ck.store, cfg, ck.merge_lora, &bar);
+    bar.finish(policy.is_ok());
+    let policy = policy?;
     let prompt_ids = ck.prompt_ids(&instruction)?;
     let k = cfg.chunk;
     let size = cfg.towers[0].img_size;

@@ -225,23 +225,10 @@ impl CheckpointFiles {
     /// published, `action_head.*`, `proprio_projector.*`, `tactile.*`, and the fusion keys.
     pub fn load_store(&self) -> Result<WeightStore> {
         let mut s = WeightStore::new();
-        let bar = indicatif::ProgressBar::new(self.model_shards.len() as u64 + 4);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template("loading {bar:30} {pos}/{len} {msg}")
-                .expect("static template"),
-        );
-        if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-        }
+        // Mapping takes milliseconds; the progress that matters (bytes read and uploaded) is
+        // shown by the policy's load (`runtime::LoadBar`).
         for shard in &self.model_shards {
-            bar.set_message(
-                shard
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default(),
-            );
             s.add_safetensors(shard, "")?;
-            bar.inc(1);
         }
         if let Some(p) = &self.vision_backbone {
             // Its tower tensors replace those of model.safetensors (inserted later, they win).
@@ -260,19 +247,15 @@ impl CheckpointFiles {
             }
         }
         s.add_file(&self.action_head, "action_head.")?;
-        bar.inc(1);
         if let Some(p) = &self.proprio_projector {
             s.add_file(p, "proprio_projector.")?;
         }
-        bar.inc(1);
         if let Some(p) = &self.tactile_encoder {
             s.add_safetensors(p, "tactile.")?;
         }
-        bar.inc(1);
         if let Some(p) = &self.fusion {
             s.add_safetensors(p, "")?;
         }
-        bar.finish_and_clear();
         Ok(s)
     }
 }
