@@ -1,18 +1,24 @@
-//! The CPU reference backend. Matrix products go through faer; everything else is plain Rust
-//! written to be obviously the math in `model.md`. Each `pub fn` here is the reference for the
-//! [`Ops`] method of the same name, and checks its shapes with [`crate::ops::check`] as the GPU
-//! backend does.
+//! The CPU reference backend. Matrix products go through faer on all of rayon's threads;
+//! everything else is plain Rust written to be obviously the math in `model.md`, split over
+//! threads by blocks of rows (or heads × query blocks for attention) so that each row's
+//! arithmetic, reductions included, is the same whatever the thread count. Each `pub fn` here
+//! is the reference for the [`Ops`] method of the same name, and checks its shapes with
+//! [`crate::ops::check`] as the GPU backend does. `TACFILM_CPU_PROFILE=1` times each op
+//! ([`profile`]).
 
 pub mod backward;
 mod attention;
 mod linear;
 mod norm;
+mod par;
 mod pointwise;
 pub mod profile;
+#[cfg(test)]
+mod tests;
 mod tokens;
 
 pub use attention::{attention, rope};
-pub use linear::{linear, lora_linear, patch_embed};
+pub use linear::{linear, linear_residual, lora_linear, patch_embed};
 pub use norm::{layernorm, layernorm_film, rmsnorm};
 pub use pointwise::{activation, film, residual, silu_mul};
 pub use tokens::{concat_channels, concat_tokens, gather_rows, mean_tokens, slice_tokens};
@@ -21,6 +27,7 @@ use crate::dtype::DType;
 use crate::ops::check::{self, Dims, Shape};
 use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
 use anyhow::Result;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// A row-major f32 matrix on the host.
 #[derive(Clone, Debug, PartialEq)]
@@ -55,24 +62,93 @@ impl Dims for CpuTensor {
     }
 }
 
-/// A weight matrix in its stored dtype. Kept packed (a 7B model in bf16 would not fit in host
-/// memory widened to f32); kernels widen a block of rows at a time.
+/// A weight matrix whose values are those of its stored dtype (`dtype`). When host memory
+/// allows, a 16-bit weight is widened to f32 once, at upload, and kept so; otherwise it stays
+/// packed (a 7B model in bf16 would not fit in host memory widened to f32) and kernels widen a
+/// block of rows at a time. f32 weights are always kept as f32.
 #[derive(Clone, Debug)]
 pub struct CpuWeight {
     pub dtype: DType,
     pub rows: usize,
     pub cols: usize,
-    pub bytes: Vec<u8>,
+    data: WeightData,
+}
+
+#[derive(Clone, Debug)]
+enum WeightData {
+    /// The values widened to f32, row-major.
+    Wide(Vec<f32>),
+    /// Little-endian values of `dtype`, row-major.
+    Packed(Vec<u8>),
 }
 
 impl CpuWeight {
+    /// The weight with its values widened to f32 (exact) when `widen`, else kept packed.
+    pub fn new(w: &HostWeight<'_>, widen: bool) -> CpuWeight {
+        let data = if widen || w.dtype == DType::F32 {
+            WeightData::Wide(decode_par(w.dtype, &w.bytes))
+        } else {
+            WeightData::Packed(w.bytes.to_vec())
+        };
+        CpuWeight {
+            dtype: w.dtype,
+            rows: w.rows,
+            cols: w.cols,
+            data,
+        }
+    }
+
+    /// All values as f32, row-major, when the weight is kept widened.
+    pub fn wide(&self) -> Option<&[f32]> {
+        match &self.data {
+            WeightData::Wide(v) => Some(v),
+            WeightData::Packed(_) => None,
+        }
+    }
+
+    /// Rows `[r0, r0 + out.len() / cols)` as f32, row-major, into `out`.
+    pub fn rows_f32_into(&self, r0: usize, out: &mut [f32]) {
+        let start = r0 * self.cols;
+        match &self.data {
+            WeightData::Wide(v) => out.copy_from_slice(&v[start..start + out.len()]),
+            WeightData::Packed(b) => {
+                let es = self.dtype.size_bytes();
+                let bytes = &b[start * es..(start + out.len()) * es];
+                par::for_rows2(out, 1, bytes, es, par::Cost::Light, |_, o, b| {
+                    self.dtype.decode_into(b, o)
+                });
+            }
+        }
+    }
+
     /// Rows `[r0, r0 + n)` widened to f32, row-major.
     pub fn rows_f32(&self, r0: usize, n: usize) -> Vec<f32> {
-        let es = self.dtype.size_bytes();
-        let start = r0 * self.cols * es;
-        self.dtype
-            .decode(&self.bytes[start..start + n * self.cols * es])
+        let mut out = vec![0.0f32; n * self.cols];
+        self.rows_f32_into(r0, &mut out);
+        out
     }
+}
+
+/// `bytes` of `dtype` decoded to f32, in parallel for large tensors.
+fn decode_par(dtype: DType, bytes: &[u8]) -> Vec<f32> {
+    let es = dtype.size_bytes();
+    let mut out = vec![0.0f32; bytes.len() / es];
+    par::for_rows2(&mut out, 1, bytes, es, par::Cost::Light, |_, o, b| {
+        dtype.decode_into(b, o)
+    });
+    out
+}
+
+/// Bytes of host memory the backend may spend on widened copies of 16-bit weights: half of
+/// what the kernel reports available when the backend is made (4 GiB where it does not say).
+fn widen_budget() -> usize {
+    let avail = std::fs::read_to_string("/proc/meminfo").ok().and_then(|s| {
+        s.lines()
+            .find(|l| l.starts_with("MemAvailable:"))
+            .and_then(|l| l.split_whitespace().nth(1)?.parse::<usize>().ok())
+            .map(|kib| kib * 1024)
+    });
+    avail.map_or(4 << 30, |b| b / 2)
 }
 
 impl Dims for CpuWeight {
@@ -84,6 +160,8 @@ impl Dims for CpuWeight {
 /// The CPU backend: eager, every call computes at once.
 pub struct CpuOps {
     profile: Option<profile::Profile>,
+    /// Bytes still available for widening 16-bit weights at upload ([`widen_budget`]).
+    widen_left: AtomicUsize,
 }
 
 impl Default for CpuOps {
@@ -101,7 +179,23 @@ impl CpuOps {
     pub fn with_profile(on: bool) -> Self {
         CpuOps {
             profile: on.then(profile::Profile::default),
+            widen_left: AtomicUsize::new(widen_budget()),
         }
+    }
+
+    /// At most `bytes` of widened copies of 16-bit weights; later ones stay packed.
+    pub fn with_widen_budget(mut self, bytes: usize) -> Self {
+        self.widen_left = AtomicUsize::new(bytes);
+        self
+    }
+
+    /// Take `bytes` from the widening budget if that much is left.
+    fn take_widen(&self, bytes: usize) -> bool {
+        self.widen_left
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |left| {
+                left.checked_sub(bytes)
+            })
+            .is_ok()
     }
 
     /// The per-op table (see [`profile::Profile::report`]) when profiling is on.
@@ -123,7 +217,7 @@ impl Ops for CpuOps {
     type Weight = CpuWeight;
 
     fn describe(&self) -> String {
-        format!("cpu: faer ({} threads)", rayon_threads())
+        format!("cpu: faer ({} threads)", par::threads())
     }
 
     fn upload(&self, data: &[f32], rows: usize, cols: usize) -> Result<CpuTensor> {
@@ -133,7 +227,7 @@ impl Ops for CpuOps {
 
     fn download(&self, t: &CpuTensor) -> Result<Vec<f32>> {
         let _t = self.prof("download");
-        Ok(t.data.clone())
+        Ok(par::copy(&t.data))
     }
 
     fn shape(&self, t: &CpuTensor) -> (usize, usize) {
@@ -142,12 +236,8 @@ impl Ops for CpuOps {
 
     fn upload_weight(&self, w: &HostWeight<'_>) -> Result<CpuWeight> {
         let _t = self.prof("upload_weight");
-        Ok(CpuWeight {
-            dtype: w.dtype,
-            rows: w.rows,
-            cols: w.cols,
-            bytes: w.bytes.to_vec(),
-        })
+        let wide = w.dtype == DType::F32 || self.take_widen(w.rows * w.cols * 4);
+        Ok(CpuWeight::new(w, wide))
     }
 
     fn weight_shape(&self, w: &CpuWeight) -> (usize, usize) {
@@ -163,6 +253,18 @@ impl Ops for CpuOps {
     ) -> Result<CpuTensor> {
         let _t = self.prof("linear");
         linear(x, w, b, act)
+    }
+
+    fn linear_residual(
+        &self,
+        x: &CpuTensor,
+        w: &CpuWeight,
+        b: Option<&CpuTensor>,
+        res: &CpuTensor,
+        scale: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        let _t = self.prof("linear_residual");
+        linear_residual(x, w, b, res, scale)
     }
 
     fn lora_linear(
@@ -274,7 +376,7 @@ impl Ops for CpuOps {
     fn reshape(&self, x: &CpuTensor, rows: usize, cols: usize) -> Result<CpuTensor> {
         let _t = self.prof("reshape");
         check::reshape(x.dims(), rows, cols)?;
-        CpuTensor::new(x.data.clone(), rows, cols)
+        CpuTensor::new(par::copy(&x.data), rows, cols)
     }
 
     fn slice_tokens(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor> {
@@ -286,10 +388,4 @@ impl Ops for CpuOps {
         let _t = self.prof("gather_rows");
         gather_rows(table, ids)
     }
-}
-
-fn rayon_threads() -> usize {
-    std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
 }

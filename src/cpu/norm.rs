@@ -1,3 +1,4 @@
+use super::par::{self, Cost};
 use super::CpuTensor;
 use crate::ops::check::{self, Dims};
 use anyhow::Result;
@@ -10,19 +11,46 @@ fn moments(row: &[f32], eps: f32) -> (f64, f64) {
     (mean, 1.0 / (var + eps as f64).sqrt())
 }
 
+/// LayerNorm of each row, then FiLM when `film` is given; rows are split over threads, each
+/// row normalised in one.
+fn layernorm_rows(
+    x: &CpuTensor,
+    w: &CpuTensor,
+    b: &CpuTensor,
+    film: Option<(&CpuTensor, &CpuTensor)>,
+    eps: f32,
+) -> CpuTensor {
+    let cols = x.cols;
+    let mut out = CpuTensor::zeros(x.rows, cols);
+    par::for_rows2(
+        &mut out.data,
+        cols,
+        &x.data,
+        cols,
+        Cost::Light,
+        |_, ob, xb| {
+            for (orow, row) in ob.chunks_exact_mut(cols).zip(xb.chunks_exact(cols)) {
+                let (mean, rstd) = moments(row, eps);
+                for c in 0..cols {
+                    let h = (row[c] as f64 - mean) * rstd;
+                    orow[c] = (h * w.data[c] as f64 + b.data[c] as f64) as f32;
+                }
+                if let Some((gamma, beta)) = film {
+                    // The LayerNorm output is rounded to f32 first, as the unfused ops would.
+                    for ((o, &g), &be) in orow.iter_mut().zip(&gamma.data).zip(&beta.data) {
+                        *o = (*o as f64 * (1.0 + g as f64) + be as f64) as f32;
+                    }
+                }
+            }
+        },
+    );
+    out
+}
+
 /// `LN(x)·w + b` over each row (biased variance, as PyTorch).
 pub fn layernorm(x: &CpuTensor, w: &CpuTensor, b: &CpuTensor, eps: f32) -> Result<CpuTensor> {
     check::layernorm(x.dims(), w.dims(), b.dims())?;
-    let mut out = CpuTensor::zeros(x.rows, x.cols);
-    for r in 0..x.rows {
-        let row = x.row(r);
-        let (mean, rstd) = moments(row, eps);
-        for c in 0..x.cols {
-            let h = (row[c] as f64 - mean) * rstd;
-            out.data[r * x.cols + c] = (h * w.data[c] as f64 + b.data[c] as f64) as f32;
-        }
-    }
-    Ok(out)
+    Ok(layernorm_rows(x, w, b, None, eps))
 }
 
 /// `(LN(x)·w + b)·(1 + γ) + β`.
@@ -35,26 +63,29 @@ pub fn layernorm_film(
     eps: f32,
 ) -> Result<CpuTensor> {
     check::layernorm_film(x.dims(), w.dims(), b.dims(), gamma.dims(), beta.dims())?;
-    let mut out = layernorm(x, w, b, eps)?;
-    for row in out.data.chunks_exact_mut(x.cols) {
-        for c in 0..x.cols {
-            row[c] = (row[c] as f64 * (1.0 + gamma.data[c] as f64) + beta.data[c] as f64) as f32;
-        }
-    }
-    Ok(out)
+    Ok(layernorm_rows(x, w, b, Some((gamma, beta)), eps))
 }
 
 /// Llama's RMSNorm: `x / sqrt(mean(x²) + eps) · w`.
 pub fn rmsnorm(x: &CpuTensor, w: &CpuTensor, eps: f32) -> Result<CpuTensor> {
     check::rmsnorm(x.dims(), w.dims())?;
-    let mut out = CpuTensor::zeros(x.rows, x.cols);
-    for r in 0..x.rows {
-        let row = x.row(r);
-        let ms = row.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / x.cols as f64;
-        let inv = 1.0 / (ms + eps as f64).sqrt();
-        for c in 0..x.cols {
-            out.data[r * x.cols + c] = (row[c] as f64 * inv * w.data[c] as f64) as f32;
-        }
-    }
+    let cols = x.cols;
+    let mut out = CpuTensor::zeros(x.rows, cols);
+    par::for_rows2(
+        &mut out.data,
+        cols,
+        &x.data,
+        cols,
+        Cost::Light,
+        |_, ob, xb| {
+            for (orow, row) in ob.chunks_exact_mut(cols).zip(xb.chunks_exact(cols)) {
+                let ms = row.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / cols as f64;
+                let inv = 1.0 / (ms + eps as f64).sqrt();
+                for c in 0..cols {
+                    orow[c] = (row[c] as f64 * inv * w.data[c] as f64) as f32;
+                }
+            }
+        },
+    );
     Ok(out)
 }

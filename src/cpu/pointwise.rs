@@ -1,3 +1,6 @@
+//! Element-wise ops, split over threads by blocks of rows.
+
+use super::par::{self, Cost};
 use super::CpuTensor;
 use crate::ops::check::{self, Dims};
 use crate::ops::Act;
@@ -5,44 +8,87 @@ use anyhow::Result;
 
 pub fn activation(x: &CpuTensor, act: Act) -> Result<CpuTensor> {
     check::activation(x.dims())?;
-    let data = x
-        .data
-        .iter()
-        .map(|&v| act.apply_f64(v as f64) as f32)
-        .collect();
-    CpuTensor::new(data, x.rows, x.cols)
+    let mut out = CpuTensor::zeros(x.rows, x.cols);
+    let cost = if act == Act::None || act == Act::Relu {
+        Cost::Light
+    } else {
+        Cost::Heavy
+    };
+    par::for_rows2(&mut out.data, 1, &x.data, 1, cost, |_, o, xs| {
+        for (o, &v) in o.iter_mut().zip(xs) {
+            *o = act.apply_f64(v as f64) as f32;
+        }
+    });
+    Ok(out)
 }
 
 pub fn silu_mul(gu: &CpuTensor) -> Result<CpuTensor> {
     let (_, i) = check::silu_mul(gu.dims())?;
-    let mut data = Vec::with_capacity(gu.rows * i);
-    for row in gu.data.chunks_exact(gu.cols) {
-        let (g, u) = row.split_at(i);
-        data.extend(
-            g.iter()
-                .zip(u)
-                .map(|(&g, &u)| (Act::Silu.apply_f64(g as f64) * u as f64) as f32),
-        );
-    }
-    CpuTensor::new(data, gu.rows, i)
+    let mut out = CpuTensor::zeros(gu.rows, i);
+    par::for_rows2(
+        &mut out.data,
+        i,
+        &gu.data,
+        gu.cols,
+        Cost::Heavy,
+        |_, ob, gb| {
+            for (orow, row) in ob.chunks_exact_mut(i).zip(gb.chunks_exact(2 * i)) {
+                let (g, u) = row.split_at(i);
+                for ((o, &g), &u) in orow.iter_mut().zip(g).zip(u) {
+                    *o = (Act::Silu.apply_f64(g as f64) * u as f64) as f32;
+                }
+            }
+        },
+    );
+    Ok(out)
 }
 
 pub fn residual(x: &CpuTensor, y: &CpuTensor, scale: Option<&CpuTensor>) -> Result<CpuTensor> {
     check::residual(x.dims(), y.dims(), scale.map(Dims::dims))?;
-    let mut out = x.clone();
-    for (i, o) in out.data.iter_mut().enumerate() {
-        let s = scale.map_or(1.0, |s| s.data[i % x.cols]);
-        *o += s * y.data[i];
-    }
+    let cols = x.cols;
+    let mut out = CpuTensor::zeros(x.rows, cols);
+    par::for_rows(&mut out.data, cols, Cost::Light, |r0, ob| {
+        let n = ob.len();
+        let (xb, yb) = (&x.data[r0 * cols..][..n], &y.data[r0 * cols..][..n]);
+        for ((orow, xrow), yrow) in ob
+            .chunks_exact_mut(cols)
+            .zip(xb.chunks_exact(cols))
+            .zip(yb.chunks_exact(cols))
+        {
+            match scale {
+                Some(s) => {
+                    for (((o, &xv), &yv), &sv) in orow.iter_mut().zip(xrow).zip(yrow).zip(&s.data) {
+                        *o = xv + sv * yv;
+                    }
+                }
+                None => {
+                    for ((o, &xv), &yv) in orow.iter_mut().zip(xrow).zip(yrow) {
+                        *o = xv + 1.0 * yv;
+                    }
+                }
+            }
+        }
+    });
     Ok(out)
 }
 
 pub fn film(x: &CpuTensor, gamma: &CpuTensor, beta: &CpuTensor) -> Result<CpuTensor> {
     check::film(x.dims(), gamma.dims(), beta.dims())?;
-    let mut out = x.clone();
-    for (i, o) in out.data.iter_mut().enumerate() {
-        let c = i % x.cols;
-        *o = *o * (1.0 + gamma.data[c]) + beta.data[c];
-    }
+    let cols = x.cols;
+    let mut out = CpuTensor::zeros(x.rows, cols);
+    par::for_rows2(
+        &mut out.data,
+        cols,
+        &x.data,
+        cols,
+        Cost::Light,
+        |_, ob, xb| {
+            for (orow, xrow) in ob.chunks_exact_mut(cols).zip(xb.chunks_exact(cols)) {
+                for c in 0..cols {
+                    orow[c] = xrow[c] * (1.0 + gamma.data[c]) + beta.data[c];
+                }
+            }
+        },
+    );
     Ok(out)
 }

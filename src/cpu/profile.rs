@@ -32,11 +32,23 @@ pub fn process_cpu() -> Duration {
     Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
 }
 
+/// Minor page faults of the whole process so far (a fresh page the kernel zeroes on first
+/// touch: what each newly allocated large buffer costs).
+pub fn process_faults() -> u64 {
+    // SAFETY: `ru` is a valid out-pointer for `getrusage`.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } != 0 {
+        return 0;
+    }
+    ru.ru_minflt as u64
+}
+
 #[derive(Clone, Copy, Default, Debug)]
 pub struct Entry {
     pub calls: u64,
     pub wall: Duration,
     pub cpu: Duration,
+    pub faults: u64,
 }
 
 /// Time per op name since the profile was made.
@@ -60,31 +72,76 @@ impl Default for Profile {
 /// Ops that are part of loading, not of a step: reported apart from the step's ops.
 const LOAD_OPS: [&str; 1] = ["upload_weight"];
 
+/// Parts of an op ([`part`]) are named with this prefix and left out of the totals.
+pub const PART: &str = "· ";
+
+std::thread_local! {
+    /// The profile of the op running on this thread, for [`part`].
+    static CURRENT: std::cell::Cell<*const Profile> = const { std::cell::Cell::new(std::ptr::null()) };
+}
+
+/// Times a part of the op running on this thread (named `· name` in the table) when that op
+/// is being profiled.
+pub fn part(name: &'static str) -> Option<Guard<'static>> {
+    let p = CURRENT.with(|c| c.get());
+    // SAFETY: `CURRENT` is set only while a `Guard` of that profile is alive on this thread,
+    // and parts end within their op.
+    (!p.is_null()).then(|| unsafe { &*p }.time_inner(name, false))
+}
+
 /// Adds the time from its creation to its drop to `op`'s entry.
 pub struct Guard<'a> {
     profile: &'a Profile,
     op: &'static str,
+    /// The guard of an op (not a part): clears `CURRENT` when it ends.
+    top: bool,
     wall0: Instant,
     cpu0: Duration,
+    faults0: u64,
 }
 
 impl Drop for Guard<'_> {
     fn drop(&mut self) {
         let wall = self.wall0.elapsed();
         let cpu = process_cpu().saturating_sub(self.cpu0);
-        let mut e = self.profile.entries.lock().unwrap_or_else(|p| p.into_inner());
+        let faults = process_faults().saturating_sub(self.faults0);
+        let mut e = self
+            .profile
+            .entries
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
         let en = e.entry(self.op).or_default();
         en.calls += 1;
         en.wall += wall;
         en.cpu += cpu;
+        en.faults += faults;
+        drop(e);
+        if self.top {
+            CURRENT.with(|c| c.set(std::ptr::null()));
+        }
     }
 }
 
 impl Profile {
     pub fn time(&self, op: &'static str) -> Guard<'_> {
+        // An op inside another (the default `linear_residual` calls `linear`) is timed as a
+        // part would be in its own row; the outer one owns `CURRENT`.
+        let top = CURRENT.with(|c| {
+            let free = c.get().is_null();
+            if free {
+                c.set(self as *const Profile);
+            }
+            free
+        });
+        self.time_inner(op, top)
+    }
+
+    fn time_inner<'a>(&'a self, op: &'static str, top: bool) -> Guard<'a> {
         Guard {
             profile: self,
             op,
+            top,
+            faults0: process_faults(),
             wall0: Instant::now(),
             cpu0: process_cpu(),
         }
@@ -114,35 +171,54 @@ impl Profile {
         };
         let mut step: Vec<(&str, Entry)> = entries
             .iter()
-            .filter(|(k, _)| !LOAD_OPS.contains(k))
+            .filter(|(k, _)| !LOAD_OPS.contains(k) && !k.starts_with(PART))
             .map(|(k, v)| (*k, *v))
             .collect();
-        step.sort_by(|a, b| b.1.wall.cmp(&a.1.wall));
+        step.sort_by_key(|(_, e)| std::cmp::Reverse(e.wall));
         let total = step.iter().fold(Entry::default(), |mut t, (_, e)| {
             t.calls += e.calls;
             t.wall += e.wall;
             t.cpu += e.cpu;
+            t.faults += e.faults;
             t
         });
         let mut s = format!(
             "cpu profile: per step, mean of {steps} steps\n\
-             | op | calls | ms | share | cores busy |\n|---|---:|---:|---:|---:|\n"
+             | op | calls | ms | share | cores busy | page faults |\n|---|---:|---:|---:|---:|---:|\n"
         );
         for (name, e) in &step {
             s += &format!(
-                "| {name} | {:.0} | {:.1} | {:.1}% | {:.2} |\n",
+                "| {name} | {:.0} | {:.1} | {:.1}% | {:.2} | {:.0} |\n",
                 e.calls as f64 / steps,
                 ms(e.wall) / steps,
                 100.0 * e.wall.as_secs_f64() / total.wall.as_secs_f64().max(1e-12),
-                busy(e)
+                busy(e),
+                e.faults as f64 / steps
             );
         }
         s += &format!(
-            "| **total** | {:.0} | {:.1} | 100% | {:.2} |\n",
+            "| **total** | {:.0} | {:.1} | 100% | {:.2} | {:.0} |\n",
             total.calls as f64 / steps,
             ms(total.wall) / steps,
-            busy(&total)
+            busy(&total),
+            total.faults as f64 / steps
         );
+        let mut parts: Vec<(&str, Entry)> = entries
+            .iter()
+            .filter(|(k, _)| k.starts_with(PART))
+            .map(|(k, v)| (*k, *v))
+            .collect();
+        parts.sort_by_key(|(_, e)| std::cmp::Reverse(e.wall));
+        for (name, e) in &parts {
+            s += &format!(
+                "| {name} | {:.0} | {:.1} | {:.1}% | {:.2} | {:.0} |\n",
+                e.calls as f64 / steps,
+                ms(e.wall) / steps,
+                100.0 * e.wall.as_secs_f64() / total.wall.as_secs_f64().max(1e-12),
+                busy(e),
+                e.faults as f64 / steps
+            );
+        }
         for name in LOAD_OPS {
             if let Some(e) = entries.get(name) {
                 s += &format!(
@@ -183,5 +259,6 @@ mod tests {
         assert!(e.wall >= Duration::from_millis(3));
         let r = p.report(1);
         assert!(r.contains("| rope | 3 |"), "{r}");
+        let _ = process_faults();
     }
 }
