@@ -637,7 +637,13 @@ fn non_finite_or_absurd_teleop_gains_are_refused_before_connecting() {
     for gain in ["nan", "inf", "0", "5"] {
         let log = tmp("gain.mcap");
         let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-            .args(["record", "--teleop", "scripted", "--robot", "franka://127.0.0.9"])
+            .args([
+                "record",
+                "--teleop",
+                "scripted",
+                "--robot",
+                "franka://127.0.0.9",
+            ])
             .arg(format!("--teleop-translation-gain={gain}"))
             .arg("--log")
             .arg(&log)
@@ -645,6 +651,9 @@ fn non_finite_or_absurd_teleop_gains_are_refused_before_connecting() {
             .unwrap();
         assert!(!out.status.success(), "gain {gain} ran");
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains("--teleop-translation-gain") && !err.contains("127.0.0.9"), "{err}");
+        assert!(
+            err.contains("--teleop-translation-gain") && !err.contains("127.0.0.9"),
+            "{err}"
+        );
     }
 }

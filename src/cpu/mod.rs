@@ -6,8 +6,8 @@
 //! [`crate::ops::check`] as the GPU backend does. `TACFILM_CPU_PROFILE=1` times each op
 //! ([`profile`]).
 
-pub mod backward;
 mod attention;
+pub mod backward;
 mod linear;
 mod norm;
 mod par;
