@@ -419,6 +419,23 @@ enum Outcome {
     Fail,
 }
 
+impl Outcome {
+    /// The log's label kind for this outcome.
+    fn kind(self) -> tacfilm::log::LabelKind {
+        match self {
+            Outcome::Success => tacfilm::log::LabelKind::Success,
+            Outcome::Direct => tacfilm::log::LabelKind::Direct,
+            Outcome::Fail => tacfilm::log::LabelKind::Fail,
+        }
+    }
+
+    /// The outcome's name on the command line (and in JSON summaries).
+    fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self)
+            .map_or_else(String::new, |v| v.get_name().to_string())
+    }
+}
+
 #[derive(Args)]
 struct InferArgs {
     /// Checkpoint directory or Hugging Face repo id org/name[@revision] (omit with --random-weights).

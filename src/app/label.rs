@@ -2,7 +2,6 @@
 
 use crate::{LabelArgs, Outcome};
 use anyhow::Result;
-use tacfilm::log::LabelKind;
 
 pub fn label(args: LabelArgs) -> Result<i32> {
     let LabelArgs {
@@ -21,17 +20,13 @@ pub fn label(args: LabelArgs) -> Result<i32> {
         (None, _, _, true) => Outcome::Fail,
         _ => anyhow::bail!("give the outcome: success, direct or fail"),
     };
-    let kind = match outcome {
-        Outcome::Success => LabelKind::Success,
-        Outcome::Direct => LabelKind::Direct,
-        Outcome::Fail => LabelKind::Fail,
-    };
+    let kind = outcome.kind();
     let code = tacfilm::log::label_cli(&log, kind, note.as_deref())?;
     if json {
         let label = kind.to_label(note.as_deref().unwrap_or(""));
         let doc = serde_json::json!({
             "log": log,
-            "outcome": clap::ValueEnum::to_possible_value(&outcome).map(|v| v.get_name().to_string()),
+            "outcome": outcome.name(),
             "success": label.success,
             "direct": label.direct,
             "note": label.note,

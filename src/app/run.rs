@@ -303,14 +303,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         None => None,
     };
     if let Some(l) = label {
-        log.label(
-            clock(),
-            &tacfilm::log::Label {
-                success: l != Outcome::Fail,
-                direct: l == Outcome::Direct,
-                note: String::new(),
-            },
-        )?;
+        log.label(clock(), &l.kind().to_label(""))?;
     }
     log.finish()?;
     let p = |x: &control::Percentiles| {
@@ -322,7 +315,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     if a.json {
         let doc = serde_json::json!({
             "log": a.log,
-            "label": label.map(|l| clap::ValueEnum::to_possible_value(&l).map(|v| v.get_name().to_string())),
+            "label": label.map(Outcome::name),
             "summary": summary,
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
