@@ -22,15 +22,34 @@ All fixtures share one random base model (towers, projector, LLM, heads, tactile
 the fusion weights, dataset statistics and inputs are seeded per fixture. Identical weight
 files are then identical blobs in git.
 
+Training fixtures (`--train`, tests/fixtures/train/<case>/, described in the README.md there):
+for the fusion modes none, film pre_attn, film with a generator MLP (post_attn, GQA), concat
+pooled, concat patches, cross_attn and film with a bf16 base, a complete tiny checkpoint with a
+peft-layout adapter (adapter_model.safetensors + adapter_config.json; LoRA r = 4, alpha = 4,
+random non-zero A and B on every Linear that ../shared/reference/training.md §1 names) and
+train.safetensors: a B = 2 batch in `tacfilm train --dump-batch` layout, the L1 loss, every
+trainable parameter's gradient under its `--dump-grads` name, and every trainable parameter
+after three AdamW steps on that batch, all from float64 autograd through the same timm /
+transformers modules (with LoRA wrappers). Each case is accepted only if
+tools/tacfilm_torch.py (a second float64 implementation written from the file contents alone,
+no timm / transformers) gives the same loss, gradients and parameters after three steps, and a
+few central differences agree with autograd.
+
 Usage:
 
-    /work/fixture-venv/bin/python tools/make_fixtures.py            # all fixtures
-    /work/fixture-venv/bin/python tools/make_fixtures.py --only cross_attn
+    python3 tools/make_fixtures.py                   # all inference fixtures
+    python3 tools/make_fixtures.py --only cross_attn
+    python3 tools/make_fixtures.py --train           # all training fixtures (tests/fixtures/train)
+    python3 tools/make_fixtures.py --train --only film_pre --only cross_attn
 
 It needs `pip install torch timm transformers safetensors pillow` (tokenizers comes with
-transformers). It is a development tool for regenerating the committed fixtures, not a CI
-dependency: the Rust tests only read the files it writes. Seeds are fixed, so re-running it on
-the same library versions reproduces the files byte for byte.
+transformers; a virtual environment, e.g. /work/fixture-venv, keeps them apart). It is a
+development tool for regenerating the committed fixtures, not a CI dependency: the Rust tests
+only read the files it writes. Seeds are fixed, so re-running it on the same library versions
+reproduces the files byte for byte (the last digits of expected.json's float64 values move
+with the torch version). The training fixtures were made with torch 2.16.0, timm 1.0.31,
+transformers 5.27.1, tokenizers 0.23.3, safetensors 0.8.0, numpy 2.4.6; they copy
+tests/fixtures/none_1img/tokenizer.json, so build the inference fixtures first on a fresh tree.
 """
 
 from __future__ import annotations
@@ -536,24 +555,26 @@ def oftplus_tower_forward(vit, pixels, language):
     return out[0, vit.num_prefix_tokens:]
 
 
-def make_fusion(fx: Fixture):
-    z_dim = TACTILE["embed_dim"]
+def make_fusion(fx, tactile=None, towers=None, llm_dim=LLM_DIM):
+    tactile, towers = tactile or TACTILE, towers or VISION_TOWERS
+    vision_dim = sum(t["embed_dim"] for t in towers)
+    z_dim = tactile["embed_dim"]
     root = nn.Module()
     if fx.fusion == "film":
         root.film = nn.Module()
-        for tname, tcfg in zip(TOWER_NAMES, VISION_TOWERS):
+        for tname, tcfg in zip(TOWER_NAMES, towers):
             tower = nn.Module()
             tower.blocks = nn.ModuleDict({
                 str(n): FilmGenerator(z_dim, tcfg["embed_dim"], fx.film["hidden_dim"])
                 for n in fx.film["blocks"][tname]})
             setattr(root.film, tname, tower)
     elif fx.fusion == "concat":
-        root.tactile_projector = TwoLayer(z_dim, fx.concat["hidden_dim"], LLM_DIM)
+        root.tactile_projector = TwoLayer(z_dim, fx.concat["hidden_dim"], llm_dim)
     elif fx.fusion == "cross_attn":
         ca = nn.Module()
-        ca.tactile_proj = nn.Linear(z_dim, VISION_DIM)
+        ca.tactile_proj = nn.Linear(z_dim, vision_dim)
         ca.blocks = nn.ModuleList([
-            CrossAttnBlock(VISION_DIM, fx.cross_attn["num_heads"], fx.cross_attn["mlp_ratio"])
+            CrossAttnBlock(vision_dim, fx.cross_attn["num_heads"], fx.cross_attn["mlp_ratio"])
             for _ in range(fx.cross_attn["num_blocks"])])
         root.cross_attn = ca
     return root
@@ -573,8 +594,8 @@ def make_tower(cfg):
         act_layer=cfg["act"])
 
 
-def make_tactile_encoder():
-    c = TACTILE
+def make_tactile_encoder(c=None):
+    c = c or TACTILE
     enc = VisionTransformer(
         img_size=c["img_size"], patch_size=c["patch_size"], in_chans=c["in_chans"],
         num_classes=0, global_pool="", embed_dim=c["embed_dim"], depth=c["depth"],
@@ -598,9 +619,9 @@ def sparsh_sinpos(grid, dim):
     return np.concatenate([np.sin(r), np.cos(r), np.sin(c), np.cos(c)], axis=1)[:, :dim]
 
 
-def make_llm(kv_heads, vocab_size):
-    cfg = LlamaConfig(**TEXT_CONFIG_BASE, num_key_value_heads=kv_heads, vocab_size=vocab_size,
-                      max_position_embeddings=2048, tie_word_embeddings=False,
+def make_llm(kv_heads, vocab_size, text_config=None):
+    cfg = LlamaConfig(**(text_config or TEXT_CONFIG_BASE), num_key_value_heads=kv_heads,
+                      vocab_size=vocab_size, max_position_embeddings=2048, tie_word_embeddings=False,
                       attn_implementation="sdpa")
     lm = LlamaForCausalLM(cfg)
     for layer in lm.model.layers:
@@ -732,6 +753,12 @@ def _film_forward(blk, gamma, beta, placement):
 def tower_forward(tower, pixels, film=None, placement=None):
     """OFT: get_intermediate_layers(n={depth - 2}): the output of the second-to-last block,
     without the final norm and without prefix tokens."""
+    return tower_forward_batch(tower, pixels, film, placement)[0]
+
+
+def tower_forward_batch(tower, pixels, film=None, placement=None):
+    """tower_forward for a batch of images: [B, patches, D]. A FiLM (gamma, beta) may be
+    [D] (one for every image) or [B, 1, D] (one per image)."""
     patched = []
     for n, (g, b) in (film or {}).items():
         tower.blocks[n].forward = _film_forward(tower.blocks[n], g, b, placement)
@@ -741,7 +768,7 @@ def tower_forward(tower, pixels, film=None, placement=None):
     finally:
         for n in patched:
             del tower.blocks[n].forward
-    return out[0]
+    return out
 
 
 def normalize(values, lo, hi, mask):
@@ -1419,6 +1446,569 @@ def build_fixture(fx: Fixture, out_root: Path, tok_text, tokenizer, vocab):
           f"({', '.join(checks)})")
 
 
+# ---------------------------------------------------------------------------------------------
+# Training fixtures (--train): one step's gradients and three AdamW steps, from float64 autograd
+# ---------------------------------------------------------------------------------------------
+#
+# Smaller shapes than the inference fixtures (each directory stays well under 1 MB): towers of
+# width 16 and 12 with 7 px patches on 14 px images (2x2 patches, as above), a Sparsh encoder
+# of width 16 with 8 px patches on 16 px frames, a Llama of width 32. K, A and P are the
+# inference fixtures' (4, 3, 5).
+
+TRAIN_DIR = "train"
+TRAIN_BASE_SEED = 2000
+TRAIN_B = 2
+TRAIN_LORA_R = 4
+TRAIN_LORA_ALPHA = min(TRAIN_LORA_R, 16)     # OFT's rule
+TRAIN_STEPS = 3
+TRAIN_OPT = dict(lr=5e-4, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.01)
+TRAIN_LLM_DIM = 32
+TRAIN_TOWERS = [
+    dict(embed_dim=16, depth=3, num_heads=2, mlp_hidden=32, patch_size=7, img_size=14,
+         class_token=True, reg_tokens=4, layerscale=True, act="gelu",
+         mean=DINO_MEAN, std=DINO_STD),
+    dict(embed_dim=12, depth=3, num_heads=2, mlp_hidden=24, patch_size=7, img_size=14,
+         class_token=False, reg_tokens=0, layerscale=False, act="gelu_tanh",
+         mean=SIGLIP_MEAN, std=SIGLIP_STD),
+]
+TRAIN_VISION_DIM = sum(t["embed_dim"] for t in TRAIN_TOWERS)   # 28
+TRAIN_TACTILE = dict(kind="sparsh", embed_dim=16, depth=2, num_heads=2, patch_size=8,
+                     img_size=16, in_chans=6, mlp_ratio=4.0, num_register_tokens=1,
+                     layerscale=True, frame_stride=5)
+TRAIN_TEXT = dict(hidden_size=TRAIN_LLM_DIM, num_hidden_layers=2, num_attention_heads=4,
+                  intermediate_size=64, rms_norm_eps=1e-6, rope_theta=10000.0)
+TRAIN_TOWER_LINEARS = ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2")
+TRAIN_LLAMA_LINEARS = ("self_attn.q_proj", "self_attn.k_proj", "self_attn.v_proj",
+                       "self_attn.o_proj", "mlp.gate_proj", "mlp.up_proj", "mlp.down_proj")
+
+
+@dataclass
+class TrainCase:
+    name: str
+    seed: int
+    fusion: str
+    instructions: tuple               # one per sample; they tokenize to the same length
+    num_images: int = 1
+    kv_heads: int = 4
+    dtype: str = "f32"                # storage dtype of the base and every weight file
+    tactile: bool = True
+    head_ext: str = "pt"              # action head / proprio projector: .pt or .safetensors
+    film: dict = field(default_factory=dict)
+    concat: dict = field(default_factory=dict)
+    cross_attn: dict = field(default_factory=dict)
+    notes: str = ""
+
+
+# Pairs of instructions whose prompts have the same number of ids (18, 19, 25).
+_P18 = ("Insert the peg into the hole", "Pick up the red block")
+_P19 = ("Push the BLUE cube to the left", "Wipe the table with the sponge")
+_P25 = ("Turn the knob to 90\u00b0", "slide the block towards the robot")
+_FILM_PRE = dict(placement="pre_attn", hidden_dim=0,
+                 blocks={"featurizer": [0, 1], "fused_featurizer": [1]})
+
+TRAIN_CASES = [
+    TrainCase("none", 201, "none", _P18, tactile=False,
+              notes="vision only with proprio: no tactile encoder, no fusion file, no "
+                    "batch.tactile"),
+    TrainCase("film_pre", 202, "film", _P19, num_images=2, film=_FILM_PRE,
+              notes="TacFiLM pre_attn, hidden_dim 0, blocks featurizer [0, 1], "
+                    "fused_featurizer [1]; 2 images share each sample's (gamma, beta)"),
+    TrainCase("film_hidden", 203, "film", _P25, kv_heads=2, head_ext="safetensors",
+              film=dict(placement="post_attn", hidden_dim=8,
+                        blocks={"featurizer": [1], "fused_featurizer": [0, 1]}),
+              notes="FiLM post_attn with a 2-layer generator (hidden 8); GQA (2 KV heads); "
+                    "action head and proprio projector as .safetensors"),
+    TrainCase("concat_pooled", 204, "concat", _P18,
+              concat=dict(tokens="pooled", hidden_dim=24),
+              notes="TactileConcat, the pooled embedding: 1 token after proprio"),
+    TrainCase("concat_patches", 205, "concat", _P19, num_images=2,
+              concat=dict(tokens="patches", hidden_dim=20),
+              notes="TactileConcat, every tactile token (4) after proprio; 2 images"),
+    TrainCase("cross_attn", 206, "cross_attn", _P25, num_images=2,
+              cross_attn=dict(num_blocks=2, num_heads=2, mlp_ratio=2.0),
+              notes="cross-attention from each image's fused patches to the projected "
+                    "tactile tokens; 2 images"),
+    TrainCase("film_pre_bf16", 202, "film", _P19, num_images=2, dtype="bf16",
+              film=_FILM_PRE,
+              notes="film_pre with every tensor of every weight file rounded to bf16 (the "
+                    "adapter stays f32); references from the bf16 values widened to float64"),
+]
+
+
+def train_stats(rng):
+    """Proprio and action statistics with min < q01 < q99 < max and the mask written out (all
+    true for proprio, all but the gripper for actions), so model.md §5's and training.md §2's
+    normalisation formulas agree."""
+    def block(dim, mask):
+        lo = rng.uniform(-1.0, -0.1, dim)
+        hi = rng.uniform(0.1, 1.0, dim)
+        return {"mean": ((lo + hi) / 2).tolist(), "std": ((hi - lo) / 4).tolist(),
+                "max": (hi * 1.2).tolist(), "min": (lo * 1.2).tolist(),
+                "q99": hi.tolist(), "q01": lo.tolist(), "mask": mask}
+    return {"action": block(ACTION_DIM, [True] * (ACTION_DIM - 1) + [False]),
+            "proprio": block(PROPRIO_DIM, [True] * PROPRIO_DIM),
+            "num_transitions": 2, "num_trajectories": 1}
+
+
+def train_normalize_proprio(p, s):
+    """training.md §2 (bounds_q99): where(mask, clip(2(p - q01)/(q99 - q01 + 1e-8) - 1, -1, 1),
+    p), then 0 where min == max. Checked against model.md §5's inference formula (clip on every
+    dimension), which agrees for these statistics."""
+    lo, hi = np.asarray(s["q01"]), np.asarray(s["q99"])
+    mask = np.asarray(s["mask"])
+    x = np.where(mask, np.clip(2 * (p - lo) / (hi - lo + 1e-8) - 1, -1, 1), p)
+    x = np.where(np.asarray(s["min"]) == np.asarray(s["max"]), 0.0, x)
+    assert np.array_equal(x, np.clip(normalize(p, lo, hi, mask), -1, 1))
+    return x
+
+
+def lora_modules(tc: TrainCase):
+    """Every module training.md §1 puts LoRA on, by its checkpoint path."""
+    mods = []
+    for tname, t in zip(TOWER_NAMES, TRAIN_TOWERS):
+        for i in range(t["depth"] - 1):
+            mods += [f"vision_backbone.{tname}.blocks.{i}.{l}" for l in TRAIN_TOWER_LINEARS]
+    mods += [f"projector.fc{i}" for i in (1, 2, 3)]
+    for i in range(TRAIN_TEXT["num_hidden_layers"]):
+        mods += [f"language_model.model.layers.{i}.{l}" for l in TRAIN_LLAMA_LINEARS]
+    if tc.tactile:
+        for i in range(TRAIN_TACTILE["depth"]):
+            mods += [f"tactile_encoder.blocks.{i}.{l}" for l in TRAIN_TOWER_LINEARS]
+    return mods
+
+
+def _module_of(m, path):
+    """The nn.Module (and its parent and attribute) of a checkpoint module path."""
+    head, rest = path.split(".", 1)
+    if head == "vision_backbone":
+        tname, rest = rest.split(".", 1)
+        root = m[tname]
+    elif head == "projector":
+        root = m["projector"]
+    elif head == "language_model":
+        root = m["llm"]
+    else:
+        assert head == "tactile_encoder"
+        root = m["tactile"]
+    *parents, last = rest.split(".")
+    parent = root
+    for p in parents:
+        parent = parent[int(p)] if p.isdigit() else getattr(parent, p)
+    return parent, last
+
+
+def attach_lora(m, mods, gen):
+    """Wrap every target Linear in a PEFT-style LoraLinear with random, non-zero A and B
+    (f32 values: the adapter file is f32), widened to float64. Returns {module: LoraLinear}."""
+    out = {}
+    for path in mods:
+        parent, attr = _module_of(m, path)
+        base = getattr(parent, attr)
+        assert isinstance(base, nn.Linear), path
+        lora = LoraLinear(base, TRAIN_LORA_R, TRAIN_LORA_ALPHA).double()
+        a, b = lora.lora_A["default"].weight, lora.lora_B["default"].weight
+        with torch.no_grad():
+            a.copy_((torch.randn(a.shape, generator=gen) / math.sqrt(a.shape[1])).double())
+            b.copy_((0.5 * torch.randn(b.shape, generator=gen) / math.sqrt(b.shape[1]))
+                    .double())
+        setattr(parent, attr, lora)
+        out[path] = lora
+    return out
+
+
+def train_forward_modules(m, tc: TrainCase, batch, stats):
+    """The batched step through the timm / transformers modules, float64. batch: the f32 /
+    u8 / i64 tensors as train.safetensors stores them."""
+    images = batch["images"]
+    B, N = images.shape[:2]
+    z = t_tokens = None
+    if tc.tactile and tc.fusion != "none":
+        enc = m["tactile"].forward_features(batch["tactile"].to(F64))
+        t_tokens = enc[:, m["tactile"].num_prefix_tokens:]
+        z = t_tokens.mean(1)
+    film = {name: {} for name in TOWER_NAMES}
+    if tc.fusion == "film":
+        for tname in TOWER_NAMES:
+            for n, gen in getattr(m["fusion"].film, tname).blocks.items():
+                out = gen.proj(z) if hasattr(gen, "proj") else gen.fc2(F.gelu(gen.fc1(z)))
+                out = out.repeat_interleave(N, dim=0)[:, None]          # [B*N, 1, 2D]
+                film[tname][int(n)] = (out[..., :gen.dim], out[..., gen.dim:])
+    x = images.reshape(B * N, *images.shape[2:]).to(F64).permute(0, 3, 1, 2) / 255.0
+    feats = []
+    for tname, tcfg in zip(TOWER_NAMES, TRAIN_TOWERS):
+        mean = torch.tensor(tcfg["mean"], dtype=F64)[:, None, None]
+        std = torch.tensor(tcfg["std"], dtype=F64)[:, None, None]
+        feats.append(tower_forward_batch(m[tname], (x - mean) / std, film[tname],
+                                         tc.film.get("placement")))
+    fused = torch.cat(feats, dim=-1)                                 # [B*N, P, 28]
+    if tc.fusion == "cross_attn":
+        t = m["fusion"].cross_attn.tactile_proj(t_tokens).repeat_interleave(N, dim=0)
+        rows = []
+        for j in range(B * N):
+            f = fused[j]
+            for blk in m["fusion"].cross_attn.blocks:
+                f = blk(f, t[j])
+            rows.append(f)
+        fused = torch.stack(rows)
+    extra = [m["projector"](fused).reshape(B, -1, TRAIN_LLM_DIM)]
+    p = torch.from_numpy(np.stack([train_normalize_proprio(v, stats["proprio"])
+                                   for v in batch["proprio"].to(F64).numpy()]))
+    extra.append(m["proprio"](p)[:, None])
+    if tc.fusion == "concat":
+        src = z[:, None] if tc.concat["tokens"] == "pooled" else t_tokens
+        extra.append(m["fusion"].tactile_projector(src))
+    patches = torch.cat(extra, dim=1)
+    num_patches = patches.shape[1]
+
+    lm = m["llm"]
+    ka = CHUNK * ACTION_DIM
+    P = batch["prompt_ids"]
+    n_prompt = P.shape[1]
+    ids = torch.cat([P, torch.full((B, ka), PLACEHOLDER_ID), torch.full((B, 1), STOP_ID)], 1)
+    keep = torch.ones(ids.shape[1], 1, dtype=F64)
+    keep[n_prompt:n_prompt + ka] = 0.0
+    emb = lm.model.embed_tokens(ids) * keep
+    seq = torch.cat([emb[:, :1], patches, emb[:, 1:]], dim=1)
+    hidden = llm_forward(lm, seq)
+    start = num_patches + n_prompt - 1
+    act = hidden[:, start:start + ka].reshape(B, CHUNK, -1)
+    return m["head"].model(act), dict(num_patches=num_patches, seq_len=seq.shape[1])
+
+
+def _adamw_run(params, loss_fn, steps):
+    """steps AdamW steps on a fixed batch. Returns the first step's loss and gradients, the
+    loss before each step, and the parameters after the last step."""
+    opt = torch.optim.AdamW(list(params.values()), **TRAIN_OPT)
+    losses, grads0, loss0 = [], None, None
+    for s in range(steps):
+        opt.zero_grad(set_to_none=True)
+        loss = loss_fn()
+        loss.backward()
+        losses.append(float(loss.detach()))
+        if s == 0:
+            loss0 = loss.detach().clone()
+            grads0 = {k: v.grad.detach().clone() for k, v in params.items()}
+        opt.step()
+    after = {k: v.detach().clone() for k, v in params.items()}
+    return loss0, grads0, losses, after
+
+
+def _max_rel(a, b):
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))
+
+
+def build_train_case(tc: TrainCase, out_root: Path, tok_src: Path, tokenizer, vocab):
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import tacfilm_torch
+
+    d = out_root / tc.name
+    if d.exists():
+        shutil.rmtree(d)
+    d.mkdir(parents=True)
+    sdtype = torch.bfloat16 if tc.dtype == "bf16" else torch.float32
+    torch.manual_seed(tc.seed)
+    m = {}
+    for tname, tcfg in zip(TOWER_NAMES, TRAIN_TOWERS):
+        m[tname] = make_tower(tcfg)
+    m["projector"] = FusedProjector(TRAIN_VISION_DIM, TRAIN_LLM_DIM)
+    m["llm"] = make_llm(tc.kv_heads, len(vocab), TRAIN_TEXT)
+    m["proprio"] = ProprioProjector(PROPRIO_DIM, TRAIN_LLM_DIM)
+    m["tactile"] = make_tactile_encoder(TRAIN_TACTILE)
+    m["head"] = L1RegressionActionHead(TRAIN_LLM_DIM, ACTION_DIM)
+    m["fusion"] = make_fusion(tc, TRAIN_TACTILE, TRAIN_TOWERS, TRAIN_LLM_DIM)
+    for i, key in enumerate(BASE_MODULES):
+        randomize(m[key], torch.Generator().manual_seed(TRAIN_BASE_SEED + i),
+                  linear_gain=0.3 if key == "head" else 1.0,
+                  skip=("pos_embed",) if key == "tactile" else ())
+    randomize(m["fusion"], torch.Generator().manual_seed(tc.seed), linear_gain=1.0)
+    for mod in m.values():
+        quantize_(mod, sdtype)
+        mod.eval()
+    grid = TRAIN_TACTILE["img_size"] // TRAIN_TACTILE["patch_size"]
+    with torch.no_grad():
+        m["tactile"].pos_embed.copy_(
+            torch.from_numpy(sparsh_sinpos(grid, TRAIN_TACTILE["embed_dim"]))[None])
+
+    # ---- base weights (written before LoRA wraps the Linears, so the keys are the base's)
+    model_tensors = {}
+    for tname in TOWER_NAMES:
+        model_tensors.update(prefixed(f"vision_backbone.{tname}.", tower_state(m[tname])))
+    model_tensors.update(prefixed("projector.", m["projector"].state_dict()))
+    model_tensors.update(prefixed("language_model.", m["llm"].state_dict()))
+    save_file({k: storage(v, sdtype) for k, v in sorted(model_tensors.items())},
+              d / "model.safetensors", metadata={"format": "pt"})
+    if tc.tactile:
+        tact = {k: v for k, v in m["tactile"].state_dict().items() if k != "pos_embed"}
+        tact["register_tokens"] = tact.pop("reg_token")
+        nb = math.ceil(TRAIN_TACTILE["embed_dim"] / 4)
+        tact["pos_embed.frequency_bands"] = 10000.0 ** (-torch.arange(nb, dtype=F64) / nb)
+        save_file({k: storage(v, sdtype) for k, v in sorted(tact.items())},
+                  d / "tactile_encoder.safetensors", metadata={"format": "pt"})
+    else:
+        m["tactile"] = None
+    if tc.fusion != "none":
+        save_file({k: storage(v, sdtype) for k, v in sorted(m["fusion"].state_dict().items())},
+                  d / "fusion.safetensors", metadata={"format": "pt"})
+
+    def save_head(module, stem):
+        sd = {k: storage(v, sdtype) for k, v in module.state_dict().items()}
+        name = f"{stem}--100_checkpoint.{tc.head_ext}"
+        if tc.head_ext == "pt":
+            torch.save(collections.OrderedDict(sd), d / name)
+        else:
+            save_file(dict(sorted(sd.items())), d / name, metadata={"format": "pt"})
+        return name
+
+    head_name = save_head(m["head"], "action_head")
+    proprio_name = save_head(m["proprio"], "proprio_projector")
+
+    # ---- LoRA (random, non-zero A and B), written in peft's layout
+    mods = lora_modules(tc)
+    loras = attach_lora(m, mods, torch.Generator().manual_seed(tc.seed * 1000 + 7))
+    save_file({f"base_model.model.{p}.lora_{ab}.weight":
+               storage(getattr(l, f"lora_{ab}")["default"].weight, torch.float32)
+               for p, l in sorted(loras.items()) for ab in "AB"},
+              d / "adapter_model.safetensors", metadata={"format": "pt"})
+    write_json(d / "adapter_config.json", {
+        "peft_type": "LORA", "task_type": None, "base_model_name_or_path": None,
+        "r": TRAIN_LORA_R, "lora_alpha": TRAIN_LORA_ALPHA, "lora_dropout": 0.0,
+        "bias": "none", "fan_in_fan_out": False, "init_lora_weights": "gaussian",
+        "use_rslora": False, "use_dora": False, "inference_mode": False,
+        "target_modules": mods,
+    })
+
+    # ---- configs
+    rng = np.random.default_rng(tc.seed)
+    stats = train_stats(rng)
+    all_stats = {UNNORM_KEY: stats}
+    write_json(d / "dataset_statistics.json", all_stats)
+    torch_dtype = "bfloat16" if tc.dtype == "bf16" else "float32"
+    text_config = dict(TRAIN_TEXT, num_key_value_heads=tc.kv_heads, vocab_size=len(vocab),
+                       model_type="llama", max_position_embeddings=2048,
+                       torch_dtype=torch_dtype)
+    config = {
+        "architectures": ["OpenVLAForActionPrediction"], "model_type": "openvla",
+        "arch_specifier": "no-align+fused-gelu-mlp",
+        "vision_backbone_id": "dinosiglip-vit-so-224px", "llm_backbone_id": "llama2-7b-pure",
+        "hf_llm_id": "meta-llama/Llama-2-7b-hf", "image_resize_strategy": "resize-naive",
+        "timm_model_ids": TIMM_MODEL_IDS, "timm_override_act_layers": [None, None],
+        "image_sizes": [TRAIN_TOWERS[0]["img_size"], TRAIN_TOWERS[1]["img_size"]],
+        "use_fused_vision_backbone": True, "llm_max_length": 2048, "n_action_bins": 256,
+        "pad_to_multiple_of": 0, "output_projector_states": False, "norm_stats": all_stats,
+        "text_config": text_config, "torch_dtype": torch_dtype,
+    }
+    write_json(d / "config.json", config)
+    shutil.copyfile(tok_src, d / "tokenizer.json")
+    write_json(d / "tokenizer_config.json", TOKENIZER_CONFIG)
+    tacfilm = {
+        "fusion": tc.fusion, "num_actions_chunk": CHUNK, "action_dim": ACTION_DIM,
+        "proprio_dim": PROPRIO_DIM, "num_images": tc.num_images,
+        "normalization": "bounds_q99", "unnorm_key": UNNORM_KEY,
+        "tactile_encoder": TRAIN_TACTILE, "vision_towers": TRAIN_TOWERS,
+    }
+    if not tc.tactile:
+        del tacfilm["tactile_encoder"]
+    for key in ("film", "concat", "cross_attn"):
+        if tc.fusion == key:
+            tacfilm[key] = getattr(tc, key)
+    write_json(d / "tacfilm.json", tacfilm)
+
+    # ---- the batch (training.md §4 --dump-batch layout)
+    B, S, St = TRAIN_B, TRAIN_TOWERS[0]["img_size"], TRAIN_TACTILE["img_size"]
+    ids = [prompt_ids(tokenizer, vocab, ins)[1] for ins in tc.instructions]
+    assert len(ids) == B and len({len(i) for i in ids}) == 1, [len(i) for i in ids]
+    batch = {
+        "images": torch.from_numpy(rng.integers(0, 256, (B, tc.num_images, S, S, 3),
+                                                dtype=np.uint8)),
+        "prompt_ids": torch.tensor(ids, dtype=torch.int64),
+    }
+    if tc.tactile:
+        frames = []
+        for _ in range(B):
+            now = make_tactile_frame(rng, St, rng.uniform(0.3, 0.7) * St,
+                                     rng.uniform(0.3, 0.7) * St)
+            prev = make_tactile_frame(rng, St, 0.5 * St, 0.5 * St)
+            t6 = np.concatenate([now, prev], axis=-1).transpose(2, 0, 1) / 255.0
+            frames.append(t6)
+        batch["tactile"] = torch.from_numpy(np.stack(frames)).float()
+    lo = np.asarray(stats["proprio"]["q01"])
+    hi = np.asarray(stats["proprio"]["q99"])
+    prop = rng.uniform(lo, hi, (B, PROPRIO_DIM))
+    prop[0, 1] = hi[1] + 0.3            # above q99: clips to 1
+    prop[1, 3] = lo[3] - 0.25           # below q01: clips to -1
+    batch["proprio"] = torch.from_numpy(prop).float()
+    batch["targets"] = torch.from_numpy(rng.uniform(-1, 1, (B, CHUNK, ACTION_DIM))).float()
+    targets = batch["targets"].to(F64)
+
+    # ---- reference 1: the modules, float64 autograd, AdamW
+    params = {}
+    for p in mods:
+        l = loras[p]
+        params[f"adapter_model/base_model.model.{p}.lora_A.weight"] = l.lora_A["default"].weight
+        params[f"adapter_model/base_model.model.{p}.lora_B.weight"] = l.lora_B["default"].weight
+    for stem, mod in (("fusion", m["fusion"]), ("action_head", m["head"]),
+                      ("proprio_projector", m["proprio"])):
+        for k, v in mod.state_dict(keep_vars=True).items():
+            params[f"{stem}/{k}"] = v
+    for key, mod in m.items():
+        if mod is not None:
+            for v in mod.parameters():
+                v.requires_grad_(False)
+    for v in params.values():
+        assert v.dtype == F64
+        v.requires_grad_(True)
+
+    residuals = []
+    info = {}
+
+    def loss_modules():
+        pred, inf = train_forward_modules(m, tc, batch, stats)
+        info.update(inf)
+        residuals.append(float((pred - targets).detach().abs().min()))
+        return (pred - targets).abs().mean()
+
+    initial = {k: v.detach().clone() for k, v in params.items()}
+    loss, grads, losses, after = _adamw_run(params, loss_modules, TRAIN_STEPS)
+    # The L1 loss's gradient is sign(residual): keep every residual clear of 0 so a float32
+    # implementation takes the same signs in all three steps.
+    assert min(residuals) > 1e-3, f"{tc.name}: a residual is {min(residuals)}"
+    for k, g in grads.items():
+        # A key bias adds q·b to every score of a query: softmax ignores it, so its gradient
+        # is zero (float64 rounding, ~1e-17). Every other gradient must be a real one.
+        if k.endswith(".attn.k_proj.bias"):
+            assert float(g.abs().max()) < 1e-12, (k, float(g.abs().max()))
+        else:
+            assert float(g.abs().max()) > 1e-9, f"{tc.name}: the gradient of {k} is zero"
+
+    # ---- reference 2: the file-level functional model (tools/tacfilm_torch.py)
+    ck = tacfilm_torch.Checkpoint.load(d, dtype=F64)
+    fparams = ck.trainable()
+    assert set(fparams) == set(params), sorted(set(fparams) ^ set(params))[:6]
+    for k in params:
+        assert torch.equal(fparams[k].detach(), initial[k]), f"{tc.name}: {k} as read back"
+    f_batch = dict(batch)
+
+    def loss_files():
+        return (ck.forward(f_batch) - targets).abs().mean()
+
+    # Start from the file values (identical to the modules' before the steps).
+    floss, fgrads, flosses, fafter = _adamw_run(fparams, loss_files, TRAIN_STEPS)
+    worst = {"loss": abs(float(floss) - float(loss)) / abs(float(loss))}
+    worst["grad"] = max(_max_rel(fgrads[k], grads[k]) if not k.endswith(".attn.k_proj.bias")
+                        else float((fgrads[k] - grads[k]).abs().max()) * 1e4 for k in grads)
+    worst["after3"] = max(float((fafter[k] - after[k]).abs().max()) for k in after)
+    # after3 is compared absolutely: an element whose gradient is near AdamW's eps (1e-8)
+    # moves by lr·g/(|g| + eps), so float64 rounding in g shows up scaled by lr/eps.
+    assert worst["loss"] < 1e-12 and worst["grad"] < 1e-9 and worst["after3"] < 1e-10, \
+        (tc.name, worst)
+
+    # ---- how far a float32 PyTorch step lands from the float64 reference (what a float32
+    # runtime can hope for), recorded in the metadata
+    ck32 = tacfilm_torch.Checkpoint.load(d, dtype=torch.float32)
+    p32 = ck32.trainable()
+    t32 = batch["targets"]
+    loss32, g32, l32, a32 = _adamw_run(p32, lambda: (ck32.forward(f_batch) - t32).abs().mean(),
+                                       TRAIN_STEPS)
+    f32_dev = {
+        "loss_rel": abs(float(loss32) - float(loss)) / abs(float(loss)),
+        "grad_max_rel": max(float((g32[k].double() - grads[k]).abs().max()
+                                  / grads[k].abs().max()) for k in grads
+                            if not k.endswith(".attn.k_proj.bias")),
+        "after3_max_abs": max(float((a32[k].double() - after[k]).abs().max()) for k in after),
+        "after3_elems_over_1e-5": sum(int(((a32[k].double() - after[k]).abs() > 1e-5).sum())
+                                      for k in after),
+        "after3_elems": sum(v.numel() for v in after.values()),
+    }
+    assert np.allclose(flosses, losses, rtol=1e-12, atol=0), (flosses, losses)
+
+    # ---- a few central differences on the file-level model (autograd sanity)
+    ck2 = tacfilm_torch.Checkpoint.load(d, dtype=F64)
+    p2 = ck2.trainable()
+    gen = np.random.default_rng(tc.seed + 99)
+    probe = [k for k in sorted(p2) if "lora_A" in k][:: max(1, len(p2) // 12)][:3]
+    probe += [k for k in sorted(p2) if not k.startswith("adapter_model/")][:: 7][:3]
+    fd_worst = 0.0
+    for k in probe:
+        v = p2[k]
+        idx = tuple(int(gen.integers(0, s)) for s in v.shape)
+        h = 1e-6
+        with torch.no_grad():
+            old = float(v[idx])
+            v[idx] = old + h
+            up = float((ck2.forward(f_batch) - targets).abs().mean())
+            v[idx] = old - h
+            dn = float((ck2.forward(f_batch) - targets).abs().mean())
+            v[idx] = old
+        fd = (up - dn) / (2 * h)
+        g = float(grads[k][idx])
+        fd_worst = max(fd_worst, abs(fd - g) / max(abs(g), 1e-6))
+        assert abs(fd - g) <= 1e-5 * max(abs(g), 1e-3) + 1e-9, (tc.name, k, idx, fd, g)
+
+    # ---- train.safetensors
+    out = {f"batch.{k}": v.contiguous() for k, v in batch.items()}
+    out["loss"] = torch.tensor([float(loss)], dtype=torch.float32)
+    for k, g in grads.items():
+        out[f"grad.{k}"] = g.float().contiguous()
+    for k, v in after.items():
+        out[f"after3.{k}"] = v.float().contiguous()
+    config_used = {
+        "fusion": tc.fusion, "film": tc.film or None, "concat": tc.concat or None,
+        "cross_attn": tc.cross_attn or None, "num_images": tc.num_images,
+        "kv_heads": tc.kv_heads, "weights_dtype": tc.dtype, "tactile": tc.tactile,
+        "action_head": head_name, "proprio_projector": proprio_name,
+        "lora": {"r": TRAIN_LORA_R, "alpha": TRAIN_LORA_ALPHA,
+                 "scale": TRAIN_LORA_ALPHA / TRAIN_LORA_R},
+        "optimizer": dict(TRAIN_OPT, name="AdamW", betas=list(TRAIN_OPT["betas"]),
+                          steps=TRAIN_STEPS, clip_grad=None, warmup=0),
+        "loss": "mean |pred - targets| over B x K x A, normalised space",
+        "normalization": "bounds_q99",
+        "num_patches": info["num_patches"], "seq_len": info["seq_len"],
+        "prompt_len": len(ids[0]), "instructions": list(tc.instructions),
+    }
+    meta = {"case": tc.name, "B": str(B), "config": json.dumps(config_used),
+            "losses": json.dumps(losses), "notes": tc.notes,
+            "float32_torch_deviation": json.dumps(f32_dev),
+            "reference": "float64 autograd (timm/transformers modules), checked against "
+                         "tools/tacfilm_torch.py and central differences"}
+    save_file_stable(dict(sorted(out.items())), d / "train.safetensors", meta)
+
+    size_kb = sum(f.stat().st_size for f in d.iterdir()) / 1024
+    print(f"train/{tc.name:15s} L={info['seq_len']:3d} num_patches={info['num_patches']} "
+          f"trainable={len(params)} losses={[round(l, 6) for l in losses]} "
+          f"min|resid|={min(residuals):.1e} two refs: grad {worst['grad']:.1e}, "
+          f"fd {fd_worst:.1e}; f32 torch: grad {f32_dev['grad_max_rel']:.1e} after3 "
+          f"{f32_dev['after3_max_abs']:.1e} ({f32_dev['after3_elems_over_1e-5']}/"
+          f"{f32_dev['after3_elems']} > 1e-5); size={size_kb:.0f} KiB")
+
+
+def save_file_stable(tensors, path, metadata):
+    """save_file, then the header rewritten with the metadata keys sorted: safetensors writes
+    a metadata map of more than one key in hash order, which would change the file on every
+    run. The tensor entries and the data are left as they are."""
+    save_file(tensors, path, metadata=metadata)
+    raw = path.read_bytes()
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8:8 + n])
+    header["__metadata__"] = dict(sorted(header["__metadata__"].items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(len(text).to_bytes(8, "little") + text + raw[8 + n:])
+    assert load_file(path).keys() == tensors.keys()
+
+
+def build_train(out_root: Path, only):
+    tok_src = out_root / "none_1img" / "tokenizer.json"
+    tokenizer = Tokenizer.from_file(str(tok_src))
+    vocab = tokenizer.get_vocab()
+    root = out_root / TRAIN_DIR
+    root.mkdir(parents=True, exist_ok=True)
+    chosen = [c for c in TRAIN_CASES if not only or c.name in only]
+    if only and len(chosen) != len(set(only)):
+        sys.exit(f"unknown training case in {only}")
+    for tc in chosen:
+        build_train_case(tc, root, tok_src, tokenizer, vocab)
+
+
 def check_tokenizer(tokenizer, vocab):
     from transformers import PreTrainedTokenizerFast
     hf = PreTrainedTokenizerFast(tokenizer_object=tokenizer)
@@ -1432,7 +2022,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--only", action="append", help="fixture name (repeatable)")
+    ap.add_argument("--train", action="store_true",
+                    help="build the training fixtures under OUT/train/ instead (--only then "
+                         "names training cases)")
     args = ap.parse_args()
+    if args.train:
+        build_train(args.out, args.only)
+        return
     tok_text, tokenizer, vocab = build_tokenizer()
     check_tokenizer(tokenizer, vocab)
     print(f"tokenizer: {len(vocab)} pieces, id('\u2581') = {vocab[SPIECE]}")
