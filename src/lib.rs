@@ -23,6 +23,7 @@ pub mod preprocess;
 pub mod rng;
 pub mod runtime;
 pub mod timing;
+pub mod train;
 
 pub use dtype::DType;
 pub use ops::{Act, AttnParams, HostWeight, Ops, RopeParams};

@@ -182,6 +182,17 @@ enum Command {
         "  tacfilm replay demo-01.mcap --random-weights tiny-tacfilm --device cpu --json\n",
     ))]
     Replay(ReplayArgs),
+    /// Fine-tune a policy on recorded episodes: LoRA on the backbone, FiLM and the head trained
+    /// fully, L1 on action chunks, AdamW (the paper's recipe); writes a checkpoint `run` loads.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm train ./base-ckpt --data demos/ --out ./my-policy --steps 2000\n",
+        "  tacfilm train ./base-ckpt --data demos/ --out ./my-policy --device cpu --batch 4 --json\n",
+        "  tacfilm train ./base-ckpt --data demos/ --out ./my-policy --resume --steps 4000\n",
+        "  tacfilm train ./base-ckpt --data ep.mcap --out /tmp/o --no-shuffle --no-image-aug \\\n",
+        "      --steps 1 --dump-batch batch.safetensors --dump-grads grads.safetensors\n",
+    ))]
+    Train(TrainArgs),
     /// Time one policy step per fusion mode (random weights) on the GPU and the faer CPU path.
     #[command(after_help = concat!(
         "Examples:\n",
@@ -588,6 +599,100 @@ struct ReplayArgs {
 }
 
 #[derive(Args)]
+struct TrainArgs {
+    /// The base checkpoint directory (or Hugging Face repo id); its tacfilm.json picks the
+    /// fusion mode.
+    ///
+    /// Adapters or fusion weights it already holds are trained further; missing LoRA factors
+    /// start as peft's gaussian init (A ~ N(0, 1/r²), B = 0).
+    base: PathBuf,
+    /// Episode logs (.mcap from `record` or `run`) or directories searched recursively.
+    #[arg(long, required = true, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// The output checkpoint directory (new, or the one --resume continues).
+    #[arg(long)]
+    out: PathBuf,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 1000)]
+    steps: u64,
+    /// Samples per micro-batch.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Peak learning rate.
+    #[arg(long, default_value_t = 5e-4)]
+    lr: f64,
+    /// LoRA rank r (alpha = min(r, 16), scale alpha/r).
+    #[arg(long, default_value_t = 32)]
+    lora_rank: usize,
+    /// Train every weight (no LoRA): for small policies trained from scratch.
+    #[arg(long)]
+    full: bool,
+    /// How the tactile encoder is trained (default: lora, or full with --full).
+    #[arg(long, value_enum)]
+    train_tactile: Option<TactileTrainingArg>,
+    /// Average the gradients of G micro-batches per optimiser step.
+    #[arg(long, default_value_t = 1)]
+    grad_accum: usize,
+    /// Linear warm-up from 10 % to 100 % of --lr over N steps.
+    #[arg(long, default_value_t = 0)]
+    warmup: u64,
+    /// Multiply the learning rate by 0.1 after N steps.
+    #[arg(long, default_value_t = 100_000)]
+    decay_after: u64,
+    /// No image augmentation (random crop and colour jitter); the output then runs without
+    /// the centre crop.
+    #[arg(long)]
+    no_image_aug: bool,
+    /// Samples in episode order, t ascending (with --batch = all samples, every step sees the
+    /// same batch).
+    #[arg(long)]
+    no_shuffle: bool,
+    /// Seed of the shuffling, the augmentation and the LoRA init.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Also save the output every N steps (it is always saved at the end and on Ctrl-C).
+    #[arg(long)]
+    save_every: Option<u64>,
+    /// Continue the run saved in --out (its training_state.safetensors) up to --steps.
+    #[arg(long)]
+    resume: bool,
+    /// Fold the adapters into the base and write full shards instead of adapter files.
+    #[arg(long)]
+    merge: bool,
+    /// Clip the gradients' global L2 norm to NORM.
+    #[arg(long, value_name = "NORM")]
+    clip_grad: Option<f32>,
+    /// Train on episodes labelled failures too.
+    #[arg(long)]
+    include_failures: bool,
+    /// Write the first step's batch as safetensors (images, tactile, proprio, targets, prompt_ids).
+    #[arg(long, value_name = "F")]
+    dump_batch: Option<PathBuf>,
+    /// Write the first step's gradients as safetensors, named <file stem>/<key>.
+    #[arg(long, value_name = "F")]
+    dump_grads: Option<PathBuf>,
+    /// Activation checkpointing per transformer block (not built yet: refused).
+    #[arg(long)]
+    checkpointing: bool,
+    /// Where training runs: gpu (wgpu, on the --adapter) or cpu (faer).
+    #[arg(long, value_enum, default_value = "gpu")]
+    device: DeviceKind,
+    #[command(flatten)]
+    gpu: DeviceArgs,
+    /// Print a summary as JSON on stdout (and no progress bar).
+    #[arg(long)]
+    json: bool,
+}
+
+/// `--train-tactile`.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum TactileTrainingArg {
+    Full,
+    Lora,
+    Frozen,
+}
+
+#[derive(Args)]
 struct BenchArgs {
     /// The model config to time: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
     #[arg(long, default_value = "tiny-tacfilm")]
@@ -711,6 +816,7 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Run(args) => app::run::run(&args),
         Command::Record(args) => app::run::record(&args),
         Command::Replay(args) => app::replay::replay(args),
+        Command::Train(args) => app::train::train(args),
         Command::Eval {
             logs,
             json,

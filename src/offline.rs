@@ -81,7 +81,7 @@ pub struct ReplayReport {
     pub mean_l1: f64,
 }
 
-fn state_of(o: &ObservationRecord) -> RobotState {
+pub(crate) fn state_of(o: &ObservationRecord) -> RobotState {
     RobotState {
         q: o.q,
         dq: o.dq,
@@ -145,13 +145,13 @@ pub fn replay<O: Ops>(
         let mut images = vec![crate::preprocess::camera_image(
             &frame_at(&cams, *t).unwrap().1,
             size,
-            false,
+            cfg.image_aug,
         )?];
         if cfg.num_images > 1 {
             images.push(crate::preprocess::camera_image(
                 &frame_at(&wrist, *t).unwrap().1,
                 size,
-                false,
+                cfg.image_aug,
             )?);
         }
         let tac = match &cfg.tactile {

@@ -26,7 +26,7 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
         images.push(preprocess::camera_image(
             &preprocess::load_rgb(p)?,
             size,
-            a.center_crop,
+            a.center_crop || cfg.image_aug,
         )?);
     }
     if images.is_empty() && random {

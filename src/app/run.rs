@@ -238,6 +238,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         max_seconds: a.max_seconds,
         action_space,
         img_size: cfg.towers[0].img_size,
+        center_crop: cfg.image_aug,
         tactile_size: cfg.tactile.as_ref().map(|t| t.img_size),
         frame_stride: cfg.frame_stride,
         proprio_dim: if cfg.proprio_bounds.is_some() {

@@ -517,6 +517,9 @@ pub struct PolicyConfig {
     pub fusion: Fusion,
     pub action_bounds: Bounds,
     pub proprio_bounds: Option<Bounds>,
+    /// Trained with OFT's random-crop augmentation (`tacfilm.json` `"image_aug": true`, as
+    /// `tacfilm train` writes it): the camera images then get the 0.9-area centre crop.
+    pub image_aug: bool,
 }
 
 /// Chunk, action dim, proprio dim and normalisation of the OFT platforms, for checkpoints
@@ -763,6 +766,9 @@ struct TacfilmJson {
     concat: Option<ConcatJson>,
     #[serde(default, deserialize_with = "object")]
     cross_attn: Option<CrossAttnJson>,
+    /// Written by `tacfilm train`: the policy was trained with image augmentation.
+    #[serde(default)]
+    image_aug: Option<bool>,
 }
 
 /// One entry of `vision_towers` (featurizer first, then fused_featurizer).
@@ -1631,6 +1637,7 @@ impl PolicyConfig {
             fusion,
             action_bounds: empty_bounds,
             proprio_bounds: None,
+            image_aug: t.as_ref().and_then(|t| t.image_aug).unwrap_or(false),
         };
         cfg.validate_shape(&names)?;
 
@@ -1982,6 +1989,7 @@ impl PolicyConfig {
                 hi: vec![1.0; 8],
                 mask: vec![true; 8],
             }),
+            image_aug: false,
         }
     }
 
@@ -2095,6 +2103,7 @@ impl PolicyConfig {
                 hi: vec![1.0; 8],
                 mask: vec![true; 8],
             }),
+            image_aug: false,
         }
     }
 

@@ -23,7 +23,38 @@ pub struct CheckpointFiles {
     pub fusion: Option<PathBuf>,
     /// OFT+ only: the whole FiLM-wrapped vision backbone (language FiLM, unmerged LoRA).
     pub vision_backbone: Option<PathBuf>,
+    /// LoRA adapters in peft's layout (`adapter_model.safetensors`), as `tacfilm train` writes
+    /// them: applied unmerged at load, or folded in with `--merge-lora`.
+    pub adapters: Option<PathBuf>,
     pub tokenizer: PathBuf,
+}
+
+/// peft's key for a LoRA factor (`base_model.model.<module>.lora_A.weight`) → the name the
+/// model loads it under (`<module>.lora_A.default.weight`, the tactile encoder's modules under
+/// `tactile.`).
+pub fn adapter_key_to_store(key: &str) -> Result<String> {
+    let rest = key
+        .strip_prefix("base_model.model.")
+        .ok_or_else(|| anyhow!("adapter key `{key}` does not start with base_model.model."))?;
+    let (module, factor) = rest
+        .strip_suffix(".lora_A.weight")
+        .map(|m| (m, "lora_A"))
+        .or_else(|| rest.strip_suffix(".lora_B.weight").map(|m| (m, "lora_B")))
+        .ok_or_else(|| anyhow!("adapter key `{key}` is not a lora_A/lora_B weight"))?;
+    let module = match module.strip_prefix("tactile_encoder.") {
+        Some(m) => format!("tactile.{m}"),
+        None => module.to_string(),
+    };
+    Ok(format!("{module}.{factor}.default.weight"))
+}
+
+/// The inverse of [`adapter_key_to_store`] for a module path as the model names it.
+pub fn store_module_to_adapter(module: &str, factor: &str) -> String {
+    let module = match module.strip_prefix("tactile.") {
+        Some(m) => format!("tactile_encoder.{m}"),
+        None => module.to_string(),
+    };
+    format!("base_model.model.{module}.{factor}.weight")
 }
 
 /// Largest safetensors file accepted. They are memory-mapped, not read, so this only stops
@@ -217,6 +248,7 @@ impl CheckpointFiles {
             tactile_encoder: opt("tactile_encoder.safetensors")?,
             fusion: opt("fusion.safetensors")?,
             vision_backbone: found(find_component(dir, "vision_backbone")?)?,
+            adapters: opt("adapter_model.safetensors")?,
             tokenizer: component(tokenizer)?,
         })
     }
@@ -255,6 +287,9 @@ impl CheckpointFiles {
         }
         if let Some(p) = &self.fusion {
             s.add_safetensors(p, "")?;
+        }
+        if let Some(p) = &self.adapters {
+            s.add_safetensors_mapped(p, &adapter_key_to_store)?;
         }
         Ok(s)
     }

@@ -82,6 +82,16 @@ impl WeightStore {
     /// Memory-map a safetensors file and register its tensors under `prefix`. The header and
     /// every tensor's byte range are validated now, so a truncated file fails here with its name.
     pub fn add_safetensors(&mut self, path: &Path, prefix: &str) -> Result<usize> {
+        self.add_safetensors_mapped(path, &|name| Ok(format!("{prefix}{name}")))
+    }
+
+    /// [`WeightStore::add_safetensors`] with each key mapped by `rename` (which may refuse a
+    /// key with an error naming it).
+    pub fn add_safetensors_mapped(
+        &mut self,
+        path: &Path,
+        rename: &dyn Fn(&str) -> Result<String>,
+    ) -> Result<usize> {
         // Before opening: opening a FIFO blocks, and mapping a device is not reading a file.
         super::check_regular_file(path, super::MAX_SAFETENSORS_BYTES)?;
         let file =
@@ -107,7 +117,7 @@ impl WeightStore {
             let dtype = dtype_of(view.dtype(), &name, path)?;
             let data = view.data();
             let off = data.as_ptr() as usize - base;
-            let key = format!("{prefix}{name}");
+            let key = rename(&name).with_context(|| path.display().to_string())?;
             self.tensors.insert(
                 key,
                 TensorInfo::new(

@@ -41,6 +41,8 @@ pub struct LoopConfig {
     pub action_space: ActionSpace,
     /// Tower image size and tactile settings the inputs are prepared for.
     pub img_size: usize,
+    /// The 0.9-area centre crop on camera images (a policy trained with augmentation).
+    pub center_crop: bool,
     pub tactile_size: Option<usize>,
     pub frame_stride: usize,
     pub proprio_dim: usize,
@@ -448,14 +450,14 @@ pub fn run_episode(
                 let mut images = vec![crate::preprocess::camera_image(
                     &c.rgb,
                     cfg.img_size,
-                    false,
+                    cfg.center_crop,
                 )?];
                 if cfg.num_images > 1 {
                     if let Some(w) = &wr {
                         images.push(crate::preprocess::camera_image(
                             &w.rgb,
                             cfg.img_size,
-                            false,
+                            cfg.center_crop,
                         )?);
                     }
                 }

@@ -76,7 +76,7 @@ pub fn plot_size(episodes: &[Episode]) -> (u32, u32) {
 }
 
 /// Makes DejaVu Sans (regular and bold) the `sans-serif` family of plotters' text renderer.
-fn register_fonts() -> Result<()> {
+pub fn register_fonts() -> Result<()> {
     static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
     DONE.get_or_init(|| {
         plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular())

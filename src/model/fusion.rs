@@ -3,7 +3,7 @@
 //! Beside TacFiLM, OFT+'s language FiLM: the same modulation of the tower blocks, from the
 //! prompt instead of touch.
 
-use super::layers::{Linear, Loader, Norm};
+use super::layers::{Linear, Loader, Norm, Part, Slot, Visit};
 use super::names::{Optional, CROSS_ATTN, FILM, TACTILE_PROJECTOR, TOWER_NAMES, TOWER_PREFIX};
 use super::vit::BlockFilm;
 use crate::checkpoint::config::{ConcatTokens, FilmPlacement, Fusion, PolicyConfig};
@@ -152,6 +152,42 @@ impl<O: Ops> FusionModule<O> {
         })
     }
 
+    /// Every fusion parameter: generators, the concat projector, the cross-attention blocks.
+    pub fn visit(&mut self, f: &mut Visit<'_, O>) -> Result<()> {
+        let p = Part::Fusion;
+        match self {
+            FusionModule::None => {}
+            FusionModule::Film { gens, .. } => {
+                for g in gens.iter_mut().flatten().flatten() {
+                    if let Some(h) = &mut g.hidden {
+                        f(p, Slot::Linear(h))?;
+                    }
+                    f(p, Slot::Linear(&mut g.gamma))?;
+                    f(p, Slot::Linear(&mut g.beta))?;
+                }
+            }
+            FusionModule::Concat { proj, .. } => proj.visit(p, f)?,
+            FusionModule::CrossAttn {
+                tactile_proj,
+                blocks,
+                ..
+            } => {
+                f(p, Slot::Linear(tactile_proj))?;
+                for b in blocks {
+                    f(p, Slot::Norm(&mut b.norm_q))?;
+                    f(p, Slot::Norm(&mut b.norm_kv))?;
+                    for l in [&mut b.q, &mut b.k, &mut b.v, &mut b.out] {
+                        f(p, Slot::Linear(l))?;
+                    }
+                    f(p, Slot::Norm(&mut b.norm_mlp))?;
+                    f(p, Slot::Linear(&mut b.fc1))?;
+                    f(p, Slot::Linear(&mut b.fc2))?;
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// TacFiLM's per-step γ/β from the pooled tactile embedding `z [1, Z]`.
     pub fn film_params(
         &self,
@@ -269,6 +305,14 @@ impl<O: Ops> LanguageFilm<O> {
             gens.push(blocks);
         }
         Ok(Some(LanguageFilm { gens }))
+    }
+
+    pub fn visit(&mut self, f: &mut Visit<'_, O>) -> Result<()> {
+        for (scale, shift) in self.gens.iter_mut().flatten() {
+            f(Part::LanguageFilm, Slot::Linear(scale))?;
+            f(Part::LanguageFilm, Slot::Linear(shift))?;
+        }
+        Ok(())
     }
 
     /// This step's γ/β of every loaded block, from the prompt's input embeddings `emb` (BOS,

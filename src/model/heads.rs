@@ -1,7 +1,7 @@
 //! The small MLPs around the backbone: the fused projector, the proprio projector, and OFT's
 //! L1 regression action head.
 
-use super::layers::{Linear, Loader, Norm};
+use super::layers::{Linear, Loader, Norm, Part, Slot, Visit};
 use super::names::{Optional, ACTION_HEAD_MODEL, PROJECTOR};
 use crate::ops::{Act, Ops};
 use anyhow::Result;
@@ -20,6 +20,13 @@ impl<O: Ops> Projector<O> {
             fc2: l.linear(&format!("{PROJECTOR}fc2"), 4 * vision_dim, llm_dim, true)?,
             fc3: l.linear(&format!("{PROJECTOR}fc3"), llm_dim, llm_dim, true)?,
         })
+    }
+
+    pub fn visit(&mut self, f: &mut Visit<'_, O>) -> Result<()> {
+        for l in [&mut self.fc1, &mut self.fc2, &mut self.fc3] {
+            f(Part::Projector, Slot::Linear(l))?;
+        }
+        Ok(())
     }
 
     pub fn forward(&self, ops: &O, x: &O::Tensor) -> Result<O::Tensor> {
@@ -53,6 +60,11 @@ impl<O: Ops> Mlp2<O> {
     pub fn forward(&self, ops: &O, x: &O::Tensor) -> Result<O::Tensor> {
         let h = self.fc1.fwd(ops, x, Act::Gelu)?;
         self.fc2.fwd(ops, &h, Act::None)
+    }
+
+    pub fn visit(&mut self, part: Part, f: &mut Visit<'_, O>) -> Result<()> {
+        f(part, Slot::Linear(&mut self.fc1))?;
+        f(part, Slot::Linear(&mut self.fc2))
     }
 }
 
@@ -90,6 +102,18 @@ impl<O: Ops> ActionHead<O> {
             ln2: l.layernorm(&format!("{p}layer_norm2"), hidden, HEAD_LN_EPS)?,
             fc2: l.linear(&format!("{p}fc2"), hidden, action_dim, true)?,
         })
+    }
+
+    pub fn visit(&mut self, f: &mut Visit<'_, O>) -> Result<()> {
+        let p = Part::ActionHead;
+        f(p, Slot::Norm(&mut self.ln1))?;
+        f(p, Slot::Linear(&mut self.fc1))?;
+        for (n, l) in &mut self.blocks {
+            f(p, Slot::Norm(n))?;
+            f(p, Slot::Linear(l))?;
+        }
+        f(p, Slot::Norm(&mut self.ln2))?;
+        f(p, Slot::Linear(&mut self.fc2))
     }
 
     pub fn forward(&self, ops: &O, x: &O::Tensor) -> Result<O::Tensor> {

@@ -233,6 +233,8 @@ pub struct Loader<'a, O: Ops> {
     /// Fold unmerged LoRA factors into their base weight at load (`--merge-lora`) instead of
     /// running them through `lora_linear` every step.
     pub merge_lora: bool,
+    /// Never stack Linears into one product (training: each keeps its own parameters).
+    pub no_stacking: bool,
 }
 
 pub struct Linear<O: Ops> {
@@ -241,6 +243,24 @@ pub struct Linear<O: Ops> {
     pub out_dim: usize,
     /// Unmerged LoRA `(A [r, in], B [out, r], α/r)`.
     pub lora: Option<(O::Weight, O::Weight, f32)>,
+    /// Where it was loaded from, for training to find its tensors again.
+    pub origin: Origin,
+}
+
+/// Where a [`Linear`] came from in the checkpoint: its module path (`{name}.weight`,
+/// `{name}.bias`, LoRA factors at `{name}.lora_A.default.weight`), the stored weight's shape,
+/// and for a generator half the rows it holds.
+#[derive(Clone, Debug, Default)]
+pub struct Origin {
+    pub name: String,
+    /// The stored weight's shape (`[out, in]`, or a patch embedding's `[D, C, p, p]`).
+    pub shape: Vec<usize>,
+    /// Rows `[r0, r0 + n)` of the stored weight (a FiLM generator's γ or β half).
+    pub rows: Option<(usize, usize)>,
+    /// Several stored Linears stacked into one product (never trained as such).
+    pub stacked: bool,
+    /// Where the base weight is (`{name}.base_layer` for OFT+'s wrapped LoRA layers).
+    pub base: String,
 }
 
 impl<O: Ops> Linear<O> {
@@ -276,6 +296,32 @@ impl<O: Ops> Linear<O> {
     }
 }
 
+/// The part of the policy a parameter belongs to: `training.md` §1 decides per part what is
+/// trained and how.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Part {
+    /// Both vision towers' blocks that run (and their patch embeddings).
+    Towers,
+    Tactile,
+    Projector,
+    Llm,
+    /// FiLM generators, the concat projector, the cross-attention blocks.
+    Fusion,
+    /// OFT+'s language FiLM (`scale`/`shift`).
+    LanguageFilm,
+    ActionHead,
+    Proprio,
+}
+
+/// A parameter site as training walks the model.
+pub enum Slot<'m, O: Ops> {
+    Linear(&'m mut Linear<O>),
+    Norm(&'m mut Norm<O>),
+}
+
+/// What walks the model's parameters (see `Policy::visit_params`).
+pub type Visit<'v, O> = dyn FnMut(Part, Slot<'_, O>) -> Result<()> + 'v;
+
 /// OFT's LoRA scale: `α = min(r, 16)` (α is not stored; r is `lora_A`'s row count).
 pub fn lora_scale(r: usize) -> f32 {
     r.min(16) as f32 / r as f32
@@ -285,6 +331,9 @@ pub struct Norm<O: Ops> {
     pub w: O::Tensor,
     pub b: Option<O::Tensor>,
     pub eps: f32,
+    /// Its module path (`{name}.weight`, `{name}.bias`).
+    pub name: String,
+    pub dim: usize,
 }
 
 impl<O: Ops> Norm<O> {
@@ -322,6 +371,7 @@ impl<'a, O: Ops> Loader<'a, O> {
             ops: Uploader { ops, tally },
             store: Reader { store, tally },
             merge_lora: false,
+            no_stacking: false,
         }
     }
 
@@ -361,7 +411,13 @@ impl<'a, O: Ops> Loader<'a, O> {
         bias: bool,
     ) -> Result<Linear<O>> {
         if self.has(&Optional::lora(prefix)) {
-            let base = format!("{prefix}.base_layer");
+            // OFT+'s wrapped layers keep the base under `base_layer`; adapters over a plain
+            // checkpoint (`adapter_model.safetensors`) leave it where it was.
+            let base = if self.has(&Optional::lora_base_layer(prefix)) {
+                format!("{prefix}.base_layer")
+            } else {
+                prefix.to_string()
+            };
             return self.lora_linear(prefix, &base, in_dim, out_dim, bias);
         }
         self.linear_rows(prefix, in_dim, out_dim, 0, out_dim, bias)
@@ -396,6 +452,12 @@ impl<'a, O: Ops> Loader<'a, O> {
         } else {
             None
         };
+        let origin = Origin {
+            name: prefix.to_string(),
+            shape: vec![out_dim, in_dim],
+            base: base.to_string(),
+            ..Origin::default()
+        };
         if self.merge_lora && self.store.planning() {
             // Sizing: A, B and W were counted; the merged W is uploaded in their place.
             return Ok(Linear {
@@ -403,6 +465,7 @@ impl<'a, O: Ops> Loader<'a, O> {
                 b,
                 out_dim,
                 lora: None,
+                origin,
             });
         }
         if self.merge_lora {
@@ -423,6 +486,7 @@ impl<'a, O: Ops> Loader<'a, O> {
                 b,
                 out_dim,
                 lora: None,
+                origin,
             });
         }
         Ok(Linear {
@@ -430,6 +494,7 @@ impl<'a, O: Ops> Loader<'a, O> {
             b,
             out_dim,
             lora: Some((self.ops.upload_weight(&a)?, self.ops.upload_weight(&bm)?, s)),
+            origin,
         })
     }
 
@@ -448,7 +513,7 @@ impl<'a, O: Ops> Loader<'a, O> {
             prefixes.len() == out_dims.len(),
             "one output size per prefix"
         );
-        if prefixes.iter().any(|p| self.has(&Optional::lora(p))) {
+        if self.no_stacking || prefixes.iter().any(|p| self.has(&Optional::lora(p))) {
             return Ok(None);
         }
         // Dtypes from the metadata, before anything is read (and counted) for nothing.
@@ -493,6 +558,12 @@ impl<'a, O: Ops> Loader<'a, O> {
             b,
             out_dim: total,
             lora: None,
+            origin: Origin {
+                name: prefixes.join("+"),
+                shape: vec![total, in_dim],
+                stacked: true,
+                ..Origin::default()
+            },
         }))
     }
 
@@ -537,6 +608,13 @@ impl<'a, O: Ops> Loader<'a, O> {
             b,
             out_dim: n,
             lora: None,
+            origin: Origin {
+                name: prefix.to_string(),
+                shape: vec![out_dim, in_dim],
+                rows: (n != out_dim).then_some((r0, n)),
+                base: prefix.to_string(),
+                ..Origin::default()
+            },
         })
     }
 
@@ -552,6 +630,12 @@ impl<'a, O: Ops> Loader<'a, O> {
             b,
             out_dim: d,
             lora: None,
+            origin: Origin {
+                name: prefix.to_string(),
+                shape: vec![d, c, p, p],
+                base: prefix.to_string(),
+                ..Origin::default()
+            },
         })
     }
 
@@ -560,6 +644,8 @@ impl<'a, O: Ops> Loader<'a, O> {
             w: self.vec(&format!("{prefix}.weight"), d, Init::Norm)?,
             b: Some(self.vec(&format!("{prefix}.bias"), d, Init::Small)?),
             eps,
+            name: prefix.to_string(),
+            dim: d,
         })
     }
 
@@ -568,6 +654,8 @@ impl<'a, O: Ops> Loader<'a, O> {
             w: self.vec(&format!("{prefix}.weight"), d, Init::Norm)?,
             b: None,
             eps,
+            name: prefix.to_string(),
+            dim: d,
         })
     }
 

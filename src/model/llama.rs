@@ -1,7 +1,7 @@
 //! The Llama-2 decoder as OpenVLA-OFT runs it: bidirectional attention (parallel decoding),
 //! RoPE in the HF `rotate_half` layout, SwiGLU, RMSNorm. `lm_head` is never needed.
 
-use super::layers::{Linear, Loader, Norm};
+use super::layers::{Linear, Loader, Norm, Part, Slot, Visit};
 use super::names::LLAMA as PREFIX;
 use crate::checkpoint::config::LlamaConfig;
 use crate::ops::{Act, AttnParams, Ops, RopeParams};
@@ -88,6 +88,34 @@ impl<O: Ops> Llama<O> {
             layers,
             norm,
         })
+    }
+
+    /// Every layer's projections and norms, then the final norm (the embedding is not a
+    /// Linear and is never trained here).
+    pub fn visit(&mut self, f: &mut Visit<'_, O>) -> Result<()> {
+        let p = Part::Llm;
+        for l in &mut self.layers {
+            f(p, Slot::Norm(&mut l.input_norm))?;
+            match &mut l.qkv {
+                QkvProj::Fused(qkv) => f(p, Slot::Linear(qkv))?,
+                QkvProj::Split { q, k, v } => {
+                    f(p, Slot::Linear(q))?;
+                    f(p, Slot::Linear(k))?;
+                    f(p, Slot::Linear(v))?;
+                }
+            }
+            f(p, Slot::Linear(&mut l.o))?;
+            f(p, Slot::Norm(&mut l.post_norm))?;
+            match &mut l.gate_up {
+                GateUpProj::Fused(gu) => f(p, Slot::Linear(gu))?,
+                GateUpProj::Split { gate, up } => {
+                    f(p, Slot::Linear(gate))?;
+                    f(p, Slot::Linear(up))?;
+                }
+            }
+            f(p, Slot::Linear(&mut l.down))?;
+        }
+        f(p, Slot::Norm(&mut self.norm))
     }
 
     pub fn embed(&self, ops: &O, ids: &[u32]) -> Result<O::Tensor> {

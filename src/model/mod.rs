@@ -136,6 +136,11 @@ impl<O: Ops> Policy<O> {
         Ok(policy)
     }
 
+    /// Build the policy through a loader set up by the caller (training loads unstacked).
+    pub fn build_with(l: &Loader<'_, O>, cfg: &PolicyConfig) -> Result<Self> {
+        Self::build(l, cfg)
+    }
+
     fn build(l: &Loader<'_, O>, cfg: &PolicyConfig) -> Result<Self> {
         // The towers' output is that of their second-to-last block: the last is never run.
         let towers = cfg
@@ -218,6 +223,62 @@ impl<O: Ops> Policy<O> {
         film_norms: bool,
         stage: &mut dyn FnMut(&'static str) -> Result<()>,
     ) -> Result<(ActionChunk, Option<FilmNorms>)> {
+        let cfg = &self.cfg;
+        let (k, a) = (cfg.chunk, cfg.action_dim);
+        let (out, film) = self.forward_staged(ops, inp, None, stage)?;
+        let flat = ops.download(&out)?;
+        stage("head")?;
+        ensure!(
+            flat.len() == k * a && k > 0 && a > 0,
+            "the action head returned {} values for a chunk of {k} × {a}",
+            flat.len()
+        );
+        // A NaN anywhere upstream must not become an action: stop here, on either backend.
+        ensure_finite("the action chunk", &flat)?;
+        let normalized: Vec<Vec<f32>> = flat.chunks(a).map(|c| c.to_vec()).collect();
+        let actions: Vec<Vec<f32>> = normalized
+            .iter()
+            .map(|r| cfg.action_bounds.unnormalize(r))
+            .collect();
+        for r in &actions {
+            ensure_finite("the unnormalised action chunk", r)?;
+        }
+        let norms = match (&film, film_norms) {
+            (Some(params), true) => Some(film_norm_rows(ops, params)?),
+            _ => None,
+        };
+        Ok((
+            ActionChunk {
+                normalized,
+                actions,
+            },
+            norms,
+        ))
+    }
+
+    /// The action head's output `[K, A]` (normalised actions), left on the backend: what a
+    /// training step differentiates. `normalized_proprio` replaces the step's own
+    /// normalisation of `inp.proprio` (training normalises with its dataset's statistics).
+    pub fn forward_chunk(
+        &self,
+        ops: &O,
+        inp: &StepInputs,
+        normalized_proprio: Option<&[f32]>,
+    ) -> Result<O::Tensor> {
+        Ok(self
+            .forward_staged(ops, inp, normalized_proprio, &mut |_| Ok(()))?
+            .0)
+    }
+
+    /// Everything up to the head's output, and this step's FiLM parameters.
+    #[allow(clippy::type_complexity)]
+    fn forward_staged(
+        &self,
+        ops: &O,
+        inp: &StepInputs,
+        normalized_proprio: Option<&[f32]>,
+        stage: &mut dyn FnMut(&'static str) -> Result<()>,
+    ) -> Result<(O::Tensor, Option<fusion::FilmParams<O::Tensor>>)> {
         let cfg = &self.cfg;
         let (k, a, d) = (cfg.chunk, cfg.action_dim, cfg.llm.hidden);
         ensure!(!inp.images.is_empty(), "no camera image");
@@ -307,7 +368,16 @@ impl<O: Ops> Policy<O> {
 
         // The LLM sequence: [BOS][patches][proprio][concat][prompt][K·A zeros][</s>].
         let mut parts = vec![ops.slice_tokens(&emb, 0, 1)?, patches];
-        if let Some(proj) = &self.proprio {
+        if let (Some(proj), Some(n)) = (&self.proprio, normalized_proprio) {
+            ensure!(
+                n.len() == cfg.proprio_dim,
+                "proprio has {} values, the policy expects {}",
+                n.len(),
+                cfg.proprio_dim
+            );
+            ensure_finite("the normalised proprio", n)?;
+            parts.push(proj.forward(ops, &ops.upload(n, 1, cfg.proprio_dim)?)?);
+        } else if let Some(proj) = &self.proprio {
             let raw = inp.proprio.as_ref().ok_or_else(|| {
                 anyhow::anyhow!("this policy needs proprio ({} values)", cfg.proprio_dim)
             })?;
@@ -345,34 +415,28 @@ impl<O: Ops> Policy<O> {
         let rows = ops.slice_tokens(&h, start, k * a)?;
         let rows = ops.reshape(&rows, k, a * d)?;
         let out = self.head.forward(ops, &rows)?;
-        let flat = ops.download(&out)?;
-        stage("head")?;
-        ensure!(
-            flat.len() == k * a && k > 0 && a > 0,
-            "the action head returned {} values for a chunk of {k} × {a}",
-            flat.len()
-        );
-        // A NaN anywhere upstream must not become an action: stop here, on either backend.
-        ensure_finite("the action chunk", &flat)?;
-        let normalized: Vec<Vec<f32>> = flat.chunks(a).map(|c| c.to_vec()).collect();
-        let actions: Vec<Vec<f32>> = normalized
-            .iter()
-            .map(|r| cfg.action_bounds.unnormalize(r))
-            .collect();
-        for r in &actions {
-            ensure_finite("the unnormalised action chunk", r)?;
+        Ok((out, film))
+    }
+
+    /// Every Linear and norm of the policy, with the part it belongs to (what training makes
+    /// trainable, and how, is decided from the part).
+    pub fn visit_params(&mut self, f: &mut layers::Visit<'_, O>) -> Result<()> {
+        for t in &mut self.towers {
+            t.visit(layers::Part::Towers, f)?;
         }
-        let norms = match (&film, film_norms) {
-            (Some(params), true) => Some(film_norm_rows(ops, params)?),
-            _ => None,
-        };
-        Ok((
-            ActionChunk {
-                normalized,
-                actions,
-            },
-            norms,
-        ))
+        if let Some(t) = &mut self.tactile {
+            t.visit(layers::Part::Tactile, f)?;
+        }
+        self.fusion.visit(f)?;
+        if let Some(lf) = &mut self.lang_film {
+            lf.visit(f)?;
+        }
+        self.projector.visit(f)?;
+        if let Some(p) = &mut self.proprio {
+            p.visit(layers::Part::Proprio, f)?;
+        }
+        self.llm.visit(f)?;
+        self.head.visit(f)
     }
 }
 

@@ -79,9 +79,18 @@ impl Optional {
         }
     }
 
-    /// A PEFT LoRA layer at `prefix` (`<prefix>.base_layer.*` and its factors) instead of a
-    /// plain `Linear`.
+    /// A PEFT LoRA layer at `prefix` (its factors `<prefix>.lora_A.default.weight` and
+    /// `.lora_B.default.weight`) instead of a plain `Linear`.
     pub fn lora(prefix: &str) -> Self {
+        Optional {
+            key: format!("{prefix}.lora_A.default.weight"),
+            generated: false,
+        }
+    }
+
+    /// A LoRA layer whose base sits at `<prefix>.base_layer.*` (OFT+'s wrapped backbone)
+    /// rather than at `<prefix>.*` (adapters over a plain checkpoint).
+    pub fn lora_base_layer(prefix: &str) -> Self {
         Optional {
             key: format!("{prefix}.base_layer.weight"),
             generated: false,

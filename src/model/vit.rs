@@ -1,7 +1,7 @@
 //! One ViT implementation for DINOv2, SigLIP and Sparsh: they differ only in configuration
 //! (prefix tokens, LayerScale, position embedding, activation, which blocks run).
 
-use super::layers::{Linear, Loader, Norm};
+use super::layers::{Linear, Loader, Norm, Part, Slot, Visit};
 use super::names::Optional;
 use crate::checkpoint::config::{PosEmbed, VitConfig};
 use crate::checkpoint::random::Init;
@@ -150,6 +150,23 @@ impl<O: Ops> Vit<O> {
             blocks,
             final_norm,
         })
+    }
+
+    /// The patch embedding, every loaded block's Linears and norms, and the final norm.
+    pub fn visit(&mut self, part: Part, f: &mut Visit<'_, O>) -> Result<()> {
+        f(part, Slot::Linear(&mut self.patch))?;
+        for b in &mut self.blocks {
+            f(part, Slot::Norm(&mut b.norm1))?;
+            f(part, Slot::Linear(&mut b.qkv))?;
+            f(part, Slot::Linear(&mut b.proj))?;
+            f(part, Slot::Norm(&mut b.norm2))?;
+            f(part, Slot::Linear(&mut b.fc1))?;
+            f(part, Slot::Linear(&mut b.fc2))?;
+        }
+        if let Some(n) = &mut self.final_norm {
+            f(part, Slot::Norm(n))?;
+        }
+        Ok(())
     }
 
     /// `img [C, H·W]` (normalised planes) → patch tokens `[N, D]` after the loaded blocks (and

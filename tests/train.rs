@@ -1,0 +1,262 @@
+//! `tacfilm train` end to end: a recorded episode in, a checkpoint out that the runtime loads
+//! and that reproduces the demonstration; bad datasets refused before anything is loaded.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use tacfilm::checkpoint::config::ConfigOverrides;
+use tacfilm::cpu::CpuOps;
+use tacfilm::log::EpisodeLog;
+use tacfilm::log::{ActionRecord, EpisodeMeta, Label, ObservationRecord};
+use tacfilm::model::{Policy, StepInputs};
+use tacfilm::runtime::Checkpoint;
+
+const FIXTURE: &str = "tests/fixtures/film_pre_all";
+const STEP_NS: u64 = 100_000_000;
+
+fn png(w: u32, h: u32, f: impl Fn(u32, u32) -> [u8; 3]) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb(f(x, y)));
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .unwrap();
+    out
+}
+
+/// A short demonstration at 10 Hz in the layout `record` writes: both cameras, touch and its
+/// background, observations and 3-dim actions (the fixture's action space), one step held.
+fn write_episode(path: &Path, steps: u64, label: Option<Label>, actions: bool) {
+    let meta = EpisodeMeta {
+        task: "peg_insertion".into(),
+        method: "teleop".into(),
+        prompt: "insert the peg".into(),
+        robot: "sim".into(),
+        hz: 10.0,
+        ..Default::default()
+    };
+    let mut log = EpisodeLog::create(path, &meta).unwrap();
+    log.image("/tactile/background", 0, "digit", "png", &png(32, 32, |_, _| [40, 40, 40]))
+        .unwrap();
+    for s in 0..steps {
+        let t = 1_000 + s * STEP_NS;
+        let k = s as u8;
+        log.image("/camera/third_person", t, "cam", "png", &png(28, 28, |x, y| {
+            [(x as u8 * 9).wrapping_add(k * 20), (y as u8 * 9) ^ k, 128 - k * 5]
+        }))
+        .unwrap();
+        log.image("/camera/wrist", t, "wrist", "png", &png(28, 28, |x, _| [k * 10, x as u8 * 5, 60]))
+            .unwrap();
+        log.image("/tactile", t, "digit", "png", &png(32, 32, |x, y| {
+            [40 + k * 8, 40 + (x as u8 ^ y as u8), 40]
+        }))
+        .unwrap();
+        let ang = 0.05 * s as f64;
+        let (c, si) = (ang.cos(), ang.sin());
+        // A rotation about (1, 1, 0)/√2 by `ang`, column-major, translation moving.
+        let (x, y) = (std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2);
+        let r = |i: usize, j: usize| -> f64 {
+            let a = [x, y, 0.0];
+            let id = if i == j { 1.0 } else { 0.0 };
+            let cross = match (i, j) {
+                (0, 2) => a[1],
+                (2, 0) => -a[1],
+                (1, 2) => -a[0],
+                (2, 1) => a[0],
+                _ => 0.0,
+            };
+            c * id + si * cross + (1.0 - c) * a[i] * a[j]
+        };
+        let mut pose = [0.0; 16];
+        for col in 0..3 {
+            for row in 0..3 {
+                pose[col * 4 + row] = r(row, col);
+            }
+        }
+        pose[12] = 0.4 + 0.01 * s as f64;
+        pose[13] = -0.02 * s as f64;
+        pose[14] = 0.3 + 0.005 * s as f64;
+        pose[15] = 1.0;
+        log.observation(
+            t,
+            &ObservationRecord {
+                step: s,
+                q: [0.1; 7],
+                dq: [0.0; 7],
+                ee_pose: pose,
+                wrench: [0.5, 0.0, 1.0, 0.0, 0.0, 0.0],
+                gripper_width: 0.08 - 0.004 * s as f64,
+                gripper_closed: false,
+            },
+        )
+        .unwrap();
+        if actions {
+            let a = vec![
+                (s as f64 * 0.7).sin() * 0.01,
+                (s as f64 * 0.3).cos() * 0.02,
+                if s > steps / 2 { 1.0 } else { 0.0 },
+            ];
+            log.action(
+                t + 1_000,
+                &ActionRecord {
+                    step: s,
+                    chunk: s / 4,
+                    index_in_chunk: (s % 4) as u32,
+                    action: a,
+                    target_pose: pose,
+                    gripper: 0.0,
+                    held: s == 3,
+                },
+            )
+            .unwrap();
+        }
+    }
+    if let Some(l) = label {
+        log.label(1_000 + steps * STEP_NS, &l).unwrap();
+    }
+    log.finish().unwrap();
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("tacfilm-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn tacfilm(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(args)
+        .output()
+        .expect("run tacfilm")
+}
+
+/// Train on one short episode until the loss has fallen 10×; the output then loads as a
+/// checkpoint and its chunk at the first observation is the demonstration's, within 0.05.
+fn learns(device: &str) {
+    let dir = tmp(&format!("learn-{device}"));
+    let ep = dir.join("demo.mcap");
+    write_episode(&ep, 12, None, true);
+    let out = dir.join("out");
+    let o = tacfilm(&[
+        "train",
+        FIXTURE,
+        "--data",
+        ep.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--device",
+        device,
+        "--steps",
+        "150",
+        "--batch",
+        "11",
+        "--lr",
+        "3e-3",
+        "--lora-rank",
+        "4",
+        "--no-shuffle",
+        "--no-image-aug",
+        "--json",
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "train failed: {stderr}");
+    let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let (first, last) = (
+        s["first_loss"].as_f64().unwrap(),
+        s["final_loss"].as_f64().unwrap(),
+    );
+    assert_eq!(s["samples"], 11, "the held step is dropped: {s}");
+    assert!(last * 10.0 <= first, "loss {first} → {last}: not 10× lower");
+    for f in [
+        "adapter_model.safetensors",
+        "adapter_config.json",
+        "fusion.safetensors",
+        "action_head--150_checkpoint.safetensors",
+        "proprio_projector--150_checkpoint.safetensors",
+        "dataset_statistics.json",
+        "tacfilm.json",
+        "training_state.safetensors",
+        "train_log.csv",
+        "config.json",
+        "tokenizer.json",
+    ] {
+        assert!(out.join(f).exists(), "{f} missing from the output");
+    }
+
+    // The output as a checkpoint, on the CPU reference: the first observation's chunk.
+    let ck = Checkpoint::open(&out, &ConfigOverrides::default()).unwrap();
+    assert!(!ck.cfg.image_aug);
+    let ds = tacfilm::train::read_dataset(&[ep.clone()], &ck.cfg, false).unwrap();
+    let ops = CpuOps::new();
+    let policy = Policy::load(&ops, &ck.store, &ck.cfg).unwrap();
+    let e = &ds.episodes[0];
+    let chunk = policy
+        .step(
+            &ops,
+            &StepInputs {
+                images: e.images[0].iter().map(|i| i.as_ref().clone()).collect(),
+                tactile: e.tactile[0].clone(),
+                proprio: Some(e.proprio[0].clone()),
+                prompt_ids: ck.prompt_ids(&e.prompt).unwrap(),
+            },
+        )
+        .unwrap();
+    let (stats, _) = tacfilm::train::data::statistics(&ds, ck.cfg.proprio_dim).unwrap();
+    let last_t = e.actions.len() - 1;
+    for (j, row) in chunk.normalized.iter().enumerate() {
+        let want = stats.normalize(&e.actions[j.min(last_t)]);
+        for (d, (&got, &w)) in row.iter().zip(&want).enumerate() {
+            assert!(
+                (got - w).abs() <= 0.05,
+                "chunk[{j}][{d}] = {got}, the demonstration's {w}"
+            );
+        }
+    }
+}
+
+#[test]
+fn training_on_the_cpu_learns_the_demonstration() {
+    learns("cpu");
+}
+
+#[test]
+fn a_bad_dataset_is_one_line_naming_the_file() {
+    let dir = tmp("bad");
+    let out = dir.join("out");
+    let run = |data: &Path| {
+        let o = tacfilm(&[
+            "train",
+            FIXTURE,
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--device",
+            "cpu",
+            "--steps",
+            "1",
+        ]);
+        assert!(!o.status.success());
+        let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+        assert_eq!(e.lines().count(), 1, "one line: {e}");
+        assert!(!out.exists(), "nothing written for a bad dataset");
+        e
+    };
+    let empty = dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    assert!(run(&empty).contains("no episodes"));
+    let no_actions = dir.join("no_actions.mcap");
+    write_episode(&no_actions, 4, None, false);
+    let e = run(&no_actions);
+    assert!(e.contains("no_actions.mcap") && e.contains("without actions"), "{e}");
+    let failed = dir.join("failed.mcap");
+    write_episode(
+        &failed,
+        4,
+        Some(Label {
+            success: false,
+            direct: false,
+            note: String::new(),
+        }),
+        true,
+    );
+    assert!(run(&failed).contains("failures"));
+}
