@@ -314,12 +314,38 @@ where
     /// Prepare the adapters, load the policy on the tape, make the recipe's parameters
     /// trainable. `ds` has been read (and checked) already.
     pub fn new(b: &'b B, ck: &mut Checkpoint, ds: &Dataset, opts: &TrainOptions) -> Result<Self> {
+        let (action_stats, proprio_stats) = data::statistics(ds, ck.cfg.proprio_dim)?;
+        let prompts = ds
+            .episodes
+            .iter()
+            .map(|e| ck.prompt_ids(&e.prompt))
+            .collect::<Result<Vec<_>>>()?;
+        let mut tr = Self::with_stats(b, ck, opts, action_stats, proprio_stats)?;
+        tr.prompts = prompts;
+        tr.order = ds.index();
+        tr.num_samples = ds.num_samples();
+        tr.num_episodes = ds.episodes.len();
+        if tr.unnorm_key.is_empty() {
+            tr.unnorm_key = ds.episodes[0].task.clone();
+        }
+        Ok(tr)
+    }
+
+    /// The policy on the tape with the recipe's parameters trainable, normalising with the
+    /// given statistics; no data attached (batches are then given to [`Trainer::micro_step`]
+    /// directly, as the gradient fixtures do).
+    pub fn with_stats(
+        b: &'b B,
+        ck: &mut Checkpoint,
+        opts: &TrainOptions,
+        action_stats: Stats,
+        proprio_stats: Option<Stats>,
+    ) -> Result<Self> {
         ensure!(
             !ck.store.is_random(),
             "training needs a checkpoint directory as its base (random weights have no files to train from)"
         );
         let cfg = ck.cfg.clone();
-        let (action_stats, proprio_stats) = data::statistics(ds, cfg.proprio_dim)?;
         let targets = if opts.full {
             Vec::new()
         } else {
@@ -396,11 +422,6 @@ where
             Ok(())
         })?;
         ensure!(!keys.is_empty(), "nothing to train: every part is frozen");
-        let prompts = ds
-            .episodes
-            .iter()
-            .map(|e| ck.prompt_ids(&e.prompt))
-            .collect::<Result<Vec<_>>>()?;
         Ok(Trainer {
             tape,
             policy,
@@ -409,15 +430,11 @@ where
             action_stats,
             proprio_stats,
             opts: opts.clone(),
-            unnorm_key: if cfg.unnorm_key.is_empty() {
-                ds.episodes[0].task.clone()
-            } else {
-                cfg.unnorm_key.clone()
-            },
-            num_samples: ds.num_samples(),
-            num_episodes: ds.episodes.len(),
-            prompts,
-            order: ds.index(),
+            unnorm_key: cfg.unnorm_key.clone(),
+            num_samples: 0,
+            num_episodes: 0,
+            prompts: Vec::new(),
+            order: Vec::new(),
         })
     }
 
