@@ -262,3 +262,113 @@ fn a_bad_dataset_is_one_line_naming_the_file() {
     );
     assert!(run(&failed).contains("failures"));
 }
+
+fn train_args<'a>(base: &'a str, ep: &'a str, out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = vec![
+        "train", base, "--data", ep, "--out", out, "--device", "cpu", "--no-shuffle",
+        "--no-image-aug", "--lora-rank", "4", "--batch", "3",
+    ];
+    v.extend_from_slice(extra);
+    v
+}
+
+/// `--dump-grads` names every trainable parameter as the PyTorch fixture of the same base
+/// does, and `--dump-batch` writes training.md §4's tensors.
+#[test]
+fn dumps_name_what_the_recipe_trains() {
+    let dir = tmp("dump");
+    let ep = dir.join("demo.mcap");
+    write_episode(&ep, 6, None, true);
+    let base = "tests/fixtures/train/film_pre";
+    let (grads, batch) = (dir.join("grads.safetensors"), dir.join("batch.safetensors"));
+    let out = dir.join("out");
+    let o = tacfilm(&train_args(
+        base,
+        ep.to_str().unwrap(),
+        out.to_str().unwrap(),
+        &[
+            "--steps",
+            "1",
+            "--dump-grads",
+            grads.to_str().unwrap(),
+            "--dump-batch",
+            batch.to_str().unwrap(),
+        ],
+    ));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let g = std::fs::read(&grads).unwrap();
+    let g = safetensors::SafeTensors::deserialize(&g).unwrap();
+    let f = std::fs::read(Path::new(base).join("train.safetensors")).unwrap();
+    let f = safetensors::SafeTensors::deserialize(&f).unwrap();
+    let mut want: Vec<String> = f
+        .names()
+        .into_iter()
+        .filter_map(|n| n.strip_prefix("grad.").map(str::to_string))
+        .collect();
+    let mut got: Vec<String> = g.names().into_iter().map(str::to_string).collect();
+    want.sort();
+    got.sort();
+    assert_eq!(got, want);
+    let b = std::fs::read(&batch).unwrap();
+    let b = safetensors::SafeTensors::deserialize(&b).unwrap();
+    let shape = |n: &str| b.tensor(n).unwrap().shape().to_vec();
+    assert_eq!(shape("images"), vec![3, 2, 14, 14, 3]);
+    assert_eq!(b.tensor("images").unwrap().dtype(), safetensors::Dtype::U8);
+    assert_eq!(shape("tactile"), vec![3, 6, 16, 16]);
+    assert_eq!(shape("proprio"), vec![3, 5]);
+    assert_eq!(shape("targets"), vec![3, 4, 3]);
+    assert_eq!(b.tensor("prompt_ids").unwrap().dtype(), safetensors::Dtype::I64);
+}
+
+/// Two steps, then `--resume` to four, equal four steps in one go; `--merge` writes full
+/// shards that give the unmerged output's actions.
+#[test]
+fn resume_continues_exactly_and_merge_folds_the_adapters() {
+    let dir = tmp("resume");
+    let ep = dir.join("demo.mcap");
+    write_episode(&ep, 6, None, true);
+    let (e, base) = (ep.to_str().unwrap(), FIXTURE);
+    let (a, b, m) = (dir.join("a"), dir.join("b"), dir.join("m"));
+    let ok = |o: std::process::Output| {
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    ok(tacfilm(&train_args(base, e, a.to_str().unwrap(), &["--steps", "4"])));
+    ok(tacfilm(&train_args(base, e, b.to_str().unwrap(), &["--steps", "2"])));
+    ok(tacfilm(&train_args(base, e, b.to_str().unwrap(), &["--steps", "4", "--resume"])));
+    for f in ["adapter_model.safetensors", "fusion.safetensors"] {
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f}: resumed run differs"
+        );
+    }
+    let refused = tacfilm(&train_args(base, e, a.to_str().unwrap(), &["--steps", "4"]));
+    assert!(!refused.status.success(), "an existing --out is not overwritten");
+    ok(tacfilm(&train_args(base, e, m.to_str().unwrap(), &["--steps", "4", "--merge"])));
+    assert!(!m.join("adapter_model.safetensors").exists());
+    let chunk = |d: &Path| {
+        let ck = Checkpoint::open(d, &ConfigOverrides::default()).unwrap();
+        let ds = tacfilm::train::read_dataset(&[ep.clone()], &ck.cfg, false).unwrap();
+        let ops = CpuOps::new();
+        let policy = Policy::load(&ops, &ck.store, &ck.cfg).unwrap();
+        let e = &ds.episodes[0];
+        policy
+            .step(
+                &ops,
+                &StepInputs {
+                    images: e.images[0].iter().map(|i| i.as_ref().clone()).collect(),
+                    tactile: e.tactile[0].clone(),
+                    proprio: Some(e.proprio[0].clone()),
+                    prompt_ids: ck.prompt_ids(&e.prompt).unwrap(),
+                },
+            )
+            .unwrap()
+            .normalized
+    };
+    let (x, y) = (chunk(&a), chunk(&m));
+    for (r, s) in x.iter().zip(&y) {
+        for (p, q) in r.iter().zip(s) {
+            assert!((p - q).abs() < 1e-4, "merged {q} vs unmerged {p}");
+        }
+    }
+}
