@@ -329,6 +329,46 @@ impl BufferPool {
         pool.peak = pool.held;
     }
 
+    /// An f32 weight `[rows, cols]` in one chunk whose values a kernel writes (a trained
+    /// parameter entering the forward, `Backward::weight_from_tensor`); it starts as zeros. A
+    /// tensor fits one binding, so a weight of its size does too.
+    pub(super) fn alloc_f32_weight(
+        &self,
+        dev: &GpuDevice,
+        rows: usize,
+        cols: usize,
+    ) -> Result<GpuWeight> {
+        let bytes = (rows * cols * 4) as u64;
+        ensure!(bytes > 0, "empty weight [{rows}, {cols}]");
+        ensure!(
+            bytes <= self.max_binding,
+            "weight [{rows}, {cols}] f32 is {bytes} bytes, over the storage binding limit {}",
+            self.max_binding
+        );
+        let buffer = dev.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("trained weight"),
+            size: bytes,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        self.weight_bytes.set(self.weight_bytes.get() + bytes);
+        Ok(GpuWeight {
+            dtype: DType::F32,
+            rows,
+            cols,
+            chunks: vec![WeightChunk {
+                buffer,
+                row0: 0,
+                rows,
+                bytes,
+            }],
+            _account: WeightAccount {
+                total: self.weight_bytes.clone(),
+                bytes,
+            },
+        })
+    }
+
     pub(super) fn upload_weight(&self, dev: &GpuDevice, w: &HostWeight<'_>) -> Result<GpuWeight> {
         ensure!(
             w.rows > 0 && w.cols > 0,
