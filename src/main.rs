@@ -714,6 +714,17 @@ struct BenchArgs {
     /// machine.
     #[arg(long)]
     count_only: bool,
+    /// Time (or with --count-only, count) one training step instead of one inference step.
+    ///
+    /// Per fusion mode: forward, backward and AdamW of the default recipe (LoRA r = 32 on the
+    /// backbone, fusion and head fully) on random weights. With --count-only: FLOPs, trainable
+    /// parameters and the memory of one step at batch 1 and 8, with and without activation
+    /// checkpointing, by running the step on a counting backend (no GPU, no weights).
+    #[arg(long)]
+    train: bool,
+    /// Samples per timed training step (--train).
+    #[arg(long, default_value_t = 1)]
+    train_batch: usize,
     /// Only the fusion modes whose name contains this (none, film_all, concat_pooled, ...).
     ///
     /// The modes: none, film_all, film_early, film_middle, film_late, concat_pooled,

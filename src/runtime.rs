@@ -43,6 +43,18 @@ impl Checkpoint {
         })
     }
 
+    /// Random weights of any config (the bench's per-mode policies).
+    pub fn random_config(cfg: &PolicyConfig, seed: u64) -> Self {
+        Checkpoint {
+            cfg: cfg.clone(),
+            store: WeightStore::random(seed, DType::BF16),
+            tokenizer: None,
+            files: None,
+            merge_lora: false,
+            preset: Some(("custom".to_string(), seed)),
+        }
+    }
+
     pub fn random(name: &str, seed: u64) -> Result<Self> {
         Ok(Checkpoint {
             cfg: PolicyConfig::named(name)?,

@@ -14,7 +14,12 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
         mode,
         reps,
         markdown,
+        train,
+        train_batch,
     } = args;
+    if train {
+        return bench_train(&config, count_only, mode.as_deref(), train_batch, if quick { 2 } else { reps.min(5) }, !no_cpu, &device, json);
+    }
     let opts = tacfilm::bench::BenchOptions {
         config,
         gpu: if count_only {
@@ -52,6 +57,87 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
                 );
             }
         }
+    }
+    Ok(0)
+}
+
+/// `bench --train`: one training step per fusion mode, counted or timed.
+#[allow(clippy::too_many_arguments)]
+fn bench_train(
+    config: &str,
+    count_only: bool,
+    only: Option<&str>,
+    batch: usize,
+    reps: usize,
+    cpu: bool,
+    device: &crate::DeviceArgs,
+    json: bool,
+) -> Result<i32> {
+    use tacfilm::train::count;
+    let base = tacfilm::checkpoint::config::PolicyConfig::named(config)?;
+    let modes: Vec<_> = tacfilm::bench::modes(&base)?
+        .into_iter()
+        .filter(|(m, _)| only.is_none_or(|o| m.contains(o)))
+        .collect();
+    anyhow::ensure!(!modes.is_empty(), "no fusion mode matches {only:?}");
+    // GiB above one, MiB below.
+    let mem = |b: u64| {
+        let g = b as f64 / (1u64 << 30) as f64;
+        if g >= 1.0 {
+            format!("{g:.2} GiB")
+        } else {
+            format!("{:.1} MiB", b as f64 / (1u64 << 20) as f64)
+        }
+    };
+    if count_only {
+        let opts = tacfilm::train::TrainOptions::default();
+        let mut all = Vec::new();
+        for (m, cfg) in &modes {
+            for b in [1usize, 8] {
+                let c = count::count_train_step(cfg, b, &opts)?;
+                all.push(serde_json::json!({"mode": m, "count": c}));
+                if !json {
+                    println!(
+                        "{m:<15} batch {b}: {:>10.2} GFLOP ({:.2} with checkpointing), {:.2} M trainable; \
+                         memory {} = weights {} + trainable state {} + activations {} \
+                         | checkpointed {} (activations {})",
+                        c.flops / 1e9,
+                        c.flops_checkpointed / 1e9,
+                        c.trainable_params as f64 / 1e6,
+                        mem(c.total_bytes),
+                        mem(c.weight_bytes),
+                        mem(c.trainable_state_bytes),
+                        mem(c.activation_bytes),
+                        mem(c.total_bytes_checkpointed),
+                        mem(c.activation_bytes_checkpointed),
+                    );
+                }
+            }
+        }
+        if json {
+            println!("{}", serde_json::to_string_pretty(&all)?);
+        }
+        return Ok(0);
+    }
+    let mut all = Vec::new();
+    let gpu = tacfilm::gpu::GpuOps::tuned(&device.options()?)?;
+    for (m, cfg) in &modes {
+        let mut rows = vec![count::time_train_step(&gpu, cfg, batch, reps)?];
+        if cpu {
+            rows.push(count::time_train_step(&tacfilm::cpu::CpuOps::new(), cfg, batch, reps)?);
+        }
+        for r in &rows {
+            if !json {
+                println!(
+                    "{m:<15} {:<40} batch {}: step {:>9.1} ms (forward {:.1}, backward {:.1}, AdamW {:.1}), {:.2} samples/s",
+                    r.backend, r.batch, r.step_ms, r.forward_ms, r.backward_ms, r.optimizer_ms, r.samples_per_s
+                );
+            }
+        }
+        all.push(serde_json::json!({"mode": m, "timings": rows}));
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&all)?);
     }
     Ok(0)
 }

@@ -74,6 +74,34 @@ fn dtype_of(d: safetensors::Dtype, key: &str, file: &Path) -> Result<DType> {
     })
 }
 
+/// A safetensors file's tensor shapes and its `__metadata__`, from the header alone (no tensor
+/// is read).
+pub fn safetensors_header_full(
+    path: &Path,
+) -> Result<(HashMap<String, Vec<usize>>, HashMap<String, String>)> {
+    super::check_regular_file(path, super::MAX_SAFETENSORS_BYTES)?;
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    // SAFETY: read-only, and only the header is looked at.
+    let map = unsafe { Mmap::map(&file) }.with_context(|| format!("mapping {}", path.display()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&map).map_err(|e| {
+        anyhow!(
+            "{}: not a valid safetensors file ({e}); truncated or corrupt?",
+            path.display()
+        )
+    })?;
+    let shapes = meta
+        .tensors()
+        .into_iter()
+        .map(|(k, info)| (k, info.shape.clone()))
+        .collect();
+    Ok((shapes, meta.metadata().clone().unwrap_or_default()))
+}
+
+/// [`safetensors_header_full`]'s shapes.
+pub fn safetensors_header(path: &Path) -> Result<HashMap<String, Vec<usize>>> {
+    Ok(safetensors_header_full(path)?.0)
+}
+
 impl WeightStore {
     pub fn new() -> Self {
         Self::default()
@@ -211,10 +239,8 @@ impl WeightStore {
     /// store holds no tensors of its own and answers `generated`, the model's declaration of
     /// whether a generated checkpoint has that part.
     pub fn has(&self, key: &str, generated: bool) -> bool {
-        match self.random {
-            Some(_) => generated,
-            None => self.tensors.contains_key(key),
-        }
+        // Tensors inserted into a random store (training's fresh adapters) are held for real.
+        self.tensors.contains_key(key) || (self.random.is_some() && generated)
     }
 
     pub fn names(&self) -> impl Iterator<Item = &String> {
@@ -231,7 +257,7 @@ impl WeightStore {
 
     pub fn info(&self, name: &str) -> Result<&TensorInfo> {
         anyhow::ensure!(
-            self.random.is_none(),
+            self.random.is_none() || self.tensors.contains_key(name),
             "random-weights store has no stored tensor `{name}`"
         );
         self.tensors.get(name).ok_or_else(|| {
@@ -339,7 +365,7 @@ impl WeightStore {
         rows: usize,
         cols: usize,
     ) -> Result<HostWeight<'_>> {
-        if let Some(r) = &self.random {
+        if let Some(r) = self.random.as_ref().filter(|_| !self.tensors.contains_key(name)) {
             return Ok(r.matrix(name, shape, rows, cols));
         }
         let t = self.info(name)?;
@@ -357,7 +383,7 @@ impl WeightStore {
     /// Any tensor of the given shape, widened to f32. `init` says how a random store draws it
     /// (a norm's weight, LayerScale, a bias); stored tensors are read as they are.
     pub fn f32s(&self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>> {
-        if let Some(r) = &self.random {
+        if let Some(r) = self.random.as_ref().filter(|_| !self.tensors.contains_key(name)) {
             return Ok(r.f32s(name, shape, init));
         }
         let t = self.info(name)?;

@@ -152,6 +152,7 @@ impl<O: Ops> Llama<O> {
             ..attn
         };
         for layer in &self.layers {
+            ops.mark("llama_layer", &x);
             let h = layer.input_norm.rms(ops, &x)?;
             let a = match &layer.qkv {
                 QkvProj::Fused(qkv) => {
@@ -180,6 +181,7 @@ impl<O: Ops> Llama<O> {
             let m = ops.silu_mul(&gu)?;
             x = layer.down.fwd_residual(ops, &m, &x, None)?;
         }
+        ops.mark("llama_end", &x);
         self.norm.rms(ops, &x)
     }
 }

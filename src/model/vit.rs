@@ -197,6 +197,7 @@ impl<O: Ops> Vit<O> {
         };
         let attn = AttnParams::fused_qkv(c.num_heads, c.head_dim());
         for (i, b) in self.blocks.iter().enumerate() {
+            ops.mark("vit_block", &x);
             let f = film(i);
             let pre = match &f {
                 Some(BlockFilm::PreAttn(g, be)) => Some((*g, *be)),
@@ -213,6 +214,7 @@ impl<O: Ops> Vit<O> {
             let m = b.fc1.fwd(ops, &h, c.act)?;
             x = b.fc2.fwd_residual(ops, &m, &x, b.ls2.as_ref())?;
         }
+        ops.mark("vit_end", &x);
         if let Some(n) = &self.final_norm {
             x = n.ln(ops, &x, None)?;
         }

@@ -309,6 +309,11 @@ pub trait Ops {
         Ok(())
     }
 
+    /// The model is about to run a transformer block (`what`) on `x`, or has finished a stack
+    /// of them (`what` ending in `_end`). Computes nothing; the training cost counter
+    /// (`crate::train::count`) sizes activation checkpointing from these marks.
+    fn mark(&self, _what: &str, _x: &Self::Tensor) {}
+
     // ---- matrix products -----------------------------------------------------------------
     /// `act(x·Wᵀ + b)`: `x [M, K]`, `W [N, K]`, `b [1, N]` → `[M, N]`.
     fn linear(

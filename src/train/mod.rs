@@ -6,6 +6,7 @@
 //! fully), runs the L1 loss of each sample's chunk backwards, and steps AdamW. Everything it
 //! writes is a checkpoint directory the runtime loads as it is.
 
+pub mod count;
 pub mod data;
 pub mod output;
 pub mod tape;
@@ -206,7 +207,8 @@ pub fn lora_targets(
             v.push((format!("{p}.{n}"), o, inp));
         }
     }
-    v.retain(|(m, _, _)| ck.store.has(&format!("{m}.weight"), false));
+    // A random store (bench, counting) has every target; a checkpoint those it holds.
+    v.retain(|(m, _, _)| ck.store.has(&format!("{m}.weight"), true));
     v
 }
 
@@ -341,10 +343,6 @@ where
         action_stats: Stats,
         proprio_stats: Option<Stats>,
     ) -> Result<Self> {
-        ensure!(
-            !ck.store.is_random(),
-            "training needs a checkpoint directory as its base (random weights have no files to train from)"
-        );
         let cfg = ck.cfg.clone();
         let targets = if opts.full {
             Vec::new()
@@ -517,9 +515,21 @@ where
     /// (so that the gradients add up to those of the mean over the optimiser step's samples).
     /// Returns the sum of the scaled losses.
     pub fn micro_step(&self, bt: &Batch, grad_scale: f32) -> Result<f64> {
+        Ok(self.micro_step_timed(bt, grad_scale, false)?.0)
+    }
+
+    /// [`Trainer::micro_step`], also returning the seconds spent in the forwards and in the
+    /// backwards (`sync`: wait for the backend at each boundary, so the split is real on a GPU).
+    pub fn micro_step_timed(
+        &self,
+        bt: &Batch,
+        grad_scale: f32,
+        sync: bool,
+    ) -> Result<(f64, f64, f64)> {
         let b = self.tape.b;
         let cfg = &self.policy.cfg;
         let mut total = 0.0;
+        let (mut fwd, mut bwd) = (0.0, 0.0);
         for i in 0..bt.images.len() {
             let inp = StepInputs {
                 images: bt.images[i].clone(),
@@ -528,6 +538,7 @@ where
                 prompt_ids: bt.prompt_ids[i].clone(),
             };
             let prop = (cfg.proprio_dim > 0).then(|| bt.proprio[i].as_slice());
+            let t0 = std::time::Instant::now();
             let out = self.policy.forward_chunk(&self.tape, &inp, prop)?;
             let target = b.upload(&bt.targets[i], cfg.chunk, cfg.action_dim)?;
             let l = b.l1_loss(&self.tape.value(&out), &target, grad_scale)?;
@@ -537,10 +548,16 @@ where
                 "the loss is not finite at sample {i} (diverged, or a non-finite input)"
             );
             total += loss;
+            let t1 = std::time::Instant::now();
             self.tape.backward(&out, l.dpred)?;
             self.tape.clear();
+            if sync {
+                b.sync()?;
+            }
+            fwd += (t1 - t0).as_secs_f64();
+            bwd += t1.elapsed().as_secs_f64();
         }
-        Ok(total)
+        Ok((total, fwd, bwd))
     }
 
     /// Global-norm clipping (when asked) and one AdamW step of every parameter that has a

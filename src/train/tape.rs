@@ -701,6 +701,10 @@ where
         self.b.check_output(&t.val)
     }
 
+    fn mark(&self, what: &str, x: &TapeTensor<B>) {
+        self.b.mark(what, &x.val)
+    }
+
     fn linear(
         &self,
         x: &TapeTensor<B>,

@@ -205,17 +205,18 @@ pub fn lora_linear(
     scale: f32,
 ) -> Result<GpuTensor> {
     check::lora(x.dims(), w.dims(), b.map(Dims::dims), a.dims(), bm.dims())?;
-    // This backend's limits: the epilogue's rank bound, one dtype and one binding for B.
     let r = a.rows;
-    ensure!(r > 0 && r <= 64, "lora_linear: rank {r} outside 1..=64");
-    ensure!(
-        bm.dtype == w.dtype,
-        "lora_linear: B is {} but W is {}",
-        bm.dtype,
-        w.dtype
-    );
-    ensure!(bm.chunks.len() == 1, "lora_linear: B must fit one binding");
+    ensure!(r > 0, "lora_linear: rank 0");
     let t = linear_impl(ops, x, a, None, Act::None, None, None)?;
+    // The fused epilogue reads B in W's dtype, at rank ≤ 64, from one binding. Otherwise
+    // (training's f32 factors over a bf16 base, a larger rank): the base product, then
+    // `y + s·(t·Bᵀ)` as a residual with the scale broadcast per channel.
+    if bm.dtype != w.dtype || r > 64 || bm.chunks.len() != 1 {
+        let y = linear_impl(ops, x, w, b, Act::None, None, None)?;
+        let u = linear_impl(ops, &t, bm, None, Act::None, None, None)?;
+        let s = crate::ops::Ops::upload(ops, &vec![scale; bm.rows], 1, bm.rows)?;
+        return super::pointwise::residual(ops, &y, &u, Some(&s));
+    }
     linear_impl(
         ops,
         x,
