@@ -182,12 +182,21 @@ fn linear_cases(b: &Bench, shapes: &[(usize, usize, usize)], want: LinearWants) 
 fn lora_cases(b: &Bench, shapes: &[(usize, usize, usize)], ranks: &[usize], want_dx: bool) {
     for &dt in &DType::ALL {
         for &(m, k, n) in shapes {
-            for &r in ranks {
-                let shape = format!("{m}x{k}x{n} r{r}");
+            // Factors in the base's dtype, and f32 factors (trained ones) on a 16-bit base.
+            let factors: &[DType] = if dt == DType::F32 {
+                &[DType::F32]
+            } else {
+                &[dt, DType::F32]
+            };
+            for (&r, &fdt) in ranks
+                .iter()
+                .flat_map(|r| factors.iter().map(move |f| (r, f)))
+            {
+                let shape = format!("{m}x{k}x{n} r{r} factors {fdt}");
                 let (xg, xc) = b.rand(m, k, 1.0);
                 let (wg, wc) = b.weight(dt, n, k, 0.5);
-                let (ag, ac) = b.weight(dt, r, k, 0.5);
-                let (bg, bc) = b.weight(dt, n, r, 0.5);
+                let (ag, ac) = b.weight(fdt, r, k, 0.5);
+                let (bg, bc) = b.weight(fdt, n, r, 0.5);
                 let (dyg, dyc) = b.rand(m, n, 1.0);
                 let s = 2.0;
                 let g = b
@@ -198,7 +207,11 @@ fn lora_cases(b: &Bench, shapes: &[(usize, usize, usize)], ranks: &[usize], want
                     .cpu
                     .lora_linear_backward(&xc, &wc, &ac, &bc, s, &dyc, want_dx, true)
                     .unwrap();
-                let name = dt.to_string();
+                let name = if fdt == dt {
+                    dt.to_string()
+                } else {
+                    format!("{dt}/{fdt}")
+                };
                 b.check("lora dA", &name, &shape, &g.da, &c.da, PRODUCT);
                 b.check("lora dB", &name, &shape, &g.db_lora, &c.db_lora, PRODUCT);
                 assert_eq!(g.dx.is_some(), want_dx);
