@@ -1,7 +1,9 @@
 // Multi-head softmax attention with an online (streaming) softmax in f32, so memory stays
 // linear in sequence length: one invocation owns one query row of one head and walks the keys
 // in tiles of BKV staged through workgroup memory. Specialised per head dimension HD (<= 128).
-// q/k/v are column views (q_col, k_col, v_col) into possibly fused projections.
+// q/k/v are column views (q_col, k_col, v_col) into possibly fused projections. STATS also
+// writes each row's softmax statistics for the backward (`Backward::attention_with_stats`):
+// stats [Lq, 2·H], column h the max of the scaled scores, column H + h the sum of exp(s − max).
 
 //#include attention_params
 
@@ -10,6 +12,9 @@
 @group(0) @binding(2) var<storage, read> k: array<f32>;
 @group(0) @binding(3) var<storage, read> v: array<f32>;
 @group(0) @binding(4) var<storage, read_write> o: array<f32>;
+//#if STATS
+@group(0) @binding(5) var<storage, read_write> stats: array<f32>;
+//#endif
 
 const HD: u32 = {{HD}}u;
 const BQ: u32 = 32u;
@@ -108,5 +113,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         for (var d = 0u; d < HD; d++) {
             o[ob + d] = acc[d] * inv;
         }
+//#if STATS
+        stats[qi * 2u * p.num_heads + head] = m;
+        stats[qi * 2u * p.num_heads + p.num_heads + head] = l;
+//#endif
     }
 }

@@ -108,6 +108,8 @@ pub(crate) struct NormParams {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::gpu::backward::matrix::{ColSumParams, MatmulParams};
+    use crate::gpu::backward::optim::{AdamWParams, L1Params, SumSquaresParams, UpdateParams};
     use crate::gpu::shader;
 
     struct Field {
@@ -251,6 +253,81 @@ mod tests {
                 "gather_rows",
                 words(&["n_ids", "cols", "row0", "chunk_rows"]),
             ),
+            // backward: norm, attention, pointwise, tokens
+            ("backward/norm", norm()),
+            (
+                "backward/norm_params",
+                words(&["rows", "cols", "block", "nblocks"]),
+            ),
+            (
+                "backward/col_sum",
+                words(&["rows", "cols", "block", "row0"]),
+            ),
+            ("backward/attention_dq", attention()),
+            ("backward/attention_dkv", attention()),
+            (
+                "backward/rope",
+                layout!(RopeKernelParams {
+                    rows,
+                    cols,
+                    num_heads,
+                    head_dim,
+                    pos_offset,
+                }),
+            ),
+            ("backward/activation", layout!(ActParams { count, act })),
+            ("backward/silu_mul", words(&["count", "half"])),
+            ("backward/scale_channels", words(&["count", "cols"])),
+            ("backward/broadcast_row", words(&["rows", "cols"])),
+            (
+                "backward/pad_rows",
+                words(&["rows", "cols", "start", "len"]),
+            ),
+            ("backward/scatter_rows", words(&["table_rows", "cols"])),
+            // backward: matrix, optimiser (their structs live beside their wrappers)
+            (
+                "backward/matmul",
+                layout!(MatmulParams {
+                    m,
+                    n,
+                    r,
+                    a_off,
+                    a_si,
+                    a_sr,
+                    accumulate,
+                    alpha,
+                    scale_mode,
+                    s_off,
+                }),
+            ),
+            (
+                "backward/linear_db",
+                layout!(ColSumParams { rows, cols, mode }),
+            ),
+            ("backward/update", layout!(UpdateParams { count, op, s })),
+            (
+                "backward/sum_squares",
+                layout!(SumSquaresParams {
+                    count,
+                    groups,
+                    out_off,
+                }),
+            ),
+            (
+                "backward/adamw",
+                layout!(AdamWParams {
+                    count,
+                    beta1,
+                    beta2,
+                    one_minus_beta1,
+                    one_minus_beta2,
+                    eps,
+                    decay,
+                    step_size,
+                    bc2_sqrt,
+                }),
+            ),
+            ("backward/l1_loss", layout!(L1Params { count, g })),
         ]
     }
 
@@ -266,6 +343,14 @@ mod tests {
             "layernorm" => (&["FILM", "SG_REDUCE"], &[], false),
             "rmsnorm" => (&["SG_REDUCE"], &[], false),
             "gather_rows" => (&[], &[], true),
+            // backward: norm, attention, pointwise, tokens
+            "attention" => (&["STATS"], &[], false),
+            "backward/norm" => (&["RMS", "FILM", "SG_REDUCE"], &[], false),
+            "backward/norm_params" => (&["PARAMS", "RMS", "FILM"], &[], false),
+            "backward/col_sum" => (&["PROD"], &[], false),
+            "backward/scale_channels" => (&["ONE_PLUS"], &[], false),
+            // backward: matrix, optimiser
+            "backward/matmul" => (&[], &[], true),
             _ => (&[], &[], false),
         };
         let mut base: Vec<(&str, String)> = [
@@ -291,6 +376,12 @@ mod tests {
             ("HD", "64"),
             ("HQ", "16"),
             ("QB", "4"),
+            // backward: norm, attention, pointwise, tokens
+            ("STATS", "0"),
+            ("RMS", "0"),
+            ("PARAMS", "0"),
+            ("PROD", "0"),
+            ("ONE_PLUS", "0"),
         ]
         .into_iter()
         .map(|(k, v)| (k, v.to_string()))

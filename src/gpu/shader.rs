@@ -51,6 +51,26 @@ shader_table!(
     "mean_tokens",
     "copy_block",
     "gather_rows",
+    // backward: norm, attention, pointwise, tokens
+    "backward/norm",
+    "backward/norm_params",
+    "backward/col_sum",
+    "backward/attention_dq",
+    "backward/attention_dkv",
+    "backward/rope",
+    "backward/activation",
+    "backward/silu_mul",
+    "backward/scale_channels",
+    "backward/broadcast_row",
+    "backward/pad_rows",
+    "backward/scatter_rows",
+    // backward: matrix, optimiser
+    "backward/matmul",
+    "backward/linear_db",
+    "backward/update",
+    "backward/sum_squares",
+    "backward/adamw",
+    "backward/l1_loss",
 );
 
 /// Expand `src` with `defines` (see the module docs).
