@@ -436,7 +436,13 @@ impl Case {
 }
 
 /// A `[rows, cols]` weight with values U(−1, 1)/√cols rounded to `dtype`.
-fn weight<O: Ops>(o: &O, seed: u64, dtype: DType, rows: usize, cols: usize) -> Result<O::Weight> {
+pub(crate) fn weight<O: Ops>(
+    o: &O,
+    seed: u64,
+    dtype: DType,
+    rows: usize,
+    cols: usize,
+) -> Result<O::Weight> {
     let v = SplitMix64::new(seed).vec(rows * cols, 1.0 / (cols as f32).sqrt());
     o.upload_weight(&HostWeight::from_f32(dtype, rows, cols, &v))
 }
