@@ -130,10 +130,16 @@ fn tacfilm(args: &[&str]) -> std::process::Output {
 
 /// Train on one short episode until the loss has fallen 10×; the output then loads as a
 /// checkpoint and its chunk at the first observation is the demonstration's, within 0.05.
-fn learns(device: &str) {
+/// `episode_steps` recorded (one of them held, so one sample fewer), all in every batch.
+fn learns(device: &str, episode_steps: u64, steps: u64, decay_after: u64) {
     let dir = tmp(&format!("learn-{device}"));
     let ep = dir.join("demo.mcap");
-    write_episode(&ep, 12, None, true);
+    write_episode(&ep, episode_steps, None, true);
+    let (steps_s, batch_s, decay_s) = (
+        steps.to_string(),
+        (episode_steps - 1).to_string(),
+        decay_after.to_string(),
+    );
     let out = dir.join("out");
     let o = tacfilm(&[
         "train",
@@ -145,13 +151,13 @@ fn learns(device: &str) {
         "--device",
         device,
         "--steps",
-        "300",
+        &steps_s,
         "--batch",
-        "11",
+        &batch_s,
         "--lr",
         "3e-3",
         "--decay-after",
-        "200",
+        &decay_s,
         "--lora-rank",
         "4",
         "--no-shuffle",
@@ -165,21 +171,24 @@ fn learns(device: &str) {
         s["first_loss"].as_f64().unwrap(),
         s["final_loss"].as_f64().unwrap(),
     );
-    assert_eq!(s["samples"], 11, "the held step is dropped: {s}");
+    assert_eq!(s["samples"], episode_steps - 1, "the held step is dropped: {s}");
     assert!(last * 10.0 <= first, "loss {first} → {last}: not 10× lower");
-    for f in [
+    let mut files: Vec<String> = [
         "adapter_model.safetensors",
         "adapter_config.json",
         "fusion.safetensors",
-        "action_head--300_checkpoint.safetensors",
-        "proprio_projector--300_checkpoint.safetensors",
         "dataset_statistics.json",
         "tacfilm.json",
         "training_state.safetensors",
         "train_log.csv",
         "config.json",
         "tokenizer.json",
-    ] {
+    ]
+    .map(String::from)
+    .to_vec();
+    files.push(format!("action_head--{steps}_checkpoint.safetensors"));
+    files.push(format!("proprio_projector--{steps}_checkpoint.safetensors"));
+    for f in &files {
         assert!(out.join(f).exists(), "{f} missing from the output");
     }
 
@@ -216,7 +225,20 @@ fn learns(device: &str) {
 
 #[test]
 fn training_on_the_cpu_learns_the_demonstration() {
-    learns("cpu");
+    learns("cpu", 12, 300, 200);
+}
+
+/// The same on the GPU backend (the software adapter in CI; under `CI=true` a missing adapter
+/// fails, as everywhere).
+#[test]
+fn training_on_the_gpu_learns_the_demonstration() {
+    if tacfilm::gpu::GpuOps::new(&tacfilm::gpu::GpuOptions::default()).is_err() {
+        assert!(std::env::var("CI").as_deref() != Ok("true"), "no GPU adapter under CI=true");
+        eprintln!("skipping: no GPU adapter");
+        return;
+    }
+    // Fewer samples and steps: the software adapter is slow at backward passes.
+    learns("gpu", 6, 120, 80);
 }
 
 #[test]

@@ -17,6 +17,7 @@
 //! size-keyed pool and go back to it when their tensor drops, so a steady-state step allocates
 //! nothing; pipelines are compiled once per kernel and specialisation.
 
+mod backward;
 pub mod device;
 pub mod kernels;
 mod params;
