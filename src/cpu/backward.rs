@@ -16,8 +16,8 @@
 //! accumulation. The tests below check each against central finite differences of small f64
 //! forwards written from `model.md`, and check that a deliberately broken backward fails them.
 //!
-//! Not yet: the WGSL backward kernels (and their parity cases in `tacfilm parity` and
-//! `kernels-test`), `tacfilm train`, and the PyTorch autograd gradient fixtures.
+//! The GPU kernels (`crate::gpu::backward`) are checked against these by the backward parity
+//! suite (`crate::parity_backward`).
 
 use super::{CpuOps, CpuTensor, CpuWeight};
 use crate::dtype::DType;

@@ -15,10 +15,10 @@
 //! [`crate::ops::check`]; a backend runs it before it computes, so a bad shape is the same error
 //! text on every backend.
 //!
-//! Implemented: the contract and its CPU reference (`crate::cpu::backward`, checked against
-//! central finite differences of independent f64 forwards). Not yet: the WGSL backward kernels
-//! and their parity cases, `tacfilm train`, and the PyTorch gradient fixtures
-//! (`tools/make_fixtures.py`): training issue 10.
+//! Implemented twice: the CPU reference (`crate::cpu::backward`, checked against central
+//! finite differences of independent f64 forwards) and the WGSL kernels (`crate::gpu::backward`,
+//! checked against the reference by `crate::parity_backward`). `crate::train` differentiates the
+//! whole policy with them; `tests/train_fixtures.rs` checks that against PyTorch autograd.
 
 use super::check::{self, Shape};
 use super::{Act, AttnParams, Ops, RopeParams};
