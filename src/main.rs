@@ -223,11 +223,18 @@ enum Command {
         #[arg(long, default_value = ".")]
         out: PathBuf,
     },
-    /// Check every GPU kernel against the CPU reference on this adapter and driver.
+    /// Check every GPU kernel, forward and backward, against the CPU reference on this adapter
+    /// and driver.
+    ///
+    /// The forward kernels (inference) run first, then the backward ones (training: every
+    /// gradient, the L1 loss, AdamW, accumulation and gradient clipping). Exit status 1 if a
+    /// case fails.
     #[command(after_help = concat!(
         "Examples:\n",
         "  tacfilm parity\n",
         "  tacfilm parity --adapter software --op linear --json\n",
+        "  # Only the training kernels, only attention's\n",
+        "  tacfilm parity --only backward --op attention\n",
     ))]
     Parity {
         #[command(flatten)]
@@ -238,9 +245,13 @@ enum Command {
         /// Also the full model shapes on the software adapter (a hardware GPU always runs them).
         #[arg(long)]
         real_shapes: bool,
-        /// Only the cases whose op name contains this (linear, attention, rope, film, ...).
+        /// Only the cases whose op name contains this (linear, attention, rope, film, adamw,
+        /// l1_loss, ...; `_backward` selects every gradient op).
         #[arg(long)]
         op: Option<String>,
+        /// Only the forward kernels or only the backward ones (default: both).
+        #[arg(long, value_enum)]
+        only: Option<app::parity::Only>,
     },
 }
 
@@ -806,7 +817,8 @@ fn run(cli: Cli) -> Result<i32> {
             json,
             real_shapes,
             op,
-        } => app::parity::parity(&device, json, real_shapes, op),
+            only,
+        } => app::parity::parity(&device, json, real_shapes, op, only),
         Command::Inspect {
             ckpt,
             json,

@@ -49,7 +49,7 @@ fn info_json_lists_adapters_with_features_and_limits() {
 
 #[test]
 fn parity_json_has_the_documented_shape() {
-    let out = tacfilm(&["parity", "--json", "--op", "rope"]);
+    let out = tacfilm(&["parity", "--json", "--op", "rope", "--only", "forward"]);
     if !out.status.success()
         && !ci()
         && String::from_utf8_lossy(&out.stderr).contains("no GPU adapter")
@@ -72,6 +72,59 @@ fn parity_json_has_the_documented_shape() {
             assert!(c.get(key).is_some(), "case lacks {key}: {c}");
         }
         assert_eq!(c["op"], "rope");
+    }
+    assert_eq!(v["backward_cases"].as_array().map(Vec::len), Some(0));
+}
+
+/// The backward cases: every gradient an op returns is judged on its own, and the exit status
+/// is the verdict (whether or not this build's backward kernels pass).
+#[test]
+fn parity_json_lists_every_gradient_of_the_backward_cases() {
+    let out = tacfilm(&[
+        "parity",
+        "--json",
+        "--only",
+        "backward",
+        "--op",
+        "film_backward",
+    ]);
+    if !out.status.success()
+        && !ci()
+        && String::from_utf8_lossy(&out.stderr).contains("no GPU adapter")
+    {
+        eprintln!("SKIPPED: no adapter");
+        return;
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "parity --json is JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    });
+    assert_eq!(v["cases"].as_array().map(Vec::len), Some(0));
+    let cases = v["backward_cases"].as_array().unwrap();
+    assert!(!cases.is_empty());
+    let passed = v["passed"].as_bool().unwrap();
+    assert_eq!(
+        out.status.success(),
+        passed,
+        "exit status and verdict differ"
+    );
+    for c in cases {
+        for key in ["op", "dtype", "shape", "nmse", "max_abs", "pass", "outputs"] {
+            assert!(c.get(key).is_some(), "case lacks {key}: {c}");
+        }
+        // `--op` keeps every op whose name contains it: layernorm_film_backward too.
+        assert!(c["op"].as_str().unwrap().ends_with("film_backward"), "{c}");
+        if c["op"] == "film_backward" && c["pass"] == serde_json::Value::Bool(true) {
+            let names: Vec<&str> = c["outputs"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|o| o["name"].as_str().unwrap())
+                .collect();
+            assert_eq!(names, ["dx", "dgamma", "dbeta"]);
+        }
     }
 }
 

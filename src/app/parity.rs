@@ -1,15 +1,61 @@
-//! `tacfilm parity`: every GPU kernel against the CPU reference on this adapter.
+//! `tacfilm parity`: every GPU kernel, forward and backward, against the CPU reference on this
+//! adapter.
 
 use crate::DeviceArgs;
 use anyhow::Result;
+use serde::Serialize;
 use tacfilm::gpu::{GpuOps, GpuOptions};
-use tacfilm::parity;
+use tacfilm::{parity, parity_backward};
+
+/// Which kernels `--only` keeps.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Only {
+    /// The inference kernels (`Ops`).
+    Forward,
+    /// The training kernels (`Backward`: gradients, loss, optimiser).
+    Backward,
+}
+
+/// `--json`'s document: the forward cases under `cases` (as before the backward existed), the
+/// backward ones under `backward_cases`, and `passed` for both.
+#[derive(Serialize)]
+struct JsonReport<'a> {
+    adapter: &'a tacfilm::gpu::device::AdapterReport,
+    cases: &'a [parity::CaseResult],
+    backward_cases: &'a [parity_backward::CaseResult],
+    passed: bool,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn line(
+    pass: bool,
+    op: &str,
+    dtype: &str,
+    shape: &str,
+    nmse: f64,
+    max_abs: f64,
+    ms: f64,
+    error: Option<&str>,
+) {
+    println!(
+        "{} {:<24} {:<5} {:<60} nmse {:>9.2e}  max_abs {:>9.2e} {:>8.1} ms{}",
+        if pass { "ok  " } else { "FAIL" },
+        op,
+        dtype,
+        shape,
+        nmse,
+        max_abs,
+        ms,
+        error.map_or(String::new(), |e| format!("  {e}"))
+    );
+}
 
 pub fn parity(
     device: &DeviceArgs,
     json: bool,
     real_shapes: bool,
     op: Option<String>,
+    only: Option<Only>,
 ) -> Result<i32> {
     let opts = GpuOptions {
         guard: true,
@@ -17,40 +63,65 @@ pub fn parity(
     };
     let gpu = GpuOps::new(&opts)?;
     let real = real_shapes || !gpu.is_software();
-    let mut cases = parity::cases(real);
-    if let Some(op) = &op {
-        cases.retain(|c| c.op().contains(op.as_str()));
-    }
+    let keep = |name: &str| op.as_deref().is_none_or(|op| name.contains(op));
+    let mut forward = if only == Some(Only::Backward) {
+        Vec::new()
+    } else {
+        parity::cases(real)
+    };
+    forward.retain(|c| keep(c.op()));
+    let mut backward = if only == Some(Only::Forward) {
+        Vec::new()
+    } else {
+        parity_backward::cases(real)
+    };
+    backward.retain(|c| keep(c.op()));
     if !json {
         let i = gpu.info();
         println!(
-            "parity on {} ({:?}), {} cases{}",
+            "parity on {} ({:?}), {} forward and {} backward cases{}",
             i.name,
             i.backend,
-            cases.len(),
+            forward.len(),
+            backward.len(),
             if real { ", real model shapes" } else { "" }
         );
     }
-    let report = parity::run(&gpu, &cases, |r| {
+    let fwd = parity::run(&gpu, &forward, |r| {
         if !json {
-            println!(
-                "{} {:<15} {:<5} {:<60} nmse {:>9.2e}  max_abs {:>9.2e} {:>8.1} ms{}",
-                if r.pass { "ok  " } else { "FAIL" },
-                r.op,
-                r.dtype,
-                r.shape,
-                r.nmse,
-                r.max_abs,
-                r.gpu_ms,
-                r.error.as_ref().map_or(String::new(), |e| format!("  {e}"))
+            let e = r.error.as_deref();
+            line(
+                r.pass, &r.op, &r.dtype, &r.shape, r.nmse, r.max_abs, r.gpu_ms, e,
             );
         }
     });
+    let bwd = parity_backward::run(&gpu, &backward, |r| {
+        if !json {
+            let e = r.error.as_deref();
+            line(
+                r.pass, &r.op, &r.dtype, &r.shape, r.nmse, r.max_abs, r.gpu_ms, e,
+            );
+        }
+    });
+    let passed = fwd.passed && bwd.passed;
     if json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        let doc = JsonReport {
+            adapter: &fwd.adapter,
+            cases: &fwd.cases,
+            backward_cases: &bwd.cases,
+            passed,
+        };
+        println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
-        let failed = report.cases.iter().filter(|c| !c.pass).count();
-        println!("{} passed, {} failed", report.cases.len() - failed, failed);
+        let count =
+            |fails: usize, total: usize| format!("{} passed, {} failed", total - fails, fails);
+        let ff = fwd.cases.iter().filter(|c| !c.pass).count();
+        let bf = bwd.cases.iter().filter(|c| !c.pass).count();
+        println!(
+            "forward: {}; backward: {}",
+            count(ff, fwd.cases.len()),
+            count(bf, bwd.cases.len())
+        );
     }
-    Ok(if report.passed { 0 } else { 1 })
+    Ok(if passed { 0 } else { 1 })
 }
