@@ -392,3 +392,26 @@ fn a_column_sum_missing_half_its_partial_sums_is_caught() {
         }
     }
 }
+
+#[test]
+fn softmax_statistics_off_by_a_thousandth_are_caught() {
+    if !has_adapter() {
+        return;
+    }
+    // The row sum l saved for the backward is 0.1% too large; the output is untouched.
+    let r = broken_on(
+        "attention",
+        "stats[qi * 2u * p.num_heads + p.num_heads + head] = l;",
+        "stats[qi * 2u * p.num_heads + p.num_heads + head] = l * 1.001;",
+        &|c| matches!(c, BackwardCase::AttentionStats(s) if s.hd == 16 || s.hd == 64),
+    );
+    for c in &r.cases {
+        let e = c.error.as_deref().unwrap_or("");
+        assert!(
+            !c.pass && e.contains("stats: over tolerance"),
+            "{}: {e}",
+            c.shape
+        );
+        assert!(!e.contains("out:"), "{}: {e}", c.shape);
+    }
+}
