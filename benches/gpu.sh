@@ -53,4 +53,19 @@ timeout 240 ./target/release/tacfilm bench --config openvla-7b-sparsh --no-cpu -
   --markdown "$out/bench-7b.md" > "$out/bench-7b.json"
 echo "bench exit code $?" | tee -a "$out/summary.log"
 { echo; echo "## Policy step, openvla-7b-sparsh (random weights, 2 images + proprio)"; echo; cat "$out/bench-7b.md" 2>/dev/null; } >> "$out/summary.md"
+
+# One 7B LoRA training step (batch 1, film_all): forward/backward/AdamW split, next to its
+# counted memory (the counter's peak is what the step holds; nvidia-smi's is the driver's view).
+log "bench --train: openvla-7b-sparsh film_all, batch 1"
+./target/release/tacfilm bench --train --count-only --config openvla-7b-sparsh --mode film_all --json \
+  > "$out/train-7b-count.json"
+( while sleep 1; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits 2>/dev/null; done ) \
+  > "$out/train-7b-mem.txt" & mon=$!
+timeout 300 ./target/release/tacfilm bench --train --config openvla-7b-sparsh --mode film_all --no-cpu \
+  --reps 2 --json > "$out/train-7b.json"
+echo "train bench exit code $?" | tee -a "$out/summary.log"
+kill $mon 2>/dev/null
+{ echo; echo "## Training step, openvla-7b-sparsh film_all (LoRA r=32, batch 1)"; echo;
+  echo '```'; cat "$out/train-7b.json"; echo '```';
+  echo "peak GPU memory (nvidia-smi, MiB): $(sort -n "$out/train-7b-mem.txt" | tail -1)"; } >> "$out/summary.md"
 log "done"

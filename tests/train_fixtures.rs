@@ -252,3 +252,51 @@ fn kernels_gpu() -> Option<tacfilm::gpu::GpuOps> {
         }
     }
 }
+
+/// The CPU side of the PyTorch peer comparison (`benches/torch_train_peer.py` on the same
+/// fixture directories and batch): median wall time of one optimiser step (forward, backward,
+/// AdamW) per case, printed as JSON lines. A benchmark, not a test: `cargo test --release
+/// --test train_fixtures -- --ignored --nocapture time_cpu_steps`.
+#[test]
+#[ignore]
+fn time_cpu_steps() {
+    let cpu = CpuOps::new();
+    for case in CASES {
+        let dir = Path::new("tests/fixtures/train").join(case);
+        let mut ck = Checkpoint::open(&dir, &ConfigOverrides::default()).unwrap();
+        let bytes = std::fs::read(dir.join("train.safetensors")).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let ds: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("dataset_statistics.json")).unwrap(),
+        )
+        .unwrap();
+        let entry = ds.as_object().unwrap().values().next().unwrap().clone();
+        let proprio = stats(&entry["proprio"]);
+        let opts = TrainOptions {
+            batch: 2,
+            image_aug: false,
+            shuffle: false,
+            lora_rank: 4,
+            ..TrainOptions::default()
+        };
+        let tr = Trainer::with_stats(&cpu, &mut ck, &opts, stats(&entry["action"]), Some(proprio.clone()))
+            .unwrap();
+        let bt = batch(&st, &ck, &proprio);
+        let mut times = Vec::new();
+        for s in 0..12u64 {
+            let t = std::time::Instant::now();
+            tr.tape.zero_grads();
+            tr.micro_step(&bt, 0.5).unwrap();
+            tr.optimizer_step(s + 1, opts.lr).unwrap();
+            if s >= 2 {
+                times.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        times.sort_by(|a, b| a.total_cmp(b));
+        println!(
+            "{{\"case\": \"{case}\", \"median_ms\": {:.3}, \"samples_per_s\": {:.1}}}",
+            times[times.len() / 2],
+            2.0 / (times[times.len() / 2] / 1e3)
+        );
+    }
+}
