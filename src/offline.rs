@@ -126,11 +126,8 @@ pub fn replay<O: Ops>(
         "{}: the policy needs a wrist camera; the log has none",
         episode.display()
     );
-    let tactile = read_images(episode, "/tactile")?;
-    let bg = read_images(episode, "/tactile/background")?
-        .into_iter()
-        .next()
-        .map(|(_, i)| i);
+    // The exact pair of each step where the log names it (see `TactileLog::pair`).
+    let tactile = crate::io::replay::TactileLog::open(episode, &ep.tactile_pairs)?;
     let bar = crate::runtime::LoadBar::new();
     let policy = Policy::load_observed(ops, &ck.store, cfg, ck.merge_lora, &bar);
     bar.finish(policy.is_ok());
@@ -155,14 +152,12 @@ pub fn replay<O: Ops>(
             )?);
         }
         let tac = match &cfg.tactile {
-            Some(tc) if !tactile.is_empty() => {
-                let back = (cfg.frame_stride as f64 / 60.0 * 1e9) as u64;
-                let cur = &frame_at(&tactile, *t).unwrap().1;
-                let prev = &frame_at(&tactile, t.saturating_sub(back)).unwrap().1;
+            Some(tc) if !tactile.frames.is_empty() => {
+                let (cur, prev) = tactile.pair(obs.step, *t, cfg.frame_stride)?;
                 Some(crate::preprocess::tactile_input(
                     cur,
                     prev,
-                    bg.as_ref(),
+                    tactile.background.as_ref(),
                     tc.img_size,
                 )?)
             }

@@ -12,7 +12,7 @@ use crate::io::{
 };
 use crate::log::{
     ActionRecord, ChunkRecord, EpisodeLog, FilmNorm, FilmRecord, ObservationRecord, SafetyEvent,
-    TimingRecord,
+    TactilePairRecord, TimingRecord,
 };
 use crate::model::StepInputs;
 use anyhow::Result;
@@ -48,6 +48,26 @@ pub struct LoopConfig {
     pub proprio_dim: usize,
     pub num_images: usize,
     pub prompt_ids: Vec<u32>,
+}
+
+impl LoopConfig {
+    /// A loop that runs no policy (a teleoperated recording, tests): the devices, the guard and
+    /// the log only.
+    pub fn without_policy(hz: f64, max_seconds: f64, frame_stride: usize) -> LoopConfig {
+        LoopConfig {
+            hz,
+            execute_steps: None,
+            max_seconds,
+            action_space: ActionSpace::EeDelta,
+            img_size: 224,
+            center_crop: false,
+            tactile_size: None,
+            frame_stride,
+            proprio_dim: 0,
+            num_images: 1,
+            prompt_ids: Vec::new(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, Default, serde::Serialize)]
@@ -152,9 +172,21 @@ pub fn action_target(space: ActionSpace, state: &RobotState, a: &[f32]) -> (Pose
 }
 
 fn png(img: &image::RgbImage) -> Vec<u8> {
-    let mut out = std::io::Cursor::new(Vec::new());
-    let _ = img.write_to(&mut out, image::ImageFormat::Png);
-    out.into_inner()
+    use image::ImageEncoder as _;
+    let mut out = Vec::new();
+    // Fast settings: a 60 fps sensor stream is encoded as it arrives (on the log thread).
+    let _ = image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Sub,
+    )
+    .write_image(
+        img.as_raw(),
+        img.width(),
+        img.height(),
+        image::ExtendedColorType::Rgb8,
+    );
+    out
 }
 
 fn jpeg(img: &image::RgbImage) -> Vec<u8> {
@@ -240,26 +272,136 @@ impl Teleop for ScriptedTeleop {
     }
 }
 
+/// One piece of logging work, run on the log thread in the order it was sent.
+type LogJob = Box<dyn FnOnce(&mut EpisodeLog) -> Result<()> + Send>;
+
+/// The control thread's end of the log thread: encoding images, serialising, compressing and
+/// writing all happen there, so the loop's period does not depend on them.
+struct LogLink {
+    tx: std::sync::mpsc::Sender<LogJob>,
+    failed: Arc<AtomicBool>,
+}
+
+impl LogLink {
+    fn send(&self, job: impl FnOnce(&mut EpisodeLog) -> Result<()> + Send + 'static) {
+        // After a write error the log thread is gone; the loop sees `failed` and ends.
+        let _ = self.tx.send(Box::new(job));
+    }
+
+    fn failed(&self) -> bool {
+        self.failed.load(Ordering::SeqCst)
+    }
+
+    /// A frame as received when it arrived as JPEG, else encoded (on the log thread): `jpeg`
+    /// for cameras, PNG (lossless) for touch, whose pairs must replay exactly.
+    fn frame(&self, topic: &'static str, f: &crate::io::Frame, lossless: bool, seq: bool) {
+        let (t, seq, jpeg_in, rgb) = (
+            f.t_ns,
+            seq.then_some(f.seq),
+            f.jpeg.clone(),
+            f.jpeg.is_none().then(|| f.rgb.clone()),
+        );
+        self.send(move |log| {
+            let id = topic.trim_start_matches('/');
+            match (jpeg_in, rgb) {
+                (Some(j), _) => log.image_seq(topic, t, id, "jpeg", &j, seq),
+                (None, Some(rgb)) if lossless => {
+                    log.image_seq(topic, t, id, "png", &png(&rgb), seq)
+                }
+                (None, Some(rgb)) => log.image_seq(topic, t, id, "jpeg", &jpeg(&rgb), seq),
+                (None, None) => Ok(()),
+            }
+        });
+    }
+}
+
 /// Logs one intervention of the guard (or of the loop) with its reason.
-fn safety_event(log: &mut EpisodeLog, now: u64, step: u64, kind: &str, reason: &str) -> Result<()> {
+fn safety_event(log: &LogLink, now: u64, step: u64, kind: &str, reason: &str) {
+    let e = SafetyEvent {
+        step,
+        kind: kind.into(),
+        reason: reason.into(),
+    };
+    log.send(move |l| l.safety(now, &e));
+}
+
+/// Run one episode. `clock` is the monotonic ns clock the devices share.
+///
+/// Everything logged goes through a log thread (images are encoded there), which is drained
+/// before this returns; the arm is stopped before that wait. A write error ends the episode
+/// and is returned.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episode(
+    cfg: &LoopConfig,
+    dev: Devices<'_>,
+    worker: Option<&Worker>,
+    teleop: Option<&mut dyn Teleop>,
+    guard: &SafetyGuard,
+    log: &mut EpisodeLog,
+    clock: &dyn Fn() -> u64,
+    interrupted: &Arc<AtomicBool>,
+) -> Result<RunSummary> {
+    let failed = Arc::new(AtomicBool::new(false));
+    let (result, written) = std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::channel::<LogJob>();
+        let flag = failed.clone();
+        let log_ref = &mut *log;
+        let writer = std::thread::Builder::new()
+            .name("tacfilm-log".into())
+            .spawn_scoped(scope, move || -> Result<()> {
+                for job in rx {
+                    if let Err(e) = job(log_ref) {
+                        flag.store(true, Ordering::SeqCst);
+                        return Err(e);
+                    }
+                }
+                Ok(())
+            });
+        let writer = match writer {
+            Ok(w) => w,
+            Err(e) => return (Err(anyhow::anyhow!("starting the log thread: {e}")), Ok(())),
+        };
+        let link = LogLink {
+            tx,
+            failed: failed.clone(),
+        };
+        let result = episode_loop(cfg, dev, worker, teleop, guard, &link, clock, interrupted);
+        drop(link);
+        let written = writer
+            .join()
+            .unwrap_or_else(|_| Err(anyhow::anyhow!("the log thread panicked")));
+        (result, written)
+    });
+    written?;
+    let summary = result?;
+    safety_event_now(
+        log,
+        clock(),
+        summary.steps,
+        &format!("episode end: {}", summary.stop_reason),
+    )?;
+    Ok(summary)
+}
+
+fn safety_event_now(log: &mut EpisodeLog, now: u64, step: u64, reason: &str) -> Result<()> {
     log.safety(
         now,
         &SafetyEvent {
             step,
-            kind: kind.into(),
+            kind: "stop".into(),
             reason: reason.into(),
         },
     )
 }
 
-/// Run one episode. `clock` is the monotonic ns clock the devices share.
-pub fn run_episode(
+#[allow(clippy::too_many_arguments)]
+fn episode_loop(
     cfg: &LoopConfig,
     dev: Devices<'_>,
     worker: Option<&Worker>,
     mut teleop: Option<&mut dyn Teleop>,
     guard: &SafetyGuard,
-    log: &mut EpisodeLog,
+    log: &LogLink,
     clock: &dyn Fn() -> u64,
     interrupted: &Arc<AtomicBool>,
 ) -> Result<RunSummary> {
@@ -272,7 +414,8 @@ pub fn run_episode(
     let robot = StopGuard(robot);
     // The tactile background, so a replay of this log can subtract it as the run did.
     if let Some(bg) = tactile.as_ref().and_then(|t| t.background()) {
-        log.image("/tactile/background", clock(), "tactile", "png", &png(bg))?;
+        let (t, bg) = (clock(), bg.clone());
+        log.send(move |l| l.image("/tactile/background", t, "tactile", "png", &png(&bg)));
     }
     let period = Duration::from_secs_f64(1.0 / cfg.hz);
     let t0 = Instant::now();
@@ -281,7 +424,9 @@ pub fn run_episode(
     let (mut periods, mut latencies, mut inference) = (Vec::new(), Vec::new(), Vec::new());
     let mut last_step_ns: Option<u64> = None;
     let mut schedule = ChunkScheduler::new(cfg.hz, cfg.execute_steps);
-    let mut last_image_seq = [0u64; 3];
+    let mut last_image_seq = [0u64; 2];
+    // The newest tactile frame logged: every frame of the sensor's stream goes to the log once.
+    let mut last_tactile_seq = 0u64;
     let (stop_reason, fault) = loop {
         // Keep the rate: sleep to the next tick; if late, skip ahead rather than bunch up.
         // The wait is sliced so that Ctrl-C ends even a slow loop's period at once.
@@ -297,6 +442,9 @@ pub fn run_episode(
             next_tick = Instant::now() + period;
         }
         let now = clock();
+        if log.failed() {
+            break ("the episode log could not be written".to_string(), true);
+        }
         if interrupted.load(Ordering::SeqCst) {
             break ("operator interrupt (Ctrl-C)".to_string(), false);
         }
@@ -319,7 +467,7 @@ pub fn run_episode(
         // Force and a state that cannot be trusted stop the arm at every step, whatever the
         // action state (waiting for a chunk, an overrun and a stale sensor included).
         if let Some(why) = guard.state_fault(&state) {
-            safety_event(log, now, steps, "stop", &why)?;
+            safety_event(log, now, steps, "stop", &why);
             break (why, true);
         }
         let cam = camera.latest(now)?;
@@ -334,33 +482,55 @@ pub fn run_episode(
         for (slot, topic, frame) in [
             (0, "/camera/third_person", cam.as_ref()),
             (1, "/camera/wrist", wr.as_ref()),
-            (2, "/tactile", tac.as_ref().map(|p| &p.0)),
         ] {
             if let Some(f) = frame {
                 if f.seq != last_image_seq[slot] {
                     last_image_seq[slot] = f.seq;
-                    log.image(
-                        topic,
-                        f.t_ns,
-                        topic.trim_start_matches('/'),
-                        "jpeg",
-                        &jpeg(&f.rgb),
-                    )?;
+                    log.frame(topic, f, false, false);
                 }
             }
         }
-        log.observation(
-            now,
-            &ObservationRecord {
+        if let Some(t) = tactile.as_mut() {
+            // The sensor's whole stream since the last step; a source without history gives
+            // the pair's own frames.
+            let mut fresh = t.frames_after(last_tactile_seq);
+            if fresh.is_empty() {
+                if let Some((cur, prev)) = &tac {
+                    fresh = [prev, cur]
+                        .into_iter()
+                        .filter(|f| f.seq > last_tactile_seq)
+                        .cloned()
+                        .collect();
+                    fresh.dedup_by_key(|f| f.seq);
+                }
+            }
+            for f in &fresh {
+                if f.seq > last_tactile_seq {
+                    last_tactile_seq = f.seq;
+                    log.frame(crate::log::topics::TACTILE, f, true, true);
+                }
+            }
+        }
+        if let Some((cur, prev)) = &tac {
+            let p = TactilePairRecord {
                 step: steps,
-                q: state.q,
-                dq: state.dq,
-                ee_pose: state.o_t_ee,
-                wrench: state.o_f_ext_hat_k,
-                gripper_width: state.gripper_width,
-                gripper_closed: state.gripper_closed,
-            },
-        )?;
+                seq: cur.seq,
+                prev_seq: prev.seq,
+                t_ns: cur.t_ns,
+                prev_t_ns: prev.t_ns,
+            };
+            log.send(move |l| l.tactile_pair(now, &p));
+        }
+        let obs = ObservationRecord {
+            step: steps,
+            q: state.q,
+            dq: state.dq,
+            ee_pose: state.o_t_ee,
+            wrench: state.o_f_ext_hat_k,
+            gripper_width: state.gripper_width,
+            gripper_closed: state.gripper_closed,
+        };
+        log.send(move |l| l.observation(now, &obs));
         // The oldest of the newest frames the policy needs decides staleness.
         let mut newest_age_ms = 0.0f64;
         let needs = [
@@ -391,28 +561,26 @@ pub fn run_episode(
                     Ok(_) => break ("the policy returned an empty action chunk".into(), true),
                     Err(e) => {
                         let why = format!("inference failed: {e:#}");
-                        safety_event(log, now, steps, "stop", &why)?;
+                        safety_event(log, now, steps, "stop", &why);
                         break (why, true);
                     }
                 };
-                log.chunk(
-                    now,
-                    &ChunkRecord {
-                        chunk: resp.chunk,
-                        step: steps,
-                        normalized: chunk
-                            .normalized
-                            .iter()
-                            .map(|r| r.iter().map(|&v| v as f64).collect())
-                            .collect(),
-                        actions: chunk
-                            .actions
-                            .iter()
-                            .map(|r| r.iter().map(|&v| v as f64).collect())
-                            .collect(),
-                        inference_ms: resp.inference_ms,
-                    },
-                )?;
+                let rec = ChunkRecord {
+                    chunk: resp.chunk,
+                    step: steps,
+                    normalized: chunk
+                        .normalized
+                        .iter()
+                        .map(|r| r.iter().map(|&v| v as f64).collect())
+                        .collect(),
+                    actions: chunk
+                        .actions
+                        .iter()
+                        .map(|r| r.iter().map(|&v| v as f64).collect())
+                        .collect(),
+                    inference_ms: resp.inference_ms,
+                };
+                log.send(move |l| l.chunk(now, &rec));
                 if let Some(f) = film {
                     let towers = f
                         .iter()
@@ -426,18 +594,16 @@ pub fn run_episode(
                                 .collect()
                         })
                         .collect();
-                    log.film(
-                        now,
-                        &FilmRecord {
-                            chunk: resp.chunk,
-                            towers,
-                        },
-                    )?;
+                    let rec = FilmRecord {
+                        chunk: resp.chunk,
+                        towers,
+                    };
+                    log.send(move |l| l.film(now, &rec));
                 }
                 if let Delivery::Discarded(why) =
                     schedule.deliver(resp.chunk, chunk.actions, resp.inference_ms)
                 {
-                    safety_event(log, now, steps, "discard", &why)?;
+                    safety_event(log, now, steps, "discard", &why);
                 }
             }
             Err(TryRecvError::Empty) => {}
@@ -505,17 +671,17 @@ pub fn run_episode(
             Verdict::Execute { target, clamped } => {
                 if let Some(why) = clamped {
                     clamps += 1;
-                    safety_event(log, now, steps, "clamp", why)?;
+                    safety_event(log, now, steps, "clamp", why);
                 }
                 robot.0.command(target, gripper)
             }
             Verdict::Hold(why) => {
                 holds += 1;
-                safety_event(log, now, steps, "hold", why)?;
+                safety_event(log, now, steps, "hold", why);
                 robot.0.hold()
             }
             Verdict::Stop(why) => {
-                safety_event(log, now, steps, "stop", why)?;
+                safety_event(log, now, steps, "stop", why);
                 break (why.clone(), true);
             }
         };
@@ -523,45 +689,33 @@ pub fn run_episode(
             Verdict::Execute { target, .. } => *target,
             _ => state.o_t_ee,
         };
-        log.action(
-            now,
-            &ActionRecord {
-                step: steps,
-                chunk: action.as_ref().map_or(u64::MAX, |(a, _)| a.chunk),
-                index_in_chunk: action.as_ref().map_or(0, |(a, _)| a.index as u32),
-                action: action.as_ref().map_or_else(Vec::new, |(a, _)| {
-                    a.action.iter().map(|&v| v as f64).collect()
-                }),
-                target_pose: cmd_target,
-                gripper,
-                held,
-            },
-        )?;
+        let rec = ActionRecord {
+            step: steps,
+            chunk: action.as_ref().map_or(u64::MAX, |(a, _)| a.chunk),
+            index_in_chunk: action.as_ref().map_or(0, |(a, _)| a.index as u32),
+            action: action.as_ref().map_or_else(Vec::new, |(a, _)| {
+                a.action.iter().map(|&v| v as f64).collect()
+            }),
+            target_pose: cmd_target,
+            gripper,
+            held,
+        };
+        log.send(move |l| l.action(now, &rec));
         if let Err(e) = result {
             break (format!("robot error: {e:#}"), true);
         }
         let lat = (clock() - now) as f64 / 1e6;
         latencies.push(lat);
-        log.timing(
-            now,
-            &TimingRecord {
-                step: steps,
-                period_ms: periods.last().copied().unwrap_or(0.0),
-                obs_to_cmd_ms: lat,
-                inference_ms: None,
-            },
-        )?;
+        let rec = TimingRecord {
+            step: steps,
+            period_ms: periods.last().copied().unwrap_or(0.0),
+            obs_to_cmd_ms: lat,
+            inference_ms: None,
+        };
+        log.send(move |l| l.timing(now, &rec));
         steps += 1;
     };
-    let now = clock();
     let _ = robot.0.stop();
-    safety_event(
-        log,
-        now,
-        steps,
-        "stop",
-        &format!("episode end: {stop_reason}"),
-    )?;
     drop(robot);
     Ok(RunSummary {
         steps,

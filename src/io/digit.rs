@@ -122,6 +122,15 @@ impl FrameRing {
         let prev = self.frames[self.frames.len().saturating_sub(1 + stride)].clone();
         Some((cur, prev))
     }
+
+    /// The frames kept whose `seq` is above `after`, oldest first.
+    pub fn after(&self, after: u64) -> Vec<Frame> {
+        self.frames
+            .iter()
+            .filter(|f| f.seq > after)
+            .cloned()
+            .collect()
+    }
 }
 
 /// Averages `need` frames after skipping `skip`, with rounding, into the background.
@@ -350,6 +359,8 @@ impl Digit {
         let capture = Capture::spawn(source, move |mut f: Frame| {
             if portrait {
                 f.rgb = image::imageops::rotate270(&f.rgb);
+                // The delivered JPEG is the landscape frame: the log encodes the rotated one.
+                f.jpeg = None;
             }
             let (m, cv) = &*sink_shared;
             let mut s = m.lock().unwrap();
@@ -417,6 +428,10 @@ impl TactileSensor for Digit {
         }
         Ok(self.shared.0.lock().unwrap().ring.pair(stride))
     }
+
+    fn frames_after(&mut self, after: u64) -> Vec<Frame> {
+        self.shared.0.lock().unwrap().ring.after(after)
+    }
 }
 
 #[cfg(test)]
@@ -429,6 +444,7 @@ mod tests {
             seq,
             t_ns: seq * 16_666_667,
             rgb: RgbImage::from_pixel(4, 3, Rgb([seq as u8, 0, 0])),
+            jpeg: None,
         }
     }
 
@@ -502,6 +518,7 @@ mod tests {
                 seq: self.next,
                 t_ns: self.next * 1_000_000,
                 rgb: RgbImage::from_pixel(32, 24, Rgb([self.next as u8, 100, 50])),
+                jpeg: None,
             }))
         }
     }

@@ -96,6 +96,10 @@ pub trait Robot {
     fn hold(&mut self) -> Result<()>;
     /// Stop all motion and leave the arm stopped; must be safe to call more than once.
     fn stop(&mut self) -> Result<()>;
+    /// Allow commands again after `stop` (the next episode of a recording session).
+    fn resume(&mut self) -> Result<()> {
+        anyhow::bail!("{}: cannot move again after a stop", self.describe())
+    }
 }
 
 /// A camera or tactile frame with its capture time (monotonic ns since the run started).
@@ -104,6 +108,9 @@ pub struct Frame {
     pub seq: u64,
     pub t_ns: u64,
     pub rgb: RgbImage,
+    /// The JPEG the device delivered (MJPG, with its Huffman tables), when `rgb` was decoded
+    /// from it: the log stores these bytes as received instead of encoding `rgb` again.
+    pub jpeg: Option<std::sync::Arc<Vec<u8>>>,
 }
 
 pub trait Camera {
@@ -118,6 +125,12 @@ pub trait TactileSensor {
     fn background(&self) -> Option<&RgbImage>;
     /// Frame `t` and frame `t − stride` of the sensor stream.
     fn pair(&mut self, now_ns: u64, stride: usize) -> Result<Option<(Frame, Frame)>>;
+    /// Every frame still held whose `seq` is above `after`, oldest first: what the log needs to
+    /// hold the sensor's whole stream. A source that keeps no history returns none (the loop
+    /// then logs the pairs' frames).
+    fn frames_after(&mut self, _after: u64) -> Vec<Frame> {
+        Vec::new()
+    }
 }
 
 /// Unit quaternion `[w, x, y, z]` of a rotation matrix (Shepperd's method: the largest of the

@@ -153,6 +153,14 @@ impl Robot for SimRobot {
         Ok(())
     }
 
+    fn resume(&mut self) -> Result<()> {
+        let mut w = self.world.lock().unwrap();
+        self.advance(&mut w);
+        w.target = w.pose;
+        w.stopped = false;
+        Ok(())
+    }
+
     fn stop(&mut self) -> Result<()> {
         let mut w = self.world.lock().unwrap();
         self.advance(&mut w);
@@ -226,6 +234,7 @@ impl Camera for SyntheticCamera {
             seq: self.seq,
             t_ns: now_ns,
             rgb: img,
+            jpeg: None,
         };
         self.last = Some(f.clone());
         Ok(Some(f))
@@ -296,6 +305,14 @@ impl TactileSensor for SyntheticTactile {
         if self.next_ns == 0 {
             self.next_ns = now_ns;
         }
+        // Unread for longer than the ring holds (between a session's episodes): the frames
+        // before the last RING are gone, as from a driver's ring, and their numbers skipped.
+        let behind = now_ns.saturating_sub(self.next_ns) / self.period_ns.max(1);
+        if behind > RING as u64 && self.stop_after.is_none() {
+            let skip = behind - RING as u64;
+            self.seq += skip;
+            self.next_ns += skip * self.period_ns;
+        }
         while self.next_ns <= now_ns {
             if self.stop_after.is_some_and(|n| self.seq >= n) {
                 break;
@@ -306,6 +323,7 @@ impl TactileSensor for SyntheticTactile {
                 seq: self.seq,
                 t_ns: self.next_ns,
                 rgb: self.render(force),
+                jpeg: None,
             });
             if self.ring.len() > RING {
                 self.ring.pop_front();
@@ -320,6 +338,14 @@ impl TactileSensor for SyntheticTactile {
         };
         let prev_idx = self.ring.len().saturating_sub(1 + stride);
         Ok(Some((cur, self.ring[prev_idx].clone())))
+    }
+
+    fn frames_after(&mut self, after: u64) -> Vec<Frame> {
+        self.ring
+            .iter()
+            .filter(|f| f.seq > after)
+            .cloned()
+            .collect()
     }
 }
 

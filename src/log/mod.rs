@@ -18,7 +18,15 @@
 //! | `/timing` | `tacfilm.Timing` | [`EpisodeLog::timing`] |
 //! | `/safety` | `tacfilm.SafetyEvent` | [`EpisodeLog::safety`] |
 //! | `/episode/label` | `tacfilm.Label` | [`EpisodeLog::label`], [`relabel`] |
+//! | `/tactile/pair` | `tacfilm.TactilePair` | [`EpisodeLog::tactile_pair`]: the two sensor frames (by `sequence`) the policy was given at each step |
 //! | any image topic | `foxglove.CompressedImage` | [`EpisodeLog::image`] |
+//!
+//! `/tactile` holds every frame the sensor delivered (its own stream, at its own rate), each
+//! with the sensor's timestamp as log time and its `sequence` number as an extra field of the
+//! image message; frames that arrived as JPEG are stored as received, others as PNG (lossless),
+//! so the pair of a step decodes to exactly the pixels the policy saw. `/tactile/background`
+//! holds the background. Older logs hold one JPEG tactile frame per control step and no
+//! `/tactile/pair`.
 //!
 //! Log times are nanoseconds on whatever clock the caller uses for every call, including
 //! [`EpisodeMeta::started_unix_ns`]; UNIX time is expected so that Foxglove shows wall-clock
@@ -82,6 +90,8 @@ pub mod topics {
     pub const TIMING: &str = "/timing";
     pub const SAFETY: &str = "/safety";
     pub const LABEL: &str = "/episode/label";
+    pub const TACTILE: &str = "/tactile";
+    pub const TACTILE_PAIR: &str = "/tactile/pair";
 }
 
 /// Name of the MCAP Metadata record that holds [`EpisodeMeta`].
@@ -222,6 +232,18 @@ pub struct FilmNorm {
 pub struct FilmRecord {
     pub chunk: u64,
     pub towers: Vec<Vec<FilmNorm>>,
+}
+
+/// The tactile pair the policy was given at one control step: frame `seq` of `/tactile` and the
+/// frame `frame_stride` before it in the sensor's stream (`prev_seq`), by their `sequence`.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+pub struct TactilePairRecord {
+    pub step: u64,
+    pub seq: u64,
+    pub prev_seq: u64,
+    /// The sensor's timestamps of the two frames (the log times of their `/tactile` messages).
+    pub t_ns: u64,
+    pub prev_t_ns: u64,
 }
 
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]

@@ -22,7 +22,7 @@
 
 use super::{
     topics, writer::schema_label, ActionRecord, ChunkRecord, EpisodeMeta, FilmRecord, Label,
-    ObservationRecord, SafetyEvent, TimingRecord, METADATA_NAME,
+    ObservationRecord, SafetyEvent, TactilePairRecord, TimingRecord, METADATA_NAME,
 };
 use anyhow::{anyhow, bail, Context, Result};
 use mcap::records::{op, MessageHeader};
@@ -46,6 +46,8 @@ pub struct Episode {
     pub films: Vec<(u64, FilmRecord)>,
     pub safety: Vec<(u64, SafetyEvent)>,
     pub timings: Vec<(u64, TimingRecord)>,
+    /// `/tactile/pair`: the tactile frames the policy was given, per step (empty in older logs).
+    pub tactile_pairs: Vec<(u64, TactilePairRecord)>,
     /// Every channel's topic, including those with no message read.
     pub topics: BTreeSet<String>,
     /// Messages per `foxglove.CompressedImage` topic (their data is not decoded).
@@ -252,6 +254,7 @@ fn take_message(ep: &mut Episode, schema: &str, topic: &str, data: &[u8], t: u64
         topics::FILM => ep.films.push((t, parse(data)?)),
         topics::SAFETY => ep.safety.push((t, parse(data)?)),
         topics::TIMING => ep.timings.push((t, parse(data)?)),
+        topics::TACTILE_PAIR => ep.tactile_pairs.push((t, parse(data)?)),
         // Derived views and anything added later: not needed here.
         _ => {}
     }

@@ -3,7 +3,7 @@
 
 use super::{
     topics, ActionRecord, ChunkRecord, EpisodeMeta, FilmRecord, Label, ObservationRecord,
-    SafetyEvent, TimingRecord, METADATA_NAME,
+    SafetyEvent, TactilePairRecord, TimingRecord, METADATA_NAME,
 };
 use anyhow::{bail, Context, Result};
 use base64::Engine as _;
@@ -142,6 +142,20 @@ impl EpisodeLog {
         format: &str,
         data: &[u8],
     ) -> Result<()> {
+        self.image_seq(topic, t_ns, frame_id, format, data, None)
+    }
+
+    /// [`image`](Self::image) with the source's own sequence number, written as the message's
+    /// `sequence` field (a sensor stream: `/tactile`).
+    pub fn image_seq(
+        &mut self,
+        topic: &str,
+        t_ns: u64,
+        frame_id: &str,
+        format: &str,
+        data: &[u8],
+        sequence: Option<u64>,
+    ) -> Result<()> {
         if format != "jpeg" && format != "png" {
             bail!("image format {format:?} on {topic}: expected \"jpeg\" or \"png\"");
         }
@@ -149,12 +163,16 @@ impl EpisodeLog {
         // Built by hand: going through serde_json::Value would copy a large base64 string twice.
         let b64 = base64::engine::general_purpose::STANDARD.encode(data);
         let (sec, nsec) = split_ns(t_ns);
-        let mut msg = String::with_capacity(b64.len() + 128);
+        let mut msg = String::with_capacity(b64.len() + 160);
         msg.push_str(&format!(
-            "{{\"timestamp\":{{\"sec\":{sec},\"nsec\":{nsec}}},\"frame_id\":{},\"format\":{},\"data\":\"",
+            "{{\"timestamp\":{{\"sec\":{sec},\"nsec\":{nsec}}},\"frame_id\":{},\"format\":{},",
             serde_json::to_string(frame_id)?,
             serde_json::to_string(format)?
         ));
+        if let Some(n) = sequence {
+            msg.push_str(&format!("\"sequence\":{n},"));
+        }
+        msg.push_str("\"data\":\"");
         msg.push_str(&b64);
         msg.push_str("\"}");
         self.write(id, t_ns, msg.as_bytes())
@@ -231,6 +249,17 @@ impl EpisodeLog {
 
     pub fn film(&mut self, t_ns: u64, f: &FilmRecord) -> Result<()> {
         self.json(topics::FILM, "tacfilm.Film", schema_film, t_ns, f)
+    }
+
+    /// The tactile frames (by sequence number) the policy was given at one step.
+    pub fn tactile_pair(&mut self, t_ns: u64, p: &TactilePairRecord) -> Result<()> {
+        self.json(
+            topics::TACTILE_PAIR,
+            "tacfilm.TactilePair",
+            schema_tactile_pair,
+            t_ns,
+            p,
+        )
     }
 
     pub fn timing(&mut self, t_ns: u64, t: &TimingRecord) -> Result<()> {
@@ -619,6 +648,21 @@ fn schema_film() -> Value {
             }
         },
         "required": ["chunk", "towers"]
+    })
+}
+
+fn schema_tactile_pair() -> Value {
+    json!({
+        "title": "tacfilm.TactilePair",
+        "type": "object",
+        "properties": {
+            "step": {"type": "integer"},
+            "seq": {"type": "integer", "description": "sequence of the newest /tactile frame"},
+            "prev_seq": {"type": "integer", "description": "sequence of the frame frame_stride before it"},
+            "t_ns": {"type": "integer"},
+            "prev_t_ns": {"type": "integer"}
+        },
+        "required": ["step", "seq", "prev_seq", "t_ns", "prev_t_ns"]
     })
 }
 

@@ -39,6 +39,8 @@ pub enum TactilePairing {
     /// The log holds one frame per control step: the earlier frame is the one logged closest
     /// to `frame_stride` sensor frames (at 60 fps) before, as `replay` pairs them.
     ControlRate,
+    /// The log names the pair the policy was given at each step (`/tactile/pair`): exact.
+    Logged,
 }
 
 pub struct Dataset {
@@ -203,19 +205,31 @@ fn episode(
     }
     let (tactile, pairing) = match &cfg.tactile {
         Some(tc) if cfg.fusion != crate::checkpoint::config::Fusion::None => {
-            let frames = read_images(path, "/tactile")?;
+            let log = crate::io::replay::TactileLog::open(path, &ep.tactile_pairs)?;
             ensure!(
-                !frames.is_empty(),
+                !log.frames.is_empty(),
                 "the policy uses touch; the log has no /tactile images"
             );
-            let bg = read_images(path, "/tactile/background")?
-                .into_iter()
-                .next()
-                .map(|(_, i)| i);
-            let pairing = pairing_of(&frames);
+            let bg = log.background.clone();
+            let logged = log.source() == crate::io::replay::PairSource::Logged;
+            let frames: Vec<(u64, RgbImage)> = if logged {
+                Vec::new()
+            } else {
+                log.frames.iter().map(|f| (f.t_ns, f.rgb.clone())).collect()
+            };
+            let pairing = if logged {
+                TactilePairing::Logged
+            } else {
+                pairing_of(&frames)
+            };
             let mut v = Vec::with_capacity(steps.len());
-            for (t, _, _) in &steps {
-                let (cur, prev) = tactile_pair(&frames, *t, cfg.frame_stride, pairing);
+            for (t, o, _) in &steps {
+                let (cur, prev) = if logged {
+                    // A step the loop logged no pair for (no frame yet) pairs by the stream.
+                    log.pair(o.step, *t, cfg.frame_stride)?
+                } else {
+                    tactile_pair(&frames, *t, cfg.frame_stride, pairing)
+                };
                 v.push(Some(crate::preprocess::tactile_input(
                     cur,
                     prev,
@@ -273,7 +287,9 @@ fn tactile_pair(
 ) -> (&RgbImage, &RgbImage) {
     let i = frames.partition_point(|(ft, _)| *ft <= t).saturating_sub(1);
     let prev = match pairing {
-        TactilePairing::SensorStream => &frames[i.saturating_sub(stride)].1,
+        TactilePairing::SensorStream | TactilePairing::Logged => {
+            &frames[i.saturating_sub(stride)].1
+        }
         TactilePairing::ControlRate => {
             let back = (stride as f64 / 60.0 * 1e9) as u64;
             &frame_at(frames, frames[i].0.saturating_sub(back)).unwrap().1

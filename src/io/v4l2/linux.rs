@@ -259,15 +259,24 @@ impl V4l2Stream {
         anyhow!("{}: device disconnected", self.path.display())
     }
 
-    fn decode(&self, data: &[u8]) -> Result<RgbImage> {
+    /// The frame's RGB and, for MJPG, the JPEG it was decoded from (with the standard Huffman
+    /// tables inserted where the camera left them out), for the log to keep as received.
+    fn decode(&self, data: &[u8]) -> Result<(RgbImage, Option<std::sync::Arc<Vec<u8>>>)> {
         match self.neg.format {
-            Format::Mjpg => mjpg_to_rgb(data),
-            Format::Yuyv => yuyv_to_rgb_strided(
-                data,
-                self.neg.width,
-                self.neg.height,
-                self.neg.bytes_per_line as usize,
-            ),
+            Format::Mjpg => {
+                let jpeg = super::decode::with_default_dht(data)?.into_owned();
+                let rgb = mjpg_to_rgb(&jpeg)?;
+                Ok((rgb, Some(std::sync::Arc::new(jpeg))))
+            }
+            Format::Yuyv => Ok((
+                yuyv_to_rgb_strided(
+                    data,
+                    self.neg.width,
+                    self.neg.height,
+                    self.neg.bytes_per_line as usize,
+                )?,
+                None,
+            )),
         }
     }
 }
@@ -356,12 +365,13 @@ impl FrameSource for V4l2Stream {
         let decoded = self.decode(data);
         self.queue(b.index).map_err(|_| self.disconnected())?;
         match decoded {
-            Ok(rgb) => {
+            Ok((rgb, jpeg)) => {
                 self.bad_frames = 0;
                 Ok(Some(Frame {
                     seq: b.sequence as u64 + 1,
                     t_ns,
                     rgb,
+                    jpeg,
                 }))
             }
             Err(e) => {

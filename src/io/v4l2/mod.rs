@@ -526,6 +526,7 @@ mod tests {
                 seq: self.next,
                 t_ns: self.next * 1000,
                 rgb: RgbImage::from_pixel(4, 3, Rgb([self.next as u8, 0, 0])),
+                jpeg: None,
             }))
         }
     }
