@@ -136,6 +136,8 @@ enum Command {
             "  tacfilm record --config lab.toml --log demo-02.mcap --label success\n",
             "  # A dry run: a fixed motion on the simulated arm\n",
             "  tacfilm record --teleop scripted --max-seconds 5 --log dry-run.mcap --label n\n",
+            "  # A session of 80 demonstrations in one folder (run again to add to it)\n",
+            "  tacfilm record --episodes 80 --out demos/peg --task peg --prompt \"insert the peg\"\n",
         )
     )]
     Record(RecordArgs),
@@ -405,6 +407,22 @@ struct RecordArgs {
     /// Rotation gain: radians per step at full deflection (rad).
     #[arg(long, default_value_t = 0.04)]
     teleop_rotation_gain: f64,
+    /// Record a session of N episodes into --out (instead of one episode into --log).
+    ///
+    /// Between episodes: the outcome (y/d/n), keep (Enter), discard (x) or re-record (r) the
+    /// take, q to keep it and stop; then the reset phase (the simulated arm is driven back to
+    /// its start pose; at a terminal, Enter starts the next episode). Without a terminal every
+    /// take is kept, labelled with --label.
+    #[arg(long, requires = "out", value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    episodes: Option<u32>,
+    /// The session folder: episode_000.mcap, episode_001.mcap, ... (created if missing; a
+    /// folder that holds a session already is added to, numbering on).
+    #[arg(long, requires = "episodes", value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// The session's answers as keys, in order (tests and dry runs): y/d/n/- outcome, then
+    /// k/x/r/q for the take, then Enter (k) or q at an operator reset.
+    #[arg(long, hide = true)]
+    session_keys: Option<String>,
     #[command(flatten)]
     lp: LoopArgs,
 }

@@ -9,6 +9,7 @@ pub mod label;
 pub mod parity;
 pub mod replay;
 pub mod run;
+pub mod session;
 pub mod train;
 
 use anyhow::Result;

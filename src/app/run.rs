@@ -37,7 +37,16 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     };
     // Outputs before anything else: a log that exists (or a folder that cannot take it) fails
     // now, not after the model has loaded and the robot has connected.
-    tacfilm::log::check_new_log_path(&a.log)?;
+    let mut session = match &driver {
+        Driver::Teleop(r) => match (r.episodes, &r.out) {
+            (Some(n), Some(dir)) => Some(super::session::Session::open(dir, n as usize, a)?),
+            _ => None,
+        },
+        Driver::Policy(_) => None,
+    };
+    if session.is_none() {
+        tacfilm::log::check_new_log_path(&a.log)?;
+    }
     if let Driver::Teleop(r) = &driver {
         // At full deflection a gain is one step's motion: positive, finite, and within the
         // guard's own per-step limits would be typical; beyond 0.1 m or 0.5 rad per step it is
@@ -188,7 +197,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
             cfg.fusion.name()
         }
     });
-    let meta = tacfilm::log::EpisodeMeta {
+    let mut meta = tacfilm::log::EpisodeMeta {
         task: a.task.clone(),
         method: method.clone(),
         prompt: a.prompt.clone(),
@@ -223,7 +232,6 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         .into_iter()
         .collect(),
     };
-    let mut log = tacfilm::log::EpisodeLog::create(&a.log, &meta)?;
     let interrupted = Arc::new(AtomicBool::new(false));
     {
         let flag = interrupted.clone();
@@ -254,74 +262,152 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     } else {
         format!("running {}", cfg.fusion.name())
     };
-    eprintln!(
-        "{what} on {describe} at {} Hz for up to {} s; logging to {}",
-        a.hz,
-        a.max_seconds,
-        a.log.display()
-    );
-    let devices = control::Devices {
-        robot: robot.as_mut(),
-        camera: camera.as_mut(),
-        wrist: wrist
-            .as_deref_mut()
-            .map(|w| w as &mut dyn tacfilm::io::Camera),
-        tactile: tactile
-            .as_deref_mut()
-            .map(|t| t as &mut dyn tacfilm::io::TactileSensor),
+    let mut keys = match &driver {
+        Driver::Teleop(r) => super::session::Keys::new(r.session_keys.as_deref()),
+        Driver::Policy(_) => super::session::Keys::new(None),
     };
-    let clock_fn = clock.clone();
-    let result = control::run_episode(
-        &loop_cfg,
-        devices,
-        worker.as_ref(),
-        teleop.as_deref_mut().map(|t| t as &mut dyn control::Teleop),
-        &guard,
-        &mut log,
-        &move || clock_fn(),
-        &interrupted,
-    );
-    // The arm is already stopped (run_episode guarantees it); now the label and the footer.
-    let now = clock();
-    let summary = match result {
-        Ok(s) => s,
-        Err(e) => {
-            let _ = log.safety(
-                now,
-                &tacfilm::log::SafetyEvent {
-                    step: 0,
-                    kind: "stop".into(),
-                    reason: format!("error: {e:#}"),
-                },
+    // The pose a session's scripted reset drives the simulated arm back to.
+    let start_pose = robot.read()?.o_t_ee;
+    let mut reports = Vec::new();
+    loop {
+        let path = match &session {
+            Some(s) => s.next_path(),
+            None => a.log.clone(),
+        };
+        if let Some(s) = &session {
+            eprintln!(
+                "episode {} of {} ({} kept so far)",
+                s.kept() + 1,
+                s.target(),
+                s.kept()
             );
-            let _ = log.finish();
-            return Err(e);
         }
-    };
-    let label = match a.label {
-        Some(l) => Some(l),
-        None if std::io::IsTerminal::is_terminal(&std::io::stdin()) => ask_outcome(&interrupted),
-        None => None,
-    };
-    if let Some(l) = label {
-        log.label(clock(), &l.kind().to_label(""))?;
+        meta.started_unix_ns = clock();
+        let mut log = tacfilm::log::EpisodeLog::create(&path, &meta)?;
+        interrupted.store(false, std::sync::atomic::Ordering::SeqCst);
+        eprintln!(
+            "{what} on {describe} at {} Hz for up to {} s; logging to {}",
+            a.hz,
+            a.max_seconds,
+            path.display()
+        );
+        let devices = control::Devices {
+            robot: robot.as_mut(),
+            camera: camera.as_mut(),
+            wrist: wrist
+                .as_deref_mut()
+                .map(|w| w as &mut dyn tacfilm::io::Camera),
+            tactile: tactile
+                .as_deref_mut()
+                .map(|t| t as &mut dyn tacfilm::io::TactileSensor),
+        };
+        let clock_fn = clock.clone();
+        let result = control::run_episode(
+            &loop_cfg,
+            devices,
+            worker.as_ref(),
+            teleop.as_deref_mut().map(|t| t as &mut dyn control::Teleop),
+            &guard,
+            &mut log,
+            &move || clock_fn(),
+            &interrupted,
+        );
+        // The arm is already stopped (run_episode guarantees it); now the label and the footer.
+        let now = clock();
+        let summary = match result {
+            Ok(s) => s,
+            Err(e) => {
+                let _ = log.safety(
+                    now,
+                    &tacfilm::log::SafetyEvent {
+                        step: 0,
+                        kind: "stop".into(),
+                        reason: format!("error: {e:#}"),
+                    },
+                );
+                let _ = log.finish();
+                return Err(e);
+            }
+        };
+        let label = match a.label {
+            Some(l) => Some(l),
+            None if keys.scripted() => keys.outcome(),
+            None if std::io::IsTerminal::is_terminal(&std::io::stdin()) => {
+                ask_outcome(&interrupted)
+            }
+            None => None,
+        };
+        if let Some(l) = label {
+            log.label(clock(), &l.kind().to_label(""))?;
+        }
+        log.finish()?;
+        if !a.json {
+            print_summary(&summary, &path);
+        }
+        let Some(s) = session.as_mut() else {
+            if a.json {
+                let doc = serde_json::json!({
+                    "log": path,
+                    "label": label.map(Outcome::name),
+                    "summary": summary,
+                });
+                println!("{}", serde_json::to_string_pretty(&doc)?);
+            }
+            return Ok(if summary.fault { 3 } else { 0 });
+        };
+        // The operator's verdict on the take, then the reset before the next one.
+        let interactive = keys.scripted() || std::io::IsTerminal::is_terminal(&std::io::stdin());
+        let choice = if interactive {
+            keys.choice(&interrupted)
+        } else {
+            super::session::Choice::Keep
+        };
+        let kept = s.settle(&path, choice)?;
+        reports.push(serde_json::json!({
+            "log": kept.as_ref().unwrap_or(&path),
+            "kept": matches!(choice, super::session::Choice::Keep | super::session::Choice::KeepAndStop),
+            "choice": choice.name(),
+            "label": label.map(Outcome::name),
+            "summary": summary,
+        }));
+        if s.done() || choice == super::session::Choice::KeepAndStop {
+            break;
+        }
+        if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
+            eprintln!("session interrupted: {} episode(s) kept in {}", s.kept(), s.dir().display());
+            break;
+        }
+        let scripted_reset = a.robot == "sim";
+        robot.resume()?;
+        if scripted_reset {
+            eprintln!("reset: driving the simulated arm back to its start pose");
+            super::session::sim_reset(robot.as_mut(), &start_pose, a.hz, &interrupted)?;
+        }
+        if interactive && !keys.reset(scripted_reset, &interrupted) {
+            break;
+        }
     }
-    log.finish()?;
-    let p = |x: &control::Percentiles| {
+    let s = session.as_ref().expect("only sessions loop");
+    eprintln!(
+        "session: {} episode(s) kept in {} ({} in all)",
+        s.kept(),
+        s.dir().display(),
+        s.total()
+    );
+    if a.json {
+        let doc = serde_json::json!({"out": s.dir(), "episodes": reports});
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    }
+    Ok(0)
+}
+
+fn print_summary(summary: &tacfilm::control::RunSummary, log: &std::path::Path) {
+    let p = |x: &tacfilm::control::Percentiles| {
         format!(
             "p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
             x.p50, x.p99, x.max
         )
     };
-    if a.json {
-        let doc = serde_json::json!({
-            "log": a.log,
-            "label": label.map(Outcome::name),
-            "summary": summary,
-        });
-        println!("{}", serde_json::to_string_pretty(&doc)?);
-        return Ok(if summary.fault { 3 } else { 0 });
-    }
     println!(
         "{} steps, {} chunks in {:.1} s; stopped: {}",
         summary.steps, summary.chunks, summary.seconds, summary.stop_reason
@@ -333,8 +419,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         "  safety: {} holds, {} clamps",
         summary.holds, summary.clamps
     );
-    println!("log: {}", a.log.display());
-    Ok(if summary.fault { 3 } else { 0 })
+    println!("log: {}", log.display());
 }
 
 pub fn demo(args: DemoArgs) -> Result<i32> {
@@ -376,30 +461,10 @@ pub fn demo(args: DemoArgs) -> Result<i32> {
 /// episode has run: a typo must not lose its label). Ctrl-C at the prompt skips the label and
 /// ends the program, with the log still finished.
 fn ask_outcome(interrupted: &std::sync::atomic::AtomicBool) -> Option<Outcome> {
-    use std::sync::atomic::Ordering;
-    interrupted.store(false, Ordering::SeqCst);
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || loop {
-        let mut line = String::new();
-        let n = std::io::stdin().read_line(&mut line).unwrap_or(0);
-        if tx.send((n, line)).is_err() || n == 0 {
-            break;
-        }
-    });
     loop {
         eprint!("outcome? [y] success  [d] direct  [n] fail  (enter to skip): ");
-        let (n, line) = loop {
-            if interrupted.load(Ordering::SeqCst) {
-                eprintln!();
-                return None;
-            }
-            match rx.recv_timeout(std::time::Duration::from_millis(50)) {
-                Ok(got) => break got,
-                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => continue,
-                Err(_) => return None,
-            }
-        };
-        if n == 0 || line.trim().is_empty() {
+        let line = super::session::read_line(interrupted)?;
+        if line.trim().is_empty() {
             return None;
         }
         match <Outcome as clap::ValueEnum>::from_str(line.trim(), true) {

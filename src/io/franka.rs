@@ -801,6 +801,10 @@ impl FrankaRobot {
 }
 
 impl Robot for FrankaRobot {
+    fn resume(&mut self) -> Result<()> {
+        FrankaRobot::resume(self)
+    }
+
     fn describe(&self) -> String {
         let backend = match self.opts.backend {
             ControlBackend::Impedance => "impedance",
