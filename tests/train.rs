@@ -315,6 +315,7 @@ fn dumps_name_what_the_recipe_trains() {
             grads.to_str().unwrap(),
             "--dump-batch",
             batch.to_str().unwrap(),
+            "--checkpointing",
         ],
     ));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -221,6 +221,44 @@ where
     assert!(err <= tol, "{case}: {name} after 3 steps off by {err:e}");
 }
 
+/// Activation checkpointing recomputes each block bit for bit: the gradients are identical.
+#[test]
+fn checkpointing_gives_the_same_gradients() {
+    let cpu = CpuOps::new();
+    for case in CASES {
+        let dir = Path::new("tests/fixtures/train").join(case);
+        let bytes = std::fs::read(dir.join("train.safetensors")).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let ds: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("dataset_statistics.json")).unwrap(),
+        )
+        .unwrap();
+        let entry = ds.as_object().unwrap().values().next().unwrap().clone();
+        let proprio = stats(&entry["proprio"]);
+        let grads = |ckpt: bool| {
+            let mut ck = Checkpoint::open(&dir, &ConfigOverrides::default()).unwrap();
+            let opts = TrainOptions {
+                batch: 2,
+                lora_rank: 4,
+                checkpointing: ckpt,
+                ..TrainOptions::default()
+            };
+            let tr = Trainer::with_stats(&cpu, &mut ck, &opts, stats(&entry["action"]), Some(proprio.clone()))
+                .unwrap();
+            let bt = batch(&st, &ck, &proprio);
+            tr.tape.zero_grads();
+            let loss = tr.micro_step(&bt, 0.5).unwrap();
+            (loss, tr.named_values(true).unwrap())
+        };
+        let (plain, ckpt) = (grads(false), grads(true));
+        assert_eq!(plain.0, ckpt.0, "{case}: loss");
+        assert_eq!(plain.1.len(), ckpt.1.len());
+        for ((n, _, a), (_, _, b)) in plain.1.iter().zip(&ckpt.1) {
+            assert!(a == b, "{case}: {n} differs with checkpointing");
+        }
+    }
+}
+
 #[test]
 fn cpu_gradients_match_pytorch_autograd() {
     let cpu = CpuOps::new();

@@ -1,7 +1,7 @@
 //! `tacfilm train`: recorded episodes → a fine-tuned checkpoint directory.
 
 use crate::{DeviceKind, TactileTrainingArg, TrainArgs};
-use anyhow::{bail, Result};
+use anyhow::Result;
 use std::sync::atomic::Ordering;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
@@ -10,12 +10,6 @@ use tacfilm::runtime::Checkpoint;
 use tacfilm::train::{self, LogRow, TactileTraining, TrainOptions};
 
 pub fn train(a: TrainArgs) -> Result<i32> {
-    if a.checkpointing {
-        bail!(
-            "--checkpointing (activation checkpointing per block) is not built yet; \
-             train without it (every activation of a step is kept)"
-        );
-    }
     let opts = TrainOptions {
         out: a.out.clone(),
         steps: a.steps,
@@ -41,11 +35,30 @@ pub fn train(a: TrainArgs) -> Result<i32> {
         include_failures: a.include_failures,
         dump_batch: a.dump_batch.clone(),
         dump_grads: a.dump_grads.clone(),
+        checkpointing: a.checkpointing,
     };
     opts.validate()?;
     // The config first, then the episodes: a bad dataset fails before any weight is read.
     let mut ck = Checkpoint::open(&a.base, &ConfigOverrides::default())?;
     let ds = train::read_dataset(&a.data, &ck.cfg, a.include_failures)?;
+    let mut opts = opts;
+    if !opts.checkpointing && matches!(a.device, DeviceKind::Cpu) {
+        // On by default when the counted step does not fit the memory available (the CPU's is
+        // known; a GPU adapter does not report its memory through wgpu).
+        if let (Ok(c), Some(avail)) = (
+            train::count::count_train_step(&ck.cfg, opts.batch, &opts),
+            mem_available(),
+        ) {
+            if c.total_bytes > avail {
+                eprintln!(
+                    "note: one step needs {:.1} GiB, {:.1} GiB are available: activation checkpointing on",
+                    c.total_bytes as f64 / (1u64 << 30) as f64,
+                    avail as f64 / (1u64 << 30) as f64
+                );
+                opts.checkpointing = true;
+            }
+        }
+    }
     for (p, why) in &ds.skipped {
         eprintln!("skipping {}: {why}", p.display());
     }
@@ -105,4 +118,12 @@ pub fn train(a: TrainArgs) -> Result<i32> {
         );
     }
     Ok(if summary.interrupted { 130 } else { 0 })
+}
+
+/// `MemAvailable` from /proc/meminfo, in bytes (Linux).
+fn mem_available() -> Option<u64> {
+    let t = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = t.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }

@@ -4,11 +4,9 @@
 //! on a [`super::tape::Tape`] over it gives exact saved-activation, gradient and optimiser
 //! memory. `tacfilm bench --train --count-only` reports it.
 //!
-//! Activation checkpointing per transformer block is estimated from the block marks the model
-//! code sets ([`crate::ops::Ops::mark`]): with it, a block keeps only its input during the
-//! forward and recomputes the rest during its backward, so the saved activations are the
-//! blocks' inputs plus everything outside blocks, and the backward's peak adds one block's
-//! internals (the largest) and one extra forward of the blocks in FLOPs.
+//! Activation checkpointing per transformer block (`Tape::set_checkpointing`) is measured the
+//! same way: the step is run again with it on, so its peak and its extra forward of the blocks
+//! are counted as they happen.
 
 use crate::flops::CountOps;
 use crate::ops::backward::{
@@ -179,7 +177,10 @@ impl Ops for MemOps {
         be: &MemTensor,
         e: f32,
     ) -> Result<MemTensor> {
-        Ok(self.alloc(self.c.layernorm_film(&sh(x), &sh(w), &sh(b), &sh(g), &sh(be), e)?))
+        Ok(self.alloc(
+            self.c
+                .layernorm_film(&sh(x), &sh(w), &sh(b), &sh(g), &sh(be), e)?,
+        ))
     }
     fn rmsnorm(&self, x: &MemTensor, w: &MemTensor, e: f32) -> Result<MemTensor> {
         Ok(self.alloc(self.c.rmsnorm(&sh(x), &sh(w), e)?))
@@ -474,11 +475,7 @@ impl Backward for MemOps {
     fn concat_tokens_backward(&self, dy: &MemTensor, rows: &[usize]) -> Result<Vec<MemTensor>> {
         Ok(rows.iter().map(|&r| self.alloc((r, dy.cols))).collect())
     }
-    fn concat_channels_backward(
-        &self,
-        dy: &MemTensor,
-        cols: &[usize],
-    ) -> Result<Vec<MemTensor>> {
+    fn concat_channels_backward(&self, dy: &MemTensor, cols: &[usize]) -> Result<Vec<MemTensor>> {
         Ok(cols.iter().map(|&c| self.alloc((dy.rows, c))).collect())
     }
     fn slice_tokens_backward(
@@ -548,7 +545,12 @@ pub fn count_train_step(
     };
     let proprio = (cfg.proprio_dim > 0).then(|| stats(cfg.proprio_dim));
     let tr = Trainer::with_stats(&mem, &mut ck, opts, stats(cfg.action_dim), proprio)?;
-    let params: u64 = tr.tape.params().iter().map(|p| (p.rows * p.cols) as u64).sum();
+    let params: u64 = tr
+        .tape
+        .params()
+        .iter()
+        .map(|p| (p.rows * p.cols) as u64)
+        .sum();
     let live0 = mem.live();
     let inp = crate::model::StepInputs::stand_in(cfg);
     let one = |n: usize| Batch {
@@ -574,19 +576,19 @@ pub fn count_train_step(
         .map(|p| (p.rows * p.cols * 4) as u64)
         .sum();
     let act = mem.peak().saturating_sub(live0);
-    let marks = mem.marks.borrow().clone();
-    let (mut internal_sum, mut input_sum, mut internal_max, mut block_flops) = (0u64, 0u64, 0u64, 0.0);
-    for w in marks.windows(2) {
-        if w[0].what.ends_with("_end") {
-            continue;
-        }
-        let internal = w[1].live.saturating_sub(w[0].live);
-        internal_sum += internal;
-        input_sum += w[0].input;
-        internal_max = internal_max.max(internal);
-        block_flops += w[1].flops - w[0].flops;
-    }
-    let act_ckpt = act.saturating_sub(internal_sum) + input_sum + internal_max;
+    // The same sample with activation checkpointing on: measured, not estimated.
+    tr.tape.zero_grads();
+    tr.tape.set_checkpointing(true);
+    mem.take_flops();
+    mem.reset_peak();
+    tr.micro_step(&one(1), 1.0)?;
+    let act_ckpt = mem.peak().saturating_sub(live0);
+    let ckpt_flops_one = mem.take_flops();
+    tr.tape.set_checkpointing(false);
+    tr.tape.zero_grads();
+    mem.take_flops();
+    tr.micro_step(&one(1), 1.0)?;
+    let block_flops = ckpt_flops_one - mem.take_flops();
     // The whole step at `batch`: FLOPs.
     mem.take_flops();
     tr.tape.zero_grads();
@@ -679,7 +681,12 @@ where
         v[v.len() / 2] * 1e3
     };
     let (f, bw, o) = (med(|r| r.0), med(|r| r.1), med(|r| r.2));
-    let params = tr.tape.params().iter().map(|p| (p.rows * p.cols) as u64).sum();
+    let params = tr
+        .tape
+        .params()
+        .iter()
+        .map(|p| (p.rows * p.cols) as u64)
+        .sum();
     Ok(TrainTiming {
         backend: b.describe(),
         batch,

@@ -60,6 +60,8 @@ pub struct TrainOptions {
     pub include_failures: bool,
     pub dump_batch: Option<PathBuf>,
     pub dump_grads: Option<PathBuf>,
+    /// Activation checkpointing per transformer block (`--checkpointing`).
+    pub checkpointing: bool,
 }
 
 impl Default for TrainOptions {
@@ -85,6 +87,7 @@ impl Default for TrainOptions {
             include_failures: false,
             dump_batch: None,
             dump_grads: None,
+            checkpointing: false,
         }
     }
 }
@@ -351,6 +354,7 @@ where
         };
         insert_fresh_adapters(ck, &targets, opts.lora_rank, opts.seed);
         let tape = Tape::new(b);
+        tape.set_checkpointing(opts.checkpointing);
         let loader = crate::model::layers::Loader {
             no_stacking: true,
             ..crate::model::layers::Loader::new(&tape, &ck.store)

@@ -129,7 +129,7 @@ enum Saved<B: Backward> {
         k: TapeTensor<B>,
         v: TapeTensor<B>,
         out: Rc<B::Tensor>,
-        stats: B::Tensor,
+        stats: Rc<B::Tensor>,
         p: AttnParams,
     },
     Rope {
@@ -169,11 +169,14 @@ enum Saved<B: Backward> {
         x: TapeTensor<B>,
         rows: usize,
         cols: usize,
+        /// The output's shape (what a checkpointed block's replay reshapes to).
+        out: (usize, usize),
     },
     SliceTokens {
         x: TapeTensor<B>,
         rows: usize,
         start: usize,
+        len: usize,
     },
     GatherRows {
         table: TapeWeight<B>,
@@ -188,6 +191,14 @@ pub struct Tape<'b, B: Backward> {
     params: RefCell<Vec<Param<B>>>,
     /// Off: nothing is recorded (an evaluation forward on the training weights).
     recording: Cell<bool>,
+    /// Activation checkpointing per transformer block (see [`Tape::set_checkpointing`]).
+    checkpointing: Cell<bool>,
+    /// The first node of the block being recorded.
+    open_segment: Cell<Option<usize>>,
+    /// Closed blocks `[start, end)` whose internal values were dropped, not yet recomputed.
+    segments: RefCell<Vec<(usize, usize)>>,
+    /// What a dropped value is replaced by.
+    placeholder: RefCell<Option<Rc<B::Tensor>>>,
 }
 
 impl<'b, B: Backward> Tape<'b, B>
@@ -200,7 +211,19 @@ where
             nodes: RefCell::new(Vec::new()),
             params: RefCell::new(Vec::new()),
             recording: Cell::new(true),
+            checkpointing: Cell::new(false),
+            open_segment: Cell::new(None),
+            segments: RefCell::new(Vec::new()),
+            placeholder: RefCell::new(None),
         }
+    }
+
+    /// Activation checkpointing per transformer block: during the forward each block (between
+    /// the model's block marks, [`Ops::mark`]) keeps only what enters it from outside (its
+    /// input, the FiLM parameters, the weights); its internal values are dropped and
+    /// recomputed, bit for bit, when the backward reaches the block.
+    pub fn set_checkpointing(&self, on: bool) {
+        self.checkpointing.set(on);
     }
 
     /// Record (the default) or not.
@@ -211,6 +234,8 @@ where
     /// Drop the record of the last forward (its saved activations).
     pub fn clear(&self) {
         self.nodes.borrow_mut().clear();
+        self.segments.borrow_mut().clear();
+        self.open_segment.set(None);
     }
 
     /// A new trainable `[rows, cols]` tensor (a bias, a norm's weight, LayerScale).
@@ -353,6 +378,184 @@ where
         }
     }
 
+    // ---- activation checkpointing ----------------------------------------------------------
+
+    /// End the open block: every value produced inside it and read inside it is dropped
+    /// (replaced by a placeholder); values read from outside stay.
+    fn close_segment(&self) {
+        let Some(start) = self.open_segment.take() else {
+            return;
+        };
+        let mut nodes = self.nodes.borrow_mut();
+        let end = nodes.len();
+        if end <= start + 1 {
+            return;
+        }
+        let ph = {
+            let mut p = self.placeholder.borrow_mut();
+            if p.is_none() {
+                match self.b.upload(&[0.0], 1, 1) {
+                    Ok(t) => *p = Some(Rc::new(t)),
+                    Err(_) => return, // no placeholder: keep everything (correct, bigger)
+                }
+            }
+            p.clone().unwrap()
+        };
+        let inside = |t: &TapeTensor<B>| matches!(t.src, Src::Node(j) if j >= start && j < end);
+        for n in nodes[start..end].iter_mut().flatten() {
+            for_each_input(n, &mut |t| {
+                if inside(t) {
+                    t.val = ph.clone();
+                }
+            });
+            match n {
+                Saved::Linear { pre, .. } => *pre = None,
+                Saved::Attention { out, stats, .. } => {
+                    *out = ph.clone();
+                    *stats = ph.clone();
+                }
+                _ => {}
+            }
+        }
+        self.segments.borrow_mut().push((start, end));
+    }
+
+    /// Recompute block `[start, end)`'s values from what it kept and put them back into the
+    /// record, so that its backward runs as without checkpointing.
+    fn replay(&self, nodes: &mut [Option<Saved<B>>], start: usize, end: usize) -> Result<()> {
+        let b = self.b;
+        let mut vals: Vec<Option<Rc<B::Tensor>>> = vec![None; end - start];
+        for id in start..end {
+            let Some(n) = nodes[id].as_mut() else {
+                continue;
+            };
+            // Inputs made inside the block get their recomputed values; the rest kept theirs.
+            let mut missing = false;
+            for_each_input(n, &mut |t| {
+                if let Src::Node(j) = t.src {
+                    if j >= start && j < end {
+                        match &vals[j - start] {
+                            Some(v) => t.val = v.clone(),
+                            None => missing = true,
+                        }
+                    }
+                }
+            });
+            ensure!(
+                !missing,
+                "checkpoint replay: a value of the block was not recomputed"
+            );
+            let v = |t: &TapeTensor<B>| self.val(t);
+            let out: B::Tensor = match n {
+                Saved::Linear {
+                    x,
+                    w,
+                    b: bias,
+                    act,
+                    pre,
+                } => {
+                    let bv = bias.as_ref().map(v);
+                    if *act != Act::None {
+                        let p =
+                            Rc::new(b.linear(&v(x), &self.wval(w), bv.as_deref(), Act::None)?);
+                        let o = b.activation(&p, *act)?;
+                        *pre = Some(p);
+                        o
+                    } else {
+                        b.linear(&v(x), &self.wval(w), bv.as_deref(), Act::None)?
+                    }
+                }
+                Saved::Lora {
+                    x,
+                    w,
+                    bias,
+                    a,
+                    bm,
+                    scale,
+                } => {
+                    let bv = bias.as_ref().map(v);
+                    b.lora_linear(
+                        &v(x),
+                        &self.wval(w),
+                        bv.as_deref(),
+                        &self.wval(a),
+                        &self.wval(bm),
+                        *scale,
+                    )?
+                }
+                Saved::LinearResidual {
+                    x,
+                    w,
+                    b: bias,
+                    res,
+                    scale,
+                } => {
+                    let (bv, sv) = (bias.as_ref().map(v), scale.as_ref().map(v));
+                    b.linear_residual(&v(x), &self.wval(w), bv.as_deref(), &v(res), sv.as_deref())?
+                }
+                Saved::PatchEmbed {
+                    img,
+                    height,
+                    width,
+                    patch,
+                    w,
+                    b: bias,
+                } => b.patch_embed(&v(img), *height, *width, *patch, &self.wval(w), &v(bias))?,
+                Saved::LayerNorm {
+                    x,
+                    w,
+                    b: bias,
+                    film,
+                    eps,
+                } => match film {
+                    Some((g, be)) => {
+                        b.layernorm_film(&v(x), &v(w), &v(bias), &v(g), &v(be), *eps)?
+                    }
+                    None => b.layernorm(&v(x), &v(w), &v(bias), *eps)?,
+                },
+                Saved::RmsNorm { x, w, eps } => b.rmsnorm(&v(x), &v(w), *eps)?,
+                Saved::Attention {
+                    q,
+                    k,
+                    v: vv,
+                    out,
+                    stats,
+                    p,
+                } => {
+                    let (o, st) = b.attention_with_stats(&v(q), &v(k), &v(vv), p)?;
+                    let o = Rc::new(o);
+                    *out = o.clone();
+                    *stats = Rc::new(st);
+                    (*o).clone()
+                }
+                Saved::Rope { x, p } => b.rope(&v(x), p)?,
+                Saved::Activation { x, act } => b.activation(&v(x), *act)?,
+                Saved::SiluMul { gu } => b.silu_mul(&v(gu))?,
+                Saved::Residual { x, y, scale } => {
+                    let sv = scale.as_ref().map(v);
+                    b.residual(&v(x), &v(y), sv.as_deref())?
+                }
+                Saved::Film { x, gamma, beta } => b.film(&v(x), &v(gamma), &v(beta))?,
+                Saved::MeanTokens { x, .. } => b.mean_tokens(&v(x))?,
+                Saved::ConcatTokens { parts, .. } => {
+                    let pv: Vec<Rc<B::Tensor>> = parts.iter().map(v).collect();
+                    b.concat_tokens(&pv.iter().map(|t| &**t).collect::<Vec<_>>())?
+                }
+                Saved::ConcatChannels { parts, .. } => {
+                    let pv: Vec<Rc<B::Tensor>> = parts.iter().map(v).collect();
+                    b.concat_channels(&pv.iter().map(|t| &**t).collect::<Vec<_>>())?
+                }
+                Saved::Reshape { x, out, .. } => b.reshape(&v(x), out.0, out.1)?,
+                Saved::SliceTokens {
+                    x, start: s0, len, ..
+                } => b.slice_tokens(&v(x), *s0, *len)?,
+                Saved::GatherRows { table, ids } => b.gather_rows(&self.wval(table), ids)?,
+            };
+            vals[id - start] = Some(Rc::new(out));
+        }
+        Ok(())
+    }
+
     // ---- the reverse pass ------------------------------------------------------------------
 
     /// Back-propagate `dout` (the gradient of a scalar loss with respect to `out`) through
@@ -361,7 +564,9 @@ where
         let Src::Node(last) = out.src else {
             bail!("the loss does not depend on any trainable parameter");
         };
+        self.close_segment();
         let mut nodes = std::mem::take(&mut *self.nodes.borrow_mut());
+        let mut segments = std::mem::take(&mut *self.segments.borrow_mut());
         let mut grads: Vec<Option<B::Tensor>> = (0..nodes.len()).map(|_| None).collect();
         grads[last] = Some(dout);
         for id in (0..=last).rev() {
@@ -369,6 +574,10 @@ where
                 nodes[id] = None;
                 continue;
             };
+            if let Some(k) = segments.iter().position(|&(a, b)| a <= id && id < b) {
+                let (a, b) = segments.swap_remove(k);
+                self.replay(&mut nodes, a, b)?;
+            }
             let Some(saved) = nodes[id].take() else {
                 continue;
             };
@@ -377,12 +586,7 @@ where
         Ok(())
     }
 
-    fn send(
-        &self,
-        t: &TapeTensor<B>,
-        g: B::Tensor,
-        grads: &mut [Option<B::Tensor>],
-    ) -> Result<()> {
+    fn send(&self, t: &TapeTensor<B>, g: B::Tensor, grads: &mut [Option<B::Tensor>]) -> Result<()> {
         let slot = match t.src {
             Src::Const => return Ok(()),
             Src::Node(i) => &mut grads[i],
@@ -435,7 +639,13 @@ where
     ) -> Result<()> {
         let b = self.b;
         match saved {
-            Saved::Linear { x, w, b: bias, act, pre } => {
+            Saved::Linear {
+                x,
+                w,
+                b: bias,
+                act,
+                pre,
+            } => {
                 let g = match pre {
                     Some(pre) => b.activation_backward(&pre, act, &g)?,
                     None => g,
@@ -585,8 +795,11 @@ where
                     let d = b.concat_channels(&[&r.dq, &r.dk, &r.dv])?;
                     self.send(&q, d, grads)?;
                 } else {
-                    for (t, d, col) in [(&q, r.dq, p.q_col), (&k, r.dk, p.k_col), (&v, r.dv, p.v_col)]
-                    {
+                    for (t, d, col) in [
+                        (&q, r.dq, p.q_col),
+                        (&k, r.dk, p.k_col),
+                        (&v, r.dv, p.v_col),
+                    ] {
                         let (_, cols) = b.shape(&t.val);
                         ensure!(
                             col == 0 && cols == b.shape(&d).1,
@@ -640,11 +853,11 @@ where
                     self.send(t, d, grads)?;
                 }
             }
-            Saved::Reshape { x, rows, cols } => {
+            Saved::Reshape { x, rows, cols, .. } => {
                 let d = b.reshape(&g, rows, cols)?;
                 self.send(&x, d, grads)?;
             }
-            Saved::SliceTokens { x, rows, start } => {
+            Saved::SliceTokens { x, rows, start, .. } => {
                 let d = b.slice_tokens_backward(&g, rows, start)?;
                 self.send(&x, d, grads)?;
             }
@@ -702,6 +915,12 @@ where
     }
 
     fn mark(&self, what: &str, x: &TapeTensor<B>) {
+        if self.checkpointing.get() && self.recording.get() {
+            self.close_segment();
+            if !what.ends_with("_end") {
+                self.open_segment.set(Some(self.nodes.borrow().len()));
+            }
+        }
         self.b.mark(what, &x.val)
     }
 
@@ -913,7 +1132,7 @@ where
             k: k.clone(),
             v: v.clone(),
             out: out.clone(),
-            stats,
+            stats: Rc::new(stats),
             p: *p,
         }));
         Ok(TapeTensor {
@@ -932,7 +1151,10 @@ where
 
     fn activation(&self, x: &TapeTensor<B>, act: Act) -> Result<TapeTensor<B>> {
         let out = self.b.activation(&self.val(x), act)?;
-        Ok(self.maybe(out, self.needs(x), || Saved::Activation { x: x.clone(), act }))
+        Ok(self.maybe(out, self.needs(x), || Saved::Activation {
+            x: x.clone(),
+            act,
+        }))
     }
 
     fn silu_mul(&self, gu: &TapeTensor<B>) -> Result<TapeTensor<B>> {
@@ -948,9 +1170,7 @@ where
     ) -> Result<TapeTensor<B>> {
         let any = self.needs(x) || self.needs(y) || scale.is_some_and(|t| self.needs(t));
         let sv = scale.map(|t| self.val(t));
-        let out = self
-            .b
-            .residual(&self.val(x), &self.val(y), sv.as_deref())?;
+        let out = self.b.residual(&self.val(x), &self.val(y), sv.as_deref())?;
         Ok(self.maybe(out, any, || Saved::Residual {
             x: x.clone(),
             y: y.clone(),
@@ -1013,6 +1233,7 @@ where
             x: x.clone(),
             rows: r0,
             cols: c0,
+            out: (rows, cols),
         }))
     }
 
@@ -1023,14 +1244,88 @@ where
             x: x.clone(),
             rows,
             start,
+            len,
         }))
     }
 
     fn gather_rows(&self, table: &TapeWeight<B>, ids: &[u32]) -> Result<TapeTensor<B>> {
         let out = self.b.gather_rows(&self.wval(table), ids)?;
-        Ok(self.maybe(out, table.param.is_some(), || Saved::GatherRows {
-            table: table.clone(),
-            ids: ids.to_vec(),
-        }))
+        Ok(
+            self.maybe(out, table.param.is_some(), || Saved::GatherRows {
+                table: table.clone(),
+                ids: ids.to_vec(),
+            }),
+        )
+    }
+}
+
+/// Every tape tensor a recorded op reads (not the weights, which are never dropped).
+fn for_each_input<B: Backward>(n: &mut Saved<B>, f: &mut dyn FnMut(&mut TapeTensor<B>)) {
+    let opt = |t: &mut Option<TapeTensor<B>>, f: &mut dyn FnMut(&mut TapeTensor<B>)| {
+        if let Some(t) = t {
+            f(t)
+        }
+    };
+    match n {
+        Saved::Linear { x, b, .. } => {
+            f(x);
+            opt(b, f);
+        }
+        Saved::Lora { x, bias, .. } => {
+            f(x);
+            opt(bias, f);
+        }
+        Saved::LinearResidual {
+            x, b, res, scale, ..
+        } => {
+            f(x);
+            opt(b, f);
+            f(res);
+            opt(scale, f);
+        }
+        Saved::PatchEmbed { img, b, .. } => {
+            f(img);
+            f(b);
+        }
+        Saved::LayerNorm { x, w, b, film, .. } => {
+            f(x);
+            f(w);
+            f(b);
+            if let Some((g, be)) = film {
+                f(g);
+                f(be);
+            }
+        }
+        Saved::RmsNorm { x, w, .. } => {
+            f(x);
+            f(w);
+        }
+        Saved::Attention { q, k, v, .. } => {
+            f(q);
+            f(k);
+            f(v);
+        }
+        Saved::Rope { x, .. }
+        | Saved::Activation { x, .. }
+        | Saved::MeanTokens { x, .. }
+        | Saved::Reshape { x, .. }
+        | Saved::SliceTokens { x, .. } => f(x),
+        Saved::SiluMul { gu } => f(gu),
+        Saved::Residual { x, y, scale } => {
+            f(x);
+            f(y);
+            opt(scale, f);
+        }
+        Saved::Film { x, gamma, beta } => {
+            f(x);
+            f(gamma);
+            f(beta);
+        }
+        Saved::ConcatTokens { parts, .. } | Saved::ConcatChannels { parts, .. } => {
+            for p in parts {
+                f(p);
+            }
+        }
+        Saved::GatherRows { .. } => {}
     }
 }
