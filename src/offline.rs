@@ -154,11 +154,11 @@ pub fn replay<O: Ops>(
         let tac = match &cfg.tactile {
             Some(tc) if !tactile.frames.is_empty() => {
                 let (cur, prev) = tactile.pair(obs.step, *t, cfg.frame_stride)?;
-                Some(crate::preprocess::tactile_input(
+                Some(crate::preprocess::tactile_encoder_input(
+                    tc,
                     cur,
                     prev,
                     tactile.background.as_ref(),
-                    tc.img_size,
                 )?)
             }
             Some(_) => bail!(

@@ -39,11 +39,11 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
                 .as_ref()
                 .map(|p| preprocess::load_rgb(p))
                 .transpose()?;
-            Some(preprocess::tactile_input(
+            Some(preprocess::tactile_encoder_input(
+                t,
                 &preprocess::load_rgb(cur)?,
                 &preprocess::load_rgb(prev)?,
                 bg.as_ref(),
-                t.img_size,
             )?)
         }
         (Some(t), None, None) if random => Some(vec![0.5; t.in_chans * t.img_size * t.img_size]),

@@ -40,15 +40,32 @@ pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i
         tacfilm::checkpoint::config::Fusion::Film { blocks, .. } => serde_json::json!(blocks),
         _ => serde_json::Value::Null,
     };
+    let tactile = c.tactile.as_ref().map(|t| TactileDesc::of(t, &ck));
+    // Unmerged LoRA adapters (peft's adapter_model.safetensors, or OFT+'s wrapped layers):
+    // how many modules carry them, at which ranks, and whether the images get the centre crop.
+    let mut ranks: Vec<usize> = Vec::new();
+    let mut lora_modules = 0usize;
+    for n in ck.store.names() {
+        if n.ends_with(".lora_A.default.weight") {
+            lora_modules += 1;
+            if let Ok(i) = ck.store.info(n) {
+                ranks.push(i.shape.first().copied().unwrap_or(0));
+            }
+        }
+    }
+    ranks.sort_unstable();
+    ranks.dedup();
     let doc = serde_json::json!({
         "towers": towers,
         "llm": {"hidden": c.llm.hidden, "layers": c.llm.layers, "heads": c.llm.heads, "kv_heads": c.llm.kv_heads,
                 "intermediate": c.llm.intermediate, "vocab": c.llm.vocab},
-        "tactile_encoder": c.tactile.as_ref().map(|t| serde_json::json!({"kind": "sparsh", "embed_dim": t.embed_dim, "depth": t.depth, "heads": t.num_heads, "patch": t.patch_size, "in_chans": t.in_chans})),
+        "tactile_encoder": tactile.as_ref().map(|d| d.json(c.tactile.as_ref().unwrap())),
         "fusion": fusion_name,
         "film_blocks": film_blocks,
         "chunk": c.chunk, "action_dim": c.action_dim, "proprio_dim": c.proprio_dim, "num_images": c.num_images,
         "unnorm_key": c.unnorm_key,
+        "lora": {"modules": lora_modules, "ranks": ranks, "merged_at_load": ck.merge_lora},
+        "image_aug": c.image_aug,
         "components": comps,
     });
     if json {
@@ -76,11 +93,21 @@ pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i
             c.llm.intermediate,
             c.llm.vocab
         );
-        if let Some(t) = &c.tactile {
+        if let (Some(t), Some(desc)) = (&c.tactile, &tactile) {
             println!(
-                "  tactile: sparsh d={} depth={} heads={} patch={}",
-                t.embed_dim, t.depth, t.num_heads, t.patch_size
+                "  tactile: {}{} d={} depth={} heads={} patch={} img={} registers={}",
+                desc.kind,
+                desc.variant
+                    .as_ref()
+                    .map_or(String::new(), |v| format!("-{v}")),
+                t.embed_dim,
+                desc.depth,
+                t.num_heads,
+                t.patch_size,
+                t.img_size,
+                t.reg_tokens
             );
+            println!("    input: {}", desc.transform);
         }
         println!(
             "  fusion: {}  {}",
@@ -95,6 +122,14 @@ pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i
             "  actions: chunk {} × {} dims, proprio {}, images {}",
             c.chunk, c.action_dim, c.proprio_dim, c.num_images
         );
+        if lora_modules > 0 {
+            println!(
+                "  lora: {lora_modules} modules, rank {ranks:?}, applied unmerged (--merge-lora folds them)"
+            );
+        }
+        if c.image_aug {
+            println!("  images: trained with augmentation, centre crop 0.9 of the area at run time");
+        }
         for comp in &comps {
             println!(
                 "  {:<26} {:>14} params {:>10.1} MiB {}",
@@ -106,4 +141,68 @@ pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i
         }
     }
     Ok(0)
+}
+
+/// The tactile encoder as `inspect` names it: kind, variant (tacfilm.json's, else the one
+/// `convert-tactile` recorded in the file), blocks and the input transform.
+struct TactileDesc {
+    kind: &'static str,
+    variant: Option<String>,
+    depth: String,
+    transform: String,
+}
+
+impl TactileDesc {
+    fn of(t: &tacfilm::checkpoint::config::VitConfig, ck: &Checkpoint) -> Self {
+        use tacfilm::checkpoint::config::TactileKind;
+        let stored = ck
+            .files
+            .as_ref()
+            .and_then(|f| f.tactile_encoder.as_ref())
+            .and_then(|p| tacfilm::checkpoint::store::safetensors_header_full(p).ok())
+            .map(|(_, meta)| meta)
+            .unwrap_or_default();
+        let s = t.img_size;
+        match t.tactile {
+            Some(TactileKind::T3) => {
+                let from = t.trunk.map_or(t.depth, |tr| tr.from);
+                TactileDesc {
+                    kind: "t3",
+                    variant: None,
+                    depth: format!("{from} encoder + {} trunk", t.depth - from),
+                    transform: format!(
+                        "one RGB frame: shorter side to {}, centre crop {s}, /255, (x - mean)/std \
+                         with mean {:?} std {:?}",
+                        s * 256 / 224,
+                        t.mean,
+                        t.std
+                    ),
+                }
+            }
+            _ => {
+                let variant = match t.tactile {
+                    Some(TactileKind::Sparsh(Some(v))) => Some(v.name().to_string()),
+                    _ => stored.get("tacfilm.variant").cloned(),
+                };
+                TactileDesc {
+                    kind: "sparsh",
+                    variant,
+                    depth: t.depth.to_string(),
+                    transform: format!(
+                        "frame pair (current, stride back): background-subtracted (I - bg)/255 + 0.5 \
+                         to 8 bit, landscape rotated 90° clockwise, bilinear to {s}×{s}, /255"
+                    ),
+                }
+            }
+        }
+    }
+
+    fn json(&self, t: &tacfilm::checkpoint::config::VitConfig) -> serde_json::Value {
+        serde_json::json!({
+            "kind": self.kind, "variant": self.variant, "embed_dim": t.embed_dim,
+            "depth": t.depth, "blocks": self.depth, "heads": t.num_heads, "patch": t.patch_size,
+            "img_size": t.img_size, "in_chans": t.in_chans, "register_tokens": t.reg_tokens,
+            "layerscale": t.layerscale, "transform": self.transform,
+        })
+    }
 }

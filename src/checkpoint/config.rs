@@ -15,6 +15,81 @@ pub enum PosEmbed {
     Learned,
     /// Sparsh's fixed 2-D sinusoidal positions.
     Sinusoidal,
+    /// A learned `pos_embed [1, prefix + N, D]` added after the class token is put in front,
+    /// so the class token carries a position too (T3, timm's default `no_embed_class=False`).
+    LearnedWithPrefix,
+}
+
+/// Which published tactile encoder a `tactile_encoder` is (`model.md` §3).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum TactileKind {
+    /// Sparsh: a 6-channel frame pair, background-subtracted, no normalisation.
+    Sparsh(Option<SparshVariant>),
+    /// T3: one RGB frame, T3's evaluation transform and per-channel mean/std.
+    T3,
+}
+
+/// The three released Sparsh checkpoints, by the prefix their encoder is kept under.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SparshVariant {
+    Mae,
+    Ijepa,
+    Dino,
+}
+
+impl SparshVariant {
+    pub const ALL: [SparshVariant; 3] = [
+        SparshVariant::Mae,
+        SparshVariant::Ijepa,
+        SparshVariant::Dino,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SparshVariant::Mae => "mae",
+            SparshVariant::Ijepa => "ijepa",
+            SparshVariant::Dino => "dino",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|v| v.name() == s)
+    }
+
+    /// Where the released file (`torch.load(f)["model"]`) keeps the encoder to load: MAE's
+    /// encoder, I-JEPA's target encoder, DINO's teacher backbone.
+    pub fn prefix(self) -> &'static str {
+        match self {
+            SparshVariant::Mae => "encoder.",
+            SparshVariant::Ijepa => "target_encoder.",
+            SparshVariant::Dino => "teacher_encoder.backbone.",
+        }
+    }
+}
+
+impl TactileKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            TactileKind::Sparsh(_) => "sparsh",
+            TactileKind::T3 => "t3",
+        }
+    }
+
+    /// Channels the encoder takes: Sparsh a frame pair, T3 one frame.
+    pub fn in_chans(self) -> usize {
+        match self {
+            TactileKind::Sparsh(_) => TACTILE_CHANS,
+            TactileKind::T3 => 3,
+        }
+    }
+}
+
+/// T3's shared trunk: blocks `from..depth` and the final norm come from the trunk file (LN
+/// eps `ln_eps`), the blocks before `from` from the sensor encoder.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Trunk {
+    pub from: usize,
+    pub ln_eps: f32,
 }
 
 /// One ViT: a vision tower or the Sparsh tactile encoder.
@@ -33,9 +108,13 @@ pub struct VitConfig {
     pub act: Act,
     pub pos: PosEmbed,
     pub ln_eps: f32,
-    /// Per-channel input normalisation (towers only; the tactile input is used as is).
+    /// Per-channel input normalisation (towers and T3; Sparsh's input is used as is).
     pub mean: [f32; 3],
     pub std: [f32; 3],
+    /// The tactile encoder's kind (`None` for the vision towers).
+    pub tactile: Option<TactileKind>,
+    /// T3's trunk (`None` for every other ViT).
+    pub trunk: Option<Trunk>,
 }
 
 impl VitConfig {
@@ -71,6 +150,8 @@ pub fn dinov2_large() -> VitConfig {
         ln_eps: 1e-6,
         mean: IMAGENET_MEAN,
         std: IMAGENET_STD,
+        tactile: None,
+        trunk: None,
     }
 }
 
@@ -92,6 +173,8 @@ pub fn siglip_so400m() -> VitConfig {
         ln_eps: 1e-6,
         mean: [0.5; 3],
         std: [0.5; 3],
+        tactile: None,
+        trunk: None,
     }
 }
 
@@ -113,6 +196,35 @@ pub fn sparsh_base() -> VitConfig {
         ln_eps: 1e-6,
         mean: [0.0; 3],
         std: [1.0; 3],
+        tactile: Some(TactileKind::Sparsh(None)),
+        trunk: None,
+    }
+}
+
+/// T3-medium (`t3_medium`, alanzjl/t3 `configs/network/pretrain2.yaml`): a 3-block sensor
+/// encoder and a 9-block shared trunk, ViT-B/16 widths, one RGB frame.
+pub fn t3_medium() -> VitConfig {
+    VitConfig {
+        embed_dim: 768,
+        depth: 12,
+        num_heads: 12,
+        mlp_hidden: 3072,
+        patch_size: 16,
+        img_size: 224,
+        in_chans: 3,
+        class_token: true,
+        reg_tokens: 0,
+        layerscale: false,
+        act: Act::Gelu,
+        pos: PosEmbed::LearnedWithPrefix,
+        ln_eps: 1e-6,
+        mean: IMAGENET_MEAN,
+        std: IMAGENET_STD,
+        tactile: Some(TactileKind::T3),
+        trunk: Some(Trunk {
+            from: 3,
+            ln_eps: 1e-5,
+        }),
     }
 }
 
@@ -831,6 +943,12 @@ struct TactileJson {
     img_mean: Option<Vec<f64>>,
     #[serde(default, deserialize_with = "nums")]
     img_std: Option<Vec<f64>>,
+    /// Sparsh only: which released checkpoint (`mae`, `ijepa`, `dino`); informational.
+    #[serde(default, deserialize_with = "text")]
+    variant: Option<String>,
+    /// T3 only: blocks of the shared trunk after the `depth` sensor-encoder blocks.
+    #[serde(default, deserialize_with = "uint")]
+    trunk_depth: Option<usize>,
 }
 
 /// `film`. `blocks` is a preset name, one list for both towers, or a list per tower; it is
@@ -1205,12 +1323,13 @@ impl VitConfig {
             self.img_size,
             self.patch_size
         );
+        let chans = self.tactile.map_or(keys.in_chans, TactileKind::in_chans);
         ensure!(
-            self.in_chans == keys.in_chans,
+            self.in_chans == chans,
             "{} = {} but the runtime feeds {} channels",
             f("in_chans"),
             self.in_chans,
-            keys.in_chans
+            chans
         );
         check_size(&f(keys.reg), self.reg_tokens, 0, MAX_REG_TOKENS)?;
         let tokens = self.tokens().at_most(MAX_TOKENS as u64, |n| {
@@ -1284,6 +1403,8 @@ fn tower_from(t: &TowerJson, i: usize) -> Result<VitConfig> {
         ln_eps: 1e-6,
         mean: triple("mean", &t.mean, defaults.mean)?,
         std: triple("std", &t.std, defaults.std)?,
+        tactile: None,
+        trunk: None,
     };
     c.validate(&at, &TOWER_KEYS)?;
     Ok(c)
@@ -1308,22 +1429,31 @@ fn towers_from_timm_ids(ids: &[Value]) -> Result<Vec<VitConfig>> {
         .collect()
 }
 
-fn tactile_from(t: &TactileJson) -> Result<(VitConfig, usize)> {
+fn tactile_from(t: &TactileJson, dir: Option<&Path>) -> Result<(VitConfig, usize)> {
     let at = |k: &str| format!("tacfilm.json: tactile_encoder.{k}");
-    let kind = t.kind.as_deref().unwrap_or("sparsh");
-    if kind != "sparsh" {
-        bail!(
-            "tacfilm.json: tactile_encoder: kind {kind:?} is not supported (only \"sparsh\"; T3 \
-             is not implemented yet)"
-        );
-    }
-    for (k, v) in [("img_mean", &t.img_mean), ("img_std", &t.img_std)] {
-        ensure!(
-            v.is_none(),
-            "{} is T3's input normalisation; kind \"sparsh\" feeds the frames as they are",
-            at(k)
-        );
-    }
+    let variant = match t.variant.as_deref() {
+        None => None,
+        Some(v) => Some(SparshVariant::parse(v).ok_or_else(|| {
+            anyhow!(
+                "{} = {v:?} is not a Sparsh variant (mae, ijepa, dino)",
+                at("variant")
+            )
+        })?),
+    };
+    let kind = match t.kind.as_deref().unwrap_or("sparsh") {
+        "sparsh" => TactileKind::Sparsh(variant),
+        "t3" => {
+            ensure!(
+                variant.is_none(),
+                "{} names a Sparsh variant; kind \"t3\" has none",
+                at("variant")
+            );
+            TactileKind::T3
+        }
+        other => bail!(
+            "tacfilm.json: tactile_encoder: kind {other:?} is not supported (\"sparsh\" or \"t3\")"
+        ),
+    };
     let d = t.embed_dim;
     check_size(&at("embed_dim"), d, 1, MAX_HIDDEN)?;
     let ratio = t.mlp_ratio.unwrap_or(4.0);
@@ -1335,22 +1465,103 @@ fn tactile_from(t: &TactileJson) -> Result<(VitConfig, usize)> {
         "{} = {ratio} leaves no MLP channel for embed_dim = {d}",
         at("mlp_ratio")
     );
-    let cfg = VitConfig {
-        embed_dim: d,
-        depth: t.depth,
-        num_heads: t.num_heads,
-        mlp_hidden,
-        patch_size: t.patch_size,
-        img_size: t.img_size,
-        in_chans: t.in_chans.unwrap_or(TACTILE_CHANS),
-        reg_tokens: t.num_register_tokens.unwrap_or(1),
-        layerscale: t.layerscale.unwrap_or(true),
-        ..sparsh_base()
+    let triple = |k: &str, a: &Option<Vec<f64>>, def: [f32; 3]| -> Result<[f32; 3]> {
+        match a {
+            None => Ok(def),
+            Some(a) if a.len() == 3 => Ok([a[0] as f32, a[1] as f32, a[2] as f32]),
+            Some(a) => bail!("{} needs 3 values, has {}", at(k), a.len()),
+        }
+    };
+    let cfg = match kind {
+        TactileKind::Sparsh(_) => {
+            for (k, v) in [("img_mean", &t.img_mean), ("img_std", &t.img_std)] {
+                ensure!(
+                    v.is_none(),
+                    "{} is T3's input normalisation; kind \"sparsh\" feeds the frames as they are",
+                    at(k)
+                );
+            }
+            ensure!(
+                t.trunk_depth.is_none(),
+                "{} is T3's; kind \"sparsh\" has no trunk",
+                at("trunk_depth")
+            );
+            // The register-token count is what the encoder file holds (Sparsh-DINO 1, MAE and
+            // I-JEPA none) unless tacfilm.json says it.
+            let reg = match t.num_register_tokens {
+                Some(r) => r,
+                None => dir
+                    .map(|d| stored_register_tokens(&d.join("tactile_encoder.safetensors")))
+                    .transpose()?
+                    .flatten()
+                    .unwrap_or(0),
+            };
+            VitConfig {
+                embed_dim: d,
+                depth: t.depth,
+                num_heads: t.num_heads,
+                mlp_hidden,
+                patch_size: t.patch_size,
+                img_size: t.img_size,
+                in_chans: t.in_chans.unwrap_or(TACTILE_CHANS),
+                reg_tokens: reg,
+                layerscale: t.layerscale.unwrap_or(true),
+                tactile: Some(kind),
+                ..sparsh_base()
+            }
+        }
+        TactileKind::T3 => {
+            for (k, bad) in [
+                (
+                    "num_register_tokens",
+                    t.num_register_tokens.is_some_and(|r| r != 0),
+                ),
+                ("layerscale", t.layerscale == Some(true)),
+            ] {
+                ensure!(!bad, "{}: T3 has no {k}", at(k));
+            }
+            let trunk = t.trunk_depth.ok_or_else(|| {
+                anyhow!(
+                    "{}: kind \"t3\" needs trunk_depth (t3_medium: depth 3, trunk_depth 9)",
+                    at("trunk_depth")
+                )
+            })?;
+            check_size(&at("trunk_depth"), trunk, 0, MAX_LAYERS)?;
+            check_size(&at("depth"), t.depth, 0, MAX_LAYERS)?;
+            VitConfig {
+                embed_dim: d,
+                depth: t.depth + trunk,
+                num_heads: t.num_heads,
+                mlp_hidden,
+                patch_size: t.patch_size,
+                img_size: t.img_size,
+                in_chans: t.in_chans.unwrap_or(3),
+                mean: triple("img_mean", &t.img_mean, IMAGENET_MEAN)?,
+                std: triple("img_std", &t.img_std, IMAGENET_STD)?,
+                trunk: Some(Trunk {
+                    from: t.depth,
+                    ln_eps: 1e-5,
+                }),
+                ..t3_medium()
+            }
+        }
     };
     cfg.validate("tacfilm.json: tactile_encoder", &TACTILE_KEYS)?;
     let stride = t.frame_stride.unwrap_or(5);
     check_size(&at("frame_stride"), stride, 1, MAX_FRAME_STRIDE)?;
     Ok((cfg, stride))
+}
+
+/// `register_tokens`' count in a `tactile_encoder.safetensors` (its shape `[1, R, D]`), read
+/// from the header alone; `None` when the file has no such tensor or does not exist.
+fn stored_register_tokens(path: &Path) -> Result<Option<usize>> {
+    if !path.exists() {
+        return Ok(None);
+    }
+    let header = crate::checkpoint::store::safetensors_header(path)?;
+    Ok(header
+        .get("register_tokens")
+        .and_then(|shape| (shape.len() == 3).then(|| shape[1])))
 }
 
 /// Section `k` of `t`, or an empty one (every field at its default) where it is absent.
@@ -1609,7 +1820,7 @@ impl PolicyConfig {
         }
         let (tactile, frame_stride) = match t.as_ref().and_then(|t| t.tactile_encoder.as_ref()) {
             Some(o) => {
-                let (c, s) = tactile_from(o)?;
+                let (c, s) = tactile_from(o, Some(dir))?;
                 (Some(c), s)
             }
             None => (None, 5),

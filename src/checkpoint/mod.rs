@@ -5,6 +5,7 @@ pub mod hub;
 pub mod pt;
 pub mod random;
 pub mod store;
+pub mod tactile;
 
 pub use config::PolicyConfig;
 pub use store::WeightStore;

@@ -1,12 +1,13 @@
-//! One ViT implementation for DINOv2, SigLIP and Sparsh: they differ only in configuration
-//! (prefix tokens, LayerScale, position embedding, activation, which blocks run).
+//! One ViT implementation for DINOv2, SigLIP, Sparsh and T3: they differ only in configuration
+//! (prefix tokens, LayerScale, position embedding, activation, which blocks run, where the
+//! tensors sit and T3's trunk eps).
 
 use super::layers::{Linear, Loader, Norm, Part, Slot, Visit};
 use super::names::Optional;
-use crate::checkpoint::config::{PosEmbed, VitConfig};
+use crate::checkpoint::config::{PosEmbed, SparshVariant, TactileKind, VitConfig};
 use crate::checkpoint::random::Init;
 use crate::ops::{Act, AttnParams, Ops};
-use anyhow::Result;
+use anyhow::{ensure, Result};
 
 pub struct VitBlock<O: Ops> {
     pub norm1: Norm<O>,
@@ -58,10 +59,78 @@ pub fn sinusoidal_positions(grid: usize, d: usize) -> Vec<f32> {
     out
 }
 
+/// Where one ViT's tensors sit in the store: its stem (`patch_embed`, class and register
+/// tokens, `pos_embed`), each block and the final norm. Towers and a converted Sparsh keep them
+/// all under one prefix; a Sparsh file kept in its released layout nests them under its
+/// variant's prefix; T3 keeps the stem and first blocks under `encoder.` and the rest under
+/// `trunk.` (`model.md` §3). The loader and training's LoRA targets both read this.
+pub struct VitLayout {
+    pub stem: String,
+    /// `blocks[i]` is block `i`'s prefix, without the trailing dot.
+    pub blocks: Vec<String>,
+    pub norm: String,
+}
+
+impl VitLayout {
+    /// `has(key)` asks the store whether a tensor exists (a random store: the canonical name).
+    pub fn of(prefix: &str, cfg: &VitConfig, has: &dyn Fn(&str, bool) -> bool) -> Self {
+        match (cfg.tactile, cfg.trunk) {
+            (Some(TactileKind::T3), Some(t)) | (None, Some(t)) => {
+                let enc = format!("{prefix}encoder.");
+                let trunk = format!("{prefix}trunk.");
+                VitLayout {
+                    blocks: (0..cfg.depth)
+                        .map(|i| {
+                            if i < t.from {
+                                format!("{enc}blocks.{i}")
+                            } else {
+                                format!("{trunk}blocks.{}", i - t.from)
+                            }
+                        })
+                        .collect(),
+                    stem: enc,
+                    norm: format!("{trunk}norm"),
+                }
+            }
+            (Some(TactileKind::Sparsh(v)), None) => {
+                // The converted layout (bare keys) first, then the variant's own prefix, then
+                // every released prefix (I-JEPA's target before the context `encoder.`).
+                let mut cands = vec![String::new()];
+                if let Some(v) = v {
+                    cands.push(v.prefix().to_string());
+                }
+                cands.extend(
+                    [
+                        SparshVariant::Ijepa,
+                        SparshVariant::Dino,
+                        SparshVariant::Mae,
+                    ]
+                    .map(|v| v.prefix().to_string()),
+                );
+                let stem = cands
+                    .iter()
+                    .enumerate()
+                    .find(|(i, c)| has(&format!("{prefix}{c}patch_embed.proj.weight"), *i == 0))
+                    .map_or_else(|| prefix.to_string(), |(_, c)| format!("{prefix}{c}"));
+                Self::flat(&stem, cfg.depth)
+            }
+            _ => Self::flat(prefix, cfg.depth),
+        }
+    }
+
+    fn flat(prefix: &str, depth: usize) -> Self {
+        VitLayout {
+            stem: prefix.to_string(),
+            blocks: (0..depth).map(|i| format!("{prefix}blocks.{i}")).collect(),
+            norm: format!("{prefix}norm"),
+        }
+    }
+}
+
 impl<O: Ops> Vit<O> {
     /// Load from keys under `prefix` (`…patch_embed.proj`, `…blocks.i.*`). `run_blocks` is how
     /// many blocks the forward uses (the towers stop one before the last); `final_norm` loads
-    /// `norm.*` (Sparsh applies it).
+    /// `norm.*` (Sparsh and T3 apply it).
     pub fn load(
         l: &Loader<'_, O>,
         prefix: &str,
@@ -71,8 +140,12 @@ impl<O: Ops> Vit<O> {
     ) -> Result<Self> {
         let d = cfg.embed_dim;
         let n = cfg.num_patches();
+        let layout = VitLayout::of(prefix, cfg, &|k, generated| {
+            l.has(&Optional::alias(k, if generated { 0 } else { 1 }))
+        });
+        let stem = &layout.stem;
         let patch = l.patch_conv(
-            &format!("{prefix}patch_embed.proj"),
+            &format!("{stem}patch_embed.proj"),
             d,
             cfg.in_chans,
             cfg.patch_size,
@@ -80,16 +153,14 @@ impl<O: Ops> Vit<O> {
         let mut prefix_rows: Vec<f32> = Vec::new();
         if cfg.class_token {
             prefix_rows.extend(l.store.f32s(
-                &format!("{prefix}cls_token"),
+                &format!("{stem}cls_token"),
                 &[1, 1, d],
                 Init::Small,
             )?);
         }
         if cfg.reg_tokens > 0 {
-            let name = l.first_of(&[
-                format!("{prefix}reg_token"),
-                format!("{prefix}register_tokens"),
-            ])?;
+            let name =
+                l.first_of(&[format!("{stem}reg_token"), format!("{stem}register_tokens")])?;
             prefix_rows.extend(l.store.f32s(&name, &[1, cfg.reg_tokens, d], Init::Small)?);
         }
         let prefix_t = if prefix_rows.is_empty() {
@@ -99,7 +170,17 @@ impl<O: Ops> Vit<O> {
         };
         let pos = match cfg.pos {
             PosEmbed::Learned => {
-                l.tensor(&format!("{prefix}pos_embed"), &[1, n, d], n, d, Init::Small)?
+                l.tensor(&format!("{stem}pos_embed"), &[1, n, d], n, d, Init::Small)?
+            }
+            PosEmbed::LearnedWithPrefix => {
+                let rows = n + cfg.num_prefix();
+                l.tensor(
+                    &format!("{stem}pos_embed"),
+                    &[1, rows, d],
+                    rows,
+                    d,
+                    Init::Small,
+                )?
             }
             PosEmbed::Sinusoidal => {
                 let grid = cfg.img_size / cfg.patch_size;
@@ -107,14 +188,18 @@ impl<O: Ops> Vit<O> {
             }
         };
         let mut blocks = Vec::with_capacity(run_blocks);
-        for i in 0..run_blocks {
-            let p = format!("{prefix}blocks.{i}");
+        for (i, p) in layout.blocks.iter().take(run_blocks).enumerate() {
             // OFT+ wraps every block for its language FiLM: the block's own tensors sit under
             // `blocks.i.block.*`.
-            let p = if l.has(&Optional::wrapped_block(&p)) {
+            let p = if l.has(&Optional::wrapped_block(p)) {
                 format!("{p}.block")
             } else {
-                p
+                p.clone()
+            };
+            // T3's trunk blocks normalise with their own eps.
+            let eps = match cfg.trunk {
+                Some(t) if i >= t.from => t.ln_eps,
+                _ => cfg.ln_eps,
             };
             let ls = |which: &str| -> Result<Option<O::Tensor>> {
                 if !cfg.layerscale {
@@ -127,18 +212,24 @@ impl<O: Ops> Vit<O> {
                 Ok(Some(l.vec(&name, d, Init::LayerScale)?))
             };
             blocks.push(VitBlock {
-                norm1: l.layernorm(&format!("{p}.norm1"), d, cfg.ln_eps)?,
+                norm1: l.layernorm(&format!("{p}.norm1"), d, eps)?,
                 qkv: l.linear(&format!("{p}.attn.qkv"), d, 3 * d, true)?,
                 proj: l.linear(&format!("{p}.attn.proj"), d, d, true)?,
                 ls1: ls("ls1")?,
-                norm2: l.layernorm(&format!("{p}.norm2"), d, cfg.ln_eps)?,
+                norm2: l.layernorm(&format!("{p}.norm2"), d, eps)?,
                 fc1: l.linear(&format!("{p}.mlp.fc1"), d, cfg.mlp_hidden, true)?,
                 fc2: l.linear(&format!("{p}.mlp.fc2"), cfg.mlp_hidden, d, true)?,
                 ls2: ls("ls2")?,
             });
         }
+        ensure!(
+            blocks.len() == run_blocks,
+            "{prefix}: {run_blocks} blocks to run but the layout has {}",
+            blocks.len()
+        );
         let final_norm = if final_norm {
-            Some(l.layernorm(&format!("{prefix}norm"), d, cfg.ln_eps)?)
+            let eps = cfg.trunk.map_or(cfg.ln_eps, |t| t.ln_eps);
+            Some(l.layernorm(&layout.norm, d, eps)?)
         } else {
             None
         };
@@ -189,11 +280,20 @@ impl<O: Ops> Vit<O> {
             &self.patch.w,
             self.patch.b.as_ref().unwrap(),
         )?;
-        // Position on the patches only; prefix tokens carry none (timm's no_embed_class).
-        let x = ops.residual(&x, &self.pos, None)?;
-        let mut x = match &self.prefix {
-            Some(p) => ops.concat_tokens(&[p, &x])?,
-            None => x,
+        let mut x = if c.pos == PosEmbed::LearnedWithPrefix {
+            // T3: the class token is put in front first and carries a position too.
+            let x = match &self.prefix {
+                Some(p) => ops.concat_tokens(&[p, &x])?,
+                None => x,
+            };
+            ops.residual(&x, &self.pos, None)?
+        } else {
+            // Position on the patches only; prefix tokens carry none (timm's no_embed_class).
+            let x = ops.residual(&x, &self.pos, None)?;
+            match &self.prefix {
+                Some(p) => ops.concat_tokens(&[p, &x])?,
+                None => x,
+            }
         };
         let attn = AttnParams::fused_qkv(c.num_heads, c.head_dim());
         for (i, b) in self.blocks.iter().enumerate() {

@@ -144,7 +144,11 @@ fn episode(
     ep: &crate::log::Episode,
     cfg: &PolicyConfig,
 ) -> Result<(EpisodeData, Option<TactilePairing>)> {
-    let prompt = ep.meta.as_ref().map(|m| m.prompt.clone()).unwrap_or_default();
+    let prompt = ep
+        .meta
+        .as_ref()
+        .map(|m| m.prompt.clone())
+        .unwrap_or_default();
     let task = ep.meta.as_ref().map(|m| m.task.clone()).unwrap_or_default();
     // Steps in order, those the safety layer held dropped as if never recorded.
     let mut steps: Vec<(u64, &crate::log::ObservationRecord, &Vec<f64>)> = Vec::new();
@@ -158,7 +162,10 @@ fn episode(
         steps.push((*t, obs, &a.action));
     }
     steps.sort_by_key(|(_, o, _)| o.step);
-    ensure!(!steps.is_empty(), "no executed actions (an episode without actions)");
+    ensure!(
+        !steps.is_empty(),
+        "no executed actions (an episode without actions)"
+    );
     for (_, o, a) in &steps {
         ensure!(
             a.len() == cfg.action_dim,
@@ -175,7 +182,10 @@ fn episode(
     }
     let size = cfg.towers[0].img_size;
     let mut cams = vec![read_images(path, "/camera/third_person")?];
-    ensure!(!cams[0].is_empty(), "no /camera/third_person images (a missing camera)");
+    ensure!(
+        !cams[0].is_empty(),
+        "no /camera/third_person images (a missing camera)"
+    );
     if cfg.num_images > 1 {
         let wrist = read_images(path, "/camera/wrist")?;
         ensure!(
@@ -191,7 +201,9 @@ fn episode(
     for (t, _, _) in &steps {
         let mut per = Vec::with_capacity(cams.len());
         for (c, frames) in cams.iter().enumerate() {
-            let i = frames.partition_point(|(ft, _)| *ft <= *t).saturating_sub(1);
+            let i = frames
+                .partition_point(|(ft, _)| *ft <= *t)
+                .saturating_sub(1);
             if prepared[c][i].is_none() {
                 prepared[c][i] = Some(std::rc::Rc::new(crate::preprocess::camera_image(
                     &frames[i].1,
@@ -230,11 +242,11 @@ fn episode(
                 } else {
                     tactile_pair(&frames, *t, cfg.frame_stride, pairing)
                 };
-                v.push(Some(crate::preprocess::tactile_input(
+                v.push(Some(crate::preprocess::tactile_encoder_input(
+                    tc,
                     cur,
                     prev,
                     bg.as_ref(),
-                    tc.img_size,
                 )?));
             }
             (v, Some(pairing))
@@ -292,7 +304,9 @@ fn tactile_pair(
         }
         TactilePairing::ControlRate => {
             let back = (stride as f64 / 60.0 * 1e9) as u64;
-            &frame_at(frames, frames[i].0.saturating_sub(back)).unwrap().1
+            &frame_at(frames, frames[i].0.saturating_sub(back))
+                .unwrap()
+                .1
         }
     };
     (&frames[i].1, prev)
@@ -567,7 +581,12 @@ mod tests {
 
     #[test]
     fn hsv_round_trip() {
-        for &(r, g, b) in &[(0.2, 0.5, 0.9), (0.9, 0.1, 0.3), (0.5, 0.5, 0.5), (0.0, 0.7, 0.2)] {
+        for &(r, g, b) in &[
+            (0.2, 0.5, 0.9),
+            (0.9, 0.1, 0.3),
+            (0.5, 0.5, 0.5),
+            (0.0, 0.7, 0.2),
+        ] {
             let (h, s, v) = rgb_to_hsv(r, g, b);
             let (r2, g2, b2) = hsv_to_rgb(h, s, v);
             assert!((r - r2).abs() < 1e-6 && (g - g2).abs() < 1e-6 && (b - b2).abs() < 1e-6);

@@ -77,7 +77,40 @@ pub fn read_pt(path: &Path) -> Result<BTreeMap<String, PtTensor>> {
 /// [`read_pt`] on an in-memory file; `what` names it in errors.
 pub fn read_pt_bytes(bytes: &[u8], what: &str) -> Result<BTreeMap<String, PtTensor>> {
     // Messages from the zip crate could in principle carry newlines; errors stay one line.
-    read_archive(bytes).map_err(|msg| anyhow!("{what}: {}", msg.replace(['\n', '\r'], " ")))
+    read_archive(bytes, false, &|_| true)
+        .map(|(t, _)| t)
+        .map_err(|msg| anyhow!("{what}: {}", msg.replace(['\n', '\r'], " ")))
+}
+
+/// A released training checkpoint read as [`read_pt`] does, except that its non-tensor
+/// objects (optimiser, scheduler, hyper-parameters) are skipped as opaque values instead of
+/// refused: the globals of `pickle::opaque_allowed` are accepted as inert markers, nothing is
+/// constructed, and every other global is still refused by name. Only tensors whose flattened
+/// name passes `keep` are read. Returns the tensors and the opaque globals the file named.
+pub fn read_pt_released(
+    path: &Path,
+    keep: &dyn Fn(&str) -> bool,
+) -> Result<(BTreeMap<String, PtTensor>, Vec<String>)> {
+    let what = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string());
+    let cannot = |e: &dyn std::fmt::Display| anyhow!("{what}: cannot read {}: {e}", path.display());
+    super::check_regular_file(path, super::MAX_PT_BYTES).map_err(|e| cannot(&e))?;
+    let file = std::fs::File::open(path).map_err(|e| cannot(&e))?;
+    // SAFETY: read-only, and a checkpoint is not rewritten while it is converted.
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| cannot(&e))?;
+    read_released_bytes(&map, &what, keep)
+}
+
+/// [`read_pt_released`] on an in-memory file.
+pub fn read_released_bytes(
+    bytes: &[u8],
+    what: &str,
+    keep: &dyn Fn(&str) -> bool,
+) -> Result<(BTreeMap<String, PtTensor>, Vec<String>)> {
+    read_archive(bytes, true, keep)
+        .map_err(|msg| anyhow!("{what}: {}", msg.replace(['\n', '\r'], " ")))
 }
 
 type Res<T> = std::result::Result<T, String>;
@@ -95,7 +128,11 @@ const MAX_TOTAL_NAME_BYTES: u64 = 64 << 20;
 /// kilobytes of memo-shared dicts with long keys build gigabytes of names.
 const MAX_NAME_WORK: u64 = 256 << 20;
 
-fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
+fn read_archive(
+    bytes: &[u8],
+    released: bool,
+    keep: &dyn Fn(&str) -> bool,
+) -> Res<(BTreeMap<String, PtTensor>, Vec<String>)> {
     let mut zip = zip::ZipArchive::new(Cursor::new(bytes)).map_err(|_| NOT_ZIP.to_string())?;
     let mut budget = InflateBudget::new(bytes.len());
 
@@ -121,13 +158,19 @@ fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
     }
 
     let pickle = read_entry(&mut zip, &pkl_name, MAX_PICKLE_BYTES, &mut budget)?;
-    let mut unpickler = Unpickler::new(&pickle);
+    let mut unpickler = if released {
+        Unpickler::released(&pickle)
+    } else {
+        Unpickler::new(&pickle)
+    };
     let root = unpickler.run()?;
 
     let mut named = Vec::new();
     match &root {
         Value::Dict(_) | Value::List(_) | Value::Tuple(_) => {
-            Walk::new(&mut named).visit(&root, 0)?;
+            let mut w = Walk::new(&mut named);
+            w.released = released;
+            w.visit(&root, 0)?;
         }
         Value::Tensor(_) => return Err("the pickle holds a single tensor, not a state dict".into()),
         other => {
@@ -149,13 +192,17 @@ fn read_archive(bytes: &[u8]) -> Res<BTreeMap<String, PtTensor>> {
     let mut out = BTreeMap::new();
     let mut out_bytes = 0u64;
     for (name, tensor) in named {
+        if !keep(&name) {
+            continue;
+        }
         let t = materialize(&name, &tensor, &mut storages, &mut out_bytes)?;
         if out.insert(name.clone(), t).is_some() {
             return Err(format!("two tensors are both named `{name}`"));
         }
     }
+    let opaque = std::mem::take(&mut unpickler.opaque).into_iter().collect();
     drop(unpickler);
-    Ok(out)
+    Ok((out, opaque))
 }
 
 fn key_string(k: &Value, prefix: &str) -> Res<String> {
@@ -198,6 +245,9 @@ struct Walk<'a> {
     work: u64,
     name_bytes: u64,
     out: &'a mut Vec<(String, Rc<TensorRef>)>,
+    /// A released checkpoint: entries whose key cannot name a tensor (an opaque object, a
+    /// tuple) are skipped rather than refused.
+    released: bool,
 }
 
 impl<'a> Walk<'a> {
@@ -208,6 +258,7 @@ impl<'a> Walk<'a> {
             work: 0,
             name_bytes: 0,
             out,
+            released: false,
         }
     }
 
@@ -259,7 +310,11 @@ impl<'a> Walk<'a> {
                 // A later SETITEM for the same key replaces the earlier value, as in Python.
                 let mut entries: BTreeMap<String, &Value> = BTreeMap::new();
                 for (k, v) in &d.0 {
-                    let k = key_string(k, &self.path)?;
+                    let k = match key_string(k, &self.path) {
+                        Ok(k) => k,
+                        Err(_) if self.released => continue,
+                        Err(e) => return Err(e),
+                    };
                     self.spend(k.len())?;
                     entries.insert(k, v);
                 }

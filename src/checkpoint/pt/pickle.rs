@@ -24,6 +24,12 @@ pub(super) enum Global {
     RebuildParameter,
     RebuildParameterWithState,
     Storage(StorageKind),
+    /// A class or function a released training checkpoint names for its non-tensor state
+    /// (optimiser, scheduler, hyper-parameters): only accepted when reading such a file
+    /// ([`Unpickler::released`]), never called; whatever it would build is [`Value::Opaque`].
+    Opaque(Rc<str>),
+    /// `collections.defaultdict` (optimiser state): read as a plain dict, factory ignored.
+    DefaultDict,
 }
 
 #[derive(Clone, Debug)]
@@ -66,6 +72,9 @@ pub(super) enum Value {
     Global(Global),
     Storage(Rc<StorageRef>),
     Tensor(Rc<TensorRef>),
+    /// An object a released file describes but that is never constructed (its arguments and
+    /// state are dropped); the flattening skips it like any non-tensor leaf.
+    Opaque,
 }
 
 impl Value {
@@ -83,6 +92,7 @@ impl Value {
             Value::Global(_) => "a class or function",
             Value::Storage(_) => "a storage",
             Value::Tensor(_) => "a tensor",
+            Value::Opaque => "an opaque object",
         }
     }
 }
@@ -222,31 +232,113 @@ fn unsupported_opcode(op: u8) -> String {
     }
 }
 
-/// Map a global to its marker, or refuse it. Only names are compared; nothing is resolved.
-fn resolve_global(module: &str, name: &str) -> Res<Global> {
-    let g = match (module, name) {
-        ("collections", "OrderedDict") => Global::OrderedDict,
-        ("torch._utils", "_rebuild_tensor_v2") => Global::RebuildTensorV2,
-        ("torch._utils", "_rebuild_parameter") => Global::RebuildParameter,
-        ("torch._utils", "_rebuild_parameter_with_state") => Global::RebuildParameterWithState,
-        ("torch", "FloatStorage") => Global::Storage(StorageKind::Float(DType::F32)),
-        ("torch", "HalfStorage") => Global::Storage(StorageKind::Float(DType::F16)),
-        ("torch", "BFloat16Storage") => Global::Storage(StorageKind::Float(DType::BF16)),
-        ("torch", n)
-            if n.len() > "Storage".len()
-                && n.ends_with("Storage")
-                && n.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_') =>
-        {
-            Global::Storage(StorageKind::Other(format!("torch.{n}").into()))
-        }
-        _ => {
-            return Err(format!(
-                "refusing to unpickle global `{}.{}`: only tensor storage and container types are allowed",
-                module.escape_debug(),
-                name.escape_debug()
-            ))
-        }
+/// Globals a released training checkpoint may name for what is not a tensor: the optimiser
+/// and scheduler objects a trainer pickles whole (PyTorch's `torch.optim` classes, Sparsh's own
+/// schedulers in `tactile_ssl`, `functools.partial` around them, `collections.defaultdict` for
+/// optimiser state), hyper-parameter containers (omegaconf's DictConfig/ListConfig and their
+/// nodes, Lightning's AttributeDict, `argparse.Namespace`, `pathlib` paths, `typing.Any`), the
+/// builtin types that appear as constructor arguments, numpy scalars and arrays (and the
+/// `_codecs.encode` protocol 2 uses for their bytes), and torch's dtype/device/Size values.
+/// All are data types or pure constructors; none is called here. Anything else, and in
+/// particular everything that runs code (`builtins.eval`, `getattr`, `__import__`, `os`,
+/// `posix`, `subprocess`, ...), is still refused by name.
+fn opaque_allowed(module: &str, name: &str) -> bool {
+    let class_like = |n: &str| {
+        n.chars().next().is_some_and(|c| c.is_ascii_uppercase())
+            && n.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_')
     };
+    let dotted_ident = |m: &str| {
+        m.split('.')
+            .all(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_'))
+    };
+    if !dotted_ident(module) {
+        return false;
+    }
+    match (module, name) {
+        ("functools", "partial") | ("argparse", "Namespace") | ("typing", "Any") => true,
+        ("_codecs", "encode") => true,
+        ("pathlib", "Path" | "PosixPath" | "WindowsPath" | "PurePosixPath" | "PureWindowsPath") => {
+            true
+        }
+        (
+            "builtins" | "__builtin__",
+            "dict" | "list" | "tuple" | "set" | "frozenset" | "int" | "float" | "str" | "bool"
+            | "bytes" | "bytearray" | "complex" | "slice" | "range" | "object",
+        ) => true,
+        (
+            "numpy" | "numpy.core.multiarray" | "numpy._core.multiarray",
+            "dtype" | "ndarray" | "scalar" | "_reconstruct",
+        ) => true,
+        ("torch", "Size" | "device" | "dtype" | "strided") => true,
+        ("torch", n) => matches!(
+            n,
+            "float32"
+                | "float"
+                | "float64"
+                | "double"
+                | "float16"
+                | "half"
+                | "bfloat16"
+                | "int64"
+                | "long"
+                | "int32"
+                | "int"
+                | "int16"
+                | "int8"
+                | "uint8"
+                | "bool"
+        ),
+        (m, n) if m == "torch.optim" || m.starts_with("torch.optim.") => class_like(n),
+        (m, n) if m == "omegaconf" || m.starts_with("omegaconf.") => class_like(n),
+        (m, n) if m == "tactile_ssl" || m.starts_with("tactile_ssl.") => class_like(n),
+        (
+            "pytorch_lightning.utilities.parsing"
+            | "lightning.pytorch.utilities.parsing"
+            | "lightning.fabric.utilities.data"
+            | "lightning_fabric.utilities.data",
+            "AttributeDict",
+        ) => true,
+        _ => false,
+    }
+}
+
+/// Map a global to its marker, or refuse it. Only names are compared; nothing is resolved.
+/// `released`: also accept [`opaque_allowed`]'s globals, as inert markers.
+fn resolve_global(module: &str, name: &str, released: bool) -> Res<Global> {
+    if released && (module, name) == ("collections", "defaultdict") {
+        return Ok(Global::DefaultDict);
+    }
+    let refused = |extra: &str| {
+        format!(
+            "refusing to unpickle global `{}.{}`: only tensor storage and container types are allowed{extra}",
+            module.escape_debug(),
+            name.escape_debug()
+        )
+    };
+    let g =
+        match (module, name) {
+            ("collections", "OrderedDict") => Global::OrderedDict,
+            ("torch._utils", "_rebuild_tensor_v2") => Global::RebuildTensorV2,
+            ("torch._utils", "_rebuild_parameter") => Global::RebuildParameter,
+            ("torch._utils", "_rebuild_parameter_with_state") => Global::RebuildParameterWithState,
+            ("torch", "FloatStorage") => Global::Storage(StorageKind::Float(DType::F32)),
+            ("torch", "HalfStorage") => Global::Storage(StorageKind::Float(DType::F16)),
+            ("torch", "BFloat16Storage") => Global::Storage(StorageKind::Float(DType::BF16)),
+            ("torch", n)
+                if n.len() > "Storage".len()
+                    && n.ends_with("Storage")
+                    && n.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_') =>
+            {
+                Global::Storage(StorageKind::Other(format!("torch.{n}").into()))
+            }
+            _ if released && opaque_allowed(module, name) => {
+                Global::Opaque(format!("{module}.{name}").into())
+            }
+            _ if released => return Err(refused(
+                " (and the optimiser, scheduler and hyper-parameter types of training checkpoints)",
+            )),
+            _ => return Err(refused("")),
+        };
     Ok(g)
 }
 
@@ -259,6 +351,11 @@ pub(super) struct Unpickler<'p> {
     memo: HashMap<u32, Value>,
     /// Values pushed so far, bounded by [`MAX_PUSHES`].
     pushes: u64,
+    /// Reading a released training checkpoint: [`opaque_allowed`]'s globals become inert
+    /// markers and the objects they would build [`Value::Opaque`].
+    released: bool,
+    /// The opaque globals met, for the caller to report.
+    pub(super) opaque: std::collections::BTreeSet<String>,
 }
 
 // Mutable containers reach each other only through the memo, so emptying every memoised
@@ -296,7 +393,24 @@ impl<'p> Unpickler<'p> {
             marks: Vec::new(),
             memo: HashMap::new(),
             pushes: 0,
+            released: false,
+            opaque: Default::default(),
         }
+    }
+
+    /// An interpreter for a released training checkpoint (see [`opaque_allowed`]).
+    pub(super) fn released(data: &'p [u8]) -> Self {
+        let mut u = Self::new(data);
+        u.released = true;
+        u
+    }
+
+    fn global(&mut self, module: &str, name: &str) -> Res<Value> {
+        let g = resolve_global(module, name, self.released)?;
+        if let Global::Opaque(n) = &g {
+            self.opaque.insert(n.to_string());
+        }
+        Ok(Value::Global(g))
     }
 
     fn malformed(&self, what: &str) -> String {
@@ -436,6 +550,9 @@ impl<'p> Unpickler<'p> {
             return Err(self.malformed("SETITEMS with an odd number of items"));
         }
         let target = self.top()?.clone();
+        if self.released && matches!(target, Value::Opaque) {
+            return Ok(());
+        }
         let Value::Dict(dict) = target else {
             return Err(self.malformed(&format!("SETITEM(S) on {}", target.kind())));
         };
@@ -454,6 +571,9 @@ impl<'p> Unpickler<'p> {
 
     fn append_items(&mut self, items: Vec<Value>) -> Res<()> {
         let target = self.top()?.clone();
+        if self.released && matches!(target, Value::Opaque) {
+            return Ok(());
+        }
         let Value::List(list) = target else {
             return Err(self.malformed(&format!("APPEND(S) on {}", target.kind())));
         };
@@ -491,7 +611,8 @@ impl<'p> Unpickler<'p> {
                 b'c' => {
                     let module = self.line()?;
                     let name = self.line()?;
-                    self.push(Value::Global(resolve_global(module, name)?));
+                    let g = self.global(module, name)?;
+                    self.push(g);
                 }
                 0x93 => {
                     let name = self.pop()?;
@@ -499,7 +620,8 @@ impl<'p> Unpickler<'p> {
                     let (Value::Str(module), Value::Str(name)) = (&module, &name) else {
                         return Err(self.malformed("STACK_GLOBAL needs two strings"));
                     };
-                    self.push(Value::Global(resolve_global(module, name)?));
+                    let g = self.global(module, name)?;
+                    self.push(g);
                 }
                 b'q' => {
                     let i = self.u8()? as u32;
@@ -662,12 +784,46 @@ impl<'p> Unpickler<'p> {
                     let v = self.reduce(&func, &args)?;
                     self.push(v);
                 }
+                // NEWOBJ / NEWOBJ_EX: `cls.__new__(cls, *args)`; only ever an opaque object.
+                0x81 | 0x92 if self.released => {
+                    if op == 0x92 {
+                        self.pop()?;
+                    }
+                    let _args = self.pop()?;
+                    let cls = self.pop()?;
+                    match cls {
+                        Value::Global(Global::Opaque(_)) => self.push(Value::Opaque),
+                        Value::Global(Global::DefaultDict) => self.push(Value::Dict(Rc::default())),
+                        other => {
+                            self.pos = at;
+                            return Err(self.malformed(&format!(
+                                "NEWOBJ of {} is not supported",
+                                other.kind()
+                            )));
+                        }
+                    }
+                }
+                // Sets (of hyper-parameter values) are opaque leaves.
+                0x8f if self.released => self.push(Value::Opaque),
+                0x90 if self.released => {
+                    self.pop_mark()?;
+                    if !matches!(self.top()?, Value::Opaque) {
+                        return Err(self.malformed("ADDITEMS on something that is not a set"));
+                    }
+                }
+                0x91 if self.released => {
+                    self.pop_mark()?;
+                    self.push(Value::Opaque);
+                }
                 b'b' => {
                     // torch.save's state dicts carry `_metadata` (per-module version numbers)
                     // as instance state of the OrderedDict: it names no tensors, so drop it.
+                    // An opaque object's state is dropped with it.
                     let _state = self.pop()?;
                     let target = self.top()?;
-                    if !matches!(target, Value::Dict(_)) {
+                    if !(matches!(target, Value::Dict(_))
+                        || self.released && matches!(target, Value::Opaque))
+                    {
                         return Err(
                             self.malformed(&format!("BUILD on {} is not supported", target.kind()))
                         );
@@ -730,6 +886,9 @@ impl<'p> Unpickler<'p> {
             return Err(self.malformed(&format!("REDUCE calls {}", func.kind())));
         };
         match g {
+            // Never called: the object it would build is opaque.
+            Global::Opaque(_) => Ok(Value::Opaque),
+            Global::DefaultDict => Ok(Value::Dict(Rc::default())),
             Global::OrderedDict => {
                 if !args.is_empty() {
                     return Err(self.malformed("collections.OrderedDict called with arguments"));
@@ -923,6 +1082,85 @@ mod tests {
         assert_eq!(m.keys().collect::<Vec<_>>(), ["module.w", "tied"]);
         assert_eq!(m["module.w"].to_f32(), [3.0, 4.0]);
         assert_eq!(m["tied"], m["module.w"]);
+    }
+
+    #[test]
+    fn released_files_skip_opaque_objects_and_still_refuse_code() {
+        use super::super::read_released_bytes;
+        // {"model": {"w": tensor}, "sched": <tactile_ssl scheduler built by NEWOBJ + BUILD>,
+        //  "opt": functools.partial(torch.optim.adamw.AdamW)(...), "dd": defaultdict(dict)}
+        let mut p = P::new();
+        p.op(b'}').op(b'(');
+        p.short_str("model").op(b'}').short_str("w");
+        p.tensor("FloatStorage", "0", 2, 0, &[2], &[1]);
+        p.op(b's');
+        p.short_str("sched")
+            .global(
+                "tactile_ssl.model.custom_scheduler",
+                "WarmupCosineScheduler",
+            )
+            .op(b')')
+            .op(0x81)
+            .op(b'}')
+            .short_str("T_max")
+            .int(100)
+            .op(b's')
+            .op(b'b');
+        p.short_str("opt")
+            .global("functools", "partial")
+            .global("torch.optim.adamw", "AdamW")
+            .op(0x85)
+            .op(b'R');
+        p.short_str("dd")
+            .global("collections", "defaultdict")
+            .global("builtins", "dict")
+            .op(0x85)
+            .op(b'R');
+        p.op(b'u');
+        let file = zip_pt(&p.stop(), &[("0", f32s(&[1.0, 2.0]))]);
+        let (m, opaque) = read_released_bytes(&file, "x.ckpt", &|_| true).unwrap();
+        assert_eq!(m.keys().collect::<Vec<_>>(), ["model.w"]);
+        assert_eq!(m["model.w"].to_f32(), [1.0, 2.0]);
+        assert_eq!(
+            opaque,
+            [
+                "builtins.dict",
+                "functools.partial",
+                "tactile_ssl.model.custom_scheduler.WarmupCosineScheduler",
+                "torch.optim.adamw.AdamW"
+            ]
+        );
+        // The plain reader still refuses the first of them.
+        let e = err(&file);
+        assert!(
+            e.contains("refusing to unpickle global `tactile_ssl.model"),
+            "{e}"
+        );
+        // And the released reader refuses code, wherever it sits.
+        for (m, n) in [
+            ("posix", "system"),
+            ("builtins", "eval"),
+            ("builtins", "getattr"),
+            ("tactile_ssl.utils", "run_shell"),
+        ] {
+            let mut p = P::new();
+            p.op(b'}')
+                .short_str("x")
+                .global("functools", "partial")
+                .global(m, n)
+                .op(0x85)
+                .op(b'R')
+                .op(b's');
+            let e = read_released_bytes(&zip_pt(&p.stop(), &[]), "x.ckpt", &|_| true)
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(
+                e.contains(&format!("refusing to unpickle global `{m}.{n}`")),
+                "{e}"
+            );
+            assert!(!e.contains('\n'), "{e}");
+        }
     }
 
     #[test]
