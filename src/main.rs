@@ -177,6 +177,16 @@ enum Command {
         "  tacfilm label runs/ep-07.mcap fail --note \"slipped at the chamfer\" --json\n",
     ))]
     Label(LabelArgs),
+    /// What a folder of episode logs holds (info) and what in it would mislead training (check).
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm dataset info demos/peg\n",
+        "  tacfilm dataset check demos/ --json\n",
+    ))]
+    Dataset {
+        #[command(subcommand)]
+        what: DatasetCommand,
+    },
     /// Run a policy on a recorded episode and report per-step L1 error against its actions.
     #[command(after_help = concat!(
         "Examples:\n",
@@ -425,6 +435,30 @@ struct RecordArgs {
     session_keys: Option<String>,
     #[command(flatten)]
     lp: LoopArgs,
+}
+
+/// `tacfilm dataset ...`.
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Episodes, steps, labels, durations, cameras and the tactile rate.
+    Info {
+        /// Episode logs or folders of them (searched recursively; discarded/ is left out).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Every episode's facts as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Gaps, clock jumps, missing frames, steps without actions, truncated files: each named
+    /// with its file and time; exit status 1 if any.
+    Check {
+        /// Episode logs or folders of them (searched recursively; discarded/ is left out).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// The problems as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 /// Where a policy runs.
@@ -865,6 +899,10 @@ fn run(cli: Cli) -> Result<i32> {
             csv,
         } => tacfilm::log::eval_cli(&logs, json, plot.as_deref(), csv.as_deref()),
         Command::Label(args) => app::label::label(args),
+        Command::Dataset { what } => match what {
+            DatasetCommand::Info { dirs, json } => app::dataset::info(&dirs, json),
+            DatasetCommand::Check { dirs, json } => app::dataset::check(&dirs, json),
+        },
         Command::Bench(args) => app::bench::bench(args),
         Command::Demo(args) => app::run::demo(args),
     }

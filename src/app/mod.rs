@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod dataset;
 pub mod infer;
 pub mod info;
 pub mod inspect;

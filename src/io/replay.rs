@@ -69,6 +69,48 @@ pub fn read_image_stream(path: &Path, topic: &str) -> Result<Vec<LoggedImage>> {
     Ok(out)
 }
 
+/// Every image message on each topic, without decoding: topic -> `(log time, sequence)` in
+/// log order (for checking a dataset).
+pub fn read_image_index(path: &Path) -> Result<HashMap<String, Vec<(u64, Option<u64>)>>> {
+    let buf = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    if !buf.starts_with(mcap::MAGIC) {
+        bail!("{}: not an MCAP file", path.display());
+    }
+    let mut channels: HashMap<u16, (String, bool)> = HashMap::new();
+    let mut schemas: HashMap<u16, String> = HashMap::new();
+    let mut out: HashMap<String, Vec<(u64, Option<u64>)>> = HashMap::new();
+    #[derive(serde::Deserialize)]
+    struct Seq {
+        sequence: Option<u64>,
+    }
+    for rec in ChunkFlattener::new_with_options(&buf, Options::IgnoreEndMagic.into())? {
+        let Ok(rec) = rec else { break };
+        match rec {
+            Record::Schema { header, .. } => {
+                schemas.insert(header.id, header.name.clone());
+            }
+            Record::Channel(c) => {
+                let image = schemas
+                    .get(&c.schema_id)
+                    .is_some_and(|n| n == "foxglove.CompressedImage");
+                channels.insert(c.id, (c.topic.clone(), image));
+            }
+            Record::Message { header, data } => {
+                if let Some((topic, true)) = channels.get(&header.channel_id) {
+                    let seq = serde_json::from_slice::<Seq>(&data)
+                        .ok()
+                        .and_then(|s| s.sequence);
+                    out.entry(topic.clone())
+                        .or_default()
+                        .push((header.log_time, seq));
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(out)
+}
+
 /// The frame shown at `t`: the newest one logged at or before it (the first one before any).
 pub fn frame_at(frames: &[(u64, RgbImage)], t: u64) -> Option<&(u64, RgbImage)> {
     let i = frames.partition_point(|(ft, _)| *ft <= t);
