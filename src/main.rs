@@ -181,7 +181,7 @@ enum Command {
     #[command(after_help = concat!(
         "Examples:\n",
         "  tacfilm dataset info demos/peg\n",
-        "  tacfilm dataset check demos/ --json\n",
+        "  tacfilm dataset check demos/\n",
     ))]
     Dataset {
         #[command(subcommand)]
