@@ -92,6 +92,10 @@ pub struct ModeResult {
     pub peak_device_bytes: Option<u64>,
     pub kernels: Vec<KernelTime>,
     pub cpu: Option<Timing>,
+    /// The tactile encoder this mode ran with (`--tactile-encoder`), and its own forward's
+    /// GFLOP (one frame pair or frame to tokens).
+    pub tactile_encoder: Option<String>,
+    pub tactile_gflop: Option<f64>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -109,6 +113,37 @@ pub struct BenchOptions {
     pub cpu: bool,
     pub reps: usize,
     pub only: Option<String>,
+    /// Run every fusion mode once per tactile encoder (`sparsh-base`, `t3-medium`), the paper's
+    /// Q1 comparison by cost; empty: the config's own encoder.
+    pub tactile_encoders: Vec<String>,
+}
+
+/// A published tactile encoder at its real size, by `--tactile-encoder` name.
+pub fn tactile_encoder_named(name: &str) -> Result<crate::checkpoint::config::VitConfig> {
+    use crate::checkpoint::config::{sparsh_base, t3_medium};
+    Ok(match name {
+        "sparsh-base" => sparsh_base(),
+        "t3-medium" => t3_medium(),
+        other => anyhow::bail!("unknown tactile encoder {other:?} (sparsh-base, t3-medium)"),
+    })
+}
+
+/// FLOPs of the tactile encoder's forward alone (input to patch tokens, final norm included).
+fn encoder_flops(t: &crate::checkpoint::config::VitConfig) -> Result<f64> {
+    let ops = CountOps::default();
+    let store = WeightStore::shapes_only(DType::BF16);
+    let l = crate::model::layers::Loader::new(&ops, &store);
+    let enc =
+        crate::model::vit::Vit::load(&l, crate::model::names::TACTILE_ENCODER, t, t.depth, true)?;
+    ops.take_flops();
+    let x = ops.upload(
+        &vec![0.5; t.in_chans * t.img_size * t.img_size],
+        t.in_chans,
+        t.img_size * t.img_size,
+    )?;
+    let tok = enc.forward(&ops, &x, &|_| None)?;
+    ops.mean_tokens(&tok)?;
+    Ok(ops.take_flops())
 }
 
 fn count(cfg: &PolicyConfig, inputs: &StepInputs) -> Result<(f64, u64, usize)> {
@@ -171,6 +206,28 @@ fn time_steps<O: Ops>(ops: &O, p: &Policy<O>, inputs: &StepInputs, reps: usize) 
 pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchReport> {
     let base = PolicyConfig::named(&opts.config)?;
     let inputs = StepInputs::stand_in(&base);
+    // Per encoder, the fusion modes with that encoder (the vision-only mode once).
+    let mut all_modes: Vec<(String, Option<String>, PolicyConfig)> = Vec::new();
+    if opts.tactile_encoders.is_empty() {
+        all_modes.extend(modes(&base)?.into_iter().map(|(n, c)| (n, None, c)));
+    } else {
+        for enc in &opts.tactile_encoders {
+            let with = PolicyConfig {
+                tactile: Some(tactile_encoder_named(enc)?),
+                ..base.clone()
+            };
+            with.validate()?;
+            for (n, c) in modes(&with)? {
+                if n == "none" {
+                    if all_modes.is_empty() {
+                        all_modes.push((n, None, c));
+                    }
+                } else {
+                    all_modes.push((format!("{enc}/{n}"), Some(enc.clone()), c));
+                }
+            }
+        }
+    }
     let gpu = match &opts.gpu {
         Some(g) => Some(GpuOps::tuned(&GpuOptions {
             profile: true,
@@ -187,18 +244,18 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
         },
         &inputs,
     )?;
-    let all_modes = modes(&base)?;
     // The vision-only policy stays loaded: every mode is timed in alternation with it.
     let store = WeightStore::random(7, DType::BF16);
     let baseline = match &gpu {
         Some(g) => {
-            let p = Policy::load(g, &store, &all_modes[0].1)?;
+            let p = Policy::load(g, &store, &all_modes[0].2)?;
             let bytes = g.stats().weight_bytes;
             Some((p, bytes))
         }
         None => None,
     };
-    for (name, cfg) in all_modes.clone() {
+    for (name, encoder, cfg) in all_modes.clone() {
+        let inputs = StepInputs::stand_in(&cfg);
         if opts
             .only
             .as_ref()
@@ -230,6 +287,11 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
             peak_device_bytes: None,
             kernels: Vec::new(),
             cpu: None,
+            tactile_gflop: match (&cfg.tactile, &cfg.fusion) {
+                (Some(t), f) if *f != Fusion::None => Some(encoder_flops(t)? / 1e9),
+                _ => None,
+            },
+            tactile_encoder: encoder,
         };
         if let (Some(g), Some((base_p, base_bytes))) = (&gpu, &baseline) {
             g.trim_pool();
@@ -327,6 +389,26 @@ pub fn markdown(r: &BenchReport) -> String {
             m.gflop,
             m.params_added as f64 / 1e6
         ));
+    }
+    // The encoder as a dimension (`--tactile-encoder`): its own cost beside each mode's.
+    if r.modes.iter().any(|m| m.tactile_encoder.is_some()) {
+        s.push_str("\n| tactile encoder | mode | encoder GFLOP | GPU tactile stage ms | GPU median ms | faer ms |\n");
+        s.push_str("|---|---|---:|---:|---:|---:|\n");
+        for m in r.modes.iter().filter(|m| m.tactile_encoder.is_some()) {
+            let stage = m
+                .gpu_stages
+                .iter()
+                .find(|st| st.stage == "tactile")
+                .map_or("–".into(), |st| format!("{:.2}", st.ms));
+            s.push_str(&format!(
+                "| {} | {} | {} | {stage} | {} | {} |\n",
+                m.tactile_encoder.as_deref().unwrap_or(""),
+                m.mode.rsplit('/').next().unwrap_or(&m.mode),
+                m.tactile_gflop.map_or("–".into(), |g| format!("{g:.2}")),
+                m.gpu.map_or("–".into(), |t| format!("{:.1}", t.median_ms)),
+                m.cpu.map_or("–".into(), |t| format!("{:.1}", t.median_ms)),
+            ));
+        }
     }
     s
 }

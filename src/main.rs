@@ -213,6 +213,14 @@ enum Command {
         "  tacfilm bench --config small-tacfilm --mode film --reps 20 --markdown bench.md\n",
     ))]
     Bench(BenchArgs),
+    /// Convert a released tactile encoder (T3, Sparsh-MAE/I-JEPA/DINO) to
+    /// tactile_encoder.safetensors and print its tacfilm.json block.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm convert-tactile --kind sparsh --ckpt dino_vitbase.ckpt --out my-ckpt/\n",
+        "  tacfilm convert-tactile --kind t3 --encoder encoders/digit.pth --trunk trunk.pth --out my-ckpt/\n",
+    ))]
+    ConvertTactile(app::convert_tactile::ConvertTactileArgs),
     /// Print a shell completion script (bash, zsh, fish, elvish, powershell) on stdout.
     #[command(after_help = concat!(
         "Examples:\n",
@@ -734,7 +742,10 @@ struct TrainArgs {
     /// Write the first step's gradients as safetensors, named <file stem>/<key>.
     #[arg(long, value_name = "F")]
     dump_grads: Option<PathBuf>,
-    /// Activation checkpointing per transformer block (not built yet: refused).
+    /// Activation checkpointing per transformer block: keep each block's input only and
+    /// recompute the block in the backward (less memory, one more forward of the blocks).
+    ///
+    /// `tacfilm bench --train --count-only` shows what it saves for a config.
     #[arg(long)]
     checkpointing: bool,
     /// Where training runs: gpu (wgpu, on the --adapter) or cpu (faer).
@@ -800,6 +811,10 @@ struct BenchArgs {
     /// Also write the markdown table to this file.
     #[arg(long)]
     markdown: Option<PathBuf>,
+    /// Run the fusion modes with this tactile encoder at its published size (sparsh-base,
+    /// t3-medium; repeat or comma-separate for several): FLOPs and latency per encoder.
+    #[arg(long, value_delimiter = ',')]
+    tactile_encoder: Vec<String>,
 }
 
 fn main() {
@@ -904,6 +919,7 @@ fn run(cli: Cli) -> Result<i32> {
             DatasetCommand::Check { dirs, json } => app::dataset::check(&dirs, json),
         },
         Command::Bench(args) => app::bench::bench(args),
+        Command::ConvertTactile(args) => app::convert_tactile::convert_tactile(&args),
         Command::Demo(args) => app::run::demo(args),
     }
 }

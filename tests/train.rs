@@ -33,25 +33,54 @@ fn write_episode(path: &Path, steps: u64, label: Option<Label>, actions: bool) {
         ..Default::default()
     };
     let mut log = EpisodeLog::create(path, &meta).unwrap();
-    log.image("/tactile/background", 0, "digit", "png", &png(32, 32, |_, _| [40, 40, 40]))
-        .unwrap();
+    log.image(
+        "/tactile/background",
+        0,
+        "digit",
+        "png",
+        &png(32, 32, |_, _| [40, 40, 40]),
+    )
+    .unwrap();
     for s in 0..steps {
         let t = 1_000 + s * STEP_NS;
         let k = s as u8;
-        log.image("/camera/third_person", t, "cam", "png", &png(28, 28, |x, y| {
-            [(x as u8 * 9).wrapping_add(k * 20), (y as u8 * 9) ^ k, 128 - k * 5]
-        }))
+        log.image(
+            "/camera/third_person",
+            t,
+            "cam",
+            "png",
+            &png(28, 28, |x, y| {
+                [
+                    (x as u8 * 9).wrapping_add(k * 20),
+                    (y as u8 * 9) ^ k,
+                    128 - k * 5,
+                ]
+            }),
+        )
         .unwrap();
-        log.image("/camera/wrist", t, "wrist", "png", &png(28, 28, |x, _| [k * 10, x as u8 * 5, 60]))
-            .unwrap();
-        log.image("/tactile", t, "digit", "png", &png(32, 32, |x, y| {
-            [40 + k * 8, 40 + (x as u8 ^ y as u8), 40]
-        }))
+        log.image(
+            "/camera/wrist",
+            t,
+            "wrist",
+            "png",
+            &png(28, 28, |x, _| [k * 10, x as u8 * 5, 60]),
+        )
+        .unwrap();
+        log.image(
+            "/tactile",
+            t,
+            "digit",
+            "png",
+            &png(32, 32, |x, y| [40 + k * 8, 40 + (x as u8 ^ y as u8), 40]),
+        )
         .unwrap();
         let ang = 0.05 * s as f64;
         let (c, si) = (ang.cos(), ang.sin());
         // A rotation about (1, 1, 0)/√2 by `ang`, column-major, translation moving.
-        let (x, y) = (std::f64::consts::FRAC_1_SQRT_2, std::f64::consts::FRAC_1_SQRT_2);
+        let (x, y) = (
+            std::f64::consts::FRAC_1_SQRT_2,
+            std::f64::consts::FRAC_1_SQRT_2,
+        );
         let r = |i: usize, j: usize| -> f64 {
             let a = [x, y, 0.0];
             let id = if i == j { 1.0 } else { 0.0 };
@@ -171,7 +200,11 @@ fn learns(device: &str, episode_steps: u64, steps: u64, decay_after: u64) {
         s["first_loss"].as_f64().unwrap(),
         s["final_loss"].as_f64().unwrap(),
     );
-    assert_eq!(s["samples"], episode_steps - 1, "the held step is dropped: {s}");
+    assert_eq!(
+        s["samples"],
+        episode_steps - 1,
+        "the held step is dropped: {s}"
+    );
     assert!(last * 10.0 <= first, "loss {first} → {last}: not 10× lower");
     let mut files: Vec<String> = [
         "adapter_model.safetensors",
@@ -233,7 +266,10 @@ fn training_on_the_cpu_learns_the_demonstration() {
 #[test]
 fn training_on_the_gpu_learns_the_demonstration() {
     if tacfilm::gpu::GpuOps::new(&tacfilm::gpu::GpuOptions::default()).is_err() {
-        assert!(std::env::var("CI").as_deref() != Ok("true"), "no GPU adapter under CI=true");
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "no GPU adapter under CI=true"
+        );
         eprintln!("skipping: no GPU adapter");
         return;
     }
@@ -270,7 +306,10 @@ fn a_bad_dataset_is_one_line_naming_the_file() {
     let no_actions = dir.join("no_actions.mcap");
     write_episode(&no_actions, 4, None, false);
     let e = run(&no_actions);
-    assert!(e.contains("no_actions.mcap") && e.contains("without actions"), "{e}");
+    assert!(
+        e.contains("no_actions.mcap") && e.contains("without actions"),
+        "{e}"
+    );
     let failed = dir.join("failed.mcap");
     write_episode(
         &failed,
@@ -287,8 +326,20 @@ fn a_bad_dataset_is_one_line_naming_the_file() {
 
 fn train_args<'a>(base: &'a str, ep: &'a str, out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
     let mut v = vec![
-        "train", base, "--data", ep, "--out", out, "--device", "cpu", "--no-shuffle",
-        "--no-image-aug", "--lora-rank", "4", "--batch", "3",
+        "train",
+        base,
+        "--data",
+        ep,
+        "--out",
+        out,
+        "--device",
+        "cpu",
+        "--no-shuffle",
+        "--no-image-aug",
+        "--lora-rank",
+        "4",
+        "--batch",
+        "3",
     ];
     v.extend_from_slice(extra);
     v
@@ -340,7 +391,10 @@ fn dumps_name_what_the_recipe_trains() {
     assert_eq!(shape("tactile"), vec![3, 6, 16, 16]);
     assert_eq!(shape("proprio"), vec![3, 5]);
     assert_eq!(shape("targets"), vec![3, 4, 3]);
-    assert_eq!(b.tensor("prompt_ids").unwrap().dtype(), safetensors::Dtype::I64);
+    assert_eq!(
+        b.tensor("prompt_ids").unwrap().dtype(),
+        safetensors::Dtype::I64
+    );
 }
 
 /// Two steps, then `--resume` to four, equal four steps in one go; `--merge` writes full
@@ -355,9 +409,24 @@ fn resume_continues_exactly_and_merge_folds_the_adapters() {
     let ok = |o: std::process::Output| {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
-    ok(tacfilm(&train_args(base, e, a.to_str().unwrap(), &["--steps", "4"])));
-    ok(tacfilm(&train_args(base, e, b.to_str().unwrap(), &["--steps", "2"])));
-    ok(tacfilm(&train_args(base, e, b.to_str().unwrap(), &["--steps", "4", "--resume"])));
+    ok(tacfilm(&train_args(
+        base,
+        e,
+        a.to_str().unwrap(),
+        &["--steps", "4"],
+    )));
+    ok(tacfilm(&train_args(
+        base,
+        e,
+        b.to_str().unwrap(),
+        &["--steps", "2"],
+    )));
+    ok(tacfilm(&train_args(
+        base,
+        e,
+        b.to_str().unwrap(),
+        &["--steps", "4", "--resume"],
+    )));
     for f in ["adapter_model.safetensors", "fusion.safetensors"] {
         assert_eq!(
             std::fs::read(a.join(f)).unwrap(),
@@ -366,8 +435,16 @@ fn resume_continues_exactly_and_merge_folds_the_adapters() {
         );
     }
     let refused = tacfilm(&train_args(base, e, a.to_str().unwrap(), &["--steps", "4"]));
-    assert!(!refused.status.success(), "an existing --out is not overwritten");
-    ok(tacfilm(&train_args(base, e, m.to_str().unwrap(), &["--steps", "4", "--merge"])));
+    assert!(
+        !refused.status.success(),
+        "an existing --out is not overwritten"
+    );
+    ok(tacfilm(&train_args(
+        base,
+        e,
+        m.to_str().unwrap(),
+        &["--steps", "4", "--merge"],
+    )));
     assert!(!m.join("adapter_model.safetensors").exists());
     let chunk = |d: &Path| {
         let ck = Checkpoint::open(d, &ConfigOverrides::default()).unwrap();

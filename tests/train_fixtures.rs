@@ -80,7 +80,9 @@ fn batch(st: &SafeTensors, ck: &Checkpoint, proprio: &Stats) -> Batch {
         Ok(_) => {
             let (s, v) = f32s(st, "batch.tactile");
             let per = s[1..].iter().product::<usize>();
-            (0..b).map(|i| Some(v[i * per..(i + 1) * per].to_vec())).collect()
+            (0..b)
+                .map(|i| Some(v[i * per..(i + 1) * per].to_vec()))
+                .collect()
         }
         Err(_) => vec![None; b],
     };
@@ -171,9 +173,10 @@ where
     let mut ck = Checkpoint::open(&dir, &ConfigOverrides::default()).unwrap();
     let bytes = std::fs::read(dir.join("train.safetensors")).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
-    let ds: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("dataset_statistics.json")).unwrap())
-            .unwrap();
+    let ds: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("dataset_statistics.json")).unwrap(),
+    )
+    .unwrap();
     let entry = ds.as_object().unwrap().values().next().unwrap().clone();
     let action = stats(&entry["action"]);
     let proprio = stats(&entry["proprio"]);
@@ -193,7 +196,11 @@ where
     let loss = tr.micro_step(&bt, 1.0 / n).unwrap();
     let (_, want_loss) = f32s(&st, "loss");
     let rel = (loss - want_loss[0] as f64).abs() / (want_loss[0] as f64).abs();
-    assert!(rel <= tol, "{case}: loss {loss} vs {} (rel {rel:e})", want_loss[0]);
+    assert!(
+        rel <= tol,
+        "{case}: loss {loss} vs {} (rel {rel:e})",
+        want_loss[0]
+    );
     let grads: BTreeMap<String, (Vec<usize>, Vec<f32>)> = tr
         .named_values(true)
         .unwrap()
@@ -201,8 +208,14 @@ where
         .map(|(k, s, v)| (k, (s, v)))
         .collect();
     let (err, name) = worst(&grads, &st, "grad.", false);
-    eprintln!("{case} on {}: loss rel {rel:.1e}, worst gradient {err:.2e} ({name})", b.describe());
-    assert!(err <= tol, "{case}: gradient of {name} off by {err:e} (tolerance {tol:e})");
+    eprintln!(
+        "{case} on {}: loss rel {rel:.1e}, worst gradient {err:.2e} ({name})",
+        b.describe()
+    );
+    assert!(
+        err <= tol,
+        "{case}: gradient of {name} off by {err:e} (tolerance {tol:e})"
+    );
 
     tr.optimizer_step(1, opts.lr).unwrap();
     for s in 2..=3 {
@@ -243,8 +256,14 @@ fn checkpointing_gives_the_same_gradients() {
                 checkpointing: ckpt,
                 ..TrainOptions::default()
             };
-            let tr = Trainer::with_stats(&cpu, &mut ck, &opts, stats(&entry["action"]), Some(proprio.clone()))
-                .unwrap();
+            let tr = Trainer::with_stats(
+                &cpu,
+                &mut ck,
+                &opts,
+                stats(&entry["action"]),
+                Some(proprio.clone()),
+            )
+            .unwrap();
             let bt = batch(&st, &ck, &proprio);
             tr.tape.zero_grads();
             let loss = tr.micro_step(&bt, 0.5).unwrap();
@@ -317,8 +336,14 @@ fn time_cpu_steps() {
             lora_rank: 4,
             ..TrainOptions::default()
         };
-        let tr = Trainer::with_stats(&cpu, &mut ck, &opts, stats(&entry["action"]), Some(proprio.clone()))
-            .unwrap();
+        let tr = Trainer::with_stats(
+            &cpu,
+            &mut ck,
+            &opts,
+            stats(&entry["action"]),
+            Some(proprio.clone()),
+        )
+        .unwrap();
         let bt = batch(&st, &ck, &proprio);
         let mut times = Vec::new();
         for s in 0..12u64 {

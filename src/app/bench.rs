@@ -16,9 +16,19 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
         markdown,
         train,
         train_batch,
+        tactile_encoder,
     } = args;
     if train {
-        return bench_train(&config, count_only, mode.as_deref(), train_batch, if quick { 2 } else { reps.min(5) }, !no_cpu, &device, json);
+        return bench_train(
+            &config,
+            count_only,
+            mode.as_deref(),
+            train_batch,
+            if quick { 2 } else { reps.min(5) },
+            !no_cpu,
+            &device,
+            json,
+        );
     }
     let opts = tacfilm::bench::BenchOptions {
         config,
@@ -30,6 +40,7 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
         cpu: !no_cpu && !count_only,
         reps: if quick { 3 } else { reps },
         only: mode,
+        tactile_encoders: tactile_encoder,
     };
     let report = tacfilm::bench::run(&opts, |m| {
         if !json {
@@ -124,7 +135,12 @@ fn bench_train(
     for (m, cfg) in &modes {
         let mut rows = vec![count::time_train_step(&gpu, cfg, batch, reps)?];
         if cpu {
-            rows.push(count::time_train_step(&tacfilm::cpu::CpuOps::new(), cfg, batch, reps)?);
+            rows.push(count::time_train_step(
+                &tacfilm::cpu::CpuOps::new(),
+                cfg,
+                batch,
+                reps,
+            )?);
         }
         for r in &rows {
             if !json {

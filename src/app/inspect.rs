@@ -128,7 +128,9 @@ pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i
             );
         }
         if c.image_aug {
-            println!("  images: trained with augmentation, centre crop 0.9 of the area at run time");
+            println!(
+                "  images: trained with augmentation, centre crop 0.9 of the area at run time"
+            );
         }
         for comp in &comps {
             println!(

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod convert_tactile;
 pub mod dataset;
 pub mod infer;
 pub mod info;

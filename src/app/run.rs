@@ -247,7 +247,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         action_space,
         img_size: cfg.towers[0].img_size,
         center_crop: cfg.image_aug,
-        tactile_size: cfg.tactile.as_ref().map(|t| t.img_size),
+        tactile_encoder: cfg.tactile.clone(),
         frame_stride: cfg.frame_stride,
         proprio_dim: if cfg.proprio_bounds.is_some() {
             cfg.proprio_dim
@@ -374,7 +374,11 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
             break;
         }
         if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
-            eprintln!("session interrupted: {} episode(s) kept in {}", s.kept(), s.dir().display());
+            eprintln!(
+                "session interrupted: {} episode(s) kept in {}",
+                s.kept(),
+                s.dir().display()
+            );
             break;
         }
         let scripted_reset = a.robot == "sim";

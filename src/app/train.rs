@@ -69,10 +69,8 @@ pub fn train(a: TrainArgs) -> Result<i32> {
     } else {
         let b = indicatif::ProgressBar::new(opts.steps);
         b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{bar:30} {pos}/{len} steps  {msg}  ETA {eta}",
-            )
-            .unwrap(),
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  ETA {eta}")
+                .unwrap(),
         );
         b
     };

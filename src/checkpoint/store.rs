@@ -365,7 +365,11 @@ impl WeightStore {
         rows: usize,
         cols: usize,
     ) -> Result<HostWeight<'_>> {
-        if let Some(r) = self.random.as_ref().filter(|_| !self.tensors.contains_key(name)) {
+        if let Some(r) = self
+            .random
+            .as_ref()
+            .filter(|_| !self.tensors.contains_key(name))
+        {
             return Ok(r.matrix(name, shape, rows, cols));
         }
         let t = self.info(name)?;
@@ -383,7 +387,11 @@ impl WeightStore {
     /// Any tensor of the given shape, widened to f32. `init` says how a random store draws it
     /// (a norm's weight, LayerScale, a bias); stored tensors are read as they are.
     pub fn f32s(&self, name: &str, shape: &[usize], init: Init) -> Result<Vec<f32>> {
-        if let Some(r) = self.random.as_ref().filter(|_| !self.tensors.contains_key(name)) {
+        if let Some(r) = self
+            .random
+            .as_ref()
+            .filter(|_| !self.tensors.contains_key(name))
+        {
             return Ok(r.f32s(name, shape, init));
         }
         let t = self.info(name)?;

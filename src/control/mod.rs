@@ -43,7 +43,8 @@ pub struct LoopConfig {
     pub img_size: usize,
     /// The 0.9-area centre crop on camera images (a policy trained with augmentation).
     pub center_crop: bool,
-    pub tactile_size: Option<usize>,
+    /// The tactile encoder the frames are prepared for (its kind picks the transform).
+    pub tactile_encoder: Option<crate::checkpoint::config::VitConfig>,
     pub frame_stride: usize,
     pub proprio_dim: usize,
     pub num_images: usize,
@@ -61,7 +62,7 @@ impl LoopConfig {
             action_space: ActionSpace::EeDelta,
             img_size: 224,
             center_crop: false,
-            tactile_size: None,
+            tactile_encoder: None,
             frame_stride,
             proprio_dim: 0,
             num_images: 1,
@@ -627,13 +628,13 @@ fn episode_loop(
                         )?);
                     }
                 }
-                let tactile_in = match (&tac, cfg.tactile_size, tactile.as_ref()) {
-                    (Some((cur, prev)), Some(size), Some(t)) => {
-                        Some(crate::preprocess::tactile_input(
+                let tactile_in = match (&tac, &cfg.tactile_encoder, tactile.as_ref()) {
+                    (Some((cur, prev)), Some(enc), Some(t)) => {
+                        Some(crate::preprocess::tactile_encoder_input(
+                            enc,
                             &cur.rgb,
                             &prev.rgb,
                             t.background(),
-                            size,
                         )?)
                     }
                     _ => None,

@@ -68,7 +68,9 @@ pub use eval::{
     completion_time_s, evaluate, markdown_table, max_force, write_csv, EpisodeRow, MethodStats,
     CSV_COLUMNS,
 };
-pub use plot::{legend, plot, plot_size, register_fonts, PLOT_HEADER_HEIGHT, PLOT_ROW_HEIGHT, PLOT_WIDTH};
+pub use plot::{
+    legend, plot, plot_size, register_fonts, PLOT_HEADER_HEIGHT, PLOT_ROW_HEIGHT, PLOT_WIDTH,
+};
 pub use reader::{read_episode, relabel, Episode, ReadReport};
 pub use writer::{check_new_log_path, quaternion_from_o_t_ee, EpisodeLog};
 

@@ -103,7 +103,10 @@ impl TrainOptions {
             "--lr must be a positive number"
         );
         if let Some(c) = self.clip_grad {
-            ensure!(c.is_finite() && c > 0.0, "--clip-grad must be a positive norm");
+            ensure!(
+                c.is_finite() && c > 0.0,
+                "--clip-grad must be a positive norm"
+            );
         }
         ensure!(
             !(self.full && self.merge),
@@ -171,7 +174,10 @@ pub fn lora_targets(
     tactile: bool,
 ) -> Vec<(String, usize, usize)> {
     let mut v = Vec::new();
-    let vit = |v: &mut Vec<(String, usize, usize)>, p: &str, t: &crate::checkpoint::config::VitConfig, n: usize| {
+    let vit = |v: &mut Vec<(String, usize, usize)>,
+               p: &str,
+               t: &crate::checkpoint::config::VitConfig,
+               n: usize| {
         let (d, h) = (t.embed_dim, t.mlp_hidden);
         for i in 0..n {
             let b = format!("{p}blocks.{i}");
@@ -186,7 +192,18 @@ pub fn lora_targets(
     }
     if tactile && cfg.fusion != crate::checkpoint::config::Fusion::None {
         if let Some(t) = &cfg.tactile {
-            vit(&mut v, TACTILE_ENCODER, t, t.depth);
+            // Under the names the loader reads them by: T3's encoder and trunk blocks, or a
+            // Sparsh file's own prefix (crate::model::vit::VitLayout).
+            let layout = crate::model::vit::VitLayout::of(TACTILE_ENCODER, t, &|k, generated| {
+                ck.store.has(k, generated)
+            });
+            let (d, h) = (t.embed_dim, t.mlp_hidden);
+            for b in &layout.blocks {
+                v.push((format!("{b}.attn.qkv"), 3 * d, d));
+                v.push((format!("{b}.attn.proj"), d, d));
+                v.push((format!("{b}.mlp.fc1"), h, d));
+                v.push((format!("{b}.mlp.fc2"), d, h));
+            }
         }
     }
     let vd: usize = cfg.towers.iter().map(|t| t.embed_dim).sum();
@@ -217,7 +234,12 @@ pub fn lora_targets(
 
 /// peft's `init_lora_weights="gaussian"`: `A ~ N(0, (1/r)²)`, `B = 0`. Factors already in the
 /// checkpoint (a base that holds adapters) are kept: training continues from them.
-fn insert_fresh_adapters(ck: &mut Checkpoint, targets: &[(String, usize, usize)], r: usize, seed: u64) -> usize {
+fn insert_fresh_adapters(
+    ck: &mut Checkpoint,
+    targets: &[(String, usize, usize)],
+    r: usize,
+    seed: u64,
+) -> usize {
     let mut rng = SplitMix64::new(seed ^ 0x10_4A);
     let mut added = 0;
     for (m, out, inp) in targets {
@@ -226,9 +248,16 @@ fn insert_fresh_adapters(ck: &mut Checkpoint, targets: &[(String, usize, usize)]
             continue;
         }
         let std = 1.0 / r as f64;
-        let a: Vec<f32> = (0..r * inp).map(|_| (normal(&mut rng) * std) as f32).collect();
+        let a: Vec<f32> = (0..r * inp)
+            .map(|_| (normal(&mut rng) * std) as f32)
+            .collect();
         let b = vec![0f32; out * r];
-        ck.store.insert(&a_name, crate::DType::F32, vec![r, *inp], bytemuck::cast_slice(&a).to_vec());
+        ck.store.insert(
+            &a_name,
+            crate::DType::F32,
+            vec![r, *inp],
+            bytemuck::cast_slice(&a).to_vec(),
+        );
         ck.store.insert(
             &format!("{m}.lora_B.default.weight"),
             crate::DType::F32,

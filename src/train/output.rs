@@ -70,7 +70,11 @@ pub fn prepare_dir(ck: &Checkpoint, out: &Path, resume: bool) -> Result<()> {
         .dir
         .clone();
     if out.exists() {
-        ensure!(out.is_dir(), "{} exists and is not a directory", out.display());
+        ensure!(
+            out.is_dir(),
+            "{} exists and is not a directory",
+            out.display()
+        );
         ensure!(
             base.canonicalize().ok() != out.canonicalize().ok(),
             "--out {} is the base checkpoint itself; choose a new directory",
@@ -168,8 +172,7 @@ where
 {
     let o = &tr.opts;
     let values = tr.named_values(false)?;
-    let mut files: BTreeMap<&str, BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>> =
-        BTreeMap::new();
+    let mut files: BTreeMap<&str, BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>> = BTreeMap::new();
     for (full, shape, v) in &values {
         let (stem, key) = full.split_once('/').unwrap();
         let stem: &'static str = match stem {
@@ -217,12 +220,18 @@ where
                 None => m.to_string(),
             };
             let wname = format!("{module}.weight");
-            let w = ck.store.f32s(&wname, &[outd, inp], crate::checkpoint::random::Init::Matrix)?;
+            let w = ck.store.f32s(
+                &wname,
+                &[outd, inp],
+                crate::checkpoint::random::Init::Matrix,
+            )?;
             let s = crate::model::layers::lora_scale(r) as f64;
             let mut out_w = vec![0f32; outd * inp];
             for i in 0..outd {
                 for j in 0..inp {
-                    let d: f64 = (0..r).map(|k| bm[i * r + k] as f64 * a[k * inp + j] as f64).sum();
+                    let d: f64 = (0..r)
+                        .map(|k| bm[i * r + k] as f64 * a[k * inp + j] as f64)
+                        .sum();
                     out_w[i * inp + j] = (w[i * inp + j] as f64 + s * d) as f32;
                 }
             }
@@ -256,26 +265,29 @@ where
     }
 
     // Full shards: every stored backbone (or tactile) tensor, trained or merged ones in f32.
-    let mut write_full = |stem: &str, file: &str, inside: &dyn Fn(&str) -> Option<String>| -> Result<()> {
-        let trained = files.remove(stem).unwrap_or_default();
-        let mut all: BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)> = BTreeMap::new();
-        for name in ck.store.names() {
-            let Some(key) = inside(name) else { continue };
-            if name.ends_with(".lora_A.default.weight") || name.ends_with(".lora_B.default.weight") {
-                continue;
+    let mut write_full =
+        |stem: &str, file: &str, inside: &dyn Fn(&str) -> Option<String>| -> Result<()> {
+            let trained = files.remove(stem).unwrap_or_default();
+            let mut all: BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)> = BTreeMap::new();
+            for name in ck.store.names() {
+                let Some(key) = inside(name) else { continue };
+                if name.ends_with(".lora_A.default.weight")
+                    || name.ends_with(".lora_B.default.weight")
+                {
+                    continue;
+                }
+                let t = if let Some(t) = trained.get(&key) {
+                    t.clone()
+                } else if let Some(m) = merged.get(name) {
+                    let info = ck.store.info(name)?;
+                    (Dtype::F32, info.shape.clone(), f32_bytes(m))
+                } else {
+                    stored(ck, name)?
+                };
+                all.insert(key, t);
             }
-            let t = if let Some(t) = trained.get(&key) {
-                t.clone()
-            } else if let Some(m) = merged.get(name) {
-                let info = ck.store.info(name)?;
-                (Dtype::F32, info.shape.clone(), f32_bytes(m))
-            } else {
-                stored(ck, name)?
-            };
-            all.insert(key, t);
-        }
-        write_safetensors(&out.join(file), &all, None)
-    };
+            write_safetensors(&out.join(file), &all, None)
+        };
     if full_model {
         write_full("model", "model.safetensors", &|n| {
             (file_of(n).0 == "model").then(|| n.to_string())
@@ -289,7 +301,9 @@ where
 
     // The fusion module, the head and the proprio projector: complete files (what was not
     // trained is copied from the base).
-    let mut complete = |stem: &str, inside: &dyn Fn(&str) -> Option<String>| -> Result<BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>> {
+    let mut complete = |stem: &str,
+                        inside: &dyn Fn(&str) -> Option<String>|
+     -> Result<BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>> {
         let mut t = files.remove(stem).unwrap_or_default();
         for name in ck.store.names() {
             if let Some(key) = inside(name) {
@@ -300,7 +314,9 @@ where
         }
         Ok(t)
     };
-    let fusion = complete("fusion", &|n| (file_of(n).0 == "fusion").then(|| n.to_string()))?;
+    let fusion = complete("fusion", &|n| {
+        (file_of(n).0 == "fusion").then(|| n.to_string())
+    })?;
     if !fusion.is_empty() {
         write_safetensors(&out.join("fusion.safetensors"), &fusion, None)?;
     }
@@ -366,10 +382,19 @@ where
     let mut t: BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)> = BTreeMap::new();
     for (i, p) in ps.iter().enumerate() {
         let shape = vec![p.rows, p.cols];
-        t.insert(format!("value.{i}"), (Dtype::F32, shape.clone(), f32_bytes(&b.download(&p.value)?)));
+        t.insert(
+            format!("value.{i}"),
+            (Dtype::F32, shape.clone(), f32_bytes(&b.download(&p.value)?)),
+        );
         if let (Some(m), Some(v)) = (&p.m, &p.v) {
-            t.insert(format!("m.{i}"), (Dtype::F32, shape.clone(), f32_bytes(&b.download(m)?)));
-            t.insert(format!("v.{i}"), (Dtype::F32, shape, f32_bytes(&b.download(v)?)));
+            t.insert(
+                format!("m.{i}"),
+                (Dtype::F32, shape.clone(), f32_bytes(&b.download(m)?)),
+            );
+            t.insert(
+                format!("v.{i}"),
+                (Dtype::F32, shape, f32_bytes(&b.download(v)?)),
+            );
         }
     }
     let names: Vec<&str> = ps.iter().map(|p| p.name.as_str()).collect();
@@ -410,7 +435,11 @@ where
     let read = |k: &str, rows: usize, cols: usize| -> Result<Option<B::Tensor>> {
         match st.tensor(k) {
             Ok(v) => {
-                ensure!(v.dtype() == Dtype::F32 && v.shape() == [rows, cols], "{}: {k} has the wrong shape", path.display());
+                ensure!(
+                    v.dtype() == Dtype::F32 && v.shape() == [rows, cols],
+                    "{}: {k} has the wrong shape",
+                    path.display()
+                );
                 let f: Vec<f32> = bytemuck::pod_collect_to_vec(v.data());
                 Ok(Some(b.upload(&f, rows, cols)?))
             }
@@ -475,8 +504,16 @@ fn plot_loss(path: &Path, log: &[LogRow]) -> Result<()> {
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| anyhow!("{e}"))?;
-        let lo = log.iter().map(|r| r.loss).fold(f64::INFINITY, f64::min).max(1e-6);
-        let hi = log.iter().map(|r| r.loss).fold(0.0, f64::max).max(lo * 1.01);
+        let lo = log
+            .iter()
+            .map(|r| r.loss)
+            .fold(f64::INFINITY, f64::min)
+            .max(1e-6);
+        let hi = log
+            .iter()
+            .map(|r| r.loss)
+            .fold(0.0, f64::max)
+            .max(lo * 1.01);
         let (s0, s1) = (log[0].step, log[log.len() - 1].step.max(log[0].step + 1));
         let mut chart = ChartBuilder::on(&root)
             .caption("training loss (L1, normalised)", ("sans-serif", 20))
@@ -518,20 +555,35 @@ where
         (Dtype::U8, vec![n, cfg.num_images, s, s, 3], imgs),
     );
     if let (Some(tc), Some(_)) = (&cfg.tactile, bt.tactile.first().and_then(|x| x.as_ref())) {
-        let v: Vec<f32> = bt.tactile.iter().flat_map(|x| x.clone().unwrap_or_default()).collect();
+        let v: Vec<f32> = bt
+            .tactile
+            .iter()
+            .flat_map(|x| x.clone().unwrap_or_default())
+            .collect();
         t.insert(
             "tactile".into(),
-            (Dtype::F32, vec![n, tc.in_chans, tc.img_size, tc.img_size], f32_bytes(&v)),
+            (
+                Dtype::F32,
+                vec![n, tc.in_chans, tc.img_size, tc.img_size],
+                f32_bytes(&v),
+            ),
         );
     }
     if cfg.proprio_dim > 0 {
         let v: Vec<f32> = bt.proprio_raw.iter().flatten().copied().collect();
-        t.insert("proprio".into(), (Dtype::F32, vec![n, cfg.proprio_dim], f32_bytes(&v)));
+        t.insert(
+            "proprio".into(),
+            (Dtype::F32, vec![n, cfg.proprio_dim], f32_bytes(&v)),
+        );
     }
     let v: Vec<f32> = bt.targets.iter().flatten().copied().collect();
     t.insert(
         "targets".into(),
-        (Dtype::F32, vec![n, cfg.chunk, cfg.action_dim], f32_bytes(&v)),
+        (
+            Dtype::F32,
+            vec![n, cfg.chunk, cfg.action_dim],
+            f32_bytes(&v),
+        ),
     );
     let l = bt.prompt_ids.iter().map(Vec::len).max().unwrap_or(0);
     let mut ids: Vec<i64> = Vec::with_capacity(n * l);

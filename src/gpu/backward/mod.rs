@@ -212,11 +212,7 @@ impl Backward for GpuOps {
         tokens::concat_tokens_backward(self, dy, rows)
     }
 
-    fn concat_channels_backward(
-        &self,
-        dy: &GpuTensor,
-        cols: &[usize],
-    ) -> Result<Vec<GpuTensor>> {
+    fn concat_channels_backward(&self, dy: &GpuTensor, cols: &[usize]) -> Result<Vec<GpuTensor>> {
         tokens::concat_channels_backward(self, dy, cols)
     }
 
