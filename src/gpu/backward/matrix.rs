@@ -15,7 +15,6 @@
 
 use crate::dtype::DType;
 use crate::gpu::kernels::{u32_of, weight_defines};
-use crate::gpu::params::PatchParams;
 use crate::gpu::{grid, BindRef, GpuOps, GpuTensor, GpuWeight};
 use crate::ops::backward::{shapes, LinearGrads, LinearResidualGrads, LinearWants, LoraGrads};
 use crate::ops::check::Dims;
@@ -358,27 +357,7 @@ pub fn patch_embed_backward(
     dy: &GpuTensor,
 ) -> Result<(GpuTensor, GpuTensor)> {
     shapes::patch_embed(img.dims(), height, width, patch, w.dims(), dy.dims())?;
-    let c = img.rows;
-    let row_len = c * patch * patch;
-    let (gh, gw) = (height / patch, width / patch);
-    let cols = ops.alloc(gh * gw, row_len)?;
-    let total = gh * gw * row_len;
-    let params = PatchParams {
-        channels: c as u32,
-        height: height as u32,
-        width: width as u32,
-        patch_size: patch as u32,
-        grid_w: gw as u32,
-        row_len: row_len as u32,
-        total: u32_of(total, "patch_embed elements")?,
-    };
-    ops.dispatch(
-        "patch_embed",
-        &[],
-        bytemuck::bytes_of(&params),
-        &[img.read(), cols.write()],
-        grid(total.div_ceil(256) as u64),
-    )?;
+    let cols = crate::gpu::kernels::patch_columns(ops, img, height, width, patch)?;
     let dw = times_tensor(ops, Lhs::transposed(dy), w.rows, &cols, 1.0)?;
     let db = col_sums(ops, dy, ColTerm::Plain)?;
     Ok((dw, db))

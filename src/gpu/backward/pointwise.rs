@@ -8,7 +8,7 @@ use crate::gpu::params::{ActParams, RopeKernelParams};
 use crate::gpu::{GpuOps, GpuTensor};
 use crate::ops::backward::{shapes, FilmGrads, ResidualGrads};
 use crate::ops::check::Dims;
-use crate::ops::{rope_table, Act, RopeParams};
+use crate::ops::{Act, RopeParams};
 use anyhow::{ensure, Result};
 
 /// Rows each partial column sum covers.
@@ -74,20 +74,8 @@ pub fn rope_backward(ops: &GpuOps, dy: &GpuTensor, p: &RopeParams) -> Result<Gpu
     u32_of(dy.rows * dy.cols, "elements")?;
     let needed = p.pos_offset + dy.rows;
     u32_of(needed * p.head_dim, "rope table entries")?;
-    // The forward's cos/sin table cache (`gpu::kernels::attention::rope`): the same key and
-    // contents, so either direction fills it for both.
-    let key = (p.theta.to_bits(), p.head_dim);
-    let have = ops.rope_tables.borrow().get(&key).map(|e| e.2).unwrap_or(0);
-    if have < needed {
-        let positions = needed.next_power_of_two().max(1024);
-        let (cos, sin) = rope_table(p.theta, p.head_dim, positions);
-        let half = p.head_dim / 2;
-        let c = ops.upload_bytes(bytemuck::cast_slice(&cos), positions, half)?;
-        let s = ops.upload_bytes(bytemuck::cast_slice(&sin), positions, half)?;
-        ops.rope_tables.borrow_mut().insert(key, (c, s, positions));
-    }
-    let tables = ops.rope_tables.borrow();
-    let (cos, sin, _) = &tables[&key];
+    // The forward's cos/sin table cache: either direction fills it for both.
+    let (cos, sin) = crate::gpu::kernels::rope_tables(ops, p, dy.rows)?;
     let dx = ops.alloc(dy.rows, dy.cols)?;
     let params = RopeKernelParams {
         rows: dy.rows as u32,

@@ -84,21 +84,7 @@ pub fn attention(
 
 pub fn rope(ops: &GpuOps, x: &GpuTensor, p: &RopeParams) -> Result<GpuTensor> {
     check::rope(x.dims(), p)?;
-    let needed = p.pos_offset + x.rows;
-    // The cos/sin table is uploaded once per (theta, head dim) and regrown only when a longer
-    // sequence arrives, so steady-state steps upload nothing.
-    let key = (p.theta.to_bits(), p.head_dim);
-    let have = ops.rope_tables.borrow().get(&key).map(|e| e.2).unwrap_or(0);
-    if have < needed {
-        let positions = needed.next_power_of_two().max(1024);
-        let (cos, sin) = rope_table(p.theta, p.head_dim, positions);
-        let half = p.head_dim / 2;
-        let c = ops.upload_bytes(bytemuck::cast_slice(&cos), positions, half)?;
-        let s = ops.upload_bytes(bytemuck::cast_slice(&sin), positions, half)?;
-        ops.rope_tables.borrow_mut().insert(key, (c, s, positions));
-    }
-    let tables = ops.rope_tables.borrow();
-    let (cos, sin, _) = &tables[&key];
+    let (cos, sin) = rope_tables(ops, p, x.rows)?;
     let y = ops.alloc(x.rows, x.cols)?;
     let params = RopeKernelParams {
         rows: x.rows as u32,
@@ -117,4 +103,28 @@ pub fn rope(ops: &GpuOps, x: &GpuTensor, p: &RopeParams) -> Result<GpuTensor> {
         grid(count.div_ceil(256) as u64),
     )?;
     Ok(y)
+}
+
+/// The cos/sin tables of `p` covering `rows` positions from `p.pos_offset`, shared by the
+/// forward and the backward: uploaded once per (theta, head dim) and regrown only when a longer
+/// sequence arrives, so steady-state steps upload nothing.
+pub(crate) fn rope_tables(
+    ops: &GpuOps,
+    p: &RopeParams,
+    rows: usize,
+) -> Result<(GpuTensor, GpuTensor)> {
+    let needed = p.pos_offset + rows;
+    let key = (p.theta.to_bits(), p.head_dim);
+    let have = ops.rope_tables.borrow().get(&key).map(|e| e.2).unwrap_or(0);
+    if have < needed {
+        let positions = needed.next_power_of_two().max(1024);
+        let (cos, sin) = rope_table(p.theta, p.head_dim, positions);
+        let half = p.head_dim / 2;
+        let c = ops.upload_bytes(bytemuck::cast_slice(&cos), positions, half)?;
+        let s = ops.upload_bytes(bytemuck::cast_slice(&sin), positions, half)?;
+        ops.rope_tables.borrow_mut().insert(key, (c, s, positions));
+    }
+    let tables = ops.rope_tables.borrow();
+    let (cos, sin, _) = &tables[&key];
+    Ok((cos.clone(), sin.clone()))
 }

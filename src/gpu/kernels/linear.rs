@@ -243,6 +243,19 @@ pub fn patch_embed(
     b: &GpuTensor,
 ) -> Result<GpuTensor> {
     check::patch_embed(img.dims(), height, width, patch, w.dims(), b.dims())?;
+    let cols = patch_columns(ops, img, height, width, patch)?;
+    linear(ops, &cols, w, Some(b), Act::None)
+}
+
+/// The image's patches as rows `[N, C·p·p]` (`patch_embed.wgsl`): the forward multiplies them
+/// by W, the backward's dW is dyᵀ times them. Shapes are checked by the caller.
+pub(crate) fn patch_columns(
+    ops: &GpuOps,
+    img: &GpuTensor,
+    height: usize,
+    width: usize,
+    patch: usize,
+) -> Result<GpuTensor> {
     let c = img.rows;
     let row_len = c * patch * patch;
     let (gh, gw) = (height / patch, width / patch);
@@ -264,5 +277,5 @@ pub fn patch_embed(
         &[img.read(), cols.write()],
         grid(total.div_ceil(256) as u64),
     )?;
-    linear(ops, &cols, w, Some(b), Act::None)
+    Ok(cols)
 }

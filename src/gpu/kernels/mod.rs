@@ -8,6 +8,9 @@ mod norm;
 mod pointwise;
 mod tokens;
 
+pub(crate) use attention::rope_tables;
+pub(crate) use linear::patch_columns;
+
 use super::{GpuOps, GpuTensor, GpuWeight};
 use crate::dtype::DType;
 use crate::ops::check::{self, Dims, Shape};
