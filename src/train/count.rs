@@ -524,7 +524,7 @@ pub fn count_train_step(
     batch: usize,
     opts: &super::TrainOptions,
 ) -> Result<TrainCount> {
-    use super::{data::Stats, Batch, Trainer};
+    use super::Trainer;
     let mem = MemOps::default();
     let mut ck = crate::runtime::Checkpoint {
         cfg: cfg.clone(),
@@ -534,17 +534,8 @@ pub fn count_train_step(
         merge_lora: false,
         preset: Some(("count".into(), 0)),
     };
-    let stats = |d: usize| Stats {
-        mean: vec![0.0; d],
-        std: vec![1.0; d],
-        max: vec![1.0; d],
-        min: vec![-1.0; d],
-        q01: vec![-1.0; d],
-        q99: vec![1.0; d],
-        mask: vec![true; d],
-    };
-    let proprio = (cfg.proprio_dim > 0).then(|| stats(cfg.proprio_dim));
-    let tr = Trainer::with_stats(&mem, &mut ck, opts, stats(cfg.action_dim), proprio)?;
+    let proprio = (cfg.proprio_dim > 0).then(|| unit_stats(cfg.proprio_dim));
+    let tr = Trainer::with_stats(&mem, &mut ck, opts, unit_stats(cfg.action_dim), proprio)?;
     let params: u64 = tr
         .tape
         .params()
@@ -552,15 +543,7 @@ pub fn count_train_step(
         .map(|p| (p.rows * p.cols) as u64)
         .sum();
     let live0 = mem.live();
-    let inp = crate::model::StepInputs::stand_in(cfg);
-    let one = |n: usize| Batch {
-        images: vec![inp.images.clone(); n],
-        tactile: vec![inp.tactile.clone(); n],
-        proprio_raw: vec![vec![0.0; cfg.proprio_dim]; n],
-        proprio: vec![vec![0.0; cfg.proprio_dim]; n],
-        targets: vec![vec![0.0; cfg.chunk * cfg.action_dim]; n],
-        prompt_ids: vec![inp.prompt_ids.clone(); n],
-    };
+    let one = |n: usize| stand_in_batch(cfg, n, 0.0);
     // One sample first: its peak and its block marks.
     tr.tape.zero_grads();
     mem.reset_peak();
@@ -635,33 +618,16 @@ pub fn time_train_step<B: Backward>(
 where
     B::Tensor: Clone,
 {
-    use super::{data::Stats, Batch, TrainOptions, Trainer};
+    use super::{TrainOptions, Trainer};
     let mut ck = crate::runtime::Checkpoint::random_config(cfg, 0x7AC);
-    let stats = |d: usize| Stats {
-        mean: vec![0.0; d],
-        std: vec![1.0; d],
-        max: vec![1.0; d],
-        min: vec![-1.0; d],
-        q01: vec![-1.0; d],
-        q99: vec![1.0; d],
-        mask: vec![true; d],
-    };
-    let proprio = (cfg.proprio_dim > 0).then(|| stats(cfg.proprio_dim));
+    let proprio = (cfg.proprio_dim > 0).then(|| unit_stats(cfg.proprio_dim));
     let opts = TrainOptions {
         batch,
         lora_rank: 32,
         ..TrainOptions::default()
     };
-    let tr = Trainer::with_stats(b, &mut ck, &opts, stats(cfg.action_dim), proprio)?;
-    let inp = crate::model::StepInputs::stand_in(cfg);
-    let bt = Batch {
-        images: vec![inp.images.clone(); batch],
-        tactile: vec![inp.tactile.clone(); batch],
-        proprio_raw: vec![vec![0.0; cfg.proprio_dim]; batch],
-        proprio: vec![vec![0.0; cfg.proprio_dim]; batch],
-        targets: vec![vec![0.1; cfg.chunk * cfg.action_dim]; batch],
-        prompt_ids: vec![inp.prompt_ids.clone(); batch],
-    };
+    let tr = Trainer::with_stats(b, &mut ck, &opts, unit_stats(cfg.action_dim), proprio)?;
+    let bt = stand_in_batch(cfg, batch, 0.1);
     let mut rows = Vec::new();
     // One untimed step: pipelines compiled, buffers pooled.
     for rep in 0..reps + 1 {
@@ -697,4 +663,35 @@ where
         samples_per_s: batch as f64 / ((f + bw + o) / 1e3),
         trainable_params: params,
     })
+}
+
+/// Statistics that leave values in [−1, 1] as they are (the counted and timed steps have no
+/// dataset).
+fn unit_stats(d: usize) -> super::data::Stats {
+    super::data::Stats {
+        mean: vec![0.0; d],
+        std: vec![1.0; d],
+        max: vec![1.0; d],
+        min: vec![-1.0; d],
+        q01: vec![-1.0; d],
+        q99: vec![1.0; d],
+        mask: vec![true; d],
+    }
+}
+
+/// `n` copies of `cfg`'s stand-in step inputs, every target `target`.
+fn stand_in_batch(
+    cfg: &crate::checkpoint::config::PolicyConfig,
+    n: usize,
+    target: f32,
+) -> super::Batch {
+    let inp = crate::model::StepInputs::stand_in(cfg);
+    super::Batch {
+        images: vec![inp.images.clone(); n],
+        tactile: vec![inp.tactile.clone(); n],
+        proprio_raw: vec![vec![0.0; cfg.proprio_dim]; n],
+        proprio: vec![vec![0.0; cfg.proprio_dim]; n],
+        targets: vec![vec![target; cfg.chunk * cfg.action_dim]; n],
+        prompt_ids: vec![inp.prompt_ids.clone(); n],
+    }
 }
