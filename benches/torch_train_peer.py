@@ -14,8 +14,8 @@ passing the seven tests/fixtures/train/* directories times every mode). The batc
 directory's `train.safetensors` (`batch.*` tensors, the `tacfilm train --dump-batch` layout of
 training.md §4), or `--batch FILE` (a dump-batch file, keys without the `batch.` prefix also
 accepted); `--batch-size B` repeats or cuts its samples to B. The model is
-`tools/tacfilm_torch.py`, written from the model contract alone: LoRA on every Linear that
-training.md §1 names (from `adapter_model.safetensors` when the directory has one, else fresh:
+`tacfilm_torch.functional` (python/), written from the model contract alone: LoRA on every
+Linear that training.md §1 names (from `adapter_model.safetensors` when the directory has one, else fresh:
 A ~ N(0, 1/r²), B = 0, alpha = min(r, 16)), the fusion module, the action head and the proprio
 projector trained fully, everything else frozen; L1 loss; torch.optim.AdamW(lr 5e-4, betas
 (0.9, 0.999), eps 1e-8, weight decay 0.01). The frozen base is held in float32 (bf16 weights
@@ -40,8 +40,8 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-import tacfilm_torch  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
+import tacfilm_torch  # noqa: E402  (python/tacfilm_torch; or pip install ./python)
 from safetensors.torch import load_file  # noqa: E402
 
 

@@ -31,7 +31,7 @@ train.safetensors: a B = 2 batch in `tacfilm train --dump-batch` layout, the L1 
 trainable parameter's gradient under its `--dump-grads` name, and every trainable parameter
 after three AdamW steps on that batch, all from float64 autograd through the same timm /
 transformers modules (with LoRA wrappers). Each case is accepted only if
-tools/tacfilm_torch.py (a second float64 implementation written from the file contents alone,
+python/tacfilm_torch/functional.py (a second float64 implementation written from the file contents alone,
 no timm / transformers) gives the same loss, gradients and parameters after three steps, and a
 few central differences agree with autograd.
 
@@ -77,6 +77,14 @@ from tokenizers.models import BPE
 import transformers
 from transformers import LlamaConfig, LlamaForCausalLM
 from transformers.models.llama.modeling_llama import LlamaRMSNorm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
+import tacfilm_torch  # noqa: E402  (the package: python/tacfilm_torch)
+from tacfilm_torch import modules as _modules  # noqa: E402
+from tacfilm_torch.modules import (  # noqa: E402,F401
+    CrossAttention, CrossAttnBlock, DDPWrapper, FiLMedVisionTransformerBlock, FilmGenerator,
+    FusedProjector, L1RegressionActionHead, LoraLinear, MLPResNet, MLPResNetBlock,
+    ProprioProjector, TwoLayer, add_lora, make_tower, sparsh_sinpos)
 
 transformers.logging.set_verbosity_error()
 torch.set_num_threads(1)
@@ -339,176 +347,9 @@ def prompt_ids(tokenizer, vocab, instruction):
 
 
 # ---------------------------------------------------------------------------------------------
-# Modules (the OFT / TacFiLM heads are small enough to restate with their upstream key names)
+# Modules (python/tacfilm_torch/modules.py: timm towers, transformers' Llama, the OFT / TacFiLM
+# heads under their upstream key names)
 # ---------------------------------------------------------------------------------------------
-
-class FusedProjector(nn.Module):
-    """OFT's PrismaticProjector with a fused backbone: fc1, GELU, fc2, GELU, fc3."""
-
-    def __init__(self, vision_dim, llm_dim):
-        super().__init__()
-        self.fc1 = nn.Linear(vision_dim, 4 * vision_dim)
-        self.fc2 = nn.Linear(4 * vision_dim, llm_dim)
-        self.fc3 = nn.Linear(llm_dim, llm_dim)
-        self.act_fn1, self.act_fn2 = nn.GELU(), nn.GELU()
-
-    def forward(self, x):
-        return self.fc3(self.act_fn2(self.fc2(self.act_fn1(self.fc1(x)))))
-
-
-class ProprioProjector(nn.Module):
-    def __init__(self, proprio_dim, llm_dim):
-        super().__init__()
-        self.fc1 = nn.Linear(proprio_dim, llm_dim)
-        self.fc2 = nn.Linear(llm_dim, llm_dim)
-        self.act_fn1 = nn.GELU()
-
-    def forward(self, x):
-        return self.fc2(self.act_fn1(self.fc1(x)))
-
-
-class MLPResNetBlock(nn.Module):
-    def __init__(self, dim):
-        super().__init__()
-        self.ffn = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.ReLU())
-
-    def forward(self, x):
-        return x + self.ffn(x)
-
-
-class MLPResNet(nn.Module):
-    def __init__(self, num_blocks, input_dim, hidden_dim, output_dim):
-        super().__init__()
-        self.layer_norm1 = nn.LayerNorm(input_dim)
-        self.fc1 = nn.Linear(input_dim, hidden_dim)
-        self.relu = nn.ReLU()
-        self.mlp_resnet_blocks = nn.ModuleList([MLPResNetBlock(hidden_dim)
-                                                for _ in range(num_blocks)])
-        self.layer_norm2 = nn.LayerNorm(hidden_dim)
-        self.fc2 = nn.Linear(hidden_dim, output_dim)
-
-    def forward(self, x):
-        x = self.relu(self.fc1(self.layer_norm1(x)))
-        for block in self.mlp_resnet_blocks:
-            x = block(x)
-        return self.fc2(self.layer_norm2(x))
-
-
-class L1RegressionActionHead(nn.Module):
-    def __init__(self, llm_dim, action_dim):
-        super().__init__()
-        self.model = MLPResNet(2, llm_dim * action_dim, llm_dim, action_dim)
-
-    def predict_action(self, hidden):            # hidden: [K*A, llm_dim]
-        return self.model(hidden.reshape(CHUNK, -1))
-
-
-class DDPWrapper(nn.Module):
-    """Stands in for DistributedDataParallel so state_dict() gets the `module.` prefix (and
-    the matching `_metadata`) that OFT's training checkpoints carry."""
-
-    def __init__(self, module):
-        super().__init__()
-        self.module = module
-
-
-class TwoLayer(nn.Module):
-    def __init__(self, d_in, hidden, d_out):
-        super().__init__()
-        self.fc1 = nn.Linear(d_in, hidden)
-        self.fc2 = nn.Linear(hidden, d_out)
-
-    def forward(self, x):
-        return self.fc2(F.gelu(self.fc1(x)))
-
-
-class FilmGenerator(nn.Module):
-    def __init__(self, z_dim, dim, hidden):
-        super().__init__()
-        if hidden:
-            self.fc1 = nn.Linear(z_dim, hidden)
-            self.fc2 = nn.Linear(hidden, 2 * dim)
-        else:
-            self.proj = nn.Linear(z_dim, 2 * dim)
-        self.dim = dim
-
-    def forward(self, z):
-        out = self.proj(z) if hasattr(self, "proj") else self.fc2(F.gelu(self.fc1(z)))
-        return out[: self.dim], out[self.dim:]
-
-
-class CrossAttention(nn.Module):
-    def __init__(self, dim, num_heads):
-        super().__init__()
-        self.q_proj, self.k_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
-        self.v_proj, self.out_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
-        self.num_heads = num_heads
-
-    def forward(self, x, t):
-        h = self.num_heads
-        q = self.q_proj(x).unflatten(-1, (h, -1)).transpose(0, 1)   # [h, N, hd]
-        k = self.k_proj(t).unflatten(-1, (h, -1)).transpose(0, 1)
-        v = self.v_proj(t).unflatten(-1, (h, -1)).transpose(0, 1)
-        o = F.scaled_dot_product_attention(q, k, v)
-        return self.out_proj(o.transpose(0, 1).flatten(-2))
-
-
-class CrossAttnBlock(nn.Module):
-    def __init__(self, dim, num_heads, mlp_ratio):
-        super().__init__()
-        self.norm_q, self.norm_kv = nn.LayerNorm(dim), nn.LayerNorm(dim)
-        self.attn = CrossAttention(dim, num_heads)
-        self.norm_mlp = nn.LayerNorm(dim)
-        self.mlp = TwoLayer(dim, int(dim * mlp_ratio), dim)
-
-    def forward(self, x, t):
-        kv = self.norm_kv(t)
-        x = x + self.attn(self.norm_q(x), kv)
-        return x + self.mlp(self.norm_mlp(x))
-
-
-class LoraLinear(nn.Module):
-    """PEFT's lora.Linear with its one adapter ("default"), as its state dict names it:
-    base_layer.{weight,bias}, lora_A.default.weight [r, in], lora_B.default.weight [out, r]."""
-
-    def __init__(self, base: nn.Linear, r, alpha):
-        super().__init__()
-        self.base_layer = base
-        self.lora_A = nn.ModuleDict({"default": nn.Linear(base.in_features, r, bias=False)})
-        self.lora_B = nn.ModuleDict({"default": nn.Linear(r, base.out_features, bias=False)})
-        self.scaling = alpha / r
-
-    def forward(self, x):
-        return self.base_layer(x) + self.lora_B["default"](self.lora_A["default"](x)) * self.scaling
-
-
-def add_lora(module, r, alpha):
-    """PEFT's target_modules="all-linear" on a tower: every nn.Linear gets an adapter."""
-    for name, child in list(module.named_children()):
-        if isinstance(child, nn.Linear):
-            setattr(module, name, LoraLinear(child, r, alpha))
-        else:
-            add_lora(child, r, alpha)
-
-
-class FiLMedVisionTransformerBlock(nn.Module):
-    """OFT's language-FiLM block wrapper (prismatic/models/film_vit_wrapper.py): the FiLM
-    affine sits between the attention and the MLP halves of the wrapped timm block."""
-
-    def __init__(self, block, vision_dim, llm_dim):
-        super().__init__()
-        self.block = block
-        self.scale = nn.Linear(llm_dim, vision_dim)
-        self.shift = nn.Linear(llm_dim, vision_dim)
-
-    def forward(self, x, average_language_embedding):
-        gamma = self.scale(average_language_embedding)[:, None]
-        beta = self.shift(average_language_embedding)[:, None]
-        b = self.block
-        x = x + b.drop_path1(b.ls1(b.attn(b.norm1(x))))
-        x = x * (1 + gamma) + beta
-        return x + b.drop_path2(b.ls2(b.mlp(b.norm2(x))))
-
 
 def make_oftplus_backbone(fx: Fixture):
     """The module whose state_dict() OFT saves as vision_backbone--<step>_checkpoint.pt: a
@@ -555,6 +396,16 @@ def oftplus_tower_forward(vit, pixels, language):
     return out[0, vit.num_prefix_tokens:]
 
 
+def make_tactile_encoder(c=None):
+    return _modules.make_tactile_encoder(c or TACTILE)
+
+
+def make_llm(kv_heads, vocab_size, text_config=None):
+    return _modules.make_llm(dict(text_config or TEXT_CONFIG_BASE, num_key_value_heads=kv_heads,
+                                  vocab_size=vocab_size, max_position_embeddings=2048,
+                                  tie_word_embeddings=False), same_dtype_rmsnorm=True)
+
+
 def make_fusion(fx, tactile=None, towers=None, llm_dim=LLM_DIM):
     tactile, towers = tactile or TACTILE, towers or VISION_TOWERS
     vision_dim = sum(t["embed_dim"] for t in towers)
@@ -578,65 +429,6 @@ def make_fusion(fx, tactile=None, towers=None, llm_dim=LLM_DIM):
             for _ in range(fx.cross_attn["num_blocks"])])
         root.cross_attn = ca
     return root
-
-
-def make_tower(cfg):
-    mlp_ratio = cfg["mlp_hidden"] / cfg["embed_dim"]
-    assert int(cfg["embed_dim"] * mlp_ratio) == cfg["mlp_hidden"]
-    return VisionTransformer(
-        img_size=cfg["img_size"], patch_size=cfg["patch_size"], in_chans=3, num_classes=0,
-        # SigLIP keeps its (unused) attention-pool head, as the published files do.
-        global_pool="token" if cfg["class_token"] else "map",
-        embed_dim=cfg["embed_dim"], depth=cfg["depth"], num_heads=cfg["num_heads"],
-        mlp_ratio=mlp_ratio, qkv_bias=True,
-        init_values=1e-5 if cfg["layerscale"] else None,
-        class_token=cfg["class_token"], reg_tokens=cfg["reg_tokens"], no_embed_class=True,
-        act_layer=cfg["act"])
-
-
-def make_tactile_encoder(c=None):
-    c = c or TACTILE
-    enc = VisionTransformer(
-        img_size=c["img_size"], patch_size=c["patch_size"], in_chans=c["in_chans"],
-        num_classes=0, global_pool="", embed_dim=c["embed_dim"], depth=c["depth"],
-        num_heads=c["num_heads"], mlp_ratio=c["mlp_ratio"], qkv_bias=True,
-        init_values=1e-5, class_token=False, reg_tokens=c["num_register_tokens"],
-        no_embed_class=True, act_layer="gelu")
-    # Sparsh adds a fixed sinusoidal position to the patches only; timm's learned pos_embed
-    # with no_embed_class does exactly that once it holds the table (it is not saved).
-    grid = c["img_size"] // c["patch_size"]
-    enc.pos_embed = nn.Parameter(torch.from_numpy(sparsh_sinpos(grid, c["embed_dim"]))[None]
-                                 .float(), requires_grad=False)
-    return enc
-
-
-def sparsh_sinpos(grid, dim):
-    nb = math.ceil(dim / 4)
-    freqs = 10000.0 ** (-np.arange(nb, dtype=np.float64) / nb)
-    rows, cols = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
-    r = rows.reshape(-1, 1).astype(np.float64) * freqs
-    c = cols.reshape(-1, 1).astype(np.float64) * freqs
-    return np.concatenate([np.sin(r), np.cos(r), np.sin(c), np.cos(c)], axis=1)[:, :dim]
-
-
-def make_llm(kv_heads, vocab_size, text_config=None):
-    cfg = LlamaConfig(**(text_config or TEXT_CONFIG_BASE), num_key_value_heads=kv_heads,
-                      vocab_size=vocab_size, max_position_embeddings=2048, tie_word_embeddings=False,
-                      attn_implementation="sdpa")
-    lm = LlamaForCausalLM(cfg)
-    for layer in lm.model.layers:
-        # OFT decodes all action slots in parallel with full (bidirectional) attention.
-        layer.self_attn.is_causal = False
-    for mod in lm.modules():
-        if isinstance(mod, LlamaRMSNorm):
-            mod.forward = types.MethodType(_rmsnorm_same_dtype, mod)
-    return lm
-
-
-def _rmsnorm_same_dtype(self, x):
-    # Upstream upcasts to float32 (a widening for bf16/f32 activations); for a float64
-    # reference that would be a narrowing, so the same formula is evaluated in x's dtype.
-    return self.weight * (x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.variance_epsilon))
 
 
 def rope_cos_sin(head_dim, theta, positions):
@@ -1698,8 +1490,6 @@ def _max_rel(a, b):
 
 
 def build_train_case(tc: TrainCase, out_root: Path, tok_src: Path, tokenizer, vocab):
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import tacfilm_torch
 
     d = out_root / tc.name
     if d.exists():
@@ -1880,7 +1670,7 @@ def build_train_case(tc: TrainCase, out_root: Path, tok_src: Path, tokenizer, vo
         else:
             assert float(g.abs().max()) > 1e-9, f"{tc.name}: the gradient of {k} is zero"
 
-    # ---- reference 2: the file-level functional model (tools/tacfilm_torch.py)
+    # ---- reference 2: the file-level functional model (python/tacfilm_torch/functional.py)
     ck = tacfilm_torch.Checkpoint.load(d, dtype=F64)
     fparams = ck.trainable()
     assert set(fparams) == set(params), sorted(set(fparams) ^ set(params))[:6]

@@ -4,7 +4,8 @@ Written from ../shared/reference/model.md and training.md alone (no timm, no tra
 checkpoint's tensors are read into dicts under their file key names and the step is a batched
 function of them, so autograd gives the gradients of exactly what the files describe. It is the
 second, independent reference of `tools/make_fixtures.py --train` (whose first reference runs
-the timm / transformers modules) and the model of `benches/torch_train_peer.py`.
+the timm / transformers modules of `tacfilm_torch.modules`) and the model of
+`benches/torch_train_peer.py`.
 
     ck = Checkpoint.load(DIR, dtype=torch.float64)      # adapter_model.safetensors if present
     params = ck.trainable()                             # {dump-grads name: leaf tensor}
@@ -409,10 +410,14 @@ def load_batch(path, prefix="batch."):
     return {k[len(prefix):]: v for k, v in t.items() if k.startswith(prefix)}
 
 
-if __name__ == "__main__":                                   # a smoke test on one directory
+def main():                                                  # a smoke test on one directory
     import sys
     ck = Checkpoint.load(sys.argv[1], dtype=torch.float64)
     batch = load_batch(Path(sys.argv[1]) / "train.safetensors")
     pred = ck.forward(batch)
     print(json.dumps({"loss": float((pred - batch["targets"].double()).abs().mean()),
                       "trainable": len(ck.trainable())}))
+
+
+if __name__ == "__main__":
+    main()
