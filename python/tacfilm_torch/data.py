@@ -541,79 +541,88 @@ class PromptTokenizer:
 # ---- LeRobot ---------------------------------------------------------------------------------
 
 def load_lerobot_episodes(root, cfg, include_failures=False):
-    """A LeRobot dataset (`tacfilm export --format lerobot`) through lerobot's own
-    `LeRobotDataset`, into the same per-step samples. Cameras are
-    `observation.images.third_person` / `observation.images.wrist`, the tactile pair
-    `observation.images.tactile` (and `observation.images.tactile_prev`, and the background
-    `observation.images.tactile_background` when exported), proprio `observation.state`, actions
-    `action`, the prompt the frame's `task`."""
+    """A LeRobot dataset (v3.0, as `tacfilm export --format lerobot` writes it) read through
+    lerobot's own `LeRobotDataset`, into the samples `tacfilm train --data DS` makes of it
+    (src/io/lerobot.rs): cameras `observation.images.third_person` then `.wrist` (else the
+    other image features in name order), the tactile pair `observation.images.tactile` /
+    `.tactile_prev` with the episode's `tacfilm/tactile_background`, proprio the first
+    `proprio_dim` values of `observation.state` (zero-padded), `action`; the prompt from the
+    episode's `tacfilm/meta`, else its task; episodes whose outcome is a failure skipped."""
     try:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
     except ImportError:
         from lerobot.common.datasets.lerobot_dataset import LeRobotDataset  # older layout
     root = Path(root)
     info = json.loads((root / "meta" / "info.json").read_text())
-    ds = LeRobotDataset(repo_id=info.get("repo_id", root.name), root=root)
+    ds = LeRobotDataset(repo_id=f"local/{root.name}", root=root)
     feats = info["features"]
-
-    def key(*cands):
-        return next((c for c in cands if c in feats), None)
-
-    cam_keys = [key("observation.images.third_person", "observation.image",
-                    "observation.images.image")]
-    if cfg.num_images > 1:
-        cam_keys.append(key("observation.images.wrist", "observation.images.wrist_image"))
-    if None in cam_keys:
-        raise ValueError(f"{root}: no camera features for {cfg.num_images} image(s) in "
-                         f"{sorted(feats)}")
-    tk = key("observation.images.tactile")
-    tpk = key("observation.images.tactile_prev")
-    bgk = key("observation.images.tactile_background")
-    sk = key("observation.state")
-    raw = ds.hf_dataset.with_format(None)
-    cols = raw.column_names
+    images = [k for k, f in feats.items() if f["dtype"] in ("image", "video")
+              and k.startswith("observation.images.")]
+    cams = [k for k in images if not k.startswith("observation.images.tactile")]
+    rank = {"observation.images.third_person": 0, "observation.images.wrist": 1}
+    cams.sort(key=lambda k: (rank.get(k, 2), k))
+    if len(cams) < cfg.num_images:
+        raise ValueError(f"{root}: the policy takes {cfg.num_images} camera(s); the dataset "
+                         f"has {len(cams)} ({', '.join(cams) or 'none'})")
+    cams = cams[:cfg.num_images]
+    if "action" not in feats or feats["action"]["shape"][-1] != cfg.action_dim:
+        raise ValueError(f"{root}: action is {feats.get('action')}; the policy's action dim "
+                         f"is {cfg.action_dim}")
+    tk, tpk = "observation.images.tactile", "observation.images.tactile_prev"
+    if cfg.uses_touch and not (tk in feats and tpk in feats):
+        raise ValueError(f"{root}: the policy uses touch; the dataset has no {tk} and {tpk}")
+    sk = "observation.state" if "observation.state" in feats else None
+    if cfg.proprio_dim > 0 and sk is None:
+        raise ValueError(f"{root}: the policy takes proprio; the dataset has no "
+                         "observation.state")
 
     def to_u8(x):
-        if hasattr(x, "convert"):                     # a PIL image
-            return np.asarray(x.convert("RGB"))
-        t = torch.as_tensor(np.asarray(x))
+        t = torch.as_tensor(x)
         if t.dtype.is_floating_point:
             t = (t * 255.0).round().clamp(0, 255).to(torch.uint8)
-        if t.shape[0] in (1, 3) and t.shape[-1] not in (1, 3):
-            t = t.permute(1, 2, 0)
-        return t.numpy()
+        return t.permute(1, 2, 0).contiguous().numpy()        # CHW -> HWC
 
-    by_ep = {}
-    for i in range(len(ds)):
-        item = ds[i]
-        by_ep.setdefault(int(item["episode_index"]), []).append(item)
-    eps = []
-    for e in sorted(by_ep):
-        items = sorted(by_ep[e], key=lambda it: int(it["frame_index"]))
-        if "success" in cols and not include_failures:
-            if not bool(items[0].get("success", True)):
-                continue
-        ep = Episode(f"{root}#episode{e}", str(items[0].get("task", "")),
-                     str(items[0].get("task", "")), [], [], [], [])
-        for it in items:
-            ep.images.append([camera_image(to_u8(it[k]), cfg.img_size) for k in cam_keys])
-            if cfg.uses_touch:
-                if tk is None:
-                    raise ValueError(f"{root}: the policy uses touch; no tactile feature")
-                cur = to_u8(it[tk])
-                prev = to_u8(it[tpk]) if tpk else cur
-                bg = to_u8(it[bgk]) if bgk else None
-                ep.tactile.append(tactile_input(cur, prev, bg, cfg.tactile["img_size"]))
-            else:
-                ep.tactile.append(None)
-            st = np.asarray(it[sk], dtype=np.float32) if sk else np.zeros(0, np.float32)
+    rows = ds.meta.episodes
+    col = lambda name: rows[name] if name in rows.column_names else [None] * len(rows)
+    eps, skipped = [], []
+    for e, lo, hi, success, direct, outcome, meta, tasks, bg in zip(
+            col("episode_index"), col("dataset_from_index"), col("dataset_to_index"),
+            col("outcome/success"), col("outcome/direct"), col("outcome"), col("tacfilm/meta"),
+            col("tasks"), col("tacfilm/tactile_background")):
+        fail = (not success and not direct) if success is not None else (
+            outcome in ("fail", "failure"))
+        if fail and not include_failures:
+            skipped.append((f"{root}/episode_{e:06d}", "labelled failure"))
+            continue
+        m = json.loads(meta) if meta else {}
+        first = (tasks or [""])[0]
+        ep = Episode(f"{root}/episode_{e:06d}", m.get("prompt") or first, m.get("task") or first,
+                     [], [], [], [])
+        bg_rgb = (np.asarray(Image.open(io.BytesIO(bg)).convert("RGB"))
+                  if (bg and cfg.uses_touch) else None)
+        last = {}
+        for i in range(lo, hi):
+            it = ds[i]
+            per = []
+            for k in cams:
+                u8 = to_u8(it[k])
+                key = u8.tobytes()
+                if last.get(k, (None,))[0] != key:
+                    last[k] = (key, camera_image(u8, cfg.img_size))
+                per.append(last[k][1])
+            ep.images.append(per)
+            ep.tactile.append(tactile_input(to_u8(it[tk]), to_u8(it[tpk]), bg_rgb,
+                                            cfg.tactile["img_size"]) if cfg.uses_touch else None)
+            st = (np.asarray(it[sk], dtype=np.float64).astype(np.float32) if sk
+                  else np.zeros(0, np.float32))
             ep.proprio.append(np.concatenate([st, np.zeros(max(0, cfg.proprio_dim - len(st)),
                                                            np.float32)])[:cfg.proprio_dim])
-            ep.actions.append(np.asarray(it["action"], dtype=np.float32))
+            ep.actions.append(np.asarray(it["action"], dtype=np.float64).astype(np.float32))
         eps.append(ep)
     if not eps:
-        raise ValueError(f"{root}: no episodes to train on")
-    return eps, []
+        raise ValueError(f"{root}: no episodes to train on: all were skipped as failures "
+                         "(--include-failures takes them)")
+    return eps, skipped
 
 
 def load_episodes(paths, cfg, include_failures=False):

@@ -474,21 +474,15 @@ def _save_all(pol, opt, a, out, step, log, stats, world, rank):
 
 
 def _mark_full(pol, tactile_mode):
-    """`--full`: every Linear and norm that runs is trained (as `tacfilm train --full`), the
-    patch embeddings, positions, tokens and embeddings stay frozen."""
-    import torch.nn as nn
-    from transformers.models.llama.modeling_llama import LlamaRMSNorm
+    """`--full`: every weight that runs is trained, as `tacfilm train --full` does (towers'
+    patch embeddings, positions, tokens and LayerScale, the projector, Llama's embeddings,
+    layers and norm), but the towers' unused last block and final norm, SigLIP's pooling head,
+    lm_head and Sparsh's fixed sinusoidal positions; the tactile encoder as `tactile_mode`."""
     pol.mark_trainable(lora=False, full=False, tactile_mode=tactile_mode)
-    for mname, mod in pol.named_modules():
-        if not isinstance(mod, (nn.Linear, nn.LayerNorm, LlamaRMSNorm)):
+    for name, p in pol.named_parameters():
+        if name.startswith("tactile_encoder") or name not in pol.key_of or _unused(name, pol.cfg):
             continue
-        if mname.startswith("tactile_encoder") and tactile_mode != "full":
-            continue
-        for pname, p in mod.named_parameters(recurse=False):
-            full = f"{mname}.{pname}"
-            if _unused(full, pol.cfg) or full not in pol.key_of:
-                continue
-            p.requires_grad_(True)
+        p.requires_grad_(True)
 
 
 if __name__ == "__main__":
