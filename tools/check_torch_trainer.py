@@ -56,9 +56,10 @@ PYTHON = os.environ.get("PYTHON", sys.executable)
 TORCHRUN = os.environ.get("TORCHRUN", str(Path(PYTHON).parent / "torchrun"))
 FIX = ROOT / "tests/fixtures/train"
 # `<case>@fresh`: the fixture's base without its adapters, so both trainers draw fresh factors
-# from the same seed (the LoRA init is compared too).
+# from the same seed (the LoRA init is compared too); `<case>@full`: that base with --full.
 CASES = os.environ.get("CASES", "none,film_pre,film_hidden,concat_pooled,concat_patches,"
-                                "cross_attn,film_pre_bf16,film_pre@fresh").split(",")
+                                "cross_attn,film_pre_bf16,film_pre@fresh,film_pre@full"
+                      ).split(",")
 STEP_NS = 100_000_000
 TOL = 1e-4
 FAILED = []
@@ -176,7 +177,7 @@ def check_grads(tmp):
         base = FIX / name
         d = tmp / f"grads_{name}_{variant}"
         d.mkdir()
-        if variant == "fresh":
+        if variant in ("fresh", "full"):
             shutil.copytree(base, d / "base")
             base = d / "base"
             for f in ("adapter_model.safetensors", "adapter_config.json"):
@@ -185,7 +186,7 @@ def check_grads(tmp):
         ep = d / "demo.mcap"
         write_episode(ep, cfg, seed=hash(case) % 1000)
         flags = ["--no-shuffle", "--no-image-aug", "--lora-rank", "4", "--batch", "5",
-                 "--steps", "1"]
+                 "--steps", "1"] + (["--full"] if variant == "full" else [])
         rust_train(base, ep, d / "rs", *flags, "--dump-batch", d / "rs_batch.safetensors",
                    "--dump-grads", d / "rs_grads.safetensors")
         torch_train(base, ep, d / "py", *flags, "--dump-batch", d / "py_batch.safetensors",
@@ -208,7 +209,7 @@ def check_grads(tmp):
                 worst_k, worst = k, e
         # The L1 loss's gradient is sign(residual): how close the nearest residual is to 0.
         pol = Policy.load(base)
-        model = pol.add_lora(4)
+        model = pol.add_lora(4) if variant != "full" else pol
         stats = json.loads((d / "py" / "dataset_statistics.json").read_text())
         st = next(iter(stats.values()))
         with torch.no_grad():
@@ -218,7 +219,7 @@ def check_grads(tmp):
             pred = model(pb["images"], pb.get("tactile"), prop, pb["prompt_ids"])
             resid = float((pred - pb["targets"]).abs().min())
         # PyTorch on the fixture's own batch against the float64 reference.
-        if variant == "fresh":
+        if variant:
             ok = (names_ok and batch_diff.get("images", 0) == 0 and worst <= TOL)
             report("grads", case=case, ok=ok, tensors=len(rg), names_equal=names_ok,
                    max_rel_torch_vs_rust=worst, worst_tensor=worst_k, min_abs_residual=resid,
@@ -465,7 +466,8 @@ def _lerobot_launcher(tmp):
 def check_lerobot(tmp):
     """Sim episodes from `tacfilm record`, exported with `tacfilm export --format lerobot`,
     read through LeRobotDataset: the batch equals the one from the same episodes' MCAP logs
-    and (up to the camera resize's codec and filter) `tacfilm train --data DS`'s; a 2-process
+    (cameras up to the JPEG decoder) and `tacfilm train --data DS`'s (cameras up to the
+    resize's JPEG codec and Lanczos filter, PIL's against the image crate's); a 2-process
     torchrun trains on it, and `tacfilm run` drives the sim arm with what it wrote."""
     d = tmp / "lerobot"
     d.mkdir()
@@ -489,6 +491,19 @@ def check_lerobot(tmp):
     tj = json.loads((base / "tacfilm.json").read_text())
     tj["action_dim"] = 7
     (base / "tacfilm.json").write_text(json.dumps(tj, indent=2))
+    a7 = {"mean": [0.0] * 7, "std": [1.0] * 7, "min": [-1.0] * 7, "max": [1.0] * 7,
+          "q01": [-1.0] * 7, "q99": [1.0] * 7, "mask": [True] * 6 + [False]}
+    for f in ("dataset_statistics.json", "config.json"):
+        j = json.loads((base / f).read_text())
+        for entry in (j if f != "config.json" else j["norm_stats"]).values():
+            entry["action"] = a7
+        (base / f).write_text(json.dumps(j, indent=2))
+    from safetensors.torch import save_file
+    from tacfilm_torch.modules import L1RegressionActionHead
+    torch.manual_seed(0)
+    head = L1RegressionActionHead(Config(base).llm_dim, 7)       # PyTorch's default init
+    save_file({k: v.contiguous() for k, v in head.state_dict().items()},
+              base / "action_head--0_checkpoint.safetensors")
     flags = ["--no-shuffle", "--no-image-aug", "--lora-rank", "4", "--batch", "6",
              "--steps", "1", "--device", "cpu", "--threads", "1"]
     rust_train(base, d / "ds", d / "rs", *flags[:-4], "--dump-batch", d / "rs.safetensors")
@@ -510,12 +525,17 @@ def check_lerobot(tmp):
                 "--wrist-camera", "synthetic", "--tactile", "synthetic", "--log",
                 str(d / "run.mcap"), "--max-seconds", "1.5", "--device", "cpu", "--json", "-q"])
     summary = json.loads(loop[loop.index("{"):])
-    ok = (all(v == 0 for v in lr_vs_mcap.values())
+    # The logs hold the cameras as JPEG: PIL's decoder (the MCAP path here) and the image
+    # crate's (what the export stored as PNG) differ by a level or two.
+    ok = (all(v == 0 for k, v in lr_vs_mcap.items() if k != "images")
+          and lr_vs_mcap["images"] <= 3
           and all(lr_vs_rust[k] < 1e-6 for k in lr_vs_rust if k != "images")
           and identical and (d / "run.mcap").exists())
     report("lerobot", ok=ok, frames=int(json.loads((d / "ds/meta/info.json").read_text())
                                         ["total_frames"]),
            lerobot_vs_mcap_batch_max_abs_diff=lr_vs_mcap,
+           camera_pixels_differing_from_mcap=int(((lb["images"].int() - mb["images"].int())
+                                                  .abs() > 0).sum()),
            lerobot_vs_rust_batch_max_abs_diff=lr_vs_rust,
            camera_pixels_differing_from_rust=f"{int((px > 0).sum())}/{px.numel()} "
                                              f"(max {int(px.max())}: JPEG + Lanczos resize "
