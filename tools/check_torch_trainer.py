@@ -39,6 +39,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -184,7 +185,7 @@ def check_grads(tmp):
                 (base / f).unlink()
         cfg = Config(base)
         ep = d / "demo.mcap"
-        write_episode(ep, cfg, seed=hash(case) % 1000)
+        write_episode(ep, cfg, seed=zlib.crc32(case.encode()) % 1000)
         flags = ["--no-shuffle", "--no-image-aug", "--lora-rank", "4", "--batch", "5",
                  "--steps", "1"] + (["--full"] if variant == "full" else [])
         rust_train(base, ep, d / "rs", *flags, "--dump-batch", d / "rs_batch.safetensors",
@@ -383,11 +384,16 @@ def check_ddp(tmp):
     # After 3 AdamW steps: an element whose gradient is near eps moves by up to lr per step
     # on rounding alone, so the weights are compared for information only.
     vs_one = max(float((r0[k] - one[k]).abs().max()) for k in r0)
+    # A key bias's gradient is rounding noise around 0 (softmax ignores it), which AdamW
+    # turns into steps of up to lr: the weights without them.
+    vs_one_nokb = max(float((r0[k] - one[k]).abs().max()) for k in r0
+                      if not k.endswith("k_proj.bias"))
     moved = max(float((r0[k] - v).abs().max()) for k, v in _initial(base, r0).items())
     ok = identical and grad_vs_one <= TOL
     report("ddp", case=case, ok=ok, ranks_bitwise_identical=identical, tensors=len(r0),
            first_step_grad_max_rel_vs_one_process_batch4=grad_vs_one,
            weights_after_3_steps_max_abs_diff_vs_one_process=vs_one,
+           same_without_key_biases=vs_one_nokb,
            max_abs_change_from_base=moved, progress=out.strip().splitlines()[-1:])
 
 
