@@ -381,19 +381,16 @@ def check_ddp(tmp):
     identical = all(torch.equal(r0[k], r1[k]) for k in r0) and set(r0) == set(r1)
     g2, g1 = load_file(d / "g2.safetensors"), load_file(d / "g1.safetensors")
     grad_vs_one = max(rel(g2[k], g1[k]) for k in g1 if not k.endswith("k_proj.bias"))
-    # After 3 AdamW steps: an element whose gradient is near eps moves by up to lr per step
-    # on rounding alone, so the weights are compared for information only.
-    vs_one = max(float((r0[k] - one[k]).abs().max()) for k in r0)
-    # A key bias's gradient is rounding noise around 0 (softmax ignores it), which AdamW
-    # turns into steps of up to lr: the weights without them.
-    vs_one_nokb = max(float((r0[k] - one[k]).abs().max()) for k in r0
-                      if not k.endswith("k_proj.bias"))
+    # After 3 AdamW steps the weights are compared for information only: the L1 loss's
+    # gradient is sign(residual), so a residual within rounding of 0 in one run flips a
+    # count in the head's last bias, which AdamW scales to a step of up to lr.
+    diffs = sorted((float((r0[k] - one[k]).abs().max()), k) for k in r0)
+    vs_one = {k: v for v, k in diffs[-2:]}
     moved = max(float((r0[k] - v).abs().max()) for k, v in _initial(base, r0).items())
     ok = identical and grad_vs_one <= TOL
     report("ddp", case=case, ok=ok, ranks_bitwise_identical=identical, tensors=len(r0),
            first_step_grad_max_rel_vs_one_process_batch4=grad_vs_one,
-           weights_after_3_steps_max_abs_diff_vs_one_process=vs_one,
-           same_without_key_biases=vs_one_nokb,
+           weights_after_3_steps_two_largest_abs_diffs_vs_one_process=vs_one,
            max_abs_change_from_base=moved, progress=out.strip().splitlines()[-1:])
 
 

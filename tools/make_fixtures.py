@@ -61,7 +61,6 @@ import math
 import re
 import shutil
 import sys
-import types
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,11 +70,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 from PIL import Image
 from safetensors.torch import load_file, save_file
-from timm.models.vision_transformer import VisionTransformer
 from tokenizers import AddedToken, Tokenizer, decoders, normalizers, processors
 from tokenizers.models import BPE
 import transformers
-from transformers import LlamaConfig, LlamaForCausalLM
 from transformers.models.llama.modeling_llama import LlamaRMSNorm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))

@@ -17,16 +17,13 @@ from __future__ import annotations
 import glob
 import json
 import math
-import os
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch.utils.checkpoint import checkpoint as _ckpt
 
 from . import modules as M
@@ -239,11 +236,10 @@ class Policy(nn.Module):
                 continue
             name = "reg_token" if k == "register_tokens" else k
             want[tpath + name] = (v, "tactile_encoder", prefix + k)
-        for stem in ("fusion",):
-            f = d / "fusion.safetensors"
-            if cfg.fusion != "none" and f.exists():
-                for k, v in load_file(f).items():
-                    want[k] = (v, "fusion", k)
+        f = d / "fusion.safetensors"
+        if cfg.fusion != "none" and f.exists():
+            for k, v in load_file(f).items():
+                want[k] = (v, "fusion", k)
         for stem, sd in (("action_head", head_sd), ("proprio_projector", proprio_sd)):
             for k, v in (sd or {}).items():
                 want[f"{stem}.{k}"] = (v, stem, k)

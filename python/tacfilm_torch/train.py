@@ -30,14 +30,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from . import data as D
-from .policy import REPLACED, Config, Policy, _get, _unused
+from .policy import REPLACED, Config, Policy, _unused
 
 
 def parse_args(argv=None):
