@@ -8,6 +8,8 @@
           the --dump-batch files must agree (images to the bit) and the --dump-grads files
           to a relative error <= 1e-4 per tensor (max |Δ| / max |ref|); also the PyTorch
           gradients on the fixture's own batch against its float64 ones.
+  preprocess  real-size DIGIT frames through the Sparsh and T3 input paths, against the
+          upstream torchvision ops (tests/fixtures/tactile/preprocess), to the bit.
   aug     the augmented batch (random crop + colour jitter, shuffled order, same seed) of
           both trainers, pixel for pixel.
   cross   3 steps by each trainer; each output is loaded by the other trainer (one more step
@@ -21,7 +23,7 @@
           read through LeRobotDataset give the batch their MCAP logs give; a 2-process torchrun
           trains on the dataset, and `tacfilm run` drives the sim arm with its output.
 
-    tools/check_torch_trainer.sh [grads] [aug] [cross] [ddp] [features] [lerobot]
+    tools/check_torch_trainer.sh [grads] [preprocess] [aug] [cross] [ddp] [features] [lerobot]
     (default: all)
 
 Environment: TACFILM (the binary, default target/release/tacfilm), PYTHON (a Python with
@@ -57,9 +59,13 @@ PYTHON = os.environ.get("PYTHON", sys.executable)
 TORCHRUN = os.environ.get("TORCHRUN", str(Path(PYTHON).parent / "torchrun"))
 FIX = ROOT / "tests/fixtures/train"
 # `<case>@fresh`: the fixture's base without its adapters, so both trainers draw fresh factors
-# from the same seed (the LoRA init is compared too); `<case>@full`: that base with --full.
+# from the same seed (the LoRA init is compared too); `<case>@full`: that base with --full;
+# `tactile/<case>`: a policy of tests/fixtures/tactile/ with its released encoder (T3, Sparsh
+# DINO / MAE / I-JEPA) converted by `tacfilm convert-tactile`, fresh adapters.
 CASES = os.environ.get("CASES", "none,film_pre,film_hidden,concat_pooled,concat_patches,"
-                                "cross_attn,film_pre_bf16,film_pre@fresh,film_pre@full"
+                                "cross_attn,film_pre_bf16,film_pre@fresh,film_pre@full,"
+                                "tactile/t3_film,tactile/sparsh_dino_film,"
+                                "tactile/sparsh_mae_concat,tactile/sparsh_ijepa_cross_attn"
                       ).split(",")
 STEP_NS = 100_000_000
 TOL = 1e-4
@@ -176,8 +182,13 @@ def check_grads(tmp):
     for case in CASES:
         name, _, variant = case.partition("@")
         base = FIX / name
-        d = tmp / f"grads_{name}_{variant}"
+        d = tmp / f"grads_{name.replace('/', '_')}_{variant}"
         d.mkdir()
+        if name.startswith("tactile/"):
+            variant = "converted"
+            shutil.copytree(ROOT / "tests/fixtures" / name, d / "base")
+            base = d / "base"
+            _convert_tactile(base)
         if variant in ("fresh", "full"):
             shutil.copytree(base, d / "base")
             base = d / "base"
@@ -249,6 +260,40 @@ def check_grads(tmp):
         report("grads", case=case, ok=ok, tensors=len(rg), names_equal=names_ok,
                max_rel_torch_vs_rust=worst, worst_tensor=worst_k, min_abs_residual=resid,
                batch_max_abs_diff=batch_diff, max_rel_torch_vs_float64_fixture=f64_worst)
+
+
+def _convert_tactile(base):
+    tc = json.loads((base / "tacfilm.json").read_text())["tactile_encoder"]
+    rel_dir = base / "released"
+    common = ["--num-heads", str(tc["num_heads"]), "--out", str(base), "-q"]
+    if tc["kind"] == "t3":
+        run([TACFILM, "convert-tactile", "--kind", "t3", "--encoder",
+             str(rel_dir / "encoders/digit.pth"), "--trunk", str(rel_dir / "trunk.pth"),
+             "--img-mean", ",".join(map(str, tc["img_mean"])),
+             "--img-std", ",".join(map(str, tc["img_std"])), *common])
+    else:
+        ckpt = next(p for p in sorted(rel_dir.iterdir()) if p.is_file())
+        run([TACFILM, "convert-tactile", "--kind", "sparsh", "--ckpt", str(ckpt),
+             "--img-size", str(tc["img_size"]), *common])
+
+
+def check_preprocess(tmp):
+    """Real-size DIGIT frames (320×240) through the trainer's tactile preprocessing against
+    the upstream Sparsh / T3 code paths (tests/fixtures/tactile/preprocess)."""
+    d = ROOT / "tests/fixtures/tactile/preprocess"
+    e = load_file(d / "expected.safetensors")
+    rd = lambda f: np.asarray(Image.open(d / f).convert("RGB"))
+    fr, pv, bg = rd("frame.png"), rd("frame_prev.png"), rd("bg.png")
+    st = json.loads((d / "expected.json").read_text())["t3_stats"]
+    out = {}
+    for S in (224, 32):
+        u8 = torch.from_numpy(np.round(D.tactile_input(fr, pv, bg, S) * 255))
+        out[f"sparsh_{S}_u8"] = float((u8 - e[f"sparsh_{S}_u8"].double()).abs().max())
+        t3 = D.t3_input(fr, S, [0.485, 0.456, 0.406], [0.229, 0.224, 0.225])
+        out[f"t3_{S}"] = float((torch.from_numpy(t3) - e[f"t3_{S}"]).abs().max())
+    t3s = D.t3_input(fr, 32, st["img_mean"], st["img_std"])
+    out["t3_stats_32"] = float((torch.from_numpy(t3s) - e["t3_stats_32"]).abs().max())
+    report("preprocess", ok=all(v == 0 for v in out.values()), max_abs_diff=out)
 
 
 def check_aug(tmp):
@@ -554,12 +599,13 @@ def _initial(base, names):
 
 
 def main():
-    which = sys.argv[1:] or ["grads", "aug", "cross", "ddp", "features", "lerobot"]
+    which = sys.argv[1:] or ["grads", "preprocess", "aug", "cross", "ddp", "features",
+                             "lerobot"]
     with tempfile.TemporaryDirectory(prefix="check_torch_trainer_") as t:
         tmp = Path(t)
         for w in which:
             try:
-                {"grads": check_grads, "aug": check_aug, "cross": check_cross,
+                {"grads": check_grads, "preprocess": check_preprocess, "aug": check_aug, "cross": check_cross,
                  "ddp": check_ddp, "features": check_features,
                  "lerobot": check_lerobot}[w](tmp)
             except Exception as e:                  # one check's failure, the others still run

@@ -6,7 +6,7 @@
 # trained under torchrun and run on the sim arm. Opt-in (needs torch); not part of
 # `cargo test`. One JSON line per check; exit status 1 if one fails.
 #
-#   tools/check_torch_trainer.sh [grads] [aug] [cross] [ddp] [features] [lerobot]
+#   tools/check_torch_trainer.sh [grads] [preprocess] [aug] [cross] [ddp] [features] [lerobot]
 #
 # PYTHON: a Python with torch, timm, transformers, peft, safetensors, tokenizers and mcap
 # (`pip install ./python` installs them); TACFILM: the binary (built here when missing);

@@ -189,6 +189,31 @@ def tactile_input(cur, prev, bg, size):
     return np.concatenate(out, axis=0)
 
 
+def t3_input(frame, size, mean, std):
+    """T3's input [3, S, S] (model.md §3): the shorter side resized to ⌊S·256/224⌋ (PIL
+    bilinear, antialiased), the centre S² crop (torchvision's rounding), `/255`, then
+    `(x − mean)/std` in f32. A frame already S² is taken as it is."""
+    h, w = frame.shape[:2]
+    if (h, w) != (size, size):
+        short = size * 256 // 224
+        nw, nh = (short, short * h // w) if w <= h else (short * w // h, short)
+        f = np.asarray(Image.fromarray(frame).resize((nw, nh), Image.BILINEAR))
+        top, left = int(round((nh - size) / 2.0)), int(round((nw - size) / 2.0))
+        frame = f[top:top + size, left:left + size]
+    x = np.transpose(frame, (2, 0, 1)).astype(np.float32) / np.float32(255.0)
+    m = np.asarray(mean, np.float32)[:, None, None]
+    s = np.asarray(std, np.float32)[:, None, None]
+    return ((x - m) / s).astype(np.float32)
+
+
+def encoder_input(tc, cur, prev, bg):
+    """The tactile encoder's input for its kind: Sparsh's frame pair, or T3's one frame."""
+    if tc.get("kind") == "t3":
+        return t3_input(cur, tc["img_size"], tc.get("img_mean", [0.485, 0.456, 0.406]),
+                        tc.get("img_std", [0.229, 0.224, 0.225]))
+    return tactile_input(cur, prev, bg, tc["img_size"])
+
+
 def proprio_from_state(obs, dim):
     """src/control/mod.rs `proprio_from_state`: translation, axis-angle, ±gripper/2."""
     p = obs["ee_pose"]
@@ -294,7 +319,7 @@ def episode_samples(raw: RawEpisode, cfg):
                 else:
                     j = max(i - stride, 0)
                 cur, prev = frames[i].rgb, frames[j].rgb
-            tactile[k] = tactile_input(cur, prev, bg, S)
+            tactile[k] = encoder_input(tc, cur, prev, bg)
     proprio = [proprio_from_state(o, cfg.proprio_dim) for _, o, _ in steps]
     actions = [np.asarray(a, dtype=np.float64).astype(np.float32) for _, _, a in steps]
     return Episode(str(raw.path), raw.meta.get("prompt", ""), raw.meta.get("task", ""),
@@ -611,8 +636,8 @@ def load_lerobot_episodes(root, cfg, include_failures=False):
                     last[k] = (key, camera_image(u8, cfg.img_size))
                 per.append(last[k][1])
             ep.images.append(per)
-            ep.tactile.append(tactile_input(to_u8(it[tk]), to_u8(it[tpk]), bg_rgb,
-                                            cfg.tactile["img_size"]) if cfg.uses_touch else None)
+            ep.tactile.append(encoder_input(cfg.tactile, to_u8(it[tk]), to_u8(it[tpk]), bg_rgb)
+                              if cfg.uses_touch else None)
             st = (np.asarray(it[sk], dtype=np.float64).astype(np.float32) if sk
                   else np.zeros(0, np.float32))
             ep.proprio.append(np.concatenate([st, np.zeros(max(0, cfg.proprio_dim - len(st)),

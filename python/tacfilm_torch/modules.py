@@ -227,6 +227,28 @@ def make_tactile_encoder(c):
     return enc
 
 
+def make_t3_encoder(c):
+    """T3 (alanzjl/t3, `t3_medium`; model.md §3) as one module: `encoder` (a timm ViT: CLS
+    token with position, LN eps 1e-6, no LayerScale; its final norm unused) and `trunk`
+    (blocks with LN eps 1e-5 and a final norm), under the file's `encoder.` / `trunk.` keys."""
+    from functools import partial
+    from timm.models.vision_transformer import Block, VisionTransformer
+    root = nn.Module()
+    root.encoder = VisionTransformer(
+        img_size=c["img_size"], patch_size=c["patch_size"], in_chans=c.get("in_chans", 3),
+        num_classes=0, global_pool="", embed_dim=c["embed_dim"], depth=c["depth"],
+        num_heads=c["num_heads"], mlp_ratio=c.get("mlp_ratio", 4.0), qkv_bias=True,
+        init_values=None, class_token=True, reg_tokens=0, no_embed_class=False,
+        act_layer="gelu")
+    root.trunk = nn.Module()
+    root.trunk.blocks = nn.ModuleList([
+        Block(c["embed_dim"], c["num_heads"], c.get("mlp_ratio", 4.0), qkv_bias=True,
+              norm_layer=partial(nn.LayerNorm, eps=1e-5))
+        for _ in range(c.get("trunk_depth", 0))])
+    root.trunk.norm = nn.LayerNorm(c["embed_dim"], eps=1e-5)
+    return root
+
+
 def sparsh_sinpos(grid, dim):
     """Sparsh's SinusoidalEmbed over the patch grid (`ij` order), float64 numpy."""
     nb = math.ceil(dim / 4)

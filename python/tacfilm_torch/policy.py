@@ -74,7 +74,8 @@ def _get(root, path):
 class Config:
     """The policy's shape from config.json and tacfilm.json (model.md §1)."""
 
-    def __init__(self, d: Path):
+    def __init__(self, d):
+        d = Path(d)
         cfg = json.loads((d / "config.json").read_text())
         self.text = dict(LLAMA_DEFAULTS, **cfg.get("text_config", {}))
         self.text.setdefault("num_key_value_heads", self.text["num_attention_heads"])
@@ -121,11 +122,12 @@ class Policy(nn.Module):
         self.projector = M.FusedProjector(vd, cfg.llm_dim)
         self.language_model = M.make_llm(dict(cfg.text, tie_word_embeddings=False))
         if cfg.tactile is not None:
-            if cfg.tactile.get("kind", "sparsh") != "sparsh":
-                raise NotImplementedError(
-                    "tacfilm_torch trains Sparsh tactile encoders; this checkpoint's is "
-                    f"{cfg.tactile.get('kind')!r}")
-            _set_module(self, self.tactile_module_path(), M.make_tactile_encoder(cfg.tactile))
+            kind = cfg.tactile.get("kind", "sparsh")
+            if kind not in ("sparsh", "t3"):
+                raise NotImplementedError(f"tactile encoder kind {kind!r}")
+            _set_module(self, self.tactile_module_path(),
+                        M.make_t3_encoder(cfg.tactile) if kind == "t3"
+                        else M.make_tactile_encoder(cfg.tactile))
         z = cfg.tactile["embed_dim"] if cfg.tactile else 0
         if cfg.fusion == "film":
             fc = cfg.tac["film"]
@@ -169,8 +171,14 @@ class Policy(nn.Module):
             for i in range(t["depth"] - 1):           # the last block never runs
                 mods += [f"vision_backbone.{name}.blocks.{i}.{l}" for l in TOWER_LINEARS]
         if tactile and c.uses_touch:
-            for i in range(c.tactile["depth"]):
-                mods += [f"{self.tactile_module_path()}.blocks.{i}.{l}" for l in TOWER_LINEARS]
+            if c.tactile.get("kind") == "t3":
+                blocks = ([f"tactile_encoder.encoder.blocks.{i}" for i in range(c.tactile["depth"])]
+                          + [f"tactile_encoder.trunk.blocks.{i}"
+                             for i in range(c.tactile.get("trunk_depth", 0))])
+            else:
+                blocks = [f"{self.tactile_module_path()}.blocks.{i}"
+                          for i in range(c.tactile["depth"])]
+            mods += [f"{b}.{l}" for b in blocks for l in TOWER_LINEARS]
         mods += [f"projector.fc{i}" for i in (1, 2, 3)]
         for i in range(c.text["num_hidden_layers"]):
             mods += [f"language_model.model.layers.{i}.{l}" for l in LLAMA_LINEARS]
@@ -187,7 +195,9 @@ class Policy(nn.Module):
         d = Path(d)
         cfg = Config(d)
         tactile_sd, prefix = {}, ""
-        if cfg.tactile is not None:
+        if cfg.tactile is not None and cfg.tactile.get("kind") == "t3":
+            tactile_sd = load_file(d / "tactile_encoder.safetensors")
+        elif cfg.tactile is not None:
             raw = load_file(d / "tactile_encoder.safetensors")
             for p in SPARSH_PREFIXES:
                 if p + "patch_embed.proj.weight" in raw:
@@ -196,6 +206,9 @@ class Policy(nn.Module):
             else:
                 raise ValueError(f"{d}/tactile_encoder.safetensors: no Sparsh encoder found")
             tactile_sd = {k[len(prefix):]: v for k, v in raw.items() if k.startswith(prefix)}
+            # The register-token count is what the file holds (none in Sparsh-MAE / I-JEPA).
+            reg = tactile_sd.get("register_tokens")
+            cfg.tactile["num_register_tokens"] = 0 if reg is None else reg.shape[1]
         head_file = _newest(d, "action_head")
         head_sd = _read(head_file) if head_file else None
         proprio_file = _newest(d, "proprio_projector")
@@ -395,6 +408,13 @@ class Policy(nn.Module):
         return x[:, vit.num_prefix_tokens:]
 
     def _tactile(self, t6):
+        if self.cfg.tactile.get("kind") == "t3":
+            enc, trunk = self.tactile_encoder.encoder, self.tactile_encoder.trunk
+            x = enc._pos_embed(enc.patch_embed(t6))          # CLS first, position on it too
+            for blk in list(enc.blocks) + list(trunk.blocks):
+                x = self._run(self._vit_block, blk, x)
+            tokens = trunk.norm(x)[:, 1:]
+            return tokens, tokens.mean(1)
         enc = self.tactile_vit
         x = enc.norm_pre(enc._pos_embed(enc.patch_embed(t6)))
         for blk in enc.blocks:
@@ -500,6 +520,8 @@ def _key_in(stem, name):
 
 def _unused(name, cfg):
     if ".attn_pool." in name or name.startswith("language_model.lm_head"):
+        return True
+    if name.startswith("tactile_encoder.encoder.norm."):      # T3's encoder: the trunk's norm
         return True
     for tname, t in zip(TOWER_NAMES, cfg.towers):
         p = f"vision_backbone.{tname}."
