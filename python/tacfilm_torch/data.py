@@ -295,7 +295,7 @@ def episode_samples(raw: RawEpisode, cfg):
         bgs = raw.images.get("/tactile/background", [])
         bg = bgs[0].rgb if bgs else None
         tc = cfg.tactile
-        stride, S = tc["frame_stride"], tc["img_size"]
+        stride = tc["frame_stride"]
         times = [f.t_ns for f in frames]
         pairs = {p["step"]: (p["seq"], p["prev_seq"]) for _, p in raw.pairs}
         by_seq = {f.seq: f for f in frames if f.seq is not None}
