@@ -76,8 +76,7 @@ fn main(
             let gk = k0 + c;
             var v = 0.0;
             if (gn < p.n && gk < p.k) {
-                let idx = gn * p.k + gk;
-                v = w_decode(w[idx / W_PER_WORD], idx % W_PER_WORD);
+                v = w_at(gn, gk);
             }
             ws[c * BN + r] = v;
         }

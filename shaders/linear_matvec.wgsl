@@ -30,8 +30,7 @@ fn main(
     }
     if (live) {
         for (var k = li; k < p.k; k += WG) {
-            let idx = n * p.k + k;
-            let wv = w_decode(w[idx / W_PER_WORD], idx % W_PER_WORD);
+            let wv = w_at(n, k);
             for (var m = 0u; m < p.m; m++) {
                 acc[m] = fma(x[m * p.k + k], wv, acc[m]);
             }

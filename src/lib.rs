@@ -23,6 +23,7 @@ pub mod ops;
 pub mod parity;
 pub mod parity_backward;
 pub mod preprocess;
+pub mod quant;
 pub mod rng;
 pub mod runtime;
 pub mod timing;

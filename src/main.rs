@@ -221,6 +221,14 @@ enum Command {
         "  tacfilm convert-tactile --kind t3 --encoder encoders/digit.pth --trunk trunk.pth --out my-ckpt/\n",
     ))]
     ConvertTactile(app::convert_tactile::ConvertTactileArgs),
+    /// Write a copy of a checkpoint with 8-bit or 4-bit weights (blocks of 32 along K, one f16
+    /// scale each); every command loads it as it loads the original.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm quantize ./my-policy --to q8 --out ./my-policy-q8\n",
+        "  tacfilm quantize ./my-policy --to q4 --out ./my-policy-q4 --json\n",
+    ))]
+    Quantize(app::quantize::QuantizeArgs),
     /// Print a shell completion script (bash, zsh, fish, elvish, powershell) on stdout.
     #[command(after_help = concat!(
         "Examples:\n",
@@ -920,6 +928,7 @@ fn run(cli: Cli) -> Result<i32> {
         },
         Command::Bench(args) => app::bench::bench(args),
         Command::ConvertTactile(args) => app::convert_tactile::convert_tactile(&args),
+        Command::Quantize(args) => app::quantize::quantize(&args),
         Command::Demo(args) => app::run::demo(args),
     }
 }

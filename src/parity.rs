@@ -285,8 +285,10 @@ impl Case {
                 let x = t(m, k, 1.0)?;
                 let b = t(1, n, 0.5)?;
                 let w = weight(o, seed ^ 1, dtype, n, k)?;
-                let a = weight(o, seed ^ 2, dtype, r, k)?;
-                let bm = weight(o, seed ^ 3, dtype, n, r)?;
+                // LoRA factors are never quantized: f32 over a quantized base.
+                let fd = if dtype.is_quantized() { DType::F32 } else { dtype };
+                let a = weight(o, seed ^ 2, fd, r, k)?;
+                let bm = weight(o, seed ^ 3, fd, n, r)?;
                 // OFT's α = min(r, 16).
                 o.lora_linear(&x, &w, Some(&b), &a, &bm, (r.min(16) as f32) / r as f32)
             }
@@ -447,6 +449,62 @@ pub(crate) fn weight<O: Ops>(
     o.upload_weight(&HostWeight::from_f32(dtype, rows, cols, &v))
 }
 
+/// The block-quantized weights (q8_0, q4_0) through every product path: K below one block, off
+/// the 32-value block grid by one either way (the last block's padding), a whole number of
+/// blocks, odd and quad K, an odd number of blocks (a padded scale word), M on both sides of
+/// the matrix-vector limit, the fused residual and LoRA over a quantized base. Parity is
+/// against the CPU's exact dequantization, so the float tolerances apply.
+pub fn quantized_cases() -> Vec<Case> {
+    use Case::*;
+    let mut v = Vec::new();
+    for dtype in DType::QUANT {
+        for &(m, k, n) in &[
+            (1, 1, 3),
+            (1, 31, 17),
+            (3, 33, 53),
+            (8, 64, 40),
+            (9, 96, 33),
+            (5, 100, 31),
+            (40, 129, 70),
+            (70, 256, 65),
+        ] {
+            v.push(Linear {
+                m,
+                k,
+                n,
+                dtype,
+                act: Act::None,
+                bias: true,
+            });
+        }
+        v.push(Linear {
+            m: 21,
+            k: 36,
+            n: 70,
+            dtype,
+            act: Act::Silu,
+            bias: false,
+        });
+        for &(m, k, n, scale) in &[(1, 40, 33, true), (19, 37, 70, false)] {
+            v.push(LinearResidual {
+                m,
+                k,
+                n,
+                dtype,
+                scale,
+            });
+        }
+        v.push(Lora {
+            m: 33,
+            k: 70,
+            n: 45,
+            r: 8,
+            dtype,
+        });
+    }
+    v
+}
+
 /// The case list. `real_shapes` adds the full model shapes (for real GPUs: on the software
 /// adapter they take minutes).
 pub fn cases(real_shapes: bool) -> Vec<Case> {
@@ -547,6 +605,7 @@ pub fn cases(real_shapes: bool) -> Vec<Case> {
             dtype,
         });
     }
+    v.extend(quantized_cases());
     for act in [Act::Gelu, Act::GeluTanh, Act::Relu, Act::Silu] {
         v.push(Linear {
             m: 7,

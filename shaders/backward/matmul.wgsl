@@ -115,8 +115,13 @@ fn main(
             let gk = k0 + kk;
             var v = 0.0;
             if (gj < p.n && gk < p.r) {
+//#if W_QUANT
+                // B [r, n] block-quantized along n (a quantized base weight's rows).
+                v = wq_value(b[wq_data_index(gk, gj, p.n)], gj, wq_scale(b[wq_scale_index(gk, gj, p.n)], gj));
+//#else
                 let idx = gk * p.n + gj;
                 v = w_decode(b[idx / W_PER_WORD], idx % W_PER_WORD);
+//#endif
             }
             tb[kk * BN + j] = v;
         }

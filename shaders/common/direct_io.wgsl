@@ -8,21 +8,31 @@
 fn x_quad(row: u32, q: u32) -> vec4<f32> {
     return x[row * (p.k / 4u) + q];
 }
+//#if !W_QUANT
 fn w_quad(row: u32, q: u32) -> vec4<f32> {
     return w_decode4(w[row * (p.k / 4u) + q]);
 }
+//#endif
 //#else
-fn wv(row: u32, k: u32) -> f32 {
-    let idx = row * p.k + k;
-    return w_decode(w[idx / W_PER_WORD], idx % W_PER_WORD);
-}
 fn x_quad(row: u32, q: u32) -> vec4<f32> {
     let b = row * p.k + 4u * q;
     return vec4<f32>(x[b], x[b + 1u], x[b + 2u], x[b + 3u]);
 }
+fn wv(row: u32, k: u32) -> f32 {
+    return w_at(row, k);
+}
+//#if !W_QUANT
 fn w_quad(row: u32, q: u32) -> vec4<f32> {
     let k = 4u * q;
     return vec4<f32>(wv(row, k), wv(row, k + 1u), wv(row, k + 2u), wv(row, k + 3u));
+}
+//#endif
+//#endif
+//#if W_QUANT
+// A quad of a quantized row: one data word and one scale word.
+fn w_quad(row: u32, q: u32) -> vec4<f32> {
+    let k = 4u * q;
+    return wq_quad(w[wq_data_index(row, k, p.k)], q, wq_scale(w[wq_scale_index(row, k, p.k)], k));
 }
 //#endif
 

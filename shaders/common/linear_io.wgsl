@@ -20,12 +20,30 @@ struct Params {
 //#if QUAD_IO
 // K is a multiple of 4: X and W are read four K values per load (see linear_direct.wgsl).
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+//#if W_QUANT
+@group(0) @binding(2) var<storage, read> w: array<u32>;
+//#else
 @group(0) @binding(2) var<storage, read> w: array<WQuad>;
+//#endif
 //#else
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> w: array<WWord>;
 //#endif
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
+
+// W[n, k] widened to f32 (dequantized in registers for the block-quantized dtypes).
+//#if W_QUANT
+fn w_at(n: u32, k: u32) -> f32 {
+    return wq_value(w[wq_data_index(n, k, p.k)], k, wq_scale(w[wq_scale_index(n, k, p.k)], k));
+}
+//#else
+//#if !QUAD_IO
+fn w_at(n: u32, k: u32) -> f32 {
+    let idx = n * p.k + k;
+    return w_decode(w[idx / W_PER_WORD], idx % W_PER_WORD);
+}
+//#endif
+//#endif
 @group(0) @binding(4) var<storage, read_write> y: array<f32>;
 //#if LORA
 // T = X·Aᵀ [M, r] (computed by a preceding dispatch) and B [n_total, r].

@@ -20,7 +20,9 @@ pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i
             let (bytes, params) = ck.store.totals(prefix);
             (params > 0).then(|| {
                 let dtypes: Vec<&str> = ck.store.dtypes(prefix).iter().map(|d| d.name()).collect();
-                serde_json::json!({"component": name, "params": params, "bytes": bytes, "dtypes": dtypes})
+                let per = bytes as f64 / params as f64;
+                serde_json::json!({"component": name, "params": params, "bytes": bytes,
+                    "bytes_per_param": per, "dtypes": dtypes})
             })
         })
         .collect();
@@ -134,13 +136,24 @@ pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i
         }
         for comp in &comps {
             println!(
-                "  {:<26} {:>14} params {:>10.1} MiB {}",
+                "  {:<26} {:>14} params {:>10.1} MiB {:>6.3} B/param {}",
                 comp["component"].as_str().unwrap(),
                 comp["params"],
                 comp["bytes"].as_u64().unwrap() as f64 / 1048576.0,
+                comp["bytes_per_param"].as_f64().unwrap_or(0.0),
                 comp["dtypes"]
             );
         }
+        let (b, p) = comps.iter().fold((0u64, 0u64), |(b, p), c| {
+            (b + c["bytes"].as_u64().unwrap_or(0), p + c["params"].as_u64().unwrap_or(0))
+        });
+        println!(
+            "  {:<26} {:>14} params {:>10.1} MiB {:>6.3} B/param",
+            "total",
+            p,
+            b as f64 / 1048576.0,
+            b as f64 / p.max(1) as f64
+        );
     }
     Ok(0)
 }

@@ -9,6 +9,7 @@ pub mod info;
 pub mod inspect;
 pub mod label;
 pub mod parity;
+pub mod quantize;
 pub mod replay;
 pub mod run;
 pub mod session;

@@ -76,7 +76,7 @@ impl RandomWeights {
                 dtype: self.dtype,
                 rows,
                 cols,
-                bytes: Cow::Owned(vec![0u8; rows * cols * self.dtype.size_bytes()]),
+                bytes: Cow::Owned(vec![0u8; self.dtype.bytes_for(rows, cols)]),
             },
             Values::Seeded(seed) => HostWeight::from_f32(
                 self.dtype,

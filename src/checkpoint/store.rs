@@ -49,6 +49,15 @@ impl TensorInfo {
             .try_fold(1usize, |a, &d| a.checked_mul(d))
             .unwrap_or(usize::MAX)
     }
+
+    /// Bytes held (a block-quantized matrix's scales and padding included).
+    pub fn byte_len(&self) -> Option<usize> {
+        match (self.dtype.is_quantized(), self.shape.as_slice()) {
+            (true, &[r, c]) => r.checked_mul(self.dtype.row_bytes(c)),
+            (true, _) => None,
+            (false, _) => self.numel().checked_mul(self.dtype.size_bytes()),
+        }
+    }
 }
 
 #[derive(Default)]
@@ -60,6 +69,10 @@ pub struct WeightStore {
     owned: Vec<Vec<u8>>,
     files: Vec<PathBuf>,
     tensors: HashMap<String, TensorInfo>,
+    /// Quantize the float weights `tacfilm quantize` would ([`crate::quant::quantizes`]) as
+    /// they are read (`--random-weights PRESET:q8`: a quantized random-weights model without
+    /// writing a checkpoint first).
+    quantize: Option<DType>,
 }
 
 fn dtype_of(d: safetensors::Dtype, key: &str, file: &Path) -> Result<DType> {
@@ -141,7 +154,63 @@ impl WeightStore {
         let file_idx = self.files.len();
         let map_idx = self.maps.len();
         let mut n = 0;
+        // Block-quantized weights are stored as data + scale pairs (crate::quant), joined here.
+        let (_, header) = safetensors::SafeTensors::read_metadata(&map)
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        let quant = crate::quant::file_entries(header.metadata().as_ref())
+            .with_context(|| path.display().to_string())?;
+        let parts: std::collections::HashSet<String> = quant
+            .iter()
+            .flat_map(|(x, d, _, _)| {
+                let (a, b, _) = crate::quant::file_names(*d, x);
+                [a, b]
+            })
+            .collect();
+        for (x, dtype, rows, cols) in &quant {
+            let (dn, sn, _) = crate::quant::file_names(*dtype, x);
+            let get = |k: &str| {
+                st.tensor(k)
+                    .map_err(|e| anyhow!("{}: quantized {x}: {k}: {e}", path.display()))
+            };
+            let (d, s) = (get(&dn)?, get(&sn)?);
+            let want = if *dtype == DType::Q8_0 {
+                safetensors::Dtype::I8
+            } else {
+                safetensors::Dtype::U8
+            };
+            if d.dtype() != want || s.dtype() != safetensors::Dtype::F16 {
+                bail!(
+                    "{}: {dn} is {:?} and {sn} {:?}; {dtype} wants {want:?} and F16",
+                    path.display(),
+                    d.dtype(),
+                    s.dtype()
+                );
+            }
+            let bytes = crate::quant::join(
+                *dtype,
+                *rows,
+                *cols,
+                (d.shape(), d.data()),
+                (s.shape(), s.data()),
+                &format!("{}: {x}", path.display()),
+            )?;
+            let key = rename(x).with_context(|| path.display().to_string())?;
+            self.owned.push(bytes);
+            self.tensors.insert(
+                key,
+                TensorInfo::new(
+                    *dtype,
+                    vec![*rows, *cols],
+                    Source::Owned(self.owned.len() - 1),
+                    file_idx,
+                ),
+            );
+            n += 1;
+        }
         for (name, view) in st.tensors() {
+            if parts.contains(&name) {
+                continue;
+            }
             let dtype = dtype_of(view.dtype(), &name, path)?;
             let data = view.data();
             let off = data.as_ptr() as usize - base;
@@ -290,6 +359,9 @@ impl WeightStore {
                 (t.numel(), t.dtype)
             }
         };
+        if dtype.is_quantized() && shape.len() == 2 {
+            return Ok(dtype.bytes_for(shape[0], shape[1]) as u64);
+        }
         Ok((numel as u64).saturating_mul(dtype.size_bytes() as u64))
     }
 
@@ -313,7 +385,7 @@ impl WeightStore {
                 want
             );
         }
-        let need = t.numel().checked_mul(t.dtype.size_bytes());
+        let need = t.byte_len();
         if need != Some(self.bytes(t).len()) {
             bail!(
                 "weight `{name}` in {}: {} bytes for shape {:?} {}",
@@ -370,13 +442,52 @@ impl WeightStore {
             .as_ref()
             .filter(|_| !self.tensors.contains_key(name))
         {
-            return Ok(r.matrix(name, shape, rows, cols));
+            return Ok(self.maybe_quantize(name, shape, r.matrix(name, shape, rows, cols)));
         }
         let t = self.info(name)?;
         self.check_shape(name, t, shape)?;
         self.check_finite(name, t)?;
         debug_assert_eq!(rows * cols, t.numel());
+        if !t.dtype.is_quantized() && self.quantize.is_some() {
+            let w = HostWeight::new(t.dtype, rows, cols, Cow::Borrowed(self.bytes(t)))?;
+            return Ok(self.maybe_quantize(name, shape, w));
+        }
+        if t.dtype.is_quantized() && t.shape != [rows, cols] {
+            bail!(
+                "weight `{name}` in {} is {} [{}, {}], quantized by rows: it cannot be viewed as [{rows}, {cols}]",
+                self.file_name(t),
+                t.dtype,
+                t.shape[0],
+                t.shape[1]
+            );
+        }
         HostWeight::new(t.dtype, rows, cols, Cow::Borrowed(self.bytes(t)))
+    }
+
+    /// Quantize eligible float weights to `dtype` as they are read (see the field's docs).
+    pub fn quantize_on_load(&mut self, dtype: DType) -> Result<()> {
+        anyhow::ensure!(dtype.is_quantized(), "quantize on load: {dtype} is not q8_0 or q4_0");
+        self.quantize = Some(dtype);
+        Ok(())
+    }
+
+    /// The block-quantized dtype weights are quantized to as they are read, if any.
+    pub fn quantized_on_load(&self) -> Option<DType> {
+        self.quantize
+    }
+
+    /// `w` (tensor `name` of stored `shape`) quantized when the store quantizes on load.
+    fn maybe_quantize<'s>(&self, name: &str, shape: &[usize], w: HostWeight<'s>) -> HostWeight<'s> {
+        match self.quantize {
+            Some(q)
+                if !w.dtype.is_quantized()
+                    && shape == [w.rows, w.cols]
+                    && crate::quant::quantizes(name, shape) =>
+            {
+                HostWeight::from_f32(q, w.rows, w.cols, &w.to_f32())
+            }
+            _ => w,
+        }
     }
 
     /// A `Linear(in→out)` weight `[out, in]`.
@@ -397,6 +508,11 @@ impl WeightStore {
         let t = self.info(name)?;
         self.check_shape(name, t, shape)?;
         self.check_finite(name, t)?;
+        if t.dtype.is_quantized() {
+            let mut v = vec![0.0; t.numel()];
+            t.dtype.decode_rows_into(self.bytes(t), t.shape[1], &mut v);
+            return Ok(v);
+        }
         Ok(t.dtype.decode(self.bytes(t)))
     }
 
@@ -407,7 +523,7 @@ impl WeightStore {
             .filter(|(k, _)| k.starts_with(prefix))
             .fold((0, 0), |(b, n), (_, t)| {
                 (
-                    b.saturating_add(t.numel().saturating_mul(t.dtype.size_bytes())),
+                    b.saturating_add(t.byte_len().unwrap_or(usize::MAX)),
                     n.saturating_add(t.numel()),
                 )
             })

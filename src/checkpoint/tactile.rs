@@ -461,6 +461,10 @@ pub fn write(c: &Converted, out: &Path) -> Result<()> {
                 DType::F32 => safetensors::Dtype::F32,
                 DType::F16 => safetensors::Dtype::F16,
                 DType::BF16 => safetensors::Dtype::BF16,
+                // Released encoders are float; quantized files are written by crate::quant.
+                DType::Q8_0 | DType::Q4_0 => {
+                    anyhow::bail!("{k}: a released tensor cannot be {}", t.dtype)
+                }
             };
             safetensors::tensor::TensorView::new(dt, t.shape.clone(), &t.data)
                 .map(|v| (k.clone(), v))

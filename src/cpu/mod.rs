@@ -86,7 +86,7 @@ impl CpuWeight {
     /// The weight with its values widened to f32 (exact) when `widen`, else kept packed.
     pub fn new(w: &HostWeight<'_>, widen: bool) -> CpuWeight {
         let data = if widen || w.dtype == DType::F32 {
-            WeightData::Wide(decode_par(w.dtype, &w.bytes))
+            WeightData::Wide(decode_par(w.dtype, &w.bytes, w.cols))
         } else {
             WeightData::Packed(w.bytes.to_vec())
         };
@@ -112,10 +112,10 @@ impl CpuWeight {
         match &self.data {
             WeightData::Wide(v) => out.copy_from_slice(&v[start..start + out.len()]),
             WeightData::Packed(b) => {
-                let es = self.dtype.size_bytes();
-                let bytes = &b[start * es..(start + out.len()) * es];
-                par::for_rows2(out, 1, bytes, es, par::Cost::Light, |_, o, b| {
-                    self.dtype.decode_into(b, o)
+                let (c, rb) = (self.cols, self.dtype.row_bytes(self.cols));
+                let bytes = &b[r0 * rb..(r0 + out.len() / c) * rb];
+                par::for_rows2(out, c, bytes, rb, par::Cost::Light, |_, o, b| {
+                    self.dtype.decode_rows_into(b, c, o)
                 });
             }
         }
@@ -129,12 +129,12 @@ impl CpuWeight {
     }
 }
 
-/// `bytes` of `dtype` decoded to f32, in parallel for large tensors.
-fn decode_par(dtype: DType, bytes: &[u8]) -> Vec<f32> {
-    let es = dtype.size_bytes();
-    let mut out = vec![0.0f32; bytes.len() / es];
-    par::for_rows2(&mut out, 1, bytes, es, par::Cost::Light, |_, o, b| {
-        dtype.decode_into(b, o)
+/// Rows of `cols` values of `dtype` decoded to f32, in parallel for large tensors.
+fn decode_par(dtype: DType, bytes: &[u8], cols: usize) -> Vec<f32> {
+    let rb = dtype.row_bytes(cols);
+    let mut out = vec![0.0f32; bytes.len() / rb * cols];
+    par::for_rows2(&mut out, cols, bytes, rb, par::Cost::Light, |_, o, b| {
+        dtype.decode_rows_into(b, cols, o)
     });
     out
 }

@@ -357,6 +357,9 @@ mod tests {
             ("W_F32", "1"),
             ("W_F16", "0"),
             ("W_BF16", "0"),
+            ("W_QUANT", "0"),
+            ("W_Q8", "0"),
+            ("W_Q4", "0"),
             ("NATIVE_F16", "0"),
             ("LORA", "0"),
             ("RESIDUAL", "0"),
@@ -405,6 +408,11 @@ mod tests {
             sets.push(with(&[("W_F32", "0"), ("W_F16", "1")]));
             sets.push(with(&[("W_F32", "0"), ("W_F16", "1"), ("NATIVE_F16", "1")]));
             sets.push(with(&[("W_F32", "0"), ("W_BF16", "1")]));
+            if kernel != "gather_rows" {
+                // The products read block-quantized weights too (embeddings stay float).
+                sets.push(with(&[("W_F32", "0"), ("W_QUANT", "1"), ("W_Q8", "1")]));
+                sets.push(with(&[("W_F32", "0"), ("W_QUANT", "1"), ("W_Q4", "1")]));
+            }
         }
         sets
     }

@@ -377,11 +377,12 @@ impl BufferPool {
             w.cols
         );
         let es = w.dtype.size_bytes() as u64;
-        let row_bytes = w.cols as u64 * es;
+        // Quantized rows are whole words (crate::quant); float rows `cols` elements.
+        let row_bytes = w.dtype.row_bytes(w.cols) as u64;
         // Rows per chunk: as many as fit one binding; an even count keeps 16-bit chunks word
         // aligned (chunks are separate buffers, so only the start of each matters).
         let mut per_chunk = (self.max_binding / row_bytes) as usize;
-        if es == 2 && per_chunk > 1 && (per_chunk * w.cols) % 2 == 1 {
+        if !w.dtype.is_quantized() && es == 2 && per_chunk > 1 && (per_chunk * w.cols) % 2 == 1 {
             per_chunk -= 1;
         }
         ensure!(

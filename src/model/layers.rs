@@ -141,7 +141,7 @@ impl<'a> Reader<'a> {
                 dtype,
                 rows,
                 cols,
-                bytes: Cow::Owned(vec![0u8; rows * cols * dtype.size_bytes()]),
+                bytes: Cow::Owned(vec![0u8; dtype.bytes_for(rows, cols)]),
             }
         } else {
             self.store.matrix(name, shape, rows, cols)?
@@ -532,9 +532,9 @@ impl<'a, O: Ops> Loader<'a, O> {
         }
         let total: usize = out_dims.iter().sum();
         let bytes = if self.store.planning() {
-            vec![0u8; total * in_dim * dtype.size_bytes()]
+            vec![0u8; dtype.bytes_for(total, in_dim)]
         } else {
-            let mut bytes = Vec::with_capacity(total * in_dim * dtype.size_bytes());
+            let mut bytes = Vec::with_capacity(dtype.bytes_for(total, in_dim));
             for w in &parts {
                 bytes.extend_from_slice(&w.bytes);
             }
@@ -587,8 +587,8 @@ impl<'a, O: Ops> Loader<'a, O> {
             in_dim,
             part,
         )?;
-        let es = full.dtype.size_bytes();
-        let bytes = &full.bytes[r0 * in_dim * es..(r0 + n) * in_dim * es];
+        let rb = full.dtype.row_bytes(in_dim);
+        let bytes = &full.bytes[r0 * rb..(r0 + n) * rb];
         let w = self.ops.upload_weight(&HostWeight::new(
             full.dtype,
             n,

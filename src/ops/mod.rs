@@ -248,7 +248,7 @@ pub struct HostWeight<'a> {
 
 impl<'a> HostWeight<'a> {
     pub fn new(dtype: DType, rows: usize, cols: usize, bytes: Cow<'a, [u8]>) -> Result<Self> {
-        let want = rows * cols * dtype.size_bytes();
+        let want = dtype.bytes_for(rows, cols);
         anyhow::ensure!(
             bytes.len() == want,
             "weight [{rows}, {cols}] {dtype} needs {want} bytes, got {}",
@@ -262,19 +262,25 @@ impl<'a> HostWeight<'a> {
         })
     }
 
-    /// Round f32 values to `dtype` and keep them in that dtype.
+    /// Round f32 values to `dtype` (quantize them, for a block-quantized one) and keep them in
+    /// that dtype.
     pub fn from_f32(dtype: DType, rows: usize, cols: usize, values: &[f32]) -> HostWeight<'static> {
         assert_eq!(values.len(), rows * cols);
         HostWeight {
             dtype,
             rows,
             cols,
-            bytes: Cow::Owned(dtype.encode(values)),
+            bytes: Cow::Owned(dtype.encode_rows(values, cols.max(1))),
         }
     }
 
-    /// The values widened to f32 (what every kernel computes with).
+    /// The values widened (dequantized) to f32: what every kernel computes with.
     pub fn to_f32(&self) -> Vec<f32> {
+        if self.dtype.is_quantized() {
+            let mut v = vec![0.0; self.rows * self.cols];
+            self.dtype.decode_rows_into(&self.bytes, self.cols, &mut v);
+            return v;
+        }
         self.dtype.decode(&self.bytes)
     }
 }

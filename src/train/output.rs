@@ -147,6 +147,8 @@ fn st_dtype(d: crate::DType) -> Dtype {
         crate::DType::F32 => Dtype::F32,
         crate::DType::F16 => Dtype::F16,
         crate::DType::BF16 => Dtype::BF16,
+        // A quantized weight as it is held in memory (crate::quant's row layout).
+        crate::DType::Q8_0 | crate::DType::Q4_0 => Dtype::U8,
     }
 }
 

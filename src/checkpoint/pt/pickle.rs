@@ -950,6 +950,8 @@ impl<'p> Unpickler<'p> {
                     StorageKind::Float(DType::F32) => "torch.FloatStorage",
                     StorageKind::Float(DType::F16) => "torch.HalfStorage",
                     StorageKind::Float(DType::BF16) => "torch.BFloat16Storage",
+                    // PyTorch has no block-quantized storage: never made by the reader.
+                    StorageKind::Float(DType::Q8_0 | DType::Q4_0) => "a block-quantized storage",
                     StorageKind::Other(n) => n,
                 };
                 Err(format!(

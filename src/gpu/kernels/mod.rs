@@ -24,6 +24,9 @@ pub(crate) fn weight_defines(ops: &GpuOps, dtype: DType) -> Vec<(&'static str, S
         ("W_F32", flag(dtype == DType::F32)),
         ("W_F16", flag(dtype == DType::F16)),
         ("W_BF16", flag(dtype == DType::BF16)),
+        ("W_QUANT", flag(dtype.is_quantized())),
+        ("W_Q8", flag(dtype == DType::Q8_0)),
+        ("W_Q4", flag(dtype == DType::Q4_0)),
         (
             "NATIVE_F16",
             flag(dtype == DType::F16 && ops.has(wgpu::Features::SHADER_F16)),

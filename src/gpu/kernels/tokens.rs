@@ -81,6 +81,11 @@ pub fn gather_rows(ops: &GpuOps, table: &GpuWeight, ids: &[u32]) -> Result<GpuTe
     check::gather_rows(table.dims(), ids)?;
     // This backend has no empty tensors.
     ensure!(!ids.is_empty(), "gather_rows: no ids");
+    ensure!(
+        !table.dtype.is_quantized(),
+        "gather_rows: an embedding table is never block-quantized ({})",
+        table.dtype
+    );
     let id_buf = ops.upload_bytes(bytemuck::cast_slice(ids), 1, ids.len())?;
     let out = ops.alloc(ids.len(), table.cols)?;
     let count = ids.len() * table.cols;
