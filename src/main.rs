@@ -187,6 +187,49 @@ enum Command {
         #[command(subcommand)]
         what: DatasetCommand,
     },
+    /// Write episode logs as a LeRobot dataset (v3.0: parquet frames, images as logged,
+    /// meta/ with info, stats, tasks and episodes, the outcome as an episode field).
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm export demos/peg --format lerobot --out datasets/peg\n",
+        "  tacfilm export demos/ --format lerobot --out /tmp/ds --json\n",
+    ))]
+    Export {
+        /// Episode logs or folders of them (searched recursively; discarded/ is left out).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// The dataset format (only lerobot).
+        #[arg(long, value_enum)]
+        format: ExportFormat,
+        /// The dataset folder to create (new or empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Camera and tactile frames as video (needs an encoder, which this build lacks).
+        #[arg(long)]
+        video: bool,
+        /// Sensor frames between the tactile pair, for steps whose log names no pair (older logs).
+        #[arg(long, default_value_t = 5)]
+        frame_stride: usize,
+        /// Print a summary as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a LeRobot dataset's episodes as episode logs (the reverse of export).
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm import datasets/peg --out demos/peg-again\n",
+        "  tacfilm import /tmp/ds --out /tmp/logs --json\n",
+    ))]
+    Import {
+        /// The dataset folder (its meta/info.json says codebase_version v3.0).
+        ds: PathBuf,
+        /// The folder to write episode_NNN.mcap logs into (new or empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Print the files written as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Run a policy on a recorded episode and report per-step L1 error against its actions.
     #[command(after_help = concat!(
         "Examples:\n",
@@ -451,6 +494,12 @@ struct RecordArgs {
     session_keys: Option<String>,
     #[command(flatten)]
     lp: LoopArgs,
+}
+
+/// `tacfilm export --format`.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum ExportFormat {
+    Lerobot,
 }
 
 /// `tacfilm dataset ...`.
@@ -926,6 +975,15 @@ fn run(cli: Cli) -> Result<i32> {
             DatasetCommand::Info { dirs, json } => app::dataset::info(&dirs, json),
             DatasetCommand::Check { dirs, json } => app::dataset::check(&dirs, json),
         },
+        Command::Export {
+            dirs,
+            format: ExportFormat::Lerobot,
+            out,
+            video,
+            frame_stride,
+            json,
+        } => app::lerobot::export(&dirs, &out, video, frame_stride, json),
+        Command::Import { ds, out, json } => app::lerobot::import(&ds, &out, json),
         Command::Bench(args) => app::bench::bench(args),
         Command::ConvertTactile(args) => app::convert_tactile::convert_tactile(&args),
         Command::Quantize(args) => app::quantize::quantize(&args),

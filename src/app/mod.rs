@@ -8,6 +8,7 @@ pub mod infer;
 pub mod info;
 pub mod inspect;
 pub mod label;
+pub mod lerobot;
 pub mod parity;
 pub mod quantize;
 pub mod replay;

@@ -4,6 +4,7 @@
 pub mod clock;
 pub mod digit;
 pub mod franka;
+pub mod lerobot;
 pub mod replay;
 pub mod sim;
 pub mod sources;

@@ -108,6 +108,14 @@ pub fn episode_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
 /// Read every episode for `cfg`: steps the safety layer held are dropped, failures skipped
 /// unless `include_failures`. Any problem is an error naming the file.
 pub fn load(paths: &[PathBuf], cfg: &PolicyConfig, include_failures: bool) -> Result<Dataset> {
+    if let Some(ds) = paths.iter().find(|p| crate::io::lerobot::is_dataset(p)) {
+        ensure!(
+            paths.len() == 1,
+            "{}: a LeRobot dataset is trained on alone (give it as the only --data)",
+            ds.display()
+        );
+        return crate::io::lerobot::training_episodes(ds, cfg, include_failures);
+    }
     let files = episode_files(paths)?;
     let mut episodes = Vec::new();
     let mut skipped = Vec::new();

@@ -1,0 +1,735 @@
+//! `tacfilm export DIR --format lerobot --out DS` and `tacfilm import DS --out DIR`: episode
+//! logs to a LeRobot v3.0 dataset and back (the layout: `tacfilm::io::lerobot`).
+//!
+//! Export writes one frame per executed control step (the steps training takes: actions the
+//! safety layer held are left out), so `train --data DS` and `train --data DIR` see the same
+//! samples, and `import` writes logs whose samples are those again.
+
+use anyhow::{anyhow, bail, ensure, Context, Result};
+use image::RgbImage;
+use serde::Serialize;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use tacfilm::io::lerobot::{self as lr, Col, EpisodeRow, Feature, FeatureStats, Frames};
+use tacfilm::io::replay::{read_images, TactileLog};
+use tacfilm::log::{read_episode, ActionRecord, EpisodeLog, EpisodeMeta, Label, TactilePairRecord};
+
+fn hist_add(h: &mut [[u64; 256]; 3], img: &RgbImage) {
+    for p in img.pixels() {
+        h[0][p[0] as usize] += 1;
+        h[1][p[1] as usize] += 1;
+        h[2][p[2] as usize] += 1;
+    }
+}
+
+/// The log files of `dirs`, a session's `discarded/` takes left out.
+fn log_files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let (files, errors) = tacfilm::log::collect_logs(dirs);
+    if let Some(e) = errors.into_iter().next() {
+        return Err(e);
+    }
+    let files: Vec<PathBuf> = files
+        .into_iter()
+        .filter(|f| !f.components().any(|c| c.as_os_str() == "discarded"))
+        .collect();
+    ensure!(
+        !files.is_empty(),
+        "no episodes: {} holds no .mcap log",
+        dirs.iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(files)
+}
+
+/// A new, empty output folder.
+fn new_dir(out: &Path) -> Result<()> {
+    if out.exists() {
+        let empty = std::fs::read_dir(out)
+            .with_context(|| format!("{}: cannot list", out.display()))?
+            .next()
+            .is_none();
+        ensure!(
+            empty,
+            "{}: exists and is not empty (give a new --out)",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))
+}
+
+/// One exported episode, before it is written.
+struct Built {
+    frames: Frames,
+    row: EpisodeRow,
+    stats: BTreeMap<String, FeatureStats>,
+    task: String,
+    hz: f64,
+    robot: String,
+}
+
+fn build(path: &Path, stride: usize) -> Result<Built> {
+    let ep = read_episode(path)?;
+    ensure!(
+        !ep.report.damaged(),
+        "the log is damaged ({}); `tacfilm label` rewrites what can be read, or leave it out",
+        ep.report.describe()
+    );
+    ensure!(
+        ep.complete,
+        "the log is cut short (no footer: an interrupted recording); `tacfilm label` rewrites \
+         it complete, or leave it out"
+    );
+    let meta = ep.meta.clone().unwrap_or_default();
+    let obs: HashMap<u64, (u64, &tacfilm::log::ObservationRecord)> = ep
+        .observations
+        .iter()
+        .map(|(t, o)| (o.step, (*t, o)))
+        .collect();
+    let mut steps: Vec<(u64, &tacfilm::log::ObservationRecord, &Vec<f64>)> = ep
+        .actions
+        .iter()
+        .filter(|(_, a)| !a.held && !a.action.is_empty())
+        .filter_map(|(_, a)| obs.get(&a.step).map(|(t, o)| (*t, *o, &a.action)))
+        .collect();
+    steps.sort_by_key(|(_, o, _)| o.step);
+    steps.dedup_by_key(|(_, o, _)| o.step);
+    ensure!(
+        !steps.is_empty(),
+        "no executed actions (an episode without actions)"
+    );
+    let adim = steps[0].2.len();
+    for (_, o, a) in &steps {
+        ensure!(
+            a.len() == adim,
+            "step {} has an action of {} values, step {} one of {adim}",
+            o.step,
+            a.len(),
+            steps[0].1.step
+        );
+    }
+    let n = steps.len();
+    let mut cols: BTreeMap<String, Col> = BTreeMap::new();
+    let mut stats = BTreeMap::new();
+    // Cameras: the newest frame at or before each step.
+    for topic in ep.images.keys().filter(|t| t.starts_with("/camera/")) {
+        let key = format!(
+            "{}{}",
+            lr::IMAGE_PREFIX,
+            topic.trim_start_matches("/camera/")
+        );
+        let frames = read_images(path, topic)?;
+        let raw = lr::read_raw_images(path, topic)?;
+        ensure!(
+            raw.len() == frames.len(),
+            "{topic}: {} messages, {} images",
+            raw.len(),
+            frames.len()
+        );
+        if frames.is_empty() {
+            continue;
+        }
+        let mut hist = [[0u64; 256]; 3];
+        let mut v = Vec::with_capacity(n);
+        for (t, _, _) in &steps {
+            let i = frames.partition_point(|(ft, _)| ft <= t).saturating_sub(1);
+            let img = &frames[i].1;
+            ensure!(
+                img.dimensions() == frames[0].1.dimensions(),
+                "{topic}: frames of {}x{} and {}x{} px (a feature has one shape)",
+                img.width(),
+                img.height(),
+                frames[0].1.width(),
+                frames[0].1.height()
+            );
+            hist_add(&mut hist, img);
+            // The bytes as logged: a JPEG camera frame stays the JPEG it arrived as.
+            v.push(raw[i].bytes.clone());
+        }
+        stats.insert(key.clone(), FeatureStats::image(&hist, n));
+        cols.insert(key, Col::Image(v));
+    }
+    // Touch: the pair of each step, as logged.
+    let mut background = None;
+    if ep.images.get("/tactile").copied().unwrap_or(0) > 0 {
+        let log = TactileLog::open(path, &ep.tactile_pairs)?;
+        background = lr::read_raw_images(path, "/tactile/background")?
+            .into_iter()
+            .next()
+            .map(|r| r.bytes);
+        let raw = lr::read_raw_images(path, "/tactile")?;
+        ensure!(
+            raw.len() == log.frames.len(),
+            "/tactile: {} messages, {} images",
+            raw.len(),
+            log.frames.len()
+        );
+        let (mut hc, mut hp) = ([[0u64; 256]; 3], [[0u64; 256]; 3]);
+        let (mut cur, mut prev, mut seq, mut tt) = (vec![], vec![], vec![], vec![]);
+        for (t, o, _) in &steps {
+            let (c, p) = log.pair(o.step, *t, stride)?;
+            let idx = |img: &RgbImage| {
+                log.frames
+                    .iter()
+                    .position(|f| std::ptr::eq(&f.rgb, img))
+                    .expect("the pair is two of the log's frames")
+            };
+            let (ci, pi) = (idx(c), idx(p));
+            for (i, h, out) in [(ci, &mut hc, &mut cur), (pi, &mut hp, &mut prev)] {
+                let f = &log.frames[i];
+                ensure!(
+                    f.rgb.dimensions() == log.frames[0].rgb.dimensions(),
+                    "/tactile: frames of two sizes"
+                );
+                hist_add(h, &f.rgb);
+                out.push(raw[i].bytes.clone());
+            }
+            let s = |i: usize| log.frames[i].seq.map_or(-1, |s| s as i64);
+            seq.extend([s(ci), s(pi)]);
+            tt.extend([log.frames[ci].t_ns as i64, log.frames[pi].t_ns as i64]);
+        }
+        stats.insert(lr::TACTILE.into(), FeatureStats::image(&hc, n));
+        stats.insert(lr::TACTILE_PREV.into(), FeatureStats::image(&hp, n));
+        cols.insert(lr::TACTILE.into(), Col::Image(cur));
+        cols.insert(lr::TACTILE_PREV.into(), Col::Image(prev));
+        cols.insert(lr::TACTILE_SEQ.into(), Col::I64(seq));
+        cols.insert(lr::TACTILE_T.into(), Col::I64(tt));
+    }
+    let t0 = steps[0].0;
+    cols.insert(
+        lr::STATE.into(),
+        Col::F32(steps.iter().flat_map(|(_, o, _)| lr::state_of(o)).collect()),
+    );
+    cols.insert(
+        lr::ROBOT_STATE.into(),
+        Col::F64(
+            steps
+                .iter()
+                .flat_map(|(_, o, _)| lr::robot_state_of(o))
+                .collect(),
+        ),
+    );
+    cols.insert(
+        lr::ACTION.into(),
+        Col::F32(
+            steps
+                .iter()
+                .flat_map(|(_, _, a)| a.iter().map(|&x| x as f32))
+                .collect(),
+        ),
+    );
+    cols.insert(
+        "timestamp".into(),
+        Col::F32(
+            steps
+                .iter()
+                .map(|(t, _, _)| ((t - t0) as f64 / 1e9) as f32)
+                .collect(),
+        ),
+    );
+    cols.insert(
+        lr::STEP.into(),
+        Col::I64(steps.iter().map(|(_, o, _)| o.step as i64).collect()),
+    );
+    cols.insert(
+        lr::LOG_TIME.into(),
+        Col::I64(steps.iter().map(|(t, _, _)| *t as i64).collect()),
+    );
+    cols.insert("frame_index".into(), Col::I64((0..n as i64).collect()));
+    let label = ep.label.clone();
+    let task = if meta.prompt.is_empty() {
+        meta.task.clone()
+    } else {
+        meta.prompt.clone()
+    };
+    Ok(Built {
+        frames: Frames { cols, rows: n },
+        row: EpisodeRow {
+            tasks: vec![task.clone()],
+            length: n,
+            outcome: label.as_ref().map(|l| {
+                if l.direct {
+                    "direct"
+                } else if l.is_success() {
+                    "success"
+                } else {
+                    "fail"
+                }
+                .to_string()
+            }),
+            success: label.as_ref().map(|l| l.success),
+            direct: label.as_ref().map(|l| l.direct),
+            note: label.as_ref().map(|l| l.note.clone()),
+            meta: ep.meta.as_ref().map(|m| serde_json::to_string(m).unwrap()),
+            source: path.file_name().map(|f| f.to_string_lossy().into_owned()),
+            background,
+            ..Default::default()
+        },
+        stats,
+        task,
+        hz: meta.hz,
+        robot: meta.robot,
+    })
+}
+
+/// The features of an exported episode's columns.
+fn features_of(b: &Built) -> Result<BTreeMap<String, Feature>> {
+    let mut f = BTreeMap::new();
+    for (k, c) in &b.frames.cols {
+        let ft = match (k.as_str(), c) {
+            (_, Col::Image(v)) => {
+                let img = image::load_from_memory(&v[0])?;
+                Feature::image(img.height(), img.width())
+            }
+            (lr::STATE, _) => Feature::vector("float32", &lr::STATE_NAMES.map(String::from)),
+            (lr::ACTION, Col::F32(v)) => Feature::vector(
+                "float32",
+                &(0..v.len() / b.frames.rows)
+                    .map(|i| format!("action_{i}"))
+                    .collect::<Vec<_>>(),
+            ),
+            (lr::ROBOT_STATE, _) => Feature::vector("float64", &lr::robot_state_names()),
+            (lr::TACTILE_SEQ, _) => {
+                Feature::vector("int64", &["seq".to_string(), "prev_seq".to_string()])
+            }
+            (lr::TACTILE_T, _) => {
+                Feature::vector("int64", &["t_ns".to_string(), "prev_t_ns".to_string()])
+            }
+            ("timestamp", _) => Feature::scalar("float32"),
+            (_, Col::I64(_)) => Feature::scalar("int64"),
+            (k, _) => bail!("no feature for column {k}"),
+        };
+        f.insert(k.clone(), ft);
+    }
+    for k in ["episode_index", "index", "task_index"] {
+        f.insert(k.into(), Feature::scalar("int64"));
+    }
+    Ok(f)
+}
+
+#[derive(Serialize)]
+struct ExportSummary {
+    out: PathBuf,
+    codebase_version: &'static str,
+    episodes: usize,
+    frames: usize,
+    fps: u32,
+    tasks: Vec<String>,
+    features: Vec<String>,
+}
+
+/// `tacfilm export DIR... --format lerobot --out DS`.
+pub fn export(dirs: &[PathBuf], out: &Path, video: bool, stride: usize, json: bool) -> Result<i32> {
+    ensure!(
+        !video,
+        "--video: this tacfilm has no video encoder; without --video every frame is stored \
+         as an image feature with the bytes the log holds, which lerobot reads the same way"
+    );
+    let files = log_files(dirs)?;
+    new_dir(out)?;
+    let mut features: Option<BTreeMap<String, Feature>> = None;
+    let mut writer: Option<lr::DataWriter> = None;
+    let mut rows: Vec<EpisodeRow> = Vec::new();
+    let mut ep_stats = Vec::new();
+    let mut tasks: Vec<String> = Vec::new();
+    let mut numeric: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let (mut fps, mut robot) = (None, None);
+    let mut total = 0usize;
+    for (e, f) in files.iter().enumerate() {
+        let what = f.display().to_string();
+        let mut b = build(f, stride).with_context(|| what.clone())?;
+        let ti = match tasks.iter().position(|t| *t == b.task) {
+            Some(i) => i,
+            None => {
+                tasks.push(b.task.clone());
+                tasks.len() - 1
+            }
+        };
+        let n = b.frames.rows;
+        b.frames
+            .cols
+            .insert("episode_index".into(), Col::I64(vec![e as i64; n]));
+        b.frames.cols.insert(
+            "index".into(),
+            Col::I64((total as i64..(total + n) as i64).collect()),
+        );
+        b.frames
+            .cols
+            .insert("task_index".into(), Col::I64(vec![ti as i64; n]));
+        let fts = features_of(&b).with_context(|| what.clone())?;
+        let feats = features.get_or_insert_with(|| fts.clone());
+        if *feats != fts {
+            let first = &files[0];
+            let diff = feats
+                .keys()
+                .chain(fts.keys())
+                .find(|k| feats.get(*k) != fts.get(*k))
+                .cloned()
+                .unwrap_or_default();
+            bail!(
+                "{what}: feature {diff} is {} here and {} in {} (one dataset holds episodes of \
+                 one layout: export them separately)",
+                describe(fts.get(&diff)),
+                describe(feats.get(&diff)),
+                first.display()
+            );
+        }
+        if fps.is_none() {
+            fps = Some(if b.hz.is_finite() && b.hz > 0.0 {
+                b.hz.round() as u32
+            } else {
+                10
+            });
+            robot = Some(b.robot.clone());
+        }
+        let w = match &mut writer {
+            Some(w) => w,
+            None => writer.insert(lr::DataWriter::new(out, feats)?),
+        };
+        // Statistics of every numeric feature, per episode and over the dataset.
+        for (k, ft) in feats.iter() {
+            let c = &b.frames.cols[k];
+            if let Col::Image(_) = c {
+                continue;
+            }
+            let v = c.as_f64();
+            b.stats
+                .insert(k.clone(), FeatureStats::numeric(&v, ft.width()));
+            numeric.entry(k.clone()).or_default().extend(v);
+        }
+        let (chunk, file) = w.episode(&b.frames).with_context(|| what.clone())?;
+        b.row.episode_index = e;
+        b.row.data_chunk = chunk;
+        b.row.data_file = file;
+        b.row.from_index = total;
+        b.row.to_index = total + n;
+        total += n;
+        rows.push(b.row);
+        ep_stats.push(b.stats);
+    }
+    if let Some(w) = &mut writer {
+        w.close()?;
+    }
+    let feats = features.unwrap();
+    // stats.json: numeric features over every frame; images from the episodes' statistics,
+    // weighted by their frame counts (quantiles as lerobot aggregates them, by weighted mean).
+    let mut stats = serde_json::Map::new();
+    for (k, ft) in &feats {
+        let s = if ft.is_image() {
+            aggregate(&ep_stats.iter().map(|e| &e[k]).collect::<Vec<_>>())
+        } else {
+            FeatureStats::numeric(&numeric[k], ft.width())
+        };
+        stats.insert(k.clone(), s.to_json());
+    }
+    let mut ep_cols = lr::episode_columns(&rows);
+    ep_cols.extend(lr::stats_columns(&feats, &ep_stats));
+    lr::write_table(
+        &out.join(lr::format_path(lr::EPISODES_PATH, 0, 0)),
+        ep_cols,
+        None,
+    )?;
+    lr::write_tasks(out, &tasks)?;
+    std::fs::write(
+        out.join(lr::STATS_PATH),
+        serde_json::to_string_pretty(&serde_json::Value::Object(stats))?,
+    )?;
+    let fps = fps.unwrap();
+    let info = lr::Info {
+        codebase_version: lr::CODEBASE_VERSION.into(),
+        robot_type: robot.filter(|r| !r.is_empty()),
+        total_episodes: rows.len(),
+        total_frames: total,
+        total_tasks: tasks.len(),
+        chunks_size: lr::CHUNKS_SIZE,
+        data_files_size_in_mb: lr::DATA_FILES_SIZE_IN_MB,
+        video_files_size_in_mb: lr::VIDEO_FILES_SIZE_IN_MB,
+        fps,
+        splits: [("train".to_string(), format!("0:{}", rows.len()))].into(),
+        data_path: lr::DATA_PATH.into(),
+        video_path: None,
+        features: feats.clone(),
+    };
+    std::fs::write(
+        out.join(lr::INFO_PATH),
+        serde_json::to_string_pretty(&info)?,
+    )?;
+    let summary = ExportSummary {
+        out: out.to_path_buf(),
+        codebase_version: lr::CODEBASE_VERSION,
+        episodes: rows.len(),
+        frames: total,
+        fps,
+        tasks,
+        features: feats.keys().cloned().collect(),
+    };
+    if json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{} episode(s), {} frames at {} fps written to {} (LeRobot {}; features: {})",
+            summary.episodes,
+            summary.frames,
+            fps,
+            out.display(),
+            lr::CODEBASE_VERSION,
+            summary.features.join(", ")
+        );
+    }
+    Ok(0)
+}
+
+fn describe(f: Option<&Feature>) -> String {
+    match f {
+        Some(f) => format!("{} {:?}", f.dtype, f.shape),
+        None => "absent".into(),
+    }
+}
+
+/// Dataset statistics of an image feature from its episodes': min of mins, max of maxes,
+/// count-weighted means, the pooled variance, count-weighted quantiles.
+fn aggregate(eps: &[&FeatureStats]) -> FeatureStats {
+    let total: usize = eps.iter().map(|e| e.count).sum();
+    let w = |e: &FeatureStats| e.count as f64 / total.max(1) as f64;
+    let d = eps[0].mean.len();
+    let mut s = FeatureStats {
+        count: total,
+        image: eps[0].image,
+        q: vec![vec![0.0; d]; eps[0].q.len()],
+        ..Default::default()
+    };
+    for i in 0..d {
+        let mean: f64 = eps.iter().map(|e| w(e) * e.mean[i]).sum();
+        let var: f64 = eps
+            .iter()
+            .map(|e| w(e) * (e.std[i].powi(2) + (e.mean[i] - mean).powi(2)))
+            .sum();
+        s.mean.push(mean);
+        s.std.push(var.sqrt());
+        s.min
+            .push(eps.iter().map(|e| e.min[i]).fold(f64::INFINITY, f64::min));
+        s.max.push(
+            eps.iter()
+                .map(|e| e.max[i])
+                .fold(f64::NEG_INFINITY, f64::max),
+        );
+        for (q, row) in s.q.iter_mut().enumerate() {
+            row[i] = eps.iter().map(|e| w(e) * e.q[q][i]).sum();
+        }
+    }
+    s
+}
+
+fn image_format(bytes: &[u8]) -> Result<&'static str> {
+    if bytes.starts_with(b"\x89PNG") {
+        Ok("png")
+    } else if bytes.starts_with(&[0xFF, 0xD8]) {
+        Ok("jpeg")
+    } else {
+        bail!("an image is neither PNG nor JPEG")
+    }
+}
+
+#[derive(Serialize)]
+struct ImportSummary {
+    out: PathBuf,
+    episodes: Vec<PathBuf>,
+    frames: usize,
+}
+
+/// `tacfilm import DS --out DIR`.
+pub fn import(ds_root: &Path, out: &Path, json: bool) -> Result<i32> {
+    let ds = lr::Dataset::open(ds_root)?;
+    let feats = ds.info.features.clone();
+    let cams = ds.camera_keys();
+    new_dir(out)?;
+    let fps = ds.info.fps.max(1) as f64;
+    let mut written = Vec::new();
+    let mut frames_total = 0;
+    let mut names = std::collections::BTreeSet::new();
+    ds.for_each_episode(None, |row, fr| {
+        let what = format!("{} episode {}", ds_root.display(), row.episode_index);
+        let n = fr.rows;
+        let first_task = row.tasks.first().cloned().unwrap_or_default();
+        let meta: EpisodeMeta = match row.meta.as_deref() {
+            Some(m) => serde_json::from_str(m)
+                .with_context(|| format!("{what}: tacfilm/meta is not episode metadata"))?,
+            None => EpisodeMeta {
+                task: first_task.clone(),
+                method: "lerobot".into(),
+                prompt: first_task.clone(),
+                robot: ds.info.robot_type.clone().unwrap_or_default(),
+                hz: fps,
+                ..Default::default()
+            },
+        };
+        let name = row
+            .source
+            .clone()
+            .filter(|s| {
+                s.ends_with(".mcap")
+                    && !s.contains('/')
+                    && !s.contains('\\')
+                    && !s.starts_with('.')
+                    && !names.contains(s)
+            })
+            .unwrap_or_else(|| format!("episode_{:06}.mcap", row.episode_index));
+        names.insert(name.clone());
+        let path = out.join(&name);
+        let ts = fr.col("timestamp").map(|c| c.as_f64()).unwrap_or_default();
+        let times: Vec<u64> = match fr.i64s(lr::LOG_TIME) {
+            Some(t) => t.iter().map(|&t| t as u64).collect(),
+            None => (0..n)
+                .map(|i| {
+                    meta.started_unix_ns
+                        + (ts.get(i).copied().unwrap_or(i as f64 / fps) * 1e9).round() as u64
+                })
+                .collect(),
+        };
+        let steps: Vec<u64> = match fr.i64s(lr::STEP) {
+            Some(s) => s.iter().map(|&s| s as u64).collect(),
+            None => (0..n as u64).collect(),
+        };
+        let action = fr
+            .col(lr::ACTION)
+            .ok_or_else(|| anyhow!("{what}: no action feature"))?
+            .as_f64();
+        let adim = feats[lr::ACTION].width();
+        let mut log = EpisodeLog::create(&path, &meta)?;
+        if let Some(bg) = &row.background {
+            log.image(
+                "/tactile/background",
+                times[0],
+                "tactile",
+                image_format(bg)?,
+                bg,
+            )?;
+        }
+        let touch = ds.has_touch();
+        // The pairs' frames, each once, in the sensor's order: (seq, prev_seq, t, prev_t).
+        let mut pair_of = Vec::new();
+        if touch {
+            let mut stream: BTreeMap<(u64, u64), &[u8]> = BTreeMap::new();
+            let (cur, prev) = (
+                fr.images(lr::TACTILE).unwrap(),
+                fr.images(lr::TACTILE_PREV).unwrap(),
+            );
+            for i in 0..n {
+                let (seq, prev_seq) = match fr.i64s(lr::TACTILE_SEQ) {
+                    Some(s) if s[2 * i] >= 0 && s[2 * i + 1] >= 0 => {
+                        (s[2 * i] as u64, s[2 * i + 1] as u64)
+                    }
+                    _ => (2 * i as u64 + 1, 2 * i as u64),
+                };
+                let (tc, tp) = match fr.i64s(lr::TACTILE_T) {
+                    Some(v) => (v[2 * i] as u64, v[2 * i + 1] as u64),
+                    None => (times[i], times[i].saturating_sub((1e9 / fps) as u64)),
+                };
+                stream.entry((tp, prev_seq)).or_insert(&prev[i]);
+                stream.entry((tc, seq)).or_insert(&cur[i]);
+                pair_of.push((seq, prev_seq, tc, tp));
+            }
+            let mut seen = std::collections::HashSet::new();
+            for ((t, seq), b) in stream {
+                if seen.insert(seq) {
+                    log.image_seq("/tactile", t, "tactile", image_format(b)?, b, Some(seq))?;
+                }
+            }
+        }
+        let mut last_cam: HashMap<&str, &[u8]> = HashMap::new();
+        for i in 0..n {
+            let t = times[i];
+            for cam in &cams {
+                let b = &fr.images(cam).unwrap()[i];
+                if last_cam
+                    .get(cam.as_str())
+                    .is_some_and(|l| *l == b.as_slice())
+                {
+                    continue;
+                }
+                last_cam.insert(cam, b);
+                let topic = format!("/camera/{}", cam.trim_start_matches(lr::IMAGE_PREFIX));
+                log.image(
+                    &topic,
+                    t,
+                    topic.trim_start_matches('/'),
+                    image_format(b)?,
+                    b,
+                )?;
+            }
+            if touch {
+                let (seq, prev_seq, t_ns, prev_t_ns) = pair_of[i];
+                log.tactile_pair(
+                    t,
+                    &TactilePairRecord {
+                        step: steps[i],
+                        seq,
+                        prev_seq,
+                        t_ns,
+                        prev_t_ns,
+                    },
+                )?;
+            }
+            let obs = match fr.f64s(lr::ROBOT_STATE) {
+                Some(v) => lr::observation_of(steps[i], &v[i * 38..(i + 1) * 38]),
+                None => {
+                    let w = feats.get(lr::STATE).map_or(0, |f| f.width());
+                    let s: Vec<f32> = match fr.col(lr::STATE) {
+                        Some(c) => c.as_f64()[i * w..(i + 1) * w]
+                            .iter()
+                            .map(|&x| x as f32)
+                            .collect(),
+                        None => Vec::new(),
+                    };
+                    lr::observation_from_state(steps[i], &s)
+                }
+            };
+            log.observation(t, &obs)?;
+            let a: Vec<f64> = action[i * adim..(i + 1) * adim].to_vec();
+            log.action(
+                t,
+                &ActionRecord {
+                    step: steps[i],
+                    chunk: 0,
+                    index_in_chunk: 0,
+                    gripper: a.last().copied().unwrap_or(0.0),
+                    action: a,
+                    target_pose: obs.ee_pose,
+                    held: false,
+                },
+            )?;
+        }
+        if row.success.is_some() || row.outcome.is_some() {
+            let o = row.outcome.as_deref().unwrap_or("");
+            log.label(
+                times[n - 1],
+                &Label {
+                    success: row.success.unwrap_or(o == "success" || o == "direct"),
+                    direct: row.direct.unwrap_or(o == "direct"),
+                    note: row.note.clone().unwrap_or_default(),
+                },
+            )?;
+        }
+        log.finish()?;
+        frames_total += n;
+        written.push(path);
+        Ok(())
+    })?;
+    let summary = ImportSummary {
+        out: out.to_path_buf(),
+        episodes: written,
+        frames: frames_total,
+    };
+    if json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{} episode log(s), {} steps written to {}",
+            summary.episodes.len(),
+            summary.frames,
+            out.display()
+        );
+    }
+    Ok(0)
+}
