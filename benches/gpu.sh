@@ -68,4 +68,43 @@ kill $mon 2>/dev/null
 { echo; echo "## Training step, openvla-7b-sparsh film_all (LoRA r=32, batch 1)"; echo;
   echo '```'; cat "$out/train-7b.json"; echo '```';
   echo "peak GPU memory (nvidia-smi, MiB): $(sort -n "$out/train-7b-mem.txt" | tail -1)"; } >> "$out/summary.md"
+# 8-bit and 4-bit weights: one 7B step per weight format (random bf16 weights, quantized at
+# load with PRESET:q8|q4 exactly as `tacfilm quantize` would), its device memory, and the
+# normalised action error of each format against bf16 on the same observation.
+log "infer: openvla-7b-sparsh in bf16, q8_0, q4_0"
+for fmt in bf16 q8 q4; do
+  name=openvla-7b-sparsh; [ "$fmt" = bf16 ] || name="$name:$fmt"
+  ( while sleep 0.5; do nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits 2>/dev/null; done ) \
+    > "$out/infer-7b-$fmt-mem.txt" & mon=$!
+  timeout 150 ./target/release/tacfilm infer --random-weights "$name" --device gpu --prompt "insert the peg" \
+    --json > "$out/infer-7b-$fmt.json"
+  echo "infer $fmt exit code $?" | tee -a "$out/summary.log"
+  kill $mon 2>/dev/null
+done
+python3 - "$out" >> "$out/summary.md" <<'PY' || true
+import json, sys, math
+out = sys.argv[1]
+def load(f):
+    with open(f"{out}/infer-7b-{f}.json") as fh:
+        return [v for row in json.load(fh)["normalized_actions"] for v in row]
+def peak(f):
+    try:
+        return max(int(l) for l in open(f"{out}/infer-7b-{f}-mem.txt") if l.strip())
+    except Exception:
+        return None
+print("\n## 7B step per weight format (random weights, one observation)\n")
+print("| weights | peak GPU memory (MiB) | max-abs normalised action error vs bf16 | rms error / rms action |")
+print("|---|---:|---:|---:|")
+ref = load("bf16")
+rms = math.sqrt(sum(v * v for v in ref) / len(ref))
+for f in ["bf16", "q8", "q4"]:
+    try:
+        a = load(f)
+    except Exception as e:
+        print(f"| {f} | {peak(f)} | failed ({e}) | |")
+        continue
+    d = [x - y for x, y in zip(a, ref)]
+    e = math.sqrt(sum(v * v for v in d) / len(d))
+    print(f"| {f} | {peak(f)} | {max(abs(v) for v in d):.2e} | {e / rms:.2e} |")
+PY
 log "done"

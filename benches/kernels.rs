@@ -61,7 +61,7 @@ fn main() {
         let w_host = rng.vec(n * k, 1.0 / (k as f32).sqrt());
         let xg = gpu.upload(&x_host, m, k).unwrap();
         let xc = cpu.upload(&x_host, m, k).unwrap();
-        for dtype in DType::ALL {
+        for dtype in DType::ALL.into_iter().chain(DType::QUANT) {
             let hw = HostWeight::from_f32(dtype, n, k, &w_host);
             let wg = gpu.upload_weight(&hw).unwrap();
             let wc = cpu.upload_weight(&hw).unwrap();
@@ -77,7 +77,7 @@ fn main() {
                 name: format!("linear {label} {m}x{k}x{n}"),
                 dtype: dtype.name(),
                 flop: 2.0 * (m * k * n) as f64,
-                bytes: (4 * m * k + dtype.size_bytes() * n * k + 4 * m * n) as f64,
+                bytes: (4 * m * k + dtype.bytes_for(n, k) + 4 * m * n) as f64,
                 gpu: g,
                 cpu: Some(c),
             });
