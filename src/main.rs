@@ -432,6 +432,20 @@ struct LoopArgs {
     /// Simulator fault injection: the robot reports a reflex from this step on.
     #[arg(long, hide = true)]
     sim_fail_at_step: Option<u64>,
+    /// (mujoco) The first episode's seed (the base's pose); each next episode adds one.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// (mujoco) Lockstep: each step advances the simulation one control period, the run's clock
+    /// is simulated time, and the run is reproducible from its seed.
+    #[arg(long)]
+    lockstep: bool,
+    /// (mujoco, lockstep) The policy's latency in simulated time (ms; default: as measured).
+    #[arg(long, requires = "lockstep")]
+    latency_ms: Option<f64>,
+    /// A camera perturbation on the live frames: dim=F (F dimmer) or drop=F (a fraction F of
+    /// the frames never arrive; the previous one stays the newest), F in [0, 1).
+    #[arg(long, value_name = "dim=F|drop=F")]
+    perturb: Option<String>,
 }
 
 #[derive(Args, Clone)]
@@ -468,7 +482,7 @@ struct RecordArgs {
     ///
     /// spacemouse finds a 3Dconnexion SpaceMouse by its USB vendor id; spacemouse:/dev/hidrawN
     /// opens that node; scripted plays a fixed motion, for dry runs.
-    #[arg(long, default_value = "spacemouse")]
+    #[arg(long, alias = "operator", default_value = "spacemouse")]
     teleop: String,
     /// Translation gain: metres per step at full deflection (m).
     #[arg(long, default_value_t = 0.01)]

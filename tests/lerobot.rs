@@ -329,6 +329,19 @@ fn bad_datasets(ds: &Path, logs: &Path) {
         "{e}"
     );
 
+    // Video features are not decoded: a one-line error, not a crash.
+    let vid = dir("videods");
+    copy_dir(ds, &vid);
+    edit_info(&vid, |i| {
+        i["features"]["observation.images.third_person"]["dtype"] = "video".into()
+    });
+    one_line_error(&import(&vid), &["meta/info.json", "video"]);
+    let e = tacfilm::train::read_dataset(&[vid.clone()], &cfg, true)
+        .err()
+        .unwrap();
+    let e = format!("{e:#}");
+    assert!(e.contains("video") && e.contains("info.json"), "{e}");
+
     // A missing meta file.
     for f in [lr::STATS_PATH, lr::TASKS_PATH, lr::INFO_PATH] {
         let m = dir("missing");
@@ -409,7 +422,7 @@ fn bad_datasets(ds: &Path, logs: &Path) {
     let o = tacfilm(&["export", s(logs), "--format", "lerobot", "--out", s(ds)]);
     one_line_error(&o, &[s(ds), "not empty"]);
 
-    for d in [v, shape, img, cut, short, tl] {
+    for d in [v, shape, img, vid, cut, short, tl] {
         let _ = std::fs::remove_dir_all(d);
     }
 }

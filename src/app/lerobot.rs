@@ -541,6 +541,12 @@ struct ImportSummary {
 /// `tacfilm import DS --out DIR`.
 pub fn import(ds_root: &Path, out: &Path, json: bool) -> Result<i32> {
     let ds = lr::Dataset::open(ds_root)?;
+    ensure!(
+        ds.video_keys().is_empty(),
+        "{}: {} are video features, which tacfilm does not decode (import reads image features)",
+        ds_root.join(lr::INFO_PATH).display(),
+        ds.video_keys().join(", ")
+    );
     let feats = ds.info.features.clone();
     let cams = ds.camera_keys();
     new_dir(out)?;

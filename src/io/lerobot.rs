@@ -968,11 +968,6 @@ impl Dataset {
         let info: Info = serde_json::from_value(raw)
             .with_context(|| format!("{}: not a LeRobot info.json", info_path.display()))?;
         for (k, f) in &info.features {
-            ensure!(
-                f.dtype != "video",
-                "{}: feature {k} is a video; tacfilm reads image features only",
-                info_path.display()
-            );
             if f.is_image() {
                 ensure!(
                     f.shape.len() == 3,
@@ -980,7 +975,7 @@ impl Dataset {
                     info_path.display(),
                     f.shape
                 );
-            } else if f.dtype != "string" {
+            } else if f.dtype != "string" && f.dtype != "video" {
                 arrow_type(f).map_err(|e| anyhow!("{}: feature {k}: {e}", info_path.display()))?;
             }
         }
@@ -1013,11 +1008,21 @@ impl Dataset {
         Ok(ds)
     }
 
+    /// The image features (video features, stored in mp4 files, are not read).
     pub fn image_keys(&self) -> Vec<String> {
         self.info
             .features
             .iter()
-            .filter(|(_, f)| f.is_image())
+            .filter(|(_, f)| f.dtype == "image")
+            .map(|(k, _)| k.clone())
+            .collect()
+    }
+
+    pub fn video_keys(&self) -> Vec<String> {
+        self.info
+            .features
+            .iter()
+            .filter(|(_, f)| f.dtype == "video")
             .map(|(k, _)| k.clone())
             .collect()
     }
@@ -1040,7 +1045,12 @@ impl Dataset {
     }
 
     pub fn has_touch(&self) -> bool {
-        self.info.features.contains_key(TACTILE) && self.info.features.contains_key(TACTILE_PREV)
+        [TACTILE, TACTILE_PREV].iter().all(|k| {
+            self.info
+                .features
+                .get(*k)
+                .is_some_and(|f| f.dtype == "image")
+        })
     }
 
     /// Every episode's frames, in episode order, one at a time: reads each data file once,
@@ -1055,7 +1065,9 @@ impl Dataset {
             .info
             .features
             .iter()
-            .filter(|(k, ft)| ft.dtype != "string" && keys.is_none_or(|ks| ks.contains(k)))
+            .filter(|(k, ft)| {
+                ft.dtype != "string" && ft.dtype != "video" && keys.is_none_or(|ks| ks.contains(k))
+            })
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         for k in ["episode_index", "index", "frame_index"] {
@@ -1376,14 +1388,22 @@ pub fn training_episodes(
     let cams = ds.camera_keys();
     ensure!(
         cams.len() >= cfg.num_images,
-        "{}: the policy takes {} camera(s); the dataset has {} ({})",
+        "{}: the policy takes {} camera(s); the dataset has {} image feature(s) ({}){}",
         info_path.display(),
         cfg.num_images,
         cams.len(),
         if cams.is_empty() {
-            "no observation.images.<camera> feature".to_string()
+            "no observation.images.<camera>".to_string()
         } else {
             cams.join(", ")
+        },
+        if ds.video_keys().is_empty() {
+            String::new()
+        } else {
+            format!(
+                " and video features ({}), which tacfilm does not decode",
+                ds.video_keys().join(", ")
+            )
         }
     );
     let cams = cams[..cfg.num_images].to_vec();
