@@ -25,9 +25,9 @@ pub enum Perturbation {
 
 impl Perturbation {
     pub fn parse(s: &str) -> Result<Self> {
-        let (k, v) = s
-            .split_once('=')
-            .ok_or_else(|| anyhow::anyhow!("--perturb {s:?}: expected dim=F or freeze=F"))?;
+        let (k, v) = s.split_once('=').ok_or_else(|| {
+            anyhow::anyhow!("--perturb {s:?}: expected dim=F or freeze=F (drop=F)")
+        })?;
         let v: f32 = v
             .parse()
             .map_err(|_| anyhow::anyhow!("--perturb {s:?}: {v:?} is not a number"))?;
@@ -37,12 +37,15 @@ impl Perturbation {
         );
         match k {
             "dim" => Ok(Perturbation::Dim(v)),
-            "freeze" => Ok(Perturbation::Freeze(v)),
-            _ => bail!("--perturb {s:?}: expected dim=F or freeze=F"),
+            // A dropped frame never arrives: the previous one stays the newest (live cameras).
+            "freeze" | "drop" => Ok(Perturbation::Freeze(v)),
+            _ => bail!("--perturb {s:?}: expected dim=F or freeze=F (drop=F)"),
         }
     }
 
-    fn apply(&self, frames: &mut [(u64, RgbImage)]) {
+    /// Applies the perturbation to a run of consecutive frames (a live camera passes one
+    /// at a time for `Dim`; `Freeze` needs the run, see `io::perturb`).
+    pub fn apply(&self, frames: &mut [(u64, RgbImage)]) {
         match *self {
             Perturbation::None => {}
             Perturbation::Dim(f) => {

@@ -94,7 +94,15 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     }
 
     // Devices first: an unreachable robot or a missing sensor fails before the model loads.
-    let clock = tacfilm::io::clock::run_clock();
+    // A mujoco: arm takes the loop's seed, rate and lockstep flags in its spec; in lockstep the
+    // run's clock is its simulated time.
+    let robot_spec =
+        tacfilm::io::mujoco::spec_with_loop_flags(&a.robot, a.seed, a.hz, a.lockstep, a.latency_ms);
+    anyhow::ensure!(
+        !a.lockstep || robot_spec.starts_with("mujoco:"),
+        "--lockstep needs a simulated arm that steps on command (--robot mujoco:SCENE)"
+    );
+    let clock = tacfilm::io::mujoco::clock_for(&robot_spec);
     let mut sim_cfg = SimConfig {
         fail_at_step: a.sim_fail_at_step,
         ..SimConfig::default()
@@ -111,7 +119,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         realtime: !a.no_realtime,
         ..Default::default()
     };
-    let (mut robot, world) = sources::robot(&a.robot, sim_cfg, &franka_opts, clock.clone())?;
+    let (mut robot, world) = sources::robot(&robot_spec, sim_cfg, &franka_opts, clock.clone())?;
     let mut teleop: Option<Box<dyn control::Teleop>> = None;
     if let Driver::Teleop(r) = &driver {
         let gains = tacfilm::io::spacemouse::TeleopGains {
@@ -142,14 +150,23 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         checkpoint_hash(&ck)
     };
     let cam_size = (cfg.towers[0].img_size as u32).max(64);
-    let mut camera = sources::camera(&a.camera, false, &world, cam_size, &clock)?;
+    let perturb = a
+        .perturb
+        .as_deref()
+        .map(tacfilm::offline::Perturbation::parse)
+        .transpose()?;
+    let mut camera = tacfilm::io::perturb::wrap(
+        sources::camera(&a.camera, false, &world, cam_size, &clock)?,
+        perturb,
+    );
     let wrist_spec = a
         .wrist_camera
         .clone()
         .or_else(|| (cfg.num_images > 1).then(|| a.camera.clone()));
     let mut wrist = wrist_spec
         .map(|w| sources::camera(&w, true, &world, cam_size, &clock))
-        .transpose()?;
+        .transpose()?
+        .map(|w| tacfilm::io::perturb::wrap(w, perturb));
     // Recording logs touch whatever the policy it feeds will use.
     let mut tactile = match &cfg.tactile {
         None if !record => None,
@@ -283,6 +300,18 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
             );
         }
         meta.started_unix_ns = clock();
+        // A simulated session's episodes are named by their scene unless --task names them.
+        if a.task == "task" {
+            if let Some(scene) = tacfilm::io::mujoco::episode_scene() {
+                meta.task = scene;
+            }
+        }
+        if robot_spec.starts_with("mujoco:") {
+            meta.robot = robot.describe();
+        }
+        if let Some(p) = &a.perturb {
+            meta.extra.insert("perturb".to_string(), p.clone());
+        }
         let mut log = tacfilm::log::EpisodeLog::create(&path, &meta)?;
         interrupted.store(false, std::sync::atomic::Ordering::SeqCst);
         eprintln!(
@@ -329,8 +358,12 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
                 return Err(e);
             }
         };
+        // The simulator knows the outcome: inserted at once, after a search, or not.
+        let sim_label = tacfilm::io::mujoco::episode_outcome()
+            .and_then(|o| <Outcome as clap::ValueEnum>::from_str(o.label(), true).ok());
         let label = match a.label {
             Some(l) => Some(l),
+            None if sim_label.is_some() => sim_label,
             None if keys.scripted() => keys.outcome(),
             None if std::io::IsTerminal::is_terminal(&std::io::stdin()) => {
                 ask_outcome(&interrupted)

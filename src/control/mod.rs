@@ -2,6 +2,7 @@
 //! the next chunk inferred while the current one executes, every step checked by the safety
 //! guard, and everything logged. The arm is left stopped on every exit path.
 
+pub mod lockstep;
 pub mod safety;
 pub mod schedule;
 pub mod worker;
@@ -419,6 +420,11 @@ fn episode_loop(
         log.send(move |l| l.image("/tactile/background", t, "tactile", "png", &png(&bg)));
     }
     let period = Duration::from_secs_f64(1.0 / cfg.hz);
+    // A lockstep simulator: no pacing, the time limit in simulated time, the policy's latency
+    // accounted in simulated time.
+    let lockstep = robot.0.lockstep();
+    let mut inbox = lockstep.map(|l| lockstep::Inbox::new(l.latency_ms));
+    let start_ns = clock();
     let t0 = Instant::now();
     let mut next_tick = t0;
     let (mut steps, mut holds, mut clamps) = (0u64, 0u64, 0u64);
@@ -431,7 +437,7 @@ fn episode_loop(
     let (stop_reason, fault) = loop {
         // Keep the rate: sleep to the next tick; if late, skip ahead rather than bunch up.
         // The wait is sliced so that Ctrl-C ends even a slow loop's period at once.
-        loop {
+        while lockstep.is_none() {
             let now_i = Instant::now();
             if next_tick <= now_i || interrupted.load(Ordering::SeqCst) {
                 break;
@@ -443,13 +449,18 @@ fn episode_loop(
             next_tick = Instant::now() + period;
         }
         let now = clock();
+        let step_wall = Instant::now();
         if log.failed() {
             break ("the episode log could not be written".to_string(), true);
         }
         if interrupted.load(Ordering::SeqCst) {
             break ("operator interrupt (Ctrl-C)".to_string(), false);
         }
-        if t0.elapsed().as_secs_f64() >= cfg.max_seconds {
+        let elapsed_s = match lockstep {
+            Some(_) => now.saturating_sub(start_ns) as f64 / 1e9,
+            None => t0.elapsed().as_secs_f64(),
+        };
+        if elapsed_s >= cfg.max_seconds {
             break (
                 format!("time limit of {} s reached", cfg.max_seconds),
                 false,
@@ -465,6 +476,9 @@ fn episode_loop(
             Ok(s) => s,
             Err(e) => break (format!("robot error: {e:#}"), true),
         };
+        if let Some(why) = robot.0.finished() {
+            break (why, false);
+        }
         // Force and a state that cannot be trusted stop the arm at every step, whatever the
         // action state (waiting for a chunk, an overrun and a stale sensor included).
         if let Some(why) = guard.state_fault(&state) {
@@ -550,9 +564,10 @@ fn episode_loop(
         if let Some(op) = teleop.as_mut() {
             schedule.teleop(op.action(steps)?);
         }
-        let polled = match worker {
-            Some(w) => w.rx.try_recv(),
-            None => Err(TryRecvError::Empty),
+        let polled = match (worker, inbox.as_mut()) {
+            (Some(w), Some(ib)) => ib.poll(w, now),
+            (Some(w), None) => w.rx.try_recv(),
+            (None, _) => Err(TryRecvError::Empty),
         };
         match polled {
             Ok(resp) => {
@@ -650,6 +665,9 @@ fn episode_loop(
                 if worker.tx.send(Request { chunk, inputs }).is_err() {
                     break ("inference worker exited".to_string(), true);
                 }
+                if let Some(ib) = inbox.as_mut() {
+                    ib.sent(now);
+                }
             }
         }
 
@@ -705,7 +723,12 @@ fn episode_loop(
         if let Err(e) = result {
             break (format!("robot error: {e:#}"), true);
         }
-        let lat = (clock() - now) as f64 / 1e6;
+        // In lockstep the command itself advances the clock a period: the wall time is the
+        // step's cost.
+        let lat = match lockstep {
+            Some(_) => step_wall.elapsed().as_secs_f64() * 1e3,
+            None => (clock() - now) as f64 / 1e6,
+        };
         latencies.push(lat);
         let rec = TimingRecord {
             step: steps,

@@ -5,6 +5,8 @@ pub mod clock;
 pub mod digit;
 pub mod franka;
 pub mod lerobot;
+pub mod mujoco;
+pub mod perturb;
 pub mod replay;
 pub mod sim;
 pub mod sources;
@@ -101,6 +103,23 @@ pub trait Robot {
     fn resume(&mut self) -> Result<()> {
         anyhow::bail!("{}: cannot move again after a stop", self.describe())
     }
+    /// A simulated arm in lockstep: each command or hold advances it one control period, the
+    /// run's clock is its simulated time, and the loop runs unpaced (None: a real-time arm).
+    fn lockstep(&self) -> Option<Lockstep> {
+        None
+    }
+    /// The task is done (a simulator that knows the peg is in): the episode ends with this.
+    fn finished(&mut self) -> Option<String> {
+        None
+    }
+}
+
+/// How the loop runs against a lockstep simulator.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Lockstep {
+    /// The policy's latency in simulated time: a chunk requested at `t` arrives at
+    /// `t + latency` (None: the inference's measured wall time).
+    pub latency_ms: Option<f64>,
 }
 
 /// A camera or tactile frame with its capture time (monotonic ns since the run started).

@@ -3,6 +3,7 @@
 //! | spec | device |
 //! |---|---|
 //! | `sim` | the built-in simulated arm ([`super::sim::SimRobot`]) |
+//! | `mujoco:SCENE`, `mujoco:NAME`, `mujoco` | the MuJoCo arm, its cameras and its DIGIT ([`super::mujoco`]) |
 //! | `franka://HOST` | a Franka over FCI (connects at once: an unreachable host fails here) |
 //! | `synthetic` | a camera or DIGIT-like sensor drawn from the sim's state |
 //! | `replay:FILE.mcap` | the frames of a recorded episode |
@@ -24,7 +25,7 @@ pub fn robot(
     franka: &super::franka::FrankaOptions,
     clock: Clock,
 ) -> Result<(Box<dyn Robot>, Arc<Mutex<SimWorld>>)> {
-    let sim = SimRobot::new(sim, clock);
+    let sim = SimRobot::new(sim, clock.clone());
     let world = sim.world.clone();
     let robot: Box<dyn Robot> = if spec == "sim" {
         Box::new(sim)
@@ -37,8 +38,10 @@ pub fn robot(
             }
         })?;
         Box::new(robot)
+    } else if spec.starts_with("mujoco:") {
+        Box::new(super::mujoco::MujocoRobot::open(spec, clock)?)
     } else {
-        bail!("--robot {spec:?}: expected franka://HOST or sim");
+        bail!("--robot {spec:?}: expected franka://HOST, mujoco:SCENE or sim");
     };
     Ok((robot, world))
 }
@@ -66,6 +69,13 @@ pub fn camera(
                 "/camera/third_person"
             },
         )?),
+        "mujoco" => Box::new(super::mujoco::MujocoCamera::open(
+            if wrist { "wrist" } else { "third_person" },
+            synthetic_size,
+        )?),
+        s if s.starts_with("mujoco:") => {
+            Box::new(super::mujoco::MujocoCamera::open(s, synthetic_size)?)
+        }
         s if s.starts_with("v4l2:") => Box::new(super::v4l2::V4l2Camera::open(
             Path::new(&s["v4l2:".len()..]),
             &super::v4l2::V4l2Options::default(),
@@ -89,6 +99,7 @@ pub fn tactile(
             t.stop_after = synthetic_stop_after;
             Box::new(t)
         }
+        "mujoco" => Box::new(super::mujoco::MujocoTactile::open()?),
         s if s.starts_with("replay:") => Box::new(super::replay::ReplayTactile::open(Path::new(
             &s["replay:".len()..],
         ))?),
@@ -109,7 +120,11 @@ pub fn teleop(
     use super::spacemouse::SpaceMouse;
     use crate::control::{ScriptedTeleop, SpaceMouseTeleop};
     Ok(match spec {
-        "scripted" => Box::new(ScriptedTeleop),
+        // On the MuJoCo arm the scripted operator is the task's expert.
+        "scripted" => match super::mujoco::scripted_expert() {
+            Some(e) => Box::new(e),
+            None => Box::new(ScriptedTeleop),
+        },
         "spacemouse" => Box::new(SpaceMouseTeleop::new(SpaceMouse::open("auto")?, gains)),
         s if s.starts_with("spacemouse:") => Box::new(SpaceMouseTeleop::new(
             SpaceMouse::open(&s["spacemouse:".len()..])?,

@@ -1,0 +1,1103 @@
+//! The MuJoCo peg-in-hole simulator (`--robot mujoco:SCENE`, `--camera mujoco:NAME`,
+//! `--tactile mujoco`): the FR3 model with a peg in a compliant grasp, a base with a hole, two
+//! cameras and a DIGIT, all from one simulated state.
+//!
+//! The physics and the rendering run in a Python process (`sim/mujoco/server.py`, PyPI's
+//! `mujoco` in its own venv, installed by `tools/mujoco-sim.sh`) that this module starts and
+//! speaks to over its stdin/stdout: one JSON line per request, one JSON line per reply followed
+//! by the raw RGB bytes of the images it carries. A server that dies is a one-line error on the
+//! next call and the arm counts as stopped.
+//!
+//! Spec: `mujoco:SCENE[,SCENE...][?seed=N&lockstep=1&latency_ms=MS&hz=HZ]`. SCENE is
+//! `round-2mm`, `round-1mm`, `round-0.5mm`, `square-2mm`, `square-1mm` or `square-0.5mm`
+//! (peg shape and diametral clearance); with several, episode k runs scene k mod n. Episode k of
+//! a run uses seed `seed + k` for the base's pose (a few mm and degrees about its nominal pose).
+//!
+//! Time: in real time (the default) the simulation catches up with the run's clock whenever
+//! the arm is read. In lockstep each command or hold advances it by exactly one control period
+//! and the run's clock is the simulation's ([`lockstep_clock`]), so a run is a function of its
+//! seed and its commands; the control loop then accounts for the policy's latency in simulated
+//! time (see `control::lockstep`).
+
+use super::{
+    matmul3, pose_from, pose_rotation, pose_translation, rpy_matrix, Camera, Clock, Frame,
+    Lockstep, Pose, Robot, RobotState, TactileSensor,
+};
+use anyhow::{anyhow, bail, Context, Result};
+use image::RgbImage;
+use serde_json::{json, Value};
+use std::collections::VecDeque;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+/// The scenes the server builds.
+pub const SCENES: [&str; 6] = [
+    "round-2mm",
+    "round-1mm",
+    "round-0.5mm",
+    "square-2mm",
+    "square-1mm",
+    "square-0.5mm",
+];
+
+/// Tactile frames kept for `pair` and `frames_after` (over a second at 60 fps).
+const RING: usize = 90;
+
+/// The Python server as a child process.
+pub struct Server {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+    stderr: Arc<Mutex<VecDeque<String>>>,
+    dead: Option<String>,
+}
+
+/// The launcher: `$TACFILM_MUJOCO_SIM` or the repository's `tools/mujoco-sim.sh`.
+pub fn launcher() -> PathBuf {
+    std::env::var_os("TACFILM_MUJOCO_SIM")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tools/mujoco-sim.sh"))
+}
+
+impl Server {
+    pub fn spawn() -> Result<Server> {
+        let script = launcher();
+        let mut child = Command::new("bash")
+            .arg(&script)
+            .env(
+                "MUJOCO_GL",
+                std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()),
+            )
+            .env(
+                "PYOPENGL_PLATFORM",
+                std::env::var("PYOPENGL_PLATFORM").unwrap_or_else(|_| "egl".into()),
+            )
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("starting the MuJoCo simulator ({})", script.display()))?;
+        let stdin = child.stdin.take().expect("piped");
+        let stdout = BufReader::new(child.stdout.take().expect("piped"));
+        let stderr = Arc::new(Mutex::new(VecDeque::new()));
+        let tail = stderr.clone();
+        let err = child.stderr.take().expect("piped");
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                if std::env::var_os("TACFILM_MUJOCO_VERBOSE").is_some() {
+                    eprintln!("mujoco-sim: {line}");
+                }
+                let mut t = tail.lock().unwrap();
+                t.push_back(line);
+                if t.len() > 20 {
+                    t.pop_front();
+                }
+            }
+        });
+        Ok(Server {
+            child,
+            stdin,
+            stdout,
+            stderr,
+            dead: None,
+        })
+    }
+
+    /// The process id (tests end it to check what a dead server does).
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn died(&mut self, what: &str) -> anyhow::Error {
+        // Give the stderr reader a moment to collect the last words.
+        let status = (0..20)
+            .find_map(|_| match self.child.try_wait() {
+                Ok(Some(s)) => Some(s.to_string()),
+                _ => {
+                    std::thread::sleep(std::time::Duration::from_millis(25));
+                    None
+                }
+            })
+            .unwrap_or_else(|| "still running".into());
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let last = self
+            .stderr
+            .lock()
+            .unwrap()
+            .iter()
+            .rev()
+            .find(|l| !l.trim().is_empty())
+            .cloned()
+            .unwrap_or_default();
+        let msg = format!(
+            "the MuJoCo simulator is gone ({what}; {status}){}",
+            if last.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", last.trim())
+            }
+        );
+        self.dead = Some(msg.clone());
+        let _ = self.child.kill();
+        anyhow!(msg)
+    }
+
+    /// One request and its reply with its blobs.
+    pub fn call(&mut self, req: &Value) -> Result<(Value, Vec<Vec<u8>>)> {
+        if let Some(d) = &self.dead {
+            bail!("{d}");
+        }
+        let mut line = serde_json::to_vec(req)?;
+        line.push(b'\n');
+        if self
+            .stdin
+            .write_all(&line)
+            .and_then(|_| self.stdin.flush())
+            .is_err()
+        {
+            return Err(self.died("writing a request"));
+        }
+        let mut reply = String::new();
+        match self.stdout.read_line(&mut reply) {
+            Ok(0) | Err(_) => return Err(self.died("no reply")),
+            Ok(_) => {}
+        }
+        let v: Value = serde_json::from_str(&reply).map_err(|e| {
+            anyhow!("the MuJoCo simulator sent a malformed reply ({e}): {reply:.200}")
+        })?;
+        let mut blobs = Vec::new();
+        for n in v["blobs"].as_array().into_iter().flatten() {
+            let mut b = vec![0u8; n.as_u64().unwrap_or(0) as usize];
+            if self.stdout.read_exact(&mut b).is_err() {
+                return Err(self.died("a reply's image cut short"));
+            }
+            blobs.push(b);
+        }
+        if v["ok"] != Value::Bool(true) {
+            bail!(
+                "MuJoCo simulator: {}",
+                v["error"].as_str().unwrap_or("request failed")
+            );
+        }
+        Ok((v, blobs))
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if self.dead.is_none() {
+            let _ = self.stdin.write_all(b"{\"cmd\":\"quit\"}\n");
+            let _ = self.stdin.flush();
+            for _ in 0..40 {
+                if let Ok(Some(_)) = self.child.try_wait() {
+                    return;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(25));
+            }
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// What the server says about an episode's scene.
+#[derive(Clone, Debug, Default)]
+pub struct SceneInfo {
+    pub scene: String,
+    pub seed: u64,
+    /// The hole's centre at the base's top face (x, y, z).
+    pub hole: [f64; 3],
+    /// The base's yaw about z (rad).
+    pub yaw: f64,
+    pub square: bool,
+    pub clearance: f64,
+    pub peg_half: f64,
+    pub goal_depth: f64,
+}
+
+/// How an episode ended, from the simulated state.
+#[derive(Clone, Debug)]
+pub struct Outcome {
+    pub inserted: bool,
+    /// The peg pressed on the base's top face before it went in (a search was needed).
+    pub touched_top: bool,
+    pub max_force: f64,
+    pub inserted_at_s: Option<f64>,
+}
+
+impl Outcome {
+    /// `direct`, `success` or `fail`, as `--label`.
+    pub fn label(&self) -> &'static str {
+        match (self.inserted, self.touched_top) {
+            (true, false) => "direct",
+            (true, true) => "success",
+            _ => "fail",
+        }
+    }
+}
+
+/// Options of a `mujoco:` spec.
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub scenes: Vec<String>,
+    pub seed: u64,
+    pub lockstep: bool,
+    pub latency_ms: Option<f64>,
+    pub hz: f64,
+}
+
+pub fn parse_spec(spec: &str) -> Result<Options> {
+    let rest = spec
+        .strip_prefix("mujoco:")
+        .ok_or_else(|| anyhow!("{spec:?}: not a mujoco: spec"))?;
+    let (scenes, query) = rest.split_once('?').unwrap_or((rest, ""));
+    let scenes: Vec<String> = scenes
+        .split(',')
+        .filter(|s| !s.is_empty())
+        .map(str::to_string)
+        .collect();
+    if scenes.is_empty() {
+        bail!("--robot {spec:?}: name a scene: {}", SCENES.join(", "));
+    }
+    for s in &scenes {
+        if !SCENES.contains(&s.as_str()) {
+            bail!(
+                "--robot {spec:?}: unknown scene {s:?}; expected one of {}",
+                SCENES.join(", ")
+            );
+        }
+    }
+    let mut o = Options {
+        scenes,
+        seed: 0,
+        lockstep: false,
+        latency_ms: None,
+        hz: 10.0,
+    };
+    for kv in query.split('&').filter(|s| !s.is_empty()) {
+        let (k, v) = kv.split_once('=').unwrap_or((kv, "1"));
+        let bad = |e: &dyn std::fmt::Display| anyhow!("--robot {spec:?}: {k}={v}: {e}");
+        match k {
+            "seed" => o.seed = v.parse().map_err(|e| bad(&e))?,
+            "lockstep" => o.lockstep = matches!(v, "1" | "true" | "yes"),
+            "latency_ms" => {
+                let l: f64 = v.parse().map_err(|e| bad(&e))?;
+                if !(l.is_finite() && l >= 0.0) {
+                    return Err(bad(&"must be a non-negative number of ms"));
+                }
+                o.latency_ms = Some(l);
+            }
+            "hz" => {
+                let h: f64 = v.parse().map_err(|e| bad(&e))?;
+                if !(1.0..=100.0).contains(&h) {
+                    return Err(bad(&"between 1 and 100 Hz"));
+                }
+                o.hz = h;
+            }
+            _ => bail!("--robot {spec:?}: unknown option {k:?} (seed, lockstep, latency_ms, hz)"),
+        }
+    }
+    Ok(o)
+}
+
+/// A `mujoco:` spec with the loop's flags added (those the spec does not set itself).
+pub fn spec_with_loop_flags(
+    spec: &str,
+    seed: Option<u64>,
+    hz: f64,
+    lockstep: bool,
+    latency_ms: Option<f64>,
+) -> String {
+    if !spec.starts_with("mujoco:") {
+        return spec.to_string();
+    }
+    let has = |k: &str| {
+        spec.split_once('?')
+            .is_some_and(|(_, q)| q.split('&').any(|kv| kv.split('=').next() == Some(k)))
+    };
+    let mut extra = vec![];
+    if let (Some(s), false) = (seed, has("seed")) {
+        extra.push(format!("seed={s}"));
+    }
+    if !has("hz") {
+        extra.push(format!("hz={hz}"));
+    }
+    if lockstep && !has("lockstep") {
+        extra.push("lockstep=1".into());
+    }
+    if let (Some(l), false) = (latency_ms, has("latency_ms")) {
+        extra.push(format!("latency_ms={l}"));
+    }
+    if extra.is_empty() {
+        return spec.to_string();
+    }
+    let sep = if spec.contains('?') { '&' } else { '?' };
+    format!("{spec}{sep}{}", extra.join("&"))
+}
+
+/// The simulated world: the server, the latest state, the tactile stream, the clock mapping.
+pub struct World {
+    server: Server,
+    pub opts: Options,
+    pub info: SceneInfo,
+    pub episode: u64,
+    pub state: RobotState,
+    /// The peg's tip (the real one, in the compliant grasp), base frame.
+    pub tip: [f64; 3],
+    /// Simulated time of this episode (s).
+    pub sim_t: f64,
+    /// The run clock's ns at this episode's simulated time 0.
+    base_ns: u64,
+    clock: Clock,
+    target: Pose,
+    pub stopped: bool,
+    tactile: VecDeque<Frame>,
+    tactile_seq: u64,
+    pub background: RgbImage,
+    /// Seconds spent in physics and in DIGIT rendering, summed over the run (for reports).
+    pub physics_ms: f64,
+    pub digit_ms: f64,
+    pub render_ms: f64,
+    pub steps: u64,
+}
+
+pub type Handle = Arc<Mutex<World>>;
+
+static CURRENT: Mutex<Option<Handle>> = Mutex::new(None);
+static SIM_NS: AtomicU64 = AtomicU64::new(0);
+
+/// The simulator the last `mujoco:` robot started (cameras, touch and the expert use it).
+pub fn current() -> Option<Handle> {
+    CURRENT.lock().unwrap().clone()
+}
+
+fn unix_now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// The run's clock in lockstep: simulated time, counted on from the UNIX time of its first use
+/// (so logs still show wall-clock dates), advanced only by the simulation.
+pub fn lockstep_clock() -> Clock {
+    let _ = SIM_NS.compare_exchange(0, unix_now_ns(), Ordering::SeqCst, Ordering::SeqCst);
+    Arc::new(|| SIM_NS.load(Ordering::SeqCst))
+}
+
+/// The clock a run with this `--robot` spec uses: the simulation's in lockstep, else `run_clock`.
+pub fn clock_for(spec: &str) -> Clock {
+    match parse_spec(spec) {
+        Ok(o) if o.lockstep => lockstep_clock(),
+        _ => super::clock::run_clock(),
+    }
+}
+
+fn f64s<const N: usize>(v: &Value) -> Result<[f64; N]> {
+    let a = v
+        .as_array()
+        .filter(|a| a.len() == N)
+        .ok_or_else(|| anyhow!("MuJoCo simulator: expected {N} numbers, got {v}"))?;
+    let mut out = [0.0; N];
+    for (o, x) in out.iter_mut().zip(a) {
+        *o = x.as_f64().unwrap_or(f64::NAN);
+    }
+    Ok(out)
+}
+
+fn rgb(w: u32, h: u32, bytes: Vec<u8>) -> Result<RgbImage> {
+    RgbImage::from_raw(w, h, bytes)
+        .ok_or_else(|| anyhow!("MuJoCo simulator: an image of the wrong size"))
+}
+
+impl World {
+    /// Starts the server and the first episode.
+    pub fn start(opts: Options, clock: Clock) -> Result<World> {
+        let server = Server::spawn()?;
+        let mut w = World {
+            server,
+            opts,
+            info: SceneInfo::default(),
+            episode: 0,
+            state: RobotState {
+                q: [0.0; 7],
+                dq: [0.0; 7],
+                o_t_ee: super::sim::home_pose(),
+                o_f_ext_hat_k: [0.0; 6],
+                gripper_width: 0.0,
+                gripper_closed: true,
+            },
+            tip: [0.0; 3],
+            sim_t: 0.0,
+            base_ns: 0,
+            clock,
+            target: super::sim::home_pose(),
+            stopped: false,
+            tactile: VecDeque::new(),
+            tactile_seq: 0,
+            background: RgbImage::new(1, 1),
+            physics_ms: 0.0,
+            digit_ms: 0.0,
+            render_ms: 0.0,
+            steps: 0,
+        };
+        w.reset(0)?;
+        Ok(w)
+    }
+
+    pub fn lockstep(&self) -> bool {
+        self.opts.lockstep
+    }
+
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.opts.hz
+    }
+
+    /// Episode `k` of the run: its scene and seed, the arm at the start pose.
+    pub fn reset(&mut self, k: u64) -> Result<()> {
+        let scene = self.opts.scenes[(k as usize) % self.opts.scenes.len()].clone();
+        let seed = self.opts.seed + k;
+        let (v, mut blobs) = self
+            .server
+            .call(&json!({"cmd": "reset", "scene": scene, "seed": seed}))?;
+        let i = &v["info"];
+        self.info = SceneInfo {
+            scene,
+            seed,
+            hole: f64s(&i["hole"])?,
+            yaw: i["yaw"].as_f64().unwrap_or(0.0),
+            square: i["shape"] == "square",
+            clearance: i["clearance"].as_f64().unwrap_or(0.0),
+            peg_half: i["peg_half"].as_f64().unwrap_or(0.0),
+            goal_depth: i["goal_depth"].as_f64().unwrap_or(0.0),
+        };
+        let [dw, dh] = f64s::<2>(&v["digit"])?;
+        self.background = rgb(dw as u32, dh as u32, blobs.remove(0))?;
+        self.episode = k;
+        self.base_ns = if self.opts.lockstep {
+            lockstep_clock()()
+        } else {
+            (self.clock)()
+        };
+        self.tactile.clear();
+        self.stopped = false;
+        self.apply_state(&v["state"])?;
+        self.target = self.state.o_t_ee;
+        Ok(())
+    }
+
+    fn apply_state(&mut self, s: &Value) -> Result<()> {
+        self.sim_t = s["t"].as_f64().unwrap_or(0.0);
+        self.state = RobotState {
+            q: f64s(&s["q"])?,
+            dq: f64s(&s["dq"])?,
+            o_t_ee: f64s(&s["pose"])?,
+            o_f_ext_hat_k: f64s(&s["wrench"])?,
+            gripper_width: s["gripper_width"].as_f64().unwrap_or(0.0),
+            gripper_closed: true,
+        };
+        self.tip = f64s(&s["tip"])?;
+        if self.opts.lockstep {
+            SIM_NS.store(self.now_ns(), Ordering::SeqCst);
+        }
+        Ok(())
+    }
+
+    /// The run clock's time of the current simulated instant.
+    pub fn now_ns(&self) -> u64 {
+        self.base_ns + (self.sim_t * 1e9).round() as u64
+    }
+
+    /// Advances the simulation by `dt` seconds towards the current target.
+    pub fn advance(&mut self, dt: f64) -> Result<()> {
+        let (v, blobs) = self.server.call(&json!({
+            "cmd": "step",
+            "target": self.target.to_vec(),
+            "dt": dt,
+        }))?;
+        self.physics_ms += v["step_ms"].as_f64().unwrap_or(0.0);
+        self.digit_ms += v["digit_ms"].as_f64().unwrap_or(0.0);
+        self.steps += 1;
+        let ts: Vec<f64> = v["tactile_t"]
+            .as_array()
+            .map(|a| a.iter().filter_map(Value::as_f64).collect())
+            .unwrap_or_default();
+        let (w, h) = self.background.dimensions();
+        for (t, b) in ts.into_iter().zip(blobs) {
+            self.tactile_seq += 1;
+            self.tactile.push_back(Frame {
+                seq: self.tactile_seq,
+                t_ns: self.base_ns + (t * 1e9).round() as u64,
+                rgb: rgb(w, h, b)?,
+                jpeg: None,
+            });
+            if self.tactile.len() > RING {
+                self.tactile.pop_front();
+            }
+        }
+        self.apply_state(&v["state"])
+    }
+
+    /// In real time: simulate up to the run clock's now (at most 0.25 s per call; a
+    /// simulation that falls further behind lets the clock run ahead).
+    fn catch_up(&mut self) -> Result<()> {
+        if self.opts.lockstep || self.stopped {
+            return Ok(());
+        }
+        let now = (self.clock)();
+        let behind = now.saturating_sub(self.now_ns()) as f64 * 1e-9;
+        let dt = (behind * 1e3).floor() / 1e3;
+        if dt >= 0.001 {
+            let dt = dt.min(0.25);
+            self.advance(dt)?;
+            if behind - dt > 0.25 {
+                self.base_ns += ((behind - dt - 0.001) * 1e9) as u64;
+            }
+        }
+        Ok(())
+    }
+
+    /// Renders camera `name` at `w`×`h` from the current state.
+    pub fn render(&mut self, name: &str, w: u32, h: u32) -> Result<RgbImage> {
+        let (v, mut blobs) = self.server.call(&json!({
+            "cmd": "render", "camera": name, "width": w, "height": h,
+        }))?;
+        self.render_ms += v["ms"].as_f64().unwrap_or(0.0);
+        let (rw, rh) = (
+            v["width"].as_u64().unwrap_or(0) as u32,
+            v["height"].as_u64().unwrap_or(0) as u32,
+        );
+        rgb(rw, rh, blobs.pop().unwrap_or_default())
+    }
+
+    pub fn outcome(&mut self) -> Result<Outcome> {
+        let (v, _) = self.server.call(&json!({"cmd": "outcome"}))?;
+        Ok(Outcome {
+            inserted: v["inserted"].as_bool().unwrap_or(false),
+            touched_top: v["touched_top"].as_bool().unwrap_or(false),
+            max_force: v["max_force"].as_f64().unwrap_or(0.0),
+            inserted_at_s: v["inserted_at"].as_f64(),
+        })
+    }
+
+    /// Whether the peg's tip is in the hole to the goal depth (from the latest state).
+    pub fn inserted(&self) -> bool {
+        let i = &self.info;
+        let lateral =
+            ((self.tip[0] - i.hole[0]).powi(2) + (self.tip[1] - i.hole[1]).powi(2)).sqrt();
+        self.tip[2] < i.hole[2] - i.goal_depth && lateral < i.peg_half + i.clearance + 0.002
+    }
+
+    pub fn server_pid(&self) -> u32 {
+        self.server.pid()
+    }
+}
+
+/// `--robot mujoco:SCENE`.
+pub struct MujocoRobot {
+    pub world: Handle,
+    /// Steps the peg has stayed inserted; the episode ends after a few.
+    inserted_steps: u32,
+}
+
+impl MujocoRobot {
+    /// Starts the simulator; it becomes [`current`] for the cameras, touch and the expert.
+    pub fn open(spec: &str, clock: Clock) -> Result<MujocoRobot> {
+        let opts = parse_spec(spec)?;
+        let world = Arc::new(Mutex::new(World::start(opts, clock)?));
+        *CURRENT.lock().unwrap() = Some(world.clone());
+        Ok(MujocoRobot {
+            world,
+            inserted_steps: 0,
+        })
+    }
+
+    fn step_or_catch_up(w: &mut World) -> Result<()> {
+        if w.opts.lockstep {
+            let p = w.period_s();
+            w.advance(p)
+        } else {
+            Ok(())
+        }
+    }
+}
+
+impl Robot for MujocoRobot {
+    fn describe(&self) -> String {
+        let w = self.world.lock().unwrap();
+        format!(
+            "mujoco {} (FR3, seed {}{})",
+            w.info.scene,
+            w.info.seed,
+            if w.opts.lockstep {
+                match w.opts.latency_ms {
+                    Some(l) => format!(", lockstep, latency {l} ms"),
+                    None => ", lockstep, measured latency".to_string(),
+                }
+            } else {
+                ", real time".to_string()
+            }
+        )
+    }
+
+    fn read(&mut self) -> Result<RobotState> {
+        let mut w = self.world.lock().unwrap();
+        w.catch_up()?;
+        Ok(w.state.clone())
+    }
+
+    fn command(&mut self, target: &Pose, _gripper: f64) -> Result<()> {
+        let mut w = self.world.lock().unwrap();
+        if w.stopped {
+            bail!("mujoco robot is stopped");
+        }
+        // The peg stays in the grasp whatever the gripper command (the task holds it).
+        w.target = *target;
+        Self::step_or_catch_up(&mut w)
+    }
+
+    fn hold(&mut self) -> Result<()> {
+        let mut w = self.world.lock().unwrap();
+        if w.stopped {
+            bail!("mujoco robot is stopped");
+        }
+        w.target = w.state.o_t_ee;
+        Self::step_or_catch_up(&mut w)
+    }
+
+    fn stop(&mut self) -> Result<()> {
+        let mut w = self.world.lock().unwrap();
+        w.target = w.state.o_t_ee;
+        w.stopped = true;
+        Ok(())
+    }
+
+    fn resume(&mut self) -> Result<()> {
+        let mut w = self.world.lock().unwrap();
+        let next = w.episode + 1;
+        self.inserted_steps = 0;
+        w.reset(next)
+    }
+
+    fn lockstep(&self) -> Option<Lockstep> {
+        let w = self.world.lock().unwrap();
+        w.opts.lockstep.then_some(Lockstep {
+            latency_ms: w.opts.latency_ms,
+        })
+    }
+
+    fn finished(&mut self) -> Option<String> {
+        let w = self.world.lock().unwrap();
+        if w.inserted() {
+            self.inserted_steps += 1;
+        } else {
+            self.inserted_steps = 0;
+        }
+        (self.inserted_steps >= 3).then(|| {
+            format!(
+                "peg inserted {:.0} mm deep",
+                (w.info.hole[2] - w.tip[2]) * 1e3
+            )
+        })
+    }
+}
+
+/// `--camera mujoco:NAME` (`third_person`, `wrist`).
+pub struct MujocoCamera {
+    world: Handle,
+    name: String,
+    size: u32,
+    seq: u64,
+    last: Option<Frame>,
+    period_ns: u64,
+}
+
+impl MujocoCamera {
+    pub fn open(spec: &str, size: u32) -> Result<MujocoCamera> {
+        let name = spec.strip_prefix("mujoco:").unwrap_or(spec);
+        let name = if name.is_empty() {
+            "third_person"
+        } else {
+            name
+        };
+        if !["third_person", "wrist"].contains(&name) {
+            bail!(
+                "camera {spec:?}: the simulator's cameras are mujoco:third_person and mujoco:wrist"
+            );
+        }
+        let world = current().ok_or_else(|| {
+            anyhow!("camera {spec:?} needs the simulated arm: --robot mujoco:SCENE")
+        })?;
+        Ok(MujocoCamera {
+            world,
+            name: name.to_string(),
+            size,
+            seq: 0,
+            last: None,
+            period_ns: (1e9 / 30.0) as u64,
+        })
+    }
+}
+
+impl Camera for MujocoCamera {
+    fn describe(&self) -> String {
+        format!("mujoco {} camera {}×{}", self.name, self.size, self.size)
+    }
+
+    fn latest(&mut self, _now_ns: u64) -> Result<Option<Frame>> {
+        let mut w = self.world.lock().unwrap();
+        let t = w.now_ns();
+        if let Some(f) = &self.last {
+            // 30 fps of simulated time (every control step in lockstep at 10 Hz).
+            if t < f.t_ns + self.period_ns && t >= f.t_ns {
+                return Ok(Some(f.clone()));
+            }
+        }
+        let img = w.render(&self.name, self.size, self.size)?;
+        self.seq += 1;
+        let f = Frame {
+            seq: self.seq,
+            t_ns: t,
+            rgb: img,
+            jpeg: None,
+        };
+        self.last = Some(f.clone());
+        Ok(Some(f))
+    }
+}
+
+/// `--tactile mujoco`: the simulated DIGIT on the finger, 320×240 at 60 fps of simulated time.
+pub struct MujocoTactile {
+    world: Handle,
+    background: RgbImage,
+}
+
+impl MujocoTactile {
+    pub fn open() -> Result<MujocoTactile> {
+        let world = current().ok_or_else(|| {
+            anyhow!("--tactile mujoco needs the simulated arm: --robot mujoco:SCENE")
+        })?;
+        let background = world.lock().unwrap().background.clone();
+        Ok(MujocoTactile { world, background })
+    }
+}
+
+impl TactileSensor for MujocoTactile {
+    fn describe(&self) -> String {
+        "mujoco DIGIT 320×240 at 60 fps (depth-rendered gel)".into()
+    }
+
+    fn background(&self) -> Option<&RgbImage> {
+        Some(&self.background)
+    }
+
+    fn pair(&mut self, _now_ns: u64, stride: usize) -> Result<Option<(Frame, Frame)>> {
+        let w = self.world.lock().unwrap();
+        let Some(cur) = w.tactile.back().cloned() else {
+            return Ok(None);
+        };
+        let prev = w.tactile[w.tactile.len().saturating_sub(1 + stride)].clone();
+        Ok(Some((cur, prev)))
+    }
+
+    fn frames_after(&mut self, after: u64) -> Vec<Frame> {
+        let w = self.world.lock().unwrap();
+        w.tactile
+            .iter()
+            .filter(|f| f.seq > after)
+            .cloned()
+            .collect()
+    }
+}
+
+/// The outcome of the current episode, if a simulator runs (`record`'s automatic label).
+pub fn episode_outcome() -> Option<Outcome> {
+    let h = current()?;
+    let mut w = h.lock().unwrap();
+    w.outcome().ok()
+}
+
+/// The current episode's scene name, if a simulator runs.
+pub fn episode_scene() -> Option<String> {
+    let h = current()?;
+    let w = h.lock().unwrap();
+    Some(w.info.scene.clone())
+}
+
+/// A small seeded generator (SplitMix64) for the expert's noise: reproducible from the seed.
+struct Noise(u64);
+
+impl Noise {
+    fn next(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Standard normal (Box–Muller).
+    fn normal(&mut self) -> f64 {
+        let u = self.next().max(1e-12);
+        let v = self.next();
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Phase {
+    Approach,
+    Descend,
+    /// Touched the base off the hole: press a little and feel where the contact is.
+    Press {
+        n: u32,
+    },
+    /// Back off and move over the estimate touch gave.
+    Correct {
+        lift: u32,
+    },
+    Insert,
+    Done,
+}
+
+/// The scripted expert (`record --operator scripted` on the simulated arm): approaches a
+/// noisy estimate of the hole (the scene's true pose with seeded noise of a visual
+/// localisation: σ 1 mm per axis, 0.5° in yaw), descends, and when the peg presses on the
+/// base's top instead of entering, corrects by touch: the contact's centre on the peg's face,
+/// from the wrench's torque about the tip (`c = (−τy, τx)/Fz`), lies on the supported side, so
+/// the estimate moves the other way; without a usable direction it searches on a spiral.
+/// Inserted to depth, it holds.
+pub struct Expert {
+    world: Handle,
+    episode: Option<u64>,
+    est: [f64; 2],
+    est_yaw: f64,
+    phase: Phase,
+    noise: Noise,
+    pub corrections: u32,
+    spiral: f64,
+    /// The contact centre summed over a press, and the samples in it.
+    feel: [f64; 2],
+    feels: u32,
+    /// The correction's step (halved each time touch says the last one went too far).
+    step: f64,
+    last_dir: [f64; 2],
+}
+
+impl Expert {
+    pub fn new(world: Handle) -> Expert {
+        Expert {
+            world,
+            episode: None,
+            est: [0.0; 2],
+            est_yaw: 0.0,
+            phase: Phase::Approach,
+            noise: Noise(0),
+            corrections: 0,
+            spiral: 0.0,
+            feel: [0.0; 2],
+            feels: 0,
+            step: 0.0,
+            last_dir: [0.0; 2],
+        }
+    }
+
+    fn start_episode(&mut self, info: &SceneInfo) {
+        self.noise = Noise(info.seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ 0x5EED);
+        let clip = |v: f64, m: f64| v.clamp(-m, m);
+        self.est = [
+            info.hole[0] + clip(0.001 * self.noise.normal(), 0.003),
+            info.hole[1] + clip(0.001 * self.noise.normal(), 0.003),
+        ];
+        self.est_yaw = info.yaw + clip(0.5f64.to_radians() * self.noise.normal(), 0.02);
+        self.phase = Phase::Approach;
+        self.corrections = 0;
+        self.spiral = 0.0;
+        self.step = (2.0 * info.clearance).clamp(0.0006, 0.0015);
+        self.last_dir = [0.0; 2];
+    }
+
+    /// `[dx, dy, dz, droll, dpitch, dyaw]` towards position `goal` (each axis step-limited)
+    /// and the peg upright at the estimated yaw.
+    fn towards(&self, s: &RobotState, goal: [f64; 3], max_step: f64) -> [f64; 6] {
+        let p = pose_translation(&s.o_t_ee);
+        let mut d = [goal[0] - p[0], goal[1] - p[1], goal[2] - p[2]];
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if n > max_step {
+            d = d.map(|v| v * max_step / n);
+        }
+        let want = matmul3(
+            &rpy_matrix(0.0, 0.0, self.est_yaw),
+            &[[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+        );
+        let r = pose_rotation(&s.o_t_ee);
+        // Rotation vector of want·rᵀ (small angles: roll, pitch, yaw deltas).
+        let m = matmul3(&want, &transpose(&r));
+        let mut w = [
+            0.5 * (m[2][1] - m[1][2]),
+            0.5 * (m[0][2] - m[2][0]),
+            0.5 * (m[1][0] - m[0][1]),
+        ];
+        let wn = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+        if wn > 0.03 {
+            w = w.map(|v| v * 0.03 / wn);
+        }
+        [d[0], d[1], d[2], w[0], w[1], w[2]]
+    }
+}
+
+fn transpose(m: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    std::array::from_fn(|i| std::array::from_fn(|j| m[j][i]))
+}
+
+impl crate::control::Teleop for Expert {
+    fn describe(&self) -> String {
+        "scripted expert (noisy visual estimate, touch-driven correction)".into()
+    }
+
+    fn action(&mut self, _step: u64) -> Result<Vec<f32>> {
+        let (s, info, tip) = {
+            let w = self.world.lock().unwrap();
+            (w.state.clone(), w.info.clone(), w.tip)
+        };
+        if self.episode != Some(info.seed) {
+            self.episode = Some(info.seed);
+            self.start_episode(&info);
+        }
+        let p = pose_translation(&s.o_t_ee);
+        let top = info.hole[2];
+        let f = s.o_f_ext_hat_k;
+        let d = match self.phase {
+            Phase::Approach => {
+                let goal = [self.est[0], self.est[1], top + 0.02];
+                let a = self.towards(&s, goal, 0.008);
+                let lat = ((goal[0] - p[0]).powi(2) + (goal[1] - p[1]).powi(2)).sqrt();
+                if lat < 0.0008 && (goal[2] - p[2]).abs() < 0.002 {
+                    self.phase = Phase::Descend;
+                }
+                a
+            }
+            Phase::Descend => {
+                let in_hole = p[2] < top - 0.004;
+                if in_hole {
+                    self.phase = Phase::Insert;
+                } else if f[2] > 1.5 {
+                    self.phase = Phase::Press { n: 0 };
+                    self.feel = [0.0; 2];
+                    self.feels = 0;
+                }
+                let dz = if p[2] > top + 0.008 { 0.006 } else { 0.002 };
+                self.towards(&s, [self.est[0], self.est[1], p[2] - dz], 0.008)
+            }
+            Phase::Press { n } => {
+                if p[2] < top - 0.004 {
+                    self.phase = Phase::Insert;
+                } else if n >= 3 && self.feels > 0 {
+                    // The contact's centre on the peg's face, relative to the tip: on the
+                    // supported side, so the hole lies the other way.
+                    let k = 1.0 / self.feels as f64;
+                    let c = [self.feel[0] * k, self.feel[1] * k];
+                    let cn = (c[0] * c[0] + c[1] * c[1]).sqrt();
+                    let dir = if cn > 0.001 {
+                        [-c[0] / cn, -c[1] / cn]
+                    } else {
+                        // The whole face is supported: try the next direction of a spiral.
+                        self.spiral += 1.0;
+                        let a = self.spiral * 2.4;
+                        [a.cos(), a.sin()]
+                    };
+                    // Touch says the last step went past the hole: halve the next.
+                    if dir[0] * self.last_dir[0] + dir[1] * self.last_dir[1] < -0.3 {
+                        self.step = (self.step * 0.5).max(0.00015);
+                    }
+                    self.last_dir = dir;
+                    self.est = [p[0] + dir[0] * self.step, p[1] + dir[1] * self.step];
+                    self.corrections += 1;
+                    self.phase = Phase::Correct { lift: 0 };
+                } else {
+                    if f[2] > 1.0 {
+                        self.feel[0] += -f[4] / f[2];
+                        self.feel[1] += f[3] / f[2];
+                        self.feels += 1;
+                    }
+                    self.phase = Phase::Press { n: n + 1 };
+                }
+                // A light press where the peg is (about 3 N through the impedance).
+                self.towards(&s, [p[0], p[1], top - 0.002], 0.003)
+            }
+            Phase::Correct { lift } => {
+                // Back off 2 mm, move over the new estimate, then descend again.
+                let goal = [self.est[0], self.est[1], top + 0.002];
+                let a = self.towards(&s, goal, 0.004);
+                let lat = ((goal[0] - p[0]).powi(2) + (goal[1] - p[1]).powi(2)).sqrt();
+                self.phase = if (lat < 0.0003 && p[2] > top + 0.001) || lift > 8 {
+                    Phase::Descend
+                } else {
+                    Phase::Correct { lift: lift + 1 }
+                };
+                a
+            }
+            Phase::Insert => {
+                let goal_z = top - info.goal_depth - 0.004;
+                if p[2] < goal_z + 0.001 {
+                    self.phase = Phase::Done;
+                }
+                // Follow the hole: no lateral command of its own, the grasp's give centres it.
+                self.towards(&s, [p[0], p[1], goal_z], 0.003)
+            }
+            Phase::Done => self.towards(&s, [p[0], p[1], p[2]], 0.001),
+        };
+        if std::env::var_os("TACFILM_EXPERT_DEBUG").is_some() {
+            eprintln!(
+                "expert {:?} p=({:.4},{:.4},{:.4}) est=({:.4},{:.4}) hole=({:.4},{:.4}) tip=({:.4},{:.4},{:.4}) f=({:.2},{:.2},{:.2}) tau=({:.3},{:.3})",
+                self.phase, p[0], p[1], p[2], self.est[0], self.est[1], info.hole[0], info.hole[1],
+                tip[0], tip[1], tip[2], f[0], f[1], f[2], f[3], f[4]
+            );
+        }
+        let mut a: Vec<f32> = d.iter().map(|&v| v as f32).collect();
+        a.push(1.0);
+        Ok(a)
+    }
+}
+
+/// The shared operator's device for `record --teleop scripted`: the expert on the simulated
+/// arm when one runs.
+pub fn scripted_expert() -> Option<Expert> {
+    current().map(Expert::new)
+}
+
+/// Pose at the start of every episode (for tests and tools).
+pub fn start_pose() -> Pose {
+    pose_from(
+        [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+        [0.5, 0.0, 0.2],
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specs() {
+        let o = parse_spec("mujoco:round-1mm").unwrap();
+        assert_eq!(o.scenes, vec!["round-1mm"]);
+        assert!(!o.lockstep);
+        let o =
+            parse_spec("mujoco:round-1mm,square-0.5mm?seed=7&lockstep=1&latency_ms=40").unwrap();
+        assert_eq!(o.scenes.len(), 2);
+        assert_eq!((o.seed, o.lockstep, o.latency_ms), (7, true, Some(40.0)));
+        assert!(parse_spec("mujoco:hex-1mm").is_err());
+        assert!(parse_spec("mujoco:round-1mm?speed=2").is_err());
+        assert_eq!(
+            spec_with_loop_flags("mujoco:round-1mm?seed=2", Some(5), 10.0, true, None),
+            "mujoco:round-1mm?seed=2&hz=10&lockstep=1"
+        );
+        assert_eq!(
+            spec_with_loop_flags("sim", Some(5), 10.0, true, None),
+            "sim"
+        );
+    }
+}
