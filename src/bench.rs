@@ -204,7 +204,9 @@ fn time_steps<O: Ops>(ops: &O, p: &Policy<O>, inputs: &StepInputs, reps: usize) 
 }
 
 pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchReport> {
-    let base = PolicyConfig::named(&opts.config)?;
+    // `PRESET:q8` / `PRESET:q4`: the same random weights quantized at load.
+    let (preset, quant) = crate::quant::split_preset(&opts.config)?;
+    let base = PolicyConfig::named(preset)?;
     let inputs = StepInputs::stand_in(&base);
     // Per encoder, the fusion modes with that encoder (the vision-only mode once).
     let mut all_modes: Vec<(String, Option<String>, PolicyConfig)> = Vec::new();
@@ -245,7 +247,10 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
         &inputs,
     )?;
     // The vision-only policy stays loaded: every mode is timed in alternation with it.
-    let store = WeightStore::random(7, DType::BF16);
+    let mut store = WeightStore::random(7, DType::BF16);
+    if let Some(q) = quant {
+        store.quantize_on_load(q)?;
+    }
     let baseline = match &gpu {
         Some(g) => {
             let p = Policy::load(g, &store, &all_modes[0].2)?;

@@ -209,6 +209,20 @@ pub fn quantizes(name: &str, shape: &[usize]) -> bool {
     COMPONENTS.iter().any(|c| name.starts_with(c)) && eligible(name, shape)
 }
 
+/// A random-weights preset name with an optional `:q8` / `:q4` suffix (quantize at load):
+/// `("openvla-7b-sparsh", Some(Q8_0))` for `openvla-7b-sparsh:q8`.
+pub fn split_preset(name: &str) -> Result<(&str, Option<DType>)> {
+    match name.rsplit_once(':') {
+        Some((p, q)) => {
+            let d = DType::parse(q).filter(|d| d.is_quantized()).ok_or_else(|| {
+                anyhow!("random weights {name:?}: the suffix after `:` is q8 or q4")
+            })?;
+            Ok((p, Some(d)))
+        }
+        None => Ok((name, None)),
+    }
+}
+
 /// File-format names of a quantized tensor `name`: `(data, scale, metadata key)`.
 pub fn file_names(dtype: DType, name: &str) -> (String, String, String) {
     let tag = match dtype {

@@ -74,3 +74,42 @@ fn quantized_weights_split_across_bindings() {
     }
     assert_all_pass(&run_quiet(&gpu, &list));
 }
+
+/// The backward over a quantized base (LoRA training on a q8/q4 checkpoint): `dx = dy·W` reads
+/// W block-quantized in `backward/matmul.wgsl`, against the CPU's dequantized product; the
+/// products' tolerance of `backward_matrix.rs` (NMSE ≤ 1e-9, max-abs ≤ 1e-4).
+#[test]
+fn backward_dx_over_a_quantized_base_matches() {
+    use tacfilm::ops::backward::{Backward, LinearWants};
+    let Some(gpu) = gpu_or_skip(GpuOptions {
+        max_binding: Some(1 << 16),
+        ..env_options()
+    }) else {
+        return;
+    };
+    let cpu = tacfilm::cpu::CpuOps::new();
+    let mut rng = tacfilm::rng::SplitMix64::new(0x0B5C);
+    let want = LinearWants {
+        dx: true,
+        dw: false,
+        db: false,
+    };
+    for dtype in DType::QUANT {
+        // Off the 64-tile grid, K off the 32-value block grid, a weight split by rows.
+        for &(m, k, n) in &[(7, 33, 19), (1, 5, 3), (40, 100, 300), (9, 129, 1000)] {
+            let x = rng.vec(m * k, 1.0);
+            let dy = rng.vec(m * n, 1.0);
+            let w = HostWeight::from_f32(dtype, n, k, &rng.vec(n * k, 0.5));
+            let (wg, wc) = (gpu.upload_weight(&w).unwrap(), cpu.upload_weight(&w).unwrap());
+            let (xg, xc) = (gpu.upload(&x, m, k).unwrap(), cpu.upload(&x, m, k).unwrap());
+            let (dg, dc) = (gpu.upload(&dy, m, n).unwrap(), cpu.upload(&dy, m, n).unwrap());
+            let g = gpu.linear_backward(&xg, &wg, &dg, want).unwrap().dx.unwrap();
+            let c = cpu.linear_backward(&xc, &wc, &dc, want).unwrap().dx.unwrap();
+            gpu.check_output(&g).unwrap();
+            let (nmse, max_abs, finite) =
+                tacfilm::parity::compare(&gpu.download(&g).unwrap(), &c.data);
+            eprintln!("dx {dtype} {m}x{k}x{n} ({} chunks): nmse {nmse:.2e} max_abs {max_abs:.2e}", wg.chunks.len());
+            assert!(finite && nmse <= 1e-9 && max_abs <= 1e-4, "dx {dtype} {m}x{k}x{n}");
+        }
+    }
+}
