@@ -316,3 +316,74 @@ fn a_dead_server_is_an_error_and_the_arm_stays_stopped() {
     robot.stop().unwrap();
     assert!(robot.command(&s.o_t_ee, 1.0).is_err());
 }
+
+/// `run` on the simulator in lockstep, with the policy's latency fixed: the same seed gives the
+/// same states, steps and chunks, however long the inference took in wall time.
+#[test]
+fn a_policy_run_in_lockstep_with_a_fixed_latency_is_reproducible() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    need_sim!();
+    env();
+    let run = |name: &str| {
+        let log = tmp(name);
+        let o = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+            .args([
+                "run",
+                "--random-weights",
+                "tiny-tacfilm",
+                "--device",
+                "cpu",
+                "--robot",
+                "mujoco:round-1mm",
+                "--seed",
+                "5",
+                "--lockstep",
+                "--latency-ms",
+                "50",
+                "--camera",
+                "mujoco",
+                "--tactile",
+                "mujoco",
+                "--perturb",
+                "dim=0.5",
+                "--max-seconds",
+                "2",
+                "--json",
+                "--log",
+            ])
+            .arg(&log)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let ep = tacfilm::log::read_episode(&log).unwrap();
+        let _ = std::fs::remove_file(&log);
+        ep
+    };
+    let (a, b) = (run("policy-a.mcap"), run("policy-b.mcap"));
+    // 2 s of simulated time at 10 Hz, whatever the wall time.
+    assert_eq!(a.observations.len(), 20);
+    // Times from the run's start (the simulated clock counts on from the UNIX time).
+    let obs = |e: &tacfilm::log::Episode| {
+        let t0 = e.observations[0].0;
+        e.observations
+            .iter()
+            .map(|(t, o)| (t - t0, o.q, o.ee_pose, o.wrench))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(obs(&a), obs(&b));
+    let chunks = |e: &tacfilm::log::Episode| {
+        e.chunks
+            .iter()
+            .map(|(_, c)| (c.step, c.actions.clone()))
+            .collect::<Vec<_>>()
+    };
+    assert!(!a.chunks.is_empty());
+    assert_eq!(chunks(&a), chunks(&b));
+    let meta = a.meta.unwrap();
+    assert_eq!(meta.extra.get("perturb").map(String::as_str), Some("dim=0.5"));
+}
