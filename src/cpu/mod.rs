@@ -111,6 +111,7 @@ impl CpuWeight {
         let start = r0 * self.cols;
         match &self.data {
             WeightData::Wide(v) => out.copy_from_slice(&v[start..start + out.len()]),
+            WeightData::Packed(_) if out.is_empty() => {}
             WeightData::Packed(b) => {
                 let (c, rb) = (self.cols, self.dtype.row_bytes(self.cols));
                 let bytes = &b[r0 * rb..(r0 + out.len() / c) * rb];
@@ -131,6 +132,9 @@ impl CpuWeight {
 
 /// Rows of `cols` values of `dtype` decoded to f32, in parallel for large tensors.
 fn decode_par(dtype: DType, bytes: &[u8], cols: usize) -> Vec<f32> {
+    if cols == 0 {
+        return Vec::new();
+    }
     let rb = dtype.row_bytes(cols);
     let mut out = vec![0.0f32; bytes.len() / rb * cols];
     par::for_rows2(&mut out, cols, bytes, rb, par::Cost::Light, |_, o, b| {
