@@ -264,6 +264,22 @@ enum Command {
         "  tacfilm convert-tactile --kind t3 --encoder encoders/digit.pth --trunk trunk.pth --out my-ckpt/\n",
     ))]
     ConvertTactile(app::convert_tactile::ConvertTactileArgs),
+    /// Write a policy of fresh weights (a base for train --full), or add a fresh fusion module
+    /// and a tactile encoder to a trained vision-only base.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm init --config tiny-tacfilm --fusion none --num-images 2 --out base/\n",
+        "  tacfilm init --from trained-base/ --fusion film-late --tactile-encoder enc.safetensors --out film-late/\n",
+    ))]
+    Init(app::init::InitArgs),
+    /// Pretrain the small tactile encoder on the logs' /tactile frames (masked autoencoding or
+    /// contact regression) and write tactile_encoder.safetensors.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm pretrain-tactile --data demos/ --out tactile_encoder.safetensors --steps 500\n",
+        "  tacfilm pretrain-tactile --data demos/ --out enc.safetensors --objective contact --json\n",
+    ))]
+    PretrainTactile(app::pretrain::PretrainArgs),
     /// Write a copy of a checkpoint with 8-bit or 4-bit weights (blocks of 32 along K, one f16
     /// scale each); every command loads it as it loads the original.
     #[command(after_help = concat!(
@@ -1000,6 +1016,8 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Import { ds, out, json } => app::lerobot::import(&ds, &out, json),
         Command::Bench(args) => app::bench::bench(args),
         Command::ConvertTactile(args) => app::convert_tactile::convert_tactile(&args),
+        Command::Init(args) => app::init::init(&args),
+        Command::PretrainTactile(args) => app::pretrain::pretrain_tactile(&args),
         Command::Quantize(args) => app::quantize::quantize(&args),
         Command::Demo(args) => app::run::demo(args),
     }

@@ -317,6 +317,31 @@ pub enum Part {
 pub enum Slot<'m, O: Ops> {
     Linear(&'m mut Linear<O>),
     Norm(&'m mut Norm<O>),
+    /// A tensor read as it is stored: position embeddings, class and register tokens,
+    /// LayerScale.
+    Tensor(&'m mut Stored<O>),
+    /// A table read by rows (the LLM's token embeddings): `{name}` `[rows, cols]`.
+    Table {
+        w: &'m mut O::Weight,
+        name: String,
+        rows: usize,
+        cols: usize,
+    },
+}
+
+/// A tensor the forward reads whole, uploaded as `[rows, cols]`, with where it is stored.
+pub struct Stored<O: Ops> {
+    pub t: O::Tensor,
+    /// The stored tensor's name, its stored shape and how a random store draws it; `None`
+    /// for one the model computes (sinusoidal positions), which nothing trains.
+    pub key: Option<(String, Vec<usize>, Init)>,
+}
+
+impl<O: Ops> Stored<O> {
+    /// A tensor computed by the model, not stored.
+    pub fn computed(t: O::Tensor) -> Self {
+        Stored { t, key: None }
+    }
 }
 
 /// What walks the model's parameters (see `Policy::visit_params`).
@@ -386,6 +411,21 @@ impl<'a, O: Ops> Loader<'a, O> {
     pub fn vec(&self, name: &str, len: usize, init: Init) -> Result<O::Tensor> {
         let v = self.store.f32s(name, &[len], init)?;
         self.ops.upload(&v, 1, len)
+    }
+
+    /// [`Loader::tensor`], remembering where it came from (see [`Stored`]).
+    pub fn stored(
+        &self,
+        name: &str,
+        shape: &[usize],
+        rows: usize,
+        cols: usize,
+        init: Init,
+    ) -> Result<Stored<O>> {
+        Ok(Stored {
+            t: self.tensor(name, shape, rows, cols, init)?,
+            key: Some((name.to_string(), shape.to_vec(), init)),
+        })
     }
 
     /// A tensor of the given stored shape as `[rows, cols]` f32.

@@ -90,10 +90,18 @@ impl<O: Ops> Llama<O> {
         })
     }
 
-    /// Every layer's projections and norms, then the final norm (the embedding is not a
-    /// Linear and is never trained here).
+    /// The token embeddings, every layer's projections and norms, then the final norm.
     pub fn visit(&mut self, f: &mut Visit<'_, O>) -> Result<()> {
         let p = Part::Llm;
+        f(
+            p,
+            Slot::Table {
+                w: &mut self.embed,
+                name: format!("{PREFIX}embed_tokens.weight"),
+                rows: self.cfg.vocab,
+                cols: self.cfg.hidden,
+            },
+        )?;
         for l in &mut self.layers {
             f(p, Slot::Norm(&mut l.input_norm))?;
             match &mut l.qkv {

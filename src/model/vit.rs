@@ -2,7 +2,7 @@
 //! (prefix tokens, LayerScale, position embedding, activation, which blocks run, where the
 //! tensors sit and T3's trunk eps).
 
-use super::layers::{Linear, Loader, Norm, Part, Slot, Visit};
+use super::layers::{Linear, Loader, Norm, Part, Slot, Stored, Visit};
 use super::names::Optional;
 use crate::checkpoint::config::{PosEmbed, SparshVariant, TactileKind, VitConfig};
 use crate::checkpoint::random::Init;
@@ -13,11 +13,11 @@ pub struct VitBlock<O: Ops> {
     pub norm1: Norm<O>,
     pub qkv: Linear<O>,
     pub proj: Linear<O>,
-    pub ls1: Option<O::Tensor>,
+    pub ls1: Option<Stored<O>>,
     pub norm2: Norm<O>,
     pub fc1: Linear<O>,
     pub fc2: Linear<O>,
-    pub ls2: Option<O::Tensor>,
+    pub ls2: Option<Stored<O>>,
 }
 
 /// FiLM parameters for one block, `[1, D]` each.
@@ -31,9 +31,9 @@ pub enum BlockFilm<'a, T> {
 pub struct Vit<O: Ops> {
     pub cfg: VitConfig,
     pub patch: Linear<O>,
-    /// Class and register tokens `[prefix, D]` (class first), without position.
-    pub prefix: Option<O::Tensor>,
-    pub pos: O::Tensor,
+    /// The class token `[1, D]`, then the register tokens `[R, D]`, without position.
+    pub prefix: Vec<Stored<O>>,
+    pub pos: Stored<O>,
     pub blocks: Vec<VitBlock<O>>,
     pub final_norm: Option<Norm<O>>,
 }
@@ -150,31 +150,24 @@ impl<O: Ops> Vit<O> {
             cfg.in_chans,
             cfg.patch_size,
         )?;
-        let mut prefix_rows: Vec<f32> = Vec::new();
+        let mut prefix_t = Vec::new();
         if cfg.class_token {
-            prefix_rows.extend(l.store.f32s(
-                &format!("{stem}cls_token"),
-                &[1, 1, d],
-                Init::Small,
-            )?);
+            let name = format!("{stem}cls_token");
+            prefix_t.push(l.stored(&name, &[1, 1, d], 1, d, Init::Small)?);
         }
         if cfg.reg_tokens > 0 {
             let name =
                 l.first_of(&[format!("{stem}reg_token"), format!("{stem}register_tokens")])?;
-            prefix_rows.extend(l.store.f32s(&name, &[1, cfg.reg_tokens, d], Init::Small)?);
+            let r = cfg.reg_tokens;
+            prefix_t.push(l.stored(&name, &[1, r, d], r, d, Init::Small)?);
         }
-        let prefix_t = if prefix_rows.is_empty() {
-            None
-        } else {
-            Some(l.ops.upload(&prefix_rows, cfg.num_prefix(), d)?)
-        };
         let pos = match cfg.pos {
             PosEmbed::Learned => {
-                l.tensor(&format!("{stem}pos_embed"), &[1, n, d], n, d, Init::Small)?
+                l.stored(&format!("{stem}pos_embed"), &[1, n, d], n, d, Init::Small)?
             }
             PosEmbed::LearnedWithPrefix => {
                 let rows = n + cfg.num_prefix();
-                l.tensor(
+                l.stored(
                     &format!("{stem}pos_embed"),
                     &[1, rows, d],
                     rows,
@@ -184,7 +177,7 @@ impl<O: Ops> Vit<O> {
             }
             PosEmbed::Sinusoidal => {
                 let grid = cfg.img_size / cfg.patch_size;
-                l.ops.upload(&sinusoidal_positions(grid, d), n, d)?
+                Stored::computed(l.ops.upload(&sinusoidal_positions(grid, d), n, d)?)
             }
         };
         let mut blocks = Vec::with_capacity(run_blocks);
@@ -201,7 +194,7 @@ impl<O: Ops> Vit<O> {
                 Some(t) if i >= t.from => t.ln_eps,
                 _ => cfg.ln_eps,
             };
-            let ls = |which: &str| -> Result<Option<O::Tensor>> {
+            let ls = |which: &str| -> Result<Option<Stored<O>>> {
                 if !cfg.layerscale {
                     return Ok(None);
                 }
@@ -209,7 +202,7 @@ impl<O: Ops> Vit<O> {
                     format!("{p}.{which}.scale_factor"),
                     format!("{p}.{which}.gamma"),
                 ])?;
-                Ok(Some(l.vec(&name, d, Init::LayerScale)?))
+                Ok(Some(l.stored(&name, &[d], 1, d, Init::LayerScale)?))
             };
             blocks.push(VitBlock {
                 norm1: l.layernorm(&format!("{p}.norm1"), d, eps)?,
@@ -243,21 +236,44 @@ impl<O: Ops> Vit<O> {
         })
     }
 
-    /// The patch embedding, every loaded block's Linears and norms, and the final norm.
+    /// The patch embedding, the class and register tokens, the position embedding (when
+    /// stored), every loaded block's Linears, norms and LayerScale, and the final norm.
     pub fn visit(&mut self, part: Part, f: &mut Visit<'_, O>) -> Result<()> {
         f(part, Slot::Linear(&mut self.patch))?;
+        for p in &mut self.prefix {
+            f(part, Slot::Tensor(p))?;
+        }
+        if self.pos.key.is_some() {
+            f(part, Slot::Tensor(&mut self.pos))?;
+        }
         for b in &mut self.blocks {
             f(part, Slot::Norm(&mut b.norm1))?;
             f(part, Slot::Linear(&mut b.qkv))?;
             f(part, Slot::Linear(&mut b.proj))?;
+            if let Some(ls) = &mut b.ls1 {
+                f(part, Slot::Tensor(ls))?;
+            }
             f(part, Slot::Norm(&mut b.norm2))?;
             f(part, Slot::Linear(&mut b.fc1))?;
             f(part, Slot::Linear(&mut b.fc2))?;
+            if let Some(ls) = &mut b.ls2 {
+                f(part, Slot::Tensor(ls))?;
+            }
         }
         if let Some(n) = &mut self.final_norm {
             f(part, Slot::Norm(n))?;
         }
         Ok(())
+    }
+
+    /// The class and register tokens in front of `x`.
+    fn with_prefix(&self, ops: &O, x: O::Tensor) -> Result<O::Tensor> {
+        if self.prefix.is_empty() {
+            return Ok(x);
+        }
+        let mut parts: Vec<&O::Tensor> = self.prefix.iter().map(|p| &p.t).collect();
+        parts.push(&x);
+        ops.concat_tokens(&parts)
     }
 
     /// `img [C, H·W]` (normalised planes) → patch tokens `[N, D]` after the loaded blocks (and
@@ -282,18 +298,12 @@ impl<O: Ops> Vit<O> {
         )?;
         let mut x = if c.pos == PosEmbed::LearnedWithPrefix {
             // T3: the class token is put in front first and carries a position too.
-            let x = match &self.prefix {
-                Some(p) => ops.concat_tokens(&[p, &x])?,
-                None => x,
-            };
-            ops.residual(&x, &self.pos, None)?
+            let x = self.with_prefix(ops, x)?;
+            ops.residual(&x, &self.pos.t, None)?
         } else {
             // Position on the patches only; prefix tokens carry none (timm's no_embed_class).
-            let x = ops.residual(&x, &self.pos, None)?;
-            match &self.prefix {
-                Some(p) => ops.concat_tokens(&[p, &x])?,
-                None => x,
-            }
+            let x = ops.residual(&x, &self.pos.t, None)?;
+            self.with_prefix(ops, x)?
         };
         let attn = AttnParams::fused_qkv(c.num_heads, c.head_dim());
         for (i, b) in self.blocks.iter().enumerate() {
@@ -306,13 +316,17 @@ impl<O: Ops> Vit<O> {
             let h = b.norm1.ln(ops, &x, pre)?;
             let qkv = b.qkv.fwd(ops, &h, Act::None)?;
             let a = ops.attention(&qkv, &qkv, &qkv, &attn)?;
-            x = b.proj.fwd_residual(ops, &a, &x, b.ls1.as_ref())?;
+            x = b
+                .proj
+                .fwd_residual(ops, &a, &x, b.ls1.as_ref().map(|s| &s.t))?;
             if let Some(BlockFilm::PostAttn(g, be)) = &f {
                 x = ops.film(&x, g, be)?;
             }
             let h = b.norm2.ln(ops, &x, None)?;
             let m = b.fc1.fwd(ops, &h, c.act)?;
-            x = b.fc2.fwd_residual(ops, &m, &x, b.ls2.as_ref())?;
+            x = b
+                .fc2
+                .fwd_residual(ops, &m, &x, b.ls2.as_ref().map(|s| &s.t))?;
         }
         ops.mark("vit_end", &x);
         if let Some(n) = &self.final_norm {

@@ -8,7 +8,9 @@
 
 pub mod count;
 pub mod data;
+pub mod full;
 pub mod output;
+pub mod pretrain;
 pub mod tape;
 
 use crate::checkpoint::config::PolicyConfig;
@@ -232,6 +234,112 @@ pub fn lora_targets(
     v
 }
 
+/// Make the parameters of one site trainable as stored (its value read from `store`), adding
+/// their keys: a Linear's weight and bias (a generator half's rows), a norm's weight and bias,
+/// a stored tensor (positions, class and register tokens, LayerScale), an embedding table.
+pub fn train_fully<B: Backward>(
+    tape: &Tape<'_, B>,
+    store: &crate::checkpoint::WeightStore,
+    part: Part,
+    slot: Slot<'_, Tape<'_, B>>,
+    keys: &mut Vec<ParamKey>,
+) -> Result<()>
+where
+    B::Tensor: Clone,
+{
+    use crate::checkpoint::random::Init;
+    match slot {
+        Slot::Linear(lin) => {
+            let o = lin.origin.clone();
+            ensure!(
+                !o.stacked,
+                "{}: a stacked projection cannot be trained",
+                o.name
+            );
+            ensure!(
+                lin.lora.is_none(),
+                "{}: holds LoRA adapters; train it with LoRA (without --full) or merge them first",
+                o.name
+            );
+            let wname = format!("{}.weight", o.base);
+            let all = store.f32s(&wname, &o.shape, Init::Matrix)?;
+            let cols: usize = o.shape[1..].iter().product();
+            let (r0, n) = o.rows.unwrap_or((0, o.shape[0]));
+            let w = &all[r0 * cols..(r0 + n) * cols];
+            lin.w = tape.param_weight(&wname, w, n, cols)?;
+            keys.push(ParamKey {
+                name: wname,
+                shape: o.shape.clone(),
+                rows: o.rows,
+                part,
+            });
+            if lin.b.is_some() {
+                let bname = format!("{}.bias", o.base);
+                let all = store.f32s(&bname, &o.shape[..1], Init::Small)?;
+                lin.b = Some(tape.param_tensor(&bname, &all[r0..r0 + n], 1, n)?);
+                keys.push(ParamKey {
+                    name: bname,
+                    shape: o.shape[..1].to_vec(),
+                    rows: o.rows,
+                    part,
+                });
+            }
+        }
+        Slot::Tensor(st) => {
+            if let Some((name, shape, init)) = &st.key {
+                let (rows, cols) = tape.shape(&st.t);
+                let v = store.f32s(name, shape, *init)?;
+                st.t = tape.param_tensor(name, &v, rows, cols)?;
+                keys.push(ParamKey {
+                    name: name.clone(),
+                    shape: shape.clone(),
+                    rows: None,
+                    part,
+                });
+            }
+        }
+        Slot::Table {
+            w,
+            name,
+            rows,
+            cols,
+        } => {
+            let v = store.f32s(&name, &[rows, cols], Init::Matrix)?;
+            *w = tape.param_weight(&name, &v, rows, cols)?;
+            keys.push(ParamKey {
+                name,
+                shape: vec![rows, cols],
+                rows: None,
+                part,
+            });
+        }
+        Slot::Norm(n) => {
+            let d = n.dim;
+            let wname = format!("{}.weight", n.name);
+            let v = store.f32s(&wname, &[d], Init::Norm)?;
+            n.w = tape.param_tensor(&wname, &v, 1, d)?;
+            keys.push(ParamKey {
+                name: wname,
+                shape: vec![d],
+                rows: None,
+                part,
+            });
+            if n.b.is_some() {
+                let bname = format!("{}.bias", n.name);
+                let v = store.f32s(&bname, &[d], Init::Small)?;
+                n.b = Some(tape.param_tensor(&bname, &v, 1, d)?);
+                keys.push(ParamKey {
+                    name: bname,
+                    shape: vec![d],
+                    rows: None,
+                    part,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
 /// peft's `init_lora_weights="gaussian"`: `A ~ N(0, (1/r)²)`, `B = 0`. Factors already in the
 /// checkpoint (a base that holds adapters) are kept: training continues from them.
 fn insert_fresh_adapters(
@@ -394,61 +502,36 @@ where
         let store = &ck.store;
         policy.visit_params(&mut |part, slot| {
             let mode = mode_of(part, opts);
-            match slot {
-                Slot::Linear(lin) => match mode {
-                    Mode::Frozen => {}
-                    Mode::Lora => {
-                        if let Some((a, bm, _)) = &mut lin.lora {
-                            let name = &lin.origin.name;
-                            let (ar, ac) = tape.weight_shape(a);
-                            let (br, bc) = tape.weight_shape(bm);
-                            for (w, factor, rows, cols) in [(a, "lora_A", ar, ac), (bm, "lora_B", br, bc)] {
-                                let key = format!("{name}.{factor}.default.weight");
-                                let vals = store.f32s(&key, &[rows, cols], crate::checkpoint::random::Init::Small)?;
-                                *w = tape.param_weight(&key, &vals, rows, cols)?;
-                                keys.push(ParamKey { name: key, shape: vec![rows, cols], rows: None, part });
-                            }
-                            lora_modules += 1;
+            match (slot, mode) {
+                (_, Mode::Frozen) => {}
+                (Slot::Linear(lin), Mode::Lora) => {
+                    if let Some((a, bm, _)) = &mut lin.lora {
+                        let name = &lin.origin.name;
+                        let (ar, ac) = tape.weight_shape(a);
+                        let (br, bc) = tape.weight_shape(bm);
+                        for (w, factor, rows, cols) in
+                            [(a, "lora_A", ar, ac), (bm, "lora_B", br, bc)]
+                        {
+                            let key = format!("{name}.{factor}.default.weight");
+                            let vals = store.f32s(
+                                &key,
+                                &[rows, cols],
+                                crate::checkpoint::random::Init::Small,
+                            )?;
+                            *w = tape.param_weight(&key, &vals, rows, cols)?;
+                            keys.push(ParamKey {
+                                name: key,
+                                shape: vec![rows, cols],
+                                rows: None,
+                                part,
+                            });
                         }
-                    }
-                    Mode::Full => {
-                        let o = lin.origin.clone();
-                        ensure!(!o.stacked, "{}: a stacked projection cannot be trained", o.name);
-                        ensure!(
-                            lin.lora.is_none(),
-                            "{}: holds LoRA adapters; train it with LoRA (without --full) or merge them first",
-                            o.name
-                        );
-                        let wname = format!("{}.weight", o.base);
-                        let all = store.f32s(&wname, &o.shape, crate::checkpoint::random::Init::Matrix)?;
-                        let cols: usize = o.shape[1..].iter().product();
-                        let (r0, n) = o.rows.unwrap_or((0, o.shape[0]));
-                        let w = &all[r0 * cols..(r0 + n) * cols];
-                        lin.w = tape.param_weight(&wname, w, n, cols)?;
-                        keys.push(ParamKey { name: wname, shape: o.shape.clone(), rows: o.rows, part });
-                        if lin.b.is_some() {
-                            let bname = format!("{}.bias", o.base);
-                            let all = store.f32s(&bname, &o.shape[..1], crate::checkpoint::random::Init::Small)?;
-                            lin.b = Some(tape.param_tensor(&bname, &all[r0..r0 + n], 1, n)?);
-                            keys.push(ParamKey { name: bname, shape: o.shape[..1].to_vec(), rows: o.rows, part });
-                        }
-                    }
-                },
-                Slot::Norm(n) => {
-                    if mode == Mode::Full {
-                        let d = n.dim;
-                        let wname = format!("{}.weight", n.name);
-                        let v = store.f32s(&wname, &[d], crate::checkpoint::random::Init::Norm)?;
-                        n.w = tape.param_tensor(&wname, &v, 1, d)?;
-                        keys.push(ParamKey { name: wname, shape: vec![d], rows: None, part });
-                        if n.b.is_some() {
-                            let bname = format!("{}.bias", n.name);
-                            let v = store.f32s(&bname, &[d], crate::checkpoint::random::Init::Small)?;
-                            n.b = Some(tape.param_tensor(&bname, &v, 1, d)?);
-                            keys.push(ParamKey { name: bname, shape: vec![d], rows: None, part });
-                        }
+                        lora_modules += 1;
                     }
                 }
+                // Under LoRA everything but the adapters stays frozen.
+                (_, Mode::Lora) => {}
+                (slot, Mode::Full) => train_fully(&tape, store, part, slot, &mut keys)?,
             }
             Ok(())
         })?;

@@ -1,0 +1,147 @@
+//! `tacfilm pretrain-tactile`: the small tactile encoder pretrained on the logs' sensor frames.
+
+use crate::DeviceKind;
+use anyhow::{ensure, Result};
+use clap::{Args, ValueEnum};
+use std::path::PathBuf;
+use tacfilm::checkpoint::config::PolicyConfig;
+use tacfilm::cpu::CpuOps;
+use tacfilm::gpu::GpuOps;
+use tacfilm::train::pretrain::{self, Objective, PretrainOptions};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum ObjectiveArg {
+    /// Masked autoencoding: reconstruct the pixels of dropped patches.
+    Mae,
+    /// Regress each patch's contact intensity.
+    Contact,
+}
+
+#[derive(Args, Debug)]
+pub struct PretrainArgs {
+    /// Episode logs, or folders of them, whose /tactile frames to learn from.
+    #[arg(long, required = true, num_args = 1..)]
+    pub data: Vec<PathBuf>,
+    /// The encoder file to write (a folder: tactile_encoder.safetensors in it).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The built-in config whose tactile encoder shape to train (tiny-tacfilm, small-tacfilm).
+    #[arg(long, default_value = "tiny-tacfilm")]
+    pub config: String,
+    /// Encoder input side (a multiple of its patch size).
+    #[arg(long)]
+    pub img_size: Option<usize>,
+    /// Sensor frames between the two frames of a pair.
+    #[arg(long)]
+    pub frame_stride: Option<usize>,
+    /// What the encoder learns to do: reconstruct dropped patches, or regress contact.
+    #[arg(long, value_enum, default_value = "mae")]
+    pub objective: ObjectiveArg,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 500)]
+    pub steps: u64,
+    /// Frames per step.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// AdamW's learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Share of patches dropped (mae).
+    #[arg(long, default_value_t = 0.75)]
+    pub mask_ratio: f64,
+    /// Width of the light decoder (mae).
+    #[arg(long, default_value_t = 32)]
+    pub decoder_dim: usize,
+    /// At most this many frames, evenly spaced over the logs.
+    #[arg(long, default_value_t = 4000)]
+    pub max_frames: usize,
+    /// Seed of the initial weights, the frames drawn and the masks.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    /// Where to train.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceKind,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn pretrain_tactile(a: &PretrainArgs) -> Result<i32> {
+    let base = PolicyConfig::named(&a.config)?;
+    let mut cfg = base
+        .tactile
+        .clone()
+        .ok_or_else(|| anyhow::anyhow!("{} has no tactile encoder", a.config))?;
+    if let Some(s) = a.img_size {
+        ensure!(
+            s > 0 && s % cfg.patch_size == 0,
+            "--img-size {s} is not a multiple of the patch size {}",
+            cfg.patch_size
+        );
+        cfg.img_size = s;
+    }
+    let stride = a.frame_stride.unwrap_or(base.frame_stride);
+    ensure!(stride >= 1, "--frame-stride must be at least 1");
+    let logs = pretrain::log_files(&a.data)?;
+    let frames = pretrain::load_frames(&logs, &cfg, stride, a.max_frames)?;
+    let o = PretrainOptions {
+        out: a.out.clone(),
+        steps: a.steps,
+        batch: a.batch,
+        lr: a.lr,
+        objective: match a.objective {
+            ObjectiveArg::Mae => Objective::Mae,
+            ObjectiveArg::Contact => Objective::Contact,
+        },
+        mask_ratio: a.mask_ratio,
+        decoder_dim: a.decoder_dim,
+        seed: a.seed,
+        max_frames: a.max_frames,
+    };
+    let mut log = String::from("step,loss\n");
+    let quiet = a.json;
+    let mut progress = |s: u64, l: f64| {
+        log.push_str(&format!("{s},{l}\n"));
+        if !quiet && (s == 1 || s % 50 == 0 || s == a.steps) {
+            eprintln!("step {s}/{}: loss {l:.5}", a.steps);
+        }
+    };
+    let s = match a.device {
+        DeviceKind::Cpu => pretrain::pretrain(
+            &CpuOps::new(),
+            &cfg,
+            stride,
+            &frames,
+            logs.len(),
+            &o,
+            &mut progress,
+        )?,
+        DeviceKind::Gpu => {
+            let ops = GpuOps::new(&Default::default())?;
+            pretrain::pretrain(&ops, &cfg, stride, &frames, logs.len(), &o, &mut progress)?
+        }
+    };
+    std::fs::write(pretrain::log_path(std::path::Path::new(&s.out)), log)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    } else {
+        println!(
+            "{} steps ({:?}) on {} frames of {} log(s) ({}): loss {:.5} → {:.5} (first/last tenth \
+             {:.5} → {:.5}), {:.1} s; {} encoder parameters written to {}",
+            s.steps,
+            s.objective,
+            s.frames,
+            s.logs,
+            s.backend,
+            s.first_loss,
+            s.final_loss,
+            s.first_tenth_loss,
+            s.last_tenth_loss,
+            s.seconds,
+            s.encoder_params,
+            s.out
+        );
+        eprintln!("tacfilm.json \"tactile_encoder\": {}", s.block);
+    }
+    Ok(0)
+}
