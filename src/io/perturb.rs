@@ -48,7 +48,7 @@ impl Camera for PerturbedCamera {
             Perturbation::Freeze(p) => {
                 // The same frames as the offline replay's: of each `period`, the first arrives.
                 let period = (1.0 / (1.0 - p as f64)).round().max(1.0) as u64;
-                if i % period != 0 && self.kept.is_some() {
+                if !i.is_multiple_of(period) && self.kept.is_some() {
                     return Ok(self.kept.clone());
                 }
             }
