@@ -224,6 +224,17 @@ fn learns(device: &str, episode_steps: u64, steps: u64, decay_after: u64) {
     for f in &files {
         assert!(out.join(f).exists(), "{f} missing from the output");
     }
+    // peft reads the adapters with this config: its r must be the factors' rank (it scales by
+    // lora_alpha / r) and its targets whole module paths (a leaf name would match more modules).
+    let cfg: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("adapter_config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["r"], 4, "{cfg}");
+    assert_eq!(cfg["lora_alpha"], 4, "{cfg}");
+    let targets = cfg["target_modules"].as_array().unwrap();
+    assert!(
+        targets.iter().all(|t| t.as_str().unwrap().contains('.')),
+        "leaf names in target_modules: {cfg}"
+    );
 
     // The output as a checkpoint, on the CPU reference: the first observation's chunk.
     let ck = Checkpoint::open(&out, &ConfigOverrides::default()).unwrap();

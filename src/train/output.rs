@@ -241,14 +241,29 @@ where
         }
     } else if !adapters.is_empty() {
         write_safetensors(&out.join("adapter_model.safetensors"), &adapters, None)?;
+        // Full module paths, not leaf names: peft matches a target against the end of every
+        // module's path, so a leaf name like `fc1` would also put adapters on the action head
+        // and the fusion layers, which hold none here.
         let mut targets: Vec<String> = adapters
             .keys()
             .filter_map(|k| k.strip_suffix(".lora_A.weight"))
-            .map(|m| m.rsplit('.').next().unwrap_or(m).to_string())
+            .map(|m| m.strip_prefix("base_model.model.").unwrap_or(m).to_string())
             .collect();
         targets.sort();
         targets.dedup();
-        let r = o.lora_rank;
+        // The rank the factors have (a base's own adapters keep theirs), which can differ from
+        // --lora-rank; peft scales by lora_alpha / r, so a wrong r would rescale every update.
+        let mut ranks: Vec<usize> = adapters
+            .iter()
+            .filter(|(k, _)| k.ends_with(".lora_A.weight"))
+            .map(|(_, (_, shape, _))| shape[0])
+            .collect();
+        ranks.sort();
+        ranks.dedup();
+        if ranks.len() > 1 {
+            bail!("adapters of several ranks {ranks:?}: one adapter_config.json cannot describe them");
+        }
+        let r = ranks.first().copied().unwrap_or(o.lora_rank);
         let cfg = serde_json::json!({
             "peft_type": "LORA",
             "r": r,
