@@ -261,7 +261,9 @@ where
         ranks.sort();
         ranks.dedup();
         if ranks.len() > 1 {
-            bail!("adapters of several ranks {ranks:?}: one adapter_config.json cannot describe them");
+            bail!(
+                "adapters of several ranks {ranks:?}: one adapter_config.json cannot describe them"
+            );
         }
         let r = ranks.first().copied().unwrap_or(o.lora_rank);
         let cfg = serde_json::json!({
