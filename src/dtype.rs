@@ -137,7 +137,10 @@ impl DType {
     /// Decode little-endian bytes of this dtype into f32 (exact: every f16/bf16 is an f32).
     /// A block-quantized dtype needs the row length: [`DType::decode_rows_into`].
     pub fn decode_into(self, bytes: &[u8], out: &mut [f32]) {
-        assert!(!self.is_quantized(), "decode_into: {self} needs decode_rows_into");
+        assert!(
+            !self.is_quantized(),
+            "decode_into: {self} needs decode_rows_into"
+        );
         let n = out.len();
         assert_eq!(
             bytes.len(),
@@ -227,7 +230,10 @@ impl DType {
     }
 
     pub fn decode(self, bytes: &[u8]) -> Vec<f32> {
-        assert!(!self.is_quantized(), "decode: {self} needs decode_rows_into");
+        assert!(
+            !self.is_quantized(),
+            "decode: {self} needs decode_rows_into"
+        );
         let mut out = vec![0.0; bytes.len() / self.size_bytes()];
         self.decode_into(bytes, &mut out);
         out

@@ -286,7 +286,11 @@ impl Case {
                 let b = t(1, n, 0.5)?;
                 let w = weight(o, seed ^ 1, dtype, n, k)?;
                 // LoRA factors are never quantized: f32 over a quantized base.
-                let fd = if dtype.is_quantized() { DType::F32 } else { dtype };
+                let fd = if dtype.is_quantized() {
+                    DType::F32
+                } else {
+                    dtype
+                };
                 let a = weight(o, seed ^ 2, fd, r, k)?;
                 let bm = weight(o, seed ^ 3, fd, n, r)?;
                 // OFT's α = min(r, 16).

@@ -166,8 +166,8 @@ pub fn dequantize_into(dtype: DType, bytes: &[u8], cols: usize, out: &mut [f32])
     );
     for (row, o) in bytes.chunks_exact(rb).zip(out.chunks_exact_mut(cols)) {
         for (j, ob) in o.chunks_mut(BLOCK).enumerate() {
-            let d = f16::from_bits(u16::from_le_bytes([row[db + 2 * j], row[db + 2 * j + 1]]))
-                .to_f32();
+            let d =
+                f16::from_bits(u16::from_le_bytes([row[db + 2 * j], row[db + 2 * j + 1]])).to_f32();
             match dtype {
                 DType::Q8_0 => {
                     for (v, &q) in ob.iter_mut().zip(&row[j * BLOCK..]) {
@@ -201,7 +201,12 @@ pub fn eligible(name: &str, shape: &[usize]) -> bool {
 
 /// The components `tacfilm quantize` (and quantize-at-load) touches, by store key prefix: the
 /// towers, the projector, the language model, the tactile encoder.
-pub const COMPONENTS: [&str; 4] = ["vision_backbone.", "projector.", "language_model.", "tactile."];
+pub const COMPONENTS: [&str; 4] = [
+    "vision_backbone.",
+    "projector.",
+    "language_model.",
+    "tactile.",
+];
 
 /// Whether the tensor the store knows as `name` is quantized: in one of [`COMPONENTS`] and
 /// [`eligible`].
@@ -214,9 +219,11 @@ pub fn quantizes(name: &str, shape: &[usize]) -> bool {
 pub fn split_preset(name: &str) -> Result<(&str, Option<DType>)> {
     match name.rsplit_once(':') {
         Some((p, q)) => {
-            let d = DType::parse(q).filter(|d| d.is_quantized()).ok_or_else(|| {
-                anyhow!("random weights {name:?}: the suffix after `:` is q8 or q4")
-            })?;
+            let d = DType::parse(q)
+                .filter(|d| d.is_quantized())
+                .ok_or_else(|| {
+                    anyhow!("random weights {name:?}: the suffix after `:` is q8 or q4")
+                })?;
             Ok((p, Some(d)))
         }
         None => Ok((name, None)),
@@ -246,7 +253,9 @@ pub fn shape_meta(dtype: DType, rows: usize, cols: usize) -> String {
 pub fn parse_shape_meta(v: &str) -> Result<(DType, usize, usize)> {
     let bad = || anyhow!("quantized-tensor metadata {v:?} is not `q8_0|q4_0 ROWS,COLS`");
     let (d, s) = v.split_once(' ').ok_or_else(bad)?;
-    let dtype = DType::parse(d).filter(|d| d.is_quantized()).ok_or_else(bad)?;
+    let dtype = DType::parse(d)
+        .filter(|d| d.is_quantized())
+        .ok_or_else(bad)?;
     let (r, c) = s.split_once(',').ok_or_else(bad)?;
     let rows = r.trim().parse().map_err(|_| bad())?;
     let cols = c.trim().parse().map_err(|_| bad())?;
@@ -272,7 +281,11 @@ pub fn file_entries(
 /// Split the in-memory layout of a `[rows, cols]` matrix into the file's data and scale
 /// tensors' bytes.
 pub fn split(dtype: DType, bytes: &[u8], rows: usize, cols: usize) -> (Vec<u8>, Vec<u8>) {
-    let (rb, db, nb) = (row_bytes(dtype, cols), data_bytes(dtype, cols), blocks(cols));
+    let (rb, db, nb) = (
+        row_bytes(dtype, cols),
+        data_bytes(dtype, cols),
+        blocks(cols),
+    );
     assert_eq!(bytes.len(), rows * rb);
     let mut data = Vec::with_capacity(rows * db);
     let mut scales = Vec::with_capacity(rows * nb * 2);
@@ -342,7 +355,10 @@ pub struct FileReport {
 
 /// Bytes of a file's tensors (headers aside).
 fn tensor_bytes(st: &safetensors::SafeTensors<'_>) -> u64 {
-    st.tensors().iter().map(|(_, v)| v.data().len() as u64).sum()
+    st.tensors()
+        .iter()
+        .map(|(_, v)| v.data().len() as u64)
+        .sum()
 }
 
 /// Write `src` (a safetensors file) to `dst` with every [`eligible`] float tensor quantized to
@@ -374,7 +390,9 @@ pub fn quantize_file(
     let mut kept: Vec<(String, safetensors::tensor::TensorView<'_>)> = Vec::new();
     let mut quantized = Vec::new();
     for name in names {
-        let view = st.tensor(&name).map_err(|e| anyhow!("{}: {name}: {e}", src.display()))?;
+        let view = st
+            .tensor(&name)
+            .map_err(|e| anyhow!("{}: {name}: {e}", src.display()))?;
         let float = match view.dtype() {
             safetensors::Dtype::F32 => Some(DType::F32),
             safetensors::Dtype::F16 => Some(DType::F16),
@@ -386,7 +404,10 @@ pub fn quantize_file(
                 let (rows, cols) = (view.shape()[0], view.shape()[1]);
                 let values = f.decode(view.data());
                 if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                    bail!("{}: {name} holds a non-finite value at element {i}", src.display());
+                    bail!(
+                        "{}: {name} holds a non-finite value at element {i}",
+                        src.display()
+                    );
                 }
                 let bytes = quantize(dtype, &values, cols);
                 let (data, scales) = split(dtype, &bytes, rows, cols);
@@ -397,7 +418,12 @@ pub fn quantize_file(
                     safetensors::Dtype::U8
                 };
                 out.push((dn, ddt, vec![rows, data_bytes(dtype, cols)], data));
-                out.push((sn, safetensors::Dtype::F16, vec![rows, blocks(cols)], scales));
+                out.push((
+                    sn,
+                    safetensors::Dtype::F16,
+                    vec![rows, blocks(cols)],
+                    scales,
+                ));
                 meta.insert(mk, shape_meta(dtype, rows, cols));
                 quantized.push(name);
             }
@@ -419,7 +445,9 @@ pub fn quantize_file(
         .map_err(|e| anyhow!("writing {}: {e}", tmp.display()))?;
     std::fs::rename(&tmp, dst).with_context(|| format!("writing {}", dst.display()))?;
     let report = FileReport {
-        file: dst.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
+        file: dst
+            .file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
         quantized: quantized.len(),
         kept: kept_n,
         bytes_in,
@@ -434,7 +462,10 @@ pub fn quantize_file(
 /// quantized tensors' pairs, and every other file (configs, tokenizer, action head, proprio
 /// projector, fusion, adapters, an OFT+ backbone `.pt`) is copied as it is.
 pub fn quantize_checkpoint(src: &Path, dst: &Path, dtype: DType) -> Result<Vec<FileReport>> {
-    ensure!(dtype.is_quantized(), "quantize: {dtype} is not q8_0 or q4_0");
+    ensure!(
+        dtype.is_quantized(),
+        "quantize: {dtype} is not q8_0 or q4_0"
+    );
     let src = &crate::checkpoint::hub::resolve(src)?;
     let files = crate::checkpoint::CheckpointFiles::find(src)?;
     if dst.exists() {
@@ -621,7 +652,10 @@ mod tests {
                 // ±127·f16(amax / 127): off by the scale's rounding only.
                 assert!((y[3] + 0.75).abs() <= 0.75 * 1e-3 && (y[40] - 2.0).abs() <= 2e-3);
             }
-            assert!(y.iter().enumerate().all(|(i, &v)| v == 0.0 || [3, 10, 40].contains(&i)));
+            assert!(y
+                .iter()
+                .enumerate()
+                .all(|(i, &v)| v == 0.0 || [3, 10, 40].contains(&i)));
         }
         let z = roundtrip(DType::Q4_0, &[0.0; 40], 40);
         assert!(z.iter().all(|&v| v == 0.0));
@@ -636,10 +670,25 @@ mod tests {
             let (db, nb) = (data_bytes(dtype, cols), blocks(cols));
             let j = join(dtype, rows, cols, (&[rows, db], &d), (&[rows, nb], &s), "w").unwrap();
             assert_eq!(j, b);
-            assert!(join(dtype, rows, cols, (&[rows, db + 1], &d), (&[rows, nb], &s), "w").is_err());
+            assert!(join(
+                dtype,
+                rows,
+                cols,
+                (&[rows, db + 1], &d),
+                (&[rows, nb], &s),
+                "w"
+            )
+            .is_err());
             let mut bad = s.clone();
             bad[2..4].copy_from_slice(&0x7c00u16.to_le_bytes());
-            let e = join(dtype, rows, cols, (&[rows, db], &d), (&[rows, nb], &bad), "w");
+            let e = join(
+                dtype,
+                rows,
+                cols,
+                (&[rows, db], &d),
+                (&[rows, nb], &bad),
+                "w",
+            );
             assert!(e.unwrap_err().to_string().contains("not finite"));
         }
     }
@@ -655,10 +704,16 @@ mod tests {
             assert!(eligible(n, &[64, 64]), "{n}");
         }
         for (n, s) in [
-            ("language_model.model.embed_tokens.weight", &[100usize, 64][..]),
+            (
+                "language_model.model.embed_tokens.weight",
+                &[100usize, 64][..],
+            ),
             ("language_model.lm_head.weight", &[100, 64]),
             ("language_model.model.norm.weight", &[64]),
-            ("vision_backbone.featurizer.patch_embed.proj.weight", &[64, 3, 14, 14]),
+            (
+                "vision_backbone.featurizer.patch_embed.proj.weight",
+                &[64, 3, 14, 14],
+            ),
             ("x.lora_A.default.weight", &[8, 64]),
             ("action_head.model.fc1.weight", &[64, 64]),
             ("projector.fc1.bias", &[64, 64]),

@@ -385,5 +385,8 @@ fn a_policy_run_in_lockstep_with_a_fixed_latency_is_reproducible() {
     assert!(!a.chunks.is_empty());
     assert_eq!(chunks(&a), chunks(&b));
     let meta = a.meta.unwrap();
-    assert_eq!(meta.extra.get("perturb").map(String::as_str), Some("dim=0.5"));
+    assert_eq!(
+        meta.extra.get("perturb").map(String::as_str),
+        Some("dim=0.5")
+    );
 }

@@ -63,7 +63,12 @@ fn inputs(dir: &Path, ck: &Checkpoint) -> StepInputs {
 /// Max-abs and RMS of the difference of two normalised chunks, and the RMS of `b`.
 fn diff(a: &ActionChunk, b: &ActionChunk) -> (f64, f64, f64) {
     let (mut max, mut sq, mut ref_sq, mut n) = (0f64, 0f64, 0f64, 0usize);
-    for (x, y) in a.normalized.iter().flatten().zip(b.normalized.iter().flatten()) {
+    for (x, y) in a
+        .normalized
+        .iter()
+        .flatten()
+        .zip(b.normalized.iter().flatten())
+    {
         let d = (*x as f64 - *y as f64).abs();
         max = max.max(d);
         sq += d * d;
@@ -80,7 +85,10 @@ fn gpu() -> Option<GpuOps> {
     }) {
         Ok(g) => Some(g),
         Err(e) => {
-            assert!(!std::env::var("CI").is_ok_and(|v| v == "true"), "CI=true and no GPU: {e:#}");
+            assert!(
+                !std::env::var("CI").is_ok_and(|v| v == "true"),
+                "CI=true and no GPU: {e:#}"
+            );
             eprintln!("SKIPPED the GPU half: no adapter ({e:#})");
             None
         }
@@ -102,7 +110,10 @@ fn quantized_fixtures_load_run_and_match_across_backends() {
             let out = tmp.join(format!("{name}-{dtype}"));
             let reports = tacfilm::quant::quantize_checkpoint(&dir, &out, dtype)
                 .unwrap_or_else(|e| panic!("{name} {dtype}: {e:#}"));
-            assert!(reports.iter().any(|r| r.quantized > 0), "{name}: nothing quantized");
+            assert!(
+                reports.iter().any(|r| r.quantized > 0),
+                "{name}: nothing quantized"
+            );
             let ck = Checkpoint::open(&out, &ConfigOverrides::default())
                 .unwrap_or_else(|e| panic!("{name} {dtype}: {e:#}"));
             // Every quantized component is smaller, the others unchanged.
@@ -132,7 +143,10 @@ fn quantized_fixtures_load_run_and_match_across_backends() {
                 eprintln!("{name:<20} {dtype}: GPU vs CPU of the quantized policy: {gmax:.2e}");
                 // The float fixtures' GPU-vs-CPU contract (f32 weights 1e-4, bf16 2e-3):
                 // both dequantize to the same values, so only f32 rounding order differs.
-                assert!(gmax <= 2e-3, "{name} {dtype}: GPU and CPU differ by {gmax:e}");
+                assert!(
+                    gmax <= 2e-3,
+                    "{name} {dtype}: GPU and CPU differ by {gmax:e}"
+                );
             }
         }
     }
@@ -156,6 +170,9 @@ fn quantizing_twice_and_overwriting_are_refused() {
     let again = tacfilm::quant::quantize_checkpoint(&q8, &tmp.join("q8q4"), DType::Q4_0);
     assert!(again.unwrap_err().to_string().contains("already quantized"));
     let over = tacfilm::quant::quantize_checkpoint(&dir, &q8, DType::Q4_0);
-    assert!(over.unwrap_err().to_string().contains("not an empty directory"));
+    assert!(over
+        .unwrap_err()
+        .to_string()
+        .contains("not an empty directory"));
     let _ = std::fs::remove_dir_all(&tmp);
 }

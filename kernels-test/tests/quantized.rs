@@ -20,7 +20,10 @@ fn quantized_products_match_on_every_path() {
         };
         let Some(gpu) = gpu_or_skip(opts) else { return };
         let report = run_quiet(&gpu, &quantized_cases());
-        eprintln!("linear_direct {linear_direct:?}: {} cases", report.cases.len());
+        eprintln!(
+            "linear_direct {linear_direct:?}: {} cases",
+            report.cases.len()
+        );
         assert_all_pass(&report);
     }
 }
@@ -100,16 +103,36 @@ fn backward_dx_over_a_quantized_base_matches() {
             let x = rng.vec(m * k, 1.0);
             let dy = rng.vec(m * n, 1.0);
             let w = HostWeight::from_f32(dtype, n, k, &rng.vec(n * k, 0.5));
-            let (wg, wc) = (gpu.upload_weight(&w).unwrap(), cpu.upload_weight(&w).unwrap());
+            let (wg, wc) = (
+                gpu.upload_weight(&w).unwrap(),
+                cpu.upload_weight(&w).unwrap(),
+            );
             let (xg, xc) = (gpu.upload(&x, m, k).unwrap(), cpu.upload(&x, m, k).unwrap());
-            let (dg, dc) = (gpu.upload(&dy, m, n).unwrap(), cpu.upload(&dy, m, n).unwrap());
-            let g = gpu.linear_backward(&xg, &wg, &dg, want).unwrap().dx.unwrap();
-            let c = cpu.linear_backward(&xc, &wc, &dc, want).unwrap().dx.unwrap();
+            let (dg, dc) = (
+                gpu.upload(&dy, m, n).unwrap(),
+                cpu.upload(&dy, m, n).unwrap(),
+            );
+            let g = gpu
+                .linear_backward(&xg, &wg, &dg, want)
+                .unwrap()
+                .dx
+                .unwrap();
+            let c = cpu
+                .linear_backward(&xc, &wc, &dc, want)
+                .unwrap()
+                .dx
+                .unwrap();
             gpu.check_output(&g).unwrap();
             let (nmse, max_abs, finite) =
                 tacfilm::parity::compare(&gpu.download(&g).unwrap(), &c.data);
-            eprintln!("dx {dtype} {m}x{k}x{n} ({} chunks): nmse {nmse:.2e} max_abs {max_abs:.2e}", wg.chunks.len());
-            assert!(finite && nmse <= 1e-9 && max_abs <= 1e-4, "dx {dtype} {m}x{k}x{n}");
+            eprintln!(
+                "dx {dtype} {m}x{k}x{n} ({} chunks): nmse {nmse:.2e} max_abs {max_abs:.2e}",
+                wg.chunks.len()
+            );
+            assert!(
+                finite && nmse <= 1e-9 && max_abs <= 1e-4,
+                "dx {dtype} {m}x{k}x{n}"
+            );
         }
     }
 }

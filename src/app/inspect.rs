@@ -145,7 +145,10 @@ pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i
             );
         }
         let (b, p) = comps.iter().fold((0u64, 0u64), |(b, p), c| {
-            (b + c["bytes"].as_u64().unwrap_or(0), p + c["params"].as_u64().unwrap_or(0))
+            (
+                b + c["bytes"].as_u64().unwrap_or(0),
+                p + c["params"].as_u64().unwrap_or(0),
+            )
         });
         println!(
             "  {:<26} {:>14} params {:>10.1} MiB {:>6.3} B/param",

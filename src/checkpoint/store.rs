@@ -466,7 +466,10 @@ impl WeightStore {
 
     /// Quantize eligible float weights to `dtype` as they are read (see the field's docs).
     pub fn quantize_on_load(&mut self, dtype: DType) -> Result<()> {
-        anyhow::ensure!(dtype.is_quantized(), "quantize on load: {dtype} is not q8_0 or q4_0");
+        anyhow::ensure!(
+            dtype.is_quantized(),
+            "quantize on load: {dtype} is not q8_0 or q4_0"
+        );
         self.quantize = Some(dtype);
         Ok(())
     }
