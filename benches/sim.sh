@@ -11,12 +11,15 @@
 #                  [--demos N] [--base-steps N] [--ft-steps N] [--pretrain-steps N]
 #                  [--rollouts N] [--rollout-seconds S] [--ablation-methods "none film-all"]
 #                  [--ablation-tasks "round-2mm"] [--config tiny-tacfilm] [--batch N]
-#                  [--results FILE]
+#                  [--demo-seconds S] [--size NAME] [--results FILE]
 #
 #   --quick        a couple of demos, a few steps, one rollout per method: checks that every
 #                  stage works (not that anything learns); about 2-3 minutes on 2 cores
 #   --out DIR      where everything goes (default: bench-sim/); DIR/SIM_RESULTS.md is the table
 #   --results F    also copy the table there (e.g. benches/SIM_RESULTS.md)
+#   --size NAME    what the table calls this size
+#   A run is resumable: stages whose outputs exist in DIR are skipped (a rollout whose log
+#   exists too), so a larger --rollouts adds rollouts to the same policies.
 #   --seeds        training seeds; each method is fine-tuned and rolled out once per seed
 #   --tasks        MuJoCo scenes (round|square)-(2|1|0.5)mm; each is also the logged task name
 #   --rollouts N   seeded rollouts per task, method and seed (rollout seeds 1000.., the same set
@@ -87,7 +90,7 @@ while [ $# -gt 0 ]; do
         --config) config="$2"; shift 2 ;;
         --batch) batch="$2"; shift 2 ;;
         --size) size="$2"; shift 2 ;;
-        -h|--help) sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "sim.sh: unknown argument $1" >&2; exit 2 ;;
     esac
 done
