@@ -82,7 +82,7 @@ pub fn pretrain_tactile(a: &PretrainArgs) -> Result<i32> {
     }
     let stride = a.frame_stride.unwrap_or(base.frame_stride);
     ensure!(stride >= 1, "--frame-stride must be at least 1");
-    let logs = pretrain::log_files(&a.data)?;
+    let logs = tacfilm::train::data::episode_files(&a.data)?;
     let frames = pretrain::load_frames(&logs, &cfg, stride, a.max_frames)?;
     let o = PretrainOptions {
         out: a.out.clone(),

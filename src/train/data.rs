@@ -65,8 +65,9 @@ impl Dataset {
     }
 }
 
-/// Every `.mcap` under the given files and directories (directories searched recursively),
-/// sorted within each directory so that the order is reproducible.
+/// Every `.mcap` under the given files and directories (directories searched recursively,
+/// a recording session's `discarded/` takes left out), sorted within each directory so that
+/// the order is reproducible.
 pub fn episode_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
         let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -76,6 +77,9 @@ pub fn episode_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
         entries.sort();
         for p in entries {
             if p.is_dir() {
+                if p.file_name().is_some_and(|n| n == "discarded") {
+                    continue;
+                }
                 walk(&p, out)?;
             } else if p.extension().is_some_and(|e| e == "mcap") {
                 out.push(p);

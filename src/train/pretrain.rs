@@ -97,27 +97,6 @@ pub struct PretrainSummary {
     pub block: serde_json::Value,
 }
 
-/// Every log of `paths` (a file, or the `.mcap` files directly in a folder).
-pub fn log_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    for p in paths {
-        if p.is_dir() {
-            let mut v: Vec<PathBuf> = std::fs::read_dir(p)
-                .with_context(|| format!("listing {}", p.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.is_file() && f.extension().is_some_and(|e| e == "mcap"))
-                .collect();
-            v.sort();
-            out.extend(v);
-        } else {
-            ensure!(p.is_file(), "{}: no such log or folder", p.display());
-            out.push(p.clone());
-        }
-    }
-    ensure!(!out.is_empty(), "no logs: give --data LOG_OR_DIR");
-    Ok(out)
-}
-
 /// The encoder inputs `[C, S²]` of every full-rate `/tactile` frame that has one
 /// `stride` frames before it, evenly thinned to `max` frames.
 pub fn load_frames(
