@@ -497,8 +497,9 @@ struct RecordArgs {
     /// The operator's device: spacemouse, spacemouse:/dev/hidrawN or scripted.
     ///
     /// spacemouse finds a 3Dconnexion SpaceMouse by its USB vendor id; spacemouse:/dev/hidrawN
-    /// opens that node; scripted plays a fixed motion, for dry runs.
-    #[arg(long, alias = "operator", default_value = "spacemouse")]
+    /// opens that node; scripted plays a fixed motion on the built-in sim (for dry runs) and
+    /// is the peg-insertion expert on a mujoco: robot.
+    #[arg(long, visible_alias = "operator", default_value = "spacemouse")]
     teleop: String,
     /// Translation gain: metres per step at full deflection (m).
     #[arg(long, default_value_t = 0.01)]
