@@ -216,7 +216,11 @@ fn a_robot_fault_stops_with_its_reason_and_the_log_stays_readable() {
 fn bad_devices_are_one_line_errors() {
     for (flag, value, expect) in [
         ("--robot", "franka://127.0.0.9", "127.0.0.9"),
-        ("--robot", "ur5://x", "expected franka://HOST, mujoco:SCENE or sim"),
+        (
+            "--robot",
+            "ur5://x",
+            "expected franka://HOST, mujoco:SCENE or sim",
+        ),
         ("--camera", "v4l2:/dev/video99", "/dev/video99"),
         ("--tactile", "digit:D00000", "D00000"),
     ] {
