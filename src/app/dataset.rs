@@ -52,7 +52,8 @@ fn label_name(ep: &Episode) -> String {
     }
 }
 
-fn files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+/// The log files of `dirs` (searched recursively), a session's `discarded/` takes left out.
+pub(crate) fn files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let (files, errors) = tacfilm::log::collect_logs(dirs);
     if let Some(e) = errors.into_iter().next() {
         return Err(e);

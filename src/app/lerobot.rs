@@ -22,27 +22,6 @@ fn hist_add(h: &mut [[u64; 256]; 3], img: &RgbImage) {
     }
 }
 
-/// The log files of `dirs`, a session's `discarded/` takes left out.
-fn log_files(dirs: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    let (files, errors) = tacfilm::log::collect_logs(dirs);
-    if let Some(e) = errors.into_iter().next() {
-        return Err(e);
-    }
-    let files: Vec<PathBuf> = files
-        .into_iter()
-        .filter(|f| !f.components().any(|c| c.as_os_str() == "discarded"))
-        .collect();
-    ensure!(
-        !files.is_empty(),
-        "no episodes: {} holds no .mcap log",
-        dirs.iter()
-            .map(|p| p.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ")
-    );
-    Ok(files)
-}
-
 /// A new, empty output folder.
 fn new_dir(out: &Path) -> Result<()> {
     if out.exists() {
@@ -326,7 +305,7 @@ pub fn export(dirs: &[PathBuf], out: &Path, video: bool, stride: usize, json: bo
         "--video: this tacfilm has no video encoder; without --video every frame is stored \
          as an image feature with the bytes the log holds, which lerobot reads the same way"
     );
-    let files = log_files(dirs)?;
+    let files = super::dataset::files(dirs)?;
     new_dir(out)?;
     let mut features: Option<BTreeMap<String, Feature>> = None;
     let mut writer: Option<lr::DataWriter> = None;
