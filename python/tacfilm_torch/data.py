@@ -214,17 +214,45 @@ def encoder_input(tc, cur, prev, bg):
     return tactile_input(cur, prev, bg, tc["img_size"])
 
 
+def quat_from_rotation(r):
+    """src/io/mod.rs `quat_from_rotation`: Shepperd's method, unit `[w, x, y, z]`."""
+    tr = r[0][0] + r[1][1] + r[2][2]
+    if tr > max(r[0][0], r[1][1], r[2][2]):
+        s = math.sqrt(max(1.0 + tr, 0.0)) * 2.0
+        q = [0.25 * s, (r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s]
+    elif r[0][0] >= r[1][1] and r[0][0] >= r[2][2]:
+        s = math.sqrt(max(1.0 + r[0][0] - r[1][1] - r[2][2], 0.0)) * 2.0
+        q = [(r[2][1] - r[1][2]) / s, 0.25 * s, (r[0][1] + r[1][0]) / s, (r[0][2] + r[2][0]) / s]
+    elif r[1][1] >= r[2][2]:
+        s = math.sqrt(max(1.0 - r[0][0] + r[1][1] - r[2][2], 0.0)) * 2.0
+        q = [(r[0][2] - r[2][0]) / s, (r[0][1] + r[1][0]) / s, 0.25 * s, (r[1][2] + r[2][1]) / s]
+    else:
+        s = math.sqrt(max(1.0 - r[0][0] - r[1][1] + r[2][2], 0.0)) * 2.0
+        q = [(r[1][0] - r[0][1]) / s, (r[0][2] + r[2][0]) / s, (r[1][2] + r[2][1]) / s, 0.25 * s]
+    n = math.sqrt(sum(v * v for v in q))
+    return [v / n for v in q]
+
+
+def rotation_log(r):
+    """src/io/mod.rs `rotation_log` (scipy's `as_rotvec`): axis × angle, angle in [0, π]."""
+    q = quat_from_rotation(r)
+    if q[0] < 0.0:
+        q = [-v for v in q]
+    n = math.sqrt(q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    angle = 2.0 * math.atan2(n, q[0])
+    if angle < 1e-3:
+        k = 2.0 + angle * angle / 12.0 + 7.0 * angle ** 4 / 2880.0
+    else:
+        k = angle / n
+    return [q[1] * k, q[2] * k, q[3] * k]
+
+
 def proprio_from_state(obs, dim):
     """src/control/mod.rs `proprio_from_state`: translation, axis-angle, ±gripper/2."""
     p = obs["ee_pose"]
     t = [p[12], p[13], p[14]]
     r = [[p[0], p[4], p[8]], [p[1], p[5], p[9]], [p[2], p[6], p[10]]]
-    ang = math.acos(min(1.0, max(-1.0, (r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0)))
-    if abs(ang) < 1e-9:
-        aa = [0.0, 0.0, 0.0]
-    else:
-        k = ang / (2.0 * max(math.sin(ang), 1e-9))
-        aa = [(r[2][1] - r[1][2]) * k, (r[0][2] - r[2][0]) * k, (r[1][0] - r[0][1]) * k]
+    aa = rotation_log(r)
     w = obs["gripper_width"]
     v = t + aa + [w / 2.0, -w / 2.0]
     v = (v + [0.0] * dim)[:dim]

@@ -119,24 +119,16 @@ impl Drop for StopGuard<'_> {
     }
 }
 
-/// OFT's proprio for a Franka: end-effector position, axis-angle orientation, and the two
-/// finger positions, cut or zero-padded to the policy's proprio dimension.
+/// OFT's proprio for a Franka: end-effector position, axis-angle orientation (scipy's
+/// `as_rotvec`, [`crate::io::rotation_log`]), and the two finger positions, cut or
+/// zero-padded to the policy's proprio dimension.
+///
+/// A gripper pointing down is a half-turn about x, where an axis-angle's sign is decided by
+/// milliradians of tilt: the orientation components can flip between ≈ +π and −π there, as
+/// in every OFT dataset of such an arm. What they must not do is lose their magnitude.
 pub fn proprio_from_state(s: &RobotState, dim: usize) -> Vec<f32> {
     let t = pose_translation(&s.o_t_ee);
-    let r = pose_rotation(&s.o_t_ee);
-    let ang = ((r[0][0] + r[1][1] + r[2][2] - 1.0) / 2.0)
-        .clamp(-1.0, 1.0)
-        .acos();
-    let aa = if ang.abs() < 1e-9 {
-        [0.0; 3]
-    } else {
-        let k = ang / (2.0 * ang.sin().max(1e-9));
-        [
-            (r[2][1] - r[1][2]) * k,
-            (r[0][2] - r[2][0]) * k,
-            (r[1][0] - r[0][1]) * k,
-        ]
-    };
+    let aa = crate::io::rotation_log(&pose_rotation(&s.o_t_ee));
     let mut v = vec![
         t[0],
         t[1],

@@ -194,6 +194,26 @@ pub fn quat_from_rotation(r: &[[f64; 3]; 3]) -> [f64; 4] {
     q.map(|v| v / n)
 }
 
+/// The rotation vector (axis × angle, angle in [0, π]) of a rotation matrix, through its
+/// quaternion taken with `w ≥ 0` (as scipy's `Rotation.as_rotvec`). The angle comes from
+/// `atan2(|v|, w)`, which stays accurate at 180°, where the skew-symmetric part of the matrix
+/// vanishes and `θ / (2 sin θ)` of it is noise; there the axis's sign is the quaternion's.
+pub fn rotation_log(r: &[[f64; 3]; 3]) -> [f64; 3] {
+    let mut q = quat_from_rotation(r);
+    if q[0] < 0.0 {
+        q = q.map(|v| -v);
+    }
+    let n = (q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    let angle = 2.0 * n.atan2(q[0]);
+    // angle / sin(angle / 2), with sin(angle / 2) = n; 2 + θ²/12 + 7θ⁴/2880 near 0.
+    let k = if angle < 1e-3 {
+        2.0 + angle * angle / 12.0 + 7.0 * angle.powi(4) / 2880.0
+    } else {
+        angle / n
+    };
+    [q[1] * k, q[2] * k, q[3] * k]
+}
+
 /// The rotation matrix of a (not necessarily normalised) quaternion `[w, x, y, z]`.
 pub fn rotation_from_quat(q: &[f64; 4]) -> [[f64; 3]; 3] {
     let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -242,6 +262,55 @@ pub fn rotation_slerp(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3], s: f64) -> [[f64; 3]
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_rotation_log_is_exact_at_every_angle_180_degrees_included() {
+        use std::f64::consts::PI;
+        // Rodrigues' matrix of axis × angle, then back.
+        let rot = |v: [f64; 3]| {
+            let th = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            let k = if th > 0.0 {
+                v.map(|x| x / th)
+            } else {
+                [0.0, 0.0, 1.0]
+            };
+            rotation_from_quat(&[
+                (th / 2.0).cos(),
+                k[0] * (th / 2.0).sin(),
+                k[1] * (th / 2.0).sin(),
+                k[2] * (th / 2.0).sin(),
+            ])
+        };
+        for v in [
+            [0.0, 0.0, 0.0],
+            [1e-9, -2e-9, 0.0],
+            [3e-4, 1e-4, -2e-4],
+            [0.3, -0.2, 1.1],
+            [PI - 1e-6, 0.0, 0.0],
+            [0.0, -(PI - 1e-7), 0.0],
+            [2.0, 1.5, -1.2],
+        ] {
+            let back = rotation_log(&rot(v));
+            for i in 0..3 {
+                assert!((back[i] - v[i]).abs() < 1e-8, "{v:?} -> {back:?}");
+            }
+        }
+        // The peg-down pose: 180° about x, and a few milliradians of tilt either side. The
+        // angle is within the tilt of π; θ/(2 sin θ) of the skew part gives about 0 here.
+        for tilt in [0.0, 2e-3, -2e-3] {
+            let r = matmul3(&rpy_matrix(PI, tilt, 0.0), &rpy_matrix(0.0, 0.0, 0.01));
+            let a = rotation_log(&r);
+            let th = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+            assert!((th - PI).abs() < 0.02, "tilt {tilt}: {a:?}");
+            assert!(a[0].abs() > 3.1, "tilt {tilt}: {a:?}");
+            let back = rot(a);
+            for i in 0..3 {
+                for j in 0..3 {
+                    assert!((back[i][j] - r[i][j]).abs() < 1e-9, "tilt {tilt}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn quaternions_round_trip_at_every_angle_and_slerp_is_geodesic() {
