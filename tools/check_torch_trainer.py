@@ -353,7 +353,11 @@ def infer_torch(ckpt, obs):
     a = stats["action"]
     q01, q99 = torch.tensor(a["q01"]).double(), torch.tensor(a["q99"]).double()
     un = 0.5 * (x + 1) * (q99 - q01 + 1e-8) + q01
-    return torch.where(torch.tensor(a["mask"]), un, x)
+    # An unmasked dim that never varied (min == max: training made its target 0) gives its
+    # constant back (src/checkpoint/config.rs `Bounds::unnormalize`).
+    mn, mx = torch.tensor(a["min"]).double(), torch.tensor(a["max"]).double()
+    raw = torch.where(mn == mx, mn, x)
+    return torch.where(torch.tensor(a["mask"]), un, raw)
 
 
 def check_cross(tmp):

@@ -121,6 +121,7 @@ fn resized(mut cfg: PolicyConfig, a: &InitArgs) -> Result<PolicyConfig> {
         b.hi.resize(ad, 1.0);
         b.mask.resize(ad, true);
         b.mask[ad - 1] = false;
+        b.constant.clear();
         cfg.action_dim = ad;
     }
     if let Some(p) = a.proprio_dim {
@@ -129,6 +130,7 @@ fn resized(mut cfg: PolicyConfig, a: &InitArgs) -> Result<PolicyConfig> {
             lo: vec![-1.0; p],
             hi: vec![1.0; p],
             mask: vec![true; p],
+            constant: vec![],
         });
     }
     Ok(cfg)

@@ -427,6 +427,12 @@ pub struct Bounds {
     pub lo: Vec<f32>,
     pub hi: Vec<f32>,
     pub mask: Vec<bool>,
+    /// Per dim, its value where the statistics say it never varied (`min == max`); empty when
+    /// the statistics have no `min`/`max`. Training (training.md) makes such a dim's target 0,
+    /// so the network's output there carries nothing: an unmasked one (the gripper of demos
+    /// that hold the object throughout) is un-normalised to this constant rather than to the
+    /// raw 0, which a gripper reads as half open.
+    pub constant: Vec<Option<f32>>,
 }
 
 impl Bounds {
@@ -543,10 +549,19 @@ impl Bounds {
                     .collect::<Result<_>>()?
             }
         };
+        let constant = match (get("min"), get("max")) {
+            (Some(mn), Some(mx)) => mn
+                .iter()
+                .zip(mx)
+                .map(|(&a, &b)| (a == b).then_some(a as f32))
+                .collect(),
+            _ => Vec::new(),
+        };
         let b = Bounds {
             lo: lo.iter().map(|&x| x as f32).collect(),
             hi: hi.iter().map(|&x| x as f32).collect(),
             mask,
+            constant,
         };
         b.validate(at, norm)?;
         Ok(b)
@@ -598,13 +613,16 @@ impl Bounds {
             .collect()
     }
 
-    /// `0.5·(x + 1)·(hi − lo + 1e-8) + lo` where masked, else `x`.
+    /// `0.5·(x + 1)·(hi − lo + 1e-8) + lo` where masked, else `x`; an unmasked dim that never
+    /// varied in the statistics gives its constant (see [`Bounds::constant`]).
     pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
         x.iter()
             .enumerate()
             .map(|(i, &v)| {
                 if self.mask[i] {
                     0.5 * (v + 1.0) * (self.hi[i] - self.lo[i] + 1e-8) + self.lo[i]
+                } else if let Some(Some(c)) = self.constant.get(i) {
+                    *c
                 } else {
                     v
                 }
@@ -1833,6 +1851,7 @@ impl PolicyConfig {
             lo: vec![],
             hi: vec![],
             mask: vec![],
+            constant: vec![],
         };
         let mut cfg = PolicyConfig {
             towers,
@@ -2194,11 +2213,13 @@ impl PolicyConfig {
                 lo: vec![-1.0; 7],
                 hi: vec![1.0; 7],
                 mask: vec![true; 7],
+                constant: vec![],
             },
             proprio_bounds: Some(Bounds {
                 lo: vec![-1.0; 8],
                 hi: vec![1.0; 8],
                 mask: vec![true; 8],
+                constant: vec![],
             }),
             image_aug: false,
         }
@@ -2308,11 +2329,13 @@ impl PolicyConfig {
                 lo: hi.iter().map(|v| -v).collect(),
                 hi,
                 mask,
+                constant: vec![],
             },
             proprio_bounds: Some(Bounds {
                 lo: vec![-1.0; 8],
                 hi: vec![1.0; 8],
                 mask: vec![true; 8],
+                constant: vec![],
             }),
             image_aug: false,
         }
@@ -2339,6 +2362,29 @@ impl PolicyConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_dim_that_never_varied_unnormalises_to_its_constant() {
+        // Demos that hold the peg throughout: the gripper is 1 at every step, unmasked.
+        let v = serde_json::json!({
+            "q01": [-0.5, 1.0], "q99": [0.5, 1.0], "min": [-0.6, 1.0], "max": [0.7, 1.0],
+            "mask": [true, false]
+        });
+        let b = Bounds::from_json(&v, Normalization::BoundsQ99, "t: k.action").unwrap();
+        assert_eq!(b.constant, vec![None, Some(1.0)]);
+        // Training made the gripper's target 0 (training.md): whatever the network says there,
+        // the loop gets the demos' constant, not the raw output a gripper reads as half open.
+        for x in [0.0, 0.03, -0.2] {
+            let a = b.unnormalize(&[x, x]);
+            assert!((a[0] - (0.5 * (x + 1.0) * (1.0 + 1e-8) - 0.5)).abs() < 1e-6);
+            assert_eq!(a[1], 1.0);
+        }
+        // A varying unmasked dim, or statistics without min/max, pass the raw value through.
+        let v = serde_json::json!({"q01": [-1.0], "q99": [1.0], "mask": [false]});
+        let b = Bounds::from_json(&v, Normalization::BoundsQ99, "t: k.action").unwrap();
+        assert!(b.constant.is_empty());
+        assert_eq!(b.unnormalize(&[0.25]), vec![0.25]);
+    }
 
     #[test]
     fn the_built_in_configs_pass_validation() {
@@ -2423,6 +2469,7 @@ mod tests {
                         lo: base.action_bounds.hi.clone(),
                         hi: base.action_bounds.lo.clone(),
                         mask: base.action_bounds.mask.clone(),
+                        constant: vec![],
                     },
                     ..base.clone()
                 },

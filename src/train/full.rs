@@ -520,10 +520,12 @@ mod tests {
         c.action_bounds.lo.truncate(3);
         c.action_bounds.hi.truncate(3);
         c.action_bounds.mask.truncate(3);
+        c.action_bounds.constant.truncate(3);
         c.proprio_bounds = Some(crate::checkpoint::config::Bounds {
             lo: vec![-1.0; 4],
             hi: vec![1.0; 4],
             mask: vec![true; 4],
+            constant: vec![],
         });
         let tac = if t3 {
             VitConfig {
