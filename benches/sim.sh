@@ -14,6 +14,7 @@
 #                  [--demo-seconds S] [--size NAME] [--results FILE]
 #                  [--methods "none film-all ..."] [--jitter-mm F]
 #                  [--perturbs "dim=0.8 drop=0.5"] [--ablation-rollouts N]
+#                  [--pretrain-objective mae|contact] [--tactile mujoco|mujoco:gel]
 #
 #   --quick        a couple of demos, a few steps, one rollout per method: checks that every
 #                  stage works (not that anything learns); about 2-3 minutes on 2 cores
@@ -31,6 +32,11 @@
 #                  demos and rollouts alike
 #   --perturbs     the camera ablation's perturbations (default: "dim=0.8 drop=0.5")
 #   --ablation-rollouts N  rollouts per task, method and seed under each (default: --rollouts)
+#   --pretrain-objective   the tactile encoder's pretraining: masked autoencoding (mae, the
+#                  default) or per-patch contact regression (contact)
+#   --tactile SPEC the simulated DIGIT: mujoco (frames less the settled grasp, as a real DIGIT
+#                  whose background is taken with the peg in hand) or mujoco:gel (less the bare
+#                  gel, the held peg's imprint in every frame)
 #
 # The binary is $TACFILM (default: target/release/tacfilm, built if missing; a copy of it keeps
 # a long run apart from builds in the tree). Rollouts run the
@@ -62,6 +68,8 @@ methods="none film-all film-early film-middle film-late concat cross-attn"
 jitter_mm=""
 perturbs="dim=0.8 drop=0.5"
 ablation_rollouts=""
+pretrain_objective=mae
+tactile=mujoco
 
 args=("$@")
 # --quick first, so that flags after it override its sizes.
@@ -105,6 +113,8 @@ while [ $# -gt 0 ]; do
         --jitter-mm) jitter_mm="$2"; shift 2 ;;
         --perturbs) perturbs="$2"; shift 2 ;;
         --ablation-rollouts) ablation_rollouts="$2"; shift 2 ;;
+        --pretrain-objective) pretrain_objective="$2"; shift 2 ;;
+        --tactile) tactile="$2"; shift 2 ;;
         -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "sim.sh: unknown argument $1" >&2; exit 2 ;;
     esac
@@ -148,7 +158,7 @@ stage() { stage_t0=$(date +%s); echo "== $1" >&2; echo "# == $1" >>"$cmds"; }
 stage_end() { printf '%s\t%s\n' "$1" "$(( $(date +%s) - stage_t0 ))" >>"$times"; }
 mkdir -p "$out/logs"
 
-cams=(--camera mujoco --wrist-camera mujoco:wrist --tactile mujoco)
+cams=(--camera mujoco --wrist-camera mujoco:wrist --tactile "$tactile")
 # The scene's robot spec, with the base's jitter when one is given.
 robot_of() {
     if [ -n "$jitter_mm" ]; then echo "mujoco:$1?jitter_mm=$jitter_mm"; else echo "mujoco:$1"; fi
@@ -177,13 +187,14 @@ if [ ! -f "$out/base/tacfilm.json" ]; then
 fi
 stage_end base
 
-# 3. The small tactile encoder pretrained on the demos' DIGIT frames (masked autoencoding).
-stage "pretrain-tactile: $pretrain_steps steps"
+# 3. The small tactile encoder pretrained on the demos' DIGIT frames (--pretrain-objective).
+stage "pretrain-tactile: $pretrain_steps steps ($pretrain_objective)"
 if [ ! -f "$out/tactile_encoder.safetensors" ]; then
     demo_dirs=()
     for task in $tasks; do demo_dirs+=("$out/demos/$task"); done
     x "$T" pretrain-tactile --data "${demo_dirs[@]}" --config "$config" \
-        --out "$out/tactile_encoder.safetensors" --steps "$pretrain_steps" --seed 7 --json
+        --out "$out/tactile_encoder.safetensors" --steps "$pretrain_steps" --seed 7 \
+        --objective "$pretrain_objective" --json
 fi
 stage_end pretrain
 
@@ -281,7 +292,7 @@ total=$(( $(date +%s) - start_all ))
 # 7. The table.
 python3 "$here/sim_table.py" --out "$out" --size "$size" --seeds "$seeds" --tasks "$tasks" \
     --methods "$methods" --perturbs "$perturbs" --total-s "$total" \
-    --config "config=$config demos_per_task=$demos base_steps=$base_steps ft_steps=$ft_steps pretrain_steps=$pretrain_steps batch=$batch rollouts_per_task=$rollouts rollout_seconds=$rollout_seconds demo_seconds=$demo_seconds hz=$hz latency_ms=$latency_ms jitter_mm=${jitter_mm:-5} ablation_methods=[$ablation_methods] ablation_tasks=[$ablation_tasks] perturbs=[$perturbs] ablation_rollouts=$ablation_rollouts" \
+    --config "config=$config demos_per_task=$demos base_steps=$base_steps ft_steps=$ft_steps pretrain_steps=$pretrain_steps pretrain_objective=$pretrain_objective tactile=$tactile batch=$batch rollouts_per_task=$rollouts rollout_seconds=$rollout_seconds demo_seconds=$demo_seconds hz=$hz latency_ms=$latency_ms jitter_mm=${jitter_mm:-5} ablation_methods=[$ablation_methods] ablation_tasks=[$ablation_tasks] perturbs=[$perturbs] ablation_rollouts=$ablation_rollouts" \
     >"$out/SIM_RESULTS.md"
 if [ -n "$results" ]; then cp "$out/SIM_RESULTS.md" "$results"; fi
 echo "sim.sh: done in ${total} s; table: $out/SIM_RESULTS.md" >&2

@@ -6,7 +6,9 @@ blobs it lists (`"blobs": [n0, n1, ...]`, RGB8 images row-major). Diagnostics go
 
 Requests:
   {"cmd": "reset", "scene": "round-1mm", "seed": 3}      new episode (base pose from the seed;
-                                                         "jitter_mm": F narrows its offset)
+                                                         "jitter_mm": F narrows its offset);
+                                                         blobs: the DIGIT's bare-gel background,
+                                                         then its frame of the settled grasp
   {"cmd": "step", "target": [16 floats], "dt": 0.1}      track the Cartesian target for dt s;
                                                          returns the DIGIT frames due meanwhile
   {"cmd": "render", "camera": "third_person", "width": 224, "height": 224}
@@ -390,6 +392,9 @@ class Sim:
         for _ in range(200):
             self.physics_step()
         d.time = 0.0
+        # What a real DIGIT's background is when it is taken at start: the gel with the held
+        # peg's imprint and nothing else touching the peg.
+        self.grasp_background = self.digit.frame(d)
         return {
             "hole": [*self.base_pos[:2].tolist(), TABLE_Z + BASE_H],
             "yaw": yaw,
@@ -570,9 +575,9 @@ def main():
                 jitter = req.get("jitter_mm")
                 info = sim.reset(int(req.get("seed", 0)),
                                  BASE_JITTER_M if jitter is None else float(jitter) * 1e-3)
-                bg = sim.digit.background
+                bg, grasp = sim.digit.background, sim.grasp_background
                 reply({"ok": True, "info": info, "state": sim.state(), "load_ms": load_ms,
-                       "digit": [bg.shape[1], bg.shape[0]]}, [bg.tobytes()])
+                       "digit": [bg.shape[1], bg.shape[0]]}, [bg.tobytes(), grasp.tobytes()])
                 continue
             if sim is None:
                 raise ValueError(f"{cmd!r} before reset")

@@ -23,7 +23,7 @@ use super::{
     matmul3, pose_from, pose_rotation, pose_translation, rpy_matrix, Camera, Clock, Frame,
     Lockstep, Pose, Robot, RobotState, TactileSensor,
 };
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, ensure, Context, Result};
 use image::RgbImage;
 use serde_json::{json, Value};
 use std::collections::VecDeque;
@@ -368,7 +368,11 @@ pub struct World {
     pub stopped: bool,
     tactile: VecDeque<Frame>,
     tactile_seq: u64,
+    /// The DIGIT's bare gel (nothing touching it).
     pub background: RgbImage,
+    /// The DIGIT's frame of this episode's settled grasp: the held peg's imprint and no other
+    /// contact, what a real DIGIT's background is when taken at start with the peg in hand.
+    pub grasp_background: RgbImage,
     /// Seconds spent in physics and in DIGIT rendering, summed over the run (for reports).
     pub physics_ms: f64,
     pub digit_ms: f64,
@@ -450,6 +454,7 @@ impl World {
             tactile: VecDeque::new(),
             tactile_seq: 0,
             background: RgbImage::new(1, 1),
+            grasp_background: RgbImage::new(1, 1),
             physics_ms: 0.0,
             digit_ms: 0.0,
             render_ms: 0.0,
@@ -488,7 +493,13 @@ impl World {
             goal_depth: i["goal_depth"].as_f64().unwrap_or(0.0),
         };
         let [dw, dh] = f64s::<2>(&v["digit"])?;
+        ensure!(
+            blobs.len() == 2,
+            "MuJoCo simulator: reset sent {} DIGIT backgrounds, expected 2 (bare gel, grasp)",
+            blobs.len()
+        );
         self.background = rgb(dw as u32, dh as u32, blobs.remove(0))?;
+        self.grasp_background = rgb(dw as u32, dh as u32, blobs.remove(0))?;
         self.episode = k;
         self.base_ns = if self.opts.lockstep {
             lockstep_clock()()
@@ -786,25 +797,71 @@ impl Camera for MujocoCamera {
     }
 }
 
-/// `--tactile mujoco`: the simulated DIGIT on the finger, 320×240 at 60 fps of simulated time.
+/// Which frame the simulated DIGIT's frames are background-subtracted against.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TactileBackground {
+    /// The settled grasp (`--tactile mujoco`, `mujoco:grasp`): as a real DIGIT whose background
+    /// is taken at start with the peg already in hand, so only what the task adds shows.
+    Grasp,
+    /// The bare gel (`mujoco:gel`): the held peg's imprint stays in every subtracted frame.
+    Gel,
+}
+
+/// `--tactile mujoco[:grasp|gel]`: the simulated DIGIT on the finger, 320×240 at 60 fps of
+/// simulated time.
 pub struct MujocoTactile {
     world: Handle,
+    which: TactileBackground,
     background: RgbImage,
+    /// The episode `background` was taken in (each reset settles its own grasp).
+    episode: u64,
 }
 
 impl MujocoTactile {
-    pub fn open() -> Result<MujocoTactile> {
+    pub fn open(spec: &str) -> Result<MujocoTactile> {
+        let which = match spec {
+            "mujoco" | "mujoco:grasp" => TactileBackground::Grasp,
+            "mujoco:gel" => TactileBackground::Gel,
+            s => bail!("--tactile {s:?}: expected mujoco, mujoco:grasp or mujoco:gel"),
+        };
         let world = current().ok_or_else(|| {
             anyhow!("--tactile mujoco needs the simulated arm: --robot mujoco:SCENE")
         })?;
-        let background = world.lock().unwrap().background.clone();
-        Ok(MujocoTactile { world, background })
+        let (background, episode) = {
+            let w = world.lock().unwrap();
+            (Self::background_of(&w, which), w.episode)
+        };
+        Ok(MujocoTactile {
+            world,
+            which,
+            background,
+            episode,
+        })
+    }
+
+    fn background_of(w: &World, which: TactileBackground) -> RgbImage {
+        match which {
+            TactileBackground::Grasp => w.grasp_background.clone(),
+            TactileBackground::Gel => w.background.clone(),
+        }
+    }
+
+    /// Takes the new episode's background after a reset.
+    fn follow_episode(&mut self, w: &World) {
+        if w.episode != self.episode {
+            self.background = Self::background_of(w, self.which);
+            self.episode = w.episode;
+        }
     }
 }
 
 impl TactileSensor for MujocoTactile {
     fn describe(&self) -> String {
-        "mujoco DIGIT 320×240 at 60 fps (depth-rendered gel)".into()
+        let bg = match self.which {
+            TactileBackground::Grasp => "background: the settled grasp",
+            TactileBackground::Gel => "background: the bare gel",
+        };
+        format!("mujoco DIGIT 320×240 at 60 fps (depth-rendered gel; {bg})")
     }
 
     fn background(&self) -> Option<&RgbImage> {
@@ -812,7 +869,9 @@ impl TactileSensor for MujocoTactile {
     }
 
     fn pair(&mut self, _now_ns: u64, stride: usize) -> Result<Option<(Frame, Frame)>> {
-        let w = self.world.lock().unwrap();
+        let world = self.world.clone();
+        let w = world.lock().unwrap();
+        self.follow_episode(&w);
         let Some(cur) = w.tactile.back().cloned() else {
             return Ok(None);
         };
@@ -821,7 +880,9 @@ impl TactileSensor for MujocoTactile {
     }
 
     fn frames_after(&mut self, after: u64) -> Vec<Frame> {
-        let w = self.world.lock().unwrap();
+        let world = self.world.clone();
+        let w = world.lock().unwrap();
+        self.follow_episode(&w);
         w.tactile
             .iter()
             .filter(|f| f.seq > after)

@@ -99,7 +99,9 @@ pub fn tactile(
             t.stop_after = synthetic_stop_after;
             Box::new(t)
         }
-        "mujoco" => Box::new(super::mujoco::MujocoTactile::open()?),
+        s if s == "mujoco" || s.starts_with("mujoco:") => {
+            Box::new(super::mujoco::MujocoTactile::open(s)?)
+        }
         s if s.starts_with("replay:") => Box::new(super::replay::ReplayTactile::open(Path::new(
             &s["replay:".len()..],
         ))?),
@@ -107,7 +109,7 @@ pub fn tactile(
             super::digit::Digit::open(s, &super::digit::DigitOptions::default(), clock.clone())?,
         ),
         s => bail!(
-            "tactile source {s:?}: expected digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic"
+            "tactile source {s:?}: expected digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap, mujoco[:grasp|gel] or synthetic"
         ),
     })
 }
