@@ -234,6 +234,7 @@ enum Command {
     #[command(after_help = concat!(
         "Examples:\n",
         "  tacfilm replay demo-01.mcap ./my-ckpt --perturb dim=0.8\n",
+        "  tacfilm replay demo-01.mcap ./my-ckpt --no-touch   # the same, touch replaced by no contact\n",
         "  tacfilm replay demo-01.mcap --random-weights tiny-tacfilm --device cpu --json\n",
     ))]
     Replay(ReplayArgs),
@@ -747,6 +748,16 @@ struct ReplayArgs {
     /// (every other one repeats the previous). The tactile frames are left as recorded.
     #[arg(long)]
     perturb: Option<String>,
+    /// Show the policy no contact: every tactile pair replaced by the log's background.
+    ///
+    /// Against a plain replay of the same episode, how much the policy's actions depend on
+    /// touch; compare `contact_l1` (the steps predicted in contact, |F| > 1 N) of the two.
+    #[arg(long)]
+    no_touch: bool,
+    /// Predict a chunk at every step instead of every K: one entry per step, the mean L1 of
+    /// its chunk over the K recorded actions from there (the training loss of that sample).
+    #[arg(long)]
+    every_step: bool,
     /// Where the policy runs: gpu (wgpu, on the --adapter) or cpu (faer).
     #[arg(long, value_enum, default_value = "gpu")]
     device: DeviceKind,

@@ -13,8 +13,9 @@ use serde::Serialize;
 use std::path::Path;
 
 /// The paper's camera tests.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub enum Perturbation {
+    #[default]
     None,
     /// Scale the camera images' brightness down by this fraction (`dim=0.8`: 80 % dimmer).
     Dim(f32),
@@ -73,15 +74,39 @@ pub struct StepError {
     pub step: u64,
     /// Mean |predicted − recorded| over the action dimensions.
     pub l1: f64,
+    /// The logged contact force |F| (N) at the observation the step's chunk was predicted from.
+    pub force_n: f64,
+}
+
+/// The logged force above which a step counts as in contact (`contact_l1`).
+pub const CONTACT_FORCE_N: f64 = 1.0;
+
+/// How `replay` runs the policy over an episode.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct ReplayOptions {
+    pub perturbation: Perturbation,
+    /// Show the policy no contact: each tactile pair replaced by a no-contact one.
+    pub no_touch: bool,
+    /// Predict a chunk at every step, not every K: one entry per step, the chunk's mean L1
+    /// over the K recorded actions from there (the training loss of that sample).
+    pub every_step: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
 pub struct ReplayReport {
     pub episode: String,
     pub perturbation: Perturbation,
+    /// The policy saw no contact: each tactile pair replaced by the background (`--no-touch`).
+    pub no_touch: bool,
+    /// A chunk at every step (`--every-step`), each entry its chunk's mean L1.
+    pub every_step: bool,
     pub chunks: usize,
     pub steps: Vec<StepError>,
     pub mean_l1: f64,
+    /// Mean L1 over the steps whose chunk was predicted in contact (|F| > `CONTACT_FORCE_N`),
+    /// where touch has something to say; `None` when the episode has none.
+    pub contact_l1: Option<f64>,
+    pub contact_steps: usize,
 }
 
 pub(crate) fn state_of(o: &ObservationRecord) -> RobotState {
@@ -95,14 +120,24 @@ pub(crate) fn state_of(o: &ObservationRecord) -> RobotState {
     }
 }
 
-/// Predict a chunk at every chunk start of the recorded episode (every K executed steps) from
-/// the frames and state logged there, and compare with the actions recorded for those steps.
+/// Predict a chunk at every chunk start of the recorded episode (every K executed steps, or
+/// every step with `every_step`) from the frames and state logged there, and compare with the
+/// actions recorded for those steps.
+///
+/// With `no_touch`, every tactile pair is replaced by a no-contact one (the background as both
+/// frames; a uniform grey, the subtracted no-contact frame, where the log has no background):
+/// against a plain replay, how much the policy's actions depend on what it touches.
 pub fn replay<O: Ops>(
     ops: &O,
     ck: &Checkpoint,
     episode: &Path,
-    perturb: Perturbation,
+    opts: &ReplayOptions,
 ) -> Result<ReplayReport> {
+    let ReplayOptions {
+        perturbation: perturb,
+        no_touch,
+        every_step,
+    } = *opts;
     let cfg = &ck.cfg;
     let ep = read_episode(episode)?;
     ensure!(
@@ -140,7 +175,10 @@ pub fn replay<O: Ops>(
     let size = cfg.towers[0].img_size;
     let mut steps = Vec::new();
     let mut chunks = 0;
-    for window in ep.observations.chunks(k) {
+    let n_obs = ep.observations.len();
+    let starts: Vec<usize> = (0..n_obs).step_by(if every_step { 1 } else { k }).collect();
+    for start in starts {
+        let window = &ep.observations[start..(start + k).min(n_obs)];
         let (t, obs) = &window[0];
         let mut images = vec![crate::preprocess::camera_image(
             &frame_at(&cams, *t).unwrap().1,
@@ -157,10 +195,20 @@ pub fn replay<O: Ops>(
         let tac = match &cfg.tactile {
             Some(tc) if !tactile.frames.is_empty() => {
                 let (cur, prev) = tactile.pair(obs.step, *t, cfg.frame_stride)?;
+                let (cur, prev) = if no_touch {
+                    let (w, h) = cur.dimensions();
+                    let none = tactile
+                        .background
+                        .clone()
+                        .unwrap_or_else(|| RgbImage::from_pixel(w, h, image::Rgb([127; 3])));
+                    (none.clone(), none)
+                } else {
+                    (cur.clone(), prev.clone())
+                };
                 Some(crate::preprocess::tactile_encoder_input(
                     tc,
-                    cur,
-                    prev,
+                    &cur,
+                    &prev,
                     tactile.background.as_ref(),
                 )?)
             }
@@ -182,6 +230,8 @@ pub fn replay<O: Ops>(
             },
         )?;
         chunks += 1;
+        let force_n = state_of(obs).force_norm();
+        let mut chunk_l1 = Vec::new();
         for (i, (_, o)) in window.iter().enumerate() {
             let rec = ep
                 .actions
@@ -193,8 +243,23 @@ pub fn replay<O: Ops>(
                     .map(|d| (pred[d] as f64 - rec.action[d]).abs())
                     .sum::<f64>()
                     / n as f64;
-                steps.push(StepError { step: o.step, l1 });
+                chunk_l1.push((o.step, l1));
             }
+        }
+        if every_step {
+            if !chunk_l1.is_empty() {
+                steps.push(StepError {
+                    step: obs.step,
+                    l1: chunk_l1.iter().map(|c| c.1).sum::<f64>() / chunk_l1.len() as f64,
+                    force_n,
+                });
+            }
+        } else {
+            steps.extend(
+                chunk_l1
+                    .into_iter()
+                    .map(|(step, l1)| StepError { step, l1, force_n }),
+            );
         }
     }
     ensure!(
@@ -203,11 +268,21 @@ pub fn replay<O: Ops>(
         episode.display()
     );
     let mean_l1 = steps.iter().map(|s| s.l1).sum::<f64>() / steps.len() as f64;
+    let contact: Vec<f64> = steps
+        .iter()
+        .filter(|s| s.force_n > CONTACT_FORCE_N)
+        .map(|s| s.l1)
+        .collect();
     Ok(ReplayReport {
         episode: episode.display().to_string(),
         perturbation: perturb,
+        no_touch,
+        every_step,
         chunks,
         steps,
         mean_l1,
+        contact_l1: (!contact.is_empty())
+            .then(|| contact.iter().sum::<f64>() / contact.len() as f64),
+        contact_steps: contact.len(),
     })
 }

@@ -320,6 +320,32 @@ fn replay_compares_the_policy_with_a_recorded_episode() {
         (dim["mean_l1"].as_f64().unwrap() - l1).abs() > 1e-6,
         "dimming changed nothing: {plain} {dim}"
     );
+    // Every step a chunk of its own: one entry per executed step, each its chunk's mean.
+    let every = replay(&["--every-step"]);
+    assert_eq!(every["every_step"], true);
+    let k = 8;
+    assert!(
+        every["chunks"].as_u64().unwrap() >= (k * plain["chunks"].as_u64().unwrap()) - k,
+        "{every}"
+    );
+    // One entry per observation with any recorded action in its chunk: every step scored
+    // in the plain replay, and any step whose own action is missing but a later one is not.
+    assert!(every["steps"].as_array().unwrap().len() >= steps.len());
+    // No step of this short run touches anything (the MuJoCo test shows --no-touch where
+    // there is contact); the count of steps in contact agrees with the forces listed.
+    let forces: Vec<f64> = every["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["force_n"].as_f64().unwrap())
+        .collect();
+    assert_eq!(
+        every["contact_steps"].as_u64().unwrap() as usize,
+        forces
+            .iter()
+            .filter(|&&f| f > tacfilm::offline::CONTACT_FORCE_N)
+            .count()
+    );
     let bad = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
         .args([
             "replay",

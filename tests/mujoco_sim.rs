@@ -96,11 +96,23 @@ fn the_server_starts_and_renders_both_cameras_and_the_digit() {
     );
     let mut third = MujocoCamera::open("mujoco:third_person", 224).unwrap();
     let mut wrist = MujocoCamera::open("mujoco:wrist", 224).unwrap();
-    let mut touch = MujocoTactile::open().unwrap();
+    let mut touch = MujocoTactile::open("mujoco").unwrap();
+    let gel = MujocoTactile::open("mujoco:gel").unwrap();
+    assert!(MujocoTactile::open("mujoco:wrist").is_err());
     assert_eq!(touch.background().unwrap().dimensions(), (320, 240));
     // One control period: six DIGIT frames at 60 fps, each with its own number and time.
     robot.command(&s.o_t_ee, 1.0).unwrap();
     let frames = touch.frames_after(0);
+    // Held still in free space, the DIGIT sees its background (the settled grasp) but for the
+    // grasp's residual sway; the bare gel lacks the peg's imprint.
+    let grasp = touch.background().unwrap();
+    let imprint = mean_abs_diff(grasp, gel.background().unwrap());
+    let free = mean_abs_diff(grasp, &frames.last().unwrap().rgb);
+    assert!(imprint > 1.0, "the held peg's imprint: {imprint}");
+    assert!(
+        free < 0.05 * imprint,
+        "free frame vs grasp {free}, imprint {imprint}"
+    );
     assert!((6..=7).contains(&frames.len()), "{}", frames.len());
     for w in frames.windows(2) {
         assert_eq!(w[1].seq, w[0].seq + 1);
@@ -122,6 +134,18 @@ fn the_server_starts_and_renders_both_cameras_and_the_digit() {
         t.rgb.save(d.join("mujoco_third_person.png")).unwrap();
         w.rgb.save(d.join("mujoco_wrist.png")).unwrap();
     }
+}
+
+/// Mean absolute difference of two equal-sized RGB images, per channel value.
+fn mean_abs_diff(a: &image::RgbImage, b: &image::RgbImage) -> f64 {
+    assert_eq!(a.dimensions(), b.dimensions());
+    let sum: u64 = a
+        .as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .map(|(x, y)| x.abs_diff(*y) as u64)
+        .sum();
+    sum as f64 / a.as_raw().len() as f64
 }
 
 /// Above `xy` at tip height `z`, over a few periods, tracking.
@@ -149,7 +173,7 @@ fn a_peg_pressed_on_the_base_off_the_hole_stays_outside() {
             let w = robot.world.lock().unwrap();
             (w.info.hole, w.info.goal_depth)
         };
-        let mut touch = MujocoTactile::open().unwrap();
+        let mut touch = MujocoTactile::open("mujoco").unwrap();
         // 22 mm off the hole's centre: the peg's face lies wholly on the top.
         let at = [hole[0] + 0.022, hole[1]];
         move_to(&mut robot, at, hole[2] + 0.01, 20);
@@ -291,6 +315,50 @@ fn a_scripted_episode_records_cameras_touch_wrench_and_its_outcome() {
         .map(|(_, o)| (o.wrench[0].powi(2) + o.wrench[1].powi(2) + o.wrench[2].powi(2)).sqrt())
         .fold(0.0, f64::max);
     assert!(fmax > 1.0, "max force {fmax}");
+    // Replayed with a touch policy (random weights: FiLM on), a chunk at every step, with and
+    // without touch: the frames less the settled grasp are no contact while the peg is free,
+    // so hiding touch changes the chunks where the peg presses and hardly anywhere else.
+    let replay = |extra: &[&str]| -> serde_json::Value {
+        let o = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+            .args([
+                "replay",
+                "--random-weights",
+                "tiny-tacfilm",
+                "--device",
+                "cpu",
+            ])
+            .args(["--every-step", "--json"])
+            .arg(&log)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let (with, without) = (replay(&[]), replay(&["--no-touch"]));
+    assert!(with["contact_steps"].as_u64().unwrap() > 0, "{with}");
+    let (mut free, mut pressed) = (Vec::new(), Vec::new());
+    for (a, b) in with["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(without["steps"].as_array().unwrap())
+    {
+        assert_eq!(a["step"], b["step"]);
+        let d = (a["l1"].as_f64().unwrap() - b["l1"].as_f64().unwrap()).abs();
+        if a["force_n"].as_f64().unwrap() > tacfilm::offline::CONTACT_FORCE_N {
+            pressed.push(d);
+        } else if a["force_n"].as_f64().unwrap() == 0.0 {
+            free.push(d);
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    assert!(
+        mean(&pressed) > 1e-6 && mean(&pressed) > 10.0 * mean(&free),
+        "touch hidden: L1 moved {:.2e} in contact, {:.2e} free",
+        mean(&pressed),
+        mean(&free)
+    );
     let _ = std::fs::remove_file(&log);
 }
 
