@@ -153,10 +153,15 @@ def build_xml(fr3_path, shape, clearance):
     peg = ET.SubElement(grasp, "body", name="peg")
     ET.SubElement(peg, "inertial", pos=f"0 0 {PEG_TOP + PEG_LEN / 2}", mass="0.05",
                   diaginertia="2e-5 2e-5 3e-6")
-    # The grasp's compliance: a gel grasp gives a little in every direction.
+    # The grasp's compliance: a gel grasp gives a little in every direction. Rotations from
+    # the gel's shear (G ~ 50 kPa, 2.5 mm thick, two 15 mm pads 20 mm apart): about the pads'
+    # normal (y) each pad twists in shear, G·J/h ~ 0.17 N·m/rad, so ~0.3 for the grasp; about
+    # x the pads compress against each other, ~3 N·m/rad. A 3 N press 5 mm off the peg's axis
+    # then turns it by a few degrees in the grasp, which the DIGIT sees as its imprint turning:
+    # the side of the contact, what the expert's correction reads from the wrench.
     for axis, kind, stiff, damp in [("1 0 0", "slide", 4000, 8), ("0 1 0", "slide", 4000, 8),
-                                    ("0 0 1", "slide", 4000, 8), ("1 0 0", "hinge", 40, 0.1),
-                                    ("0 1 0", "hinge", 40, 0.1), ("0 0 1", "hinge", 20, 0.05)]:
+                                    ("0 0 1", "slide", 4000, 8), ("1 0 0", "hinge", 3.0, 0.04),
+                                    ("0 1 0", "hinge", 0.3, 0.01), ("0 0 1", "hinge", 20, 0.05)]:
         n = f"peg_{kind}_{axis.replace(' ', '')}"
         ET.SubElement(peg, "joint", name=n, type=kind, axis=axis, stiffness=str(stiff),
                       damping=str(damp), armature="2e-4" if kind == "hinge" else "0.02")
