@@ -244,10 +244,25 @@ def build_xml(fr3_path, shape, clearance):
     return ET.tostring(root, encoding="unicode")
 
 
+# The simulated DIGIT's optics and gel, set so that its numbers stay on what has been measured
+# on real DIGITs (Taxim, Si & Yuan 2022: the brightness change per surface slope; DIGIT's
+# own sensor noise) and checked by `--check-digit` (the table in sim/mujoco/README.md).
+DIGIT_SHADE_K = 84.0        # brightness per unit of shading (after the response below)
+DIGIT_SHADE_GAMMA = 0.87    # the camera's compressive response to the LEDs' shading
+DIGIT_SPREAD_MM = (0.3, 0.6, 1.2, 2.0)   # the gel's spread of a press: Gaussian σ (mm)
+DIGIT_MEMBRANE = 150.0      # darkening per metre of press (the membrane thins over contact)
+DIGIT_NOISE = 3.0           # per-pixel sensor noise, σ in 1/255
+DIGIT_GAIN = 0.05           # ± per-episode gain (LEDs, exposure)
+# Taxim's measured mean brightness change of a real DIGIT per surface slope (per channel).
+TAXIM_SLOPE_TABLE = {2.0: (4.0, 4.0), 10.0: (15.0, 15.0), 20.0: (26.0, 29.0)}
+
+
 class Digit:
     """A DIGIT from a depth render inside the finger pad: where the peg's surface is nearer
-    than the undeformed gel it presses the gel in; the pressed gel's normals are shaded by
-    three coloured lights (as the DIGIT's LEDs light the gel) over the no-contact background."""
+    than the undeformed gel it presses the gel in; the gel spreads the press around the
+    contact (a sum of Gaussians, the contact itself kept sharp, as Taxim's deformation model
+    does); the pressed gel's normals are shaded by three coloured lights (as the DIGIT's LEDs
+    light the gel) over the no-contact background, with the sensor's gain and noise."""
 
     def __init__(self, model):
         # Depth and shading at half resolution, the image doubled at the end.
@@ -267,39 +282,58 @@ class Digit:
             (150 + 25 * cy - 20 * cx) * vign + 10,
         ], axis=-1)
         self.bg_f = np.clip(bg, 0, 255).astype(np.uint8).astype(np.float32)
-        self.background = self.double(self.bg_f.astype(np.uint8))
         # Light directions (gel plane x right, y down, z out of the gel) and colours.
         self.lights = [
             (np.array([0.0, -1.0, 0.6]), np.array([1.0, 0.2, 0.1])),
             (np.array([-0.87, 0.5, 0.6]), np.array([0.1, 1.0, 0.2])),
             (np.array([0.87, 0.5, 0.6]), np.array([0.15, 0.2, 1.0])),
         ]
-        k = np.exp(-0.5 * (np.arange(-3, 4) / 1.0) ** 2)
-        self.kernel = (k / k.sum()).astype(np.float32)
         self.px_m = DIGIT_VIEW_H / self.rh           # metres per pixel of the half-size map
+        self.spread = self.spread_kernel()
+        self.start_episode(None)
+
+    def start_episode(self, seed):
+        """The episode's gain and noise stream (None: unit gain, no noise)."""
+        if seed is None:
+            self.gain, self.noise = 1.0, None
+        else:
+            rng = np.random.default_rng([seed, 0xD1617])
+            self.gain = float(1.0 + rng.uniform(-DIGIT_GAIN, DIGIT_GAIN))
+            self.noise = rng
+        # The bare gel, as a background taken on purpose is: nothing touching it, averaged
+        # over frames (so without the per-frame noise), at this sensor's gain.
+        self.background = self.double(np.clip(self.bg_f * self.gain, 0, 255).astype(np.uint8))
+
+    def spread_kernel(self):
+        """The gel's spread of a press, in the frequency domain of the padded map: the mean of
+        Gaussians of σ DIGIT_SPREAD_MM (one FFT convolution a frame, whatever the σ)."""
+        self.pad = int(math.ceil(3 * max(DIGIT_SPREAD_MM) * 1e-3 / self.px_m))
+        ph, pw = self.rh + 2 * self.pad, self.rw + 2 * self.pad
+        fy = np.fft.fftfreq(ph)[:, None]
+        fx = np.fft.rfftfreq(pw)[None, :]
+        k = np.zeros((ph, pw // 2 + 1))
+        for s_mm in DIGIT_SPREAD_MM:
+            s = s_mm * 1e-3 / self.px_m
+            k += np.exp(-2 * (math.pi * s) ** 2 * (fx ** 2 + fy ** 2))
+        return k / len(DIGIT_SPREAD_MM)
+
+    def spread_press(self, pen):
+        p = np.pad(pen, self.pad, mode="edge")
+        b = np.fft.irfft2(np.fft.rfft2(p) * self.spread, s=p.shape)
+        b = b[self.pad:self.pad + self.rh, self.pad:self.pad + self.rw]
+        # The contact region stays sharp: where the peg presses, the gel is where the peg is.
+        return np.maximum(pen, b.astype(np.float32))
 
     @staticmethod
     def double(img):
         return np.repeat(np.repeat(img, 2, axis=0), 2, axis=1)
 
-    def blur(self, a):
-        r = len(self.kernel) // 2
-        for ax in (0, 1):
-            p = np.pad(a, [(r, r) if i == ax else (0, 0) for i in range(2)], mode="edge")
-            n = a.shape[ax]
-            a = sum(k * (p[i:i + n] if ax == 0 else p[:, i:i + n])
-                    for i, k in enumerate(self.kernel))
-        return a
-
     def depth_map(self, data):
         self.renderer.update_scene(data, camera=self.cam, scene_option=self.opt)
         return self.renderer.render()
 
-    def frame(self, data):
-        depth = self.depth_map(data)
-        pen = np.clip(DIGIT_DIST - depth, 0.0, 0.003).astype(np.float32)   # metres into the gel
-        # The gel spreads a press: blur the height map (separable Gaussian).
-        pen = self.blur(pen)
+    def shade(self, pen):
+        """The gel's image (half size, float, before gain and noise) for a press map (m)."""
         h = pen / self.px_m                          # height in pixels
         gy, gx = np.gradient(h)
         n = np.stack([-gx, -gy, np.ones_like(h)], axis=-1)
@@ -307,11 +341,33 @@ class Digit:
         out = self.bg_f.copy()
         for d, col in self.lights:
             d = d / np.linalg.norm(d)
-            shade = (n @ d) - d[2]                   # zero on the flat gel
-            out += 220.0 * shade[..., None] * col
-        # Pressed gel darkens a little (the gel's membrane thins over the imprint).
-        out *= (1.0 - 60.0 * pen)[..., None]
-        return self.double(np.clip(out, 0, 255).astype(np.uint8))
+            s = (n @ d) - d[2]                       # zero on the flat gel
+            s = np.sign(s) * np.abs(s) ** DIGIT_SHADE_GAMMA
+            out += DIGIT_SHADE_K * s[..., None] * col
+        out *= (1.0 - DIGIT_MEMBRANE * pen)[..., None]
+        return out
+
+    def frame(self, data, noise=True):
+        depth = self.depth_map(data)
+        pen = np.clip(DIGIT_DIST - depth, 0.0, 0.003).astype(np.float32)   # metres into the gel
+        out = self.shade(self.spread_press(pen)) * self.gain
+        out = self.double(out)
+        if noise and self.noise is not None:
+            out = out + self.noise.normal(0.0, DIGIT_NOISE, out.shape)
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+    def slope_response(self, deg):
+        """The largest per-channel brightness change a plane tilted by `deg` gives, over
+        azimuths (no spread, gain 1, no noise): what Taxim's table measures."""
+        best = 0.0
+        for az in np.linspace(0, 2 * math.pi, 24, endpoint=False):
+            ys, xs = np.mgrid[0:self.rh, 0:self.rw].astype(np.float32)
+            t = math.tan(math.radians(deg)) * self.px_m
+            pen = t * (math.cos(az) * (xs - self.rw / 2) + math.sin(az) * (ys - self.rh / 2))
+            d = self.shade(pen.astype(np.float32)) - self.bg_f
+            c = d[self.rh // 2 - 5:self.rh // 2 + 5, self.rw // 2 - 5:self.rw // 2 + 5]
+            best = max(best, float(np.abs(c).mean(axis=(0, 1)).max()))
+        return best
 
 
 class Sim:
@@ -369,14 +425,27 @@ class Sim:
                 d.qpos[a] += dq[i]
 
     # -- episodes ---------------------------------------------------------------------------
-    def reset(self, seed, jitter_m=BASE_JITTER_M):
+    def reset(self, seed, jitter_m=BASE_JITTER_M, inhand_m=0.0, inhand_rad=0.0):
         m, d = self.model, self.data
-        mujoco.mj_resetData(m, d)
         rng = np.random.default_rng(seed)
         # The same draw at any jitter (uniform is linear in its bounds): a narrower jitter
         # moves each seed's base towards the nominal pose along the same direction.
         dx, dy = rng.uniform(-jitter_m, jitter_m, 2)
         yaw = rng.uniform(-BASE_JITTER_RAD, BASE_JITTER_RAD)
+        # The peg's pose in the grasp, from its own stream of the seed (so the base's draw is
+        # the same with or without it): offsets along the fingers' plane (grasp x) and the
+        # approach axis (grasp z), a rotation about the pads' normal (grasp y). The joints'
+        # springs hold the peg about this pose; the grasp then settles under gravity below.
+        hand = np.random.default_rng([seed, 0x1A4D])
+        ih_x, ih_z = hand.uniform(-1.0, 1.0, 2) * inhand_m
+        ih_rot = hand.uniform(-1.0, 1.0) * inhand_rad
+        m.body_pos[self.peg_body] = [ih_x, 0.0, ih_z]
+        m.body_quat[self.peg_body] = [math.cos(ih_rot / 2), 0.0, math.sin(ih_rot / 2), 0.0]
+        self.inhand = (float(ih_x), float(ih_z), float(ih_rot))
+        # Per episode, the sensor's own gain (LED and camera exposure vary between sensors and
+        # sessions) and its noise stream.
+        self.digit.start_episode(seed)
+        mujoco.mj_resetData(m, d)
         self.base_pos = np.array([BASE_XY[0] + dx, BASE_XY[1] + dy, TABLE_Z])
         self.base_yaw = yaw
         d.mocap_pos[0] = self.base_pos
@@ -397,9 +466,15 @@ class Sim:
         for _ in range(200):
             self.physics_step()
         d.time = 0.0
-        # What a real DIGIT's background is when it is taken at start: the gel with the held
-        # peg's imprint and nothing else touching the peg.
-        self.grasp_background = self.digit.frame(d)
+        # The settled grasp's frame: what a DIGIT's background is when it is taken at start
+        # with the peg already in hand (the named ablation `--tactile mujoco:grasp`: the held
+        # peg's imprint, which is where the peg sits in the hand, is subtracted away).
+        self.grasp_background = self.digit.frame(d, noise=False)
+        # Where the peg's tip ended up relative to the tcp after settling: the in-hand pose
+        # error the policy must correct (tcp frame, and the base frame at the start pose).
+        p, r = self.tcp_pose()
+        tip_base = self.peg_tip() - p
+        tip_tcp = r.T @ tip_base
         return {
             "hole": [*self.base_pos[:2].tolist(), TABLE_Z + BASE_H],
             "yaw": yaw,
@@ -409,6 +484,16 @@ class Sim:
             "goal_depth": GOAL_DEPTH,
             "start": list(START_TCP),
             "jitter_m": jitter_m,
+            "inhand": {
+                "x_mm": ih_x * 1e3,
+                "z_mm": ih_z * 1e3,
+                "rot_deg": math.degrees(ih_rot),
+                "range_mm": inhand_m * 1e3,
+                "range_deg": math.degrees(inhand_rad),
+                "tip_tcp_mm": (tip_tcp * 1e3).tolist(),
+                "tip_base_mm": (tip_base * 1e3).tolist(),
+            },
+            "digit_gain": self.digit.gain,
         }
 
     def physics_step(self):
@@ -537,12 +622,98 @@ def rot_err(want, have):
     return v * (ang / (2 * math.sin(ang)))
 
 
+def check_digit(fr3, scene, seeds=8, inhand_mm=3.0, inhand_deg=5.0):
+    """The simulated DIGIT against what is known of real ones: Taxim's brightness per slope,
+    the grasp imprint's density against the bare gel, the noise, and how far the imprint
+    moves with the peg's pose in the hand. Prints JSON."""
+    sim = Sim(fr3, scene)
+    dg = sim.digit
+    slopes = {f"{deg:g}": {"sim": round(dg.slope_response(deg), 2), "taxim": TAXIM_SLOPE_TABLE[deg]}
+              for deg in TAXIM_SLOPE_TABLE}
+    dense, noise, moves = [], [], []
+    for seed in range(seeds):
+        sim.reset(seed, 0.0, inhand_mm * 1e-3, math.radians(inhand_deg))
+        bg = dg.background.astype(np.float32)
+        clean = sim.grasp_background.astype(np.float32)
+        noisy = dg.frame(sim.data).astype(np.float32)
+        noise.append(float((noisy - clean).std()))
+        # The pad's strip: where the held peg presses the gel (from the depth map).
+        depth = dg.depth_map(sim.data)
+        strip = dg.double((DIGIT_DIST - depth) > 0)
+        dev = np.abs(clean - bg).max(axis=-1)
+        dense.append(float((dev[strip] > 10).mean()) if strip.any() else 0.0)
+        moves.append(clean)
+    # Mean absolute difference between two episodes' grasp frames (in-hand poses differ).
+    pair = [float(np.abs(moves[i] - moves[i + 1]).mean()) for i in range(len(moves) - 1)]
+    print(json.dumps({
+        "scene": scene,
+        "slope_response": slopes,
+        "grasp_strip_dense_gt10": {"mean": float(np.mean(dense)), "min": float(np.min(dense))},
+        "noise_std": float(np.mean(noise)),
+        "gain_range": DIGIT_GAIN,
+        "inhand_frame_diff_mean": float(np.mean(pair)),
+        "inhand_mm": inhand_mm, "inhand_deg": inhand_deg,
+    }, indent=1))
+    sim.close()
+
+
+def capture_range(fr3, scene, offsets_mm, directions=8, seed=0):
+    """A straight descent from a fixed tip offset over the hole, no search: inserted or not.
+    The task's capture range is the largest offset every direction still goes in from."""
+    sim = Sim(fr3, scene)
+    rows = []
+    for off in offsets_mm:
+        ok = 0
+        for k in range(directions):
+            a = 2 * math.pi * k / directions
+            sim.reset(seed, 0.0)
+            top = TABLE_Z + BASE_H
+            yaw = sim.base_yaw
+            rot = np.array([[math.cos(yaw), math.sin(yaw), 0], [math.sin(yaw), -math.cos(yaw), 0],
+                            [0, 0, -1.0]])
+            xy = sim.base_pos[:2] + off * 1e-3 * np.array([math.cos(a), math.sin(a)])
+            tip0 = sim.peg_tip()
+            p0, _ = sim.tcp_pose()
+            sag = tip0 - p0                      # the settled tip relative to the tcp
+            goal = np.array([xy[0] - sag[0], xy[1] - sag[1], top + 0.01])
+
+            def run(target, seconds):
+                t = np.eye(4)
+                t[:3, :3] = rot
+                t[:3, 3] = target
+                sim.step(t.T.reshape(-1).tolist(), seconds)
+            p, _ = sim.tcp_pose()
+            for i in range(1, 21):
+                run(p + (goal - p) * i / 20, 0.1)
+            run(goal, 0.5)
+            z = goal[2]
+            while z > top - GOAL_DEPTH - 0.004:
+                z -= 0.002
+                run(np.array([goal[0], goal[1], z]), 0.1)
+            run(np.array([goal[0], goal[1], z]), 1.0)
+            ok += sim.inserted()
+        rows.append({"offset_mm": off, "inserted": ok, "of": directions})
+        print(json.dumps(rows[-1]), flush=True)
+    sim.close()
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--fr3", required=True)
     ap.add_argument("--dump-xml", help="write the scene's MJCF here and exit")
     ap.add_argument("--scene", default="round-1mm")
+    ap.add_argument("--check-digit", action="store_true",
+                    help="print the simulated DIGIT's numbers against real DIGITs' and exit")
+    ap.add_argument("--capture-range", metavar="MM,MM,...",
+                    help="straight descents from these tip offsets (mm); print the insertions")
     args = ap.parse_args()
+    if args.check_digit:
+        check_digit(args.fr3, args.scene)
+        return
+    if args.capture_range:
+        capture_range(args.fr3, args.scene, [float(v) for v in args.capture_range.split(",")])
+        return
     if args.dump_xml:
         shape, clr = parse_scene(args.scene)
         with open(args.dump_xml, "w") as f:
@@ -579,7 +750,9 @@ def main():
                     load_ms = 0.0
                 jitter = req.get("jitter_mm")
                 info = sim.reset(int(req.get("seed", 0)),
-                                 BASE_JITTER_M if jitter is None else float(jitter) * 1e-3)
+                                 BASE_JITTER_M if jitter is None else float(jitter) * 1e-3,
+                                 float(req.get("inhand_mm", 0.0)) * 1e-3,
+                                 math.radians(float(req.get("inhand_deg", 0.0))))
                 bg, grasp = sim.digit.background, sim.grasp_background
                 reply({"ok": True, "info": info, "state": sim.state(), "load_ms": load_ms,
                        "digit": [bg.shape[1], bg.shape[0]]}, [bg.tobytes(), grasp.tobytes()])

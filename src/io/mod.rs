@@ -151,6 +151,10 @@ pub trait TactileSensor {
     fn frames_after(&mut self, _after: u64) -> Vec<Frame> {
         Vec::new()
     }
+    /// A new episode begins: a source whose background changes between episodes (the
+    /// simulated DIGIT's, each episode with its own sensor gain) takes the new one here, so
+    /// that [`Self::background`] is this episode's when the log records it.
+    fn start_episode(&mut self) {}
 }
 
 /// Unit quaternion `[w, x, y, z]` of a rotation matrix (Shepperd's method: the largest of the

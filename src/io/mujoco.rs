@@ -8,10 +8,14 @@
 //! by the raw RGB bytes of the images it carries. A server that dies is a one-line error on the
 //! next call and the arm counts as stopped.
 //!
-//! Spec: `mujoco:SCENE[,SCENE...][?seed=N&lockstep=1&latency_ms=MS&hz=HZ]`. SCENE is
-//! `round-2mm`, `round-1mm`, `round-0.5mm`, `square-2mm`, `square-1mm` or `square-0.5mm`
-//! (peg shape and diametral clearance); with several, episode k runs scene k mod n. Episode k of
-//! a run uses seed `seed + k` for the base's pose (a few mm and degrees about its nominal pose).
+//! Spec: `mujoco:SCENE[,SCENE...][?seed=N&lockstep=1&latency_ms=MS&hz=HZ&jitter_mm=F&inhand_mm=F&inhand_deg=G]`.
+//! SCENE is `round-2mm`, `round-1mm`, `round-0.5mm`, `square-2mm`, `square-1mm` or
+//! `square-0.5mm` (peg shape and diametral clearance); with several, episode k runs scene k mod
+//! n. Episode k of a run uses seed `seed + k` for the base's pose (a few mm and degrees about its
+//! nominal pose) and, with `inhand_mm`/`inhand_deg`, for the peg's pose in the grasp: an offset
+//! of up to ± F mm along the fingers' plane and along the approach axis and a rotation of up to
+//! ± G degrees about the pads' normal, which the cameras cannot resolve and the DIGIT's image
+//! against its bare-gel background shows (what touch is for in this task).
 //!
 //! Time: in real time (the default) the simulation catches up with the run's clock whenever
 //! the arm is read. In lockstep each command or hold advances it by exactly one control period
@@ -216,6 +220,64 @@ pub struct SceneInfo {
     pub clearance: f64,
     pub peg_half: f64,
     pub goal_depth: f64,
+    /// The peg's pose in the grasp as drawn: offset along the fingers' plane (grasp x) and
+    /// the approach axis (grasp z), mm, and rotation about the pads' normal, degrees.
+    pub inhand_x_mm: f64,
+    pub inhand_z_mm: f64,
+    pub inhand_rot_deg: f64,
+    /// The settled peg tip relative to the tcp, in the tcp's frame (mm): where the tip is when
+    /// the tcp is where the policy puts it.
+    pub tip_tcp_mm: [f64; 3],
+    /// The same in the base frame at the start pose (mm).
+    pub tip_base_mm: [f64; 3],
+}
+
+/// The hand's orientation that holds the peg upright at base yaw `yaw`: the peg sits in the
+/// grasp turned by `rot_deg` about the pads' normal (grasp y), so the hand turns by −rot_deg.
+pub fn upright_hand(yaw: f64, rot_deg: f64) -> [[f64; 3]; 3] {
+    let (s, c) = (-rot_deg.to_radians()).sin_cos();
+    let ry = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]];
+    matmul3(
+        &matmul3(
+            &rpy_matrix(0.0, 0.0, yaw),
+            &[[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+        ),
+        &ry,
+    )
+}
+
+impl SceneInfo {
+    /// The episode's scene, seed, hole and in-hand pose as `/episode` metadata (`extra`): what
+    /// `eval` pairs trials by and regresses the policy's correction on.
+    pub fn metadata(&self) -> Vec<(String, String)> {
+        let t = self.tip_upright_mm();
+        vec![
+            ("sim_scene".into(), self.scene.clone()),
+            ("sim_seed".into(), self.seed.to_string()),
+            ("sim_hole_x_mm".into(), format!("{:.4}", self.hole[0] * 1e3)),
+            ("sim_hole_y_mm".into(), format!("{:.4}", self.hole[1] * 1e3)),
+            ("sim_hole_z_mm".into(), format!("{:.4}", self.hole[2] * 1e3)),
+            ("inhand_x_mm".into(), format!("{:.4}", self.inhand_x_mm)),
+            ("inhand_z_mm".into(), format!("{:.4}", self.inhand_z_mm)),
+            (
+                "inhand_rot_deg".into(),
+                format!("{:.4}", self.inhand_rot_deg),
+            ),
+            ("inhand_tip_dx_mm".into(), format!("{:.4}", t[0])),
+            ("inhand_tip_dy_mm".into(), format!("{:.4}", t[1])),
+            ("inhand_tip_dz_mm".into(), format!("{:.4}", t[2])),
+            ("inhand_tip_mm".into(), format!("{:.4}", t[0].hypot(t[1]))),
+        ]
+    }
+
+    /// The peg tip's offset from the tcp in the base frame (mm) with the hand turned so that
+    /// the peg stands upright over the hole: the lateral correction an insertion needs is
+    /// minus its x and y.
+    pub fn tip_upright_mm(&self) -> [f64; 3] {
+        let r = upright_hand(self.yaw, self.inhand_rot_deg);
+        let t = &self.tip_tcp_mm;
+        std::array::from_fn(|i| r[i][0] * t[0] + r[i][1] * t[1] + r[i][2] * t[2])
+    }
 }
 
 /// How an episode ended, from the simulated state.
@@ -249,6 +311,11 @@ pub struct Options {
     pub hz: f64,
     /// The base's random offset, ± mm per axis (`jitter_mm=F`; the scene's 5 mm without it).
     pub jitter_mm: Option<f64>,
+    /// The peg's random offset in the grasp, ± mm along the fingers' plane and the approach
+    /// axis (`inhand_mm=F`; 0, the nominal grasp, without it).
+    pub inhand_mm: f64,
+    /// The peg's random rotation in the grasp about the pads' normal, ± degrees (`inhand_deg=G`).
+    pub inhand_deg: f64,
 }
 
 pub fn parse_spec(spec: &str) -> Result<Options> {
@@ -279,6 +346,8 @@ pub fn parse_spec(spec: &str) -> Result<Options> {
         latency_ms: None,
         hz: 10.0,
         jitter_mm: None,
+        inhand_mm: 0.0,
+        inhand_deg: 0.0,
     };
     for kv in query.split('&').filter(|s| !s.is_empty()) {
         let (k, v) = kv.split_once('=').unwrap_or((kv, "1"));
@@ -307,8 +376,23 @@ pub fn parse_spec(spec: &str) -> Result<Options> {
                 }
                 o.jitter_mm = Some(j);
             }
+            "inhand_mm" => {
+                let j: f64 = v.parse().map_err(|e| bad(&e))?;
+                if !(0.0..=6.0).contains(&j) {
+                    return Err(bad(&"between 0 and 6 mm (the peg's 20 mm in a 15 mm pad)"));
+                }
+                o.inhand_mm = j;
+            }
+            "inhand_deg" => {
+                let j: f64 = v.parse().map_err(|e| bad(&e))?;
+                if !(0.0..=15.0).contains(&j) {
+                    return Err(bad(&"between 0 and 15 degrees"));
+                }
+                o.inhand_deg = j;
+            }
             _ => bail!(
-                "--robot {spec:?}: unknown option {k:?} (seed, lockstep, latency_ms, hz, jitter_mm)"
+                "--robot {spec:?}: unknown option {k:?} (seed, lockstep, latency_ms, hz, \
+                 jitter_mm, inhand_mm, inhand_deg)"
             ),
         }
     }
@@ -480,6 +564,10 @@ impl World {
         if let Some(j) = self.opts.jitter_mm {
             req["jitter_mm"] = json!(j);
         }
+        if self.opts.inhand_mm > 0.0 || self.opts.inhand_deg > 0.0 {
+            req["inhand_mm"] = json!(self.opts.inhand_mm);
+            req["inhand_deg"] = json!(self.opts.inhand_deg);
+        }
         let (v, mut blobs) = self.server.call(&req)?;
         let i = &v["info"];
         self.info = SceneInfo {
@@ -491,6 +579,11 @@ impl World {
             clearance: i["clearance"].as_f64().unwrap_or(0.0),
             peg_half: i["peg_half"].as_f64().unwrap_or(0.0),
             goal_depth: i["goal_depth"].as_f64().unwrap_or(0.0),
+            inhand_x_mm: i["inhand"]["x_mm"].as_f64().unwrap_or(0.0),
+            inhand_z_mm: i["inhand"]["z_mm"].as_f64().unwrap_or(0.0),
+            inhand_rot_deg: i["inhand"]["rot_deg"].as_f64().unwrap_or(0.0),
+            tip_tcp_mm: f64s(&i["inhand"]["tip_tcp_mm"])?,
+            tip_base_mm: f64s(&i["inhand"]["tip_base_mm"])?,
         };
         let [dw, dh] = f64s::<2>(&v["digit"])?;
         ensure!(
@@ -659,6 +752,17 @@ impl Robot for MujocoRobot {
             match w.opts.jitter_mm {
                 Some(j) => format!(", base jitter ±{j} mm"),
                 None => String::new(),
+            } + &if w.opts.inhand_mm > 0.0 || w.opts.inhand_deg > 0.0 {
+                format!(
+                    ", peg in hand ±{} mm ±{}° (this episode {:+.2}/{:+.2} mm {:+.2}°)",
+                    w.opts.inhand_mm,
+                    w.opts.inhand_deg,
+                    w.info.inhand_x_mm,
+                    w.info.inhand_z_mm,
+                    w.info.inhand_rot_deg
+                )
+            } else {
+                String::new()
             },
             if w.opts.lockstep {
                 match w.opts.latency_ms {
@@ -800,14 +904,26 @@ impl Camera for MujocoCamera {
 /// Which frame the simulated DIGIT's frames are background-subtracted against.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum TactileBackground {
-    /// The settled grasp (`--tactile mujoco`, `mujoco:grasp`): as a real DIGIT whose background
-    /// is taken at start with the peg already in hand, so only what the task adds shows.
-    Grasp,
-    /// The bare gel (`mujoco:gel`): the held peg's imprint stays in every subtracted frame.
+    /// The bare gel (`--tactile mujoco`, `mujoco:gel`): as a real DIGIT's background taken on
+    /// purpose with nothing touching the gel (Sparsh's one background per sensor), so the held
+    /// peg's imprint, which is where the peg sits in the hand, stays in every input frame.
     Gel,
+    /// The settled grasp (`mujoco:grasp`, the named ablation): as a background taken at start
+    /// with the peg already in hand; only what the task adds to the grasp shows, and the
+    /// in-hand pose is subtracted away.
+    Grasp,
 }
 
-/// `--tactile mujoco[:grasp|gel]`: the simulated DIGIT on the finger, 320×240 at 60 fps of
+impl TactileBackground {
+    pub fn name(self) -> &'static str {
+        match self {
+            TactileBackground::Gel => "gel",
+            TactileBackground::Grasp => "grasp",
+        }
+    }
+}
+
+/// `--tactile mujoco[:gel|grasp]`: the simulated DIGIT on the finger, 320×240 at 60 fps of
 /// simulated time.
 pub struct MujocoTactile {
     world: Handle,
@@ -820,9 +936,9 @@ pub struct MujocoTactile {
 impl MujocoTactile {
     pub fn open(spec: &str) -> Result<MujocoTactile> {
         let which = match spec {
-            "mujoco" | "mujoco:grasp" => TactileBackground::Grasp,
-            "mujoco:gel" => TactileBackground::Gel,
-            s => bail!("--tactile {s:?}: expected mujoco, mujoco:grasp or mujoco:gel"),
+            "mujoco" | "mujoco:gel" => TactileBackground::Gel,
+            "mujoco:grasp" => TactileBackground::Grasp,
+            s => bail!("--tactile {s:?}: expected mujoco (bare-gel background), mujoco:gel or mujoco:grasp"),
         };
         let world = current().ok_or_else(|| {
             anyhow!("--tactile mujoco needs the simulated arm: --robot mujoco:SCENE")
@@ -858,7 +974,9 @@ impl MujocoTactile {
 impl TactileSensor for MujocoTactile {
     fn describe(&self) -> String {
         let bg = match self.which {
-            TactileBackground::Grasp => "background: the settled grasp",
+            TactileBackground::Grasp => {
+                "background: the settled grasp (the in-hand pose subtracted away)"
+            }
             TactileBackground::Gel => "background: the bare gel",
         };
         format!("mujoco DIGIT 320×240 at 60 fps (depth-rendered gel; {bg})")
@@ -866,6 +984,12 @@ impl TactileSensor for MujocoTactile {
 
     fn background(&self) -> Option<&RgbImage> {
         Some(&self.background)
+    }
+
+    fn start_episode(&mut self) {
+        let world = self.world.clone();
+        let w = world.lock().unwrap();
+        self.follow_episode(&w);
     }
 
     fn pair(&mut self, _now_ns: u64, stride: usize) -> Result<Option<(Frame, Frame)>> {
@@ -903,6 +1027,38 @@ pub fn episode_scene() -> Option<String> {
     let h = current()?;
     let w = h.lock().unwrap();
     Some(w.info.scene.clone())
+}
+
+/// The current episode's scene metadata (`/episode` extra: scene, seed, hole, in-hand pose),
+/// if a simulator runs.
+/// With the `--tactile` spec of a simulated DIGIT, also which background its frames are
+/// subtracted from and that background's SHA-256 (of its RGB bytes; each episode has its own
+/// sensor gain).
+pub fn episode_metadata(tactile_spec: Option<&str>) -> Vec<(String, String)> {
+    let Some(h) = current() else {
+        return Vec::new();
+    };
+    let w = h.lock().unwrap();
+    let mut m = w.info.metadata();
+    if w.opts.inhand_mm > 0.0 || w.opts.inhand_deg > 0.0 {
+        m.push(("inhand_range_mm".into(), w.opts.inhand_mm.to_string()));
+        m.push(("inhand_range_deg".into(), w.opts.inhand_deg.to_string()));
+    }
+    let which = match tactile_spec {
+        Some("mujoco" | "mujoco:gel") => Some(TactileBackground::Gel),
+        Some("mujoco:grasp") => Some(TactileBackground::Grasp),
+        _ => None,
+    };
+    if let Some(which) = which {
+        use sha2::Digest;
+        let bg = MujocoTactile::background_of(&w, which);
+        m.push(("tactile_background".into(), which.name().into()));
+        m.push((
+            "tactile_background_sha256".into(),
+            format!("{:x}", sha2::Sha256::digest(bg.as_raw())),
+        ));
+    }
+    m
 }
 
 /// A small seeded generator (SplitMix64) for the expert's noise: reproducible from the seed.
@@ -963,6 +1119,11 @@ pub struct Expert {
     /// The correction's step (halved each time touch says the last one went too far).
     step: f64,
     last_dir: [f64; 2],
+    /// The peg tip relative to the tcp with the peg upright (m, base frame): the expert knows
+    /// the in-hand pose and aims the tip, not the tcp, at the hole.
+    aim: [f64; 3],
+    /// The hand's orientation that holds the peg upright at the estimated yaw.
+    hand: [[f64; 3]; 3],
 }
 
 impl Expert {
@@ -980,6 +1141,8 @@ impl Expert {
             feels: 0,
             step: 0.0,
             last_dir: [0.0; 2],
+            aim: [0.0; 3],
+            hand: [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
         }
     }
 
@@ -996,6 +1159,26 @@ impl Expert {
         self.spiral = 0.0;
         self.step = (2.0 * info.clearance).clamp(0.0006, 0.0015);
         self.last_dir = [0.0; 2];
+        self.hand = upright_hand(self.est_yaw, info.inhand_rot_deg);
+        let t = info.tip_tcp_mm;
+        let r = &self.hand;
+        self.aim =
+            std::array::from_fn(|i| (r[i][0] * t[0] + r[i][1] * t[1] + r[i][2] * t[2]) * 1e-3);
+    }
+
+    /// The tip's position when the tcp is at `p` and the hand holds the peg upright.
+    fn tip_of(&self, p: [f64; 3]) -> [f64; 3] {
+        [p[0] + self.aim[0], p[1] + self.aim[1], p[2] + self.aim[2]]
+    }
+
+    /// [`Self::towards`] a goal for the peg's tip.
+    fn tip_towards(&self, s: &RobotState, tip_goal: [f64; 3], max_step: f64) -> [f64; 6] {
+        let g = [
+            tip_goal[0] - self.aim[0],
+            tip_goal[1] - self.aim[1],
+            tip_goal[2] - self.aim[2],
+        ];
+        self.towards(s, g, max_step)
     }
 
     /// `[dx, dy, dz, droll, dpitch, dyaw]` towards position `goal` (each axis step-limited)
@@ -1007,10 +1190,7 @@ impl Expert {
         if n > max_step {
             d = d.map(|v| v * max_step / n);
         }
-        let want = matmul3(
-            &rpy_matrix(0.0, 0.0, self.est_yaw),
-            &[[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
-        );
+        let want = self.hand;
         let r = pose_rotation(&s.o_t_ee);
         // Rotation vector of want·rᵀ (small angles: roll, pitch, yaw deltas).
         let m = matmul3(&want, &transpose(&r));
@@ -1045,13 +1225,14 @@ impl crate::control::Teleop for Expert {
             self.episode = Some(info.seed);
             self.start_episode(&info);
         }
-        let p = pose_translation(&s.o_t_ee);
+        // Positions below are the peg tip's (the tcp plus the in-hand offset it knows).
+        let p = self.tip_of(pose_translation(&s.o_t_ee));
         let top = info.hole[2];
         let f = s.o_f_ext_hat_k;
         let d = match self.phase {
             Phase::Approach => {
                 let goal = [self.est[0], self.est[1], top + 0.02];
-                let a = self.towards(&s, goal, 0.008);
+                let a = self.tip_towards(&s, goal, 0.008);
                 let lat = ((goal[0] - p[0]).powi(2) + (goal[1] - p[1]).powi(2)).sqrt();
                 if lat < 0.0008 && (goal[2] - p[2]).abs() < 0.002 {
                     self.phase = Phase::Descend;
@@ -1068,7 +1249,7 @@ impl crate::control::Teleop for Expert {
                     self.feels = 0;
                 }
                 let dz = if p[2] > top + 0.008 { 0.006 } else { 0.002 };
-                self.towards(&s, [self.est[0], self.est[1], p[2] - dz], 0.008)
+                self.tip_towards(&s, [self.est[0], self.est[1], p[2] - dz], 0.008)
             }
             Phase::Press { n } => {
                 if p[2] < top - 0.004 {
@@ -1104,12 +1285,12 @@ impl crate::control::Teleop for Expert {
                     self.phase = Phase::Press { n: n + 1 };
                 }
                 // A light press where the peg is (about 3 N through the impedance).
-                self.towards(&s, [p[0], p[1], top - 0.002], 0.003)
+                self.tip_towards(&s, [p[0], p[1], top - 0.002], 0.003)
             }
             Phase::Correct { lift } => {
                 // Back off 2 mm, move over the new estimate, then descend again.
                 let goal = [self.est[0], self.est[1], top + 0.002];
-                let a = self.towards(&s, goal, 0.004);
+                let a = self.tip_towards(&s, goal, 0.004);
                 let lat = ((goal[0] - p[0]).powi(2) + (goal[1] - p[1]).powi(2)).sqrt();
                 self.phase = if (lat < 0.0003 && p[2] > top + 0.001) || lift > 8 {
                     Phase::Descend
@@ -1124,9 +1305,9 @@ impl crate::control::Teleop for Expert {
                     self.phase = Phase::Done;
                 }
                 // Follow the hole: no lateral command of its own, the grasp's give centres it.
-                self.towards(&s, [p[0], p[1], goal_z], 0.003)
+                self.tip_towards(&s, [p[0], p[1], goal_z], 0.003)
             }
-            Phase::Done => self.towards(&s, [p[0], p[1], p[2]], 0.001),
+            Phase::Done => self.tip_towards(&s, [p[0], p[1], p[2]], 0.001),
         };
         if std::env::var_os("TACFILM_EXPERT_DEBUG").is_some() {
             eprintln!(
