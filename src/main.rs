@@ -234,7 +234,8 @@ enum Command {
     #[command(after_help = concat!(
         "Examples:\n",
         "  tacfilm replay demo-01.mcap ./my-ckpt --perturb dim=0.8\n",
-        "  tacfilm replay demo-01.mcap ./my-ckpt --no-touch   # the same, touch replaced by no contact\n",
+        "  tacfilm replay demo-01.mcap ./my-ckpt --touch none --every-step   # touch replaced by no contact\n",
+        "  tacfilm replay demo-01.mcap ./my-ckpt --touch shuffled --touch-source demo-02.mcap\n",
         "  tacfilm replay demo-01.mcap --random-weights tiny-tacfilm --device cpu --json\n",
     ))]
     Replay(ReplayArgs),
@@ -484,6 +485,19 @@ struct RunArgs {
     /// Actions of each chunk to execute before the next inference, 1 to 4096 (default: all).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
     execute_steps: Option<u32>,
+    /// What touch the policy is given: own (its sensor's), none or shuffled (an ablation).
+    ///
+    /// none: the sensor's background as both frames of every pair (no contact); shuffled: for
+    /// the run's episode k, episode file (k mod count) of --touch-source's sorted list, its
+    /// pair logged at step min(i, m−1) at control step i. The log still records the sensor's
+    /// real frames, the guard judges them, and the episode's metadata names the touch given
+    /// (`touch`, `touch_source`). Only for a policy that uses touch.
+    #[arg(long, value_name = "own|none|shuffled", default_value = "own",
+          value_parser = clap::builder::PossibleValuesParser::new(["own", "none", "shuffled"]))]
+    touch: String,
+    /// The episode log or folder of them whose touch --touch shuffled gives the policy.
+    #[arg(long, value_name = "LOG_OR_DIR")]
+    touch_source: Option<PathBuf>,
     /// Where the policy runs: gpu (wgpu, on the --adapter) or cpu (faer).
     #[arg(long, value_enum, default_value = "gpu")]
     device: DeviceKind,
@@ -748,11 +762,21 @@ struct ReplayArgs {
     /// (every other one repeats the previous). The tactile frames are left as recorded.
     #[arg(long)]
     perturb: Option<String>,
-    /// Show the policy no contact: every tactile pair replaced by the log's background.
+    /// What touch the policy sees: own (as logged), none or shuffled.
     ///
-    /// Against a plain replay of the same episode, how much the policy's actions depend on
-    /// touch; compare `contact_l1` (the steps predicted in contact, |F| > 1 N) of the two.
-    #[arg(long)]
+    /// none: every tactile pair replaced by the log's background (no contact); shuffled: at
+    /// step i of the episode's n, the pair --touch-source logged at step round(i·(m−1)/(n−1))
+    /// of its m (the same phase of another episode), with its background. With none or
+    /// shuffled the policy also runs on its own touch from the same inputs, and each step
+    /// reports delta_mm and delta_rad: how far apart the tool poses of the two chunks are.
+    #[arg(long, value_name = "own|none|shuffled", default_value = "own",
+          value_parser = clap::builder::PossibleValuesParser::new(["own", "none", "shuffled"]))]
+    touch: String,
+    /// The episode (.mcap) whose touch --touch shuffled shows.
+    #[arg(long, value_name = "EP.mcap")]
+    touch_source: Option<PathBuf>,
+    /// The same as --touch none (the flag's former name).
+    #[arg(long, hide = true, conflicts_with = "touch")]
     no_touch: bool,
     /// Predict a chunk at every step instead of every K: one entry per step, the mean L1 of
     /// its chunk over the K recorded actions from there (the training loss of that sample).

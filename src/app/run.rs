@@ -24,6 +24,7 @@ pub fn record(args: &RecordArgs) -> Result<i32> {
 pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     use std::sync::atomic::AtomicBool;
     use std::sync::Arc;
+    use tacfilm::control::touch::{self, TouchFeed, TouchMode};
     use tacfilm::control::{self, safety, ActionSpace, LoopConfig};
     use tacfilm::control::{spawn_worker, DeviceChoice};
     use tacfilm::io::sim::SimConfig;
@@ -47,6 +48,24 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     if session.is_none() {
         tacfilm::log::check_new_log_path(&a.log)?;
     }
+    // --touch: a closed-loop ablation of a touch policy. The source's episodes are listed now,
+    // before anything connects; each is read as its episode starts.
+    let touch = match &driver {
+        Driver::Policy(p) => TouchMode::parse(&p.touch)?,
+        Driver::Teleop(_) => TouchMode::Own,
+    };
+    let touch_files = match (&driver, touch) {
+        (Driver::Policy(p), TouchMode::Shuffled) => match &p.touch_source {
+            Some(src) => touch::source_files(src)?,
+            None => anyhow::bail!(
+                "--touch shuffled needs --touch-source LOG_OR_DIR: the episodes whose touch to give"
+            ),
+        },
+        (Driver::Policy(p), _) if p.touch_source.is_some() => {
+            anyhow::bail!("--touch-source is for --touch shuffled")
+        }
+        _ => Vec::new(),
+    };
     if let Driver::Teleop(r) = &driver {
         // At full deflection a gain is one step's motion: positive, finite, and within the
         // guard's own per-step limits would be typical; beyond 0.1 m or 0.5 rad per step it is
@@ -136,6 +155,17 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         Driver::Policy(p) => open_checkpoint(p.ckpt.as_ref(), p.random_weights.as_deref(), &ov)?,
     };
     let cfg = ck.cfg.clone();
+    anyhow::ensure!(
+        touch == TouchMode::Own || cfg.tactile.is_some(),
+        "--touch {}: the policy does not use touch (no tactile encoder); there is nothing to ablate",
+        touch.name()
+    );
+    // The first source episode is read now, so a log that cannot give touch fails before the
+    // model loads.
+    let mut touch_source: Option<Arc<touch::TouchSource>> = match touch_files.first() {
+        Some(f) => Some(Arc::new(touch::TouchSource::open(f, cfg.frame_stride)?)),
+        None => None,
+    };
     let prompt_ids = ck.prompt_ids(&a.prompt)?;
     let ck_name = match &driver {
         Driver::Teleop(_) => "teleop".to_string(),
@@ -254,7 +284,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         let flag = interrupted.clone();
         let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst));
     }
-    let loop_cfg = LoopConfig {
+    let mut loop_cfg = LoopConfig {
         hz: a.hz,
         execute_steps: match &driver {
             Driver::Policy(p) => p.execute_steps.map(|n| n as usize),
@@ -273,6 +303,12 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         },
         num_images: cfg.num_images,
         prompt_ids,
+        touch: match touch {
+            TouchMode::Own => TouchFeed::Own,
+            TouchMode::None => TouchFeed::None,
+            // Set per episode below.
+            TouchMode::Shuffled => TouchFeed::Own,
+        },
     };
     let what = if record {
         "recording".to_string()
@@ -286,7 +322,29 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     // The pose a session's scripted reset drives the simulated arm back to.
     let start_pose = robot.read()?.o_t_ee;
     let mut reports = Vec::new();
+    let mut episode_k = 0usize;
     loop {
+        if !record {
+            meta.extra
+                .insert("touch".to_string(), touch.name().to_string());
+        }
+        if touch == TouchMode::Shuffled {
+            // Episode k takes its touch from file k mod count of the sorted list.
+            let file = &touch_files[episode_k % touch_files.len()];
+            if touch_source.as_ref().is_none_or(|s| &s.path != file) {
+                touch_source = Some(Arc::new(touch::TouchSource::open(file, cfg.frame_stride)?));
+            }
+            let src = touch_source.clone().expect("opened above");
+            meta.extra
+                .insert("touch_source".to_string(), src.path.display().to_string());
+            eprintln!(
+                "touch: shuffled, from {} ({} steps)",
+                src.path.display(),
+                src.len()
+            );
+            loop_cfg.touch = TouchFeed::Shuffled(src);
+        }
+        episode_k += 1;
         let path = match &session {
             Some(s) => s.next_path(),
             None => a.log.clone(),
@@ -308,6 +366,25 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         }
         if robot_spec.starts_with("mujoco:") {
             meta.robot = robot.describe();
+            // The scene, seed, hole and the peg's pose in the hand: what eval pairs the
+            // trials by and regresses the policy's correction on.
+            meta.extra.extend(tacfilm::io::mujoco::episode_metadata(
+                tactile.is_some().then_some(a.tactile.as_str()),
+            ));
+        }
+        // Which background the policy's tactile input is subtracted from, by content: a
+        // replay or an audit can tell a bare-gel background from one taken with the object
+        // in hand. (The simulated DIGIT's, whose background changes per episode, is above.)
+        if let Some(t) = tactile.as_deref() {
+            meta.extra
+                .insert("tactile_sensor".to_string(), t.describe());
+            if let (Some(bg), false) = (t.background(), a.tactile.starts_with("mujoco")) {
+                use sha2::Digest;
+                meta.extra.insert(
+                    "tactile_background_sha256".to_string(),
+                    format!("{:x}", sha2::Sha256::digest(bg.as_raw())),
+                );
+            }
         }
         if let Some(p) = &a.perturb {
             meta.extra.insert("perturb".to_string(), p.clone());

@@ -5,6 +5,7 @@
 pub mod lockstep;
 pub mod safety;
 pub mod schedule;
+pub mod touch;
 pub mod worker;
 
 use crate::io::{
@@ -50,6 +51,9 @@ pub struct LoopConfig {
     pub proprio_dim: usize,
     pub num_images: usize,
     pub prompt_ids: Vec<u32>,
+    /// What touch the policy is given (`run --touch`): the sensor's own, none, or another
+    /// episode's. The log and the guard see the sensor's frames either way.
+    pub touch: touch::TouchFeed,
 }
 
 impl LoopConfig {
@@ -68,6 +72,7 @@ impl LoopConfig {
             proprio_dim: 0,
             num_images: 1,
             prompt_ids: Vec::new(),
+            touch: touch::TouchFeed::Own,
         }
     }
 }
@@ -407,6 +412,9 @@ fn episode_loop(
     } = dev;
     let robot = StopGuard(robot);
     // The tactile background, so a replay of this log can subtract it as the run did.
+    if let Some(t) = tactile.as_mut() {
+        t.start_episode();
+    }
     if let Some(bg) = tactile.as_ref().and_then(|t| t.background()) {
         let (t, bg) = (clock(), bg.clone());
         log.send(move |l| l.image("/tactile/background", t, "tactile", "png", &png(&bg)));
@@ -636,14 +644,13 @@ fn episode_loop(
                     }
                 }
                 let tactile_in = match (&tac, &cfg.tactile_encoder, tactile.as_ref()) {
-                    (Some((cur, prev)), Some(enc), Some(t)) => {
-                        Some(crate::preprocess::tactile_encoder_input(
-                            enc,
-                            &cur.rgb,
-                            &prev.rgb,
-                            t.background(),
-                        )?)
-                    }
+                    (Some((cur, prev)), Some(enc), Some(t)) => Some(cfg.touch.encoder_input(
+                        enc,
+                        steps,
+                        &cur.rgb,
+                        &prev.rgb,
+                        t.background(),
+                    )?),
                     _ => None,
                 };
                 let inputs = StepInputs {
