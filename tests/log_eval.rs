@@ -3,6 +3,7 @@
 //! the `eval --plot` figure for the same logs.
 
 use std::path::{Path, PathBuf};
+use tacfilm::log::eval::wilson_ci95;
 use tacfilm::log::{
     evaluate, markdown_table, read_episode, Episode, EpisodeLog, EpisodeMeta, EpisodeRow, Label,
     MethodStats, ObservationRecord, SafetyEvent,
@@ -99,6 +100,8 @@ fn expected() -> Vec<MethodStats> {
             unlabelled: 1,
             success_pct: 100.0 * 1.0 / 2.0,
             direct_pct: 100.0 * 1.0 / 2.0,
+            success_ci95: wilson_ci95(1, 2),
+            direct_ci95: wilson_ci95(1, 2),
             max_force_mean: 9.0,
             max_force_std: 6.0,
             time_mean_s: 60.0,
@@ -111,6 +114,8 @@ fn expected() -> Vec<MethodStats> {
             unlabelled: 0,
             success_pct: 100.0 * 2.0 / 3.0,
             direct_pct: 100.0 * 1.0 / 3.0,
+            success_ci95: wilson_ci95(2, 3),
+            direct_ci95: wilson_ci95(1, 3),
             max_force_mean: 9.0,
             max_force_std: (8.0f64 / 3.0).sqrt(),
             time_mean_s: 70.0,
@@ -298,16 +303,19 @@ fn csv_has_one_row_per_episode() {
     let lines: Vec<&str> = text.split("\r\n").collect();
     assert_eq!(
         lines[0],
-        "path,task,method,label,steps,duration_s,max_force_n,completion_s,stop_reason,complete"
+        "path,task,method,label,steps,duration_s,max_force_n,completion_s,stop_reason,complete,\
+         inhand_tip_mm,sim_seed,touch"
     );
     assert_eq!(lines[0], tacfilm::log::CSV_COLUMNS.join(","));
     assert_eq!(lines.len(), 1 + eps.len() + 1, "{text}"); // header, rows, "" after the last CRLF
     assert!(
-        lines[5].contains(",\"peg, \"\"3mm\"\"\",oft,fail,801,80.0,15.0,80.0,,true"),
+        lines[5].contains(",\"peg, \"\"3mm\"\"\",oft,fail,801,80.0,15.0,80.0,,true,,,"),
         "{}",
         lines[5]
     );
-    assert!(lines[1].ends_with(",tacfilm,direct,501,50.5,7.0,50.0,time limit of 50 s reached,true"));
+    assert!(
+        lines[1].ends_with(",tacfilm,direct,501,50.5,7.0,50.0,time limit of 50 s reached,true,,,")
+    );
 
     let rows: Vec<EpisodeRow> = csv::Reader::from_path(&csv_path)
         .unwrap()
@@ -325,6 +333,9 @@ fn csv_has_one_row_per_episode() {
         completion_s: Some(secs as f64),
         stop_reason: String::new(),
         complete: true,
+        inhand_tip_mm: None,
+        sim_seed: None,
+        touch: String::new(),
     };
     let mut first = row(0, "direct", 50, 7.0);
     first.duration_s = Some(50.5);

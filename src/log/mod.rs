@@ -59,8 +59,8 @@
 //! summary: `NonSeekingReader(f).iter_messages(log_time_order=False)` (it raises `EndOfFile` at
 //! the cut; `make_reader` picks the seeking reader, which fails on a missing footer).
 
-mod eval;
-mod plot;
+pub mod eval;
+pub mod plot;
 mod reader;
 mod writer;
 
@@ -369,10 +369,13 @@ pub fn label_cli(path: &Path, kind: LabelKind, note: Option<&str>) -> Result<i32
 }
 
 /// `tacfilm eval LOG... [--json] [--plot F.png] [--csv F.csv|-]`: prints the metrics table
-/// (markdown, or JSON with `--json`) on stdout. Directories are searched recursively for
+/// and, where the logs allow, the paired comparisons, touch use slopes and FiLM variance
+/// (markdown tables, or with `--json` one object `{rows, paired, touch_slopes, film_variance}`,
+/// `rows` being the table's [`MethodStats`]) on stdout. Directories are searched recursively for
 /// `*.mcap` (see [`collect_logs`]). Unreadable files are reported on stderr and make the exit
-/// code 1; the table still covers the rest. `plot_path` gets the comparison figure ([`plot`]);
-/// `csv_path` gets one row per episode read ([`EpisodeRow`], [`write_csv`]); with `-` the CSV
+/// code 1; the table still covers the rest. `plot_path` gets the comparison figure ([`plot`]),
+/// and `F-offset.png` beside it success against |in-hand offset| when episodes carry
+/// `inhand_tip_mm`; `csv_path` gets one row per episode read ([`EpisodeRow`], [`write_csv`]); with `-` the CSV
 /// goes to stdout and the table to stderr, so that stdout is the CSV alone.
 pub fn eval_cli(
     paths: &[PathBuf],
@@ -425,11 +428,12 @@ pub fn eval_cli(
             }
         }
     }
-    let stats = evaluate(&episodes);
+    // `--json`: one object, `{rows, paired, touch_slopes, film_variance}` ([`eval::EvalReport`]).
+    let full = eval::eval_report(&episodes);
     let report = if json {
-        format!("{}\n", serde_json::to_string_pretty(&stats)?)
+        format!("{}\n", serde_json::to_string_pretty(&full)?)
     } else {
-        markdown_table(&stats)
+        eval::report_markdown(&full)
     };
     match csv_path {
         Some(p) if p == Path::new("-") => {
@@ -452,6 +456,13 @@ pub fn eval_cli(
         eprintln!("plot written to {} (colours by method:)", out.display());
         for (method, [r, g, b]) in legend(&episodes) {
             eprintln!("  #{r:02x}{g:02x}{b:02x}  {method}");
+        }
+        let offset = plot::offset_plot_path(out);
+        if plot::plot_offset(&episodes, &offset)? {
+            eprintln!(
+                "success against |in-hand offset| written to {}",
+                offset.display()
+            );
         }
     }
     Ok(if failed > 0 { 1 } else { 0 })

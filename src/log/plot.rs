@@ -14,14 +14,23 @@
 //! header strip names the methods in their colours once more. Colours are per method over the
 //! whole figure ([`legend`]). Text uses DejaVu Sans, compiled in (the `dejavu` crate), so the
 //! plot needs no system fonts.
+//!
+//! Methods are [`row_method`]s, as in [`evaluate`]'s rows: a touch ablation (`touch` other than
+//! `own` in the metadata's `extra`) is drawn as its own method, `METHOD+touch=none`.
+//!
+//! [`plot_offset`] draws the companion figure `F-offset.png` ([`offset_plot_path`]) when episodes
+//! carry `inhand_tip_mm`: one panel per task, success % against |in-hand offset| in the bins of
+//! [`success_by_offset`], one line per method in the same colours, each point marked with its
+//! successes/episodes.
 
-use super::{eval::evaluate, Episode, MethodStats};
+use super::eval::{evaluate, row_method, success_by_offset, OFFSET_BIN_EDGES_MM};
+use super::{Episode, MethodStats};
 use anyhow::{anyhow, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use std::collections::BTreeSet;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Figure width in pixels.
 pub const PLOT_WIDTH: u32 = 1600;
@@ -44,9 +53,7 @@ const PALETTE: [[u8; 3]; 8] = [
 const FONT: &str = "sans-serif";
 
 fn method_of(ep: &Episode) -> String {
-    ep.meta
-        .as_ref()
-        .map_or_else(|| "?".to_string(), |m| m.method.clone())
+    row_method(ep)
 }
 
 fn task_of(ep: &Episode) -> String {
@@ -120,7 +127,12 @@ fn draw(root: &DrawingArea<BitMapBackend, Shift>, episodes: &[Episode]) -> Resul
         .map(|(m, c)| (m, colour(c)))
         .collect();
     let (header, body) = root.split_vertically(PLOT_HEADER_HEIGHT);
-    draw_header(&header, episodes, &colours)?;
+    let title = format!(
+        "tacfilm eval: {} episode{}",
+        episodes.len(),
+        if episodes.len() == 1 { "" } else { "s" }
+    );
+    draw_header(&header, &title, &colours)?;
 
     let mut tasks: Vec<String> = episodes
         .iter()
@@ -210,14 +222,10 @@ fn lookup(colours: &[(String, RGBColor)], method: &str) -> RGBColor {
 
 fn draw_header(
     area: &DrawingArea<BitMapBackend, Shift>,
-    episodes: &[Episode],
+    title: &str,
     colours: &[(String, RGBColor)],
 ) -> Result<()> {
-    let title = format!(
-        "tacfilm eval: {} episode{}",
-        episodes.len(),
-        if episodes.len() == 1 { "" } else { "s" }
-    );
+    let title = title.to_string();
     let style = TextStyle::from((FONT, 22).into_font().style(FontStyle::Bold))
         .pos(Pos::new(HPos::Left, VPos::Center));
     let y = PLOT_HEADER_HEIGHT as i32 / 2;
@@ -237,7 +245,7 @@ fn draw_header(
     area.draw(&PathElement::new(
         vec![
             (0, PLOT_HEADER_HEIGHT as i32 - 1),
-            (PLOT_WIDTH as i32, PLOT_HEADER_HEIGHT as i32 - 1),
+            (area.dim_in_pixel().0 as i32, PLOT_HEADER_HEIGHT as i32 - 1),
         ],
         RGBColor(200, 200, 200),
     ))
@@ -483,6 +491,166 @@ fn draw_bars(
     Ok(())
 }
 
+/// Width of [`plot_offset`]'s figure in pixels.
+pub const OFFSET_PLOT_WIDTH: u32 = 1000;
+
+/// `F-offset.png` beside `--plot F.png` (`F-offset.EXT` for another extension; the file is PNG
+/// whatever its name).
+pub fn offset_plot_path(plot: &Path) -> PathBuf {
+    let mut name = plot.file_stem().unwrap_or_default().to_os_string();
+    name.push("-offset.");
+    name.push(plot.extension().unwrap_or("png".as_ref()));
+    plot.with_file_name(name)
+}
+
+/// Width and height of [`plot_offset`]'s figure: a header and one row per task with offsets.
+pub fn offset_plot_size(episodes: &[Episode]) -> (u32, u32) {
+    let tasks = success_by_offset(episodes)
+        .into_iter()
+        .map(|c| c.task)
+        .collect::<BTreeSet<_>>()
+        .len();
+    (
+        OFFSET_PLOT_WIDTH,
+        PLOT_HEADER_HEIGHT + PLOT_ROW_HEIGHT * tasks.max(1) as u32,
+    )
+}
+
+/// Writes success against |in-hand offset| ([`success_by_offset`]) to `path` as PNG; `false`
+/// (and no file) when no labelled episode carries `inhand_tip_mm`.
+pub fn plot_offset(episodes: &[Episode], path: &Path) -> Result<bool> {
+    let curves = success_by_offset(episodes);
+    if curves.is_empty() {
+        return Ok(false);
+    }
+    register_fonts()?;
+    let (w, h) = offset_plot_size(episodes);
+    let mut buf = vec![0u8; w as usize * h as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(de)?;
+        let colours: Vec<(String, RGBColor)> = legend(episodes)
+            .into_iter()
+            .map(|(m, c)| (m, colour(c)))
+            .collect();
+        let used: BTreeSet<&str> = curves.iter().map(|c| c.method.as_str()).collect();
+        let shown: Vec<(String, RGBColor)> = colours
+            .iter()
+            .filter(|(m, _)| used.contains(m.as_str()))
+            .cloned()
+            .collect();
+        let (header, body) = root.split_vertically(PLOT_HEADER_HEIGHT);
+        draw_header(&header, "success against |in-hand offset|", &shown)?;
+        let tasks: Vec<&str> = curves
+            .iter()
+            .map(|c| c.task.as_str())
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        let rows = body.split_evenly((tasks.len(), 1));
+        for (area, task) in rows.iter().zip(&tasks) {
+            draw_offset_panel(&root, area, task, &curves, &colours)?;
+        }
+        root.present().map_err(de)?;
+    }
+    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
+    img.save_with_format(path, image::ImageFormat::Png)
+        .with_context(|| format!("writing plot {}", path.display()))?;
+    Ok(true)
+}
+
+fn draw_offset_panel(
+    root: &DrawingArea<BitMapBackend, Shift>,
+    area: &DrawingArea<BitMapBackend, Shift>,
+    task: &str,
+    curves: &[super::eval::OffsetCurve],
+    colours: &[(String, RGBColor)],
+) -> Result<()> {
+    let curves: Vec<_> = curves.iter().filter(|c| c.task == task).collect();
+    let bins = OFFSET_BIN_EDGES_MM.len();
+    // Headroom above 100 % for the legend (about one line per method).
+    let y_max = 100.0 * (1.12 + 0.07 * curves.len() as f64);
+    let mut chart = ChartBuilder::on(area)
+        .caption(
+            format!("{task}: success against |in-hand offset|"),
+            caption_style(),
+        )
+        .margin(12)
+        .x_label_area_size(46)
+        .y_label_area_size(62)
+        .build_cartesian_2d(-0.5f64..bins as f64 - 0.5, 0f64..y_max)
+        .map_err(de)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(0)
+        .y_labels(8)
+        .y_label_formatter(&|v: &f64| if *v <= 100.0 { tick(v) } else { String::new() })
+        .max_light_lines(2)
+        .x_desc("|in-hand offset of the peg tip| (mm)")
+        .y_desc("success (% of labelled episodes)")
+        .label_style((FONT, 14))
+        .axis_desc_style((FONT, 15))
+        .light_line_style(RGBColor(240, 240, 240))
+        .bold_line_style(RGBColor(215, 215, 215))
+        .draw()
+        .map_err(de)?;
+    let name_style = TextStyle::from((FONT, 14)).pos(Pos::new(HPos::Center, VPos::Top));
+    for i in 0..bins {
+        let lo = OFFSET_BIN_EDGES_MM[i];
+        let name = match OFFSET_BIN_EDGES_MM.get(i + 1) {
+            Some(hi) => format!("{}–{}", tick(&lo), tick(hi)),
+            None => format!("≥ {}", tick(&lo)),
+        };
+        let (x, y) = chart.backend_coord(&(i as f64, 0.0));
+        root.draw(&Text::new(name, (x, y + 6), name_style.clone()))
+            .map_err(de)?;
+    }
+    let count_style = TextStyle::from((FONT, 12)).pos(Pos::new(HPos::Center, VPos::Bottom));
+    for c in &curves {
+        let col = lookup(colours, &c.method);
+        let pts: Vec<(f64, f64)> = c
+            .bins
+            .iter()
+            .filter_map(|b| {
+                let i = OFFSET_BIN_EDGES_MM.iter().position(|e| *e == b.lo_mm)?;
+                Some((i as f64, b.success_pct))
+            })
+            .collect();
+        let n: usize = c.bins.iter().map(|b| b.episodes).sum();
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), col.stroke_width(2)))
+            .map_err(de)?
+            .label(format!(
+                "{} ({n} episode{})",
+                c.method,
+                if n == 1 { "" } else { "s" }
+            ))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], col.stroke_width(3)));
+        chart
+            .draw_series(pts.iter().map(|p| Circle::new(*p, 4, col.filled())))
+            .map_err(de)?;
+        chart
+            .draw_series(c.bins.iter().zip(&pts).map(|(b, p)| {
+                Text::new(
+                    format!("{}/{}", b.successes, b.episodes),
+                    (p.0, p.1 + 2.0),
+                    count_style.clone().color(&col),
+                )
+            }))
+            .map_err(de)?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.9))
+        .border_style(RGBColor(160, 160, 160))
+        .label_font((FONT, 14))
+        .draw()
+        .map_err(de)?;
+    Ok(())
+}
+
 /// `s`, or its longest prefix with "…" that fits in `max_px`.
 fn fit(
     root: &DrawingArea<BitMapBackend, Shift>,
@@ -588,5 +756,55 @@ mod tests {
             (PLOT_WIDTH, PLOT_HEADER_HEIGHT + PLOT_ROW_HEIGHT)
         );
         std::fs::remove_file(&p2).unwrap();
+    }
+
+    #[test]
+    fn offset_figure_beside_the_plot() {
+        assert_eq!(
+            offset_plot_path(Path::new("out/eval/rollouts.png")),
+            Path::new("out/eval/rollouts-offset.png")
+        );
+        assert_eq!(offset_plot_path(Path::new("f")), Path::new("f-offset.png"));
+        let with = |task: &str, method: &str, peak: f64, r: &str, touch: Option<&str>| {
+            let mut e = mk(task, method, peak, 1);
+            let extra = &mut e.meta.as_mut().unwrap().extra;
+            extra.insert("inhand_tip_mm".into(), r.into());
+            if let Some(t) = touch {
+                extra.insert("touch".into(), t.into());
+            }
+            e
+        };
+        let eps = vec![
+            with("peg", "tacfilm", 1.0, "0.5", None),
+            with("peg", "tacfilm", 20.0, "3.5", Some("own")),
+            with("peg", "tacfilm", 1.0, "7", Some("none")),
+            with("peg", "oft", 20.0, "2.5", None),
+            with("usb", "oft", 1.0, "1.5", None),
+            mk("hdmi", "oft", 1.0, 1), // no offset: no panel
+        ];
+        let dir = std::env::temp_dir().join(format!("tacfilm-log-offset-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("f-offset.png");
+        assert!(plot_offset(&eps, &p).unwrap());
+        let img = image::open(&p).unwrap().to_rgb8();
+        assert_eq!(
+            img.dimensions(),
+            (OFFSET_PLOT_WIDTH, PLOT_HEADER_HEIGHT + 2 * PLOT_ROW_HEIGHT)
+        );
+        assert_eq!(img.dimensions(), offset_plot_size(&eps));
+        // The ablation is its own method, in its own colour.
+        let lg = legend(&eps);
+        assert_eq!(
+            lg.iter().map(|(m, _)| m.as_str()).collect::<Vec<_>>(),
+            ["oft", "tacfilm", "tacfilm+touch=none"]
+        );
+        for (m, c) in &lg {
+            assert!(img.pixels().any(|p| p.0 == *c), "no pixel in {m}'s colour");
+        }
+        // Without offsets: nothing written.
+        let q = dir.join("none-offset.png");
+        assert!(!plot_offset(&[mk("peg", "oft", 1.0, 1)], &q).unwrap());
+        assert!(!q.exists());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
