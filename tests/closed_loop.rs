@@ -269,10 +269,8 @@ fn eval_reads_labelled_episodes() {
         .unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let row = v
-        .as_array()
-        .map(|a| a[0].clone())
-        .unwrap_or_else(|| v["methods"][0].clone());
+    // `eval --json`: {rows, paired, touch_slopes, film_variance}.
+    let row = v["rows"][0].clone();
     assert_eq!(row["episodes"], 2, "{v}");
     assert_eq!(row["success_pct"].as_f64().unwrap(), 100.0, "{v}");
     assert_eq!(row["direct_pct"].as_f64().unwrap(), 50.0, "{v}");

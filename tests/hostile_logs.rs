@@ -1049,8 +1049,8 @@ fn eval_counts_each_log_once_through_symlink_loops() {
         assert_no_crash(&out, "eval");
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(0), "{stderr}");
-        let rows: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-        let rows = rows.as_array().unwrap();
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let rows = report["rows"].as_array().unwrap();
         assert_eq!(rows.len(), 1, "{rows:?}");
         assert_eq!(rows[0]["episodes"], 1, "{args:?}: {rows:?}");
     }
