@@ -189,6 +189,8 @@ fn pretraining_lowers_the_loss_and_the_encoder_runs_in_a_film_policy() {
         "150",
         "--batch",
         "8",
+        // One episode: the gates cannot hold one out, so they miss (checked below).
+        "--force",
         "--json",
     ]);
     let (first, last) = (
@@ -218,6 +220,7 @@ fn pretraining_lowers_the_loss_and_the_encoder_runs_in_a_film_policy() {
         "40",
         "--batch",
         "8",
+        "--force",
         "--json",
     ]);
     assert!(
@@ -229,6 +232,23 @@ fn pretraining_lowers_the_loss_and_the_encoder_runs_in_a_film_policy() {
     let base = dir.join("base");
     tacfilm(&["init", "--fusion", "none", "--out", s(&base), "--json"]);
     let film = dir.join("film");
+    // The encoder's file records its missed gates, and init refuses it unless forced.
+    assert_eq!(p["gates"]["passed"], serde_json::Value::Bool(false), "{p}");
+    let refused = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args([
+            "init",
+            "--from",
+            s(&base),
+            "--fusion",
+            "film-late",
+            "--tactile-encoder",
+        ])
+        .args([s(&enc), "--out", s(&dir.join("refused"))])
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    let why = String::from_utf8_lossy(&refused.stderr);
+    assert!(why.contains("missed its pretraining gates"), "{why}");
     tacfilm(&[
         "init",
         "--from",
@@ -237,6 +257,7 @@ fn pretraining_lowers_the_loss_and_the_encoder_runs_in_a_film_policy() {
         "film-late",
         "--tactile-encoder",
         s(&enc),
+        "--force",
         "--out",
         s(&film),
         "--json",

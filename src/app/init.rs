@@ -49,6 +49,9 @@ pub struct InitArgs {
     /// Seed of the drawn weights.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Use a --tactile-encoder whose pretraining gates missed (its file records them).
+    #[arg(long)]
+    pub force: bool,
     /// Print what was written as JSON on stdout.
     #[arg(long)]
     pub json: bool,
@@ -161,6 +164,25 @@ pub fn init(a: &InitArgs) -> Result<i32> {
                 .tactile_encoder
                 .as_ref()
                 .context("--from adds touch to a base: give --tactile-encoder FILE")?;
+            // An encoder whose embedding does not see contact makes a touch policy that
+            // cannot use touch: refuse it unless asked.
+            if let Some(g) = tacfilm::train::pretrain::stored_gates(enc)? {
+                if !g.passed {
+                    let why = g.failures.join("; ");
+                    if a.force {
+                        eprintln!(
+                            "--force: {} missed its pretraining gates ({why})",
+                            enc.display()
+                        );
+                    } else {
+                        anyhow::bail!(
+                            "{} missed its pretraining gates ({why}); a policy fine-tuned on it is \
+                             unlikely to use touch. Pretrain it further, or --force",
+                            enc.display()
+                        );
+                    }
+                }
+            }
             with_fusion(base, enc, &a.fusion, a.seed, &a.out)?
         }
     };

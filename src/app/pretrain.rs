@@ -15,6 +15,8 @@ pub enum ObjectiveArg {
     Mae,
     /// Regress each patch's contact intensity.
     Contact,
+    /// Regress the logged wrench and (in the simulator) the in-hand pose from the pooled z.
+    Supervised,
 }
 
 #[derive(Args, Debug)]
@@ -34,7 +36,8 @@ pub struct PretrainArgs {
     /// Sensor frames between the two frames of a pair.
     #[arg(long)]
     pub frame_stride: Option<usize>,
-    /// What the encoder learns to do: reconstruct dropped patches, or regress contact.
+    /// What the encoder learns: reconstruct dropped patches (mae), regress each patch's
+    /// contact (contact), or regress the wrench and in-hand pose from z (supervised).
     #[arg(long, value_enum, default_value = "mae")]
     pub objective: ObjectiveArg,
     /// Optimiser steps.
@@ -61,6 +64,15 @@ pub struct PretrainArgs {
     /// Where to train.
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: DeviceKind,
+    /// Train on the input as model.md builds it, not standardised per channel.
+    #[arg(long)]
+    pub no_normalize: bool,
+    /// MAE: every dropped patch's error counts the same, not by its deviation from grey.
+    #[arg(long)]
+    pub no_contact_weight: bool,
+    /// Exit 0 even when a gate misses (the file records the verdict either way).
+    #[arg(long)]
+    pub force: bool,
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     pub json: bool,
@@ -83,7 +95,7 @@ pub fn pretrain_tactile(a: &PretrainArgs) -> Result<i32> {
     let stride = a.frame_stride.unwrap_or(base.frame_stride);
     ensure!(stride >= 1, "--frame-stride must be at least 1");
     let logs = tacfilm::train::data::episode_files(&a.data)?;
-    let frames = pretrain::load_frames(&logs, &cfg, stride, a.max_frames)?;
+    let frames = pretrain::load_samples(&logs, &cfg, stride, a.max_frames)?;
     let o = PretrainOptions {
         out: a.out.clone(),
         steps: a.steps,
@@ -92,11 +104,14 @@ pub fn pretrain_tactile(a: &PretrainArgs) -> Result<i32> {
         objective: match a.objective {
             ObjectiveArg::Mae => Objective::Mae,
             ObjectiveArg::Contact => Objective::Contact,
+            ObjectiveArg::Supervised => Objective::Supervised,
         },
         mask_ratio: a.mask_ratio,
         decoder_dim: a.decoder_dim,
         seed: a.seed,
         max_frames: a.max_frames,
+        normalize: !a.no_normalize,
+        mae_contact_weight: !a.no_contact_weight,
     };
     let mut log = String::from("step,loss\n");
     let quiet = a.json;
@@ -142,6 +157,37 @@ pub fn pretrain_tactile(a: &PretrainArgs) -> Result<i32> {
             s.out
         );
         eprintln!("tacfilm.json \"tactile_encoder\": {}", s.block);
+        let g = &s.gates;
+        let f = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |x| format!("{x:.3}"));
+        println!(
+            "gates on {} held-out episode(s), {} frames: in-hand offset R² {} (≥ {}), rotation R² {}, \
+             wrench error {} (≤ {}), z motion across in-hand poses {} (≥ {}), z motion in contact {}: {}",
+            g.heldout_episodes,
+            g.heldout_frames,
+            f(g.offset_r2),
+            pretrain::GATE_OFFSET_R2,
+            f(g.rot_r2),
+            f(g.wrench_err),
+            pretrain::GATE_WRENCH_ERR,
+            f(g.z_motion),
+            pretrain::GATE_Z_MOTION,
+            f(g.z_contact_motion),
+            if g.passed { "passed" } else { "FAILED" }
+        );
+    }
+    if !s.gates.passed {
+        for f in &s.gates.failures {
+            eprintln!("gate missed: {f}");
+        }
+        if a.force {
+            eprintln!("--force: the encoder is kept; its file records the missed gates");
+        } else {
+            eprintln!(
+                "the encoder is written with its verdict, but a policy should not be fine-tuned on \
+                 it: `init --tactile-encoder` refuses it without --force"
+            );
+            return Ok(1);
+        }
     }
     Ok(0)
 }

@@ -16,9 +16,32 @@
 //! - **contact**: a Linear on every token regresses the patch's contact intensity (the mean
 //!   absolute deviation of the background-subtracted current frame from no-contact grey,
 //!   ×10), mean squared error, no masking.
+//! - **supervised**: a Linear on the mean-pooled embedding `z` (the very vector FiLM, concat's
+//!   pooled token and cross-attention's queries read) regresses what touch is for: the wrench
+//!   the log recorded at the frame's time (`O_F_ext_hat_K`, which a real Franka estimates too,
+//!   so this is not privileged) and, where the episode's metadata has it (the simulator's
+//!   `inhand_*` keys), the peg's pose in the hand; every target standardised over the frames;
+//!   half of each batch drawn from frames in contact (|F| > 1 N), so the few contact frames
+//!   are not drowned by free motion.
+//!
+//! **Input normalisation.** A DIGIT frame less its background is grey (0.5) but for a few
+//! 1/255 where something presses: the raw input's deviations are tiny next to the patch
+//! embedding's initial scale, and the pooled embedding barely moves with contact. Each of the
+//! input's channels is standardised by its mean and deviation over the pretraining frames (as
+//! T3 standardises its input per dataset and channel), and the affine map is folded into the
+//! patch embedding when the encoder is written (`W/σ`, `b − W·μ/σ`: exactly the same function
+//! of the raw input), so `model.md`'s input and the `tacfilm.json` block stay as they are.
+//!
+//! **Gates.** After training, the written encoder is loaded back as the policy loads it and
+//! run on the raw inputs of held-out episodes; linear probes (ridge regression, fitted on the
+//! other episodes) from `z` must recover the in-hand offset (R² ≥ 0.9) and the wrench
+//! (standardised RMSE ≤ 0.3), and `z` must move by ≥ 10 % of its norm across the episodes'
+//! in-hand poses ([`Gates`]). An encoder that misses one is written with its verdict in the
+//! file's metadata; `pretrain-tactile` exits non-zero and `init --tactile-encoder` refuses it
+//! without `--force`.
 //!
 //! Only the encoder is written (`tactile_encoder.safetensors` in Sparsh's names, its
-//! `tacfilm.json` block in the file's metadata); the decoder or head is dropped.
+//! `tacfilm.json` block and the gates in the file's metadata); the decoder or head is dropped.
 
 use super::full::{encoder_meta, sparsh_name, write_f32_safetensors_meta, FileTensors};
 use super::tape::{Tape, TapeTensor};
@@ -44,6 +67,7 @@ use std::rc::Rc;
 pub enum Objective {
     Mae,
     Contact,
+    Supervised,
 }
 
 #[derive(Clone, Debug)]
@@ -60,6 +84,11 @@ pub struct PretrainOptions {
     pub seed: u64,
     /// At most this many frames are used, evenly spaced over the logs.
     pub max_frames: usize,
+    /// Standardise the input per channel over the frames (folded into the written patch
+    /// embedding).
+    pub normalize: bool,
+    /// Weight MAE's loss per dropped patch by its deviation from no-contact grey.
+    pub mae_contact_weight: bool,
 }
 
 impl Default for PretrainOptions {
@@ -74,6 +103,8 @@ impl Default for PretrainOptions {
             decoder_dim: 32,
             seed: 7,
             max_frames: 4000,
+            normalize: true,
+            mae_contact_weight: true,
         }
     }
 }
@@ -95,7 +126,64 @@ pub struct PretrainSummary {
     pub encoder_params: usize,
     pub seconds: f64,
     pub block: serde_json::Value,
+    /// The per-channel mean and deviation the input was standardised by (folded into the
+    /// written patch embedding); empty without normalisation.
+    pub input_mean: Vec<f64>,
+    pub input_std: Vec<f64>,
+    pub gates: Gates,
 }
+
+/// What a frame's labels are: the wrench at its time and, in the simulator, the in-hand pose.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    pub input: Vec<f32>,
+    /// `O_F_ext_hat_K` of the observation nearest the frame's time (N, N·m).
+    pub wrench: [f64; 6],
+    /// The peg's pose in the hand: offset along the fingers' plane and the approach axis (mm)
+    /// and rotation about the pads' normal (degrees); `None` where the log does not say.
+    pub inhand: Option<[f64; 3]>,
+    /// Which log it came from (probes hold out whole episodes).
+    pub episode: usize,
+}
+
+impl Sample {
+    pub fn in_contact(&self) -> bool {
+        let f = &self.wrench;
+        (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt() > 1.0
+    }
+}
+
+/// The encoder's checks before any policy is fine-tuned on it (module docs).
+#[derive(Clone, Debug, Default, Serialize, serde::Deserialize)]
+pub struct Gates {
+    /// Held-out R² of a linear probe from `z` to the in-hand offset (mean over the offset's
+    /// two axes; the rotation's is `rot_r2`); `None` without in-hand labels.
+    pub offset_r2: Option<f64>,
+    pub rot_r2: Option<f64>,
+    /// Held-out standardised RMSE of a linear probe from `z` to the wrench (mean over the
+    /// six components, each RMSE over its standard deviation: 1 is the mean predictor's).
+    pub wrench_err: Option<f64>,
+    /// The same per component (Fx, Fy, Fz, Tx, Ty, Tz).
+    pub wrench_err_each: Vec<f64>,
+    /// How far the episodes' mean `z` of their free frames spread, over its mean norm (the
+    /// largest distance between two episodes' means); `None` without in-hand labels.
+    pub z_motion: Option<f64>,
+    /// How much a press moves `z`: the mean distance between contact frames' `z` and their
+    /// episode's free mean, over the mean norm.
+    pub z_contact_motion: Option<f64>,
+    pub train_episodes: usize,
+    pub heldout_episodes: usize,
+    pub heldout_frames: usize,
+    /// Every gate that applies is met.
+    pub passed: bool,
+    /// What missed, in words.
+    pub failures: Vec<String>,
+}
+
+/// The gates' thresholds (issue-level contract: the benchmark's encoder must meet them).
+pub const GATE_OFFSET_R2: f64 = 0.9;
+pub const GATE_WRENCH_ERR: f64 = 0.3;
+pub const GATE_Z_MOTION: f64 = 0.1;
 
 /// The encoder inputs `[C, S²]` of every full-rate `/tactile` frame that has one
 /// `stride` frames before it, evenly thinned to `max` frames.
@@ -105,8 +193,31 @@ pub fn load_frames(
     stride: usize,
     max: usize,
 ) -> Result<Vec<Vec<f32>>> {
+    Ok(load_samples(logs, cfg, stride, max)?
+        .into_iter()
+        .map(|s| s.input)
+        .collect())
+}
+
+/// The in-hand pose an episode's metadata records (the simulator's `inhand_x_mm`,
+/// `inhand_z_mm`, `inhand_rot_deg`).
+fn inhand_of(ep: &crate::log::Episode) -> Option<[f64; 3]> {
+    let m = &ep.meta.as_ref()?.extra;
+    let g = |k: &str| m.get(k)?.parse::<f64>().ok().filter(|v| v.is_finite());
+    Some([g("inhand_x_mm")?, g("inhand_z_mm")?, g("inhand_rot_deg")?])
+}
+
+/// [`load_frames`] with each frame's labels (the nearest observation's wrench, the episode's
+/// in-hand pose).
+pub fn load_samples(
+    logs: &[PathBuf],
+    cfg: &VitConfig,
+    stride: usize,
+    max: usize,
+) -> Result<Vec<Sample>> {
     let mut index: Vec<(usize, usize)> = Vec::new();
     let mut streams = Vec::new();
+    let mut labels = Vec::new();
     for (li, path) in logs.iter().enumerate() {
         let ep = crate::log::read_episode(path)
             .with_context(|| format!("reading {}", path.display()))?;
@@ -115,8 +226,34 @@ pub fn load_frames(
         for i in stride..log.frames.len() {
             index.push((li, i));
         }
+        let mut obs: Vec<(u64, [f64; 6])> = ep
+            .observations
+            .iter()
+            .map(|(t, o)| (*t, o.wrench))
+            .collect();
+        obs.sort_by_key(|o| o.0);
+        labels.push((obs, inhand_of(&ep)));
         streams.push(log);
     }
+    // The wrench at time t: the nearest observation's (a frame between two control steps
+    // takes the closer one).
+    let wrench_at = |li: usize, t: u64| -> [f64; 6] {
+        let obs = &labels[li].0;
+        if obs.is_empty() {
+            return [0.0; 6];
+        }
+        let k = obs.partition_point(|o| o.0 < t);
+        let best = [k.saturating_sub(1), k.min(obs.len() - 1)]
+            .into_iter()
+            .min_by_key(|&j| obs[j].0.abs_diff(t))
+            .unwrap();
+        let w = obs[best].1;
+        if w.iter().all(|v| v.is_finite()) {
+            w
+        } else {
+            [0.0; 6]
+        }
+    };
     ensure!(
         !index.is_empty(),
         "the logs hold no /tactile frames with one {stride} frames before them"
@@ -126,14 +263,72 @@ pub fn load_frames(
     for k in 0..n {
         let (li, i) = index[k * index.len() / n];
         let log = &streams[li];
-        out.push(crate::preprocess::tactile_encoder_input(
-            cfg,
-            &log.frames[i].rgb,
-            &log.frames[i - stride].rgb,
-            log.background.as_ref(),
-        )?);
+        out.push(Sample {
+            input: crate::preprocess::tactile_encoder_input(
+                cfg,
+                &log.frames[i].rgb,
+                &log.frames[i - stride].rgb,
+                log.background.as_ref(),
+            )?,
+            wrench: wrench_at(li, log.frames[i].t_ns),
+            inhand: labels[li].1,
+            episode: li,
+        });
     }
     Ok(out)
+}
+
+/// Per-channel mean and standard deviation of the inputs `[C, S²]` (a floor on the
+/// deviation, so a constant channel is left as it is rather than blown up).
+pub fn channel_stats(frames: &[&[f32]], channels: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut sum = vec![0.0f64; channels];
+    let mut sq = vec![0.0f64; channels];
+    let mut n = 0usize;
+    for f in frames {
+        let hw = f.len() / channels;
+        n += hw;
+        for c in 0..channels {
+            for &v in &f[c * hw..(c + 1) * hw] {
+                sum[c] += v as f64;
+                sq[c] += (v as f64) * (v as f64);
+            }
+        }
+    }
+    let n = n.max(1) as f64;
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    let std = sq
+        .iter()
+        .zip(&mean)
+        .map(|(q, m)| (q / n - m * m).max(0.0).sqrt().max(1e-3))
+        .collect();
+    (mean, std)
+}
+
+/// The patch embedding that computes on raw input what `(w, b)` computes on input
+/// standardised by `(mean, std)` per channel: `W/σ`, `b − Σ W·μ/σ`. `w` is `[D, C·p·p]` in
+/// the patch's (channel, row, column) order.
+pub fn fold_normalisation(w: &mut [f32], b: &mut [f32], mean: &[f64], std: &[f64]) -> Result<()> {
+    let d = b.len();
+    let c = mean.len();
+    ensure!(
+        d > 0 && c > 0 && w.len() % (d * c) == 0,
+        "patch embedding of {} values for {d} outputs and {c} channels",
+        w.len()
+    );
+    let pp = w.len() / (d * c);
+    for o in 0..d {
+        let mut shift = 0.0f64;
+        for ch in 0..c {
+            for k in 0..pp {
+                let v = &mut w[o * c * pp + ch * pp + k];
+                let scaled = *v as f64 / std[ch];
+                shift += scaled * mean[ch];
+                *v = scaled as f32;
+            }
+        }
+        b[o] = (b[o] as f64 - shift) as f32;
+    }
+    Ok(())
 }
 
 /// The encoder, the decoder or head, all trainable on the tape.
@@ -152,6 +347,8 @@ where
     dec_norm: crate::model::layers::Norm<Tape<'b, B>>,
     dec_pred: Linear<Tape<'b, B>>,
     contact: Linear<Tape<'b, B>>,
+    /// The supervised head on the pooled `z`: `[D] → [T]` standardised targets.
+    supervised: Linear<Tape<'b, B>>,
 }
 
 /// One pre-norm ViT block as the towers run it (`model.md` §2), without FiLM.
@@ -179,7 +376,13 @@ impl<'b, B: Backward> Model<'b, B>
 where
     B::Tensor: Clone,
 {
-    fn new(b: &'b B, store: &WeightStore, cfg: &VitConfig, o: &PretrainOptions) -> Result<Self> {
+    fn new(
+        b: &'b B,
+        store: &WeightStore,
+        cfg: &VitConfig,
+        o: &PretrainOptions,
+        targets: usize,
+    ) -> Result<Self> {
         let tape = Tape::new(b);
         let (enc, enc_keys, rest) = {
             let l = Loader {
@@ -210,11 +413,19 @@ where
                 l.layernorm("decoder.norm", dd, 1e-6)?,
                 l.linear("decoder.pred", dd, pix, true)?,
                 l.linear("contact.head", d, 1, true)?,
+                l.linear("supervised.head", d, targets.max(1), true)?,
             );
             (enc, keys, rest)
         };
-        let (mut dec_embed, mut mask_token, mut dec_block, mut dec_norm, mut dec_pred, mut contact) =
-            rest;
+        let (
+            mut dec_embed,
+            mut mask_token,
+            mut dec_block,
+            mut dec_norm,
+            mut dec_pred,
+            mut contact,
+            mut supervised,
+        ) = rest;
         let mut keys = Vec::new();
         let p = Part::Tactile;
         match o.objective {
@@ -232,6 +443,9 @@ where
             }
             Objective::Contact => {
                 train_fully(&tape, store, p, Slot::Linear(&mut contact), &mut keys)?;
+            }
+            Objective::Supervised => {
+                train_fully(&tape, store, p, Slot::Linear(&mut supervised), &mut keys)?;
             }
         }
         let grid = cfg.img_size / cfg.patch_size;
@@ -251,6 +465,7 @@ where
             dec_norm,
             dec_pred,
             contact,
+            supervised,
         })
     }
 
@@ -298,10 +513,15 @@ where
         Ok(x)
     }
 
-    /// One sample's forward and backward (gradients scaled by `scale`); its loss.
+    /// One sample's forward and backward (gradients scaled by `scale`); its loss. `input` is
+    /// what the encoder sees (standardised when normalising), `raw` the frame as model.md
+    /// builds it (the contact intensity and MAE's weights are read from it), `target` the
+    /// supervised objective's standardised targets.
     fn sample(
         &self,
+        raw: &[f32],
         input: &[f32],
+        target: Option<&[f32]>,
         rng: &mut SplitMix64,
         o: &PretrainOptions,
         scale: f64,
@@ -313,8 +533,8 @@ where
         let grid = s / p;
         let n = grid * grid;
         let img = t.upload(input, ch, s * s)?;
-        // Pixels of patch `i` in the patch embedding's order (channel, row, column).
-        let patch_pixels = |i: usize| -> Vec<f32> {
+        // Pixels of patch `i` of `input` in the patch embedding's order (channel, row, column).
+        let pixels_of = |input: &[f32], i: usize| -> Vec<f32> {
             let (r, cc) = (i / grid, i % grid);
             let mut v = Vec::with_capacity(ch * p * p);
             for k in 0..ch {
@@ -325,6 +545,15 @@ where
             }
             v
         };
+        let patch_pixels = |i: usize| pixels_of(input, i);
+        // How far patch `i` of the raw frame's current channels is from no-contact grey.
+        let contact_of = |i: usize| -> f64 {
+            let v = pixels_of(raw, i);
+            let k = ch.min(3) * p * p;
+            v[..k].iter().map(|x| (*x as f64 - 0.5).abs()).sum::<f64>() / k as f64
+        };
+        // Per output row, the weight of its squared error (1 but for MAE's contact weighting).
+        let mut weights: Vec<f64> = Vec::new();
         let (out, target): (TapeTensor<B>, Vec<Vec<f32>>) = match o.objective {
             Objective::Mae => {
                 let mut order: Vec<usize> = (0..n).collect();
@@ -370,20 +599,32 @@ where
                         v.iter().map(|x| ((*x as f64 - m) / sd) as f32).collect()
                     })
                     .collect();
+                if o.mae_contact_weight {
+                    // Where the gel is pressed the patch says something; a grey patch is
+                    // sensor noise. Each dropped patch's error is weighted by its deviation
+                    // from grey (one grey level of floor, so no patch counts for nothing),
+                    // the weights averaging 1.
+                    let w: Vec<f64> = masked
+                        .iter()
+                        .map(|&i| contact_of(i) + 1.0 / 255.0)
+                        .collect();
+                    let mean = w.iter().sum::<f64>() / w.len() as f64;
+                    weights = w.iter().map(|v| v / mean).collect();
+                }
                 (out, target)
+            }
+            Objective::Supervised => {
+                let enc = self.encode(&img, None)?;
+                let z = t.mean_tokens(&enc)?;
+                let out = self.supervised.fwd(t, &z, Act::None)?;
+                let y = target.context("the supervised objective needs targets")?;
+                (out, vec![y.to_vec()])
             }
             Objective::Contact => {
                 let enc = self.encode(&img, None)?;
                 let out = self.contact.fwd(t, &enc, Act::None)?;
-                let cur = ch.min(3);
                 let target = (0..n)
-                    .map(|i| {
-                        let v = patch_pixels(i);
-                        let k = cur * p * p;
-                        let dev =
-                            v[..k].iter().map(|x| (*x as f64 - 0.5).abs()).sum::<f64>() / k as f64;
-                        vec![(10.0 * dev) as f32]
-                    })
+                    .map(|i| vec![(10.0 * contact_of(i)) as f32])
                     .collect();
                 (out, target)
             }
@@ -395,19 +636,22 @@ where
             "prediction and target differ in size"
         );
         let m = flat.len() as f64;
+        let (r, cols) = t.shape(&out);
+        let w = |j: usize| weights.get(j / cols.max(1)).copied().unwrap_or(1.0);
         let loss = pred
             .iter()
             .zip(&flat)
-            .map(|(a, b)| (*a as f64 - *b as f64).powi(2))
+            .enumerate()
+            .map(|(j, (a, b))| w(j) * (*a as f64 - *b as f64).powi(2))
             .sum::<f64>()
             / m;
         ensure!(loss.is_finite(), "the loss is not finite (diverged?)");
         let d: Vec<f32> = pred
             .iter()
             .zip(&flat)
-            .map(|(a, b)| (2.0 * (*a as f64 - *b as f64) / m * scale) as f32)
+            .enumerate()
+            .map(|(j, (a, b))| (2.0 * w(j) * (*a as f64 - *b as f64) / m * scale) as f32)
             .collect();
-        let (r, cols) = t.shape(&out);
         t.backward(&out, b.upload(&d, r, cols)?)?;
         t.clear();
         Ok(loss)
@@ -457,13 +701,57 @@ fn decoder_heads(dd: usize) -> usize {
         .unwrap_or(1)
 }
 
-/// Pretrain an encoder of shape `cfg` (Sparsh layout) on `frames`, on backend `b`; write it
-/// to `o.out` (a file, or `tactile_encoder.safetensors` in a folder). `progress(step, loss)`.
+/// The metadata key of the gates' verdict in a written encoder file.
+pub const GATES_KEY: &str = "tacfilm.pretrain_gates";
+
+/// The supervised objective's targets of each sample, standardised over the samples: the
+/// wrench's six components and, where every sample has one, the in-hand pose's three.
+fn supervised_targets(samples: &[Sample]) -> Vec<Vec<f32>> {
+    let with_inhand = samples.iter().all(|s| s.inhand.is_some());
+    let raw: Vec<Vec<f64>> = samples
+        .iter()
+        .map(|s| {
+            let mut v = s.wrench.to_vec();
+            if with_inhand {
+                v.extend_from_slice(&s.inhand.unwrap());
+            }
+            v
+        })
+        .collect();
+    let t = raw[0].len();
+    let n = raw.len() as f64;
+    let mean: Vec<f64> = (0..t)
+        .map(|k| raw.iter().map(|r| r[k]).sum::<f64>() / n)
+        .collect();
+    let std: Vec<f64> = (0..t)
+        .map(|k| {
+            let v = raw.iter().map(|r| (r[k] - mean[k]).powi(2)).sum::<f64>() / n;
+            // A target that never varies is left at zero, not divided by nothing.
+            if v.sqrt() > 1e-9 {
+                v.sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    raw.iter()
+        .map(|r| {
+            r.iter()
+                .enumerate()
+                .map(|(k, v)| ((v - mean[k]) / std[k]) as f32)
+                .collect()
+        })
+        .collect()
+}
+
+/// Pretrain an encoder of shape `cfg` (Sparsh layout) on `samples`, on backend `b`; write it
+/// to `o.out` (a file, or `tactile_encoder.safetensors` in a folder), check its [`Gates`] and
+/// write their verdict into the file. `progress(step, loss)`.
 pub fn pretrain<B: Backward>(
     b: &B,
     cfg: &VitConfig,
     stride: usize,
-    frames: &[Vec<f32>],
+    samples: &[Sample],
     logs: usize,
     o: &PretrainOptions,
     progress: &mut dyn FnMut(u64, f64),
@@ -480,21 +768,58 @@ where
         "--mask-ratio must be between 0 and 1"
     );
     ensure!(o.decoder_dim >= 4, "--decoder-dim must be at least 4");
-    ensure!(!frames.is_empty(), "no tactile frames to train on");
+    ensure!(!samples.is_empty(), "no tactile frames to train on");
     if cfg.class_token || cfg.pos != crate::checkpoint::config::PosEmbed::Sinusoidal {
         bail!("pretraining writes the Sparsh layout (registers, sinusoidal positions)");
     }
     let t0 = std::time::Instant::now();
+    // The input the encoder trains on: standardised per channel (folded back below).
+    let ch = cfg.in_chans;
+    let (mean, std) = if o.normalize {
+        let refs: Vec<&[f32]> = samples.iter().map(|s| s.input.as_slice()).collect();
+        channel_stats(&refs, ch)
+    } else {
+        (vec![0.0; ch], vec![1.0; ch])
+    };
+    let inputs: Vec<Vec<f32>> = samples
+        .iter()
+        .map(|s| {
+            let hw = s.input.len() / ch;
+            s.input
+                .iter()
+                .enumerate()
+                .map(|(k, v)| ((*v as f64 - mean[k / hw]) / std[k / hw]) as f32)
+                .collect()
+        })
+        .collect();
+    let targets = (o.objective == Objective::Supervised).then(|| supervised_targets(samples));
+    let n_targets = targets.as_ref().map_or(1, |t| t[0].len());
+    // Balanced contact batches (supervised): every other draw from the frames in contact.
+    let contact: Vec<usize> = (0..samples.len())
+        .filter(|&i| samples[i].in_contact())
+        .collect();
     let store = WeightStore::random(o.seed, DType::F32);
-    let model = Model::new(b, &store, cfg, o)?;
+    let model = Model::new(b, &store, cfg, o, n_targets)?;
     let mut rng = SplitMix64::new(o.seed ^ 0x7AC7);
     let mut losses = Vec::with_capacity(o.steps as usize);
     for s in 0..o.steps {
         model.tape.zero_grads();
         let mut loss = 0.0;
-        for _ in 0..o.batch {
-            let i = rng.below(frames.len() as u64) as usize;
-            loss += model.sample(&frames[i], &mut rng, o, 1.0 / o.batch as f64)? / o.batch as f64;
+        for k in 0..o.batch {
+            let i = if targets.is_some() && k % 2 == 1 && !contact.is_empty() {
+                contact[rng.below(contact.len() as u64) as usize]
+            } else {
+                rng.below(samples.len() as u64) as usize
+            };
+            let tgt = targets.as_ref().map(|t| t[i].as_slice());
+            loss += model.sample(
+                &samples[i].input,
+                &inputs[i],
+                tgt,
+                &mut rng,
+                o,
+                1.0 / o.batch as f64,
+            )? / o.batch as f64;
         }
         model.adamw(s + 1, o.lr)?;
         losses.push(loss);
@@ -505,31 +830,418 @@ where
     } else {
         o.out.clone()
     };
-    let tensors = model.encoder_tensors()?;
-    write_f32_safetensors_meta(&out, &tensors, Some(encoder_meta(cfg, stride)?))?;
+    let mut tensors = model.encoder_tensors()?;
+    drop(model);
+    if o.normalize {
+        let (wk, bk) = ("patch_embed.proj.weight", "patch_embed.proj.bias");
+        let mut bias = tensors
+            .remove(bk)
+            .with_context(|| format!("the encoder has no {bk}"))?;
+        let w = tensors
+            .get_mut(wk)
+            .with_context(|| format!("the encoder has no {wk}"))?;
+        fold_normalisation(&mut w.1, &mut bias.1, &mean, &std)?;
+        tensors.insert(bk.to_string(), bias);
+    }
+    let meta = encoder_meta(cfg, stride)?;
+    write_f32_safetensors_meta(&out, &tensors, Some(meta.clone()))?;
+    // The gates, on the file as written and loaded as a policy loads it, from the raw input.
+    let gates = check_gates(b, &out, cfg, samples)?;
+    let mut meta = meta;
+    meta.insert(GATES_KEY.to_string(), serde_json::to_string(&gates)?);
+    write_f32_safetensors_meta(&out, &tensors, Some(meta))?;
     let tenth = (losses.len() / 10).max(1);
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let avg = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     Ok(PretrainSummary {
         out: out.display().to_string(),
         backend: b.describe(),
         objective: o.objective,
         logs,
-        frames: frames.len(),
+        frames: samples.len(),
         steps: o.steps,
         first_loss: losses[0],
         final_loss: *losses.last().unwrap(),
-        first_tenth_loss: mean(&losses[..tenth]),
-        last_tenth_loss: mean(&losses[losses.len() - tenth..]),
+        first_tenth_loss: avg(&losses[..tenth]),
+        last_tenth_loss: avg(&losses[losses.len() - tenth..]),
         encoder_params: tensors
             .values()
             .map(|(s, _)| s.iter().product::<usize>())
             .sum(),
         seconds: t0.elapsed().as_secs_f64(),
         block: super::full::tactile_block(cfg, stride)?,
+        input_mean: if o.normalize { mean } else { Vec::new() },
+        input_std: if o.normalize { std } else { Vec::new() },
+        gates,
     })
+}
+
+/// The pooled embedding `z` (mean over the patch tokens, as the policy pools it) of every
+/// sample's raw input, from the encoder file at `path` loaded as a policy loads it.
+pub fn pooled_embeddings<O: Ops>(
+    ops: &O,
+    path: &Path,
+    cfg: &VitConfig,
+    samples: &[Sample],
+) -> Result<Vec<Vec<f64>>> {
+    let mut store = WeightStore::new();
+    store.add_safetensors(path, TACTILE_ENCODER)?;
+    let l = Loader::new(ops, &store);
+    let enc = Vit::load(&l, TACTILE_ENCODER, cfg, cfg.depth, true)?;
+    samples
+        .iter()
+        .map(|s| {
+            let x = ops.upload(&s.input, cfg.in_chans, cfg.img_size * cfg.img_size)?;
+            let tokens = enc.forward(ops, &x, &|_| None)?;
+            let z = ops.download(&ops.mean_tokens(&tokens)?)?;
+            Ok(z.iter().map(|v| *v as f64).collect())
+        })
+        .collect()
+}
+
+/// Ridge regression from features `x` (standardised on the rows `fit`, a bias added) to
+/// targets `y`; the predictions on every row.
+pub fn ridge_predict(x: &[Vec<f64>], y: &[Vec<f64>], fit: &[usize], lambda: f64) -> Vec<Vec<f64>> {
+    let d = x[0].len();
+    let t = y[0].len();
+    let nf = fit.len().max(1) as f64;
+    let mu: Vec<f64> = (0..d)
+        .map(|j| fit.iter().map(|&i| x[i][j]).sum::<f64>() / nf)
+        .collect();
+    let sd: Vec<f64> = (0..d)
+        .map(|j| {
+            let v = fit.iter().map(|&i| (x[i][j] - mu[j]).powi(2)).sum::<f64>() / nf;
+            v.sqrt().max(1e-12)
+        })
+        .collect();
+    let feat = |i: usize| -> Vec<f64> {
+        let mut f: Vec<f64> = (0..d).map(|j| (x[i][j] - mu[j]) / sd[j]).collect();
+        f.push(1.0);
+        f
+    };
+    let p = d + 1;
+    let mut a = vec![0.0f64; p * p];
+    let mut rhs = vec![0.0f64; p * t];
+    for &i in fit {
+        let f = feat(i);
+        for r in 0..p {
+            for c in 0..p {
+                a[r * p + c] += f[r] * f[c];
+            }
+            for k in 0..t {
+                rhs[r * t + k] += f[r] * y[i][k];
+            }
+        }
+    }
+    // The bias is not shrunk.
+    for r in 0..d {
+        a[r * p + r] += lambda * nf;
+    }
+    a[d * p + d] += 1e-9;
+    // Cholesky: A = L Lᵀ, then two triangular solves per target.
+    let mut l = vec![0.0f64; p * p];
+    for r in 0..p {
+        for c in 0..=r {
+            let mut v = a[r * p + c];
+            for k in 0..c {
+                v -= l[r * p + k] * l[c * p + k];
+            }
+            l[r * p + c] = if r == c {
+                v.max(1e-12).sqrt()
+            } else {
+                v / l[c * p + c]
+            };
+        }
+    }
+    let mut w = vec![0.0f64; p * t];
+    for k in 0..t {
+        let mut z = vec![0.0f64; p];
+        for r in 0..p {
+            let mut v = rhs[r * t + k];
+            for c in 0..r {
+                v -= l[r * p + c] * z[c];
+            }
+            z[r] = v / l[r * p + r];
+        }
+        for r in (0..p).rev() {
+            let mut v = z[r];
+            for c in r + 1..p {
+                v -= l[c * p + r] * w[c * t + k];
+            }
+            w[r * t + k] = v / l[r * p + r];
+        }
+    }
+    (0..x.len())
+        .map(|i| {
+            let f = feat(i);
+            (0..t)
+                .map(|k| (0..p).map(|r| f[r] * w[r * t + k]).sum())
+                .collect()
+        })
+        .collect()
+}
+
+/// Per target column, over the rows `rows`: R² of `pred` against `y` and the RMSE over the
+/// deviation (`None` for a column that does not vary there).
+fn probe_scores(y: &[Vec<f64>], pred: &[Vec<f64>], rows: &[usize]) -> Vec<Option<(f64, f64)>> {
+    let t = y[0].len();
+    let n = rows.len().max(1) as f64;
+    (0..t)
+        .map(|k| {
+            let m = rows.iter().map(|&i| y[i][k]).sum::<f64>() / n;
+            let sst = rows.iter().map(|&i| (y[i][k] - m).powi(2)).sum::<f64>();
+            let sse = rows
+                .iter()
+                .map(|&i| (y[i][k] - pred[i][k]).powi(2))
+                .sum::<f64>();
+            (sst / n > 1e-9).then(|| (1.0 - sse / sst, (sse / sst).sqrt()))
+        })
+        .collect()
+}
+
+/// The [`Gates`] of the encoder at `path` on `samples` (module docs): probes fitted on the
+/// episodes but every fifth, scored on those held out.
+pub fn check_gates<O: Ops>(
+    ops: &O,
+    path: &Path,
+    cfg: &VitConfig,
+    samples: &[Sample],
+) -> Result<Gates> {
+    let z = pooled_embeddings(ops, path, cfg, samples)?;
+    let mut episodes: Vec<usize> = samples.iter().map(|s| s.episode).collect();
+    episodes.sort_unstable();
+    episodes.dedup();
+    let mut held: Vec<usize> = episodes.iter().copied().filter(|e| e % 5 == 4).collect();
+    if held.is_empty() && episodes.len() >= 2 {
+        held.push(*episodes.last().unwrap());
+    }
+    let is_held = |e: usize| held.contains(&e);
+    let fit: Vec<usize> = (0..samples.len())
+        .filter(|&i| !is_held(samples[i].episode))
+        .collect();
+    let test: Vec<usize> = (0..samples.len())
+        .filter(|&i| is_held(samples[i].episode))
+        .collect();
+    let mut g = Gates {
+        train_episodes: episodes.len() - held.len(),
+        heldout_episodes: held.len(),
+        heldout_frames: test.len(),
+        ..Gates::default()
+    };
+    let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let mean_norm = z.iter().map(|v| norm(v)).sum::<f64>() / z.len() as f64;
+    let dist = |a: &[f64], b: &[f64]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let centroid = |rows: &[usize]| -> Option<Vec<f64>> {
+        (!rows.is_empty()).then(|| {
+            let mut c = vec![0.0; z[0].len()];
+            for &i in rows {
+                for (a, b) in c.iter_mut().zip(&z[i]) {
+                    *a += b;
+                }
+            }
+            c.iter().map(|v| v / rows.len() as f64).collect()
+        })
+    };
+    // Each episode's free-frame mean (all its frames where it never is free).
+    let free_means: Vec<(usize, Vec<f64>)> = episodes
+        .iter()
+        .filter_map(|&e| {
+            let all: Vec<usize> = (0..samples.len())
+                .filter(|&i| samples[i].episode == e)
+                .collect();
+            let free: Vec<usize> = all
+                .iter()
+                .copied()
+                .filter(|&i| !samples[i].in_contact())
+                .collect();
+            centroid(if free.is_empty() { &all } else { &free }).map(|c| (e, c))
+        })
+        .collect();
+    let contact: Vec<f64> = (0..samples.len())
+        .filter(|&i| samples[i].in_contact())
+        .filter_map(|i| {
+            let (_, c) = free_means.iter().find(|(e, _)| *e == samples[i].episode)?;
+            Some(dist(&z[i], c) / mean_norm.max(1e-12))
+        })
+        .collect();
+    g.z_contact_motion =
+        (!contact.is_empty()).then(|| contact.iter().sum::<f64>() / contact.len() as f64);
+    if !fit.is_empty() && !test.is_empty() {
+        let lambda = 1e-3;
+        // The wrench.
+        let y: Vec<Vec<f64>> = samples.iter().map(|s| s.wrench.to_vec()).collect();
+        let pred = ridge_predict(&z, &y, &fit, lambda);
+        let each: Vec<Option<(f64, f64)>> = probe_scores(&y, &pred, &test);
+        g.wrench_err_each = each.iter().map(|e| e.map_or(f64::NAN, |e| e.1)).collect();
+        let errs: Vec<f64> = each.iter().flatten().map(|e| e.1).collect();
+        g.wrench_err = (!errs.is_empty()).then(|| errs.iter().sum::<f64>() / errs.len() as f64);
+        // The in-hand pose.
+        if samples.iter().all(|s| s.inhand.is_some()) {
+            let y: Vec<Vec<f64>> = samples.iter().map(|s| s.inhand.unwrap().to_vec()).collect();
+            let pred = ridge_predict(&z, &y, &fit, lambda);
+            let sc = probe_scores(&y, &pred, &test);
+            let off: Vec<f64> = sc[..2].iter().flatten().map(|e| e.0).collect();
+            g.offset_r2 = (!off.is_empty()).then(|| off.iter().sum::<f64>() / off.len() as f64);
+            g.rot_r2 = sc[2].map(|e| e.0);
+            if g.offset_r2.is_some() {
+                let mut far = 0.0f64;
+                for (a, (_, ca)) in free_means.iter().enumerate() {
+                    for (_, cb) in &free_means[a + 1..] {
+                        far = far.max(dist(ca, cb));
+                    }
+                }
+                g.z_motion = Some(far / mean_norm.max(1e-12));
+            }
+        }
+    }
+    let mut failures = Vec::new();
+    match g.offset_r2 {
+        Some(r) if r < GATE_OFFSET_R2 => failures.push(format!(
+            "in-hand offset probe R² {r:.3} < {GATE_OFFSET_R2} on held-out episodes"
+        )),
+        _ => {}
+    }
+    match g.wrench_err {
+        Some(e) if e > GATE_WRENCH_ERR => failures.push(format!(
+            "wrench probe standardised error {e:.3} > {GATE_WRENCH_ERR} on held-out episodes"
+        )),
+        None => failures.push(
+            "the wrench could not be probed (fewer than two episodes, or it never varies)".into(),
+        ),
+        _ => {}
+    }
+    match g.z_motion {
+        Some(m) if m < GATE_Z_MOTION => failures.push(format!(
+            "z moves by {:.1} % of its norm across the in-hand poses (< {:.0} %)",
+            100.0 * m,
+            100.0 * GATE_Z_MOTION
+        )),
+        _ => {}
+    }
+    g.passed = failures.is_empty();
+    g.failures = failures;
+    Ok(g)
+}
+
+/// The gates' verdict a written encoder file carries (`None` for one written without).
+pub fn stored_gates(path: &Path) -> Result<Option<Gates>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    match meta.metadata().as_ref().and_then(|m| m.get(GATES_KEY)) {
+        Some(s) => Ok(Some(serde_json::from_str(s).with_context(|| {
+            format!("{}: {GATES_KEY} is not a gates record", path.display())
+        })?)),
+        None => Ok(None),
+    }
 }
 
 /// Where a run's loss log goes beside its encoder file.
 pub fn log_path(encoder: &Path) -> PathBuf {
     encoder.with_extension("log.csv")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn folding_the_normalisation_is_the_same_patch_embedding_on_raw_input() {
+        // 3 outputs, 2 channels, 2×2 patch: W·((x − μ)/σ) + b == W'·x + b'.
+        let (d, c, pp) = (3usize, 2usize, 4usize);
+        let mut rng = SplitMix64::new(5);
+        let mut r = || (rng.below(2001) as f64 / 1000.0 - 1.0) as f32;
+        let w: Vec<f32> = (0..d * c * pp).map(|_| r()).collect();
+        let b: Vec<f32> = (0..d).map(|_| r()).collect();
+        let x: Vec<f32> = (0..c * pp).map(|_| 0.5 + 0.01 * r()).collect();
+        let (mean, std) = (vec![0.498, 0.503], vec![0.004, 0.02]);
+        let apply = |w: &[f32], b: &[f32], x: &[f64]| -> Vec<f64> {
+            (0..d)
+                .map(|o| {
+                    b[o] as f64
+                        + (0..c * pp)
+                            .map(|k| w[o * c * pp + k] as f64 * x[k])
+                            .sum::<f64>()
+                })
+                .collect()
+        };
+        let xn: Vec<f64> = x
+            .iter()
+            .enumerate()
+            .map(|(k, v)| (*v as f64 - mean[k / pp]) / std[k / pp])
+            .collect();
+        let want = apply(&w, &b, &xn);
+        let (mut w2, mut b2) = (w.clone(), b.clone());
+        fold_normalisation(&mut w2, &mut b2, &mean, &std).unwrap();
+        let raw: Vec<f64> = x.iter().map(|v| *v as f64).collect();
+        let got = apply(&w2, &b2, &raw);
+        for (a, e) in got.iter().zip(&want) {
+            // f32 weights of up to 1/0.004 = 250 times the input: a few 1e-5 relative.
+            assert!(
+                (a - e).abs() < 1e-4 * (1.0 + e.abs()),
+                "{got:?} vs {want:?}"
+            );
+        }
+        // 24 weights are no whole number of rows for 5 outputs of 2 channels.
+        assert!(fold_normalisation(&mut w2, &mut [0.0; 5], &mean, &std).is_err());
+    }
+
+    #[test]
+    fn channel_stats_are_per_channel_with_a_floor() {
+        let f = [0.5f32, 0.5, 0.5, 0.5, 0.0, 1.0, 0.0, 1.0];
+        let (m, s) = channel_stats(&[&f], 2);
+        assert_eq!(m, vec![0.5, 0.5]);
+        assert_eq!(s[0], 1e-3, "a constant channel keeps the floor");
+        assert!((s[1] - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_ridge_probe_recovers_a_linear_target_and_not_noise() {
+        let mut rng = SplitMix64::new(11);
+        let mut r = || rng.below(10_001) as f64 / 10_000.0 - 0.5;
+        let n = 200;
+        let x: Vec<Vec<f64>> = (0..n).map(|_| (0..5).map(|_| r()).collect()).collect();
+        // y0 linear in x, y1 independent noise.
+        let y: Vec<Vec<f64>> = x
+            .iter()
+            .map(|f| vec![3.0 * f[0] - 2.0 * f[3] + 0.7, r()])
+            .collect();
+        let fit: Vec<usize> = (0..150).collect();
+        let test: Vec<usize> = (150..n).collect();
+        let pred = ridge_predict(&x, &y, &fit, 1e-6);
+        let sc = probe_scores(&y, &pred, &test);
+        let (r2, err) = sc[0].unwrap();
+        assert!(r2 > 0.999 && err < 0.03, "{r2} {err}");
+        let (r2, err) = sc[1].unwrap();
+        assert!(
+            r2 < 0.2 && err > 0.9,
+            "noise is not predictable: {r2} {err}"
+        );
+        // A column that never varies has no score.
+        let flat: Vec<Vec<f64>> = x.iter().map(|_| vec![1.0]).collect();
+        assert!(probe_scores(&flat, &flat, &test)[0].is_none());
+    }
+
+    #[test]
+    fn supervised_targets_are_standardised_and_carry_the_inhand_pose() {
+        let s = |f: f64, x: f64| Sample {
+            input: vec![],
+            wrench: [0.0, 0.0, f, 0.0, 0.0, 0.0],
+            inhand: Some([x, 0.0, 0.0]),
+            episode: 0,
+        };
+        let t = supervised_targets(&[s(0.0, -1.0), s(2.0, 1.0)]);
+        assert_eq!(t[0].len(), 9);
+        assert_eq!(t[0][2], -1.0);
+        assert_eq!(t[1][2], 1.0);
+        assert_eq!(t[1][6], 1.0);
+        // The constant components stay at zero.
+        assert_eq!(t[0][0], 0.0);
+        assert!(s(2.0, 0.0).in_contact() && !s(0.5, 0.0).in_contact());
+    }
 }
