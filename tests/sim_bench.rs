@@ -86,7 +86,7 @@ fn quick_bench_runs_every_stage() {
     );
     eprintln!("sim.sh --quick: {:.0} s", t0.elapsed().as_secs_f64());
 
-    let task = "round-2mm";
+    let task = "round-1mm";
     assert!(
         mcaps(&out.join("demos").join(task)) >= 2,
         "fewer than 2 demos"
@@ -122,8 +122,38 @@ fn quick_bench_runs_every_stage() {
         let row = format!("| {task} | {m} |");
         assert!(md.contains(&row), "no row {row:?} in SIM_RESULTS.md:\n{md}");
     }
+    // The touch ablations (film-all in --quick): replays of the held-out demos and closed
+    // loop without touch, and the control without an in-hand offset for every method.
+    let replays = out.join("replay/seed0/film-all").join(task);
+    let n_replays = std::fs::read_dir(&replays).map_or(0, |r| r.count());
+    assert!(n_replays >= 2, "no touch replays in {}", replays.display());
+    for mode in ["none", "shuffled"] {
+        let r = out
+            .join("touch")
+            .join(mode)
+            .join("seed0/film-all")
+            .join(task);
+        assert!(
+            mcaps(&r) >= 1,
+            "no touch ablation rollout in {}",
+            r.display()
+        );
+    }
+    for m in METHODS {
+        let r = out.join("control/seed0").join(m).join(task);
+        assert!(mcaps(&r) >= 1, "no control rollout in {}", r.display());
+    }
+    let pre: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("pretrain.json")).unwrap()).unwrap();
+    assert!(pre["gates"]["passed"].is_boolean(), "no gates in {pre}");
+    assert!(md.contains("## The tactile encoder's gates"), "{md}");
+    assert!(
+        md.contains("film-all+touch=none"),
+        "no touch ablation row:\n{md}"
+    );
     for stage in [
-        "record", "base", "pretrain", "finetune", "rollouts", "ablation", "eval",
+        "record", "base", "pretrain", "finetune", "rollouts", "control", "ablation", "replay",
+        "touch", "eval",
     ] {
         assert!(
             md.lines().any(|l| l.starts_with(&format!("| {stage} |"))),
