@@ -266,6 +266,14 @@ enum Command {
         "  tacfilm convert-tactile --kind t3 --encoder encoders/digit.pth --trunk trunk.pth --out my-ckpt/\n",
     ))]
     ConvertTactile(app::convert_tactile::ConvertTactileArgs),
+    /// Take a DIGIT's no-contact background (frames averaged, refused when they look like
+    /// contact) and store it per serial, where run and record find it.
+    #[command(after_help = concat!(
+        "Examples:\n",
+        "  tacfilm digit-background --tactile digit:D20001\n",
+        "  tacfilm digit-background --tactile v4l2:/dev/video2 --out bg.png --frames 60\n",
+    ))]
+    DigitBackground(app::digit_background::DigitBackgroundArgs),
     /// Write a policy of fresh weights (a base for train --full), or add a fresh fusion module
     /// and a tactile encoder to a trained vision-only base.
     #[command(after_help = concat!(
@@ -376,6 +384,11 @@ struct LoopArgs {
     /// Opened only when the policy uses touch (always when recording).
     #[arg(long, default_value = "synthetic")]
     tactile: String,
+    /// A DIGIT's no-contact background: FILE, or at-open (averaged when the sensor opens,
+    /// whatever touches it then). Default: the one `tacfilm digit-background` stored for the
+    /// serial, else at open with a warning.
+    #[arg(long, value_name = "FILE|at-open")]
+    tactile_bg: Option<String>,
     /// The language instruction given to the policy, and logged with the episode.
     #[arg(long, default_value = "insert the peg into the hole")]
     prompt: String,
@@ -1052,6 +1065,7 @@ fn run(cli: Cli) -> Result<i32> {
         Command::Import { ds, out, json } => app::lerobot::import(&ds, &out, json),
         Command::Bench(args) => app::bench::bench(args),
         Command::ConvertTactile(args) => app::convert_tactile::convert_tactile(&args),
+        Command::DigitBackground(args) => app::digit_background::digit_background(&args),
         Command::Init(args) => app::init::init(&args),
         Command::PretrainTactile(args) => app::pretrain::pretrain_tactile(&args),
         Command::Quantize(args) => app::quantize::quantize(&args),

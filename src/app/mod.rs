@@ -4,6 +4,7 @@ pub mod bench;
 pub mod config;
 pub mod convert_tactile;
 pub mod dataset;
+pub mod digit_background;
 pub mod infer;
 pub mod info;
 pub mod init;

@@ -198,14 +198,19 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         .transpose()?
         .map(|w| tacfilm::io::perturb::wrap(w, perturb));
     // Recording logs touch whatever the policy it feeds will use.
-    let mut tactile = match &cfg.tactile {
-        None if !record => None,
-        _ => Some(sources::tactile(
-            &a.tactile,
-            &world,
-            a.sim_tactile_stop_after,
-            &clock,
-        )?),
+    let bg_choice = tacfilm::io::digit_background::BackgroundChoice::parse(a.tactile_bg.as_deref());
+    let (mut tactile, tactile_bg_source) = match &cfg.tactile {
+        None if !record => (None, None),
+        _ => {
+            let (t, src) = sources::tactile(
+                &a.tactile,
+                &world,
+                a.sim_tactile_stop_after,
+                &clock,
+                &bg_choice,
+            )?;
+            (Some(t), src)
+        }
     };
 
     let (device, random_weights) = match &driver {
@@ -378,6 +383,10 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         if let Some(t) = tactile.as_deref() {
             meta.extra
                 .insert("tactile_sensor".to_string(), t.describe());
+            if let Some(src) = &tactile_bg_source {
+                meta.extra
+                    .insert("tactile_background_source".to_string(), src.clone());
+            }
             if let (Some(bg), false) = (t.background(), a.tactile.starts_with("mujoco")) {
                 use sha2::Digest;
                 meta.extra.insert(

@@ -61,6 +61,9 @@ pub struct DigitOptions {
     pub portrait: bool,
     /// How long `open` waits for the background frames.
     pub start_timeout: Duration,
+    /// A background taken before (`tacfilm digit-background`, `--tactile-bg`): used as it is,
+    /// nothing averaged at open. It must have the frames' size.
+    pub background: Option<RgbImage>,
 }
 
 impl Default for DigitOptions {
@@ -72,6 +75,7 @@ impl Default for DigitOptions {
             led: None,
             portrait: false,
             start_timeout: Duration::from_secs(5),
+            background: None,
         }
     }
 }
@@ -344,12 +348,16 @@ impl Digit {
         source: Box<dyn FrameSource>,
         opts: &DigitOptions,
     ) -> Result<Digit> {
+        let given = opts.background.clone();
         let state = State {
             ring: FrameRing::new(RING_LEN),
-            averager: Some(BackgroundAverager::new(
-                opts.settle_frames,
-                opts.background_frames,
-            )),
+            averager: match given {
+                Some(_) => None,
+                None => Some(BackgroundAverager::new(
+                    opts.settle_frames,
+                    opts.background_frames,
+                )),
+            },
             background: None,
             frames: 0,
         };
@@ -379,6 +387,18 @@ impl Digit {
         let background = loop {
             if let Some(bg) = s.background.clone() {
                 break bg;
+            }
+            // A given background: the stream is up once a frame came, and it must match.
+            if let (Some(bg), Some(f)) = (&given, s.ring.frames.back()) {
+                let (fw, fh) = f.rgb.dimensions();
+                if bg.dimensions() != (fw, fh) {
+                    bail!(
+                        "{desc}: the given background is {}×{}, the sensor's frames {fw}×{fh}",
+                        bg.width(),
+                        bg.height()
+                    );
+                }
+                break bg.clone();
             }
             if let Some(e) = capture.error() {
                 bail!(e);
@@ -556,6 +576,32 @@ mod tests {
             RING_LEN as u64 - 1,
             "clamped to the ring"
         );
+    }
+
+    #[test]
+    fn a_stored_background_is_used_as_given_and_must_match_the_frames() {
+        let src = || FakeDigit {
+            next: 0,
+            period: Duration::from_millis(1),
+            fail_after: None,
+            silent: false,
+        };
+        let stored = RgbImage::from_pixel(32, 24, Rgb([9, 8, 7]));
+        let o = DigitOptions {
+            background: Some(stored.clone()),
+            ..opts()
+        };
+        let d = Digit::from_source("fake DIGIT".into(), Box::new(src()), &o).unwrap();
+        // Nothing averaged: the stored one, whatever the gel shows now.
+        assert_eq!(d.background().unwrap(), &stored);
+        let o = DigitOptions {
+            background: Some(RgbImage::from_pixel(16, 12, Rgb([9, 8, 7]))),
+            ..opts()
+        };
+        let e = Digit::from_source("fake DIGIT".into(), Box::new(src()), &o)
+            .err()
+            .expect("a background of another size");
+        assert!(e.to_string().contains("16×12"), "{e}");
     }
 
     #[test]

@@ -3,6 +3,7 @@
 
 pub mod clock;
 pub mod digit;
+pub mod digit_background;
 pub mod franka;
 pub mod lerobot;
 pub mod mujoco;

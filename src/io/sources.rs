@@ -87,13 +87,27 @@ pub fn camera(
 
 /// The tactile sensor of `spec`. `synthetic_stop_after` is the sim's fault injection: the
 /// synthetic sensor stops sending after that many frames.
+///
+/// A DIGIT's background follows `bg` ([`super::digit_background::resolve`]); where it came from
+/// is returned beside the sensor (`None` for the other sensors), for the log.
 pub fn tactile(
     spec: &str,
     world: &Arc<Mutex<SimWorld>>,
     synthetic_stop_after: Option<u64>,
     clock: &Clock,
-) -> Result<Box<dyn TactileSensor>> {
-    Ok(match spec {
+    bg: &super::digit_background::BackgroundChoice,
+) -> Result<(Box<dyn TactileSensor>, Option<String>)> {
+    super::digit_background::check_applies(spec, bg)?;
+    if spec.starts_with("digit:") || spec.starts_with("v4l2:") {
+        let (background, source) = super::digit_background::resolve(spec, bg)?;
+        let opts = super::digit::DigitOptions {
+            background,
+            ..Default::default()
+        };
+        let d = super::digit::Digit::open(spec, &opts, clock.clone())?;
+        return Ok((Box::new(d), Some(source)));
+    }
+    let sensor: Box<dyn TactileSensor> = match spec {
         "synthetic" => {
             let mut t = SyntheticTactile::new(world.clone(), 60.0);
             t.stop_after = synthetic_stop_after;
@@ -105,13 +119,11 @@ pub fn tactile(
         s if s.starts_with("replay:") => Box::new(super::replay::ReplayTactile::open(Path::new(
             &s["replay:".len()..],
         ))?),
-        s if s.starts_with("digit:") || s.starts_with("v4l2:") => Box::new(
-            super::digit::Digit::open(s, &super::digit::DigitOptions::default(), clock.clone())?,
-        ),
         s => bail!(
-            "tactile source {s:?}: expected digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap, mujoco[:grasp|gel] or synthetic"
+            "tactile source {s:?}: expected digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap, mujoco[:gel|grasp] or synthetic"
         ),
-    })
+    };
+    Ok((sensor, None))
 }
 
 /// The operator's device for `record`.
