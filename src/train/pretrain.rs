@@ -137,7 +137,8 @@ pub struct PretrainSummary {
 #[derive(Clone, Debug)]
 pub struct Sample {
     pub input: Vec<f32>,
-    /// `O_F_ext_hat_K` of the observation nearest the frame's time (N, N·m).
+    /// `O_F_ext_hat_K` at the frame's time, interpolated between the observations around it
+    /// (N, N·m).
     pub wrench: [f64; 6],
     /// The peg's pose in the hand: offset along the fingers' plane and the approach axis (mm)
     /// and rotation about the pads' normal (degrees); `None` where the log does not say.
@@ -207,8 +208,8 @@ fn inhand_of(ep: &crate::log::Episode) -> Option<[f64; 3]> {
     Some([g("inhand_x_mm")?, g("inhand_z_mm")?, g("inhand_rot_deg")?])
 }
 
-/// [`load_frames`] with each frame's labels (the nearest observation's wrench, the episode's
-/// in-hand pose).
+/// [`load_frames`] with each frame's labels (the wrench interpolated at the frame's time, the
+/// episode's in-hand pose).
 pub fn load_samples(
     logs: &[PathBuf],
     cfg: &VitConfig,
@@ -235,20 +236,32 @@ pub fn load_samples(
         labels.push((obs, inhand_of(&ep)));
         streams.push(log);
     }
-    // The wrench at time t: the nearest observation's (a frame between two control steps
-    // takes the closer one).
+    // The wrench at time t, interpolated linearly between the observations around it (a
+    // 60 fps frame falls between two 10 Hz control steps; in contact the force changes within
+    // one); before the first or after the last, that one's.
     let wrench_at = |li: usize, t: u64| -> [f64; 6] {
         let obs = &labels[li].0;
+        let finite = |w: &[f64; 6]| w.iter().all(|v| v.is_finite());
         if obs.is_empty() {
             return [0.0; 6];
         }
         let k = obs.partition_point(|o| o.0 < t);
-        let best = [k.saturating_sub(1), k.min(obs.len() - 1)]
-            .into_iter()
-            .min_by_key(|&j| obs[j].0.abs_diff(t))
-            .unwrap();
-        let w = obs[best].1;
-        if w.iter().all(|v| v.is_finite()) {
+        let w = if k == 0 || k == obs.len() {
+            obs[k.min(obs.len() - 1)].1
+        } else {
+            let ((t0, a), (t1, b)) = (obs[k - 1], obs[k]);
+            if !(finite(&a) && finite(&b)) || t1 <= t0 {
+                if finite(&a) {
+                    a
+                } else {
+                    b
+                }
+            } else {
+                let u = (t - t0) as f64 / (t1 - t0) as f64;
+                std::array::from_fn(|i| a[i] + u * (b[i] - a[i]))
+            }
+        };
+        if finite(&w) {
             w
         } else {
             [0.0; 6]
