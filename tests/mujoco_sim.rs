@@ -96,23 +96,33 @@ fn the_server_starts_and_renders_both_cameras_and_the_digit() {
     );
     let mut third = MujocoCamera::open("mujoco:third_person", 224).unwrap();
     let mut wrist = MujocoCamera::open("mujoco:wrist", 224).unwrap();
-    let mut touch = MujocoTactile::open("mujoco").unwrap();
-    let gel = MujocoTactile::open("mujoco:gel").unwrap();
+    // The grasp ablation: its background is the settled grasp. The default subtracts the
+    // bare gel (`mujoco` and `mujoco:gel` are the same).
+    let mut touch = MujocoTactile::open("mujoco:grasp").unwrap();
+    let gel = MujocoTactile::open("mujoco").unwrap();
+    assert_eq!(
+        MujocoTactile::open("mujoco:gel").unwrap().background(),
+        gel.background()
+    );
     assert!(MujocoTactile::open("mujoco:wrist").is_err());
     assert_eq!(touch.background().unwrap().dimensions(), (320, 240));
     // One control period: six DIGIT frames at 60 fps, each with its own number and time.
     robot.command(&s.o_t_ee, 1.0).unwrap();
     let frames = touch.frames_after(0);
-    // Held still in free space, the DIGIT sees its background (the settled grasp) but for the
-    // grasp's residual sway; the bare gel lacks the peg's imprint.
+    // Held still in free space, the DIGIT sees the settled grasp but for the grasp's residual
+    // sway and its noise (σ 3/255 per pixel, compared here on 8×8 block means, where it is
+    // 3/8); the bare gel lacks the peg's imprint, which the default input therefore keeps.
     let grasp = touch.background().unwrap();
-    let imprint = mean_abs_diff(grasp, gel.background().unwrap());
-    let free = mean_abs_diff(grasp, &frames.last().unwrap().rgb);
-    assert!(imprint > 1.0, "the held peg's imprint: {imprint}");
+    let imprint = block_mean_abs_diff(grasp, gel.background().unwrap(), 8);
+    let free = block_mean_abs_diff(grasp, &frames.last().unwrap().rgb, 8);
+    assert!(imprint > 2.0, "the held peg's imprint: {imprint}");
     assert!(
-        free < 0.05 * imprint,
+        free < 0.3 * imprint,
         "free frame vs grasp {free}, imprint {imprint}"
     );
+    // Per pixel, the frame's own noise shows.
+    let noise = mean_abs_diff(grasp, &frames.last().unwrap().rgb);
+    assert!((1.5..4.0).contains(&noise), "per-pixel difference {noise}");
     assert!((6..=7).contains(&frames.len()), "{}", frames.len());
     for w in frames.windows(2) {
         assert_eq!(w[1].seq, w[0].seq + 1);
@@ -137,6 +147,27 @@ fn the_server_starts_and_renders_both_cameras_and_the_digit() {
 }
 
 /// Mean absolute difference of two equal-sized RGB images, per channel value.
+/// The mean absolute difference of the two images' `k`×`k` block means (per channel).
+fn block_mean_abs_diff(a: &image::RgbImage, b: &image::RgbImage, k: u32) -> f64 {
+    assert_eq!(a.dimensions(), b.dimensions());
+    let (w, h) = (a.width() / k, a.height() / k);
+    let mut total = 0.0;
+    for by in 0..h {
+        for bx in 0..w {
+            for c in 0..3 {
+                let mut d = 0.0;
+                for y in by * k..(by + 1) * k {
+                    for x in bx * k..(bx + 1) * k {
+                        d += a.get_pixel(x, y).0[c] as f64 - b.get_pixel(x, y).0[c] as f64;
+                    }
+                }
+                total += (d / (k * k) as f64).abs();
+            }
+        }
+    }
+    total / (w * h * 3) as f64
+}
+
 fn mean_abs_diff(a: &image::RgbImage, b: &image::RgbImage) -> f64 {
     assert_eq!(a.dimensions(), b.dimensions());
     let sum: u64 = a
@@ -315,9 +346,23 @@ fn a_scripted_episode_records_cameras_touch_wrench_and_its_outcome() {
         .map(|(_, o)| (o.wrench[0].powi(2) + o.wrench[1].powi(2) + o.wrench[2].powi(2)).sqrt())
         .fold(0.0, f64::max);
     assert!(fmax > 1.0, "max force {fmax}");
-    // Replayed with a touch policy (random weights: FiLM on), a chunk at every step, with and
-    // without touch: the frames less the settled grasp are no contact while the peg is free,
-    // so hiding touch changes the chunks where the peg presses and hardly anywhere else.
+    // The episode says where the peg sat in the hand and which background was subtracted.
+    let extra = &ep.meta.as_ref().unwrap().extra;
+    for k in [
+        "sim_seed",
+        "sim_hole_x_mm",
+        "inhand_x_mm",
+        "inhand_rot_deg",
+        "inhand_tip_mm",
+    ] {
+        assert!(extra.contains_key(k), "no {k} in {extra:?}");
+    }
+    assert_eq!(extra["sim_seed"], "3");
+    assert_eq!(extra["tactile_background"], "gel");
+    // Replayed with a touch policy (random weights: FiLM on), a chunk at every step, with its
+    // own touch and with none: each step's chunk is in robot units, and with the bare gel
+    // subtracted the held peg's imprint is in every frame, so hiding touch moves the commanded
+    // tool poses at every step, free or pressed.
     let replay = |extra: &[&str]| -> serde_json::Value {
         let o = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
             .args([
@@ -335,9 +380,14 @@ fn a_scripted_episode_records_cameras_touch_wrench_and_its_outcome() {
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         serde_json::from_slice(&o.stdout).unwrap()
     };
-    let (with, without) = (replay(&[]), replay(&["--no-touch"]));
+    let (with, without) = (replay(&[]), replay(&["--touch", "none"]));
     assert!(with["contact_steps"].as_u64().unwrap() > 0, "{with}");
-    let (mut free, mut pressed) = (Vec::new(), Vec::new());
+    assert_eq!(with["touch"], "own");
+    assert_eq!(without["touch"], "none");
+    assert!(
+        with["median_delta_mm"].is_null(),
+        "own touch: nothing to compare"
+    );
     for (a, b) in with["steps"]
         .as_array()
         .unwrap()
@@ -345,19 +395,14 @@ fn a_scripted_episode_records_cameras_touch_wrench_and_its_outcome() {
         .zip(without["steps"].as_array().unwrap())
     {
         assert_eq!(a["step"], b["step"]);
-        let d = (a["l1"].as_f64().unwrap() - b["l1"].as_f64().unwrap()).abs();
-        if a["force_n"].as_f64().unwrap() > tacfilm::offline::CONTACT_FORCE_N {
-            pressed.push(d);
-        } else if a["force_n"].as_f64().unwrap() == 0.0 {
-            free.push(d);
-        }
+        let chunk = a["chunk"].as_array().unwrap();
+        assert!(!chunk.is_empty() && chunk.iter().all(|r| r.as_array().unwrap().len() == 7));
+        assert!(b["delta_mm"].as_f64().unwrap() >= 0.0, "{b}");
     }
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let median = without["median_delta_mm"].as_f64().unwrap();
     assert!(
-        mean(&pressed) > 1e-6 && mean(&pressed) > 10.0 * mean(&free),
-        "touch hidden: L1 moved {:.2e} in contact, {:.2e} free",
-        mean(&pressed),
-        mean(&free)
+        median > 0.0,
+        "touch hidden, the chunks did not move: {without}"
     );
     let _ = std::fs::remove_file(&log);
 }
