@@ -659,7 +659,8 @@ struct InferArgs {
     /// Each is resized to the vision tower's input as OpenVLA-OFT does at evaluation time.
     #[arg(long = "image")]
     images: Vec<PathBuf>,
-    /// The current tactile frame (PNG/JPEG); needs --tactile-prev.
+    /// The current tactile frame (PNG/JPEG); a Sparsh encoder also needs --tactile-prev, a T3
+    /// encoder reads this frame alone.
     #[arg(long)]
     tactile: Option<PathBuf>,
     /// The tactile frame `frame_stride` frames before --tactile (PNG/JPEG).

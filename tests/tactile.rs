@@ -273,3 +273,57 @@ fn convert_tactile_refuses_bad_input_in_one_line() {
         "{msg}"
     );
 }
+
+/// model.md §3: T3 reads one RGB frame. `infer` on a T3 policy needs `--tactile` alone, and
+/// ignores (saying so) a `--tactile-prev` given anyway: the chunk is the same.
+#[test]
+fn infer_on_a_t3_policy_needs_one_tactile_frame() {
+    let fixture = cases()
+        .into_iter()
+        .find(|p| p.ends_with("t3_film"))
+        .unwrap();
+    let (t3, _) = convert(&fixture);
+    let dir = std::env::temp_dir().join(format!("tacfilm-t3-one-frame-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (cur, other) = (dir.join("cur.png"), dir.join("other.png"));
+    image::RgbImage::from_fn(40, 30, |x, y| {
+        image::Rgb([(x * 6) as u8, (y * 8) as u8, 90])
+    })
+    .save(&cur)
+    .unwrap();
+    image::RgbImage::from_pixel(40, 30, image::Rgb([200, 10, 10]))
+        .save(&other)
+        .unwrap();
+    let infer = |extra: &[&std::ffi::OsStr]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+            .arg("infer")
+            .arg(&t3)
+            .args([
+                "--device",
+                "cpu",
+                "--json",
+                "--proprio",
+                "0,0,0,0,0",
+                "--image",
+            ])
+            .arg(t3.join("image0.png"))
+            .arg("--tactile")
+            .arg(&cur)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        (
+            v["actions"].clone(),
+            String::from_utf8_lossy(&o.stderr).to_string(),
+        )
+    };
+    let (one, _) = infer(&[]);
+    assert!(one.is_array(), "{one}");
+    let (two, said) = infer(&["--tactile-prev".as_ref(), other.as_os_str()]);
+    assert_eq!(one, two, "the earlier frame changed a T3 policy's chunk");
+    assert!(said.contains("--tactile-prev is ignored"), "{said}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&t3);
+}

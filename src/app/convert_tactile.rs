@@ -133,6 +133,37 @@ pub fn convert_tactile(a: &ConvertTactileArgs) -> Result<i32> {
             c.skipped_globals.join(", ")
         );
     }
+    // What no released file holds: said as assumed, with the flag that sets it.
+    let b = &c.block;
+    let mut assumed = Vec::new();
+    if a.num_heads.is_none() {
+        assumed.push(format!(
+            "num_heads = {} (embed_dim / 64, as the published models; --num-heads)",
+            b["num_heads"]
+        ));
+    }
+    if matches!(a.kind, KindArg::Sparsh) {
+        if a.img_size.is_none() {
+            assumed.push(format!(
+                "img_size = {} (Sparsh's positions are sinusoidal, any size fits; --img-size)",
+                b["img_size"]
+            ));
+        }
+        if a.frame_stride.is_none() {
+            assumed.push(format!(
+                "frame_stride = {} (the released models' 80 ms at 60 fps; --frame-stride)",
+                b["frame_stride"]
+            ));
+        }
+    } else if a.img_mean.is_none() || a.img_std.is_none() {
+        assumed.push(format!(
+            "img_mean = {}, img_std = {} (ImageNet's, as T3's loader; --img-mean, --img-std)",
+            b["img_mean"], b["img_std"]
+        ));
+    }
+    for line in &assumed {
+        eprintln!("  assumed, not in the file: {line}");
+    }
     eprintln!("tacfilm.json \"tactile_encoder\":");
     println!("{}", serde_json::to_string(&c.block)?);
     Ok(0)

@@ -32,7 +32,29 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
     if images.is_empty() && random {
         images = vec![vec![128u8; size * size * 3]; cfg.num_images];
     }
+    // T3 reads one frame (model.md §3): the earlier one is neither needed nor read.
+    let t3 = cfg
+        .tactile
+        .as_ref()
+        .is_some_and(|t| t.tactile == Some(tacfilm::checkpoint::config::TactileKind::T3));
+    if t3 && a.tactile_prev.is_some() {
+        eprintln!("--tactile-prev is ignored: a T3 encoder reads the current frame alone");
+    }
     let tactile = match (&cfg.tactile, &a.tactile, &a.tactile_prev) {
+        (Some(t), Some(cur), _) if t3 => {
+            let bg = a
+                .tactile_bg
+                .as_ref()
+                .map(|p| preprocess::load_rgb(p))
+                .transpose()?;
+            let cur = preprocess::load_rgb(cur)?;
+            Some(preprocess::tactile_encoder_input(
+                t,
+                &cur,
+                &cur,
+                bg.as_ref(),
+            )?)
+        }
         (Some(t), Some(cur), Some(prev)) => {
             let bg = a
                 .tactile_bg
@@ -48,6 +70,12 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
         }
         (Some(t), None, None) if random => Some(vec![0.5; t.in_chans * t.img_size * t.img_size]),
         (Some(_), _, _) if cfg.fusion != tacfilm::checkpoint::config::Fusion::None => {
+            if t3 {
+                anyhow::bail!(
+                    "this policy uses touch ({}, a T3 encoder): give --tactile",
+                    cfg.fusion.name()
+                )
+            }
             anyhow::bail!(
                 "this policy uses touch ({}): give --tactile and --tactile-prev",
                 cfg.fusion.name()
