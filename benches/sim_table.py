@@ -305,6 +305,8 @@ else:
     print("(not run)")
 
 print("\n## Camera ablation (closed loop, `run --perturb`)\n")
+if not a.perturbs.split():
+    print("(not run: `--perturbs \"\"`)\n")
 for p_ in a.perturbs.split():
     print(f"### {p_}\n")
     print(table(by_key(load_report(f"ablation_{p_}.json")["rows"])))
