@@ -683,7 +683,7 @@ fn eval_and_label_report_each_hostile_file_and_go_on() {
     assert_eq!(out.status.code(), Some(1), "stderr:\n{stderr}");
     let rows: serde_json::Value = serde_json::from_slice(&out.stdout)
         .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
-    let good = rows
+    let good = rows["rows"]
         .as_array()
         .unwrap()
         .iter()

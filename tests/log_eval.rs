@@ -138,15 +138,29 @@ fn evaluate_matches_the_hand_computation() {
     assert_eq!(lines.len(), 4, "{table}");
     assert_eq!(
         lines[0],
-        "| Task | Method | Episodes | Unlabelled | Success (%) | Direct (%) | Avg. Max Force (N) | Avg. Time (s) |"
+        "| Task | Method | Episodes | Unlabelled | Success (%) [95 % CI] | Direct (%) [95 % CI] | \
+         Avg. Max Force (N) | Avg. Time (s) |"
     );
+    // Each rate with its Wilson interval ([`wilson_ci95`], checked by hand in its own tests).
+    let ci = |k, n| {
+        let [lo, hi] = wilson_ci95(k, n);
+        format!("[{lo:.1}, {hi:.1}]")
+    };
     assert_eq!(
         lines[2],
-        "| circle-peg-3mm | oft | 3 | 1 | 50.00 | 50.00 | 9.00 ± 6.00 | 60.00 ± 20.00 |"
+        format!(
+            "| circle-peg-3mm | oft | 3 | 1 | 50.00 {} | 50.00 {} | 9.00 ± 6.00 | 60.00 ± 20.00 |",
+            ci(1, 2),
+            ci(1, 2)
+        )
     );
     assert_eq!(
         lines[3],
-        "| circle-peg-3mm | tacfilm | 3 | 0 | 66.67 | 33.33 | 9.00 ± 1.63 | 70.00 ± 21.60 |"
+        format!(
+            "| circle-peg-3mm | tacfilm | 3 | 0 | 66.67 {} | 33.33 {} | 9.00 ± 1.63 | 70.00 ± 21.60 |",
+            ci(2, 3),
+            ci(1, 3)
+        )
     );
 
     let json = serde_json::to_value(&stats).unwrap();

@@ -168,28 +168,42 @@ pub fn store(bg: &RgbImage, path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The background a DIGIT spec gets under `choice`, and in words where it came from (the
-/// log's `tactile_background_source`). `None`: take it at open.
-pub fn resolve(spec: &str, choice: &BackgroundChoice) -> Result<(Option<RgbImage>, String)> {
+/// What [`resolve`] decided: the background to use (`None`: take it at open), where it came
+/// from in words (the log's `tactile_background_source`), and a warning to print once the
+/// sensor has opened (taking it at open by default loses the in-hand pose).
+pub struct Resolved {
+    pub background: Option<RgbImage>,
+    pub source: String,
+    pub warning: Option<String>,
+}
+
+/// The background a DIGIT spec gets under `choice`.
+pub fn resolve(spec: &str, choice: &BackgroundChoice) -> Result<Resolved> {
+    let plain = |background, source: String| Resolved {
+        background,
+        source,
+        warning: None,
+    };
     match choice {
-        BackgroundChoice::AtOpen => Ok((None, "at-open".into())),
-        BackgroundChoice::File(p) => Ok((Some(load(p)?), format!("file:{}", p.display()))),
+        BackgroundChoice::AtOpen => Ok(plain(None, "at-open".into())),
+        BackgroundChoice::File(p) => Ok(plain(Some(load(p)?), format!("file:{}", p.display()))),
         BackgroundChoice::Default => {
             let stored = spec
                 .strip_prefix("digit:")
                 .and_then(stored_path)
                 .filter(|p| p.is_file());
             match stored {
-                Some(p) => Ok((Some(load(&p)?), format!("stored:{}", p.display()))),
-                None => {
-                    eprintln!(
-                        "tactile: no stored background for {spec}: taking it at open, so whatever \
+                Some(p) => Ok(plain(Some(load(&p)?), format!("stored:{}", p.display()))),
+                None => Ok(Resolved {
+                    background: None,
+                    source: "at-open".into(),
+                    warning: Some(format!(
+                        "tactile: no stored background for {spec}: taken at open, so whatever \
                          touches the gel now is subtracted from every frame (an object in hand \
                          hides its own pose). Take one with `tacfilm digit-background --tactile \
                          {spec}` while nothing touches the gel, or pass --tactile-bg FILE."
-                    );
-                    Ok((None, "at-open".into()))
-                }
+                    )),
+                }),
             }
         }
     }
@@ -279,9 +293,11 @@ mod tests {
         assert!(check_applies("mujoco", &BackgroundChoice::AtOpen).is_err());
         assert!(check_applies("digit:D20001", &BackgroundChoice::AtOpen).is_ok());
         assert!(check_applies("mujoco", &BackgroundChoice::Default).is_ok());
-        let (bg, src) = resolve("digit:X", &BackgroundChoice::File(p.clone())).unwrap();
-        assert_eq!(bg.unwrap(), img);
-        assert!(src.starts_with("file:"));
+        let r = resolve("digit:X", &BackgroundChoice::File(p.clone())).unwrap();
+        assert_eq!(r.background.unwrap(), img);
+        assert!(r.source.starts_with("file:") && r.warning.is_none());
+        let r = resolve("digit:NOSUCHSERIAL0", &BackgroundChoice::Default).unwrap();
+        assert!(r.background.is_none() && r.warning.is_some());
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

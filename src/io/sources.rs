@@ -99,13 +99,17 @@ pub fn tactile(
 ) -> Result<(Box<dyn TactileSensor>, Option<String>)> {
     super::digit_background::check_applies(spec, bg)?;
     if spec.starts_with("digit:") || spec.starts_with("v4l2:") {
-        let (background, source) = super::digit_background::resolve(spec, bg)?;
+        let r = super::digit_background::resolve(spec, bg)?;
         let opts = super::digit::DigitOptions {
-            background,
+            background: r.background,
             ..Default::default()
         };
         let d = super::digit::Digit::open(spec, &opts, clock.clone())?;
-        return Ok((Box::new(d), Some(source)));
+        // Said once the sensor is there: an absent DIGIT is one error line, not two.
+        if let Some(w) = r.warning {
+            eprintln!("{w}");
+        }
+        return Ok((Box::new(d), Some(r.source)));
     }
     let sensor: Box<dyn TactileSensor> = match spec {
         "synthetic" => {
