@@ -329,7 +329,7 @@ fn replay_compares_the_policy_with_a_recorded_episode() {
     // One entry per observation with any recorded action in its chunk: every step scored
     // in the plain replay, and any step whose own action is missing but a later one is not.
     assert!(every["steps"].as_array().unwrap().len() >= steps.len());
-    // No step of this short run touches anything (the MuJoCo test shows --no-touch where
+    // No step of this short run touches anything (the MuJoCo test shows --touch none where
     // there is contact); the count of steps in contact agrees with the forces listed.
     let forces: Vec<f64> = every["steps"]
         .as_array()
