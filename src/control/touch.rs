@@ -42,11 +42,13 @@ impl TouchMode {
     }
 }
 
-/// The no-contact frame: the background, or a uniform grey (the subtracted no-contact frame)
-/// where there is none.
-pub fn no_contact_frame(bg: Option<&RgbImage>, w: u32, h: u32) -> RgbImage {
-    bg.cloned()
-        .unwrap_or_else(|| RgbImage::from_pixel(w, h, image::Rgb([127; 3])))
+/// The no-contact frame: the background itself (borrowed: the closed loop asks for it every
+/// step), or a uniform grey (the subtracted no-contact frame) where there is none.
+pub fn no_contact_frame(bg: Option<&RgbImage>, w: u32, h: u32) -> std::borrow::Cow<'_, RgbImage> {
+    match bg {
+        Some(b) => std::borrow::Cow::Borrowed(b),
+        None => std::borrow::Cow::Owned(RgbImage::from_pixel(w, h, image::Rgb([127; 3]))),
+    }
 }
 
 /// Another episode's touch: the pair the policy was given at each of its steps (read with the
