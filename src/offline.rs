@@ -277,6 +277,14 @@ pub fn replay<O: Ops>(
         (_, None) => None,
     };
     let ep = read_episode(episode)?;
+    if ep.report.damaged() {
+        // Scored on what could be read; the user should know the episode is not whole.
+        eprintln!(
+            "warning: {}: {}; replaying the steps that were read",
+            episode.display(),
+            ep.report.describe()
+        );
+    }
     ensure!(
         !ep.observations.is_empty(),
         "{}: no observations",

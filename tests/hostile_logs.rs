@@ -1,6 +1,6 @@
-//! Damaged and hostile episode logs: `read_episode`, `relabel`, `tacfilm eval` and
-//! `tacfilm label` must never panic, hang or allocate from a length field, must report each bad
-//! file by name, and must keep every message of every chunk the damage did not touch.
+//! Damaged and hostile episode logs: `read_episode`, `read_log_images`, `relabel` and every
+//! subcommand that reads a log (`eval`, `label`, `replay`, `export`, `dataset`) must never
+//! panic, hang or allocate from a length field, must report each bad file by name, and must keep every message of every chunk the damage did not touch.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 use tacfilm::log::{
-    read_episode, relabel, ActionRecord, EpisodeLog, EpisodeMeta, Label, ObservationRecord,
-    TimingRecord,
+    decode_logged_image, read_episode, read_log_images, relabel, ActionRecord, EpisodeLog,
+    EpisodeMeta, ImageBytes, Label, ObservationRecord, TimingRecord,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -1053,5 +1053,178 @@ fn eval_counts_each_log_once_through_symlink_loops() {
         let rows = report["rows"].as_array().unwrap();
         assert_eq!(rows.len(), 1, "{rows:?}");
         assert_eq!(rows[0]["episodes"], 1, "{args:?}: {rows:?}");
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// One bounded read path: the image readers (replay, export, dataset) share the episode
+// reader's scan.
+
+/// Every hand-built hostile file read for its images: an error naming the file or a partial
+/// result, never a panic, within the same allocation bounds as `read_episode`.
+#[test]
+fn image_reads_share_the_bounded_scan() {
+    let dir = TempDir::new("images");
+    for (name, bytes) in crafted_hostile() {
+        let p = dir.0.join(name);
+        std::fs::write(&p, &bytes).unwrap();
+        let (r, biggest, peak) = measured(|| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                read_log_images(&p, None, ImageBytes::Keep)
+            }))
+        });
+        let r = r.unwrap_or_else(|_| panic!("{name}: read_log_images panicked"));
+        if let Err(e) = &r {
+            assert!(format!("{e:#}").contains(name), "{name}: {e:#}");
+        }
+        let limit = bytes.len() + (4 << 20);
+        assert!(biggest <= limit, "{name}: one allocation of {biggest} bytes");
+        assert!(peak <= 2 * limit, "{name}: {peak} bytes live at once");
+    }
+    // A FIFO is refused by kind, at once.
+    let fifo = dir.0.join("fifo.mcap");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
+    let q = fifo.clone();
+    let e = within(20, "fifo", move || read_log_images(&q, None, ImageBytes::Drop))
+        .expect_err("a FIFO is refused");
+    assert!(format!("{e:#}").contains("not a regular file"), "{e:#}");
+
+    // A flipped byte in a chunk: the images of every other chunk, the same count per topic as
+    // the episode reader finds, and the same damage report.
+    let path = dir.0.join("flip.mcap");
+    let full = write_log(&path, "m", 40, true);
+    let recs = records(&full);
+    let victim = chunk_recs(&recs)[1];
+    let mut bad = full.clone();
+    bad[(victim.start + victim.end) / 2] ^= 0x10;
+    std::fs::write(&path, &bad).unwrap();
+    let ep = read_episode(&path).unwrap();
+    let images = read_log_images(&path, None, ImageBytes::Keep).unwrap();
+    let lost = chunk_messages(&full, victim)
+        .iter()
+        .filter(|(t, _)| t == "/digit")
+        .count();
+    assert!(lost > 0);
+    assert_eq!(images.on("/digit").len(), 40 - lost);
+    assert_eq!(ep.images.get("/digit"), Some(&images.on("/digit").len()));
+    assert_eq!(images.report.damaged_chunks, ep.report.damaged_chunks);
+    assert!(images.report.damaged());
+    // The bytes are the ones written, in log order.
+    let digit = images.on("/digit");
+    assert!(digit.windows(2).all(|w| w[0].t_ns < w[1].t_ns));
+    for im in digit {
+        let step = (im.t_ns - T0) / STEP_NS;
+        assert_eq!(im.bytes, [0x89, b'P', step as u8], "step {step}");
+        assert_eq!(im.format, "png");
+    }
+    // A message that claims to be an image but is not is an error inside a CRC-checked chunk
+    // (the writer wrote something else) and names the file and the topic.
+    let mut r = schema_record(1, b"foxglove.CompressedImage");
+    r.extend(channel_record(1, 1, b"/camera/third_person"));
+    r.extend(message_record(1, T0, b"{\"format\":\"png\",\"data\":\"***\"}"));
+    let p = dir.0.join("not_base64.mcap");
+    std::fs::write(&p, file(&[chunk("zstd", &r, None)])).unwrap();
+    let e = read_log_images(&p, None, ImageBytes::Keep).unwrap_err();
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("not_base64.mcap") && msg.contains("/camera/third_person"),
+        "{msg}"
+    );
+    // A PNG header claiming a 100000 × 100000 image is refused before its pixels exist.
+    let mut png = Vec::new();
+    image::RgbImage::new(4, 4)
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    png[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+    png[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+    let (r, biggest, _) = measured(|| decode_logged_image(&png, "huge.png"));
+    let e = r.unwrap_err();
+    assert!(format!("{e:#}").contains("huge.png"), "{e:#}");
+    assert!(biggest < 64 << 20, "{biggest} bytes allocated");
+}
+
+/// A recorded session's log, damaged (a flipped byte in a chunk, a cut tail) or replaced by
+/// each hostile file: `replay`, `export --format lerobot` and `dataset info|check` neither
+/// crash nor hang, and when they refuse, they name the file.
+#[test]
+fn replay_export_and_dataset_refuse_damaged_logs_cleanly() {
+    let dir = TempDir::new("subcommands");
+    let logs = dir.0.join("logs");
+    let out = tacfilm(
+        &[
+            "record",
+            "--teleop",
+            "scripted",
+            "--episodes",
+            "1",
+            "--task",
+            "peg",
+            "--max-seconds",
+            "1",
+            "--label",
+            "y",
+            "--out",
+            logs.to_str().unwrap(),
+        ],
+        120,
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let log = std::fs::read_dir(&logs)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .expect("record wrote a log");
+    let full = std::fs::read(&log).unwrap();
+    let recs = records(&full);
+    let chunks = chunk_recs(&recs);
+    assert!(chunks.len() >= 2, "{} chunks", chunks.len());
+    let mut cases: Vec<(String, Vec<u8>)> = Vec::new();
+    let mut flipped = full.clone();
+    flipped[(chunks[1].start + chunks[1].end) / 2] ^= 0x10;
+    cases.push(("flipped.mcap".into(), flipped));
+    cases.push(("cut.mcap".into(), full[..chunks[1].end - 7].to_vec()));
+    for (name, bytes) in crafted_hostile() {
+        cases.push((name.to_string(), bytes));
+    }
+    let bad = dir.0.join("bad");
+    std::fs::create_dir(&bad).unwrap();
+    for (i, (name, bytes)) in cases.iter().enumerate() {
+        let p = bad.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        let ps = p.to_str().unwrap();
+        let ds = dir.0.join(format!("ds-{i}"));
+        let runs: [Vec<&str>; 4] = [
+            vec!["replay", ps, "--random-weights", "tiny-tacfilm", "--device", "cpu"],
+            vec![
+                "export",
+                ps,
+                "--format",
+                "lerobot",
+                "--out",
+                ds.to_str().unwrap(),
+            ],
+            vec!["dataset", "info", ps],
+            vec!["dataset", "check", ps],
+        ];
+        for args in runs {
+            let out = tacfilm(&args, 120);
+            let what = format!("{name}: tacfilm {}", args[..2].join(" "));
+            assert_no_crash(&out, &what);
+            // Refusals name the file: on stderr, or in `dataset check`'s report on stdout.
+            let said = format!(
+                "{}{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+            if !out.status.success() {
+                assert!(said.contains(name.as_str()), "{what}: {said}");
+            }
+        }
+        std::fs::remove_file(&p).unwrap();
     }
 }

@@ -11,8 +11,12 @@ use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use tacfilm::io::lerobot::{self as lr, Col, EpisodeRow, Feature, FeatureStats, Frames};
-use tacfilm::io::replay::{read_images, TactileLog};
-use tacfilm::log::{read_episode, ActionRecord, EpisodeLog, EpisodeMeta, Label, TactilePairRecord};
+use tacfilm::io::replay::{decode_stream, TactileLog};
+use tacfilm::log::topics::{TACTILE, TACTILE_BACKGROUND};
+use tacfilm::log::{
+    read_episode, read_log_images, ActionRecord, EpisodeLog, EpisodeMeta, ImageBytes, Label,
+    TactilePairRecord,
+};
 
 fn hist_add(h: &mut [[u64; 256]; 3], img: &RgbImage) {
     for p in img.pixels() {
@@ -91,6 +95,9 @@ fn build(path: &Path, stride: usize) -> Result<Built> {
     let n = steps.len();
     let mut cols: BTreeMap<String, Col> = BTreeMap::new();
     let mut stats = BTreeMap::new();
+    // One bounded read of every image in the log; each topic decoded from the same bytes that
+    // are exported.
+    let mut images = read_log_images(path, None, ImageBytes::Keep)?;
     // Cameras: the newest frame at or before each step.
     for topic in ep.images.keys().filter(|t| t.starts_with("/camera/")) {
         let key = format!(
@@ -98,14 +105,11 @@ fn build(path: &Path, stride: usize) -> Result<Built> {
             lr::IMAGE_PREFIX,
             topic.trim_start_matches("/camera/")
         );
-        let frames = read_images(path, topic)?;
-        let raw = lr::read_raw_images(path, topic)?;
-        ensure!(
-            raw.len() == frames.len(),
-            "{topic}: {} messages, {} images",
-            raw.len(),
-            frames.len()
-        );
+        let raw = images.take(topic);
+        let frames: Vec<(u64, RgbImage)> = decode_stream(path, topic, raw.clone())?
+            .into_iter()
+            .map(|f| (f.t_ns, f.rgb))
+            .collect();
         if frames.is_empty() {
             continue;
         }
@@ -132,18 +136,12 @@ fn build(path: &Path, stride: usize) -> Result<Built> {
     // Touch: the pair of each step, as logged.
     let mut background = None;
     if ep.images.get("/tactile").copied().unwrap_or(0) > 0 {
-        let log = TactileLog::open(path, &ep.tactile_pairs)?;
-        background = lr::read_raw_images(path, "/tactile/background")?
-            .into_iter()
-            .next()
-            .map(|r| r.bytes);
-        let raw = lr::read_raw_images(path, "/tactile")?;
-        ensure!(
-            raw.len() == log.frames.len(),
-            "/tactile: {} messages, {} images",
-            raw.len(),
-            log.frames.len()
-        );
+        let raw = images.on(TACTILE).to_vec();
+        background = images
+            .on(TACTILE_BACKGROUND)
+            .first()
+            .map(|r| r.bytes.clone());
+        let log = TactileLog::from_images(path, &mut images, &ep.tactile_pairs)?;
         let (mut hc, mut hp) = ([[0u64; 256]; 3], [[0u64; 256]; 3]);
         let (mut cur, mut prev, mut seq, mut tt) = (vec![], vec![], vec![], vec![]);
         for (t, o, _) in &steps {

@@ -2,11 +2,10 @@
 //! `foxglove.CompressedImage` topics, on the run's clock.
 
 use super::{Camera, Frame, TactileSensor};
-use anyhow::{anyhow, bail, Context, Result};
-use base64::Engine as _;
+use crate::log::topics::{TACTILE, TACTILE_BACKGROUND};
+use crate::log::{decode_logged_image, read_log_images, ImageBytes, LogImages, RawImage};
+use anyhow::{anyhow, bail, Result};
 use image::RgbImage;
-use mcap::read::{ChunkFlattener, Options};
-use mcap::records::Record;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -28,87 +27,36 @@ pub struct LoggedImage {
     pub rgb: RgbImage,
 }
 
-/// [`read_images`] with each message's `sequence` field.
+/// [`read_images`] with each message's `sequence` field. Read through the log's bounded scan
+/// ([`crate::log::read_log_images`]): a damaged log gives the images of its intact chunks.
 pub fn read_image_stream(path: &Path, topic: &str) -> Result<Vec<LoggedImage>> {
-    let buf = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    if !buf.starts_with(mcap::MAGIC) {
-        bail!("{}: not an MCAP file", path.display());
-    }
-    let mut channels: HashMap<u16, String> = HashMap::new();
-    let mut out = Vec::new();
-    for rec in ChunkFlattener::new_with_options(&buf, Options::IgnoreEndMagic.into())? {
-        let Ok(rec) = rec else { break };
-        match rec {
-            Record::Channel(c) => {
-                channels.insert(c.id, c.topic.clone());
-            }
-            Record::Message { header, data }
-                if channels.get(&header.channel_id).is_some_and(|t| t == topic) =>
-            {
-                let v: serde_json::Value = serde_json::from_slice(&data)
-                    .with_context(|| format!("{}: image on {topic} is not JSON", path.display()))?;
-                let b64 = v["data"]
-                    .as_str()
-                    .ok_or_else(|| anyhow!("{}: image on {topic} has no data", path.display()))?;
-                let bytes = base64::engine::general_purpose::STANDARD
-                    .decode(b64)
-                    .with_context(|| {
-                        format!("{}: image on {topic} is not base64", path.display())
-                    })?;
-                let img = image::load_from_memory(&bytes)
-                    .with_context(|| format!("{}: undecodable image on {topic}", path.display()))?;
-                out.push(LoggedImage {
-                    t_ns: header.log_time,
-                    seq: v["sequence"].as_u64(),
-                    rgb: img.to_rgb8(),
-                });
-            }
-            _ => {}
-        }
-    }
-    Ok(out)
+    let raw = read_log_images(path, Some(&[topic]), ImageBytes::Keep)?.take(topic);
+    decode_stream(path, topic, raw)
+}
+
+/// Decodes one topic's raw images (from [`crate::log::read_log_images`]).
+pub fn decode_stream(path: &Path, topic: &str, raw: Vec<RawImage>) -> Result<Vec<LoggedImage>> {
+    raw.into_iter()
+        .map(|r| {
+            let what = format!("{}: image on {topic} at {} ns", path.display(), r.t_ns);
+            Ok(LoggedImage {
+                t_ns: r.t_ns,
+                seq: r.seq,
+                rgb: decode_logged_image(&r.bytes, &what)?,
+            })
+        })
+        .collect()
 }
 
 /// Every image message on each topic, without decoding: topic -> `(log time, sequence)` in
 /// log order (for checking a dataset).
 pub fn read_image_index(path: &Path) -> Result<HashMap<String, Vec<(u64, Option<u64>)>>> {
-    let buf = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    if !buf.starts_with(mcap::MAGIC) {
-        bail!("{}: not an MCAP file", path.display());
-    }
-    let mut channels: HashMap<u16, (String, bool)> = HashMap::new();
-    let mut schemas: HashMap<u16, String> = HashMap::new();
-    let mut out: HashMap<String, Vec<(u64, Option<u64>)>> = HashMap::new();
-    #[derive(serde::Deserialize)]
-    struct Seq {
-        sequence: Option<u64>,
-    }
-    for rec in ChunkFlattener::new_with_options(&buf, Options::IgnoreEndMagic.into())? {
-        let Ok(rec) = rec else { break };
-        match rec {
-            Record::Schema { header, .. } => {
-                schemas.insert(header.id, header.name.clone());
-            }
-            Record::Channel(c) => {
-                let image = schemas
-                    .get(&c.schema_id)
-                    .is_some_and(|n| n == "foxglove.CompressedImage");
-                channels.insert(c.id, (c.topic.clone(), image));
-            }
-            Record::Message { header, data } => {
-                if let Some((topic, true)) = channels.get(&header.channel_id) {
-                    let seq = serde_json::from_slice::<Seq>(&data)
-                        .ok()
-                        .and_then(|s| s.sequence);
-                    out.entry(topic.clone())
-                        .or_default()
-                        .push((header.log_time, seq));
-                }
-            }
-            _ => {}
-        }
-    }
-    Ok(out)
+    let images = read_log_images(path, None, ImageBytes::Drop)?;
+    Ok(images
+        .topics
+        .into_iter()
+        .map(|(topic, v)| (topic, v.into_iter().map(|r| (r.t_ns, r.seq)).collect()))
+        .collect())
 }
 
 /// The frame shown at `t`: the newest one logged at or before it (the first one before any).
@@ -188,11 +136,26 @@ impl TactileLog {
     /// Reads `/tactile`, `/tactile/background` and the pairs (`ep.tactile_pairs` of the same
     /// file's [`crate::log::read_episode`]).
     pub fn open(path: &Path, pairs: &[(u64, crate::log::TactilePairRecord)]) -> Result<Self> {
-        let frames = read_image_stream(path, crate::log::topics::TACTILE)?;
-        let background = read_images(path, "/tactile/background")?
+        let mut images = read_log_images(
+            path,
+            Some(&[TACTILE, TACTILE_BACKGROUND]),
+            ImageBytes::Keep,
+        )?;
+        Self::from_images(path, &mut images, pairs)
+    }
+
+    /// [`TactileLog::open`] from the file's images already read (it takes `/tactile` and
+    /// `/tactile/background` out of `images`).
+    pub fn from_images(
+        path: &Path,
+        images: &mut LogImages,
+        pairs: &[(u64, crate::log::TactilePairRecord)],
+    ) -> Result<Self> {
+        let frames = decode_stream(path, TACTILE, images.take(TACTILE))?;
+        let background = decode_stream(path, TACTILE_BACKGROUND, images.take(TACTILE_BACKGROUND))?
             .into_iter()
             .next()
-            .map(|(_, i)| i);
+            .map(|f| f.rgb);
         let by_seq = frames
             .iter()
             .enumerate()

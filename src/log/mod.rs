@@ -60,6 +60,7 @@
 //! the cut; `make_reader` picks the seeking reader, which fails on a missing footer).
 
 pub mod eval;
+mod images;
 pub mod plot;
 mod reader;
 mod writer;
@@ -70,6 +71,10 @@ pub use eval::{
 };
 pub use plot::{
     legend, plot, plot_size, register_fonts, PLOT_HEADER_HEIGHT, PLOT_ROW_HEIGHT, PLOT_WIDTH,
+};
+pub use images::{
+    decode_logged_image, read_log_images, ImageBytes, LogImages, RawImage, IMAGE_SCHEMA,
+    MAX_IMAGE_SIDE,
 };
 pub use reader::{read_episode, relabel, Episode, ReadReport};
 pub use writer::{check_new_log_path, quaternion_from_o_t_ee, EpisodeLog};
@@ -94,6 +99,8 @@ pub mod topics {
     pub const LABEL: &str = "/episode/label";
     pub const TACTILE: &str = "/tactile";
     pub const TACTILE_PAIR: &str = "/tactile/pair";
+    /// The tactile background frame, logged once at the start.
+    pub const TACTILE_BACKGROUND: &str = "/tactile/background";
 }
 
 /// Name of the MCAP Metadata record that holds [`EpisodeMeta`].

@@ -271,7 +271,7 @@ fn parse<T: DeserializeOwned>(data: &[u8]) -> Result<T> {
 
 /// Runs `f`, turning a panic into an error that names `path`: the last line of defence against
 /// a dependency that panics on some input the checks here let through.
-fn guarded<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
+pub(super) fn guarded<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
         Ok(r) => r,
         Err(p) => {
@@ -288,7 +288,7 @@ fn guarded<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
     }
 }
 
-fn check_magic(path: &Path, buf: &[u8]) -> Result<()> {
+pub(super) fn check_magic(path: &Path, buf: &[u8]) -> Result<()> {
     if !buf.starts_with(mcap::MAGIC) {
         bail!(
             "{}: not an MCAP file (missing magic; {} bytes)",
@@ -604,22 +604,22 @@ struct SchemaDef {
     data: Vec<u8>,
 }
 
-struct ChannelDef {
+pub(super) struct ChannelDef {
     schema_id: u16,
-    topic: String,
+    pub(super) topic: String,
     encoding: String,
     metadata: BTreeMap<String, String>,
 }
 
 #[derive(Default)]
-struct Defs {
+pub(super) struct Defs {
     schemas: HashMap<u16, SchemaDef>,
-    channels: BTreeMap<u16, ChannelDef>,
+    pub(super) channels: BTreeMap<u16, ChannelDef>,
 }
 
 impl Defs {
     /// The first readable record for an id wins (the data section comes before the summary).
-    fn learn(&mut self, item: &Item<'_>) {
+    pub(super) fn learn(&mut self, item: &Item<'_>) {
         match item {
             Item::Schema {
                 id,
@@ -662,7 +662,7 @@ impl Defs {
             }
     }
 
-    fn schema_name(&self, c: &ChannelDef) -> &str {
+    pub(super) fn schema_name(&self, c: &ChannelDef) -> &str {
         self.schemas
             .get(&c.schema_id)
             .map_or("", |s| s.name.as_str())
@@ -680,7 +680,7 @@ const MAX_EXPANSION: u64 = 256;
 const EXPANSION_FLOOR: u64 = 256 << 20;
 
 /// A record the readers use, borrowed from the file or from a decompressed chunk.
-enum Item<'a> {
+pub(super) enum Item<'a> {
     Schema {
         id: u16,
         name: &'a str,
@@ -1006,7 +1006,7 @@ fn resync(buf: &[u8], from: usize) -> Option<usize> {
 /// channel, message, metadata and attachment record it can read, from the data section, from
 /// intact chunks and from the summary, in file order. Never reads out of bounds, never allocates
 /// from a length field more than the file size plus [`SLACK`], always ends.
-fn scan(buf: &[u8], visit: &mut dyn FnMut(Item<'_>)) -> ReadReport {
+pub(super) fn scan(buf: &[u8], visit: &mut dyn FnMut(Item<'_>)) -> ReadReport {
     let n = buf.len();
     let mut r = ReadReport::default();
     let mut budget = EXPANSION_FLOOR.saturating_add(MAX_EXPANSION.saturating_mul(n as u64));
