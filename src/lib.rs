@@ -13,6 +13,7 @@ pub mod checkpoint;
 pub mod control;
 pub mod cpu;
 pub mod dtype;
+pub mod files;
 pub mod flops;
 pub mod gpu;
 pub mod io;

@@ -440,10 +440,12 @@ pub fn quantize_file(
     let bytes_in = tensor_bytes(&st);
     let bytes_out: u64 = views.iter().map(|(_, v)| v.data().len() as u64).sum();
     let kept_n = views.len() - out.len();
-    let tmp = dst.with_extension("safetensors.partial");
-    safetensors::serialize_to_file(views, Some(meta), &tmp)
-        .map_err(|e| anyhow!("writing {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, dst).with_context(|| format!("writing {}", dst.display()))?;
+    let tmp = crate::files::temp_for(dst);
+    if let Err(e) = safetensors::serialize_to_file(views, Some(meta), &tmp) {
+        let _ = std::fs::remove_file(&tmp);
+        bail!("writing {}: {e}", tmp.display());
+    }
+    crate::files::commit_temp(&tmp, dst)?;
     let report = FileReport {
         file: dst
             .file_name()
@@ -536,9 +538,9 @@ pub fn quantize_checkpoint(src: &Path, dst: &Path, dtype: DType) -> Result<Vec<F
         if let Some(m) = v.get_mut("metadata").and_then(|m| m.as_object_mut()) {
             m.insert("total_size".into(), shard_bytes.into());
         }
-        std::fs::write(
-            dst.join("model.safetensors.index.json"),
-            serde_json::to_string_pretty(&v)?,
+        crate::files::write_atomic(
+            &dst.join("model.safetensors.index.json"),
+            serde_json::to_string_pretty(&v)?.as_bytes(),
         )?;
     }
     Ok(reports)

@@ -1078,7 +1078,10 @@ fn image_reads_share_the_bounded_scan() {
             assert!(format!("{e:#}").contains(name), "{name}: {e:#}");
         }
         let limit = bytes.len() + (4 << 20);
-        assert!(biggest <= limit, "{name}: one allocation of {biggest} bytes");
+        assert!(
+            biggest <= limit,
+            "{name}: one allocation of {biggest} bytes"
+        );
         assert!(peak <= 2 * limit, "{name}: {peak} bytes live at once");
     }
     // A FIFO is refused by kind, at once.
@@ -1086,8 +1089,10 @@ fn image_reads_share_the_bounded_scan() {
     let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
     assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
     let q = fifo.clone();
-    let e = within(20, "fifo", move || read_log_images(&q, None, ImageBytes::Drop))
-        .expect_err("a FIFO is refused");
+    let e = within(20, "fifo", move || {
+        read_log_images(&q, None, ImageBytes::Drop)
+    })
+    .expect_err("a FIFO is refused");
     assert!(format!("{e:#}").contains("not a regular file"), "{e:#}");
 
     // A flipped byte in a chunk: the images of every other chunk, the same count per topic as
@@ -1122,7 +1127,11 @@ fn image_reads_share_the_bounded_scan() {
     // (the writer wrote something else) and names the file and the topic.
     let mut r = schema_record(1, b"foxglove.CompressedImage");
     r.extend(channel_record(1, 1, b"/camera/third_person"));
-    r.extend(message_record(1, T0, b"{\"format\":\"png\",\"data\":\"***\"}"));
+    r.extend(message_record(
+        1,
+        T0,
+        b"{\"format\":\"png\",\"data\":\"***\"}",
+    ));
     let p = dir.0.join("not_base64.mcap");
     std::fs::write(&p, file(&[chunk("zstd", &r, None)])).unwrap();
     let e = read_log_images(&p, None, ImageBytes::Keep).unwrap_err();
@@ -1199,7 +1208,14 @@ fn replay_export_and_dataset_refuse_damaged_logs_cleanly() {
         let ps = p.to_str().unwrap();
         let ds = dir.0.join(format!("ds-{i}"));
         let runs: [Vec<&str>; 4] = [
-            vec!["replay", ps, "--random-weights", "tiny-tacfilm", "--device", "cpu"],
+            vec![
+                "replay",
+                ps,
+                "--random-weights",
+                "tiny-tacfilm",
+                "--device",
+                "cpu",
+            ],
             vec![
                 "export",
                 ps,

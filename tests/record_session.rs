@@ -160,3 +160,51 @@ fn session_flags_go_together_and_record_has_no_policy_flags() {
         assert!(!help.contains(flag), "record --help lists {flag}");
     }
 }
+
+/// Two `record` sessions into one folder at once: the second stops before recording, names
+/// the first's pid, and the first's episodes are numbered and kept as if it were alone. The
+/// lock leaves nothing in the folder.
+#[test]
+fn a_second_session_into_the_same_folder_is_refused() {
+    let out = dir("locked");
+    let mut first = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args([
+            "record",
+            "--teleop",
+            "scripted",
+            "--episodes",
+            "2",
+            "--task",
+            "peg",
+            "--prompt",
+            "insert the peg",
+            "--max-seconds",
+            "1",
+            "--session-keys=k k",
+            "--out",
+        ])
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let lock = out.join(".tacfilm.lock");
+    let t = std::time::Instant::now();
+    while !lock.exists() && t.elapsed().as_secs() < 60 {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    assert!(lock.exists(), "the first session never locked the folder");
+    let second = record(&out, "1", "peg", "k");
+    let said = text(&second);
+    let first_done = first.wait().unwrap();
+    assert!(first_done.success());
+    assert!(!second.status.success(), "{said}");
+    assert!(
+        said.contains("another process is writing here") && said.contains(&first.id().to_string()),
+        "{said}"
+    );
+    assert_eq!(
+        names(&out),
+        ["episode_000.mcap", "episode_001.mcap", "session.json"]
+    );
+}

@@ -483,3 +483,132 @@ fn resume_continues_exactly_and_merge_folds_the_adapters() {
         }
     }
 }
+
+/// `kill -9` during a run that saves every step: every file the run left in `--out` reads whole
+/// (no half-written safetensors under the real names), the killed writer's temporaries are
+/// ignored and then removed, a second `train` into the folder while the first runs is refused
+/// naming the holder, and `--resume` finishes with the weights of an uninterrupted run, bit
+/// for bit. SIGINT stops the run with a checkpoint that resumes the same way.
+#[test]
+fn a_killed_run_leaves_whole_files_and_resumes_exactly() {
+    use std::os::unix::process::ExitStatusExt;
+    use std::time::{Duration, Instant};
+    let dir = tmp("kill");
+    let ep = dir.join("demo.mcap");
+    write_episode(&ep, 6, None, true);
+    let (e, base) = (ep.to_str().unwrap(), FIXTURE);
+    let steps = "120";
+    let whole = dir.join("whole");
+    let o = tacfilm(&train_args(
+        base,
+        e,
+        whole.to_str().unwrap(),
+        &["--steps", steps],
+    ));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bin = env!("CARGO_BIN_EXE_tacfilm");
+    // Killed at three moments after the first checkpoint, then interrupted once.
+    for (signal, delay_ms) in [
+        (libc::SIGKILL, 20),
+        (libc::SIGKILL, 110),
+        (libc::SIGKILL, 330),
+        (libc::SIGINT, 110),
+    ] {
+        let out = dir.join(format!("killed-{signal}-{delay_ms}"));
+        let args = train_args(
+            base,
+            e,
+            out.to_str().unwrap(),
+            &["--steps", steps, "--save-every", "1"],
+        );
+        let mut child = Command::new(bin)
+            .args(&args)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Until a few checkpoints have been written, then a little into the next.
+        let state = out.join("training_state.safetensors");
+        let t = Instant::now();
+        while !state.exists() && t.elapsed() < Duration::from_secs(120) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(state.exists(), "no checkpoint after 120 s");
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        if signal == libc::SIGKILL && delay_ms == 20 {
+            // The folder is locked while the run lives.
+            let second = tacfilm(&train_args(
+                base,
+                e,
+                out.to_str().unwrap(),
+                &["--steps", steps, "--resume"],
+            ));
+            let stderr = String::from_utf8_lossy(&second.stderr);
+            if child.try_wait().unwrap().is_none() {
+                assert!(!second.status.success());
+                assert!(
+                    stderr.contains("another process is writing here")
+                        && stderr.contains(&format!("pid {}", child.id())),
+                    "{stderr}"
+                );
+            }
+        }
+        unsafe { libc::kill(child.id() as libc::pid_t, signal) };
+        let status = child.wait().unwrap();
+        if signal == libc::SIGKILL {
+            assert_eq!(
+                status.signal(),
+                Some(libc::SIGKILL),
+                "finished before the kill"
+            );
+        } else {
+            let mut err = String::new();
+            use std::io::Read;
+            child
+                .stderr
+                .take()
+                .unwrap()
+                .read_to_string(&mut err)
+                .unwrap();
+            // 130: stopped by SIGINT, after saving (the shell's convention for Ctrl-C).
+            assert_eq!(status.code(), Some(130), "SIGINT: {status:?}\n{err}");
+        }
+        // Every file under a real name reads whole.
+        for f in std::fs::read_dir(&out).unwrap() {
+            let p = f.unwrap().path();
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            if name.starts_with('.') {
+                continue;
+            }
+            if name.ends_with(".safetensors") {
+                let bytes = std::fs::read(&p).unwrap();
+                safetensors::SafeTensors::deserialize(&bytes)
+                    .unwrap_or_else(|e| panic!("{name} after signal {signal}: {e}"));
+            } else if name.ends_with(".json") {
+                let bytes = std::fs::read(&p).unwrap();
+                serde_json::from_slice::<serde_json::Value>(&bytes)
+                    .unwrap_or_else(|e| panic!("{name} after signal {signal}: {e}"));
+            }
+        }
+        let o = tacfilm(&train_args(
+            base,
+            e,
+            out.to_str().unwrap(),
+            &["--steps", steps, "--resume"],
+        ));
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        for f in ["adapter_model.safetensors", "fusion.safetensors"] {
+            assert_eq!(
+                std::fs::read(whole.join(f)).unwrap(),
+                std::fs::read(out.join(f)).unwrap(),
+                "{f}: resumed after signal {signal} differs from the uninterrupted run"
+            );
+        }
+        let left: Vec<String> = std::fs::read_dir(&out)
+            .unwrap()
+            .map(|f| f.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with('.'))
+            .collect();
+        assert!(left.is_empty(), "left behind: {left:?}");
+    }
+}

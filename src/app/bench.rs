@@ -48,7 +48,7 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
         }
     })?;
     if let Some(p) = &markdown {
-        std::fs::write(p, tacfilm::bench::markdown(&report))?;
+        tacfilm::files::write_atomic(p, tacfilm::bench::markdown(&report).as_bytes())?;
     }
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -268,7 +268,10 @@ fn with_fusion(
             tj[k] = v.clone();
         }
     }
-    std::fs::write(out.join("tacfilm.json"), serde_json::to_string_pretty(&tj)?)?;
+    tacfilm::files::write_atomic(
+        &out.join("tacfilm.json"),
+        serde_json::to_string_pretty(&tj)?.as_bytes(),
+    )?;
     let tensors = full::fresh_tensors(&cfg, seed)?;
     let fusion_t = full::fresh_fusion(tensors.get("fusion").cloned().unwrap_or_default());
     full::write_f32_safetensors(&out.join("fusion.safetensors"), &fusion_t)?;

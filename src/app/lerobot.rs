@@ -31,8 +31,8 @@ fn new_dir(out: &Path) -> Result<()> {
     if out.exists() {
         let empty = std::fs::read_dir(out)
             .with_context(|| format!("{}: cannot list", out.display()))?
-            .next()
-            .is_none();
+            .flatten()
+            .all(|e| e.file_name() == tacfilm::files::LOCK_NAME);
         ensure!(
             empty,
             "{}: exists and is not empty (give a new --out)",
@@ -305,6 +305,7 @@ pub fn export(dirs: &[PathBuf], out: &Path, video: bool, stride: usize, json: bo
     );
     let files = super::dataset::files(dirs)?;
     new_dir(out)?;
+    let _lock = tacfilm::files::OutputLock::acquire(out, "export")?;
     let mut features: Option<BTreeMap<String, Feature>> = None;
     let mut writer: Option<lr::DataWriter> = None;
     let mut rows: Vec<EpisodeRow> = Vec::new();
@@ -408,9 +409,9 @@ pub fn export(dirs: &[PathBuf], out: &Path, video: bool, stride: usize, json: bo
         None,
     )?;
     lr::write_tasks(out, &tasks)?;
-    std::fs::write(
-        out.join(lr::STATS_PATH),
-        serde_json::to_string_pretty(&serde_json::Value::Object(stats))?,
+    tacfilm::files::write_atomic(
+        &out.join(lr::STATS_PATH),
+        serde_json::to_string_pretty(&serde_json::Value::Object(stats))?.as_bytes(),
     )?;
     let fps = fps.unwrap();
     let info = lr::Info {
@@ -428,9 +429,10 @@ pub fn export(dirs: &[PathBuf], out: &Path, video: bool, stride: usize, json: bo
         video_path: None,
         features: feats.clone(),
     };
-    std::fs::write(
-        out.join(lr::INFO_PATH),
-        serde_json::to_string_pretty(&info)?,
+    // meta/info.json last: a dataset without it is visibly unfinished.
+    tacfilm::files::write_atomic(
+        &out.join(lr::INFO_PATH),
+        serde_json::to_string_pretty(&info)?.as_bytes(),
     )?;
     let summary = ExportSummary {
         out: out.to_path_buf(),
@@ -527,6 +529,7 @@ pub fn import(ds_root: &Path, out: &Path, json: bool) -> Result<i32> {
     let feats = ds.info.features.clone();
     let cams = ds.camera_keys();
     new_dir(out)?;
+    let _lock = tacfilm::files::OutputLock::acquire(out, "import")?;
     let fps = ds.info.fps.max(1) as f64;
     let mut written = Vec::new();
     let mut frames_total = 0;

@@ -136,7 +136,10 @@ pub fn pretrain_tactile(a: &PretrainArgs) -> Result<i32> {
             pretrain::pretrain(&ops, &cfg, stride, &frames, logs.len(), &o, &mut progress)?
         }
     };
-    std::fs::write(pretrain::log_path(std::path::Path::new(&s.out)), log)?;
+    tacfilm::files::write_atomic(
+        &pretrain::log_path(std::path::Path::new(&s.out)),
+        log.as_bytes(),
+    )?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     } else {

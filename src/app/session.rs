@@ -32,6 +32,8 @@ pub struct Session {
     next: usize,
     target: usize,
     kept: usize,
+    /// Held while the session records.
+    _lock: tacfilm::files::OutputLock,
 }
 
 /// `episode_NNN.mcap`'s number.
@@ -56,6 +58,8 @@ impl Session {
         }
         std::fs::create_dir_all(dir)
             .with_context(|| format!("--out {}: cannot create the folder", dir.display()))?;
+        // Two `record` runs into one folder would number their episodes alike.
+        let lock = tacfilm::files::OutputLock::acquire(dir, "record")?;
         let info_path = dir.join(SESSION_FILE);
         let want = SessionInfo {
             task: a.task.clone(),
@@ -76,8 +80,7 @@ impl Session {
                 );
             }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                std::fs::write(&info_path, serde_json::to_vec_pretty(&want)?)
-                    .with_context(|| format!("writing {}", info_path.display()))?;
+                tacfilm::files::write_atomic(&info_path, &serde_json::to_vec_pretty(&want)?)?;
             }
             Err(e) => bail!("{}: {e}", info_path.display()),
         }
@@ -92,6 +95,7 @@ impl Session {
             next,
             target,
             kept: 0,
+            _lock: lock,
         };
         // The first file must be creatable: a read-only folder fails before anything connects.
         tacfilm::log::check_new_log_path(&s.next_path())?;

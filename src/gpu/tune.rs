@@ -353,7 +353,7 @@ pub fn load_or_measure(ops: &GpuOps, dir: Option<&Path>) -> Result<(LinearTuning
         shape_mkn: shape,
     };
     let source = match dir.map(|d| cache_path(&d, info)) {
-        Some(path) => match write_atomic(&path, &serde_json::to_vec_pretty(&file)?) {
+        Some(path) => match crate::files::write_atomic(&path, &serde_json::to_vec_pretty(&file)?) {
             Ok(()) => TuningSource::Measured(path),
             Err(e) => {
                 eprintln!("warning: linear tuning not cached: {e:#}");
@@ -363,17 +363,6 @@ pub fn load_or_measure(ops: &GpuOps, dir: Option<&Path>) -> Result<(LinearTuning
         None => TuningSource::MeasuredUncached,
     };
     Ok((tuning, source))
-}
-
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().context("cache path has no parent")?;
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    // Unique per process and file, so two processes tuning at once never interleave one file.
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("cache");
-    let tmp = dir.join(format!(".{name}-{}.tmp", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(())
 }
 
 /// Time every enabled candidate of the kernels this adapter runs (f32 weights; one warm-up,

@@ -559,7 +559,7 @@ fn save(path: &Path, info: &wgpu::AdapterInfo, mut file: CacheFile) -> Result<()
     file.driver = format!("{} {}", info.driver, info.driver_info);
     file.wgpu = tune::WGPU_VERSION.to_string();
     let text = serde_json::to_vec_pretty(&file).context("encoding the verdict cache")?;
-    tune::write_atomic(path, &text)
+    crate::files::write_atomic(path, &text)
 }
 
 /// Disable `v` on `ops` with one warning line.

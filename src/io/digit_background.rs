@@ -161,11 +161,10 @@ pub fn store(bg: &RgbImage, path: &Path) -> Result<()> {
     if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
     }
-    let tmp = path.with_extension("png.part");
-    bg.save_with_format(&tmp, image::ImageFormat::Png)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    let mut png = Vec::new();
+    bg.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .with_context(|| format!("encoding {}", path.display()))?;
+    crate::files::write_atomic(path, &png)
 }
 
 /// What [`resolve`] decided: the background to use (`None`: take it at open), where it came

@@ -467,7 +467,7 @@ pub struct DataWriter {
     root: PathBuf,
     features: BTreeMap<String, Feature>,
     schema: Arc<Schema>,
-    w: Option<ArrowWriter<std::fs::File>>,
+    w: Option<ArrowWriter<crate::files::AtomicFile>>,
     chunk: usize,
     file: usize,
     bytes_in_file: usize,
@@ -513,10 +513,7 @@ impl DataWriter {
             let path = self
                 .root
                 .join(format_path(DATA_PATH, self.chunk, self.file));
-            std::fs::create_dir_all(path.parent().unwrap())
-                .with_context(|| format!("creating {}", path.parent().unwrap().display()))?;
-            let f = std::fs::File::create(&path)
-                .with_context(|| format!("creating {}", path.display()))?;
+            let f = crate::files::AtomicFile::create(&path)?;
             self.w = Some(ArrowWriter::try_new(
                 f,
                 self.schema.clone(),
@@ -542,7 +539,7 @@ impl DataWriter {
 
     pub fn close(&mut self) -> Result<()> {
         if let Some(w) = self.w.take() {
-            w.close()?;
+            w.into_inner()?.commit()?;
         }
         Ok(())
     }
@@ -567,12 +564,10 @@ pub fn write_table(
         .collect();
     let schema = Arc::new(Schema::new_with_metadata(fields, meta));
     let batch = RecordBatch::try_new(schema.clone(), cols.into_iter().map(|(_, a)| a).collect())?;
-    std::fs::create_dir_all(path.parent().unwrap())?;
-    let f = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let f = crate::files::AtomicFile::create(path)?;
     let mut w = ArrowWriter::try_new(f, schema, Some(writer_props(kv)))?;
     w.write(&batch)?;
-    w.close()?;
-    Ok(())
+    w.into_inner()?.commit()
 }
 
 /// `meta/tasks.parquet` as pandas writes a frame indexed by the task strings (lerobot reads it

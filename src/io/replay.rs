@@ -136,11 +136,8 @@ impl TactileLog {
     /// Reads `/tactile`, `/tactile/background` and the pairs (`ep.tactile_pairs` of the same
     /// file's [`crate::log::read_episode`]).
     pub fn open(path: &Path, pairs: &[(u64, crate::log::TactilePairRecord)]) -> Result<Self> {
-        let mut images = read_log_images(
-            path,
-            Some(&[TACTILE, TACTILE_BACKGROUND]),
-            ImageBytes::Keep,
-        )?;
+        let mut images =
+            read_log_images(path, Some(&[TACTILE, TACTILE_BACKGROUND]), ImageBytes::Keep)?;
         Self::from_images(path, &mut images, pairs)
     }
 

@@ -69,12 +69,12 @@ pub use eval::{
     completion_time_s, evaluate, markdown_table, max_force, write_csv, EpisodeRow, MethodStats,
     CSV_COLUMNS,
 };
-pub use plot::{
-    legend, plot, plot_size, register_fonts, PLOT_HEADER_HEIGHT, PLOT_ROW_HEIGHT, PLOT_WIDTH,
-};
 pub use images::{
     decode_logged_image, read_log_images, ImageBytes, LogImages, RawImage, IMAGE_SCHEMA,
     MAX_IMAGE_SIDE,
+};
+pub use plot::{
+    legend, plot, plot_size, register_fonts, PLOT_HEADER_HEIGHT, PLOT_ROW_HEIGHT, PLOT_WIDTH,
 };
 pub use reader::{read_episode, relabel, Episode, ReadReport};
 pub use writer::{check_new_log_path, quaternion_from_o_t_ee, EpisodeLog};
@@ -450,10 +450,9 @@ pub fn eval_cli(
         }
         Some(p) => {
             print!("{report}");
-            let file =
-                std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?;
-            write_csv(&rows, std::io::BufWriter::new(file))
-                .with_context(|| format!("writing {}", p.display()))?;
+            let mut file = crate::files::AtomicFile::create(p)?;
+            write_csv(&rows, &mut file).with_context(|| format!("writing {}", p.display()))?;
+            file.commit()?;
             eprintln!("{} episode rows written to {}", rows.len(), p.display());
         }
         None => print!("{report}"),

@@ -112,8 +112,7 @@ pub fn plot(episodes: &[Episode], path: &Path) -> Result<()> {
         root.present().map_err(de)?;
     }
     let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
-    img.save_with_format(path, image::ImageFormat::Png)
-        .with_context(|| format!("writing plot {}", path.display()))
+    save_png(&img, path)
 }
 
 fn colour(c: [u8; 3]) -> RGBColor {
@@ -554,8 +553,7 @@ pub fn plot_offset(episodes: &[Episode], path: &Path) -> Result<bool> {
         root.present().map_err(de)?;
     }
     let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
-    img.save_with_format(path, image::ImageFormat::Png)
-        .with_context(|| format!("writing plot {}", path.display()))?;
+    save_png(&img, path)?;
     Ok(true)
 }
 
@@ -674,6 +672,15 @@ fn fit(
         }
     }
     Ok("…".to_string())
+}
+
+/// Writes a plot through a temporary file, so a kill never leaves half a PNG.
+fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .with_context(|| format!("encoding plot {}", path.display()))?;
+    crate::files::write_atomic(path, &png)
+        .with_context(|| format!("writing plot {}", path.display()))
 }
 
 #[cfg(test)]

@@ -416,23 +416,12 @@ fn relabel_to(path: &Path, target: &Path, tmp: &Path, label: &Label) -> Result<(
     if let Ok(md) = std::fs::metadata(target) {
         let _ = std::fs::set_permissions(tmp, md.permissions());
     }
-    std::fs::rename(tmp, target)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), target.display()))?;
-    // Make the rename itself durable.
-    if let Some(dir) = target.parent() {
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-    }
-    Ok(())
+    crate::files::commit_temp(tmp, target)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), target.display()))
 }
 
 fn temp_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.relabel-{}.tmp", std::process::id()))
+    crate::files::temp_for(path)
 }
 
 /// Writes the new log to `tmp` (synced) and returns how many messages it holds, the label's

@@ -344,15 +344,16 @@ pub fn write_f32_safetensors_meta(
                 .map_err(|e| anyhow!("{k}: {e}"))
         })
         .collect::<Result<_>>()?;
-    let tmp = path.with_extension("safetensors.partial");
-    safetensors::serialize_to_file(views, meta, &tmp)
-        .map_err(|e| anyhow!("writing {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+    let tmp = crate::files::temp_for(path);
+    if let Err(e) = safetensors::serialize_to_file(views, meta, &tmp) {
+        let _ = std::fs::remove_file(&tmp);
+        bail!("writing {}: {e}", tmp.display());
+    }
+    crate::files::commit_temp(&tmp, path)
 }
 
 fn write_json(path: &Path, v: &Value) -> Result<()> {
-    std::fs::write(path, serde_json::to_string_pretty(v)? + "\n")
-        .with_context(|| format!("writing {}", path.display()))
+    crate::files::write_atomic(path, (serde_json::to_string_pretty(v)? + "\n").as_bytes())
 }
 
 /// The safetensors metadata key holding a tactile encoder file's `tacfilm.json` block.

@@ -768,6 +768,7 @@ where
     }
     let tr = Trainer::new(b, ck, ds, opts)?;
     let mut start = 0u64;
+    let _lock = output::lock_out(&opts.out)?;
     if opts.resume {
         start = output::load_state(&tr, &opts.out)?;
         ensure!(

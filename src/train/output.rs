@@ -80,7 +80,10 @@ pub fn prepare_dir(ck: &Checkpoint, out: &Path, resume: bool) -> Result<()> {
             "--out {} is the base checkpoint itself; choose a new directory",
             out.display()
         );
-        let empty = std::fs::read_dir(out)?.next().is_none();
+        // The lock file of this run (see `lock_out`) does not count.
+        let empty = std::fs::read_dir(out)?
+            .flatten()
+            .all(|e| e.file_name() == crate::files::LOCK_NAME);
         ensure!(
             empty || resume,
             "{} already holds files: --resume continues that run, or choose a new --out",
@@ -89,6 +92,17 @@ pub fn prepare_dir(ck: &Checkpoint, out: &Path, resume: bool) -> Result<()> {
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     Ok(())
+}
+
+/// Locks the output folder (made if absent) for this run, so a second `train` into it stops
+/// at once and says who is writing there. Held until the returned lock is dropped.
+pub fn lock_out(out: &Path) -> Result<crate::files::OutputLock> {
+    ensure!(
+        !out.exists() || out.is_dir(),
+        "{} exists and is not a directory",
+        out.display()
+    );
+    crate::files::OutputLock::acquire(out, "train")
 }
 
 /// Link (or copy) the base files the output keeps as they are.
@@ -135,11 +149,12 @@ fn write_safetensors(
                 .map_err(|e| anyhow!("{n}: {e}"))
         })
         .collect::<Result<_>>()?;
-    let tmp = path.with_extension("safetensors.partial");
-    safetensors::serialize_to_file(views, meta, &tmp)
-        .map_err(|e| anyhow!("writing {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    let tmp = crate::files::temp_for(path);
+    if let Err(e) = safetensors::serialize_to_file(views, meta, &tmp) {
+        let _ = std::fs::remove_file(&tmp);
+        bail!("writing {}: {e}", tmp.display());
+    }
+    crate::files::commit_temp(&tmp, path)
 }
 
 fn st_dtype(d: crate::DType) -> Dtype {
@@ -277,9 +292,9 @@ where
             "task_type": null,
             "inference_mode": true,
         });
-        std::fs::write(
-            out.join("adapter_config.json"),
-            serde_json::to_string_pretty(&cfg)?,
+        crate::files::write_atomic(
+            &out.join("adapter_config.json"),
+            serde_json::to_string_pretty(&cfg)?.as_bytes(),
         )?;
     }
 
@@ -372,9 +387,9 @@ where
             tr.num_episodes,
         )
     });
-    std::fs::write(
-        out.join("dataset_statistics.json"),
-        serde_json::to_string_pretty(&stats)?,
+    crate::files::write_atomic(
+        &out.join("dataset_statistics.json"),
+        serde_json::to_string_pretty(&stats)?.as_bytes(),
     )?;
     let base = &ck.files.as_ref().unwrap().dir;
     let mut tj: serde_json::Value = match std::fs::read_to_string(base.join("tacfilm.json")) {
@@ -386,7 +401,10 @@ where
     };
     tj["image_aug"] = serde_json::Value::Bool(o.image_aug);
     tj["unnorm_key"] = serde_json::Value::String(key);
-    std::fs::write(out.join("tacfilm.json"), serde_json::to_string_pretty(&tj)?)?;
+    crate::files::write_atomic(
+        &out.join("tacfilm.json"),
+        serde_json::to_string_pretty(&tj)?.as_bytes(),
+    )?;
     save_state(tr, out, step)?;
     write_log(out, log)?;
     Ok(())
@@ -479,11 +497,15 @@ where
 }
 
 fn write_log(out: &Path, log: &[LogRow]) -> Result<()> {
-    let mut w = csv::Writer::from_path(out.join("train_log.csv"))?;
+    let mut w = csv::Writer::from_writer(crate::files::AtomicFile::create(
+        &out.join("train_log.csv"),
+    )?);
     for r in log {
         w.serialize(r)?;
     }
-    w.flush()?;
+    w.into_inner()
+        .map_err(|e| anyhow!("writing train_log.csv: {}", e.error()))?
+        .commit()?;
     if log.len() >= 2 {
         // The plot is a convenience: a failure to draw it does not fail the run.
         if let Err(e) = plot_loss(&out.join("loss.png"), log) {
@@ -555,7 +577,10 @@ fn plot_loss(path: &Path, log: &[LogRow]) -> Result<()> {
             .map_err(|e| anyhow!("{e}"))?;
         root.present().map_err(|e| anyhow!("{e}"))?;
     }
-    image::save_buffer(path, &buf, w, h, image::ColorType::Rgb8)?;
+    let img = image::RgbImage::from_raw(w, h, buf).context("plot buffer size")?;
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    crate::files::write_atomic(path, &png)?;
     Ok(())
 }
 
