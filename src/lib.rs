@@ -10,6 +10,7 @@
 
 pub mod bench;
 pub mod checkpoint;
+pub mod cli;
 pub mod control;
 pub mod cpu;
 pub mod dtype;

@@ -208,7 +208,7 @@ enum Command {
         #[arg(long)]
         video: bool,
         /// Sensor frames between the tactile pair, for steps whose log names no pair (older logs).
-        #[arg(long, default_value_t = 5)]
+        #[arg(long, value_parser = tacfilm::cli::int(1usize, 1000), default_value_t = 5)]
         frame_stride: usize,
         /// Print a summary as JSON on stdout.
         #[arg(long)]
@@ -396,10 +396,10 @@ struct LoopArgs {
     #[arg(long, default_value = "episode.mcap")]
     log: PathBuf,
     /// Control rate (Hz), 1 to 100.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, value_parser = tacfilm::cli::float(0.1, 1000.0), default_value_t = 10.0)]
     hz: f64,
     /// Episode length limit (s), at most a day (86400 s).
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, value_parser = tacfilm::cli::float(0.1, 86400.0), default_value_t = 60.0)]
     max_seconds: f64,
     /// What an action means: deltas of the measured end-effector pose, or absolute poses.
     #[arg(long, value_enum, default_value = "ee_delta")]
@@ -413,10 +413,10 @@ struct LoopArgs {
     #[arg(long)]
     safety: Option<PathBuf>,
     /// Stop when the external force exceeds this (N; default: 30, or the --safety file's).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::float(0.1, 1e4))]
     max_force: Option<f64>,
     /// Hold when a sensor's newest frame is older than this (ms; default: 250, or --safety's).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::float(1.0, 60000.0))]
     stale_ms: Option<f64>,
     /// Accept safety limits beyond the arm's published envelope (written to the log).
     ///
@@ -458,20 +458,20 @@ struct LoopArgs {
     #[arg(long, hide = true)]
     sim_inject_force: Option<String>,
     /// Simulator fault injection: the synthetic tactile sensor stops after N frames.
-    #[arg(long, hide = true)]
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, 1_000_000_000), hide = true)]
     sim_tactile_stop_after: Option<u64>,
     /// Simulator fault injection: the robot reports a reflex from this step on.
-    #[arg(long, hide = true)]
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, 1_000_000_000), hide = true)]
     sim_fail_at_step: Option<u64>,
     /// (mujoco) The first episode's seed (the base's pose); each next episode adds one.
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, u64::MAX))]
     seed: Option<u64>,
     /// (mujoco) Lockstep: each step advances the simulation one control period, the run's clock
     /// is simulated time, and the run is reproducible from its seed.
     #[arg(long)]
     lockstep: bool,
     /// (mujoco, lockstep) The policy's latency in simulated time (ms; default: as measured).
-    #[arg(long, requires = "lockstep")]
+    #[arg(long, value_parser = tacfilm::cli::float(0.0, 60000.0), requires = "lockstep")]
     latency_ms: Option<f64>,
     /// A camera perturbation on the live frames: dim=F (F dimmer) or drop=F (a fraction F of
     /// the frames never arrive; the previous one stays the newest), F in [0, 1).
@@ -496,7 +496,7 @@ struct RunArgs {
     #[arg(long)]
     random_weights: Option<String>,
     /// Actions of each chunk to execute before the next inference, 1 to 4096 (default: all).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    #[arg(long, value_parser = tacfilm::cli::int(1u32, 4096))]
     execute_steps: Option<u32>,
     /// What touch the policy is given: own (its sensor's), none or shuffled (an ablation).
     ///
@@ -530,10 +530,10 @@ struct RecordArgs {
     #[arg(long, visible_alias = "operator", default_value = "spacemouse")]
     teleop: String,
     /// Translation gain: metres per step at full deflection (m).
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, value_parser = tacfilm::cli::float(1e-6, 1.0), default_value_t = 0.01)]
     teleop_translation_gain: f64,
     /// Rotation gain: radians per step at full deflection (rad).
-    #[arg(long, default_value_t = 0.04)]
+    #[arg(long, value_parser = tacfilm::cli::float(1e-6, 1.0), default_value_t = 0.04)]
     teleop_rotation_gain: f64,
     /// Record a session of N episodes into --out (instead of one episode into --log).
     ///
@@ -541,7 +541,7 @@ struct RecordArgs {
     /// take, q to keep it and stop; then the reset phase (the simulated arm is driven back to
     /// its start pose; at a terminal, Enter starts the next episode). Without a terminal every
     /// take is kept, labelled with --label.
-    #[arg(long, requires = "out", value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    #[arg(long, requires = "out", value_parser = tacfilm::cli::int(1u32, 100_000))]
     episodes: Option<u32>,
     /// The session folder: episode_000.mcap, episode_001.mcap, ... (created if missing; a
     /// folder that holds a session already is added to, numbering on).
@@ -672,7 +672,8 @@ struct InferArgs {
     #[arg(long)]
     tactile_bg: Option<PathBuf>,
     /// Proprio in robot units, comma-separated (normalised with the checkpoint's statistics).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true,
+          value_parser = tacfilm::cli::float(-1e4f32, 1e4))]
     proprio: Option<Vec<f32>>,
     /// Where the policy runs: gpu (wgpu, on the --adapter) or cpu (faer).
     #[arg(long, value_enum, default_value = "gpu")]
@@ -712,7 +713,7 @@ struct InferArgs {
 #[derive(Args)]
 struct DemoArgs {
     /// How long the demo runs (s).
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, value_parser = tacfilm::cli::float(0.1, 86400.0), default_value_t = 10.0)]
     seconds: f64,
     /// The episode log to write (.mcap); a rerun replaces it.
     #[arg(long, default_value = "tacfilm-demo.mcap")]
@@ -821,16 +822,16 @@ struct TrainArgs {
     #[arg(long)]
     out: PathBuf,
     /// Optimiser steps.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, value_parser = tacfilm::cli::int(1u64, 1_000_000_000), default_value_t = 1000)]
     steps: u64,
     /// Samples per micro-batch.
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 65536), default_value_t = 8)]
     batch: usize,
     /// Peak learning rate.
-    #[arg(long, default_value_t = 5e-4)]
+    #[arg(long, value_parser = tacfilm::cli::float(1e-12, 1.0), default_value_t = 5e-4)]
     lr: f64,
     /// LoRA rank r (alpha = min(r, 16), scale alpha/r).
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 4096), default_value_t = 32)]
     lora_rank: usize,
     /// Train every weight (no LoRA): for small policies trained from scratch.
     #[arg(long)]
@@ -839,13 +840,13 @@ struct TrainArgs {
     #[arg(long, value_enum)]
     train_tactile: Option<TactileTrainingArg>,
     /// Average the gradients of G micro-batches per optimiser step.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 65536), default_value_t = 1)]
     grad_accum: usize,
     /// Linear warm-up from 10 % to 100 % of --lr over N steps.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, 1_000_000_000), default_value_t = 0)]
     warmup: u64,
     /// Multiply the learning rate by 0.1 after N steps.
-    #[arg(long, default_value_t = 100_000)]
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, 1_000_000_000), default_value_t = 100_000)]
     decay_after: u64,
     /// No image augmentation (random crop and colour jitter); the output then runs without
     /// the centre crop.
@@ -856,10 +857,10 @@ struct TrainArgs {
     #[arg(long)]
     no_shuffle: bool,
     /// Seed of the shuffling, the augmentation and the LoRA init.
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, u64::MAX), default_value_t = 7)]
     seed: u64,
     /// Also save the output every N steps (it is always saved at the end and on Ctrl-C).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1u64, 1_000_000_000))]
     save_every: Option<u64>,
     /// Continue the run saved in --out (its training_state.safetensors) up to --steps.
     #[arg(long)]
@@ -868,7 +869,7 @@ struct TrainArgs {
     #[arg(long)]
     merge: bool,
     /// Clip the gradients' global L2 norm to NORM.
-    #[arg(long, value_name = "NORM")]
+    #[arg(long, value_parser = tacfilm::cli::float(1e-6f32, 1e6), value_name = "NORM")]
     clip_grad: Option<f32>,
     /// Train on episodes labelled failures too.
     #[arg(long)]
@@ -934,7 +935,7 @@ struct BenchArgs {
     #[arg(long)]
     train: bool,
     /// Samples per timed training step (--train).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 1024), default_value_t = 1)]
     train_batch: usize,
     /// Only the fusion modes whose name contains this (none, film_all, concat_pooled, ...).
     ///
@@ -943,7 +944,7 @@ struct BenchArgs {
     #[arg(long)]
     mode: Option<String>,
     /// Timed steps per mode on the GPU, each paired with the vision-only policy (CPU: at most 3).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 100_000), default_value_t = 10)]
     reps: usize,
     /// Also write the markdown table to this file.
     #[arg(long)]
@@ -1071,5 +1072,148 @@ fn run(cli: Cli) -> Result<i32> {
         Command::PretrainTactile(args) => app::pretrain::pretrain_tactile(&args),
         Command::Quantize(args) => app::quantize::quantize(&args),
         Command::Demo(args) => app::run::demo(args),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::builder::ValueRange;
+    use clap::error::ErrorKind;
+    use clap::CommandFactory;
+
+    /// Flags whose whole type is their range: any seed is a seed.
+    const FREE: &[&str] = &["seed"];
+
+    fn is_numeric(arg: &clap::Arg) -> Option<bool> {
+        use std::any::TypeId;
+        let id = arg.get_value_parser().type_id();
+        let is = |t: TypeId| id == t;
+        let ints = [
+            TypeId::of::<u16>(),
+            TypeId::of::<u32>(),
+            TypeId::of::<u64>(),
+            TypeId::of::<usize>(),
+            TypeId::of::<i32>(),
+            TypeId::of::<i64>(),
+        ];
+        let floats = [TypeId::of::<f32>(), TypeId::of::<f64>()];
+        if ints.into_iter().any(is) {
+            Some(false)
+        } else if floats.into_iter().any(is) {
+            Some(true)
+        } else {
+            None
+        }
+    }
+
+    /// Every subcommand, with the path of names that reaches it.
+    fn commands(
+        cmd: &clap::Command,
+        path: Vec<String>,
+        out: &mut Vec<(Vec<String>, clap::Command)>,
+    ) {
+        for sub in cmd.get_subcommands() {
+            let mut p = path.clone();
+            p.push(sub.get_name().to_string());
+            out.push((p.clone(), sub.clone()));
+            commands(sub, p, out);
+        }
+    }
+
+    /// Parses `path --flag value` and returns the error, if the value itself was refused.
+    fn refusal(root: &clap::Command, path: &[String], flag: &str, value: &str) -> Option<String> {
+        let mut argv = vec!["tacfilm".to_string()];
+        argv.extend(path.iter().cloned());
+        argv.push(format!("--{flag}={value}"));
+        match root.clone().try_get_matches_from(&argv) {
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    ErrorKind::ValueValidation | ErrorKind::InvalidValue
+                ) =>
+            {
+                Some(e.to_string())
+            }
+            _ => None,
+        }
+    }
+
+    /// Every numeric flag of every command refuses NaN, infinities and values just outside its
+    /// range (and so zero and negatives where they make no sense), with an error naming the
+    /// flag, the value and the range; accepts both ends; and states a range no wider than a
+    /// sensible bound unless it is a seed.
+    #[test]
+    fn every_numeric_flag_states_and_checks_its_range() {
+        let root = Cli::command();
+        let mut cmds = Vec::new();
+        commands(&root, Vec::new(), &mut cmds);
+        let mut checked = 0;
+        let mut problems = Vec::new();
+        for (path, cmd) in &cmds {
+            for arg in cmd.get_arguments() {
+                let Some(float) = is_numeric(arg) else {
+                    continue;
+                };
+                let Some(long) = arg.get_long() else { continue };
+                if arg.get_num_args() == Some(ValueRange::EMPTY) {
+                    continue;
+                }
+                let name = format!("{} --{long}", path.join(" "));
+                checked += 1;
+                let Some(e) = refusal(&root, path, long, "NaN") else {
+                    problems.push(format!("{name}: NaN accepted"));
+                    continue;
+                };
+                let Some((lo, hi)) = tacfilm::cli::stated_range(&e) else {
+                    problems.push(format!("{name}: no range stated: {e}"));
+                    continue;
+                };
+                if !e.contains(&format!("--{long}")) || !e.contains("NaN") {
+                    problems.push(format!(
+                        "{name}: the error does not name the flag and value: {e}"
+                    ));
+                }
+                for v in ["inf", "-inf", "1e999", "-1e999", ""] {
+                    if refusal(&root, path, long, v).is_none() {
+                        problems.push(format!("{name}: {v:?} accepted"));
+                    }
+                }
+                for v in [&lo, &hi] {
+                    if let Some(e) = refusal(&root, path, long, v) {
+                        problems.push(format!("{name}: the range's end {v} refused: {e}"));
+                    }
+                }
+                let (below, above) = if float {
+                    let (l, h): (f64, f64) = (lo.parse().unwrap(), hi.parse().unwrap());
+                    // Far enough out to show in f32 as well.
+                    let step = |x: f64| x.abs().max(1e-30) * 1e-5;
+                    ((l - step(l)).to_string(), (h + step(h)).to_string())
+                } else {
+                    let (l, h): (i128, i128) = (lo.parse().unwrap(), hi.parse().unwrap());
+                    ((l - 1).to_string(), (h + 1).to_string())
+                };
+                for v in [&below, &above] {
+                    if refusal(&root, path, long, v).is_none() {
+                        problems.push(format!("{name}: {v} (outside {lo} to {hi}) accepted"));
+                    }
+                }
+                let free = FREE.contains(&long);
+                let hi_f: f64 = hi.parse().unwrap();
+                if !free && hi_f > 1e12 {
+                    problems.push(format!(
+                        "{name}: the range {lo} to {hi} admits absurd values"
+                    ));
+                }
+            }
+        }
+        eprintln!("{checked} numeric flags checked");
+        assert!(checked > 40, "only {checked} numeric flags found");
+        assert!(
+            problems.is_empty(),
+            "{} problem(s):\n{}",
+            problems.len(),
+            problems.join("\n")
+        );
     }
 }

@@ -513,12 +513,14 @@ fn invalid_safety_limits_are_refused_before_connecting() {
         );
         refused_before_connecting(&["--safety", &f], expect);
     }
-    for value in ["nan", "inf", "-1", "0"] {
-        refused_before_connecting(&[&format!("--max-force={value}")], "max_force");
+    // The flag's own range first (named with the flag and the range), then the envelope.
+    for value in ["nan", "inf", "-1", "0", "1e9"] {
+        refused_before_connecting(&[&format!("--max-force={value}")], "--max-force");
     }
-    // Beyond the envelope: refused without the override, whatever the flag's value.
-    refused_before_connecting(&["--max-force", "1e9"], "--override-envelope");
-    refused_before_connecting(&["--stale-ms", "nan"], "stale_ms");
+    refused_before_connecting(&["--max-force=1e9"], "the range is 0.1 to 10000.0");
+    // Beyond the envelope: refused without the override.
+    refused_before_connecting(&["--max-force", "500"], "--override-envelope");
+    refused_before_connecting(&["--stale-ms", "nan"], "--stale-ms");
 }
 
 #[test]

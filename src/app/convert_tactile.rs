@@ -42,19 +42,19 @@ pub struct ConvertTactileArgs {
     #[arg(long, short, default_value = "tactile_encoder.safetensors")]
     pub out: PathBuf,
     /// Attention heads (default: embed_dim / 64, as every published model).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 1024))]
     pub num_heads: Option<usize>,
     /// Sparsh: input size (default 224).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 4096))]
     pub img_size: Option<usize>,
     /// Sparsh: frames between the pair (default 5).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 1000))]
     pub frame_stride: Option<usize>,
     /// T3: per-channel input mean, `r,g,b` (default ImageNet's, as T3's loader).
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = tacfilm::cli::float(-10.0, 10.0))]
     pub img_mean: Option<Vec<f64>>,
     /// T3: per-channel input std, `r,g,b`.
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, value_delimiter = ',', value_parser = tacfilm::cli::float(1e-6, 10.0))]
     pub img_std: Option<Vec<f64>>,
 }
 

@@ -17,7 +17,7 @@ pub struct DigitBackgroundArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Frames averaged (sensor noise averages out).
-    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u32).range(1..=600))]
+    #[arg(long, default_value_t = 30, value_parser = tacfilm::cli::int(1u32, 600))]
     pub frames: u32,
     /// Keep frames that look like contact (the checks are printed either way).
     #[arg(long)]

@@ -32,22 +32,22 @@ pub struct InitArgs {
     #[arg(long)]
     pub tactile_encoder: Option<PathBuf>,
     /// Images per step (third-person first, then wrist).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 8))]
     pub num_images: Option<usize>,
     /// Actions per chunk.
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 1024))]
     pub chunk: Option<usize>,
     /// Action dimensions (the last is the gripper, not normalised).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 1024))]
     pub action_dim: Option<usize>,
     /// Proprio dimensions (0: no proprio projector).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(0usize, 1024))]
     pub proprio_dim: Option<usize>,
     /// Camera image side of both towers (a multiple of their patch size).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 4096))]
     pub img_size: Option<usize>,
     /// Seed of the drawn weights.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, u64::MAX), default_value_t = 0)]
     pub seed: u64,
     /// Use a --tactile-encoder whose pretraining gates missed (its file records them).
     #[arg(long)]

@@ -31,35 +31,35 @@ pub struct PretrainArgs {
     #[arg(long, default_value = "tiny-tacfilm")]
     pub config: String,
     /// Encoder input side (a multiple of its patch size).
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 4096))]
     pub img_size: Option<usize>,
     /// Sensor frames between the two frames of a pair.
-    #[arg(long)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 1000))]
     pub frame_stride: Option<usize>,
     /// What the encoder learns: reconstruct dropped patches (mae), regress each patch's
     /// contact (contact), or regress the wrench and in-hand pose from z (supervised).
     #[arg(long, value_enum, default_value = "mae")]
     pub objective: ObjectiveArg,
     /// Optimiser steps.
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, value_parser = tacfilm::cli::int(1u64, 1_000_000_000), default_value_t = 500)]
     pub steps: u64,
     /// Frames per step.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 65536), default_value_t = 16)]
     pub batch: usize,
     /// AdamW's learning rate.
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, value_parser = tacfilm::cli::float(1e-12, 1.0), default_value_t = 1e-3)]
     pub lr: f64,
     /// Share of patches dropped (mae).
-    #[arg(long, default_value_t = 0.75)]
+    #[arg(long, value_parser = tacfilm::cli::float(0.01, 0.99), default_value_t = 0.75)]
     pub mask_ratio: f64,
     /// Width of the light decoder (mae).
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 65536), default_value_t = 32)]
     pub decoder_dim: usize,
     /// At most this many frames, evenly spaced over the logs.
-    #[arg(long, default_value_t = 4000)]
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 100_000_000), default_value_t = 4000)]
     pub max_frames: usize,
     /// Seed of the initial weights, the frames drawn and the masks.
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, u64::MAX), default_value_t = 7)]
     pub seed: u64,
     /// Where to train.
     #[arg(long, value_enum, default_value = "cpu")]
