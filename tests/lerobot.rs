@@ -393,6 +393,41 @@ fn bad_datasets(ds: &Path, logs: &Path) {
     std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
     one_line_error(&import(&short), &["data/chunk-000/file-000.parquet"]);
 
+    // Path templates that leave the dataset's folder are refused before anything is read or
+    // written, and so is a meta/info.json that disagrees with meta/episodes.
+    for (name, template) in [
+        (
+            "dotdot",
+            "../outside/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        ),
+        (
+            "absolute",
+            "/tmp/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        ),
+        ("inner_dotdot", "data/../../x/file-{file_index:03d}.parquet"),
+    ] {
+        let t = dir(name);
+        copy_dir(ds, &t);
+        edit_info(&t, |i| i["data_path"] = template.into());
+        let out = dir(&format!("{name}-out"));
+        let o = tacfilm(&["import", s(&t), "--out", s(&out)]);
+        one_line_error(&o, &["meta/info.json", "data_path", "leaves the dataset"]);
+        assert!(
+            !out.exists(),
+            "{name}: import wrote {} before refusing",
+            out.display()
+        );
+    }
+    let frames = dir("frames");
+    copy_dir(ds, &frames);
+    edit_info(&frames, |i| {
+        i["total_frames"] = (i["total_frames"].as_u64().unwrap() + 1).into()
+    });
+    let out = dir("frames-out");
+    let o = tacfilm(&["import", s(&frames), "--out", s(&out)]);
+    one_line_error(&o, &["meta/info.json", "total_frames"]);
+    assert!(!out.exists(), "import wrote before refusing");
+
     // A truncated episode log: export refuses it, naming it.
     let tl = dir("trunclogs");
     std::fs::create_dir_all(&tl).unwrap();

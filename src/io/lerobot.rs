@@ -177,6 +177,21 @@ fn chunks_size() -> usize {
     CHUNKS_SIZE
 }
 
+/// A path template of `meta/info.json` must stay inside the dataset: relative, without `..`.
+fn check_template(info: &Path, key: &str, template: &str) -> Result<()> {
+    use std::path::Component;
+    let p = Path::new(template);
+    let inside = !template.is_empty()
+        && p.components()
+            .all(|c| matches!(c, Component::Normal(_) | Component::CurDir));
+    ensure!(
+        inside,
+        "{}: {key} {template:?} leaves the dataset's folder (an absolute path or `..`): refused",
+        info.display()
+    );
+    Ok(())
+}
+
 /// `{chunk_index:03d}` / `{file_index:03d}` of a path template.
 pub fn format_path(template: &str, chunk: usize, file: usize) -> String {
     template
@@ -962,6 +977,12 @@ impl Dataset {
         );
         let info: Info = serde_json::from_value(raw)
             .with_context(|| format!("{}: not a LeRobot info.json", info_path.display()))?;
+        // The templates name files under the dataset's root and nowhere else. (Files may be
+        // symlinks: the Hugging Face cache's snapshots link to its blobs.)
+        check_template(&info_path, "data_path", &info.data_path)?;
+        if let Some(v) = &info.video_path {
+            check_template(&info_path, "video_path", v)?;
+        }
         for (k, f) in &info.features {
             if f.is_image() {
                 ensure!(
@@ -1000,7 +1021,85 @@ impl Dataset {
             ds.episodes.len(),
             ds.info.total_episodes
         );
+        ds.check_data_files()?;
         Ok(ds)
+    }
+
+    /// Every data file `meta/episodes` names, checked before any frame is read (so a command
+    /// that writes from the dataset fails before it writes): it is a file, its parquet footer
+    /// reads (a cut file has none), it holds every column `meta/info.json` lists, and its row
+    /// count is what `meta/episodes` puts in it. The rows of the episodes, together, are
+    /// `info.json`'s `total_frames`.
+    fn check_data_files(&self) -> Result<()> {
+        let mut per_file: BTreeMap<(usize, usize), usize> = BTreeMap::new();
+        for e in &self.episodes {
+            ensure!(
+                e.to_index >= e.from_index && e.to_index - e.from_index == e.length,
+                "{}: episode {}: dataset_from_index {} to dataset_to_index {} is not its length {}",
+                self.root.join(EPISODES_DIR).display(),
+                e.episode_index,
+                e.from_index,
+                e.to_index,
+                e.length
+            );
+            *per_file.entry((e.data_chunk, e.data_file)).or_default() += e.length;
+        }
+        let total: usize = per_file.values().sum();
+        ensure!(
+            total == self.info.total_frames,
+            "{}: total_frames {}, but meta/episodes' lengths add up to {total}",
+            self.root.join(INFO_PATH).display(),
+            self.info.total_frames
+        );
+        let columns: Vec<&String> = self
+            .info
+            .features
+            .iter()
+            .filter(|(_, f)| f.dtype != "video")
+            .map(|(k, _)| k)
+            .collect();
+        for ((chunk, file), rows) in per_file {
+            let path = self
+                .root
+                .join(format_path(&self.info.data_path, chunk, file));
+            ensure!(
+                path.is_file(),
+                "{}: missing (meta/episodes puts {rows} frames in it)",
+                path.display()
+            );
+            let f = std::fs::File::open(&path)
+                .with_context(|| format!("{}: cannot open", path.display()))?;
+            let b = ParquetRecordBatchReaderBuilder::try_new(f).with_context(|| {
+                format!(
+                    "{}: not a readable parquet file (cut short or damaged)",
+                    path.display()
+                )
+            })?;
+            let have = b.metadata().file_metadata().num_rows();
+            if have != rows as i64 {
+                let eps: Vec<String> = self
+                    .episodes
+                    .iter()
+                    .filter(|e| (e.data_chunk, e.data_file) == (chunk, file))
+                    .map(|e| format!("episode {}: {}", e.episode_index, e.length))
+                    .collect();
+                bail!(
+                    "{}: {have} rows, meta/episodes puts {rows} frames in it ({}): an episode \
+                     truncated or a file replaced",
+                    path.display(),
+                    eps.join(", ")
+                );
+            }
+            let schema = b.schema();
+            for k in &columns {
+                ensure!(
+                    schema.column_with_name(k).is_some(),
+                    "{}: no column {k} (meta/info.json lists the feature)",
+                    path.display()
+                );
+            }
+        }
+        Ok(())
     }
 
     /// The image features (video features, stored in mp4 files, are not read).
@@ -1299,8 +1398,13 @@ fn read_episode_rows(root: &Path) -> Result<Vec<EpisodeRow>> {
             for i in 0..b.num_rows() {
                 let int = |a: &ArrayRef, k: &str| -> Result<usize> {
                     int_at(a.as_ref(), i)
-                        .map(|v| v as usize)
-                        .ok_or_else(|| anyhow!("{}: row {i}: {k} is not an integer", p.display()))
+                        .and_then(|v| usize::try_from(v).ok())
+                        .ok_or_else(|| {
+                            anyhow!(
+                                "{}: row {i}: {k} is not a non-negative integer",
+                                p.display()
+                            )
+                        })
                 };
                 let opt_bool = |k: &str| {
                     col(k).and_then(|a| {
