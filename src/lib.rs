@@ -17,6 +17,7 @@ pub mod dtype;
 pub mod files;
 pub mod flops;
 pub mod gpu;
+pub mod guard;
 pub mod io;
 pub mod log;
 pub mod model;

@@ -900,6 +900,12 @@ pub struct Dataset {
 }
 
 fn read_batches(path: &Path) -> Result<Vec<RecordBatch>> {
+    // The parquet and Arrow readers can panic on a damaged footer (an embedded schema naming
+    // a type that does not exist): that is one error naming the file, like any other damage.
+    crate::guard::untrusted(&path.display(), || read_batches_unguarded(path))
+}
+
+fn read_batches_unguarded(path: &Path) -> Result<Vec<RecordBatch>> {
     let f =
         std::fs::File::open(path).with_context(|| format!("{}: cannot open", path.display()))?;
     let r = ParquetRecordBatchReaderBuilder::try_new(f)
@@ -1069,11 +1075,13 @@ impl Dataset {
             );
             let f = std::fs::File::open(&path)
                 .with_context(|| format!("{}: cannot open", path.display()))?;
-            let b = ParquetRecordBatchReaderBuilder::try_new(f).with_context(|| {
-                format!(
-                    "{}: not a readable parquet file (cut short or damaged)",
-                    path.display()
-                )
+            let b = crate::guard::untrusted(&path.display(), || {
+                ParquetRecordBatchReaderBuilder::try_new(f).with_context(|| {
+                    format!(
+                        "{}: not a readable parquet file (cut short or damaged)",
+                        path.display()
+                    )
+                })
             })?;
             let have = b.metadata().file_metadata().num_rows();
             if have != rows as i64 {

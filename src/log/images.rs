@@ -98,8 +98,8 @@ fn images_from_bytes(
 ) -> Result<LogImages> {
     let mut defs = Defs::default();
     let mut kept: Vec<Pending> = Vec::new();
-    // Messages whose channel was unknown when they came, with their data, until the scan has
-    // seen every channel record (only a damaged file has any).
+    // Messages whose channel or schema was unknown when they came, with their data, until the
+    // scan has seen every record (only a damaged file has any).
     let mut early: Vec<(u64, u16, u64, Vec<u8>)> = Vec::new();
     let mut order = 0u64;
     let mut skipped = 0u64;
@@ -117,7 +117,12 @@ fn images_from_bytes(
                 checked,
             } => {
                 order += 1;
-                let Some(ch) = defs.channels.get(&header.channel_id) else {
+                // A channel, or its schema, only readable later (the summary repeats both).
+                let Some(ch) = defs
+                    .channels
+                    .get(&header.channel_id)
+                    .filter(|c| defs.schema_known(c))
+                else {
                     early.push((order, header.channel_id, header.log_time, data.to_vec()));
                     return;
                 };

@@ -272,20 +272,7 @@ fn parse<T: DeserializeOwned>(data: &[u8]) -> Result<T> {
 /// Runs `f`, turning a panic into an error that names `path`: the last line of defence against
 /// a dependency that panics on some input the checks here let through.
 pub(super) fn guarded<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
-        Ok(r) => r,
-        Err(p) => {
-            let msg = p
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| p.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "no message".to_string());
-            Err(anyhow!(
-                "{}: the log could not be read (the reader panicked: {msg})",
-                path.display()
-            ))
-        }
-    }
+    crate::guard::untrusted(&path.display(), f)
 }
 
 pub(super) fn check_magic(path: &Path, buf: &[u8]) -> Result<()> {
@@ -649,6 +636,11 @@ impl Defs {
                 Some(c) if c.encoding != "json" => true,
                 _ => is_json(data),
             }
+    }
+
+    /// Whether the schema `c` names has been read (schema 0 means none, and is known).
+    pub(super) fn schema_known(&self, c: &ChannelDef) -> bool {
+        c.schema_id == 0 || self.schemas.contains_key(&c.schema_id)
     }
 
     pub(super) fn schema_name(&self, c: &ChannelDef) -> &str {
