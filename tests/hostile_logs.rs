@@ -142,6 +142,7 @@ fn write_log(path: &Path, method: &str, steps: u64, finish: bool) -> Vec<u8> {
                 period_ms: 250.0,
                 obs_to_cmd_ms: 2.0,
                 inference_ms: None,
+                missed_ticks: 0,
             },
         )
         .unwrap();

@@ -539,8 +539,8 @@ fn print_summary(summary: &tacfilm::control::RunSummary, log: &std::path::Path) 
     println!("  observe → command:  {}", p(&summary.obs_to_cmd_ms));
     println!("  inference / chunk:  {}", p(&summary.inference_ms));
     println!(
-        "  safety: {} holds, {} clamps",
-        summary.holds, summary.clamps
+        "  safety: {} holds, {} clamps; {} missed deadline(s)",
+        summary.holds, summary.clamps, summary.missed_deadlines
     );
     println!("log: {}", log.display());
 }

@@ -113,6 +113,8 @@ pub struct RunSummary {
     pub inference_ms: Percentiles,
     pub holds: u64,
     pub clamps: u64,
+    /// Control ticks missed because a step overran its period (never in lockstep).
+    pub missed_deadlines: u64,
 }
 
 /// Leaves the arm stopped however the loop ends (errors and panics included).
@@ -427,7 +429,7 @@ fn episode_loop(
     let start_ns = clock();
     let t0 = Instant::now();
     let mut next_tick = t0;
-    let (mut steps, mut holds, mut clamps) = (0u64, 0u64, 0u64);
+    let (mut steps, mut holds, mut clamps, mut missed) = (0u64, 0u64, 0u64, 0u64);
     let (mut periods, mut latencies, mut inference) = (Vec::new(), Vec::new(), Vec::new());
     let mut last_step_ns: Option<u64> = None;
     let mut schedule = ChunkScheduler::new(cfg.hz, cfg.execute_steps);
@@ -445,9 +447,15 @@ fn episode_loop(
             std::thread::sleep((next_tick - now_i).min(Duration::from_millis(10)));
         }
         next_tick += period;
-        if next_tick < Instant::now() {
-            next_tick = Instant::now() + period;
+        // Late by a whole period or more: those ticks are missed deadlines, counted and
+        // logged with the step; the next tick is set from now rather than bunching up.
+        let mut missed_ticks = 0u64;
+        let late = Instant::now();
+        if next_tick < late && lockstep.is_none() {
+            missed_ticks = ((late - next_tick).as_secs_f64() / period.as_secs_f64()) as u64 + 1;
+            next_tick = late + period;
         }
+        missed += missed_ticks;
         let now = clock();
         let step_wall = Instant::now();
         if log.failed() {
@@ -734,6 +742,7 @@ fn episode_loop(
             period_ms: periods.last().copied().unwrap_or(0.0),
             obs_to_cmd_ms: lat,
             inference_ms: None,
+            missed_ticks,
         };
         log.send(move |l| l.timing(now, &rec));
         steps += 1;
@@ -751,5 +760,6 @@ fn episode_loop(
         inference_ms: percentiles(&inference),
         holds,
         clamps,
+        missed_deadlines: missed,
     })
 }

@@ -267,6 +267,10 @@ pub struct TimingRecord {
     /// Set on steps that ran the policy.
     #[serde(default)]
     pub inference_ms: Option<f64>,
+    /// Control ticks skipped before this step because the loop was late (a missed deadline:
+    /// the previous step overran its period). 0 in older logs.
+    #[serde(default)]
+    pub missed_ticks: u64,
 }
 
 #[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]

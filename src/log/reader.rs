@@ -1371,6 +1371,7 @@ mod tests {
                     period_ms: 100.0,
                     obs_to_cmd_ms: 3.5,
                     inference_ms: (step % 8 == 0).then_some(72.9),
+                    missed_ticks: 0,
                 },
             )
             .unwrap();

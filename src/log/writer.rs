@@ -674,7 +674,8 @@ fn schema_timing() -> Value {
             "step": {"type": "integer"},
             "period_ms": {"type": "number"},
             "obs_to_cmd_ms": {"type": "number"},
-            "inference_ms": {"type": ["number", "null"]}
+            "inference_ms": {"type": ["number", "null"]},
+            "missed_ticks": {"type": "integer"}
         },
         "required": ["step", "period_ms", "obs_to_cmd_ms"]
     })
