@@ -460,6 +460,10 @@ struct LoopArgs {
     /// Simulator fault injection: the synthetic tactile sensor stops after N frames.
     #[arg(long, value_parser = tacfilm::cli::int(0u64, 1_000_000_000), hide = true)]
     sim_tactile_stop_after: Option<u64>,
+    /// Simulator fault injection: `N:MS`, the N-th command (from 0) takes MS ms (the step
+    /// after it misses its deadline).
+    #[arg(long, hide = true)]
+    sim_stall: Option<String>,
     /// Simulator fault injection: the robot reports a reflex from this step on.
     #[arg(long, value_parser = tacfilm::cli::int(0u64, 1_000_000_000), hide = true)]
     sim_fail_at_step: Option<u64>,

@@ -687,3 +687,42 @@ fn non_finite_or_absurd_teleop_gains_are_refused_before_connecting() {
         );
     }
 }
+
+/// A step that starts late by more than a period (the simulated driver stalls 350 ms at 10 Hz)
+/// holds the arm instead of executing the stale plan: the step logs how many ticks it missed,
+/// a `hold` safety event says why, its action is held, and the loop goes on afterwards.
+#[test]
+fn a_missed_deadline_holds_the_arm_and_is_logged() {
+    let log = tmp("missed.mcap");
+    let out = run(&log, &["--max-seconds", "2.5", "--sim-stall", "8:350"]);
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(
+        text(&out).contains("missed deadline(s)") && !text(&out).contains(" 0 missed deadline"),
+        "{}",
+        text(&out)
+    );
+    let ep = read_episode(&log).unwrap();
+    let late: Vec<_> = ep
+        .timings
+        .iter()
+        .filter(|(_, t)| t.missed_ticks > 0)
+        .map(|(_, t)| (t.step, t.missed_ticks))
+        .collect();
+    assert!(!late.is_empty(), "no step logged a missed tick");
+    let (step, ticks) = late[0];
+    assert!(ticks >= 2, "{late:?}");
+    assert!(
+        ep.safety.iter().any(|(_, e)| e.step == step
+            && e.kind == "hold"
+            && e.reason.contains("missed deadline")),
+        "{:?}",
+        ep.safety
+    );
+    let action = ep.actions.iter().find(|(_, a)| a.step == step).unwrap();
+    assert!(action.1.held, "step {step} was not held");
+    // The loop goes on executing after the held step.
+    assert!(
+        ep.actions.iter().any(|(_, a)| a.step > step && !a.held),
+        "nothing executed after the missed deadline"
+    );
+}

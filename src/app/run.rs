@@ -126,6 +126,16 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
         fail_at_step: a.sim_fail_at_step,
         ..SimConfig::default()
     };
+    if let Some(spec) = &a.sim_stall {
+        let bad = || anyhow::anyhow!("--sim-stall STEP:MS (MS in 0 to 10000)");
+        let (s, ms) = spec.split_once(':').ok_or_else(bad)?;
+        let (s, ms): (u64, f64) = (
+            s.parse().map_err(|_| bad())?,
+            ms.parse().map_err(|_| bad())?,
+        );
+        anyhow::ensure!(ms.is_finite() && (0.0..=10_000.0).contains(&ms), bad());
+        sim_cfg.stall = Some((s, ms));
+    }
     if let Some(spec) = &a.sim_inject_force {
         let (s, f) = spec
             .split_once(':')

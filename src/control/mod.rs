@@ -678,14 +678,28 @@ fn episode_loop(
             }
         }
 
-        // Act.
-        let (action, verdict) = match schedule.next_action() {
+        // Act. After a missed deadline the actions due at the missed ticks were planned for
+        // times already past: they are dropped, and this step holds rather than drive the arm
+        // on a plan that is late; the chunk's next action runs at the next tick.
+        let next = if missed_ticks > 0 {
+            for _ in 0..missed_ticks {
+                let _ = schedule.next_action();
+            }
+            Err(format!(
+                "missed deadline: the step started {missed_ticks} tick(s) late"
+            ))
+        } else {
+            schedule
+                .next_action()
+                .map_err(|idle| idle.reason().to_string())
+        };
+        let (action, verdict) = match next {
             Ok(a) => {
                 let (target, gripper) = action_target(cfg.action_space, &state, &a.action);
                 let verdict = guard.check(&state, &target, newest_age_ms);
                 (Some((a, gripper)), verdict)
             }
-            Err(idle) => (None, guard.hold(&state, idle.reason().into())),
+            Err(why) => (None, guard.hold(&state, why)),
         };
         let gripper = match &action {
             Some((_, g)) => *g,

@@ -23,6 +23,9 @@ pub struct SimConfig {
     pub inject_force: Option<(u64, f64)>,
     /// Fail every command from this step on (a robot reflex/error).
     pub fail_at_step: Option<u64>,
+    /// Make the command of this step take this many ms (a stalled driver: the next step
+    /// misses its deadline).
+    pub stall: Option<(u64, f64)>,
 }
 
 impl Default for SimConfig {
@@ -33,6 +36,7 @@ impl Default for SimConfig {
             stiffness: 2000.0,
             inject_force: None,
             fail_at_step: None,
+            stall: None,
         }
     }
 }
@@ -142,6 +146,12 @@ impl Robot for SimRobot {
         w.target = *target;
         w.gripper = gripper.clamp(0.0, 1.0);
         w.steps += 1;
+        if let Some((s, ms)) = self.cfg.stall {
+            if w.steps == s + 1 {
+                drop(w);
+                std::thread::sleep(std::time::Duration::from_secs_f64(ms / 1e3));
+            }
+        }
         Ok(())
     }
 
