@@ -25,7 +25,6 @@ use anyhow::{bail, ensure, Context, Result};
 use data::{AugDraw, Dataset, Stats};
 use serde::Serialize;
 use std::path::PathBuf;
-use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use tape::Tape;
 
@@ -679,30 +678,11 @@ where
     /// Global-norm clipping (when asked) and one AdamW step of every parameter that has a
     /// gradient (as `torch.optim` skips those without), at step `step` (from 1).
     pub fn optimizer_step(&self, step: u64, lr: f64) -> Result<Option<f32>> {
-        let b = self.tape.b;
-        let mut norm = None;
-        let mut ps = self.tape.params_mut();
-        if let Some(max) = self.opts.clip_grad {
-            let mut grads: Vec<&mut B::Tensor> =
-                ps.iter_mut().filter_map(|p| p.grad.as_mut()).collect();
-            norm = Some(b.clip_grad_norm(&mut grads, max)?);
-        }
         let hp = AdamW {
             lr,
             ..AdamW::default()
         };
-        for p in ps.iter_mut() {
-            let Some(g) = &p.grad else { continue };
-            if p.m.is_none() {
-                p.m = Some(b.zeros(p.rows, p.cols)?);
-                p.v = Some(b.zeros(p.rows, p.cols)?);
-            }
-            let (m, v) = (p.m.as_mut().unwrap(), p.v.as_mut().unwrap());
-            b.adamw(Rc::make_mut(&mut p.value), g, m, v, step, &hp)?;
-        }
-        drop(ps);
-        self.tape.refresh_weights()?;
-        Ok(norm)
+        self.tape.adamw_step(step, &hp, self.opts.clip_grad)
     }
 
     /// Every trainable parameter (`grads`: its gradient instead) as `<file stem>/<key>` →

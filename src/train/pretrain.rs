@@ -59,7 +59,6 @@ use crate::rng::SplitMix64;
 use anyhow::{bail, ensure, Context, Result};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
-use std::rc::Rc;
 
 /// What the encoder is pretrained to do.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -671,23 +670,11 @@ where
     }
 
     fn adamw(&self, step: u64, lr: f64) -> Result<()> {
-        let b = self.tape.b;
         let hp = AdamW {
             lr,
             ..AdamW::default()
         };
-        let mut ps = self.tape.params_mut();
-        for p in ps.iter_mut() {
-            let Some(g) = &p.grad else { continue };
-            if p.m.is_none() {
-                p.m = Some(b.zeros(p.rows, p.cols)?);
-                p.v = Some(b.zeros(p.rows, p.cols)?);
-            }
-            let (m, v) = (p.m.as_mut().unwrap(), p.v.as_mut().unwrap());
-            b.adamw(Rc::make_mut(&mut p.value), g, m, v, step, &hp)?;
-        }
-        drop(ps);
-        self.tape.refresh_weights()
+        self.tape.adamw_step(step, &hp, None).map(|_| ())
     }
 
     /// The encoder's tensors under `tactile_encoder.safetensors`' keys (Sparsh's names).

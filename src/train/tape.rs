@@ -10,7 +10,7 @@
 //! Trainable parameters live in the tape ([`Tape::param_tensor`], [`Tape::param_weight`]), so
 //! the model keeps handles and an optimiser step updates them in one place.
 
-use crate::ops::backward::{Backward, LinearWants};
+use crate::ops::backward::{AdamW, Backward, LinearWants};
 use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
 use anyhow::{bail, ensure, Result};
 use std::cell::{Cell, RefCell};
@@ -315,6 +315,33 @@ where
             }
         }
         Ok(())
+    }
+
+    /// Global-norm clipping to `clip` (when given) and one AdamW step (`hp`) at step `step`
+    /// (from 1) of every parameter that has a gradient (as `torch.optim` skips those without),
+    /// its moments made on first use; then the matrices' weights are rebuilt. Returns the
+    /// gradients' global norm before clipping, when clipping.
+    pub fn adamw_step(&self, step: u64, hp: &AdamW, clip: Option<f32>) -> Result<Option<f32>> {
+        let b = self.b;
+        let mut norm = None;
+        let mut ps = self.params.borrow_mut();
+        if let Some(max) = clip {
+            let mut grads: Vec<&mut B::Tensor> =
+                ps.iter_mut().filter_map(|p| p.grad.as_mut()).collect();
+            norm = Some(b.clip_grad_norm(&mut grads, max)?);
+        }
+        for p in ps.iter_mut() {
+            let Some(g) = &p.grad else { continue };
+            if p.m.is_none() {
+                p.m = Some(b.zeros(p.rows, p.cols)?);
+                p.v = Some(b.zeros(p.rows, p.cols)?);
+            }
+            let (m, v) = (p.m.as_mut().unwrap(), p.v.as_mut().unwrap());
+            b.adamw(Rc::make_mut(&mut p.value), g, m, v, step, hp)?;
+        }
+        drop(ps);
+        self.refresh_weights()?;
+        Ok(norm)
     }
 
     /// Drop every accumulated gradient (before a new optimiser step's micro-batches).
