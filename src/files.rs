@@ -146,11 +146,6 @@ impl AtomicFile {
         })
     }
 
-    /// The temporary being written (for writers that want a path).
-    pub fn temp_path(&self) -> &Path {
-        &self.tmp
-    }
-
     /// Flushes, syncs and renames the file into place.
     pub fn commit(mut self) -> Result<()> {
         let file = self.file.take().expect("committed once");
@@ -182,6 +177,15 @@ impl Drop for AtomicFile {
 
 /// The name of the lock file [`OutputLock`] holds in a folder.
 pub const LOCK_NAME: &str = ".tacfilm.lock";
+
+/// Whether the folder `dir` holds nothing but (perhaps) an [`OutputLock`]'s file: an output
+/// folder a command may start writing into.
+pub fn is_empty_output(dir: &Path) -> Result<bool> {
+    Ok(std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot list", dir.display()))?
+        .flatten()
+        .all(|e| e.file_name() == LOCK_NAME))
+}
 
 /// An exclusive advisory lock on an output folder, held until dropped or the process exits.
 /// The lock file records who holds it (pid and command line), so a second writer can say so.

@@ -29,12 +29,8 @@ fn hist_add(h: &mut [[u64; 256]; 3], img: &RgbImage) {
 /// A new, empty output folder.
 fn new_dir(out: &Path) -> Result<()> {
     if out.exists() {
-        let empty = std::fs::read_dir(out)
-            .with_context(|| format!("{}: cannot list", out.display()))?
-            .flatten()
-            .all(|e| e.file_name() == tacfilm::files::LOCK_NAME);
         ensure!(
-            empty,
+            tacfilm::files::is_empty_output(out)?,
             "{}: exists and is not empty (give a new --out)",
             out.display()
         );
@@ -97,7 +93,7 @@ fn build(path: &Path, stride: usize) -> Result<Built> {
     let mut stats = BTreeMap::new();
     // One bounded read of every image in the log; each topic decoded from the same bytes that
     // are exported.
-    let mut images = read_log_images(path, None, ImageBytes::Keep)?;
+    let images = read_log_images(path, None, ImageBytes::Keep)?;
     // Cameras: the newest frame at or before each step.
     for topic in ep.images.keys().filter(|t| t.starts_with("/camera/")) {
         let key = format!(
@@ -105,8 +101,8 @@ fn build(path: &Path, stride: usize) -> Result<Built> {
             lr::IMAGE_PREFIX,
             topic.trim_start_matches("/camera/")
         );
-        let raw = images.take(topic);
-        let frames: Vec<(u64, RgbImage)> = decode_stream(path, topic, raw.clone())?
+        let raw = images.on(topic);
+        let frames: Vec<(u64, RgbImage)> = decode_stream(path, topic, raw)?
             .into_iter()
             .map(|f| (f.t_ns, f.rgb))
             .collect();
@@ -136,12 +132,12 @@ fn build(path: &Path, stride: usize) -> Result<Built> {
     // Touch: the pair of each step, as logged.
     let mut background = None;
     if ep.images.get("/tactile").copied().unwrap_or(0) > 0 {
-        let raw = images.on(TACTILE).to_vec();
+        let raw = images.on(TACTILE);
         background = images
             .on(TACTILE_BACKGROUND)
             .first()
             .map(|r| r.bytes.clone());
-        let log = TactileLog::from_images(path, &mut images, &ep.tactile_pairs)?;
+        let log = TactileLog::from_images(path, &images, &ep.tactile_pairs)?;
         let (mut hc, mut hp) = ([[0u64; 256]; 3], [[0u64; 256]; 3]);
         let (mut cur, mut prev, mut seq, mut tt) = (vec![], vec![], vec![], vec![]);
         for (t, o, _) in &steps {

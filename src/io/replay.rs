@@ -30,13 +30,13 @@ pub struct LoggedImage {
 /// [`read_images`] with each message's `sequence` field. Read through the log's bounded scan
 /// ([`crate::log::read_log_images`]): a damaged log gives the images of its intact chunks.
 pub fn read_image_stream(path: &Path, topic: &str) -> Result<Vec<LoggedImage>> {
-    let raw = read_log_images(path, Some(&[topic]), ImageBytes::Keep)?.take(topic);
-    decode_stream(path, topic, raw)
+    let images = read_log_images(path, Some(&[topic]), ImageBytes::Keep)?;
+    decode_stream(path, topic, images.on(topic))
 }
 
 /// Decodes one topic's raw images (from [`crate::log::read_log_images`]).
-pub fn decode_stream(path: &Path, topic: &str, raw: Vec<RawImage>) -> Result<Vec<LoggedImage>> {
-    raw.into_iter()
+pub fn decode_stream(path: &Path, topic: &str, raw: &[RawImage]) -> Result<Vec<LoggedImage>> {
+    raw.iter()
         .map(|r| {
             let what = format!("{}: image on {topic} at {} ns", path.display(), r.t_ns);
             Ok(LoggedImage {
@@ -136,23 +136,26 @@ impl TactileLog {
     /// Reads `/tactile`, `/tactile/background` and the pairs (`ep.tactile_pairs` of the same
     /// file's [`crate::log::read_episode`]).
     pub fn open(path: &Path, pairs: &[(u64, crate::log::TactilePairRecord)]) -> Result<Self> {
-        let mut images =
-            read_log_images(path, Some(&[TACTILE, TACTILE_BACKGROUND]), ImageBytes::Keep)?;
-        Self::from_images(path, &mut images, pairs)
+        let images = read_log_images(path, Some(&[TACTILE, TACTILE_BACKGROUND]), ImageBytes::Keep)?;
+        Self::from_images(path, &images, pairs)
     }
 
-    /// [`TactileLog::open`] from the file's images already read (it takes `/tactile` and
-    /// `/tactile/background` out of `images`).
+    /// [`TactileLog::open`] from the file's images already read (`/tactile` and
+    /// `/tactile/background` of `images`).
     pub fn from_images(
         path: &Path,
-        images: &mut LogImages,
+        images: &LogImages,
         pairs: &[(u64, crate::log::TactilePairRecord)],
     ) -> Result<Self> {
-        let frames = decode_stream(path, TACTILE, images.take(TACTILE))?;
-        let background = decode_stream(path, TACTILE_BACKGROUND, images.take(TACTILE_BACKGROUND))?
-            .into_iter()
-            .next()
-            .map(|f| f.rgb);
+        let frames = decode_stream(path, TACTILE, images.on(TACTILE))?;
+        let background = images
+            .on(TACTILE_BACKGROUND)
+            .first()
+            .map(|r| {
+                let what = format!("{}: image on {TACTILE_BACKGROUND}", path.display());
+                decode_logged_image(&r.bytes, &what)
+            })
+            .transpose()?;
         let by_seq = frames
             .iter()
             .enumerate()

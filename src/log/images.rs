@@ -63,11 +63,6 @@ impl LogImages {
     pub fn on(&self, topic: &str) -> &[RawImage] {
         self.topics.get(topic).map_or(&[], |v| v.as_slice())
     }
-
-    /// Takes the images on `topic` out.
-    pub fn take(&mut self, topic: &str) -> Vec<RawImage> {
-        self.topics.remove(topic).unwrap_or_default()
-    }
 }
 
 /// Reads the image messages of `path` on `topics` (every image topic with `None`).

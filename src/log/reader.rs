@@ -31,7 +31,7 @@ use serde::de::DeserializeOwned;
 use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::io::{BufWriter, Read};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Everything the metrics and the plots need from one log. Each record comes with its log time
 /// in ns, in file order.
@@ -371,7 +371,7 @@ pub fn relabel(path: &Path, label: &Label) -> Result<()> {
     // The temporary file goes next to the log itself, not next to a symlink to it.
     let target =
         std::fs::canonicalize(path).with_context(|| format!("reading {}", path.display()))?;
-    let tmp = temp_path(&target);
+    let tmp = crate::files::temp_for(&target);
     let result = guarded(path, || relabel_to(path, &target, &tmp, label));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
@@ -405,10 +405,6 @@ fn relabel_to(path: &Path, target: &Path, tmp: &Path, label: &Label) -> Result<(
     }
     crate::files::commit_temp(tmp, target)
         .with_context(|| format!("renaming {} to {}", tmp.display(), target.display()))
-}
-
-fn temp_path(path: &Path) -> PathBuf {
-    crate::files::temp_for(path)
 }
 
 /// Writes the new log to `tmp` (synced) and returns how many messages it holds, the label's
@@ -1229,6 +1225,7 @@ mod tests {
     use super::*;
     use mcap::read::{ChunkFlattener, Options};
     use mcap::records::Record;
+    use std::path::PathBuf;
 
     struct TempDir(PathBuf);
     impl TempDir {

@@ -81,11 +81,8 @@ pub fn prepare_dir(ck: &Checkpoint, out: &Path, resume: bool) -> Result<()> {
             out.display()
         );
         // The lock file of this run (see `lock_out`) does not count.
-        let empty = std::fs::read_dir(out)?
-            .flatten()
-            .all(|e| e.file_name() == crate::files::LOCK_NAME);
         ensure!(
-            empty || resume,
+            resume || crate::files::is_empty_output(out)?,
             "{} already holds files: --resume continues that run, or choose a new --out",
             out.display()
         );
