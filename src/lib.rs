@@ -20,6 +20,7 @@ pub mod gpu;
 pub mod guard;
 pub mod io;
 pub mod log;
+pub mod memory;
 pub mod model;
 pub mod offline;
 pub mod ops;

@@ -37,7 +37,13 @@ fn infer_error(dir: &Path) -> String {
 
 /// [`infer_error`], failing (instead of hanging) if the run takes longer than `limit`.
 fn infer_error_within(dir: &Path, limit: Duration) -> String {
+    infer_error_with(dir, &[], limit)
+}
+
+/// [`infer_error_within`] with environment variables set.
+fn infer_error_with(dir: &Path, env: &[(&str, &str)], limit: Duration) -> String {
     let mut child = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .envs(env.iter().copied())
         .args(["infer", dir.to_str().unwrap(), "--device", "cpu", "--image"])
         .arg(dir.join("image0.png"))
         .arg("--image")
@@ -109,6 +115,67 @@ fn the_intact_fixture_runs() {
     assert!(v["fusion"].as_str().unwrap().starts_with("film"));
     assert!(v["timing_ms"]["step_ms"].as_f64().unwrap() > 0.0);
     let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn what_a_checkpoint_would_cost_is_checked_against_the_memory_budget_first() {
+    let limit = Duration::from_secs(120);
+    let budget = |v: &str| [("TACFILM_MEMORY_BUDGET", v.to_string())];
+    let run = |tag: &str, v: &str| {
+        let b = budget(v);
+        infer_error_with(&copy_fixture(tag), &[(b[0].0, b[0].1.as_str())], limit)
+    };
+    // Under the action head's archive (94 KB): refused as that archive is opened.
+    let e = run("budget-pt", "16k");
+    assert!(
+        e.contains("action_head--100_checkpoint.pt")
+            && e.contains("reading this archive's tensors would take")
+            && e.contains("the memory budget is 16 KiB (set by TACFILM_MEMORY_BUDGET)"),
+        "{e}"
+    );
+    // Over every file on its own, under the weights together (≈ 1.3 MB): refused by the load's
+    // planning pass, before the first tensor is read.
+    let e = run("budget-load", "200k");
+    assert!(
+        e.contains("loading this policy: its weights, kept in host memory by this backend")
+            && e.contains("the memory budget is 200 KiB")
+            && e.contains("TACFILM_MEMORY_BUDGET=2M"),
+        "{e}"
+    );
+    // A budget that is not a size is an error, not ignored.
+    let e = run("budget-bad", "lots");
+    assert!(
+        e.contains("TACFILM_MEMORY_BUDGET") && e.contains("\"lots\" is not a size"),
+        "{e}"
+    );
+    // Random weights of the real 7B shapes: the claim (≈ 15 GB in bf16) is refused in the
+    // planning pass, without generating a value, well within the time a real load would take.
+    let start = Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .env("TACFILM_MEMORY_BUDGET", "8G")
+        .args([
+            "infer",
+            "--random-weights",
+            "openvla-7b-sparsh",
+            "--device",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && out.status.code() != Some(101),
+        "{e}"
+    );
+    assert!(
+        e.contains("loading this policy") && e.contains("the memory budget is 8.0 GiB"),
+        "{e}"
+    );
+    assert!(
+        start.elapsed() < Duration::from_secs(30),
+        "{:?}",
+        start.elapsed()
+    );
 }
 
 #[test]

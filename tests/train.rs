@@ -333,6 +333,35 @@ fn a_bad_dataset_is_one_line_naming_the_file() {
         true,
     );
     assert!(run(&failed).contains("failures"));
+    // Episodes whose prepared frames pass the memory budget: refused at the episode that
+    // crosses it, before any weight is read and with nothing written.
+    let long = dir.join("long.mcap");
+    write_episode(&long, 40, None, true);
+    let o = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .env("TACFILM_MEMORY_BUDGET", "200k")
+        .args(["train", FIXTURE, "--data", long.to_str().unwrap()])
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--device",
+            "cpu",
+            "--steps",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+    assert!(!o.status.success() && e.lines().count() == 1, "{e}");
+    assert!(
+        e.contains("long.mcap")
+            && e.contains("holding the training episodes' prepared frames (1 of 1 episodes")
+            && e.contains("the memory budget is 200 KiB"),
+        "{e}"
+    );
+    assert!(
+        !out.exists(),
+        "nothing written for a dataset over the budget"
+    );
 }
 
 fn train_args<'a>(base: &'a str, ep: &'a str, out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {

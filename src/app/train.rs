@@ -42,21 +42,39 @@ pub fn train(a: TrainArgs) -> Result<i32> {
     let mut ck = Checkpoint::open(&a.base, &ConfigOverrides::default())?;
     let ds = train::read_dataset(&a.data, &ck.cfg, a.include_failures)?;
     let mut opts = opts;
-    if !opts.checkpointing && matches!(a.device, DeviceKind::Cpu) {
-        // On by default when the counted step does not fit the memory available (the CPU's is
-        // known; a GPU adapter does not report its memory through wgpu).
-        if let (Ok(c), Some(avail)) = (
-            train::count::count_train_step(&ck.cfg, opts.batch, &opts),
-            mem_available(),
-        ) {
-            if c.total_bytes > avail {
+    if matches!(a.device, DeviceKind::Cpu) {
+        // The counted step against the memory budget (the CPU's free memory is known; a GPU
+        // adapter does not report its memory through wgpu): activation checkpointing on by
+        // default when the step does not fit without it, refused when it fits neither way.
+        let budget = tacfilm::memory::MemoryBudget::current()?;
+        if let Ok(c) = train::count::count_train_step(&ck.cfg, opts.batch, &opts) {
+            if !opts.checkpointing && c.total_bytes > budget.bytes {
                 eprintln!(
-                    "note: one step needs {:.1} GiB, {:.1} GiB are available: activation checkpointing on",
-                    c.total_bytes as f64 / (1u64 << 30) as f64,
-                    avail as f64 / (1u64 << 30) as f64
+                    "note: one step needs {}, the memory budget is {} ({budget}): activation \
+                     checkpointing on",
+                    tacfilm::memory::human(c.total_bytes),
+                    tacfilm::memory::human(budget.bytes),
                 );
                 opts.checkpointing = true;
             }
+            let need = if opts.checkpointing {
+                c.total_bytes_checkpointed
+            } else {
+                c.total_bytes
+            };
+            budget.check(
+                format_args!(
+                    "one training step of this model at batch {} (weights, gradients, AdamW \
+                     state and activations{})",
+                    opts.batch,
+                    if opts.checkpointing {
+                        ", checkpointed"
+                    } else {
+                        ""
+                    }
+                ),
+                need,
+            )?;
         }
     }
     for (p, why) in &ds.skipped {
@@ -124,12 +142,4 @@ pub fn train(a: TrainArgs) -> Result<i32> {
         );
     }
     Ok(if summary.interrupted { 130 } else { 0 })
-}
-
-/// `MemAvailable` from /proc/meminfo, in bytes (Linux).
-fn mem_available() -> Option<u64> {
-    let t = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = t.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
 }

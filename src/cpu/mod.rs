@@ -147,13 +147,7 @@ fn decode_par(dtype: DType, bytes: &[u8], cols: usize) -> Vec<f32> {
 /// Bytes of host memory the backend may spend on widened copies of 16-bit weights: half of
 /// what the kernel reports available when the backend is made (4 GiB where it does not say).
 fn widen_budget() -> usize {
-    let avail = std::fs::read_to_string("/proc/meminfo").ok().and_then(|s| {
-        s.lines()
-            .find(|l| l.starts_with("MemAvailable:"))
-            .and_then(|l| l.split_whitespace().nth(1)?.parse::<usize>().ok())
-            .map(|kib| kib * 1024)
-    });
-    avail.map_or(4 << 30, |b| b / 2)
+    crate::memory::available().map_or(4 << 30, |b| (b / 2) as usize)
 }
 
 impl Dims for CpuWeight {
@@ -247,6 +241,9 @@ impl Ops for CpuOps {
 
     fn weight_shape(&self, w: &CpuWeight) -> (usize, usize) {
         (w.rows, w.cols)
+    }
+    fn weights_in_host_memory(&self) -> bool {
+        true
     }
 
     fn linear(

@@ -1566,6 +1566,8 @@ pub fn training_episodes(
     let size = cfg.towers[0].img_size;
     let mut episodes = Vec::new();
     let mut skipped = Vec::new();
+    let mut memory = crate::train::data::EpisodeMemory::new()?;
+    let of = ds.episodes.len();
     ds.for_each_episode(Some(keys.as_slice()), |row, frames| {
         let name = root.join(format!("episode_{:06}", row.episode_index));
         let what = format!("{} episode {}", root.display(), row.episode_index);
@@ -1666,7 +1668,7 @@ pub fn training_episodes(
             }
             None => vec![None; n],
         };
-        episodes.push(EpisodeData {
+        let ep = EpisodeData {
             path: name,
             prompt,
             task,
@@ -1674,7 +1676,9 @@ pub fn training_episodes(
             tactile,
             proprio,
             actions,
-        });
+        };
+        memory.add(&ep, of).with_context(|| what.clone())?;
+        episodes.push(ep);
         Ok(())
     })?;
     ensure!(

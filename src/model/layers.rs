@@ -30,6 +30,8 @@ pub struct Tally<'a> {
     /// The first tensor read since the last upload (what the observer is told it was).
     pending_name: Cell<Option<String>>,
     done: Cell<u64>,
+    /// The most bytes one upload read (one tensor, or the parts stacked into one).
+    largest: Cell<u64>,
     observer: Option<&'a dyn LoadObserver>,
 }
 
@@ -40,6 +42,7 @@ impl<'a> Tally<'a> {
             pending: Cell::new(0),
             pending_name: Cell::new(None),
             done: Cell::new(0),
+            largest: Cell::new(0),
             observer,
         }
     }
@@ -60,6 +63,11 @@ impl<'a> Tally<'a> {
         self.done.get()
     }
 
+    /// The most bytes one upload read.
+    pub fn largest(&self) -> u64 {
+        self.largest.get()
+    }
+
     fn read(&self, name: &str, bytes: u64) {
         self.pending.set(self.pending.get() + bytes);
         if self.observer.is_some() {
@@ -76,6 +84,7 @@ impl<'a> Tally<'a> {
             return;
         }
         self.done.set(self.done.get() + bytes);
+        self.largest.set(self.largest.get().max(bytes));
         if let Some(o) = self.observer {
             o.uploaded(name.as_deref().unwrap_or(""), bytes);
         }

@@ -123,6 +123,22 @@ impl<O: Ops> Policy<O> {
             },
             cfg,
         )?;
+        // What the claimed shapes cost, before the first tensor is read: all of the weights
+        // where the backend keeps them in host memory, one tensor at a time where it does not
+        // (each is read, or generated, then handed to the device and dropped).
+        let (need, what) = if ops.weights_in_host_memory() {
+            (
+                plan.done(),
+                "its weights, kept in host memory by this backend",
+            )
+        } else {
+            (
+                plan.largest(),
+                "its largest weight, read into host memory before it is uploaded",
+            )
+        };
+        crate::memory::MemoryBudget::current()?
+            .check(format_args!("loading this policy: {what},"), need)?;
         observer.begin(plan.done());
         let tally = Tally::observed(observer);
         let policy = Self::build(

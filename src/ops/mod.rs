@@ -306,6 +306,12 @@ pub trait Ops {
     fn shape(&self, t: &Self::Tensor) -> (usize, usize);
     fn upload_weight(&self, w: &HostWeight<'_>) -> Result<Self::Weight>;
     fn weight_shape(&self, w: &Self::Weight) -> (usize, usize);
+    /// Whether uploaded weights live in host memory (the CPU backend), so that a model's weights
+    /// count against the host memory budget ([`crate::memory`]); a GPU backend copies each to
+    /// the device and keeps no host copy.
+    fn weights_in_host_memory(&self) -> bool {
+        false
+    }
     /// Wait until every op issued so far has finished (for timing; a no-op on the CPU).
     fn sync(&self) -> Result<()> {
         Ok(())

@@ -30,6 +30,59 @@ pub struct EpisodeData {
     pub actions: Vec<Vec<f32>>,
 }
 
+impl EpisodeData {
+    /// Host bytes the episode's prepared steps hold (a frame shared by steps counted once).
+    pub fn host_bytes(&self) -> u64 {
+        let mut seen = std::collections::HashSet::new();
+        let images: usize = self
+            .images
+            .iter()
+            .flatten()
+            .filter(|im| seen.insert(std::rc::Rc::as_ptr(im)))
+            .map(|im| im.len())
+            .sum();
+        let floats: usize = self.tactile.iter().flatten().map(Vec::len).sum::<usize>()
+            + self.proprio.iter().map(Vec::len).sum::<usize>()
+            + self.actions.iter().map(Vec::len).sum::<usize>();
+        (images + 4 * floats) as u64
+    }
+}
+
+/// The prepared episodes' host memory against the memory budget ([`crate::memory`]), checked
+/// as each episode is added: a dataset too big to hold in memory stops at the episode that
+/// crosses the budget, saying how far it got, instead of pushing the machine into swap.
+pub struct EpisodeMemory {
+    budget: crate::memory::MemoryBudget,
+    used: u64,
+    read: usize,
+}
+
+impl EpisodeMemory {
+    /// The budget as it stands before the first episode is read.
+    pub fn new() -> Result<Self> {
+        Ok(EpisodeMemory {
+            budget: crate::memory::MemoryBudget::current()?,
+            used: 0,
+            read: 0,
+        })
+    }
+
+    /// Count `ep` (episode `read + 1` of `of`); refuse once the total passes the budget.
+    pub fn add(&mut self, ep: &EpisodeData, of: usize) -> Result<()> {
+        self.used += ep.host_bytes();
+        self.read += 1;
+        self.budget.check(
+            format_args!(
+                "holding the training episodes' prepared frames ({} of {of} episodes read so far, \
+                 {} steps in the last)",
+                self.read,
+                ep.actions.len()
+            ),
+            self.used,
+        )
+    }
+}
+
 /// Where a tactile pair came from, for the note a run prints.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -121,6 +174,7 @@ pub fn load(paths: &[PathBuf], cfg: &PolicyConfig, include_failures: bool) -> Re
         return crate::io::lerobot::training_episodes(ds, cfg, include_failures);
     }
     let files = episode_files(paths)?;
+    let mut memory = EpisodeMemory::new()?;
     let mut episodes = Vec::new();
     let mut skipped = Vec::new();
     let mut pairing = None;
@@ -137,6 +191,9 @@ pub fn load(paths: &[PathBuf], cfg: &PolicyConfig, include_failures: bool) -> Re
         if p.is_some() {
             pairing = p;
         }
+        memory
+            .add(&data, files.len())
+            .with_context(|| what.clone())?;
         episodes.push(data);
     }
     ensure!(

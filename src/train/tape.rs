@@ -933,6 +933,10 @@ where
         (w.rows, w.cols)
     }
 
+    fn weights_in_host_memory(&self) -> bool {
+        self.b.weights_in_host_memory()
+    }
+
     fn sync(&self) -> Result<()> {
         self.b.sync()
     }

@@ -13,27 +13,50 @@ pub(super) const MAX_PICKLE_BYTES: u64 = 64 << 20;
 const MAX_INFLATE_RATIO: u64 = 32;
 const INFLATE_SLACK: u64 = 64 << 20;
 
-/// Bytes that compressed zip members may still inflate to.
+/// Bytes that compressed zip members may still inflate to: the lesser of a multiple of the
+/// archive's size and the memory budget left after the archive's own bytes ([`crate::memory`]).
 pub(super) struct InflateBudget {
     left: u64,
     total: u64,
+    /// The memory budget, when it is what sets `total`.
+    memory: Option<crate::memory::MemoryBudget>,
 }
 
 impl InflateBudget {
-    pub(super) fn new(archive_len: usize) -> Self {
-        let total = (archive_len as u64)
+    pub(super) fn new(archive_len: usize, memory: crate::memory::MemoryBudget) -> Self {
+        let ratio = (archive_len as u64)
             .saturating_mul(MAX_INFLATE_RATIO)
             .saturating_add(INFLATE_SLACK);
-        InflateBudget { left: total, total }
+        let room = memory.bytes.saturating_sub(archive_len as u64);
+        let (total, memory) = if room < ratio {
+            (room, Some(memory))
+        } else {
+            (ratio, None)
+        };
+        InflateBudget {
+            left: total,
+            total,
+            memory,
+        }
     }
 
     /// Refuse `declared` bytes if over budget, before inflating anything.
     pub(super) fn reserve(&mut self, name: &str, declared: u64) -> Res<()> {
         if declared > self.left {
-            return Err(format!(
-                "{name} would inflate to {declared} bytes, past the {} bytes compressed members of this file may inflate to in all ({MAX_INFLATE_RATIO}x its size + {INFLATE_SLACK}): refusing a zip bomb",
-                self.total
-            ));
+            return Err(match self.memory {
+                Some(m) => format!(
+                    "{name} would inflate to {declared} bytes, past the {} bytes the memory \
+                     budget leaves for compressed members ({m}; {} sets it)",
+                    self.total,
+                    crate::memory::BUDGET_ENV
+                ),
+                None => format!(
+                    "{name} would inflate to {declared} bytes, past the {} bytes compressed \
+                     members of this file may inflate to in all ({MAX_INFLATE_RATIO}x its size \
+                     + {INFLATE_SLACK}): refusing a zip bomb",
+                    self.total
+                ),
+            });
         }
         self.left -= declared;
         Ok(())

@@ -134,7 +134,12 @@ fn read_archive(
     keep: &dyn Fn(&str) -> bool,
 ) -> Res<(BTreeMap<String, PtTensor>, Vec<String>)> {
     let mut zip = zip::ZipArchive::new(Cursor::new(bytes)).map_err(|_| NOT_ZIP.to_string())?;
-    let mut budget = InflateBudget::new(bytes.len());
+    // Tensors are copied out of the archive: up to its size, before anything inflates.
+    let memory = crate::memory::MemoryBudget::current().map_err(|e| e.to_string())?;
+    memory
+        .check("reading this archive's tensors", bytes.len() as u64)
+        .map_err(|e| e.to_string())?;
+    let mut budget = InflateBudget::new(bytes.len(), memory);
 
     // The top-level folder is named after whatever the file was called when saved, so find
     // data.pkl by suffix; prefer the shallowest one if an archive somehow holds several.
