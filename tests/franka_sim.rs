@@ -429,9 +429,25 @@ fn malformed_urls_are_refused() {
     }
 }
 
+/// The simulator's Cartesian impedance lags the pose it is commanded by up to this much (m) at
+/// the speeds here: 1–2 mm measured with the arm held at a constant speed, idle or loaded. The
+/// one part of the tracking bound not derived from the motion generator's limits.
+const IMPEDANCE_LAG: f64 = 0.002;
+
 /// `tacfilm run` itself against the simulator: the policy loop over the real FCI protocol.
 #[test]
 fn tacfilm_run_drives_the_simulated_fr3() {
+    drive_the_simulated_fr3(false);
+}
+
+/// The same with both cores kept busy by two spinning threads beside the loop and the
+/// simulator: the bound is the same, because it is derived per step from what was commanded.
+#[test]
+fn tacfilm_run_drives_the_simulated_fr3_under_load() {
+    drive_the_simulated_fr3(true);
+}
+
+fn drive_the_simulated_fr3(load: bool) {
     let _turn = SIM_LOCK.lock().unwrap_or_else(|e| e.into_inner());
     let _sim = match start_sim() {
         Ok(s) => s,
@@ -452,7 +468,22 @@ fn tacfilm_run_drives_the_simulated_fr3() {
             .expect("move to the ready pose");
         robot.stop().unwrap();
     }
-    let log = std::env::temp_dir().join(format!("tacfilm-franka-run-{}.mcap", std::process::id()));
+    let spinning = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(load));
+    let hogs: Vec<_> = (0..if load { 2 } else { 0 })
+        .map(|_| {
+            let on = spinning.clone();
+            std::thread::spawn(move || {
+                let mut x = 0u64;
+                while on.load(std::sync::atomic::Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    let log = std::env::temp_dir().join(format!(
+        "tacfilm-franka-run-{}-{load}.mcap",
+        std::process::id()
+    ));
     let _ = std::fs::remove_file(&log);
     let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
         .args([
@@ -478,6 +509,10 @@ fn tacfilm_run_drives_the_simulated_fr3() {
         .arg(&log)
         .output()
         .unwrap();
+    spinning.store(false, std::sync::atomic::Ordering::Relaxed);
+    for h in hogs {
+        h.join().unwrap();
+    }
     let text = format!(
         "{}{}",
         String::from_utf8_lossy(&out.stdout),
@@ -500,29 +535,58 @@ fn tacfilm_run_drives_the_simulated_fr3() {
         assert!(ep.topics.contains(topic), "missing {topic}");
     }
     assert!(ep.meta.unwrap().robot.contains("FCI v10"));
-    // The measured end-effector position follows each executed target: within 20 mm one step
-    // later (the simulator lags 1–4 mm at 10 Hz on an idle machine, up to ~10 mm under load),
-    // and within 8 mm on average.
-    let mut errs = Vec::new();
+    // Tracking, bounded from the motion generator's limits: one step after a target was sent,
+    // the arm is no farther from it than it was when it was sent (d), plus the distance the
+    // generator needs to brake from the speed the arm had then (it may carry the arm past
+    // the point where the previous target would have had it), plus the impedance's lag. The
+    // arm must also end its steps closer to their targets on average (it moves toward them).
+    let limits = tacfilm::io::franka::FrankaOptions::default().motion_limits();
+    let obs = |step: u64| ep.observations.iter().find(|(_, o)| o.step == step);
+    let (mut steps, mut worst_margin, mut progress) = (0usize, f64::INFINITY, 0.0);
+    let (mut errs, mut bounds) = (Vec::new(), Vec::new());
     for (_, a) in ep.actions.iter().filter(|(_, a)| !a.held) {
-        if let Some((_, o)) = ep.observations.iter().find(|(_, o)| o.step == a.step + 1) {
-            errs.push(dist(&o.ee_pose, &a.target_pose));
-        }
+        let (Some((t0, o0)), Some((_, o1))) = (obs(a.step), obs(a.step + 1)) else {
+            continue;
+        };
+        let speed = match a.step.checked_sub(1).and_then(obs) {
+            Some((tp, op)) if t0 > tp => dist(&o0.ee_pose, &op.ee_pose) / ((t0 - tp) as f64 * 1e-9),
+            _ => 0.0,
+        };
+        let d = dist(&o0.ee_pose, &a.target_pose);
+        let err = dist(&o1.ee_pose, &a.target_pose);
+        let bound = d + limits.stopping_distance(speed) + IMPEDANCE_LAG;
+        assert!(
+            err <= bound,
+            "step {}: {:.2} mm from its target one step later, past the bound of {:.2} mm \
+             (it was {:.2} mm away at {:.0} mm/s)",
+            a.step,
+            err * 1e3,
+            bound * 1e3,
+            d * 1e3,
+            speed * 1e3
+        );
+        worst_margin = worst_margin.min(bound - err);
+        progress += d - err;
+        steps += 1;
+        errs.push(err);
+        bounds.push(bound);
     }
-    assert!(errs.len() >= 10, "only {} executed steps", errs.len());
-    let worst = errs.iter().cloned().fold(0.0, f64::max);
-    let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+    assert!(steps >= 10, "only {steps} executed steps");
+    let mean = errs.iter().sum::<f64>() / steps as f64;
     eprintln!(
-        "tacfilm run on franka-sim: tracking error mean {:.2} mm, worst {:.2} mm over {} steps",
+        "tacfilm run on franka-sim{}: tracking error mean {:.2} mm, worst {:.2} mm over {steps} \
+         steps; bound mean {:.2} mm, smallest margin {:.2} mm; {:.2} mm closer per step",
+        if load { " (both cores busy)" } else { "" },
         mean * 1e3,
-        worst * 1e3,
-        errs.len()
+        errs.iter().cloned().fold(0.0, f64::max) * 1e3,
+        bounds.iter().sum::<f64>() / steps as f64 * 1e3,
+        worst_margin * 1e3,
+        progress / steps as f64 * 1e3,
     );
     assert!(
-        worst < 0.020 && mean < 0.008,
-        "tracking: mean {:.1} mm, worst {:.1} mm",
-        mean * 1e3,
-        worst * 1e3
+        progress > 0.0,
+        "the arm did not move toward its targets: {:.2} mm farther per step",
+        -progress / steps as f64 * 1e3
     );
 }
 

@@ -102,6 +102,56 @@ impl Default for FrankaOptions {
     }
 }
 
+/// The translational budget the motion generator runs under, as norms.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MotionLimits {
+    /// m/s.
+    pub velocity: f64,
+    /// m/s².
+    pub acceleration: f64,
+    /// m/s³.
+    pub jerk: f64,
+}
+
+impl MotionLimits {
+    /// The worst-case per-axis acceleration: the generator gets the norm budget divided by √3
+    /// per axis, so a motion along one axis decelerates at no more than this.
+    pub fn per_axis_acceleration(&self) -> f64 {
+        self.acceleration / 3f64.sqrt()
+    }
+
+    /// The farthest the generator can carry the arm past a point it is asked to stop at when
+    /// moving at `speed` (m/s): jerk-limited braking, the acceleration ramp (a/j) at full speed
+    /// then v²/2a at the per-axis limit. What a tracking bound derived from the controller adds
+    /// to the distance a target was away.
+    pub fn stopping_distance(&self, speed: f64) -> f64 {
+        let a = self.per_axis_acceleration();
+        let j = self.jerk / 3f64.sqrt();
+        speed * (a / j) + speed * speed / (2.0 * a)
+    }
+}
+
+impl FrankaOptions {
+    /// What [`FrankaOptions::max_velocity`] and franka-rs's acceleration and jerk budget give
+    /// the Cartesian motion generator.
+    fn translational_limits(&self) -> OtgLimits {
+        OtgLimits {
+            max_velocity: self.max_velocity,
+            ..TargetControlOptions::default().limits
+        }
+    }
+
+    /// [`FrankaOptions::translational_limits`] as plain numbers, for bounds derived from them.
+    pub fn motion_limits(&self) -> MotionLimits {
+        let l = self.translational_limits();
+        MotionLimits {
+            velocity: l.max_velocity,
+            acceleration: l.max_acceleration,
+            jerk: l.max_jerk,
+        }
+    }
+}
+
 /// `franka://HOST[:PORT][?fci=5|10]` taken apart.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct FrankaUrl {
@@ -653,10 +703,7 @@ impl FrankaRobot {
             ControlBackend::Impedance => t.backend,
             ControlBackend::RobotController => Backend::RobotController,
         };
-        let limits = OtgLimits {
-            max_velocity: o.max_velocity,
-            ..t.limits
-        };
+        let limits = o.translational_limits();
         let rotation = OtgLimits {
             max_velocity: o.max_angular_velocity,
             ..t.rotation_limits
