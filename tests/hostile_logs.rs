@@ -1245,3 +1245,60 @@ fn replay_export_and_dataset_refuse_damaged_logs_cleanly() {
         std::fs::remove_file(&p).unwrap();
     }
 }
+
+/// Frames are checked against the memory budget from their headers before any is decoded: a
+/// log of 40 camera frames of 640×480 (37 MB decoded from a few KB of PNG) is refused under a
+/// 4 MiB budget by `export`, naming the log and the topic; under no budget it exports.
+#[test]
+fn decoding_a_logs_frames_is_checked_against_the_memory_budget() {
+    let dir = std::env::temp_dir().join(format!("tacfilm-frames-budget-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("logs")).unwrap();
+    let path = dir.join("logs/episode_000.mcap");
+    let mut png = Vec::new();
+    image::RgbImage::from_pixel(640, 480, image::Rgb([90, 120, 150]))
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    let mut log = EpisodeLog::create(&path, &meta("vision")).unwrap();
+    for step in 0..40 {
+        let t = T0 + step * STEP_NS;
+        log.image("/camera/third_person", t, "camera/third_person", "png", &png)
+            .unwrap();
+        log.observation(t, &obs(step)).unwrap();
+        log.action(
+            t,
+            &ActionRecord {
+                step,
+                chunk: 0,
+                index_in_chunk: 0,
+                action: vec![0.0; 7],
+                target_pose: [0.0; 16],
+                gripper: 1.0,
+                held: false,
+            },
+        )
+        .unwrap();
+    }
+    log.finish().unwrap();
+    let export = |budget: &str, out: &str| {
+        Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+            .env("TACFILM_MEMORY_BUDGET", budget)
+            .args(["export", dir.join("logs").to_str().unwrap()])
+            .args(["--format", "lerobot", "--out"])
+            .arg(dir.join(out))
+            .output()
+            .unwrap()
+    };
+    let o = export("4M", "small");
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_no_crash(&o, "export under a 4 MiB budget");
+    assert!(!o.status.success(), "{e}");
+    assert!(
+        e.contains("episode_000.mcap: decoding the 40 images on /camera/third_person would take 35 MiB")
+            && e.contains("the memory budget is 4.0 MiB"),
+        "{e}"
+    );
+    let o = export("unlimited", "big");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -385,6 +385,55 @@ fn bad_datasets(ds: &Path, logs: &Path) {
         &import(&cut),
         &["data/chunk-000/file-000.parquet", "episode 1", "truncated"],
     );
+    // A frame that is not an image, in the last episode: import writes none of the episodes
+    // (the earlier ones included) and leaves no output folder behind.
+    let bad_frame = dir("bad_frame");
+    copy_dir(ds, &bad_frame);
+    {
+        let d = lr::Dataset::open(&bad_frame).unwrap();
+        let mut eps = Vec::new();
+        d.for_each_episode(None, |_, f| {
+            eps.push(f);
+            Ok(())
+        })
+        .unwrap();
+        assert!(eps.len() >= 2, "the dataset has {} episodes", eps.len());
+        let last = eps.last_mut().unwrap();
+        let at = last.rows / 2;
+        match last
+            .cols
+            .get_mut("observation.images.third_person")
+            .unwrap()
+        {
+            lr::Col::Image(v) => v[at] = b"not an image".to_vec(),
+            _ => panic!("observation.images.third_person is not an image column"),
+        }
+        let mut w = lr::DataWriter::new(&bad_frame, &d.info.features).unwrap();
+        for f in &eps {
+            w.episode(f).unwrap();
+        }
+        w.close().unwrap();
+    }
+    let out = dir("bad_frame-out");
+    let o = tacfilm(&["import", s(&bad_frame), "--out", s(&out)]);
+    one_line_error(
+        &o,
+        &[
+            "nothing was written",
+            "observation.images.third_person",
+            "neither PNG nor JPEG",
+        ],
+    );
+    assert!(!out.exists(), "import left {} behind", out.display());
+    // Into a folder that exists (empty): it stays empty.
+    std::fs::create_dir_all(&out).unwrap();
+    let o = tacfilm(&["import", s(&bad_frame), "--out", s(&out)]);
+    one_line_error(&o, &["nothing was written"]);
+    assert_eq!(
+        std::fs::read_dir(&out).unwrap().count(),
+        0,
+        "import left files behind"
+    );
     // A data file cut short on disk.
     let short = dir("short");
     copy_dir(ds, &short);

@@ -524,13 +524,17 @@ pub fn import(ds_root: &Path, out: &Path, json: bool) -> Result<i32> {
     );
     let feats = ds.info.features.clone();
     let cams = ds.camera_keys();
+    let created = !out.exists();
     new_dir(out)?;
-    let _lock = tacfilm::files::OutputLock::acquire(out, "import")?;
+    let lock = tacfilm::files::OutputLock::acquire(out, "import")?;
     let fps = ds.info.fps.max(1) as f64;
+    // All or nothing: every episode is written under a temporary name and renamed into place
+    // only once all of them have been; a frame that fails to decode midway leaves no logs.
+    let mut pending: Vec<(PathBuf, PathBuf)> = Vec::new();
     let mut written = Vec::new();
     let mut frames_total = 0;
     let mut names = std::collections::BTreeSet::new();
-    ds.for_each_episode(None, |row, fr| {
+    let imported = ds.for_each_episode(None, |row, fr| {
         let what = format!("{} episode {}", ds_root.display(), row.episode_index);
         let n = fr.rows;
         let first_task = row.tasks.first().cloned().unwrap_or_default();
@@ -578,7 +582,9 @@ pub fn import(ds_root: &Path, out: &Path, json: bool) -> Result<i32> {
             .ok_or_else(|| anyhow!("{what}: no action feature"))?
             .as_f64();
         let adim = feats[lr::ACTION].width();
-        let mut log = EpisodeLog::create(&path, &meta)?;
+        let tmp = tacfilm::files::temp_for(&path);
+        pending.push((tmp.clone(), path.clone()));
+        let mut log = EpisodeLog::create(&tmp, &meta)?;
         if let Some(bg) = &row.background {
             log.image(
                 "/tactile/background",
@@ -615,7 +621,9 @@ pub fn import(ds_root: &Path, out: &Path, json: bool) -> Result<i32> {
             let mut seen = std::collections::HashSet::new();
             for ((t, seq), b) in stream {
                 if seen.insert(seq) {
-                    log.image_seq("/tactile", t, "tactile", image_format(b)?, b, Some(seq))?;
+                    let format =
+                        image_format(b).with_context(|| format!("{what}: tactile frame {seq}"))?;
+                    log.image_seq("/tactile", t, "tactile", format, b, Some(seq))?;
                 }
             }
         }
@@ -632,13 +640,9 @@ pub fn import(ds_root: &Path, out: &Path, json: bool) -> Result<i32> {
                 }
                 last_cam.insert(cam, b);
                 let topic = format!("/camera/{}", cam.trim_start_matches(lr::IMAGE_PREFIX));
-                log.image(
-                    &topic,
-                    t,
-                    topic.trim_start_matches('/'),
-                    image_format(b)?,
-                    b,
-                )?;
+                let format =
+                    image_format(b).with_context(|| format!("{what}: frame {i} of {cam}"))?;
+                log.image(&topic, t, topic.trim_start_matches('/'), format, b)?;
             }
             if touch {
                 let (seq, prev_seq, t_ns, prev_t_ns) = pair_of[i];
@@ -697,7 +701,21 @@ pub fn import(ds_root: &Path, out: &Path, json: bool) -> Result<i32> {
         frames_total += n;
         written.push(path);
         Ok(())
-    })?;
+    });
+    if let Err(e) = imported {
+        for (tmp, _) in &pending {
+            let _ = std::fs::remove_file(tmp);
+        }
+        drop(lock);
+        if created {
+            let _ = std::fs::remove_dir(out);
+        }
+        return Err(e.context(format!("nothing was written to {}", out.display())));
+    }
+    for (tmp, path) in &pending {
+        tacfilm::files::commit_temp(tmp, path)?;
+    }
+    drop(lock);
     let summary = ImportSummary {
         out: out.to_path_buf(),
         episodes: written,

@@ -36,6 +36,20 @@ pub fn read_image_stream(path: &Path, topic: &str) -> Result<Vec<LoggedImage>> {
 
 /// Decodes one topic's raw images (from [`crate::log::read_log_images`]).
 pub fn decode_stream(path: &Path, topic: &str, raw: &[RawImage]) -> Result<Vec<LoggedImage>> {
+    // What the frames will take decoded, from their headers, against the memory budget: a
+    // long log of small JPEGs expands about 30-fold.
+    let need: u64 = raw
+        .iter()
+        .filter_map(|r| crate::log::decoded_image_bytes(&r.bytes))
+        .sum();
+    crate::memory::MemoryBudget::current()?.check(
+        format_args!(
+            "{}: decoding the {} images on {topic}",
+            path.display(),
+            raw.len()
+        ),
+        need,
+    )?;
     raw.iter()
         .map(|r| {
             let what = format!("{}: image on {topic} at {} ns", path.display(), r.t_ns);

@@ -219,6 +219,17 @@ fn image_message(data: &[u8], bytes: ImageBytes) -> Result<RawImage> {
 
 /// Decodes one logged image to RGB, refusing a header that claims more than [`MAX_IMAGE_SIDE`]
 /// pixels a side before allocating them. `what` names the image in the error.
+/// The bytes [`decode_logged_image`] will return for `bytes` (width × height × 3), from the
+/// image's header alone; `None` when the header does not say (the decode then fails).
+pub fn decoded_image_bytes(bytes: &[u8]) -> Option<u64> {
+    let (w, h) = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .ok()?
+        .into_dimensions()
+        .ok()?;
+    Some(w as u64 * h as u64 * 3)
+}
+
 pub fn decode_logged_image(bytes: &[u8], what: &str) -> Result<image::RgbImage> {
     let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()

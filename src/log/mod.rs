@@ -70,8 +70,8 @@ pub use eval::{
     CSV_COLUMNS,
 };
 pub use images::{
-    decode_logged_image, read_log_images, ImageBytes, LogImages, RawImage, IMAGE_SCHEMA,
-    MAX_IMAGE_SIDE,
+    decode_logged_image, decoded_image_bytes, read_log_images, ImageBytes, LogImages, RawImage,
+    IMAGE_SCHEMA, MAX_IMAGE_SIDE,
 };
 pub use plot::{
     legend, plot, plot_size, register_fonts, PLOT_HEADER_HEIGHT, PLOT_ROW_HEIGHT, PLOT_WIDTH,
