@@ -205,7 +205,7 @@ fn time_steps<O: Ops>(ops: &O, p: &Policy<O>, inputs: &StepInputs, reps: usize) 
 
 pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchReport> {
     // `PRESET:q8` / `PRESET:q4`: the same random weights quantized at load.
-    let (preset, quant) = crate::quant::split_preset(&opts.config)?;
+    let (preset, quant) = crate::checkpoint::quantize::split_preset(&opts.config)?;
     let base = PolicyConfig::named(preset)?;
     let inputs = StepInputs::stand_in(&base);
     // Per encoder, the fusion modes with that encoder (the vision-only mode once).

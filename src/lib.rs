@@ -4,9 +4,8 @@
 //! - [`ops`]: the op interface the model is written against, implemented twice:
 //!   [`gpu::GpuOps`] (hand-written WGSL kernels on wgpu) and [`cpu::CpuOps`] (the faer reference).
 //! - [`parity`]: the harness that runs every op on both backends from the same inputs and
-//!   compares them (used by `cargo test` in `kernels-test/` and by `tacfilm parity`);
-//!   [`parity_backward`] the same for every [`ops::backward::Backward`] op (gradients, loss,
-//!   optimiser).
+//!   compares them, forward and backward (used by `cargo test` in `kernels-test/` and by
+//!   `tacfilm parity`).
 
 pub mod bench;
 pub mod checkpoint;
@@ -25,9 +24,8 @@ pub mod model;
 pub mod offline;
 pub mod ops;
 pub mod parity;
-pub mod parity_backward;
 pub mod preprocess;
-pub mod quant;
+pub use dtype::quant;
 pub mod rng;
 pub mod runtime;
 pub mod timing;

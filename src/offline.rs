@@ -5,71 +5,15 @@ use crate::control::touch::{no_contact_frame, TouchMode, TouchSource};
 use crate::control::ActionSpace;
 use crate::io::replay::{frame_at, read_images, TactileLog};
 use crate::io::RobotState;
-use crate::log::{read_episode, ObservationRecord};
+use crate::log::read_episode;
 use crate::model::{Policy, StepInputs};
 use crate::ops::Ops;
 use crate::runtime::Checkpoint;
 use anyhow::{bail, ensure, Result};
-use image::RgbImage;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
-/// The paper's camera tests.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
-pub enum Perturbation {
-    #[default]
-    None,
-    /// Scale the camera images' brightness down by this fraction (`dim=0.8`: 80 % dimmer).
-    Dim(f32),
-    /// Only a `1 − p` fraction of the camera frames update (`freeze=0.5`: every other frame
-    /// repeats the previous one).
-    Freeze(f32),
-}
-
-impl Perturbation {
-    pub fn parse(s: &str) -> Result<Self> {
-        let (k, v) = s.split_once('=').ok_or_else(|| {
-            anyhow::anyhow!("--perturb {s:?}: expected dim=F or freeze=F (drop=F)")
-        })?;
-        let v: f32 = v
-            .parse()
-            .map_err(|_| anyhow::anyhow!("--perturb {s:?}: {v:?} is not a number"))?;
-        ensure!(
-            (0.0..1.0).contains(&v),
-            "--perturb {s:?}: the fraction must be in [0, 1)"
-        );
-        match k {
-            "dim" => Ok(Perturbation::Dim(v)),
-            // A dropped frame never arrives: the previous one stays the newest (live cameras).
-            "freeze" | "drop" => Ok(Perturbation::Freeze(v)),
-            _ => bail!("--perturb {s:?}: expected dim=F or freeze=F (drop=F)"),
-        }
-    }
-
-    /// Applies the perturbation to a run of consecutive frames (a live camera passes one
-    /// at a time for `Dim`; `Freeze` needs the run, see `io::perturb`).
-    pub fn apply(&self, frames: &mut [(u64, RgbImage)]) {
-        match *self {
-            Perturbation::None => {}
-            Perturbation::Dim(f) => {
-                for (_, img) in frames.iter_mut() {
-                    for p in img.iter_mut() {
-                        *p = (*p as f32 * (1.0 - f)).round() as u8;
-                    }
-                }
-            }
-            Perturbation::Freeze(p) => {
-                let period = (1.0 / (1.0 - p as f64)).round().max(1.0) as usize;
-                for i in 0..frames.len() {
-                    let keep = i - i % period;
-                    if keep != i {
-                        frames[i].1 = frames[keep].1.clone();
-                    }
-                }
-            }
-        }
-    }
-}
+pub use crate::io::perturb::Perturbation;
 
 #[derive(Clone, Debug, Serialize)]
 pub struct StepError {
@@ -135,17 +79,6 @@ pub struct ReplayReport {
     pub median_delta_rad: Option<f64>,
     pub median_delta_rad_contact: Option<f64>,
     pub mean_delta_rad: Option<f64>,
-}
-
-pub(crate) fn state_of(o: &ObservationRecord) -> RobotState {
-    RobotState {
-        q: o.q,
-        dq: o.dq,
-        o_t_ee: o.ee_pose,
-        o_f_ext_hat_k: o.wrench,
-        gripper_width: o.gripper_width,
-        gripper_closed: o.gripper_closed,
-    }
 }
 
 /// The step of an episode of `m` steps at the phase of step `i` of one of `n` steps:
@@ -373,7 +306,7 @@ pub fn replay<O: Ops>(
             None => (None, None),
         };
         let proprio = (cfg.proprio_dim > 0)
-            .then(|| crate::control::proprio_from_state(&state_of(obs), cfg.proprio_dim));
+            .then(|| RobotState::from_observation(obs).proprio(cfg.proprio_dim));
         let mut inputs = StepInputs {
             images,
             tactile: tac,
@@ -392,7 +325,7 @@ pub fn replay<O: Ops>(
             None => (None, None),
         };
         chunks += 1;
-        let force_n = state_of(obs).force_norm();
+        let force_n = RobotState::from_observation(obs).force_norm();
         let mut chunk_l1 = Vec::new();
         for (i, (_, o)) in window.iter().enumerate() {
             let rec = ep

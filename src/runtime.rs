@@ -58,7 +58,7 @@ impl Checkpoint {
     /// A named preset with random bf16 weights; `NAME:q8` or `NAME:q4` quantizes them as they
     /// are loaded, as `tacfilm quantize` would (see [`crate::quant`]).
     pub fn random(name: &str, seed: u64) -> Result<Self> {
-        let (preset, quant) = crate::quant::split_preset(name)?;
+        let (preset, quant) = crate::checkpoint::quantize::split_preset(name)?;
         let mut store = WeightStore::random(seed, DType::BF16);
         if let Some(d) = quant {
             store.quantize_on_load(d)?;

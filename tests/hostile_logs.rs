@@ -1262,8 +1262,14 @@ fn decoding_a_logs_frames_is_checked_against_the_memory_budget() {
     let mut log = EpisodeLog::create(&path, &meta("vision")).unwrap();
     for step in 0..40 {
         let t = T0 + step * STEP_NS;
-        log.image("/camera/third_person", t, "camera/third_person", "png", &png)
-            .unwrap();
+        log.image(
+            "/camera/third_person",
+            t,
+            "camera/third_person",
+            "png",
+            &png,
+        )
+        .unwrap();
         log.observation(t, &obs(step)).unwrap();
         log.action(
             t,
@@ -1294,8 +1300,9 @@ fn decoding_a_logs_frames_is_checked_against_the_memory_budget() {
     assert_no_crash(&o, "export under a 4 MiB budget");
     assert!(!o.status.success(), "{e}");
     assert!(
-        e.contains("episode_000.mcap: decoding the 40 images on /camera/third_person would take 35 MiB")
-            && e.contains("the memory budget is 4.0 MiB"),
+        e.contains(
+            "episode_000.mcap: decoding the 40 images on /camera/third_person would take 35 MiB"
+        ) && e.contains("the memory budget is 4.0 MiB"),
         "{e}"
     );
     let o = export("unlimited", "big");

@@ -108,7 +108,7 @@ fn quantized_fixtures_load_run_and_match_across_backends() {
         let (want, _) = load_and_step(&cpu, &float, &inp).unwrap();
         for (qi, dtype) in DType::QUANT.into_iter().enumerate() {
             let out = tmp.join(format!("{name}-{dtype}"));
-            let reports = tacfilm::quant::quantize_checkpoint(&dir, &out, dtype)
+            let reports = tacfilm::checkpoint::quantize::quantize_checkpoint(&dir, &out, dtype)
                 .unwrap_or_else(|e| panic!("{name} {dtype}: {e:#}"));
             assert!(
                 reports.iter().any(|r| r.quantized > 0),
@@ -121,7 +121,7 @@ fn quantized_fixtures_load_run_and_match_across_backends() {
                 let (b0, p0) = float.store.totals(prefix);
                 let (b1, p1) = ck.store.totals(prefix);
                 assert_eq!(p0, p1, "{name} {comp}: parameter count changed");
-                let q = tacfilm::quant::COMPONENTS
+                let q = tacfilm::checkpoint::quantize::COMPONENTS
                     .iter()
                     .any(|c| prefix.starts_with(c));
                 if !q {
@@ -166,10 +166,11 @@ fn quantizing_twice_and_overwriting_are_refused() {
     let dir = fixtures().into_iter().next().unwrap();
     let tmp = std::env::temp_dir().join(format!("tacfilm-quant2-{}", std::process::id()));
     let q8 = tmp.join("q8");
-    tacfilm::quant::quantize_checkpoint(&dir, &q8, DType::Q8_0).unwrap();
-    let again = tacfilm::quant::quantize_checkpoint(&q8, &tmp.join("q8q4"), DType::Q4_0);
+    tacfilm::checkpoint::quantize::quantize_checkpoint(&dir, &q8, DType::Q8_0).unwrap();
+    let again =
+        tacfilm::checkpoint::quantize::quantize_checkpoint(&q8, &tmp.join("q8q4"), DType::Q4_0);
     assert!(again.unwrap_err().to_string().contains("already quantized"));
-    let over = tacfilm::quant::quantize_checkpoint(&dir, &q8, DType::Q4_0);
+    let over = tacfilm::checkpoint::quantize::quantize_checkpoint(&dir, &q8, DType::Q4_0);
     assert!(over
         .unwrap_err()
         .to_string()

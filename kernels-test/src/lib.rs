@@ -68,7 +68,7 @@ pub fn assert_all_pass(report: &Report) {
         "{} of {} parity cases failed on {}",
         failed.len(),
         report.cases.len(),
-        report.adapter.name
+        report.backend
     );
     assert!(report.passed);
 }

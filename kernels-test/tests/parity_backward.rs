@@ -9,7 +9,8 @@ use tacfilm::dtype::DType;
 use tacfilm::gpu::device::AdapterChoice;
 use tacfilm::gpu::{GpuOps, GpuOptions};
 use tacfilm::ops::backward::LinearWants;
-use tacfilm::parity_backward::{self, cases, BackwardCase, Report};
+use tacfilm::parity::backward::{self as parity_backward, cases, BackwardCase};
+use tacfilm::parity::Report;
 
 fn run_quiet(gpu: &GpuOps, cases: &[BackwardCase]) -> Report {
     parity_backward::run(gpu, cases, |_| {})

@@ -1,7 +1,7 @@
 //! `tacfilm bench`: one policy step per fusion mode on the GPU and the CPU path.
 
-use crate::BenchArgs;
 use anyhow::Result;
+use std::path::PathBuf;
 
 pub fn bench(args: BenchArgs) -> Result<i32> {
     let BenchArgs {
@@ -81,7 +81,7 @@ fn bench_train(
     batch: usize,
     reps: usize,
     cpu: bool,
-    device: &crate::DeviceArgs,
+    device: &super::DeviceArgs,
     json: bool,
 ) -> Result<i32> {
     use tacfilm::train::count;
@@ -156,4 +156,61 @@ fn bench_train(
         println!("{}", serde_json::to_string_pretty(&all)?);
     }
     Ok(0)
+}
+
+#[derive(clap::Args)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm bench --quick\n",
+    "  tacfilm bench --count-only --config openvla-7b-sparsh\n",
+    "  tacfilm bench --config small-tacfilm --mode film --reps 20 --markdown bench.md\n",
+))]
+pub struct BenchArgs {
+    /// The model config to time: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
+    #[arg(long, default_value = "tiny-tacfilm")]
+    pub config: String,
+    #[command(flatten)]
+    pub device: super::DeviceArgs,
+    /// Print the report as JSON on stdout (and no progress lines).
+    #[arg(long)]
+    pub json: bool,
+    /// 3 repetitions, whatever --reps says; under a minute on the software adapter.
+    #[arg(long)]
+    pub quick: bool,
+    /// Skip the faer CPU path.
+    #[arg(long)]
+    pub no_cpu: bool,
+    /// Only count FLOPs, parameters and tokens per mode: no GPU, no timing.
+    ///
+    /// Needs no GPU and no weights, so it runs at any config (openvla-7b-sparsh too) on any
+    /// machine.
+    #[arg(long)]
+    pub count_only: bool,
+    /// Time (or with --count-only, count) one training step instead of one inference step.
+    ///
+    /// Per fusion mode: forward, backward and AdamW of the default recipe (LoRA r = 32 on the
+    /// backbone, fusion and head fully) on random weights. With --count-only: FLOPs, trainable
+    /// parameters and the memory of one step at batch 1 and 8, with and without activation
+    /// checkpointing, by running the step on a counting backend (no GPU, no weights).
+    #[arg(long)]
+    pub train: bool,
+    /// Samples per timed training step (--train).
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 1024), default_value_t = 1)]
+    pub train_batch: usize,
+    /// Only the fusion modes whose name contains this (none, film_all, concat_pooled, ...).
+    ///
+    /// The modes: none, film_all, film_early, film_middle, film_late, concat_pooled,
+    /// concat_patches, cross_attn.
+    #[arg(long)]
+    pub mode: Option<String>,
+    /// Timed steps per mode on the GPU, each paired with the vision-only policy (CPU: at most 3).
+    #[arg(long, value_parser = tacfilm::cli::int(1usize, 100_000), default_value_t = 10)]
+    pub reps: usize,
+    /// Also write the markdown table to this file.
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+    /// Run the fusion modes with this tactile encoder at its published size (sparsh-base,
+    /// t3-medium; repeat or comma-separate for several): FLOPs and latency per encoder.
+    #[arg(long, value_delimiter = ',')]
+    pub tactile_encoder: Vec<String>,
 }

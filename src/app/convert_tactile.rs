@@ -21,6 +21,11 @@ pub enum VariantArg {
 }
 
 #[derive(Args, Debug)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm convert-tactile --kind sparsh --ckpt dino_vitbase.ckpt --out my-ckpt/\n",
+    "  tacfilm convert-tactile --kind t3 --encoder encoders/digit.pth --trunk trunk.pth --out my-ckpt/\n",
+))]
 pub struct ConvertTactileArgs {
     /// Which encoder the files are.
     #[arg(long, value_enum)]

@@ -367,3 +367,35 @@ pub fn check(dirs: &[PathBuf], json: bool) -> Result<i32> {
     }
     Ok(if problems.is_empty() { 0 } else { 1 })
 }
+
+/// `tacfilm dataset ...`.
+#[derive(clap::Subcommand)]
+pub enum DatasetCommand {
+    /// Episodes, steps, labels, durations, cameras and the tactile rate.
+    Info {
+        /// Episode logs or folders of them (searched recursively; discarded/ is left out).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Every episode's facts as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Gaps, clock jumps, missing frames, steps without actions, truncated files: each named
+    /// with its file and time; exit status 1 if any.
+    Check {
+        /// Episode logs or folders of them (searched recursively; discarded/ is left out).
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// The problems as JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// `tacfilm dataset info|check`.
+pub fn dataset(what: &DatasetCommand) -> Result<i32> {
+    match what {
+        DatasetCommand::Info { dirs, json } => info(dirs, *json),
+        DatasetCommand::Check { dirs, json } => check(dirs, *json),
+    }
+}

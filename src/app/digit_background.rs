@@ -9,6 +9,11 @@ use tacfilm::io::digit_background as store;
 use tacfilm::io::TactileSensor;
 
 #[derive(Args, Debug)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm digit-background --tactile digit:D20001\n",
+    "  tacfilm digit-background --tactile v4l2:/dev/video2 --out bg.png --frames 60\n",
+))]
 pub struct DigitBackgroundArgs {
     /// The sensor: digit:SERIAL (stored per serial) or v4l2:/dev/videoN (needs --out).
     #[arg(long)]

@@ -1,8 +1,9 @@
 //! `tacfilm infer`: one policy step on a given observation.
 
 use super::open_checkpoint;
-use crate::{DeviceKind, InferArgs};
+use super::DeviceKind;
 use anyhow::Result;
+use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
 use tacfilm::gpu::GpuOps;
@@ -143,4 +144,86 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
         }
     }
     Ok(0)
+}
+
+#[derive(clap::Args)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm infer ./my-ckpt --prompt \"insert the peg\" --image cam.png \\\n",
+    "      --tactile touch.png --tactile-prev touch-prev.png --json\n",
+    "  tacfilm infer --random-weights openvla-7b-sparsh --device cpu\n",
+))]
+pub struct InferArgs {
+    /// Checkpoint directory or Hugging Face repo id org/name[@revision] (omit with --random-weights).
+    ///
+    /// A directory as published: config.json, safetensors shards, .pt heads,
+    /// dataset_statistics.json, tacfilm.json. A repo id `org/name` or `org/name@revision`
+    /// (a branch, tag or commit; default: main) is resolved offline from the local Hugging
+    /// Face cache ($HF_HUB_CACHE, else $HF_HOME/hub, else $XDG_CACHE_HOME/huggingface/hub,
+    /// else ~/.cache/huggingface/hub) and never downloaded; a path that exists wins over a
+    /// repo id of the same spelling.
+    pub ckpt: Option<PathBuf>,
+    /// Seeded random weights instead: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
+    ///
+    /// openvla-7b-sparsh has the real OpenVLA-OFT + Sparsh shapes. Images, tactile frames and
+    /// proprio may then be left out: stand-ins of the right shapes are used.
+    #[arg(long)]
+    pub random_weights: Option<String>,
+    /// The language instruction given to the policy.
+    #[arg(long, default_value = "pick up the peg and insert it")]
+    pub prompt: String,
+    /// A camera image (PNG/JPEG, any size); repeat for each view, third-person first.
+    ///
+    /// Each is resized to the vision tower's input as OpenVLA-OFT does at evaluation time.
+    #[arg(long = "image")]
+    pub images: Vec<PathBuf>,
+    /// The current tactile frame (PNG/JPEG); a Sparsh encoder also needs --tactile-prev, a T3
+    /// encoder reads this frame alone.
+    #[arg(long)]
+    pub tactile: Option<PathBuf>,
+    /// The tactile frame `frame_stride` frames before --tactile (PNG/JPEG).
+    ///
+    /// The stride is the checkpoint's (tacfilm.json's tactile_encoder.frame_stride, default 5).
+    #[arg(long)]
+    pub tactile_prev: Option<PathBuf>,
+    /// A no-contact background frame to subtract (default: the frames are already subtracted).
+    #[arg(long)]
+    pub tactile_bg: Option<PathBuf>,
+    /// Proprio in robot units, comma-separated (normalised with the checkpoint's statistics).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true,
+          value_parser = tacfilm::cli::float(-1e4f32, 1e4))]
+    pub proprio: Option<Vec<f32>>,
+    /// Where the policy runs: gpu (wgpu, on the --adapter) or cpu (faer).
+    #[arg(long, value_enum, default_value = "gpu")]
+    pub device: DeviceKind,
+    #[command(flatten)]
+    pub gpu: super::DeviceArgs,
+    /// For a checkpoint without tacfilm.json: libero, aloha or bridge.
+    ///
+    /// Sets the chunk, the action and proprio dims and the normalisation that OpenVLA-OFT
+    /// uses on that platform (libero: 8 actions of 7, aloha: 25 of 14, bridge: 5 of 7). A
+    /// checkpoint with tacfilm.json declares these itself, and the flag is ignored.
+    #[arg(long)]
+    pub platform: Option<String>,
+    /// Which entry of the checkpoint's dataset statistics un-normalises the actions.
+    ///
+    /// A key of dataset_statistics.json (or of config.json's norm_stats), e.g. the training
+    /// dataset's name. Default: the key tacfilm.json names, else the only entry; statistics
+    /// with several entries and no default need this.
+    #[arg(long)]
+    pub unnorm_key: Option<String>,
+    /// Centre-crop 0.9 of the image area (checkpoints trained with crop augmentation).
+    ///
+    /// The crop (side √0.9, centred) is resized back to the tower's input, as OpenVLA-OFT
+    /// evaluates policies trained with random-crop augmentation.
+    #[arg(long)]
+    pub center_crop: bool,
+    /// Fold unmerged LoRA weights (OFT+ vision backbones) into the base weights at load.
+    ///
+    /// Without it the LoRA factors are kept apart and applied at every step.
+    #[arg(long)]
+    pub merge_lora: bool,
+    /// Print the action chunk (robot units and normalised), timings and device as JSON.
+    #[arg(long)]
+    pub json: bool,
 }

@@ -89,3 +89,20 @@ pub fn info(json: bool, backend: Option<&str>) -> Result<i32> {
     }
     Ok(0)
 }
+
+#[derive(clap::Args)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm info\n",
+    "  tacfilm info --backend vulkan --json\n",
+))]
+pub struct InfoArgs {
+    /// Print the adapters and their cached matmul tuning as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Only the adapters of this graphics API: vulkan, metal, dx12, gl or all.
+    ///
+    /// Default: $TACFILM_BACKEND, else $WGPU_BACKEND, else all.
+    #[arg(long)]
+    pub backend: Option<String>,
+}

@@ -12,6 +12,11 @@ use tacfilm::runtime::Checkpoint;
 use tacfilm::train::full;
 
 #[derive(Args, Debug)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm init --config tiny-tacfilm --fusion none --num-images 2 --out base/\n",
+    "  tacfilm init --from trained-base/ --fusion film-late --tactile-encoder enc.safetensors --out film-late/\n",
+))]
 pub struct InitArgs {
     /// The directory to create (new or empty).
     #[arg(long)]

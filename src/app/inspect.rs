@@ -224,3 +224,31 @@ impl TactileDesc {
         })
     }
 }
+
+#[derive(clap::Args)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm inspect ./my-ckpt\n",
+    "  tacfilm inspect moojink/openvla-7b-oft-finetuned-libero-spatial --platform libero --json\n",
+))]
+pub struct InspectArgs {
+    /// Checkpoint: a directory, or a Hugging Face repo id org/name[@revision] (cached).
+    ///
+    /// A directory as published: config.json, safetensors shards, .pt heads,
+    /// dataset_statistics.json, tacfilm.json. A repo id `org/name` or `org/name@revision`
+    /// (a branch, tag or commit; default: main) is resolved offline from the local Hugging
+    /// Face cache ($HF_HUB_CACHE, else $HF_HOME/hub, else $XDG_CACHE_HOME/huggingface/hub,
+    /// else ~/.cache/huggingface/hub) and never downloaded; a path that exists wins over a
+    /// repo id of the same spelling.
+    pub ckpt: PathBuf,
+    /// Print the description as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// For a checkpoint without tacfilm.json: libero, aloha or bridge.
+    ///
+    /// Sets the chunk, the action and proprio dims and the normalisation that OpenVLA-OFT
+    /// uses on that platform (libero: 8 actions of 7, aloha: 25 of 14, bridge: 5 of 7). A
+    /// checkpoint with tacfilm.json declares these itself, and the flag is ignored.
+    #[arg(long)]
+    pub platform: Option<String>,
+}

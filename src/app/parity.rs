@@ -1,11 +1,11 @@
 //! `tacfilm parity`: every GPU kernel, forward and backward, against the CPU reference on this
 //! adapter.
 
-use crate::DeviceArgs;
+use super::DeviceArgs;
 use anyhow::Result;
 use serde::Serialize;
 use tacfilm::gpu::{verify, GpuOps, GpuOptions};
-use tacfilm::{parity, parity_backward};
+use tacfilm::parity::{self, backward as parity_backward};
 
 /// Which kernels `--only` keeps.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -22,7 +22,7 @@ pub enum Only {
 struct JsonReport<'a> {
     adapter: &'a tacfilm::gpu::device::AdapterReport,
     cases: &'a [parity::CaseResult],
-    backward_cases: &'a [parity_backward::CaseResult],
+    backward_cases: &'a [parity::CaseResult],
     /// Every kernel variant the runtime can pick, checked by its first-run cases.
     kernel_variants: &'a [verify::VariantStatus],
     passed: bool,
@@ -131,7 +131,7 @@ pub fn parity(
     let passed = fwd.passed && bwd.passed && variants_ok;
     if json {
         let doc = JsonReport {
-            adapter: &fwd.adapter,
+            adapter: &gpu.report(),
             cases: &fwd.cases,
             backward_cases: &bwd.cases,
             kernel_variants: &variants,
@@ -155,4 +155,30 @@ pub fn parity(
         );
     }
     Ok(if passed { 0 } else { 1 })
+}
+
+#[derive(clap::Args)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm parity\n",
+    "  tacfilm parity --adapter software --op linear --json\n",
+    "  # Only the training kernels, only attention's\n",
+    "  tacfilm parity --only backward --op attention\n",
+))]
+pub struct ParityArgs {
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// Print every case and the verdict as JSON on stdout (exit status 1 if one fails).
+    #[arg(long)]
+    pub json: bool,
+    /// Also the full model shapes on the software adapter (a hardware GPU always runs them).
+    #[arg(long)]
+    pub real_shapes: bool,
+    /// Only the cases whose op name contains this (linear, attention, rope, film, adamw,
+    /// l1_loss, ...; `_backward` selects every gradient op).
+    #[arg(long)]
+    pub op: Option<String>,
+    /// Only the forward kernels or only the backward ones (default: both).
+    #[arg(long, value_enum)]
+    pub only: Option<Only>,
 }

@@ -1,6 +1,6 @@
 //! `tacfilm pretrain-tactile`: the small tactile encoder pretrained on the logs' sensor frames.
 
-use crate::DeviceKind;
+use super::DeviceKind;
 use anyhow::{ensure, Result};
 use clap::{Args, ValueEnum};
 use std::path::PathBuf;
@@ -20,6 +20,11 @@ pub enum ObjectiveArg {
 }
 
 #[derive(Args, Debug)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm pretrain-tactile --data demos/ --out tactile_encoder.safetensors --steps 500\n",
+    "  tacfilm pretrain-tactile --data demos/ --out enc.safetensors --objective contact --json\n",
+))]
 pub struct PretrainArgs {
     /// Episode logs, or folders of them, whose /tactile frames to learn from.
     #[arg(long, required = true, num_args = 1..)]

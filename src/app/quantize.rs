@@ -15,6 +15,11 @@ pub enum QuantArg {
 }
 
 #[derive(Args, Debug)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm quantize ./my-policy --to q8 --out ./my-policy-q8\n",
+    "  tacfilm quantize ./my-policy --to q4 --out ./my-policy-q4 --json\n",
+))]
 pub struct QuantizeArgs {
     /// The float checkpoint directory.
     pub ckpt: PathBuf,
@@ -34,7 +39,7 @@ pub fn quantize(a: &QuantizeArgs) -> Result<i32> {
         QuantArg::Q8 => DType::Q8_0,
         QuantArg::Q4 => DType::Q4_0,
     };
-    let reports = tacfilm::quant::quantize_checkpoint(&a.ckpt, &a.out, dtype)?;
+    let reports = tacfilm::checkpoint::quantize::quantize_checkpoint(&a.ckpt, &a.out, dtype)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&reports)?);
         return Ok(0);

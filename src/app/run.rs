@@ -2,8 +2,9 @@
 //! demonstrations, and the built-in demo.
 
 use super::open_checkpoint;
-use crate::{ActionSpaceArg, DemoArgs, DeviceKind, LoopArgs, Outcome, RecordArgs, RunArgs};
+use super::{ActionSpaceArg, DeviceKind, Outcome};
 use anyhow::Result;
+use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::runtime::Checkpoint;
 
@@ -608,4 +609,259 @@ fn ask_outcome(interrupted: &std::sync::atomic::AtomicBool) -> Option<Outcome> {
             ),
         }
     }
+}
+
+/// What `run` and `record` share: the devices, the loop, the safety limits and the log.
+#[derive(clap::Args, Clone)]
+pub struct LoopArgs {
+    /// Take flags from a TOML file; flags given on the command line override it.
+    ///
+    /// Its keys are this command's flags in snake case (`max_seconds = 30`,
+    /// `robot = "franka://172.16.0.2"`, `no_realtime = true`); a key that is not one of them is
+    /// an error. The checkpoint is not a flag: give it on the command line.
+    #[arg(long, value_name = "FILE.toml")]
+    pub config: Option<PathBuf>,
+    /// The arm: franka://HOST[?fci=5|10], or sim (the built-in simulated arm).
+    ///
+    /// franka:// connects over FCI at once, so an unreachable host fails before anything loads;
+    /// fci=5 is Panda/FER, fci=10 is FR3, and without it the version is negotiated.
+    #[arg(long, default_value = "sim")]
+    pub robot: String,
+    /// Third-person camera: v4l2:/dev/videoN, replay:FILE.mcap or synthetic.
+    ///
+    /// synthetic draws the simulated arm's scene; replay: plays a recorded episode's frames.
+    #[arg(long, default_value = "synthetic")]
+    pub camera: String,
+    /// Wrist camera, as --camera (default: none, or --camera's wrist view for two-view policies).
+    ///
+    /// Without it a policy that takes two views reads the --camera source a second time as
+    /// its wrist view (synthetic and replay: sources have one), and a one-view policy gets none.
+    #[arg(long)]
+    pub wrist_camera: Option<String>,
+    /// Tactile sensor: digit:SERIAL, v4l2:/dev/videoN, replay:FILE.mcap or synthetic.
+    ///
+    /// Opened only when the policy uses touch (always when recording).
+    #[arg(long, default_value = "synthetic")]
+    pub tactile: String,
+    /// A DIGIT's no-contact background: FILE, or at-open (averaged when the sensor opens,
+    /// whatever touches it then). Default: the one `tacfilm digit-background` stored for the
+    /// serial, else at open with a warning.
+    #[arg(long, value_name = "FILE|at-open")]
+    pub tactile_bg: Option<String>,
+    /// The language instruction given to the policy, and logged with the episode.
+    #[arg(long, default_value = "insert the peg into the hole")]
+    pub prompt: String,
+    /// The episode log to write (.mcap); an existing file is an error, before anything connects.
+    #[arg(long, default_value = "episode.mcap")]
+    pub log: PathBuf,
+    /// Control rate (Hz), 1 to 100.
+    #[arg(long, value_parser = tacfilm::cli::float(0.1, 1000.0), default_value_t = 10.0)]
+    pub hz: f64,
+    /// Episode length limit (s), at most a day (86400 s).
+    #[arg(long, value_parser = tacfilm::cli::float(0.1, 86400.0), default_value_t = 60.0)]
+    pub max_seconds: f64,
+    /// What an action means: deltas of the measured end-effector pose, or absolute poses.
+    #[arg(long, value_enum, default_value = "ee_delta")]
+    pub action_space: ActionSpaceArg,
+    /// Safety limits from a TOML file (the --max-force and --stale-ms flags override it).
+    ///
+    /// Its keys are the fields of SafetyLimits, each optional: workspace_min and workspace_max
+    /// (m, base frame), max_step_translation (m), max_step_rotation (rad), max_speed (m/s),
+    /// max_force (N), stale_ms (ms). Default: the built-in limits (30 N, 250 ms, 0.1 m/s,
+    /// 0.01 m and 0.05 rad per step).
+    #[arg(long)]
+    pub safety: Option<PathBuf>,
+    /// Stop when the external force exceeds this (N; default: 30, or the --safety file's).
+    #[arg(long, value_parser = tacfilm::cli::float(0.1, 1e4))]
+    pub max_force: Option<f64>,
+    /// Hold when a sensor's newest frame is older than this (ms; default: 250, or --safety's).
+    #[arg(long, value_parser = tacfilm::cli::float(1.0, 60000.0))]
+    pub stale_ms: Option<f64>,
+    /// Accept safety limits beyond the arm's published envelope (written to the log).
+    ///
+    /// The envelope: force up to 100 N, speed up to 1.7 m/s and 2.5 rad/s, sensors at most 1 s
+    /// stale. Each limit beyond it is written to the episode log.
+    #[arg(long)]
+    pub override_envelope: bool,
+    /// (franka) Run the robot's automatic error recovery on connect.
+    #[arg(long)]
+    pub recover_errors: bool,
+    /// (franka) No gripper is attached (or it is not to be used).
+    #[arg(long)]
+    pub no_gripper: bool,
+    /// (franka) Run without realtime scheduling (the choice is written to the log).
+    ///
+    /// By default, as libfranka does, the control thread must get SCHED_FIFO on a realtime
+    /// kernel; without one (a workstation, a simulator) give this.
+    #[arg(long)]
+    pub no_realtime: bool,
+    /// The task's name, logged with the episode; `tacfilm eval` groups by it.
+    #[arg(long, default_value = "task")]
+    pub task: String,
+    /// The method's name, logged with the episode; `tacfilm eval` groups by it.
+    ///
+    /// Default: the policy's fusion mode (film (pre_attn), concat (pooled), ...), or teleop when
+    /// recording.
+    #[arg(long)]
+    pub method: Option<String>,
+    /// The outcome, instead of asking at the terminal after the episode (y, d and n too).
+    ///
+    /// Default: asked when stdin is a terminal; otherwise the episode stays unlabelled (label it
+    /// later with `tacfilm label`).
+    #[arg(long, value_enum)]
+    pub label: Option<Outcome>,
+    /// Print the episode summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Simulator fault injection: STEP:NEWTONS adds a pressing force from that step on.
+    #[arg(long, hide = true)]
+    pub sim_inject_force: Option<String>,
+    /// Simulator fault injection: the synthetic tactile sensor stops after N frames.
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, 1_000_000_000), hide = true)]
+    pub sim_tactile_stop_after: Option<u64>,
+    /// Simulator fault injection: `N:MS`, the N-th command (from 0) takes MS ms (the step
+    /// after it misses its deadline).
+    #[arg(long, hide = true)]
+    pub sim_stall: Option<String>,
+    /// Simulator fault injection: the robot reports a reflex from this step on.
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, 1_000_000_000), hide = true)]
+    pub sim_fail_at_step: Option<u64>,
+    /// (mujoco) The first episode's seed (the base's pose); each next episode adds one.
+    #[arg(long, value_parser = tacfilm::cli::int(0u64, u64::MAX))]
+    pub seed: Option<u64>,
+    /// (mujoco) Lockstep: each step advances the simulation one control period, the run's clock
+    /// is simulated time, and the run is reproducible from its seed.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// (mujoco, lockstep) The policy's latency in simulated time (ms; default: as measured).
+    #[arg(long, value_parser = tacfilm::cli::float(0.0, 60000.0), requires = "lockstep")]
+    pub latency_ms: Option<f64>,
+    /// A camera perturbation on the live frames: dim=F (F dimmer) or drop=F (a fraction F of
+    /// the frames never arrive; the previous one stays the newest), F in [0, 1).
+    #[arg(long, value_name = "dim=F|drop=F")]
+    pub perturb: Option<String>,
+}
+
+#[derive(clap::Args, Clone)]
+#[command(
+    args_override_self = true,
+    after_help = concat!(
+        "Examples:\n",
+        "  # A Franka with a USB camera and a DIGIT; the outcome given up front\n",
+        "  tacfilm run ./my-ckpt --robot franka://172.16.0.2 --camera v4l2:/dev/video0 \\\n",
+        "      --tactile digit:D20001 --task peg-1mm --label y\n",
+        "  # The devices and limits of a lab's file, at most 30 s\n",
+        "  tacfilm run ./my-ckpt --config lab.toml --max-seconds 30\n",
+        "  # A dry run on the simulated arm, without a checkpoint\n",
+        "  tacfilm run --random-weights tiny-tacfilm --device cpu --log dry-run.mcap\n",
+    )
+)]
+pub struct RunArgs {
+    /// Checkpoint directory or Hugging Face repo id org/name[@revision] (omit with --random-weights).
+    ///
+    /// A directory as published: config.json, safetensors shards, .pt heads,
+    /// dataset_statistics.json, tacfilm.json. A repo id `org/name` or `org/name@revision`
+    /// (a branch, tag or commit; default: main) is resolved offline from the local Hugging
+    /// Face cache ($HF_HUB_CACHE, else $HF_HOME/hub, else $XDG_CACHE_HOME/huggingface/hub,
+    /// else ~/.cache/huggingface/hub) and never downloaded; a path that exists wins over a
+    /// repo id of the same spelling.
+    pub ckpt: Option<PathBuf>,
+    /// Seeded random weights instead: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
+    ///
+    /// The loop runs as with a checkpoint, but the policy has no skill.
+    #[arg(long)]
+    pub random_weights: Option<String>,
+    /// Actions of each chunk to execute before the next inference, 1 to 4096 (default: all).
+    #[arg(long, value_parser = tacfilm::cli::int(1u32, 4096))]
+    pub execute_steps: Option<u32>,
+    /// What touch the policy is given: own (its sensor's), none or shuffled (an ablation).
+    ///
+    /// none: the sensor's background as both frames of every pair (no contact); shuffled: for
+    /// the run's episode k, episode file (k mod count) of --touch-source's sorted list, its
+    /// pair logged at step min(i, m−1) at control step i. The log still records the sensor's
+    /// real frames, the guard judges them, and the episode's metadata names the touch given
+    /// (`touch`, `touch_source`). Only for a policy that uses touch.
+    #[arg(long, value_name = "own|none|shuffled", default_value = "own",
+          value_parser = clap::builder::PossibleValuesParser::new(["own", "none", "shuffled"]))]
+    pub touch: String,
+    /// The episode log or folder of them whose touch --touch shuffled gives the policy.
+    #[arg(long, value_name = "LOG_OR_DIR")]
+    pub touch_source: Option<PathBuf>,
+    /// Where the policy runs: gpu (wgpu, on the --adapter) or cpu (faer).
+    #[arg(long, value_enum, default_value = "gpu")]
+    pub device: DeviceKind,
+    #[command(flatten)]
+    pub gpu: super::DeviceArgs,
+    #[command(flatten)]
+    pub lp: LoopArgs,
+}
+
+#[derive(clap::Args, Clone)]
+#[command(
+    args_override_self = true,
+    after_help = concat!(
+        "Examples:\n",
+        "  tacfilm record --teleop spacemouse --log demo-01.mcap\n",
+        "  tacfilm record --config lab.toml --log demo-02.mcap --label success\n",
+        "  # A dry run: a fixed motion on the simulated arm\n",
+        "  tacfilm record --teleop scripted --max-seconds 5 --log dry-run.mcap --label n\n",
+        "  # A session of 80 demonstrations in one folder (run again to add to it)\n",
+        "  tacfilm record --episodes 80 --out demos/peg --task peg --prompt \"insert the peg\"\n",
+    )
+)]
+pub struct RecordArgs {
+    /// The operator's device: spacemouse, spacemouse:/dev/hidrawN or scripted.
+    ///
+    /// spacemouse finds a 3Dconnexion SpaceMouse by its USB vendor id; spacemouse:/dev/hidrawN
+    /// opens that node; scripted plays a fixed motion on the built-in sim (for dry runs) and
+    /// is the peg-insertion expert on a mujoco: robot.
+    #[arg(long, visible_alias = "operator", default_value = "spacemouse")]
+    pub teleop: String,
+    /// Translation gain: metres per step at full deflection (m).
+    #[arg(long, value_parser = tacfilm::cli::float(1e-6, 1.0), default_value_t = 0.01)]
+    pub teleop_translation_gain: f64,
+    /// Rotation gain: radians per step at full deflection (rad).
+    #[arg(long, value_parser = tacfilm::cli::float(1e-6, 1.0), default_value_t = 0.04)]
+    pub teleop_rotation_gain: f64,
+    /// Record a session of N episodes into --out (instead of one episode into --log).
+    ///
+    /// Between episodes: the outcome (y/d/n), keep (Enter), discard (x) or re-record (r) the
+    /// take, q to keep it and stop; then the reset phase (the simulated arm is driven back to
+    /// its start pose; at a terminal, Enter starts the next episode). Without a terminal every
+    /// take is kept, labelled with --label.
+    #[arg(long, requires = "out", value_parser = tacfilm::cli::int(1u32, 100_000))]
+    pub episodes: Option<u32>,
+    /// The session folder: episode_000.mcap, episode_001.mcap, ... (created if missing; a
+    /// folder that holds a session already is added to, numbering on).
+    #[arg(long, requires = "episodes", value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// The session's answers as keys, in order (tests and dry runs): y/d/n/- outcome, then
+    /// k/x/r/q for the take, then Enter (k) or q at an operator reset.
+    #[arg(long, hide = true)]
+    pub session_keys: Option<String>,
+    #[command(flatten)]
+    pub lp: LoopArgs,
+}
+
+#[derive(clap::Args)]
+#[command(after_help = concat!(
+    "Examples:\n",
+    "  tacfilm demo --device cpu\n",
+    "  tacfilm demo --seconds 30 --log demo.mcap --json\n",
+))]
+pub struct DemoArgs {
+    /// How long the demo runs (s).
+    #[arg(long, value_parser = tacfilm::cli::float(0.1, 86400.0), default_value_t = 10.0)]
+    pub seconds: f64,
+    /// The episode log to write (.mcap); a rerun replaces it.
+    #[arg(long, default_value = "tacfilm-demo.mcap")]
+    pub log: PathBuf,
+    /// Where the policy runs (gpu falls back to cpu when no adapter is found).
+    #[arg(long, value_enum, default_value = "gpu")]
+    pub device: DeviceKind,
+    #[command(flatten)]
+    pub gpu: super::DeviceArgs,
+    /// Print the episode summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
 }

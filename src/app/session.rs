@@ -9,7 +9,7 @@
 //! phase: the simulated arm is driven back to its start pose (scripted), and at a terminal the
 //! operator resets the scene and presses Enter (or `q` to end the session).
 
-use crate::LoopArgs;
+use super::run::LoopArgs;
 use anyhow::{bail, ensure, Context, Result};
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -264,12 +264,12 @@ impl Keys {
     }
 
     /// The outcome from the script (`-` or the end of it: unlabelled).
-    pub fn outcome(&mut self) -> Option<crate::Outcome> {
+    pub fn outcome(&mut self) -> Option<super::Outcome> {
         let k = self.next_key(
             "outcome? [y] success  [d] direct  [n] fail  [-] skip: ",
             &AtomicBool::new(false),
         )?;
-        <crate::Outcome as clap::ValueEnum>::from_str(&k.to_string(), true).ok()
+        <super::Outcome as clap::ValueEnum>::from_str(&k.to_string(), true).ok()
     }
 
     /// Keep, discard or re-record the take (Enter keeps; Ctrl-C or end of input keeps too).

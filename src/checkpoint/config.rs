@@ -726,8 +726,9 @@ const MIN_PIXEL_STD: f32 = 1e-3;
 const MAX_PIXEL_STD: f32 = 1e3;
 /// Tactile input channels: the runtime feeds the (current, previous) RGB frame pair.
 const TACTILE_CHANS: usize = 6;
-/// `frame_stride` must reach back within the tactile frame ring.
-const MAX_FRAME_STRIDE: usize = crate::io::digit::RING_LEN - 1;
+/// Sensor frames a tactile pair may span (`frame_stride`): about a second at 60 fps. The
+/// sensor's frame ring (`io::digit::RING_LEN`) is sized from it.
+pub const MAX_FRAME_STRIDE: usize = 63;
 
 const STAT_KEYS: [&str; 6] = ["mean", "std", "min", "max", "q01", "q99"];
 const TOWER_NAMES: [&str; 2] = ["featurizer", "fused_featurizer"];

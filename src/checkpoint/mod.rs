@@ -3,6 +3,7 @@
 pub mod config;
 pub mod hub;
 pub mod pt;
+pub mod quantize;
 pub mod random;
 pub mod store;
 pub mod tactile;

@@ -69,7 +69,7 @@ pub struct WeightStore {
     owned: Vec<Vec<u8>>,
     files: Vec<PathBuf>,
     tensors: HashMap<String, TensorInfo>,
-    /// Quantize the float weights `tacfilm quantize` would ([`crate::quant::quantizes`]) as
+    /// Quantize the float weights `tacfilm quantize` would ([`crate::checkpoint::quantize::quantizes`]) as
     /// they are read (`--random-weights PRESET:q8`: a quantized random-weights model without
     /// writing a checkpoint first).
     quantize: Option<DType>,
@@ -157,17 +157,17 @@ impl WeightStore {
         // Block-quantized weights are stored as data + scale pairs (crate::quant), joined here.
         let (_, header) = safetensors::SafeTensors::read_metadata(&map)
             .map_err(|e| anyhow!("{}: {e}", path.display()))?;
-        let quant = crate::quant::file_entries(header.metadata().as_ref())
+        let quant = crate::checkpoint::quantize::file_entries(header.metadata().as_ref())
             .with_context(|| path.display().to_string())?;
         let parts: std::collections::HashSet<String> = quant
             .iter()
             .flat_map(|(x, d, _, _)| {
-                let (a, b, _) = crate::quant::file_names(*d, x);
+                let (a, b, _) = crate::checkpoint::quantize::file_names(*d, x);
                 [a, b]
             })
             .collect();
         for (x, dtype, rows, cols) in &quant {
-            let (dn, sn, _) = crate::quant::file_names(*dtype, x);
+            let (dn, sn, _) = crate::checkpoint::quantize::file_names(*dtype, x);
             let get = |k: &str| {
                 st.tensor(k)
                     .map_err(|e| anyhow!("{}: quantized {x}: {k}: {e}", path.display()))
@@ -186,7 +186,7 @@ impl WeightStore {
                     s.dtype()
                 );
             }
-            let bytes = crate::quant::join(
+            let bytes = crate::checkpoint::quantize::join(
                 *dtype,
                 *rows,
                 *cols,
@@ -485,7 +485,7 @@ impl WeightStore {
             Some(q)
                 if !w.dtype.is_quantized()
                     && shape == [w.rows, w.cols]
-                    && crate::quant::quantizes(name, shape) =>
+                    && crate::checkpoint::quantize::quantizes(name, shape) =>
             {
                 HostWeight::from_f32(q, w.rows, w.cols, &w.to_f32())
             }

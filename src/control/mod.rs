@@ -126,30 +126,6 @@ impl Drop for StopGuard<'_> {
     }
 }
 
-/// OFT's proprio for a Franka: end-effector position, axis-angle orientation (scipy's
-/// `as_rotvec`, [`crate::io::rotation_log`]), and the two finger positions, cut or
-/// zero-padded to the policy's proprio dimension.
-///
-/// A gripper pointing down is a half-turn about x, where an axis-angle's sign is decided by
-/// milliradians of tilt: the orientation components can flip between ≈ +π and −π there, as
-/// in every OFT dataset of such an arm. What they must not do is lose their magnitude.
-pub fn proprio_from_state(s: &RobotState, dim: usize) -> Vec<f32> {
-    let t = pose_translation(&s.o_t_ee);
-    let aa = crate::io::rotation_log(&pose_rotation(&s.o_t_ee));
-    let mut v = vec![
-        t[0],
-        t[1],
-        t[2],
-        aa[0],
-        aa[1],
-        aa[2],
-        s.gripper_width / 2.0,
-        -s.gripper_width / 2.0,
-    ];
-    v.resize(dim, 0.0);
-    v.into_iter().map(|x| x as f32).collect()
-}
-
 /// The end-effector target one action asks for.
 pub fn action_target(space: ActionSpace, state: &RobotState, a: &[f32]) -> (Pose, f64) {
     let g = |i: usize| a.get(i).copied().unwrap_or(0.0) as f64;
@@ -203,75 +179,7 @@ pub struct Devices<'a> {
     pub tactile: Option<&'a mut dyn TactileSensor>,
 }
 
-/// A human (or a script) driving the arm for demonstrations: one action per control step.
-pub trait Teleop {
-    fn describe(&self) -> String;
-    /// `[dx, dy, dz, droll, dpitch, dyaw, gripper]`, gripper −1 open … +1 closed.
-    fn action(&mut self, step: u64) -> Result<Vec<f32>>;
-}
-
-/// The SpaceMouse: 6-DoF deltas through the gains; button 1 toggles the gripper.
-pub struct SpaceMouseTeleop {
-    pub mouse: crate::io::spacemouse::SpaceMouse,
-    pub gains: crate::io::spacemouse::TeleopGains,
-    closed: bool,
-    last_buttons: u32,
-}
-
-impl SpaceMouseTeleop {
-    pub fn new(
-        mouse: crate::io::spacemouse::SpaceMouse,
-        gains: crate::io::spacemouse::TeleopGains,
-    ) -> Self {
-        SpaceMouseTeleop {
-            mouse,
-            gains,
-            closed: false,
-            last_buttons: 0,
-        }
-    }
-}
-
-impl Teleop for SpaceMouseTeleop {
-    fn describe(&self) -> String {
-        format!("SpaceMouse {}", self.mouse.path().display())
-    }
-
-    fn action(&mut self, _step: u64) -> Result<Vec<f32>> {
-        let s = self.mouse.state()?;
-        if s.buttons & 1 != 0 && self.last_buttons & 1 == 0 {
-            self.closed = !self.closed;
-        }
-        self.last_buttons = s.buttons;
-        let d = crate::io::spacemouse::teleop_delta(&s, &self.gains);
-        let mut a: Vec<f32> = d.iter().map(|&v| v as f32).collect();
-        a.push(if self.closed { 1.0 } else { -1.0 });
-        Ok(a)
-    }
-}
-
-/// A scripted operator (tests, dry runs): a slow descent with a sideways sweep, closing the
-/// gripper half-way.
-pub struct ScriptedTeleop;
-
-impl Teleop for ScriptedTeleop {
-    fn describe(&self) -> String {
-        "scripted teleop".into()
-    }
-
-    fn action(&mut self, step: u64) -> Result<Vec<f32>> {
-        let t = step as f32 * 0.1;
-        Ok(vec![
-            0.002 * t.sin(),
-            0.002 * t.cos(),
-            -0.003,
-            0.0,
-            0.0,
-            0.0,
-            if step > 20 { 1.0 } else { -1.0 },
-        ])
-    }
-}
+pub use crate::io::teleop::{ScriptedTeleop, SpaceMouseTeleop, Teleop};
 
 /// One piece of logging work, run on the log thread in the order it was sent.
 type LogJob = Box<dyn FnOnce(&mut EpisodeLog) -> Result<()> + Send>;
@@ -664,8 +572,7 @@ fn episode_loop(
                 let inputs = StepInputs {
                     images,
                     tactile: tactile_in,
-                    proprio: (cfg.proprio_dim > 0)
-                        .then(|| proprio_from_state(&state, cfg.proprio_dim)),
+                    proprio: (cfg.proprio_dim > 0).then(|| state.proprio(cfg.proprio_dim)),
                     prompt_ids: cfg.prompt_ids.clone(),
                 };
                 let chunk = schedule.requested();

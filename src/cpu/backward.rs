@@ -17,7 +17,7 @@
 //! forwards written from `model.md`, and check that a deliberately broken backward fails them.
 //!
 //! The GPU kernels (`crate::gpu::backward`) are checked against these by the backward parity
-//! suite (`crate::parity_backward`).
+//! suite (`crate::parity::backward`).
 
 use super::{CpuOps, CpuTensor, CpuWeight};
 use crate::dtype::DType;

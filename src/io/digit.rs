@@ -80,8 +80,9 @@ impl Default for DigitOptions {
     }
 }
 
-/// Frames kept for [`TactileSensor::pair`]: over a second at 60 fps.
-pub const RING_LEN: usize = 64;
+/// Frames kept for [`TactileSensor::pair`]: over a second at 60 fps, enough for the largest
+/// `frame_stride` a config may ask for.
+pub const RING_LEN: usize = crate::checkpoint::config::MAX_FRAME_STRIDE + 1;
 
 /// The last `cap` frames, oldest first.
 #[derive(Clone, Debug)]

@@ -12,6 +12,7 @@ pub mod replay;
 pub mod sim;
 pub mod sources;
 pub mod spacemouse;
+pub mod teleop;
 pub mod v4l2;
 
 pub use clock::Clock;
@@ -82,6 +83,42 @@ pub struct RobotState {
 }
 
 impl RobotState {
+    /// The state an episode log recorded at one observation.
+    pub fn from_observation(o: &crate::log::ObservationRecord) -> RobotState {
+        RobotState {
+            q: o.q,
+            dq: o.dq,
+            o_t_ee: o.ee_pose,
+            o_f_ext_hat_k: o.wrench,
+            gripper_width: o.gripper_width,
+            gripper_closed: o.gripper_closed,
+        }
+    }
+
+    /// OFT's proprio for a Franka: end-effector position, axis-angle orientation (scipy's
+    /// `as_rotvec`, [`crate::io::rotation_log`]), and the two finger positions, cut or
+    /// zero-padded to the policy's proprio dimension.
+    ///
+    /// A gripper pointing down is a half-turn about x, where an axis-angle's sign is decided by
+    /// milliradians of tilt: the orientation components can flip between ≈ +π and −π there, as
+    /// in every OFT dataset of such an arm. What they must not do is lose their magnitude.
+    pub fn proprio(&self, dim: usize) -> Vec<f32> {
+        let t = pose_translation(&self.o_t_ee);
+        let aa = rotation_log(&pose_rotation(&self.o_t_ee));
+        let mut v = vec![
+            t[0],
+            t[1],
+            t[2],
+            aa[0],
+            aa[1],
+            aa[2],
+            self.gripper_width / 2.0,
+            -self.gripper_width / 2.0,
+        ];
+        v.resize(dim, 0.0);
+        v.into_iter().map(|x| x as f32).collect()
+    }
+
     pub fn force_norm(&self) -> f64 {
         self.o_f_ext_hat_k[..3]
             .iter()

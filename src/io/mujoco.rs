@@ -1211,7 +1211,7 @@ fn transpose(m: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
     std::array::from_fn(|i| std::array::from_fn(|j| m[j][i]))
 }
 
-impl crate::control::Teleop for Expert {
+impl super::teleop::Teleop for Expert {
     fn describe(&self) -> String {
         "scripted expert (noisy visual estimate, touch-driven correction)".into()
     }

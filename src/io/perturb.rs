@@ -1,5 +1,5 @@
 //! `run --perturb dim=F|drop=F` on live cameras: the offline perturbations of `tacfilm replay`
-//! ([`crate::offline::Perturbation`]) applied to frames as they arrive.
+//! ([`Perturbation`]) applied to frames as they arrive.
 //!
 //! `drop=F` loses each fresh frame with probability F, drawn from a fixed seed per camera, so
 //! a lockstep run repeats. Not a fixed pattern (the replay's "first of each period"): the
@@ -8,8 +8,66 @@
 //! first chunk happened to have.
 
 use super::{Camera, Frame};
-use crate::offline::Perturbation;
-use anyhow::Result;
+use anyhow::{bail, ensure, Result};
+use image::RgbImage;
+use serde::Serialize;
+
+/// The paper's camera tests.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub enum Perturbation {
+    #[default]
+    None,
+    /// Scale the camera images' brightness down by this fraction (`dim=0.8`: 80 % dimmer).
+    Dim(f32),
+    /// Only a `1 − p` fraction of the camera frames update (`freeze=0.5`: every other frame
+    /// repeats the previous one).
+    Freeze(f32),
+}
+
+impl Perturbation {
+    pub fn parse(s: &str) -> Result<Self> {
+        let (k, v) = s.split_once('=').ok_or_else(|| {
+            anyhow::anyhow!("--perturb {s:?}: expected dim=F or freeze=F (drop=F)")
+        })?;
+        let v: f32 = v
+            .parse()
+            .map_err(|_| anyhow::anyhow!("--perturb {s:?}: {v:?} is not a number"))?;
+        ensure!(
+            (0.0..1.0).contains(&v),
+            "--perturb {s:?}: the fraction must be in [0, 1)"
+        );
+        match k {
+            "dim" => Ok(Perturbation::Dim(v)),
+            // A dropped frame never arrives: the previous one stays the newest (live cameras).
+            "freeze" | "drop" => Ok(Perturbation::Freeze(v)),
+            _ => bail!("--perturb {s:?}: expected dim=F or freeze=F (drop=F)"),
+        }
+    }
+
+    /// Applies the perturbation to a run of consecutive frames (a live camera passes one
+    /// at a time for `Dim`; `Freeze` needs the run, see `io::perturb`).
+    pub fn apply(&self, frames: &mut [(u64, RgbImage)]) {
+        match *self {
+            Perturbation::None => {}
+            Perturbation::Dim(f) => {
+                for (_, img) in frames.iter_mut() {
+                    for p in img.iter_mut() {
+                        *p = (*p as f32 * (1.0 - f)).round() as u8;
+                    }
+                }
+            }
+            Perturbation::Freeze(p) => {
+                let period = (1.0 / (1.0 - p as f64)).round().max(1.0) as usize;
+                for i in 0..frames.len() {
+                    let keep = i - i % period;
+                    if keep != i {
+                        frames[i].1 = frames[keep].1.clone();
+                    }
+                }
+            }
+        }
+    }
+}
 
 pub struct PerturbedCamera {
     inner: Box<dyn Camera>,

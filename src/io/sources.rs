@@ -134,9 +134,9 @@ pub fn tactile(
 pub fn teleop(
     spec: &str,
     gains: super::spacemouse::TeleopGains,
-) -> Result<Box<dyn crate::control::Teleop>> {
+) -> Result<Box<dyn super::teleop::Teleop>> {
     use super::spacemouse::SpaceMouse;
-    use crate::control::{ScriptedTeleop, SpaceMouseTeleop};
+    use super::teleop::{ScriptedTeleop, SpaceMouseTeleop};
     Ok(match spec {
         // On the MuJoCo arm the scripted operator is the task's expert.
         "scripted" => match super::mujoco::scripted_expert() {

@@ -17,7 +17,7 @@
 //!
 //! Implemented twice: the CPU reference (`crate::cpu::backward`, checked against central
 //! finite differences of independent f64 forwards) and the WGSL kernels (`crate::gpu::backward`,
-//! checked against the reference by `crate::parity_backward`). `crate::train` differentiates the
+//! checked against the reference by `crate::parity::backward`). `crate::train` differentiates the
 //! whole policy with them; `tests/train_fixtures.rs` checks that against PyTorch autograd.
 
 use super::check::{self, Shape};

@@ -171,7 +171,7 @@ pub fn load(paths: &[PathBuf], cfg: &PolicyConfig, include_failures: bool) -> Re
             "{}: a LeRobot dataset is trained on alone (give it as the only --data)",
             ds.display()
         );
-        return crate::io::lerobot::training_episodes(ds, cfg, include_failures);
+        return super::lerobot::training_episodes(ds, cfg, include_failures);
     }
     let files = episode_files(paths)?;
     let mut memory = EpisodeMemory::new()?;
@@ -324,9 +324,7 @@ fn episode(
     };
     let proprio = steps
         .iter()
-        .map(|(_, o, _)| {
-            crate::control::proprio_from_state(&crate::offline::state_of(o), cfg.proprio_dim)
-        })
+        .map(|(_, o, _)| crate::io::RobotState::from_observation(o).proprio(cfg.proprio_dim))
         .collect();
     let actions = steps
         .iter()

@@ -9,6 +9,7 @@
 pub mod count;
 pub mod data;
 pub mod full;
+pub mod lerobot;
 pub mod output;
 pub mod pretrain;
 pub mod tape;

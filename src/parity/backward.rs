@@ -1,6 +1,6 @@
 //! The backward ops' parity: every [`Backward`] method on the GPU against the CPU reference.
 //!
-//! The forward harness's method ([`crate::parity`]) applied to training: each case builds its
+//! The forward harness's method ([`super`]) applied to training: each case builds its
 //! inputs from one seed on both backends (uploaded identically; attention's saved output and
 //! softmax statistics come from the CPU reference on both sides, so the backward kernel is
 //! judged on its own), runs one backward op, reads back every gradient it returns and checks
@@ -12,7 +12,7 @@
 //! the math (a one-key attention's dq) is rounding noise on both sides, so where every reference
 //! value is within the op's absolute bound of zero, that bound alone judges it.
 //!
-//! The cases follow the forward's ([`crate::parity::cases`]): every forward case's shape and
+//! The cases follow the forward's ([`super::cases`]): every forward case's shape and
 //! weight dtype gets the backward of its op (see `from_forward`), plus what only the backward
 //! has: which gradients are wanted, grouped-query and cross attention with fused QKV, repeated
 //! ids, one realistic width (K = N = 1024) per matrix op, the loss, AdamW over several steps,
@@ -20,14 +20,14 @@
 //! backend under test, so it runs (and is tested) with [`CpuOps`] on both sides too. Used by
 //! `tacfilm parity` and `cargo test -p kernels-test --test parity_backward`.
 
+use super::forward::{self as parity, weight};
+use super::{compare, CaseResult, OutputResult, Report, Tolerance};
 use crate::cpu::CpuOps;
 use crate::dtype::DType;
 use crate::ops::backward::{AdamW as AdamWParams, Backward, LinearWants};
 use crate::ops::{Act, AttnParams, Ops, RopeParams};
-use crate::parity::{self, compare, weight, Tolerance};
 use crate::rng::SplitMix64;
 use anyhow::{bail, Result};
-use serde::Serialize;
 
 /// Every [`Backward`] method, for what is said per op: tolerances, reports, `--op`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -1023,42 +1023,6 @@ impl<B: Ops> Outputs<'_, B> {
 }
 
 /// The verdict on one value a case returned.
-#[derive(Clone, Debug, Serialize)]
-pub struct OutputResult {
-    pub name: String,
-    pub rows: usize,
-    pub cols: usize,
-    pub nmse: f64,
-    pub max_abs: f64,
-    pub pass: bool,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
-}
-
-/// The verdict on one case: `nmse` and `max_abs` are the worst over its outputs.
-#[derive(Clone, Debug, Serialize)]
-pub struct CaseResult {
-    pub op: String,
-    pub dtype: String,
-    pub shape: String,
-    pub nmse: f64,
-    pub max_abs: f64,
-    pub pass: bool,
-    /// Wall time of the backend under test (upload, run, readback, guard checks).
-    pub gpu_ms: f64,
-    pub outputs: Vec<OutputResult>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
-}
-
-#[derive(Clone, Debug, Serialize)]
-pub struct Report {
-    /// What the backend under test runs on ([`Ops::describe`]).
-    pub backend: String,
-    pub cases: Vec<CaseResult>,
-    pub passed: bool,
-}
-
 /// Compare one value with the reference's: NMSE and max-abs error against the op's line in
 /// [`tolerance`], except that NMSE is not judged where every reference value is within the
 /// absolute bound of zero (see below).
@@ -1153,7 +1117,7 @@ pub(crate) fn check_case_with<G: Backward>(
         max_abs: f64::NAN,
         pass: false,
         gpu_ms: 0.0,
-        outputs: Vec::new(),
+        outputs: Some(Vec::new()),
         error: None,
     };
     let t0 = std::time::Instant::now();
@@ -1184,13 +1148,13 @@ pub(crate) fn check_case_with<G: Backward>(
         return res;
     }
     let kind = case.kind();
-    res.outputs = got
+    let outputs: Vec<OutputResult> = got
         .iter()
         .zip(&reference)
         .filter_map(|(g, r)| judge(kind, g, r))
         .collect();
     let worst = |f: fn(&OutputResult) -> f64| {
-        res.outputs.iter().map(f).fold(0.0f64, |a, b| {
+        outputs.iter().map(f).fold(0.0f64, |a, b| {
             if b.is_nan() || a.is_nan() {
                 f64::NAN
             } else {
@@ -1200,17 +1164,14 @@ pub(crate) fn check_case_with<G: Backward>(
     };
     res.nmse = worst(|o| o.nmse);
     res.max_abs = worst(|o| o.max_abs);
-    res.pass = !res.outputs.is_empty() && res.outputs.iter().all(|o| o.pass);
-    let errors: Vec<&str> = res
-        .outputs
-        .iter()
-        .filter_map(|o| o.error.as_deref())
-        .collect();
+    res.pass = !outputs.is_empty() && outputs.iter().all(|o| o.pass);
+    let errors: Vec<&str> = outputs.iter().filter_map(|o| o.error.as_deref()).collect();
     if !errors.is_empty() {
         res.error = Some(errors.join("; "));
-    } else if res.outputs.is_empty() {
+    } else if outputs.is_empty() {
         res.error = Some("the case returned nothing to compare".into());
     }
+    res.outputs = Some(outputs);
     res
 }
 
@@ -1376,7 +1337,7 @@ fn from_forward(c: &parity::Case, v: &mut Vec<BackwardCase>) {
 }
 
 /// The backward case list: the backward of every forward case of
-/// [`crate::parity::cases`]`(real_shapes)` and the backward-only cases, each once.
+/// [`super::cases`]`(real_shapes)` and the backward-only cases, each once.
 pub fn cases(real_shapes: bool) -> Vec<BackwardCase> {
     use BackwardCase::*;
     let mut v = Vec::new();
@@ -1892,7 +1853,10 @@ mod tests {
         };
         let r = tampered(&one_key, &noise(2e-8));
         assert!(r.pass, "{:?}", r.error);
-        assert!(r.outputs[0].nmse > 1e-9, "dq should be zero by the math");
+        assert!(
+            r.outputs.as_ref().unwrap()[0].nmse > 1e-9,
+            "dq should be zero by the math"
+        );
         let r = tampered(&one_key, &noise(2e-4));
         assert!(!r.pass && r.error.unwrap().contains("dq: over tolerance"));
     }

@@ -6,6 +6,8 @@
 use half::{bf16, f16};
 use serde::Serialize;
 
+pub mod quant;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DType {
