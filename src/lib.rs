@@ -1,6 +1,6 @@
 //! `tacfilm`: tactile-conditioned vision-language-action policies on any GPU.
 //!
-//! Layers (see README, "Architecture"):
+//! Layers (see docs/architecture.md):
 //! - [`ops`]: the op interface the model is written against, implemented twice:
 //!   [`gpu::GpuOps`] (hand-written WGSL kernels on wgpu) and [`cpu::CpuOps`] (the faer reference).
 //! - [`parity`]: the harness that runs every op on both backends from the same inputs and

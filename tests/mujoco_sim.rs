@@ -5,7 +5,7 @@
 //! Needs the simulator's venv (`tools/mujoco-sim.sh --install-only`, which `.ci/run` runs) and
 //! EGL (Mesa's llvmpipe). Without the venv, and when it cannot be installed (no PyPI), each
 //! test prints SKIPPED and passes; under CI=true it fails. `TACFILM_WRITE_DOCS=1` also writes
-//! the README's pictures to docs/.
+//! the pictures of docs/devices.md.
 
 use std::path::PathBuf;
 use std::process::Command;
