@@ -6,9 +6,9 @@ use crate::checkpoint::config::{film_preset, ConcatTokens, FilmPlacement, Fusion
 use crate::checkpoint::WeightStore;
 use crate::cpu::CpuOps;
 use crate::dtype::DType;
-use crate::flops::CountOps;
 use crate::gpu::{GpuOps, GpuOptions, KernelTime};
 use crate::model::{Policy, StepInputs};
+use crate::ops::count::CountOps;
 use crate::ops::Ops;
 use crate::timing::{measure, Timing};
 use anyhow::Result;

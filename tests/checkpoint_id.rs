@@ -7,7 +7,7 @@ use std::process::{Command, Output};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::checkpoint::hub::{Cache, RepoId};
-use tacfilm::runtime::{checkpoint_hash, checkpoint_manifest, Checkpoint};
+use tacfilm::load::{checkpoint_hash, checkpoint_manifest, Checkpoint};
 
 /// The content hash of tests/fixtures/film_pre_all. Pinned: a change of toolchain, platform
 /// or dependency must not change it (only a change of the fixture's files may). It is the

@@ -341,7 +341,7 @@ fn replay_compares_the_policy_with_a_recorded_episode() {
         every["contact_steps"].as_u64().unwrap() as usize,
         forces
             .iter()
-            .filter(|&&f| f > tacfilm::offline::CONTACT_FORCE_N)
+            .filter(|&&f| f > tacfilm::open_loop::CONTACT_FORCE_N)
             .count()
     );
     let bad = Command::new(env!("CARGO_BIN_EXE_tacfilm"))

@@ -6,9 +6,9 @@ use std::path::{Path, PathBuf};
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
 use tacfilm::gpu::{device::AdapterChoice, GpuOps, GpuOptions};
+use tacfilm::load::{load_and_step, Checkpoint};
 use tacfilm::model::StepInputs;
 use tacfilm::preprocess;
-use tacfilm::runtime::{load_and_step, Checkpoint};
 
 fn fixtures() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");

@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
+use tacfilm::load::Checkpoint;
 use tacfilm::log::{EpisodeLog, EpisodeMeta};
 use tacfilm::model::{Policy, StepInputs};
-use tacfilm::runtime::Checkpoint;
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("tacfilm-scratch-{}-{name}", std::process::id()));

@@ -8,9 +8,9 @@ use tacfilm::checkpoint::config::{ConfigOverrides, Fusion, PolicyConfig, PosEmbe
 use tacfilm::checkpoint::WeightStore;
 use tacfilm::cpu::CpuOps;
 use tacfilm::gpu::{device::AdapterChoice, GpuOps, GpuOptions};
+use tacfilm::load::Checkpoint;
 use tacfilm::model::{LoadObserver, Policy};
 use tacfilm::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
-use tacfilm::runtime::Checkpoint;
 use tacfilm::DType;
 
 /// What a load told its observer.

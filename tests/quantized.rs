@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
 use tacfilm::gpu::{device::AdapterChoice, GpuOps, GpuOptions};
+use tacfilm::load::{load_and_step, Checkpoint};
 use tacfilm::model::{ActionChunk, StepInputs};
 use tacfilm::preprocess;
-use tacfilm::runtime::{load_and_step, Checkpoint};
 use tacfilm::DType;
 
 fn fixtures() -> Vec<PathBuf> {

@@ -7,9 +7,9 @@
 use std::path::{Path, PathBuf};
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
+use tacfilm::load::{load_and_step, Checkpoint};
 use tacfilm::model::StepInputs;
 use tacfilm::preprocess;
-use tacfilm::runtime::{load_and_step, Checkpoint};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tactile")

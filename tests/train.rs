@@ -5,10 +5,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
+use tacfilm::load::Checkpoint;
 use tacfilm::log::EpisodeLog;
 use tacfilm::log::{ActionRecord, EpisodeMeta, Label, ObservationRecord};
 use tacfilm::model::{Policy, StepInputs};
-use tacfilm::runtime::Checkpoint;
 
 const FIXTURE: &str = "tests/fixtures/film_pre_all";
 const STEP_NS: u64 = 100_000_000;

@@ -15,8 +15,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
+use tacfilm::load::Checkpoint;
 use tacfilm::ops::backward::Backward;
-use tacfilm::runtime::Checkpoint;
 use tacfilm::train::data::Stats;
 use tacfilm::train::{Batch, TrainOptions, Trainer};
 

@@ -7,9 +7,9 @@ use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
 use tacfilm::gpu::GpuOps;
+use tacfilm::load::load_and_step;
 use tacfilm::model::StepInputs;
 use tacfilm::preprocess;
-use tacfilm::runtime::load_and_step;
 
 pub fn infer(a: &InferArgs) -> Result<i32> {
     let ov = ConfigOverrides {

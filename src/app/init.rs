@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use tacfilm::checkpoint::config::{
     film_preset, ConcatTokens, ConfigOverrides, FilmPlacement, Fusion, PolicyConfig,
 };
-use tacfilm::runtime::Checkpoint;
-use tacfilm::train::full;
+use tacfilm::load::Checkpoint;
+use tacfilm::train::init as fresh;
 
 #[derive(Args, Debug)]
 #[command(after_help = concat!(
@@ -154,7 +154,7 @@ pub fn init(a: &InitArgs) -> Result<i32> {
                 a.tactile_encoder.is_none(),
                 "--tactile-encoder goes with --from BASE (a new base draws its own encoder)"
             );
-            full::write_base(&cfg, a.seed, &a.out)?
+            fresh::write_base(&cfg, a.seed, &a.out)?
         }
         Some(base) => {
             ensure!(
@@ -213,7 +213,7 @@ fn with_fusion(
     fusion: &str,
     seed: u64,
     out: &Path,
-) -> Result<full::BaseSummary> {
+) -> Result<fresh::BaseSummary> {
     let ck = Checkpoint::open(base, &ConfigOverrides::default())?;
     ensure!(
         ck.cfg.fusion == Fusion::None,
@@ -221,7 +221,7 @@ fn with_fusion(
         base.display(),
         ck.cfg.fusion.name()
     );
-    let (tcfg, stride) = full::encoder_config(enc)?;
+    let (tcfg, stride) = fresh::encoder_config(enc)?;
     let mut cfg = ck.cfg.clone();
     cfg.tactile = Some(tcfg);
     cfg.frame_stride = stride;
@@ -267,7 +267,7 @@ fn with_fusion(
     // The base's own tacfilm.json (its statistics key, augmentation) with touch added.
     let mut tj: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(base.join("tacfilm.json"))?)?;
-    let fresh = full::tacfilm_json(&cfg)?;
+    let fresh = fresh::tacfilm_json(&cfg)?;
     for k in ["fusion", "tactile_encoder", "film", "concat", "cross_attn"] {
         if let Some(v) = fresh.get(k) {
             tj[k] = v.clone();
@@ -277,9 +277,9 @@ fn with_fusion(
         &out.join("tacfilm.json"),
         serde_json::to_string_pretty(&tj)?.as_bytes(),
     )?;
-    let tensors = full::fresh_tensors(&cfg, seed)?;
-    let fusion_t = full::fresh_fusion(tensors.get("fusion").cloned().unwrap_or_default());
-    full::write_f32_safetensors(&out.join("fusion.safetensors"), &fusion_t)?;
+    let tensors = fresh::fresh_tensors(&cfg, seed)?;
+    let fusion_t = fresh::fresh_fusion(tensors.get("fusion").cloned().unwrap_or_default());
+    fresh::write_f32_safetensors(&out.join("fusion.safetensors"), &fusion_t)?;
     files.extend(
         [
             "tacfilm.json",
@@ -292,7 +292,7 @@ fn with_fusion(
     // It must load as it is.
     Checkpoint::open(out, &ConfigOverrides::default())
         .with_context(|| format!("{} does not load", out.display()))?;
-    Ok(full::BaseSummary {
+    Ok(fresh::BaseSummary {
         out: out.display().to_string(),
         fusion: cfg.fusion.name(),
         tensors: fusion_t.len(),

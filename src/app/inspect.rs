@@ -3,7 +3,7 @@
 use anyhow::Result;
 use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
-use tacfilm::runtime::Checkpoint;
+use tacfilm::load::Checkpoint;
 
 pub fn inspect(ckpt: &PathBuf, json: bool, platform: Option<String>) -> Result<i32> {
     let ck = Checkpoint::open(

@@ -27,7 +27,7 @@ use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::gpu::device::{self, AdapterChoice};
 use tacfilm::gpu::GpuOptions;
-use tacfilm::runtime::Checkpoint;
+use tacfilm::load::Checkpoint;
 
 pub fn open_checkpoint(
     ckpt: Option<&PathBuf>,

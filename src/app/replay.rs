@@ -24,10 +24,10 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
         gpu,
         json,
     } = args;
-    let opts = tacfilm::offline::ReplayOptions {
+    let opts = tacfilm::open_loop::ReplayOptions {
         perturbation: match &perturb {
-            Some(p) => tacfilm::offline::Perturbation::parse(p)?,
-            None => tacfilm::offline::Perturbation::None,
+            Some(p) => tacfilm::open_loop::Perturbation::parse(p)?,
+            None => tacfilm::open_loop::Perturbation::None,
         },
         touch: if no_touch {
             TouchMode::None
@@ -44,9 +44,9 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
         &ConfigOverrides::default(),
     )?;
     let r = match device {
-        DeviceKind::Cpu => tacfilm::offline::replay(&CpuOps::new(), &ck, &episode, &opts)?,
+        DeviceKind::Cpu => tacfilm::open_loop::replay(&CpuOps::new(), &ck, &episode, &opts)?,
         DeviceKind::Gpu => {
-            tacfilm::offline::replay(&GpuOps::tuned(&gpu.options()?)?, &ck, &episode, &opts)?
+            tacfilm::open_loop::replay(&GpuOps::tuned(&gpu.options()?)?, &ck, &episode, &opts)?
         }
     };
     if json {

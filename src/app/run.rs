@@ -6,7 +6,7 @@ use super::{ActionSpaceArg, DeviceKind, Outcome};
 use anyhow::Result;
 use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
-use tacfilm::runtime::Checkpoint;
+use tacfilm::load::Checkpoint;
 
 /// What drives the arm: a policy (`run`) or an operator (`record`).
 pub enum Driver<'a> {
@@ -30,7 +30,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     use tacfilm::control::{spawn_worker, DeviceChoice};
     use tacfilm::io::sim::SimConfig;
     use tacfilm::io::sources;
-    use tacfilm::runtime::checkpoint_hash;
+    use tacfilm::load::checkpoint_hash;
 
     let record = matches!(driver, Driver::Teleop(_));
     let action_space = match a.action_space {
@@ -194,7 +194,7 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     let perturb = a
         .perturb
         .as_deref()
-        .map(tacfilm::offline::Perturbation::parse)
+        .map(tacfilm::open_loop::Perturbation::parse)
         .transpose()?;
     let mut camera = tacfilm::io::perturb::wrap(
         sources::camera(&a.camera, false, &world, cam_size, &clock)?,

@@ -7,7 +7,7 @@ use std::sync::atomic::Ordering;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
 use tacfilm::gpu::GpuOps;
-use tacfilm::runtime::Checkpoint;
+use tacfilm::load::Checkpoint;
 use tacfilm::train::{self, LogRow, TactileTraining, TrainOptions};
 
 pub fn train(a: TrainArgs) -> Result<i32> {

@@ -1,9 +1,9 @@
 //! The policy on its own thread: GPU backends are not shared across threads, and the control
 //! loop must keep its rate while a chunk is inferred.
 
+use crate::load::Checkpoint;
 use crate::model::{ActionChunk, FilmNorms, Policy, StepInputs};
 use crate::ops::Ops;
-use crate::runtime::Checkpoint;
 use anyhow::Result;
 use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
@@ -44,7 +44,7 @@ fn serve<O: Ops>(
     tx: std::sync::mpsc::Sender<Response>,
     ready: &std::sync::mpsc::Sender<Result<(String, f64)>>,
 ) {
-    let bar = crate::runtime::LoadBar::new();
+    let bar = crate::load::LoadBar::new();
     let policy = Policy::load_observed(ops, &ck.store, &ck.cfg, ck.merge_lora, &bar);
     bar.finish(policy.is_ok());
     let policy = match policy {

@@ -47,7 +47,7 @@ impl<'a> Tally<'a> {
         }
     }
 
-    /// For the pass that sizes a load up front (over [`crate::flops::CountOps`]): the reader
+    /// For the pass that sizes a load up front (over [`crate::ops::count::CountOps`]): the reader
     /// reads no bytes and generates no values, it only adds up the sizes.
     pub fn planning() -> Self {
         Self::new(true, None)

@@ -119,7 +119,7 @@ impl<O: Ops> Policy<O> {
         Policy::build(
             &Loader {
                 merge_lora,
-                ..Loader::counted(&crate::flops::CountOps::default(), store, &plan)
+                ..Loader::counted(&crate::ops::count::CountOps::default(), store, &plan)
             },
             cfg,
         )?;

@@ -11,6 +11,7 @@
 
 pub mod backward;
 pub mod check;
+pub mod count;
 
 use crate::dtype::DType;
 use anyhow::Result;

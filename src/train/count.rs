@@ -8,11 +8,11 @@
 //! same way: the step is run again with it on, so its peak and its extra forward of the blocks
 //! are counted as they happen.
 
-use crate::flops::CountOps;
 use crate::ops::backward::{
     AdamW, AttnGrads, Backward, FilmGrads, L1Loss, LinearGrads, LinearResidualGrads, LinearWants,
     LoraGrads, NormGrads, ResidualGrads,
 };
+use crate::ops::count::CountOps;
 use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
 use anyhow::Result;
 use std::cell::{Cell, RefCell};
@@ -526,7 +526,7 @@ pub fn count_train_step(
 ) -> Result<TrainCount> {
     use super::Trainer;
     let mem = MemOps::default();
-    let mut ck = crate::runtime::Checkpoint {
+    let mut ck = crate::load::Checkpoint {
         cfg: cfg.clone(),
         store: crate::checkpoint::WeightStore::shapes_only(crate::DType::BF16),
         tokenizer: None,
@@ -619,7 +619,7 @@ where
     B::Tensor: Clone,
 {
     use super::{TrainOptions, Trainer};
-    let mut ck = crate::runtime::Checkpoint::random_config(cfg, 0x7AC);
+    let mut ck = crate::load::Checkpoint::random_config(cfg, 0x7AC);
     let proprio = (cfg.proprio_dim > 0).then(|| unit_stats(cfg.proprio_dim));
     let opts = TrainOptions {
         batch,

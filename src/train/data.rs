@@ -96,14 +96,14 @@ pub enum TactilePairing {
     Logged,
 }
 
-pub struct Dataset {
+pub struct TrainingSet {
     pub episodes: Vec<EpisodeData>,
     /// Episodes given but skipped (labelled failures), with why.
     pub skipped: Vec<(PathBuf, String)>,
     pub tactile_pairing: Option<TactilePairing>,
 }
 
-impl Dataset {
+impl TrainingSet {
     pub fn num_samples(&self) -> usize {
         self.episodes.iter().map(|e| e.actions.len()).sum()
     }
@@ -164,7 +164,7 @@ pub fn episode_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
 
 /// Read every episode for `cfg`: steps the safety layer held are dropped, failures skipped
 /// unless `include_failures`. Any problem is an error naming the file.
-pub fn load(paths: &[PathBuf], cfg: &PolicyConfig, include_failures: bool) -> Result<Dataset> {
+pub fn load(paths: &[PathBuf], cfg: &PolicyConfig, include_failures: bool) -> Result<TrainingSet> {
     if let Some(ds) = paths.iter().find(|p| crate::io::lerobot::is_dataset(p)) {
         ensure!(
             paths.len() == 1,
@@ -201,7 +201,7 @@ pub fn load(paths: &[PathBuf], cfg: &PolicyConfig, include_failures: bool) -> Re
         "no episodes to train on: all {} were skipped as failures (--include-failures takes them)",
         files.len()
     );
-    Ok(Dataset {
+    Ok(TrainingSet {
         episodes,
         skipped,
         tactile_pairing: pairing,
@@ -453,7 +453,7 @@ impl Stats {
 }
 
 /// The statistics of every step of every episode: `(action, proprio)`.
-pub fn statistics(ds: &Dataset, proprio_dim: usize) -> Result<(Stats, Option<Stats>)> {
+pub fn statistics(ds: &TrainingSet, proprio_dim: usize) -> Result<(Stats, Option<Stats>)> {
     let actions: Vec<&[f32]> = ds
         .episodes
         .iter()

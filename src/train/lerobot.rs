@@ -16,7 +16,7 @@ pub fn training_episodes(
     root: &Path,
     cfg: &crate::checkpoint::config::PolicyConfig,
     include_failures: bool,
-) -> Result<super::data::Dataset> {
+) -> Result<super::data::TrainingSet> {
     use super::data::{EpisodeData, TactilePairing};
     use crate::checkpoint::config::Fusion;
     use std::rc::Rc;
@@ -218,7 +218,7 @@ pub fn training_episodes(
         root.display(),
         ds.episodes.len()
     );
-    Ok(super::data::Dataset {
+    Ok(super::data::TrainingSet {
         episodes,
         skipped,
         tactile_pairing: touch.map(|_| TactilePairing::Logged),

@@ -8,22 +8,22 @@
 
 pub mod count;
 pub mod data;
-pub mod full;
+pub mod init;
 pub mod lerobot;
 pub mod output;
 pub mod pretrain;
 pub mod tape;
 
 use crate::checkpoint::config::PolicyConfig;
+use crate::load::Checkpoint;
 use crate::model::layers::{Part, Slot};
 use crate::model::names::{LLAMA, PROJECTOR, TACTILE_ENCODER, TOWER_PREFIX};
 use crate::model::{Policy, StepInputs};
 use crate::ops::backward::{AdamW, Backward};
 use crate::ops::Ops;
 use crate::rng::SplitMix64;
-use crate::runtime::Checkpoint;
 use anyhow::{bail, ensure, Context, Result};
-use data::{AugDraw, Dataset, Stats};
+use data::{AugDraw, Stats, TrainingSet};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -455,7 +455,12 @@ where
 {
     /// Prepare the adapters, load the policy on the tape, make the recipe's parameters
     /// trainable. `ds` has been read (and checked) already.
-    pub fn new(b: &'b B, ck: &mut Checkpoint, ds: &Dataset, opts: &TrainOptions) -> Result<Self> {
+    pub fn new(
+        b: &'b B,
+        ck: &mut Checkpoint,
+        ds: &TrainingSet,
+        opts: &TrainOptions,
+    ) -> Result<Self> {
         let (action_stats, proprio_stats) = data::statistics(ds, ck.cfg.proprio_dim)?;
         let prompts = ds
             .episodes
@@ -582,7 +587,7 @@ where
 
     /// Build micro-batch `m`: augmentation draws seeded by the sample's place in the run, so a
     /// resumed run sees what an uninterrupted one would.
-    pub fn batch(&self, ds: &Dataset, m: u64) -> Result<Batch> {
+    pub fn batch(&self, ds: &TrainingSet, m: u64) -> Result<Batch> {
         let cfg = &self.policy.cfg;
         let (k, size) = (cfg.chunk, cfg.towers[0].img_size);
         let mut bt = Batch {
@@ -730,7 +735,7 @@ where
 pub fn train<B: Backward>(
     b: &B,
     ck: &mut Checkpoint,
-    ds: &Dataset,
+    ds: &TrainingSet,
     opts: &TrainOptions,
     progress: &mut dyn FnMut(&LogRow, u64),
 ) -> Result<TrainSummary>
@@ -860,7 +865,7 @@ pub fn read_dataset(
     paths: &[PathBuf],
     cfg: &PolicyConfig,
     include_failures: bool,
-) -> Result<Dataset> {
+) -> Result<TrainingSet> {
     if paths.is_empty() {
         bail!("no episodes: give --data EPISODE_OR_DIR");
     }

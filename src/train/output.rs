@@ -3,8 +3,8 @@
 
 use super::{Batch, LogRow, Trainer};
 use crate::checkpoint::store_module_to_adapter;
+use crate::load::Checkpoint;
 use crate::ops::backward::Backward;
-use crate::runtime::Checkpoint;
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use safetensors::tensor::TensorView;
 use safetensors::Dtype;

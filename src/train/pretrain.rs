@@ -43,7 +43,7 @@
 //! Only the encoder is written (`tactile_encoder.safetensors` in Sparsh's names, its
 //! `tacfilm.json` block and the gates in the file's metadata); the decoder or head is dropped.
 
-use super::full::{encoder_meta, sparsh_name, write_f32_safetensors_meta, FileTensors};
+use super::init::{encoder_meta, sparsh_name, write_f32_safetensors_meta, FileTensors};
 use super::tape::{Tape, TapeTensor};
 use super::{train_fully, ParamKey};
 use crate::checkpoint::config::VitConfig;
@@ -868,7 +868,7 @@ where
             .map(|(s, _)| s.iter().product::<usize>())
             .sum(),
         seconds: t0.elapsed().as_secs_f64(),
-        block: super::full::tactile_block(cfg, stride)?,
+        block: super::init::tactile_block(cfg, stride)?,
         input_mean: if o.normalize { mean } else { Vec::new() },
         input_std: if o.normalize { std } else { Vec::new() },
         gates,

@@ -5,10 +5,10 @@ use crate::control::touch::{no_contact_frame, TouchMode, TouchSource};
 use crate::control::ActionSpace;
 use crate::io::replay::{frame_at, read_images, TactileLog};
 use crate::io::RobotState;
+use crate::load::Checkpoint;
 use crate::log::read_episode;
 use crate::model::{Policy, StepInputs};
 use crate::ops::Ops;
-use crate::runtime::Checkpoint;
 use anyhow::{bail, ensure, Result};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -246,7 +246,7 @@ pub fn replay<O: Ops>(
     );
     // The exact pair of each step where the log names it (see `TactileLog::pair`).
     let tactile = TactileLog::open(episode, &ep.tactile_pairs)?;
-    let bar = crate::runtime::LoadBar::new();
+    let bar = crate::load::LoadBar::new();
     let policy = Policy::load_observed(ops, &ck.store, cfg, ck.merge_lora, &bar);
     bar.finish(policy.is_ok());
     let policy = policy?;
