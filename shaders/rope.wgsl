@@ -2,6 +2,9 @@
 // with channel i + hd/2. cos/sin come from a host-made table [positions, hd/2] (see
 // `ops::rope_table`): GPU sin/cos are only specified on [-π, π]. Columns past num_heads·hd
 // (V in a fused QKV) are copied unchanged by the invocations after the rotated pairs.
+//
+// With BACKWARD, its gradient (x = dy, y = dx): each pair rotated by the transposed rotation,
+// from the same table, and the columns past num_heads·hd passing the gradient through.
 //#include grid
 
 struct Params {
@@ -42,6 +45,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let base = r * p.cols + h * p.head_dim;
     let x1 = x[base + i];
     let x2 = x[base + half + i];
+//#if BACKWARD
+    y[base + i] = fma(x1, c, x2 * s);
+    y[base + half + i] = fma(x2, c, -(x1 * s));
+//#else
     y[base + i] = x1 * c - x2 * s;
     y[base + half + i] = x2 * c + x1 * s;
+//#endif
 }

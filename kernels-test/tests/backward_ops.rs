@@ -684,9 +684,9 @@ fn broken_kernels_are_caught() {
             "pointwise",
         ),
         (
-            "backward/rope",
-            "fma(d1, c, d2 * s)",
-            "fma(d1, c, -(d2 * s))",
+            "rope",
+            "fma(x1, c, x2 * s)",
+            "fma(x1, c, -(x2 * s))",
             "pointwise",
         ),
         ("backward/activation", "x > 0.0", "x >= 0.0", "pointwise"),

@@ -54,7 +54,34 @@ pub(crate) struct AttnKernelParams {
     pub(crate) scale: f32,
 }
 
-/// `shaders/rope.wgsl`.
+impl AttnKernelParams {
+    /// The parameters of attention over q `[Lq, ·]`, k and v `[Lk, ·]` (rows, cols each) as
+    /// `p` reads them: the forward's kernels and the backward's share them.
+    pub(crate) fn of(
+        q: (usize, usize),
+        k: (usize, usize),
+        v: (usize, usize),
+        p: &crate::ops::AttnParams,
+    ) -> Self {
+        AttnKernelParams {
+            lq: q.0 as u32,
+            lk: k.0 as u32,
+            num_heads: p.num_heads as u32,
+            group: (p.num_heads / p.num_kv_heads) as u32,
+            q_stride: q.1 as u32,
+            k_stride: k.1 as u32,
+            v_stride: v.1 as u32,
+            q_col: p.q_col as u32,
+            k_col: p.k_col as u32,
+            v_col: p.v_col as u32,
+            causal: p.causal as u32,
+            causal_offset: (k.0 - q.0.min(k.0)) as u32,
+            scale: p.scale,
+        }
+    }
+}
+
+/// `shaders/rope.wgsl` (forward, and with BACKWARD its gradient).
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 pub(crate) struct RopeKernelParams {
@@ -268,16 +295,6 @@ mod tests {
             ),
             ("backward/attention_dq", attention()),
             ("backward/attention_dkv", attention()),
-            (
-                "backward/rope",
-                layout!(RopeKernelParams {
-                    rows,
-                    cols,
-                    num_heads,
-                    head_dim,
-                    pos_offset,
-                }),
-            ),
             ("backward/activation", layout!(ActParams { count, act })),
             ("backward/silu_mul", words(&["count", "half"])),
             ("backward/scale_channels", words(&["count", "cols"])),

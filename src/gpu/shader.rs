@@ -60,7 +60,6 @@ shader_table!(
     "backward/col_sum",
     "backward/attention_dq",
     "backward/attention_dkv",
-    "backward/rope",
     "backward/activation",
     "backward/silu_mul",
     "backward/scale_channels",

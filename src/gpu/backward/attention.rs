@@ -27,21 +27,7 @@ fn kernel_params(
         u32_of(t.rows * t.cols, name)?;
     }
     u32_of(q.rows * 2 * p.num_heads, "attention statistics")?;
-    Ok(AttnKernelParams {
-        lq: q.rows as u32,
-        lk: k.rows as u32,
-        num_heads: p.num_heads as u32,
-        group: (p.num_heads / p.num_kv_heads) as u32,
-        q_stride: q.cols as u32,
-        k_stride: k.cols as u32,
-        v_stride: v.cols as u32,
-        q_col: p.q_col as u32,
-        k_col: p.k_col as u32,
-        v_col: p.v_col as u32,
-        causal: p.causal as u32,
-        causal_offset: (k.rows - q.rows.min(k.rows)) as u32,
-        scale: p.scale,
-    })
+    Ok(AttnKernelParams::of(q.dims(), k.dims(), v.dims(), p))
 }
 
 pub fn attention_with_stats(

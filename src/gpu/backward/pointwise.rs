@@ -86,9 +86,10 @@ pub fn rope_backward(ops: &GpuOps, dy: &GpuTensor, p: &RopeParams) -> Result<Gpu
     };
     // Rotated pairs, then the pass-through columns.
     let count = dy.rows * (p.num_heads * p.head_dim / 2 + (dy.cols - p.num_heads * p.head_dim));
+    // The forward's kernel with the transposed rotation.
     ops.dispatch(
-        "backward/rope",
-        &[],
+        "rope",
+        &[("BACKWARD", "1".into())],
         bytemuck::bytes_of(&params),
         &[dy.read(), cos.read(), sin.read(), dx.write()],
         groups(count),

@@ -147,21 +147,7 @@ pub fn attention(
 ) -> Result<GpuTensor> {
     check::attention(q.dims(), k.dims(), v.dims(), p)?;
     let out = ops.alloc(q.rows, p.num_heads * p.head_dim)?;
-    let params = AttnKernelParams {
-        lq: q.rows as u32,
-        lk: k.rows as u32,
-        num_heads: p.num_heads as u32,
-        group: (p.num_heads / p.num_kv_heads) as u32,
-        q_stride: q.cols as u32,
-        k_stride: k.cols as u32,
-        v_stride: v.cols as u32,
-        q_col: p.q_col as u32,
-        k_col: p.k_col as u32,
-        v_col: p.v_col as u32,
-        causal: p.causal as u32,
-        causal_offset: (k.rows - q.rows.min(k.rows)) as u32,
-        scale: p.scale,
-    };
+    let params = AttnKernelParams::of(q.dims(), k.dims(), v.dims(), p);
     let binds = [q.read(), k.read(), v.read(), out.write()];
     // The barrier-free kernel reads whole quads: head dim, strides and column offsets must
     // all be multiples of 4.
