@@ -18,10 +18,8 @@ use ::franka::{
     TargetControlOptions, VersionPolicy,
 };
 use anyhow::{anyhow, bail, Result};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
-use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// What turns the target stream into commands on the 1 kHz loop.
@@ -189,140 +187,6 @@ impl FrankaUrl {
             address: address.to_string(),
             fci,
         })
-    }
-}
-
-/// The Franka Hand on its own session. Its commands block until the fingers stop (a second or
-/// so), far longer than a policy step, so they run on a thread of their own, and a second
-/// thread keeps the latest width.
-struct GripperLink {
-    /// Desired closed state; `None` until the first command.
-    want: Arc<(Mutex<Option<bool>>, Condvar)>,
-    closed: Option<bool>,
-    width_bits: Arc<AtomicU64>,
-    error: Arc<Mutex<Option<String>>>,
-    quit: Arc<AtomicBool>,
-    threads: Vec<JoinHandle<()>>,
-}
-
-impl GripperLink {
-    fn start(gripper: Gripper, speed: f64, force: f64) -> Result<GripperLink> {
-        let gripper = Arc::new(gripper);
-        let first = gripper
-            .read_once()
-            .map_err(|e| anyhow!("gripper: {}", franka_text(&e)))?;
-        let max_width = if first.max_width > 0.0 {
-            first.max_width
-        } else {
-            0.08
-        };
-        let want = Arc::new((Mutex::new(None::<bool>), Condvar::new()));
-        let width_bits = Arc::new(AtomicU64::new(first.width.to_bits()));
-        let error = Arc::new(Mutex::new(None));
-        let quit = Arc::new(AtomicBool::new(false));
-        let mut threads = Vec::new();
-        {
-            let (g, w, e, q) = (
-                gripper.clone(),
-                width_bits.clone(),
-                error.clone(),
-                quit.clone(),
-            );
-            threads.push(
-                std::thread::Builder::new()
-                    .name("franka-gripper-state".into())
-                    .spawn(move || {
-                        while !q.load(Ordering::SeqCst) {
-                            match g.read_once() {
-                                Ok(s) => w.store(s.width.to_bits(), Ordering::SeqCst),
-                                Err(err) => {
-                                    *e.lock().unwrap() =
-                                        Some(format!("gripper: {}", franka_text(&err)));
-                                    return;
-                                }
-                            }
-                            std::thread::sleep(Duration::from_millis(20));
-                        }
-                    })?,
-            );
-        }
-        {
-            let (g, want, e, q) = (gripper, want.clone(), error.clone(), quit.clone());
-            threads.push(
-                std::thread::Builder::new()
-                    .name("franka-gripper-command".into())
-                    .spawn(move || {
-                        let mut done: Option<bool> = None;
-                        loop {
-                            let target = {
-                                let (lock, cv) = &*want;
-                                let mut w = lock.lock().unwrap();
-                                while !q.load(Ordering::SeqCst) && (w.is_none() || *w == done) {
-                                    w = cv.wait_timeout(w, Duration::from_millis(100)).unwrap().0;
-                                }
-                                if q.load(Ordering::SeqCst) {
-                                    return;
-                                }
-                                w.unwrap()
-                            };
-                            // Closing is a grasp with wide tolerances: "holding something" and
-                            // "closed on nothing" both count, only a failure to move is an error.
-                            let r = if target {
-                                g.grasp(0.0, speed, force, max_width, max_width).map(|_| ())
-                            } else {
-                                g.move_gripper(max_width, speed).map(|_| ())
-                            };
-                            if let Err(err) = r {
-                                *e.lock().unwrap() =
-                                    Some(format!("gripper: {}", franka_text(&err)));
-                                return;
-                            }
-                            done = Some(target);
-                        }
-                    })?,
-            );
-        }
-        Ok(GripperLink {
-            want,
-            closed: None,
-            width_bits,
-            error,
-            quit,
-            threads,
-        })
-    }
-
-    fn command(&mut self, g: f64) -> Result<()> {
-        if let Some(e) = self.error.lock().unwrap().clone() {
-            bail!(e);
-        }
-        // Hysteresis: a policy's gripper output hovering around one half must not chatter.
-        let closed = match self.closed {
-            Some(true) => g > 0.4,
-            Some(false) => g >= 0.6,
-            None => g >= 0.5,
-        };
-        if self.closed != Some(closed) {
-            self.closed = Some(closed);
-            let (lock, cv) = &*self.want;
-            *lock.lock().unwrap() = Some(closed);
-            cv.notify_all();
-        }
-        Ok(())
-    }
-
-    fn width(&self) -> f64 {
-        f64::from_bits(self.width_bits.load(Ordering::SeqCst))
-    }
-}
-
-impl Drop for GripperLink {
-    fn drop(&mut self) {
-        self.quit.store(true, Ordering::SeqCst);
-        self.want.1.notify_all();
-        // Not joined: a thread inside a finger move returns when the move ends, and joining
-        // it here would make dropping the robot wait on the hand.
-        self.threads.clear();
     }
 }
 
@@ -957,61 +821,9 @@ impl Drop for FrankaRobot {
     }
 }
 
+mod gripper;
+
+use gripper::GripperLink;
+
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn parses_urls() {
-        let u = FrankaUrl::parse("franka://10.0.0.2").unwrap();
-        assert_eq!(
-            u,
-            FrankaUrl {
-                address: "10.0.0.2".into(),
-                fci: None
-            }
-        );
-        assert_eq!(
-            FrankaUrl::parse("franka://fr3.local?fci=10").unwrap().fci,
-            Some(FciVersion::V10)
-        );
-        assert_eq!(
-            FrankaUrl::parse("franka://panda/?fci=5").unwrap().fci,
-            Some(FciVersion::V5)
-        );
-        assert_eq!(
-            FrankaUrl::parse("franka://127.0.0.1:1400").unwrap().address,
-            "127.0.0.1:1400"
-        );
-        for bad in [
-            "10.0.0.2",
-            "franka://",
-            "franka://a/b",
-            "franka://x?fci=7",
-            "franka://x?speed=1",
-        ] {
-            let e = FrankaUrl::parse(bad).unwrap_err().to_string();
-            assert!(e.starts_with(bad) && !e.contains('\n'), "{e}");
-        }
-    }
-
-    #[test]
-    fn errors_are_one_line_without_prefixes() {
-        assert_eq!(
-            one_line("libfranka: Motion aborted by reflex!\n  [cartesian_reflex]\n"),
-            "Motion aborted by reflex!; [cartesian_reflex]"
-        );
-        let e = FrankaError::Network(
-            "libfranka: Connection to FCI refused. Please install FCI feature or enable FCI mode in Desk.".into(),
-        );
-        assert_eq!(
-            connect_error(&e, None),
-            "cannot connect (connection refused; is FCI enabled in Desk?)"
-        );
-        let e = FrankaError::IncompatibleVersion {
-            server_version: 5,
-            library_version: 10,
-        };
-        assert!(connect_error(&e, Some(FciVersion::V10)).contains("?fci=5"));
-    }
-}
+mod tests;
