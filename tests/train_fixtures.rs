@@ -4,7 +4,7 @@
 //! parameters after three AdamW steps on the same batch, on the CPU reference and on the GPU
 //! (the software adapter in CI).
 //!
-//! Tolerances (issue 10's): gradients within 1e-4 of each tensor's largest entry with f32 base
+//! Tolerances: gradients within 1e-4 of each tensor's largest entry with f32 base
 //! weights, 2e-3 with bf16; the parameters after three steps likewise. AdamW moves an element
 //! whose gradient is ~0 by up to the learning rate in either direction, so f32 cannot follow
 //! float64 there (f32 PyTorch itself lands 8e-5 away on the cross-attention key biases, whose
