@@ -92,10 +92,62 @@ pub struct ModeResult {
     pub peak_device_bytes: Option<u64>,
     pub kernels: Vec<KernelTime>,
     pub cpu: Option<Timing>,
+    /// Page faults and peak RSS of the CPU steps ([`CpuStepMemory`]).
+    pub cpu_memory: Option<CpuStepMemory>,
     /// The tactile encoder this mode ran with (`--tactile-encoder`), and its own forward's
     /// GFLOP (one frame pair or frame to tokens).
     pub tactile_encoder: Option<String>,
     pub tactile_gflop: Option<f64>,
+}
+
+/// What the CPU steps cost the memory system, from `getrusage` around the timed steps (the
+/// warm-up step excluded): every fresh buffer a step allocates and zeroes shows up as minor
+/// page faults, so this is the number an allocation plan brings down.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct CpuStepMemory {
+    pub minor_faults_per_step: f64,
+    pub major_faults_per_step: f64,
+    /// The process's peak resident set so far (weights, both policies, everything before).
+    pub peak_rss_bytes: u64,
+}
+
+/// Minor faults, major faults and peak RSS (bytes) of this process so far.
+pub fn rusage() -> (u64, u64, u64) {
+    let mut ru = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+    // SAFETY: getrusage writes the struct it is given and nothing else.
+    let ok = unsafe { libc::getrusage(libc::RUSAGE_SELF, ru.as_mut_ptr()) } == 0;
+    if !ok {
+        return (0, 0, 0);
+    }
+    // SAFETY: initialised by the successful call above (zeroed before it in any case).
+    let ru = unsafe { ru.assume_init() };
+    // Linux reports ru_maxrss in KiB.
+    (
+        ru.ru_minflt as u64,
+        ru.ru_majflt as u64,
+        ru.ru_maxrss as u64 * 1024,
+    )
+}
+
+fn time_cpu_steps<O: Ops>(
+    ops: &O,
+    p: &Policy<O>,
+    inputs: &StepInputs,
+    reps: usize,
+) -> Result<(Timing, CpuStepMemory)> {
+    p.step(ops, inputs)?;
+    let (min0, maj0, _) = rusage();
+    let t = time_steps(ops, p, inputs, reps, 0)?;
+    let (min1, maj1, rss) = rusage();
+    let n = reps.max(1) as f64;
+    Ok((
+        t,
+        CpuStepMemory {
+            minor_faults_per_step: (min1 - min0) as f64 / n,
+            major_faults_per_step: (maj1 - maj0) as f64 / n,
+            peak_rss_bytes: rss,
+        },
+    ))
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -189,10 +241,16 @@ fn time_paired<O: Ops>(
     Ok((Timing::from_ms(tp), Timing::from_ms(tb)))
 }
 
-fn time_steps<O: Ops>(ops: &O, p: &Policy<O>, inputs: &StepInputs, reps: usize) -> Result<Timing> {
-    p.step(ops, inputs)?;
+/// `reps` timed steps after `warmup` untimed ones.
+fn time_steps<O: Ops>(
+    ops: &O,
+    p: &Policy<O>,
+    inputs: &StepInputs,
+    reps: usize,
+    warmup: usize,
+) -> Result<Timing> {
     let mut err = None;
-    let t = measure(1, reps, || {
+    let t = measure(warmup, reps, || {
         if let Err(e) = p.step(ops, inputs) {
             err = Some(e);
         }
@@ -292,6 +350,7 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
             peak_device_bytes: None,
             kernels: Vec::new(),
             cpu: None,
+            cpu_memory: None,
             tactile_gflop: match (&cfg.tactile, &cfg.fusion) {
                 (Some(t), f) if *f != Fusion::None => Some(encoder_flops(t)? / 1e9),
                 _ => None,
@@ -336,7 +395,9 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
         if opts.cpu {
             let cpu = CpuOps::new();
             let p = Policy::load(&cpu, &store, &cfg)?;
-            r.cpu = Some(time_steps(&cpu, &p, &inputs, opts.reps.min(3))?);
+            let (t, mem) = time_cpu_steps(&cpu, &p, &inputs, opts.reps.min(3))?;
+            r.cpu = Some(t);
+            r.cpu_memory = Some(mem);
         }
         out.push(r);
     }
@@ -363,8 +424,8 @@ pub fn markdown(r: &BenchReport) -> String {
             ));
         }
     }
-    s.push_str("| mode | LLM tokens | GFLOP | GFLOP vs none | params added | GPU median ms | GPU p99 ms | none, same run | vs none | actions/s | peak GPU MiB | faer ms | faer ms / GPU ms |\n");
-    s.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+    s.push_str("| mode | LLM tokens | GFLOP | GFLOP vs none | params added | GPU median ms | GPU p99 ms | none, same run | vs none | actions/s | peak GPU MiB | faer ms | faer ms / GPU ms | faer page faults/step | peak RSS MiB |\n");
+    s.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
     let none_gflop = r.modes.iter().find(|m| m.mode == "none").map(|m| m.gflop);
     for m in &r.modes {
         let fl = none_gflop.map_or("–".into(), |n| {
@@ -387,8 +448,14 @@ pub fn markdown(r: &BenchReport) -> String {
             (Some(c), Some(g)) => format!("{:.2}×", c.median_ms / g.median_ms),
             _ => "–".into(),
         };
+        let faults = m.cpu_memory.map_or("–".into(), |c| {
+            format!("{:.0}", c.minor_faults_per_step + c.major_faults_per_step)
+        });
+        let rss = m.cpu_memory.map_or("–".into(), |c| {
+            format!("{:.0}", c.peak_rss_bytes as f64 / 1048576.0)
+        });
         s.push_str(&format!(
-            "| {} | {} | {:.2} | {fl} | {:.2} M | {g} | {p99} | {base} | {ov} | {aps} | {mem} | {c} | {ratio} |\n",
+            "| {} | {} | {:.2} | {fl} | {:.2} M | {g} | {p99} | {base} | {ov} | {aps} | {mem} | {c} | {ratio} | {faults} | {rss} |\n",
             m.mode,
             m.llm_seq_len,
             m.gflop,

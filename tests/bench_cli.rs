@@ -47,6 +47,12 @@ fn bench_quick_json_runs_every_mode() {
             m["cpu"]["median_ms"].as_f64().unwrap() > 0.0,
             "{name}: no CPU timing"
         );
+        // The CPU rows carry their page faults and the peak resident set.
+        assert!(
+            m["cpu_memory"]["minor_faults_per_step"].as_f64().unwrap() >= 0.0
+                && m["cpu_memory"]["peak_rss_bytes"].as_u64().unwrap() > 0,
+            "{name}: no CPU memory figures"
+        );
         assert!(
             m["gpu_baseline"]["median_ms"].as_f64().unwrap() > 0.0,
             "{name}: no vision-only timing from the same alternation"
