@@ -111,41 +111,24 @@ pub struct CpuStepMemory {
     pub peak_rss_bytes: u64,
 }
 
-/// Minor faults, major faults and peak RSS (bytes) of this process so far.
-pub fn rusage() -> (u64, u64, u64) {
-    let mut ru = std::mem::MaybeUninit::<libc::rusage>::zeroed();
-    // SAFETY: getrusage writes the struct it is given and nothing else.
-    let ok = unsafe { libc::getrusage(libc::RUSAGE_SELF, ru.as_mut_ptr()) } == 0;
-    if !ok {
-        return (0, 0, 0);
-    }
-    // SAFETY: initialised by the successful call above (zeroed before it in any case).
-    let ru = unsafe { ru.assume_init() };
-    // Linux reports ru_maxrss in KiB.
-    (
-        ru.ru_minflt as u64,
-        ru.ru_majflt as u64,
-        ru.ru_maxrss as u64 * 1024,
-    )
-}
-
 fn time_cpu_steps<O: Ops>(
     ops: &O,
     p: &Policy<O>,
     inputs: &StepInputs,
     reps: usize,
 ) -> Result<(Timing, CpuStepMemory)> {
+    use crate::cpu::profile::process_usage;
     p.step(ops, inputs)?;
-    let (min0, maj0, _) = rusage();
+    let u0 = process_usage();
     let t = time_steps(ops, p, inputs, reps, 0)?;
-    let (min1, maj1, rss) = rusage();
+    let u1 = process_usage();
     let n = reps.max(1) as f64;
     Ok((
         t,
         CpuStepMemory {
-            minor_faults_per_step: (min1 - min0) as f64 / n,
-            major_faults_per_step: (maj1 - maj0) as f64 / n,
-            peak_rss_bytes: rss,
+            minor_faults_per_step: (u1.minor_faults - u0.minor_faults) as f64 / n,
+            major_faults_per_step: (u1.major_faults - u0.major_faults) as f64 / n,
+            peak_rss_bytes: u1.peak_rss_bytes,
         },
     ))
 }

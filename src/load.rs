@@ -200,17 +200,9 @@ pub fn load_summary(bytes: u64, secs: f64) -> String {
 
 /// Bytes in binary units: one decimal below 100 of a unit, none above.
 fn binary_size(bytes: f64) -> String {
-    const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
-    let mut v = bytes;
-    let mut u = 0;
-    while v >= 1024.0 && u + 1 < UNITS.len() {
-        v /= 1024.0;
-        u += 1;
-    }
-    if u == 0 || v >= 100.0 {
-        format!("{v:.0} {}", UNITS[u])
-    } else {
-        format!("{v:.1} {}", UNITS[u])
+    match crate::memory::binary_scaled(bytes) {
+        (v, unit) if unit == "B" || v >= 100.0 => format!("{v:.0} {unit}"),
+        (v, unit) => format!("{v:.1} {unit}"),
     }
 }
 

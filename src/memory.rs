@@ -67,22 +67,23 @@ pub fn parse_bytes(s: &str) -> Result<u64> {
     Ok(bytes as u64)
 }
 
-/// Bytes as a person reads them: `1.5 GiB`, `300 MiB`, `12 KiB`, `17 bytes`.
-pub fn human(bytes: u64) -> String {
-    const UNITS: [&str; 5] = ["KiB", "MiB", "GiB", "TiB", "PiB"];
-    if bytes < 1024 {
-        return format!("{bytes} bytes");
-    }
-    let mut x = bytes as f64 / 1024.0;
-    let mut u = 0;
-    while x >= 1024.0 && u + 1 < UNITS.len() {
-        x /= 1024.0;
+/// `bytes` in the largest binary unit it reaches (B, KiB, MiB, GiB, TiB, PiB) and that unit.
+pub fn binary_scaled(bytes: f64) -> (f64, &'static str) {
+    const UNITS: [&str; 6] = ["B", "KiB", "MiB", "GiB", "TiB", "PiB"];
+    let (mut v, mut u) = (bytes, 0);
+    while v >= 1024.0 && u + 1 < UNITS.len() {
+        v /= 1024.0;
         u += 1;
     }
-    if x < 10.0 {
-        format!("{x:.1} {}", UNITS[u])
-    } else {
-        format!("{x:.0} {}", UNITS[u])
+    (v, UNITS[u])
+}
+
+/// Bytes as a person reads them: `1.5 GiB`, `300 MiB`, `12 KiB`, `17 bytes`.
+pub fn human(bytes: u64) -> String {
+    match binary_scaled(bytes as f64) {
+        (_, "B") => format!("{bytes} bytes"),
+        (x, unit) if x < 10.0 => format!("{x:.1} {unit}"),
+        (x, unit) => format!("{x:.0} {unit}"),
     }
 }
 

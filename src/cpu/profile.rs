@@ -35,12 +35,29 @@ pub fn process_cpu() -> Duration {
 /// Minor page faults of the whole process so far (a fresh page the kernel zeroes on first
 /// touch: what each newly allocated large buffer costs).
 pub fn process_faults() -> u64 {
+    process_usage().minor_faults
+}
+
+/// What `getrusage` says of the whole process so far (zeros where the call fails).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ProcessUsage {
+    pub minor_faults: u64,
+    pub major_faults: u64,
+    /// The peak resident set, bytes (Linux reports KiB).
+    pub peak_rss_bytes: u64,
+}
+
+pub fn process_usage() -> ProcessUsage {
     // SAFETY: `ru` is a valid out-pointer for `getrusage`.
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
     if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } != 0 {
-        return 0;
+        return ProcessUsage::default();
     }
-    ru.ru_minflt as u64
+    ProcessUsage {
+        minor_faults: ru.ru_minflt as u64,
+        major_faults: ru.ru_majflt as u64,
+        peak_rss_bytes: ru.ru_maxrss as u64 * 1024,
+    }
 }
 
 #[derive(Clone, Copy, Default, Debug)]
