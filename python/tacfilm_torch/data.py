@@ -78,6 +78,8 @@ IMAGE_TOPICS = ("/camera/third_person", "/camera/wrist", "/tactile", "/tactile/b
 
 def _decode(msg):
     data = base64.b64decode(msg["data"])
+    if data[:2] == b"\xff\xd8":
+        require_libjpeg_turbo()
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
 
 
@@ -148,12 +150,24 @@ def episode_files(paths):
 
 # ---- preprocessing (model.md §3, §6) --------------------------------------------------------
 
+def require_libjpeg_turbo():
+    """The runtime decodes and round-trips JPEG as libjpeg-turbo does (tests/images.rs pins it
+    to PIL's bytes); a PIL on another libjpeg gives other pixels, so it is refused."""
+    from PIL import features
+
+    if not features.check_feature("libjpeg_turbo"):
+        raise RuntimeError(
+            "this Pillow is not built on libjpeg-turbo: its JPEG pixels differ from "
+            "`tacfilm train`'s (every Pillow wheel from PyPI is; a distribution's may not be)")
+
+
 def camera_image(rgb, size):
     """model.md §6: an image already `size²` is untouched; any other gets OFT's JPEG (quality
-    95) round trip and a Lanczos resize (PIL's codec and filter: close to, not bit-equal with,
-    the runtime's)."""
+    95) round trip and an antialiased Lanczos resize. PIL's codec (libjpeg-turbo) and filter:
+    the runtime computes the same bytes (tests/images.rs)."""
     if rgb.shape[0] == size and rgb.shape[1] == size:
         return rgb
+    require_libjpeg_turbo()
     buf = io.BytesIO()
     Image.fromarray(rgb).save(buf, format="JPEG", quality=95)
     img = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")

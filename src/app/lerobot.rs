@@ -252,7 +252,8 @@ fn features_of(b: &Built) -> Result<BTreeMap<String, Feature>> {
     for (k, c) in &b.frames.cols {
         let ft = match (k.as_str(), c) {
             (_, Col::Image(v)) => {
-                let img = image::load_from_memory(&v[0])?;
+                let img =
+                    tacfilm::log::decode_logged_image(&v[0], &format!("{k}: its first frame"))?;
                 Feature::image(img.height(), img.width())
             }
             (lr::STATE, _) => Feature::vector("float32", &lr::STATE_NAMES.map(String::from)),

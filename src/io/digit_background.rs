@@ -42,9 +42,8 @@ pub fn stored_path(serial: &str) -> Option<PathBuf> {
 
 /// Reads a background image (PNG or JPEG) as RGB.
 pub fn load(path: &Path) -> Result<RgbImage> {
-    Ok(image::open(path)
-        .with_context(|| format!("tactile background {}", path.display()))?
-        .to_rgb8())
+    crate::preprocess::load_rgb(path)
+        .with_context(|| format!("tactile background {}", path.display()))
 }
 
 /// Where a sensor's background comes from (`--tactile-bg`).

@@ -20,7 +20,7 @@
 
 use super::reader::{check_magic, guarded, read_log_file, scan, Defs, Item};
 use super::ReadReport;
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{Context, Result};
 use base64::Engine as _;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -231,18 +231,5 @@ pub fn decoded_image_bytes(bytes: &[u8]) -> Option<u64> {
 }
 
 pub fn decode_logged_image(bytes: &[u8], what: &str) -> Result<image::RgbImage> {
-    let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .with_context(|| format!("{what}: undecodable image"))?;
-    if reader.format().is_none() {
-        bail!("{what}: undecodable image (neither JPEG nor PNG)");
-    }
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_IMAGE_SIDE);
-    limits.max_image_height = Some(MAX_IMAGE_SIDE);
-    reader.limits(limits);
-    let img = reader
-        .decode()
-        .map_err(|e| anyhow!("{what}: undecodable image ({e})"))?;
-    Ok(img.to_rgb8())
+    crate::preprocess::decode_rgb(bytes, MAX_IMAGE_SIDE, what)
 }

@@ -165,11 +165,10 @@ pub fn training_episodes(
         let tactile = match touch {
             Some(tc) => {
                 let bg = match &row.background {
-                    Some(b) => Some(
-                        image::load_from_memory(b)
-                            .with_context(|| format!("{what}: undecodable tactile background"))?
-                            .to_rgb8(),
-                    ),
+                    Some(b) => Some(crate::log::decode_logged_image(
+                        b,
+                        &format!("{what}: the tactile background"),
+                    )?),
                     None => None,
                 };
                 let (cur, prev) = (

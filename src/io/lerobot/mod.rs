@@ -34,7 +34,7 @@
 //! `tacfilm/source` (the log's file name) and `tacfilm/tactile_background` (PNG bytes of the
 //! tactile background, null without one).
 
-use anyhow::{ensure, Context, Result};
+use anyhow::{ensure, Result};
 use arrow_array::builder::{BinaryBuilder, BooleanBuilder, ListBuilder, StringBuilder};
 use arrow_array::{ArrayRef, Int64Array};
 use serde::{Deserialize, Serialize};
@@ -267,9 +267,7 @@ pub fn episode_columns(rows: &[EpisodeRow]) -> Vec<(String, ArrayRef)> {
 
 /// Decodes an image feature's bytes, checking its size against `meta/info.json`.
 pub fn decode_image(bytes: &[u8], f: &Feature, what: &str) -> Result<image::RgbImage> {
-    let img = image::load_from_memory(bytes)
-        .with_context(|| format!("{what}: undecodable image"))?
-        .to_rgb8();
+    let img = crate::log::decode_logged_image(bytes, what)?;
     ensure!(
         img.height() as usize == f.shape[0] && img.width() as usize == f.shape[1],
         "{what}: image is {}x{}; meta/info.json says {}x{} (height x width)",

@@ -1,7 +1,7 @@
 //! The pixel-format decoders: YUYV (BT.601 limited range, fixed point) and MJPG, with the
 //! JPEG standard's Huffman tables for the frames that leave them out.
 
-use anyhow::{anyhow, bail, Result};
+use anyhow::{bail, Result};
 use image::RgbImage;
 use std::borrow::Cow;
 
@@ -76,9 +76,7 @@ pub fn yuyv_to_rgb_strided(
 /// those are inserted before decoding.
 pub fn mjpg_to_rgb(data: &[u8]) -> Result<RgbImage> {
     let jpeg = with_default_dht(data)?;
-    let img = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg)
-        .map_err(|e| anyhow!("MJPG frame ({} bytes): {e}", data.len()))?;
-    Ok(img.into_rgb8())
+    crate::log::decode_logged_image(&jpeg, &format!("MJPG frame ({} bytes)", data.len()))
 }
 
 /// The frame unchanged if it has a DHT segment before its first scan, else a copy with the
