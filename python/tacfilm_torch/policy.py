@@ -350,7 +350,9 @@ class Policy(nn.Module):
             tac = stem == "tactile_encoder"
             if is_lora:
                 on = lora and not (tac and tactile_mode != "lora")
-            elif stem in ("film", "tactile_projector", "cross_attn", "action_head",
+            elif stem == "film":
+                on = not self._film_never_runs(name)
+            elif stem in ("tactile_projector", "cross_attn", "action_head",
                           "proprio_projector"):
                 on = True
             elif tac:
@@ -358,6 +360,16 @@ class Policy(nn.Module):
             else:
                 on = full
             p.requires_grad_(on)
+
+    def _film_never_runs(self, name):
+        """`film.<tower>.blocks.<n>....` of a tower's last block: that block never runs (the
+        output of block depth-2 is taken), so its generator gets no gradient and is frozen, as
+        in `tacfilm train` (training.md §1 freezes the towers' unused last block)."""
+        m = re.match(r"film\.(\w+)\.blocks\.(\d+)\.", name)
+        if not m:
+            return False
+        depth = dict(zip(TOWER_NAMES, (t["depth"] for t in self.cfg.towers)))[m.group(1)]
+        return int(m.group(2)) == depth - 1
 
     def trainable(self):
         """{--dump-grads name: parameter} of everything trained."""
@@ -454,6 +466,8 @@ class Policy(nn.Module):
             placement = c.tac["film"].get("placement", "pre_attn")
             for name in TOWER_NAMES:
                 for n, gen in getattr(self.film, name).blocks.items():
+                    if self._film_never_runs(f"film.{name}.blocks.{n}."):
+                        continue
                     out = gen.raw(z).repeat_interleave(N, dim=0)[:, None]   # [B*N, 1, 2D]
                     film[name][int(n)] = (out[..., :gen.dim], out[..., gen.dim:])
         x = images.reshape(B * N, *images.shape[2:]).permute(0, 3, 1, 2).to(torch.float32) / 255.0

@@ -409,6 +409,8 @@ def main(argv=None):
                     loss = (pred.float() - bt["targets"].to(dev)).abs().mean() / G
                 loss.backward()
                 loss_sum += loss.detach().double().cpu()
+                if s == start and mb == 0:
+                    _every_trained_parameter_has_a_gradient(pol)
             if world > 1:
                 dist.all_reduce(loss_sum)
                 loss_sum /= world
@@ -462,6 +464,18 @@ def main(argv=None):
     if world > 1:
         dist.destroy_process_group()
     return 130 if interrupted else 0
+
+
+def _every_trained_parameter_has_a_gradient(pol):
+    """A trained parameter the forward never reaches gets no gradient. DDP would then never
+    finish its bucket and leave every rank with its own, un-averaged gradients (silently, on a
+    one-step run), and AdamW would skip it where `tacfilm train` decays it: refused here, once,
+    after the first backward."""
+    missing = [pol.dump_name(n) for n, p in pol.named_parameters()
+               if p.requires_grad and p.grad is None]
+    if missing:
+        raise SystemExit(f"{len(missing)} trained parameter(s) get no gradient from the loss "
+                         f"(the forward never reaches them): {', '.join(missing[:6])}")
 
 
 def _save_all(pol, opt, a, out, step, log, stats, world, rank):

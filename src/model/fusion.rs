@@ -84,6 +84,13 @@ impl<O: Ops> FusionModule<O> {
                     let mut per_block: Vec<Option<FilmGen<O>>> =
                         (0..tower.depth).map(|_| None).collect();
                     for &n in &blocks[t] {
+                        // The towers' last block never runs (the policy takes block depth−2's
+                        // output, model.md §2), so its generator is neither read nor computed
+                        // nor trained (training.md §1 freezes that block); the file keeps it, and
+                        // a trainer's output copies it from the base unchanged.
+                        if n + 1 == tower.depth {
+                            continue;
+                        }
                         let p = format!("{FILM}{}.blocks.{n}", TOWER_NAMES[t]);
                         let (hidden, last, in_dim) = if *hidden_dim == 0 {
                             (None, format!("{p}.proj"), z)
