@@ -280,7 +280,7 @@ pub fn replay<O: Ops>(
         // The tactile input shown, and the policy's own where it differs.
         let (tac, own_tac) = match &cfg.tactile {
             Some(tc) if !tactile.frames.is_empty() => {
-                let (cur, prev) = tactile.pair(obs.step, *t, cfg.frame_stride)?;
+                let (cur, prev) = tactile.frames_for(tc, obs.step, *t, cfg.frame_stride)?;
                 let bg = tactile.background.as_ref();
                 let own = crate::preprocess::tactile_encoder_input(tc, cur, prev, bg)?;
                 match touch {

@@ -238,6 +238,40 @@ impl TactileLog {
         };
         Ok((&self.frames[i].rgb, prev))
     }
+
+    /// The frames `enc`'s input is made of at this step: [`Self::pair`] for Sparsh, the current
+    /// frame alone for T3 (model.md §3: one frame), so a T3 policy needs no earlier frame in
+    /// the log (given twice, as `tactile_encoder_input` takes a pair and reads one of them).
+    pub fn frames_for(
+        &self,
+        enc: &crate::checkpoint::config::VitConfig,
+        step: u64,
+        t: u64,
+        stride: usize,
+    ) -> Result<(&RgbImage, &RgbImage)> {
+        if enc.tactile != Some(crate::checkpoint::config::TactileKind::T3) {
+            return self.pair(step, t, stride);
+        }
+        if self.frames.is_empty() {
+            bail!("{}: no /tactile images", self.path.display());
+        }
+        let cur = match self.pairs.get(&step) {
+            Some(&(seq, _)) => self.by_seq(seq).map(|f| &f.rgb).ok_or_else(|| {
+                anyhow!(
+                    "{}: step {step}'s tactile frame {seq} is not in /tactile (a missing frame)",
+                    self.path.display()
+                )
+            })?,
+            None => {
+                let i = self
+                    .frames
+                    .partition_point(|f| f.t_ns <= t)
+                    .saturating_sub(1);
+                &self.frames[i].rgb
+            }
+        };
+        Ok((cur, cur))
+    }
 }
 
 /// A tactile sensor playing `/tactile` back, with the background logged at the start. A log

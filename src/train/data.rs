@@ -307,7 +307,7 @@ fn episode(
             for (t, o, _) in &steps {
                 let (cur, prev) = if logged {
                     // A step the loop logged no pair for (no frame yet) pairs by the stream.
-                    log.pair(o.step, *t, cfg.frame_stride)?
+                    log.frames_for(tc, o.step, *t, cfg.frame_stride)?
                 } else {
                     tactile_pair(&frames, *t, cfg.frame_stride, pairing)
                 };
