@@ -15,8 +15,12 @@
   cross   3 steps by each trainer; each output is loaded by the other trainer (one more step
           from it as a base) and by `tacfilm infer`, whose actions must equal the PyTorch
           policy's on the same observation (and the two trainers' outputs each other's).
-  ddp     torchrun --nproc_per_node 2 (gloo, CPU) for 3 steps: both ranks end with identical
-          weights, equal to one process taking the same samples per step.
+  ddp     on a fresh policy of every mode (film pre- and post-attention, concat pooled,
+          cross-attention; two images) trained 3 steps so its adapters are not zero, on two
+          sim episodes of `tacfilm run` exported as LeRobot: one step of torchrun (gloo, CPU)
+          with 2 ranks × 2, 2 × 1 and 2 × 1 × --grad-accum 2, one process × 4 and × 2 ×
+          --grad-accum 2, against `tacfilm train` on the same samples: every gradient within
+          1e-4 of its tensor's norm, the batches equal byte for byte.
   features  --checkpointing and --grad-accum keep the gradients, --resume continues exactly,
           --merge runs in `tacfilm infer` as the adapters do.
   lerobot sim episodes (`tacfilm record`) exported by `tacfilm export --format lerobot` and
@@ -407,40 +411,120 @@ def check_cross(tmp):
            files_py=sorted(p.name for p in (d / "py").iterdir()))
 
 
+# The modes the two-rank check trains: (init --fusion, what to change in tacfilm.json).
+DDP_MODES = {
+    "film_pre": ("film", None),
+    "film_post": ("film", {"placement": "post_attn"}),
+    "concat_pooled": ("concat", None),
+    "cross_attn": ("cross-attn", None),
+}
+
+
+def rel_norm(a, b):
+    """|a − b| / |b| over the whole tensor (0 when both are zero)."""
+    a, b = a.double(), b.double()
+    d = float((a - b).norm())
+    return d / float(b.norm()) if float(b.norm()) > 0 else d
+
+
+def _grad_agreement(got, want):
+    """The worst tensor of `got` against `want` by `rel_norm`, and whether the names agree."""
+    worst = max(((rel_norm(got[k], want[k]), k) for k in want if k in got), default=(0.0, ""))
+    return worst, set(got) == set(want)
+
+
+def _sim_policy(tmp, name, fusion, edit):
+    """A fresh tiny-tacfilm policy of this mode with two images, two 2 s episodes of it on the
+    built-in sim arm (`tacfilm run`), three steps of `tacfilm train` on them (so the adapters
+    and the fusion weights are not zero), and those episodes exported as a LeRobot dataset."""
+    init = tmp / f"{name}_init"
+    run([TACFILM, "init", "--config", "tiny-tacfilm", "--fusion", fusion, "--num-images", "2",
+         "--seed", "11", "--out", str(init), "-q"])
+    if edit:
+        tj = json.loads((init / "tacfilm.json").read_text())
+        tj["film"].update(edit)
+        (init / "tacfilm.json").write_text(json.dumps(tj, indent=2))
+    logs = tmp / f"{name}_logs"
+    logs.mkdir()
+    for i in range(2):
+        run([TACFILM, "run", str(init), "--robot", "sim", "--camera", "synthetic", "--tactile",
+             "synthetic", "--max-seconds", "2", "--log", str(logs / f"ep{i}.mcap"),
+             "--no-realtime", "--device", "cpu", "--seed", str(i), "-q"])
+    base = tmp / f"{name}_base"
+    rust_train(init, logs, base, "--steps", "3", "--batch", "2", "--lora-rank", "4")
+    ds = tmp / f"{name}_lerobot"
+    run([TACFILM, "export", "--format", "lerobot", "--out", str(ds), str(logs), "-q"])
+    return base, logs, ds
+
+
 def check_ddp(tmp):
-    case = os.environ.get("DDP_CASE", "film_pre")
-    base = FIX / case
-    cfg = Config(base)
-    d = tmp / "ddp"
-    d.mkdir()
-    ep = d / "demo.mcap"
-    write_episode(ep, cfg, steps=12, seed=4)
-    # No augmentation: its draws follow the micro-batch index, which differs between 2×2 and
-    # 1×4 (the sample order does not).
-    flags = ["--lora-rank", "4", "--steps", "3", "--seed", "3", "--device", "cpu",
-             "--no-image-aug", "--threads", "1", "--log-every", "1"]
-    out = run([TORCHRUN, "--standalone", "--nproc_per_node", "2", "-m", "tacfilm_torch.train",
-               str(base), "--data", str(ep), "--out", str(d / "ddp"), "--batch", "2",
-               "--dump-weights", str(d / "w2"), "--dump-grads", str(d / "g2.safetensors"),
-               *flags], env=env())
-    torch_train(base, ep, d / "one", "--batch", "4", "--dump-weights", d / "w1",
-                "--dump-grads", d / "g1.safetensors", *flags)
-    r0, r1 = load_file(d / "w2/rank0.safetensors"), load_file(d / "w2/rank1.safetensors")
-    one = load_file(d / "w1/rank0.safetensors")
-    identical = all(torch.equal(r0[k], r1[k]) for k in r0) and set(r0) == set(r1)
-    g2, g1 = load_file(d / "g2.safetensors"), load_file(d / "g1.safetensors")
-    grad_vs_one = max(rel(g2[k], g1[k]) for k in g1 if not k.endswith("k_proj.bias"))
-    # After 3 AdamW steps the weights are compared for information only: the L1 loss's
-    # gradient is sign(residual), so a residual within rounding of 0 in one run flips a
-    # count in the head's last bias, which AdamW scales to a step of up to lr.
-    diffs = sorted((float((r0[k] - one[k]).abs().max()), k) for k in r0)
-    vs_one = {k: v for v, k in diffs[-2:]}
-    moved = max(float((r0[k] - v).abs().max()) for k, v in _initial(base, r0).items())
-    ok = identical and grad_vs_one <= TOL
-    report("ddp", case=case, ok=ok, ranks_bitwise_identical=identical, tensors=len(r0),
-           first_step_grad_max_rel_vs_one_process_batch4=grad_vs_one,
-           weights_after_3_steps_two_largest_abs_diffs_vs_one_process=vs_one,
-           max_abs_change_from_base=moved, progress=out.strip().splitlines()[-1:])
+    """One step of `torchrun` with 2 ranks against one process and against `tacfilm train` on
+    the same samples, for every mode: 2 ranks × 2 vs 1 × 4 vs `tacfilm train --batch 4`; 2
+    ranks × 1 vs `--batch 2`; 2 ranks × 1 × `--grad-accum 2` and 1 × 2 × `--grad-accum 2` vs
+    `--batch 4`. `tacfilm train` reads the LeRobot export; the PyTorch trainer reads it through
+    LeRobotDataset when lerobot is importable (else the MCAP logs, which `tacfilm train` reads
+    to the same batch bit for bit). Gradients within TOL of each tensor's norm; the dumped
+    batches (images included, camera frames resized from the sim's 64²) equal byte for byte."""
+    launcher = _lerobot_launcher(tmp)
+    modes = [m for m in os.environ.get("DDP_MODES", ",".join(DDP_MODES)).split(",") if m]
+    for name in modes:
+        fusion, edit = DDP_MODES[name]
+        d = tmp / f"ddp_{name}"
+        d.mkdir()
+        base, logs, ds = _sim_policy(d, name, fusion, edit)
+        torch_data = ds if launcher else logs
+        flags = ["--steps", "1", "--no-shuffle", "--no-image-aug", "--lr", "1e-4",
+                 "--lora-rank", "4", "--seed", "3", "--device", "cpu"]
+        tflags = flags + ["--threads", "1"]
+        module = [str(launcher)] if launcher else ["-m", "tacfilm_torch.train"]
+
+        def rust(tag, *extra):
+            rust_train(base, ds, d / f"r_{tag}", *flags[:-2], *extra,
+                       "--dump-grads", d / f"g_r_{tag}.safetensors",
+                       "--dump-batch", d / f"b_r_{tag}.safetensors")
+            return load_file(d / f"g_r_{tag}.safetensors")
+
+        def torch_one(tag, *extra):
+            run([PYTHON, *module, str(base), "--data", str(torch_data), "--out",
+                 str(d / f"t_{tag}"), *tflags, *map(str, extra),
+                 "--dump-grads", str(d / f"g_t_{tag}.safetensors"),
+                 "--dump-batch", str(d / f"b_t_{tag}.safetensors")], env=env())
+            return load_file(d / f"g_t_{tag}.safetensors")
+
+        def torch_two(tag, *extra):
+            launch = ([str(launcher)] if launcher else ["-m", "tacfilm_torch.train"])
+            run([TORCHRUN, "--standalone", "--nproc_per_node", "2", *launch, str(base),
+                 "--data", str(torch_data), "--out", str(d / f"t2_{tag}"), *tflags,
+                 *map(str, extra), "--dump-grads", str(d / f"g_t2_{tag}.safetensors"),
+                 "--dump-batch", str(d / f"b_t2_{tag}.safetensors")], env=env())
+            return load_file(d / f"g_t2_{tag}.safetensors")
+
+        r4, r2 = rust("b4", "--batch", "4"), rust("b2", "--batch", "2")
+        t4 = torch_one("b4", "--batch", "4")
+        pairs = {
+            "2x2_vs_1x4": (torch_two("2x2", "--batch", "2"), t4),
+            "2x2_vs_rust_batch4": (load_file(d / "g_t2_2x2.safetensors"), r4),
+            "1x4_vs_rust_batch4": (t4, r4),
+            "2x1_vs_rust_batch2": (torch_two("2x1", "--batch", "1"), r2),
+            "2x1_accum2_vs_rust_batch4": (torch_two("2x1a2", "--batch", "1", "--grad-accum",
+                                                    "2"), r4),
+            "1x2_accum2_vs_rust_batch4": (torch_one("1x2a2", "--batch", "2", "--grad-accum",
+                                                    "2"), r4),
+        }
+        worst, ok = {}, True
+        for k, (got, want) in pairs.items():
+            (w, t), names = _grad_agreement(got, want)
+            worst[k] = {"rel_norm": w, "tensor": t, "names_equal": names}
+            ok &= names and w <= TOL
+        b_t, b_r = load_file(d / "b_t_b4.safetensors"), load_file(d / "b_r_b4.safetensors")
+        batch_diff = {k: float((b_t[k].double() - b_r[k].double()).abs().max()) for k in b_r}
+        b_2 = load_file(d / "b_t2_2x2.safetensors")
+        rank0_first_half = all(torch.equal(b_2[k], b_t[k][:2]) for k in b_2)
+        ok &= all(v == 0 for v in batch_diff.values()) and set(b_t) == set(b_r)
+        ok &= rank0_first_half
+        report("ddp", case=name, ok=ok, data="lerobot" if launcher else "mcap (no lerobot)",
+               tensors=len(r4), worst=worst, batch_max_abs_diff_torch_vs_rust=batch_diff,
+               rank0_batch_is_first_half=rank0_first_half)
 
 
 def check_features(tmp):
