@@ -6,8 +6,9 @@ runs: `tf.image.encode_jpeg` (quality 95), `tf.io.decode_image`, `tf.image.resiz
 
     pip install tensorflow-cpu numpy pillow && python3 tools/check_tf_resize.py
 
-Prints one JSON line per frame size: how many samples agree exactly and within ±1/255, the
-largest difference, for the JPEG round trip alone and for the whole path (to 224² and 28²).
+Prints one JSON line per frame size: how many samples agree exactly and within ±1/255 and the
+largest difference, for the JPEG round trip (TensorFlow's default decode and its accurate
+IDCT), the Lanczos resize alone on the same decoded frame, and OFT's whole path (224², 28²).
 """
 
 import io
@@ -29,9 +30,16 @@ def pil_jpeg(rgb):
     return Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
 
 
-def tf_jpeg(rgb):
+def tf_jpeg(rgb, dct_method=""):
+    """OFT's round trip; `dct_method=""` is `tf.io.decode_image`'s default (libjpeg-turbo's fast
+    integer IDCT inside TensorFlow), "INTEGER_ACCURATE" the accurate one PIL uses."""
     enc = tf.image.encode_jpeg(tf.constant(rgb))
-    return tf.io.decode_image(enc, expand_animations=False, dtype=tf.uint8)
+    return tf.io.decode_jpeg(enc, dct_method=dct_method)
+
+
+def tf_resize(img, s):
+    out = tf.image.resize(img, (s, s), method="lanczos3", antialias=True)
+    return tf.cast(tf.clip_by_value(tf.round(out), 0, 255), tf.uint8).numpy()
 
 
 def agreement(a, b):
@@ -43,13 +51,17 @@ def agreement(a, b):
 def main():
     for w, h in SIZES:
         rgb = frame(w, h)
-        pj, tj = pil_jpeg(rgb), tf_jpeg(rgb)
-        row = {"frame": f"{w}x{h}", "jpeg_round_trip": agreement(np.asarray(pj), tj.numpy())}
+        pj = pil_jpeg(rgb)
+        tj, tj_acc = tf_jpeg(rgb), tf_jpeg(rgb, "INTEGER_ACCURATE")
+        row = {"frame": f"{w}x{h}",
+               # TensorFlow's encoder and the accurate decoder: the same pixels as PIL's.
+               "jpeg_tf_accurate_idct": agreement(np.asarray(pj), tj_acc.numpy()),
+               # What OFT's resize_image_for_policy runs (decode_image's default IDCT).
+               "jpeg_tf_default": agreement(np.asarray(pj), tj.numpy())}
         for s in (224, 28):
             ours = np.asarray(pj.resize((s, s), Image.LANCZOS))
-            theirs = tf.image.resize(tj, (s, s), method="lanczos3", antialias=True)
-            theirs = tf.cast(tf.clip_by_value(tf.round(theirs), 0, 255), tf.uint8).numpy()
-            row[f"to_{s}"] = agreement(ours, theirs)
+            row[f"resize_only_to_{s}"] = agreement(ours, tf_resize(tf.constant(np.asarray(pj)), s))
+            row[f"oft_path_to_{s}"] = agreement(ours, tf_resize(tj, s))
         print(json.dumps(row), flush=True)
 
 

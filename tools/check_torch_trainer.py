@@ -427,9 +427,17 @@ def rel_norm(a, b):
     return d / float(b.norm()) if float(b.norm()) > 0 else d
 
 
+def _zero_in_exact_arithmetic(name):
+    """An attention key bias: softmax ignores a shift common to all of a query's scores, so its
+    gradient is exactly zero and both trainers return rounding noise (compared by size only)."""
+    return name.endswith("k_proj.bias")
+
+
 def _grad_agreement(got, want):
-    """The worst tensor of `got` against `want` by `rel_norm`, and whether the names agree."""
-    worst = max(((rel_norm(got[k], want[k]), k) for k in want if k in got), default=(0.0, ""))
+    """The worst tensor of `got` against `want` by `rel_norm` (key biases left out, see
+    `_zero_in_exact_arithmetic`), and whether the names agree."""
+    worst = max(((rel_norm(got[k], want[k]), k) for k in want
+                 if k in got and not _zero_in_exact_arithmetic(k)), default=(0.0, ""))
     return worst, set(got) == set(want)
 
 
@@ -516,6 +524,8 @@ def check_ddp(tmp):
             (w, t), names = _grad_agreement(got, want)
             worst[k] = {"rel_norm": w, "tensor": t, "names_equal": names}
             ok &= names and w <= TOL
+        key_bias = max((float(g[k].abs().max()) for g in (r4, t4) for k in g
+                        if _zero_in_exact_arithmetic(k)), default=0.0)
         b_t, b_r = load_file(d / "b_t_b4.safetensors"), load_file(d / "b_r_b4.safetensors")
         batch_diff = {k: float((b_t[k].double() - b_r[k].double()).abs().max()) for k in b_r}
         b_2 = load_file(d / "b_t2_2x2.safetensors")
@@ -524,6 +534,7 @@ def check_ddp(tmp):
         ok &= rank0_first_half
         report("ddp", case=name, ok=ok, data="lerobot" if launcher else "mcap (no lerobot)",
                tensors=len(r4), worst=worst, batch_max_abs_diff_torch_vs_rust=batch_diff,
+               key_bias_grad_max_abs=key_bias,
                rank0_batch_is_first_half=rank0_first_half)
 
 
