@@ -10,6 +10,7 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
         json,
         quick,
         no_cpu,
+        no_gpu,
         count_only,
         mode,
         reps,
@@ -26,6 +27,7 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
             train_batch,
             if quick { 2 } else { reps.min(5) },
             !no_cpu,
+            !no_gpu,
             &device,
             json,
         );
@@ -81,6 +83,7 @@ fn bench_train(
     batch: usize,
     reps: usize,
     cpu: bool,
+    gpu: bool,
     device: &super::DeviceArgs,
     json: bool,
 ) -> Result<i32> {
@@ -131,9 +134,16 @@ fn bench_train(
         return Ok(0);
     }
     let mut all = Vec::new();
-    let gpu = tacfilm::gpu::GpuOps::tuned(&device.options()?)?;
+    let gpu = if gpu {
+        Some(tacfilm::gpu::GpuOps::tuned(&device.options()?)?)
+    } else {
+        None
+    };
     for (m, cfg) in &modes {
-        let mut rows = vec![count::time_train_step(&gpu, cfg, batch, reps)?];
+        let mut rows = Vec::new();
+        if let Some(gpu) = &gpu {
+            rows.push(count::time_train_step(gpu, cfg, batch, reps)?);
+        }
         if cpu {
             rows.push(count::time_train_step(
                 &tacfilm::cpu::CpuOps::new(),
@@ -145,8 +155,9 @@ fn bench_train(
         for r in &rows {
             if !json {
                 println!(
-                    "{m:<15} {:<40} batch {}: step {:>9.1} ms (forward {:.1}, backward {:.1}, AdamW {:.1}), {:.2} samples/s",
-                    r.backend, r.batch, r.step_ms, r.forward_ms, r.backward_ms, r.optimizer_ms, r.samples_per_s
+                    "{m:<15} {:<40} batch {}: step {:>9.1} ms (forward {:.1}, backward {:.1}, AdamW {:.1}), {:.2} samples/s, {:.0} page faults/step, peak RSS {:.0} MiB",
+                    r.backend, r.batch, r.step_ms, r.forward_ms, r.backward_ms, r.optimizer_ms, r.samples_per_s,
+                    r.minor_faults_per_step, r.peak_rss_bytes as f64 / 1048576.0
                 );
             }
         }
@@ -180,6 +191,9 @@ pub struct BenchArgs {
     /// Skip the faer CPU path.
     #[arg(long)]
     pub no_cpu: bool,
+    /// Skip the GPU (with --train: time the CPU training step alone).
+    #[arg(long, requires = "train", conflicts_with = "no_cpu")]
+    pub no_gpu: bool,
     /// Only count FLOPs, parameters and tokens per mode: no GPU, no timing.
     ///
     /// Needs no GPU and no weights, so it runs at any config (openvla-7b-sparsh too) on any

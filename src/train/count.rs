@@ -607,6 +607,12 @@ pub struct TrainTiming {
     pub step_ms: f64,
     pub samples_per_s: f64,
     pub trainable_params: u64,
+    /// Minor page faults per timed step (the untimed first step excluded): each one is a page
+    /// of a fresh buffer touched for the first time, so this counts what an allocation plan
+    /// would save. Process-wide, as `getrusage` counts them.
+    pub minor_faults_per_step: f64,
+    /// The process's peak resident set after the timed steps.
+    pub peak_rss_bytes: u64,
 }
 
 pub fn time_train_step<B: Backward>(
@@ -629,8 +635,12 @@ where
     let tr = Trainer::with_stats(b, &mut ck, &opts, unit_stats(cfg.action_dim), proprio)?;
     let bt = stand_in_batch(cfg, batch, 0.1);
     let mut rows = Vec::new();
+    let mut faults_after_warmup = 0;
     // One untimed step: pipelines compiled, buffers pooled.
     for rep in 0..reps + 1 {
+        if rep == 1 {
+            faults_after_warmup = crate::cpu::profile::process_usage().minor_faults;
+        }
         tr.tape.zero_grads();
         let (_, f, bw) = tr.micro_step_timed(&bt, 1.0 / batch as f32, true)?;
         let t = std::time::Instant::now();
@@ -646,6 +656,7 @@ where
         v.sort_by(|a, b| a.total_cmp(b));
         v[v.len() / 2] * 1e3
     };
+    let usage = crate::cpu::profile::process_usage();
     let (f, bw, o) = (med(|r| r.0), med(|r| r.1), med(|r| r.2));
     let params = tr
         .tape
@@ -662,6 +673,9 @@ where
         step_ms: f + bw + o,
         samples_per_s: batch as f64 / ((f + bw + o) / 1e3),
         trainable_params: params,
+        minor_faults_per_step: (usage.minor_faults - faults_after_warmup) as f64
+            / reps.max(1) as f64,
+        peak_rss_bytes: usage.peak_rss_bytes,
     })
 }
 
