@@ -672,11 +672,10 @@ def check_lerobot(tmp):
                 "--wrist-camera", "synthetic", "--tactile", "synthetic", "--log",
                 str(d / "run.mcap"), "--max-seconds", "1.5", "--device", "cpu", "--json", "-q"])
     summary = json.loads(loop[loop.index("{"):])
-    # The logs hold the cameras as JPEG: PIL's decoder (the MCAP path here) and the image
-    # crate's (what the export stored as PNG) differ by a level or two.
-    ok = (all(v == 0 for k, v in lr_vs_mcap.items() if k != "images")
-          and lr_vs_mcap["images"] <= 3
+    # One decode and one resize for every reader (docs/datasets.md): the images are equal.
+    ok = (all(v == 0 for v in lr_vs_mcap.values())
           and all(lr_vs_rust[k] < 1e-6 for k in lr_vs_rust if k != "images")
+          and lr_vs_rust["images"] == 0
           and identical and (d / "run.mcap").exists())
     report("lerobot", ok=ok, frames=int(json.loads((d / "ds/meta/info.json").read_text())
                                         ["total_frames"]),
@@ -686,7 +685,7 @@ def check_lerobot(tmp):
            lerobot_vs_rust_batch_max_abs_diff=lr_vs_rust,
            camera_pixels_differing_from_rust=f"{int((px > 0).sum())}/{px.numel()} "
                                              f"(max {int(px.max())}: JPEG + Lanczos resize "
-                                             "of 64² frames, PIL vs the image crate)",
+                                             "of 64² frames, PIL against the runtime)",
            ddp_ranks_bitwise_identical=identical, torchrun=out.strip().splitlines()[-1:],
            run_summary={k: summary.get(k) for k in list(summary)[:8]})
 
