@@ -226,7 +226,7 @@ fn bad_images_are_one_line_errors_naming_the_file() {
     let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
     png.extend(chunk(b"IHDR", &ihdr));
     std::fs::write(&wide, png).unwrap();
-    for (path, expect) in [(&bad, "Jpeg"), (&wide, "16384 px")] {
+    for (path, expect) in [(&bad, "JPEG stream cut short"), (&wide, "16384 px")] {
         let out = tacfilm(&[
             "infer",
             "--random-weights",
