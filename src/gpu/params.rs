@@ -132,11 +132,75 @@ pub(crate) struct NormParams {
     pub(crate) eps: f32,
 }
 
+/// `shaders/backward/update.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct UpdateParams {
+    pub(crate) count: u32,
+    pub(crate) op: u32,
+    pub(crate) s: f32,
+}
+
+/// `shaders/backward/sum_squares.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct SumSquaresParams {
+    pub(crate) count: u32,
+    pub(crate) groups: u32,
+    pub(crate) out_off: u32,
+}
+
+/// `shaders/backward/adamw.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct AdamWParams {
+    pub(crate) count: u32,
+    pub(crate) beta1: f32,
+    pub(crate) beta2: f32,
+    pub(crate) one_minus_beta1: f32,
+    pub(crate) one_minus_beta2: f32,
+    pub(crate) eps: f32,
+    pub(crate) decay: f32,
+    pub(crate) step_size: f32,
+    pub(crate) bc2_sqrt: f32,
+}
+
+/// `shaders/backward/l1_loss.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct L1Params {
+    pub(crate) count: u32,
+    pub(crate) g: f32,
+}
+
+/// `shaders/backward/matmul.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct MatmulParams {
+    pub(crate) m: u32,
+    pub(crate) n: u32,
+    pub(crate) r: u32,
+    pub(crate) a_off: u32,
+    pub(crate) a_si: u32,
+    pub(crate) a_sr: u32,
+    pub(crate) accumulate: u32,
+    pub(crate) alpha: f32,
+    pub(crate) scale_mode: u32,
+    pub(crate) s_off: u32,
+}
+
+/// `shaders/backward/linear_db.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct ColSumParams {
+    pub(crate) rows: u32,
+    pub(crate) cols: u32,
+    pub(crate) mode: u32,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gpu::backward::matrix::{ColSumParams, MatmulParams};
-    use crate::gpu::backward::optim::{AdamWParams, L1Params, SumSquaresParams, UpdateParams};
     use crate::gpu::shader;
 
     struct Field {

@@ -15,36 +15,12 @@
 
 use crate::dtype::DType;
 use crate::gpu::kernels::{u32_of, weight_defines};
+use crate::gpu::params::{ColSumParams, MatmulParams};
 use crate::gpu::{grid, BindRef, GpuOps, GpuTensor, GpuWeight};
 use crate::ops::backward::{shapes, LinearGrads, LinearResidualGrads, LinearWants, LoraGrads};
 use crate::ops::check::Dims;
 use crate::ops::{Act, Ops};
 use anyhow::{ensure, Result};
-
-/// `shaders/backward/matmul.wgsl`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct MatmulParams {
-    pub(crate) m: u32,
-    pub(crate) n: u32,
-    pub(crate) r: u32,
-    pub(crate) a_off: u32,
-    pub(crate) a_si: u32,
-    pub(crate) a_sr: u32,
-    pub(crate) accumulate: u32,
-    pub(crate) alpha: f32,
-    pub(crate) scale_mode: u32,
-    pub(crate) s_off: u32,
-}
-
-/// `shaders/backward/linear_db.wgsl`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct ColSumParams {
-    pub(crate) rows: u32,
-    pub(crate) cols: u32,
-    pub(crate) mode: u32,
-}
 
 /// The output tile of `matmul.wgsl` (64 × 64: 16 × 16 invocations of 4 × 4).
 const TILE: usize = 64;

@@ -12,52 +12,12 @@
 //! the update keeps the old values.
 
 use crate::gpu::kernels::u32_of;
+use crate::gpu::params::{AdamWParams, L1Params, SumSquaresParams, UpdateParams};
 use crate::gpu::{grid, BindRef, GpuOps, GpuTensor, GpuWeight};
 use crate::ops::backward::{shapes, AdamW, L1Loss};
 use crate::ops::check::Dims;
 use anyhow::{anyhow, ensure, Result};
 use std::rc::Rc;
-
-/// `shaders/backward/update.wgsl`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct UpdateParams {
-    pub(crate) count: u32,
-    pub(crate) op: u32,
-    pub(crate) s: f32,
-}
-
-/// `shaders/backward/sum_squares.wgsl`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct SumSquaresParams {
-    pub(crate) count: u32,
-    pub(crate) groups: u32,
-    pub(crate) out_off: u32,
-}
-
-/// `shaders/backward/adamw.wgsl`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct AdamWParams {
-    pub(crate) count: u32,
-    pub(crate) beta1: f32,
-    pub(crate) beta2: f32,
-    pub(crate) one_minus_beta1: f32,
-    pub(crate) one_minus_beta2: f32,
-    pub(crate) eps: f32,
-    pub(crate) decay: f32,
-    pub(crate) step_size: f32,
-    pub(crate) bc2_sqrt: f32,
-}
-
-/// `shaders/backward/l1_loss.wgsl`.
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct L1Params {
-    pub(crate) count: u32,
-    pub(crate) g: f32,
-}
 
 /// Elements per workgroup of `sum_squares.wgsl`.
 const SQ_PER_GROUP: usize = 2048;
