@@ -133,6 +133,35 @@ fn the_log_holds_the_sensor_stream_and_each_steps_exact_pair() {
         let f = tl.by_seq(cur_live.seq).unwrap();
         assert_eq!(f.t_ns, cur_live.t_ns, "the sensor's timestamp");
     }
+    // A log whose pairs name earlier frames that are not on /tactile (a sensor that dropped
+    // them): Sparsh's input needs them and is refused, naming the frame; T3 reads the current
+    // frame alone (model.md §3), so the same log trains and replays a T3 policy.
+    let broken: Vec<_> = ep
+        .tactile_pairs
+        .iter()
+        .map(|(t, r)| {
+            let mut r = r.clone();
+            r.prev_seq += 1_000_000;
+            (*t, r)
+        })
+        .collect();
+    let tb = TactileLog::open(&path, &broken).unwrap();
+    let sparsh = tacfilm::checkpoint::config::PolicyConfig::named("tiny-tacfilm")
+        .unwrap()
+        .tactile
+        .expect("tiny-tacfilm has touch");
+    let mut t3 = sparsh.clone();
+    t3.tactile = Some(tacfilm::checkpoint::config::TactileKind::T3);
+    let (obs_t, o) = &ep.observations[ep.observations.len() - 1];
+    let e = tb
+        .frames_for(&sparsh, o.step, *obs_t, stride)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("is not in /tactile"), "{e}");
+    let (cur, also) = tb.frames_for(&t3, o.step, *obs_t, stride).unwrap();
+    assert_eq!(cur.as_raw(), live[o.step as usize].0.rgb.as_raw());
+    assert_eq!(also.as_raw(), cur.as_raw());
+
     // The pairs are stride frames apart once the stream is long enough.
     let (c, p) = &live[live.len() - 1];
     assert_eq!(c.seq - p.seq, stride as u64);
