@@ -346,6 +346,8 @@ class Checkpoint:
             for name, t in zip(TOWER_NAMES, self.towers):
                 D = t["embed_dim"]
                 for n in fc["blocks"][name]:
+                    if n >= t["depth"] - 1:
+                        continue    # the tower's last block never runs: no generator is stored
                     p = f"film.{name}.blocks.{n}."
                     out = (self.lin(Fu, p + "proj", z) if fc.get("hidden_dim", 0) == 0 else
                            self.lin(Fu, p + "fc2", F.gelu(self.lin(Fu, p + "fc1", z))))
