@@ -26,13 +26,15 @@ on CUDA; the report per directory is the median over `--iters` iterations after 
 
     {"peer": "torch", "torch": "2.x", "device": "...", "dtype": "float32", "results": [
       {"dir": ..., "fusion": ..., "batch": B, "trainable_params": N, "median_ms": ...,
-       "min_ms": ..., "samples_per_s": B / median, "loss_first": ..., "loss_last": ...}]}
+       "min_ms": ..., "samples_per_s": B / median, "loss_first": ..., "loss_last": ...,
+       "minor_faults_per_step": ..., "peak_rss_bytes": ...}]}
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import sys
 import time
@@ -86,8 +88,11 @@ def bench_dir(d: Path, args):
         return float(loss.detach())
 
     losses, times = [], []
+    faults0 = None
     for i in range(args.warmup + args.iters):
         sync(args.device)
+        if i == args.warmup:
+            faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         t0 = time.perf_counter()
         losses.append(step())
         sync(args.device)
@@ -95,11 +100,16 @@ def bench_dir(d: Path, args):
             times.append(time.perf_counter() - t0)
     B = batch["images"].shape[0]
     med = statistics.median(times)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
     return {
         "dir": str(d), "fusion": ck.fusion, "batch": B,
         "trainable_params": sum(p.numel() for p in params.values()),
         "iters": args.iters, "median_ms": med * 1e3, "min_ms": min(times) * 1e3,
         "samples_per_s": B / med, "loss_first": losses[0], "loss_last": losses[-1],
+        # As `tacfilm bench --train` reports them: minor page faults per timed step (the
+        # warm-up excluded) and the process's peak resident set so far (Linux: KiB).
+        "minor_faults_per_step": (usage.ru_minflt - faults0) / max(args.iters, 1),
+        "peak_rss_bytes": usage.ru_maxrss * 1024,
     }
 
 
