@@ -145,12 +145,12 @@ fn bench_train(
             rows.push(count::time_train_step(gpu, cfg, batch, reps)?);
         }
         if cpu {
-            rows.push(count::time_train_step(
-                &tacfilm::cpu::CpuOps::new(),
-                cfg,
-                batch,
-                reps,
-            )?);
+            let ops = tacfilm::cpu::CpuOps::new();
+            rows.push(count::time_train_step(&ops, cfg, batch, reps)?);
+            // TACFILM_CPU_PROFILE=1: time and page faults per op, per step (warm-up included).
+            if let Some(table) = ops.profile_report(reps + 1) {
+                eprintln!("{m}: CPU training step profile\n{table}");
+            }
         }
         for r in &rows {
             if !json {

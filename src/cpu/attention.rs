@@ -1,4 +1,4 @@
-use super::{fastmath, par, CpuTensor};
+use super::{fastmath, par, pool, CpuTensor};
 use crate::ops::check::{self, Dims};
 use crate::ops::{rope_table, AttnParams, RopeParams};
 use anyhow::Result;
@@ -55,10 +55,11 @@ pub(super) fn attention_split(
     let (heads, group) = (p.num_heads, p.num_heads / p.num_kv_heads);
     let offset = lk - lq.min(lk);
     let oc = heads * hd;
-    let mut out = CpuTensor::zeros(lq, oc);
     if lq == 0 || lk == 0 {
-        return Ok(out);
+        return Ok(CpuTensor::zeros(lq, oc));
     }
+    // Every head's columns of every row are written by exactly one task below.
+    let mut out = CpuTensor::uninit(lq, oc);
     let blocks = blocks
         .unwrap_or_else(|| query_blocks(lq, lk, hd, heads))
         .clamp(1, lq);
@@ -77,7 +78,7 @@ pub(super) fn attention_split(
             MatRef::from_row_major_slice_with_stride(&k.data[p.k_col + kh * hd..], lk, hd, k.cols);
         let vm =
             MatRef::from_row_major_slice_with_stride(&v.data[p.v_col + kh * hd..], lk, hd, v.cols);
-        let mut s = vec![0.0f32; nr * lk];
+        let mut s = pool::uninit(nr * lk);
         matmul(
             MatMut::from_row_major_slice_mut(&mut s, nr, lk),
             Accum::Replace,
@@ -110,6 +111,7 @@ pub(super) fn attention_split(
             Par::Seq,
         );
         par::clean_simd_state();
+        pool::recycle(s);
     };
     let tasks = heads * blocks;
     if tasks == 1 || lq * lk * heads < par::MIN_TASK_HEAVY {

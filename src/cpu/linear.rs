@@ -1,5 +1,5 @@
 use super::par::{self, Cost};
-use super::{fastmath, profile, CpuTensor, CpuWeight};
+use super::{fastmath, pool, profile, CpuTensor, CpuWeight};
 use crate::ops::check::{self, Dims};
 use crate::ops::Act;
 use anyhow::Result;
@@ -21,6 +21,11 @@ fn matmul_wt(x: &CpuTensor, w: &CpuWeight, out: &mut [f32], accum: bool) {
     let xm = MatRef::from_row_major_slice(&x.data, m, k);
     let mut om = MatMut::from_row_major_slice_mut(out, m, n);
     let mode = if accum { Accum::Add } else { Accum::Replace };
+    if k == 0 && !accum {
+        // An empty sum: `out` may hold a reused buffer's values, which Replace must not keep.
+        out.fill(0.0);
+        return;
+    }
     let _t = profile::part("· product (faer)");
     if let Some(wide) = w.wide() {
         let wm = MatRef::from_row_major_slice(wide, n, k);
@@ -30,7 +35,7 @@ fn matmul_wt(x: &CpuTensor, w: &CpuWeight, out: &mut [f32], accum: bool) {
         par::clean_simd_state();
         return;
     }
-    let mut block = vec![0.0f32; ROW_BLOCK.min(n) * k];
+    let mut block = pool::uninit(ROW_BLOCK.min(n) * k);
     let mut n0 = 0;
     while n0 < n {
         let nb = ROW_BLOCK.min(n - n0);
@@ -42,6 +47,7 @@ fn matmul_wt(x: &CpuTensor, w: &CpuWeight, out: &mut [f32], accum: bool) {
         par::clean_simd_state();
         n0 += nb;
     }
+    pool::recycle(block);
 }
 
 /// The epilogue applied to each `n`-wide row of `out` in place: `+ b`, then `act`, then
@@ -97,7 +103,7 @@ fn epilogue(
 /// `act(x·Wᵀ + b)`.
 pub fn linear(x: &CpuTensor, w: &CpuWeight, b: Option<&CpuTensor>, act: Act) -> Result<CpuTensor> {
     check::linear(x.dims(), w.dims(), b.map(Dims::dims))?;
-    let mut out = vec![0.0f32; x.rows * w.rows];
+    let mut out = pool::uninit(x.rows * w.rows);
     matmul_wt(x, w, &mut out, false);
     epilogue(&mut out, w.rows, b, act, None);
     CpuTensor::new(out, x.rows, w.rows)
@@ -119,7 +125,7 @@ pub fn linear_residual(
         res.dims(),
         scale.map(Dims::dims),
     )?;
-    let mut out = vec![0.0f32; x.rows * w.rows];
+    let mut out = pool::uninit(x.rows * w.rows);
     matmul_wt(x, w, &mut out, false);
     epilogue(&mut out, w.rows, b, Act::None, Some((res, scale)));
     CpuTensor::new(out, x.rows, w.rows)
@@ -136,13 +142,13 @@ pub fn lora_linear(
 ) -> Result<CpuTensor> {
     check::lora(x.dims(), w.dims(), b.map(Dims::dims), a.dims(), bm.dims())?;
     let r = a.rows;
-    let mut t = vec![0.0f32; x.rows * r];
+    let mut t = pool::uninit(x.rows * r);
     matmul_wt(x, a, &mut t, false);
     for v in &mut t {
         *v *= scale;
     }
     let t = CpuTensor::new(t, x.rows, r)?;
-    let mut out = vec![0.0f32; x.rows * w.rows];
+    let mut out = pool::uninit(x.rows * w.rows);
     matmul_wt(x, w, &mut out, false);
     matmul_wt(&t, bm, &mut out, true);
     epilogue(&mut out, w.rows, b, Act::None, None);
@@ -155,7 +161,7 @@ fn im2col(img: &CpuTensor, height: usize, width: usize, patch: usize) -> Result<
     let c = img.rows;
     let (gh, gw) = (height / patch, width / patch);
     let kk = c * patch * patch;
-    let mut cols = vec![0.0f32; gh * gw * kk];
+    let mut cols = pool::uninit(gh * gw * kk);
     par::for_rows(&mut cols, kk, Cost::Light, |p0, block| {
         for (i, row) in block.chunks_exact_mut(kk).enumerate() {
             let (py, px) = ((p0 + i) / gw, (p0 + i) % gw);

@@ -13,6 +13,7 @@ mod linear;
 mod norm;
 mod par;
 mod pointwise;
+pub mod pool;
 pub mod profile;
 #[cfg(test)]
 mod tests;
@@ -30,8 +31,9 @@ use crate::ops::{Act, AttnParams, HostWeight, Ops, RopeParams};
 use anyhow::Result;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-/// A row-major f32 matrix on the host.
-#[derive(Clone, Debug, PartialEq)]
+/// A row-major f32 matrix on the host. Its buffer comes from and goes back to the backend's
+/// [`pool`], so a step that makes the same tensors as the last one reuses their memory.
+#[derive(Debug, PartialEq)]
 pub struct CpuTensor {
     pub rows: usize,
     pub cols: usize,
@@ -48,12 +50,43 @@ impl CpuTensor {
         CpuTensor {
             rows,
             cols,
-            data: vec![0.0; rows * cols],
+            data: pool::zeroed(rows * cols),
         }
+    }
+
+    /// A tensor whose values are unspecified, for an op that writes every one before it reads
+    /// any (under test they are NaN, so one that does not shows up in its parity check).
+    pub fn uninit(rows: usize, cols: usize) -> Self {
+        CpuTensor {
+            rows,
+            cols,
+            data: pool::uninit(rows * cols),
+        }
+    }
+
+    /// The values, out of the pool's reach (the buffer is not recycled).
+    pub fn into_data(mut self) -> Vec<f32> {
+        std::mem::take(&mut self.data)
     }
 
     pub fn row(&self, r: usize) -> &[f32] {
         &self.data[r * self.cols..(r + 1) * self.cols]
+    }
+}
+
+impl Clone for CpuTensor {
+    fn clone(&self) -> Self {
+        CpuTensor {
+            rows: self.rows,
+            cols: self.cols,
+            data: pool::copied(&self.data),
+        }
+    }
+}
+
+impl Drop for CpuTensor {
+    fn drop(&mut self) {
+        pool::recycle(std::mem::take(&mut self.data));
     }
 }
 
@@ -81,6 +114,16 @@ enum WeightData {
     Wide(Vec<f32>),
     /// Little-endian values of `dtype`, row-major.
     Packed(Vec<u8>),
+}
+
+impl Drop for CpuWeight {
+    fn drop(&mut self) {
+        // A trained matrix's weight is rebuilt after every optimiser step: its widened buffer
+        // is the next one's.
+        if let WeightData::Wide(v) = &mut self.data {
+            pool::recycle(std::mem::take(v));
+        }
+    }
 }
 
 impl CpuWeight {
@@ -137,7 +180,8 @@ fn decode_par(dtype: DType, bytes: &[u8], cols: usize) -> Vec<f32> {
         return Vec::new();
     }
     let rb = dtype.row_bytes(cols);
-    let mut out = vec![0.0f32; bytes.len() / rb * cols];
+    // Every value is decoded below.
+    let mut out = pool::uninit(bytes.len() / rb * cols);
     par::for_rows2(&mut out, cols, bytes, rb, par::Cost::Light, |_, o, b| {
         dtype.decode_rows_into(b, cols, o)
     });
@@ -221,7 +265,7 @@ impl Ops for CpuOps {
 
     fn upload(&self, data: &[f32], rows: usize, cols: usize) -> Result<CpuTensor> {
         let _t = self.prof("upload");
-        CpuTensor::new(data.to_vec(), rows, cols)
+        CpuTensor::new(pool::copied(data), rows, cols)
     }
 
     fn download(&self, t: &CpuTensor) -> Result<Vec<f32>> {

@@ -223,7 +223,7 @@ pub fn copy(src: &[f32]) -> Vec<f32> {
     if src.len() < 4 * MIN_TASK {
         return src.to_vec();
     }
-    let mut out = vec![0.0f32; src.len()];
+    let mut out = super::pool::uninit(src.len());
     for_rows2(&mut out, 1, src, 1, Cost::Light, |_, o, s| {
         o.copy_from_slice(s)
     });

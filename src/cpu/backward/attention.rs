@@ -35,9 +35,9 @@ pub(super) fn attn_head_forward(
     let kh = h / (p.num_heads / p.num_kv_heads);
     let km = head_rows(k, 0, lk, p.k_col + kh * hd, hd);
     let vm = head_rows(v, 0, lk, p.v_col + kh * hd, hd);
-    let mut o = vec![0.0f32; lq * hd];
+    let mut o = pool::zeroed(lq * hd);
     let (mut mx, mut sm) = (vec![0.0f32; lq], vec![0.0f32; lq]);
-    let mut s = vec![0.0f32; QUERY_BLOCK.min(lq) * lk];
+    let mut s = pool::uninit(QUERY_BLOCK.min(lq) * lk);
     for i0 in (0..lq).step_by(QUERY_BLOCK) {
         let bq = QUERY_BLOCK.min(lq - i0);
         let s = &mut s[..bq * lk];
@@ -66,6 +66,7 @@ pub(super) fn attn_head_forward(
             Par::Seq,
         );
     }
+    pool::recycle(s);
     (o, mx, sm)
 }
 
@@ -86,15 +87,15 @@ pub(super) fn attn_kv_head_backward(
     let group = nh / p.num_kv_heads;
     let km = head_rows(k, 0, lk, p.k_col + kh * hd, hd);
     let vm = head_rows(v, 0, lk, p.v_col + kh * hd, hd);
-    let mut dk = vec![0.0f32; lk * hd];
-    let mut dv = vec![0.0f32; lk * hd];
+    let mut dk = pool::zeroed(lk * hd);
+    let mut dv = pool::zeroed(lk * hd);
     let mut dqs = Vec::with_capacity(group);
     let cap = QUERY_BLOCK.min(lq) * lk;
     // One block's probabilities and score gradients.
-    let (mut pb, mut ds) = (vec![0.0f32; cap], vec![0.0f32; cap]);
+    let (mut pb, mut ds) = (pool::uninit(cap), pool::uninit(cap));
     let mut first = true;
     for h in kh * group..(kh + 1) * group {
-        let mut dq = vec![0.0f32; lq * hd];
+        let mut dq = pool::zeroed(lq * hd);
         for i0 in (0..lq).step_by(QUERY_BLOCK) {
             let bq = QUERY_BLOCK.min(lq - i0);
             let (pb, ds) = (&mut pb[..bq * lk], &mut ds[..bq * lk]);
@@ -170,6 +171,8 @@ pub(super) fn attn_kv_head_backward(
         }
         dqs.push(dq);
     }
+    pool::recycle(pb);
+    pool::recycle(ds);
     (dk, dv, dqs)
 }
 

@@ -19,7 +19,7 @@
 //! The GPU kernels (`crate::gpu::backward`) are checked against these by the backward parity
 //! suite (`crate::parity::backward`).
 
-use super::{CpuOps, CpuTensor, CpuWeight};
+use super::{par, pool, CpuOps, CpuTensor, CpuWeight};
 use crate::dtype::DType;
 use crate::ops::backward::{
     shapes, AdamW, AttnGrads, Backward, FilmGrads, L1Loss, LinearGrads, LinearResidualGrads,
@@ -66,6 +66,27 @@ mod products;
 
 use attention::*;
 use products::*;
+
+/// `out[r][c] = f(src[r][c], s[c])` over rows of `cols` values, in a pooled buffer, rows split
+/// over threads (each value is its own: the split changes no bit).
+fn per_column(src: &[f32], cols: usize, s: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
+    let mut out = pool::uninit(src.len());
+    crate::cpu::par::for_rows2(
+        &mut out,
+        cols,
+        src,
+        cols,
+        crate::cpu::par::Cost::Light,
+        |_, o, x| {
+            for (orow, xrow) in o.chunks_exact_mut(cols).zip(x.chunks_exact(cols)) {
+                for ((ov, &xv), &sv) in orow.iter_mut().zip(xrow).zip(s) {
+                    *ov = f(xv, sv);
+                }
+            }
+        },
+    );
+    out
+}
 
 fn tensor(data: Vec<f32>, rows: usize, cols: usize) -> CpuTensor {
     debug_assert_eq!(data.len(), rows * cols);
@@ -149,7 +170,7 @@ fn linear_grads(
 ) -> LinearGrads<CpuTensor> {
     let (m, k, n) = (x.rows, x.cols, w.rows);
     let dx = want.dx.then(|| {
-        let mut dx = vec![0.0f32; m * k];
+        let mut dx = pool::uninit(m * k);
         dy_times_w(g, m, w, &mut dx, false);
         if flip_dx {
             dx.iter_mut().for_each(|v| *v = -*v);
@@ -172,7 +193,7 @@ impl Backward for CpuOps {
         let n = rows
             .checked_mul(cols)
             .ok_or_else(|| anyhow::anyhow!("zeros: [{rows}, {cols}] overflows"))?;
-        Ok(tensor(vec![0.0; n], rows, cols))
+        Ok(tensor(pool::zeroed(n), rows, cols))
     }
 
     fn accumulate(&self, acc: &mut CpuTensor, g: &CpuTensor) -> Result<()> {
@@ -229,20 +250,30 @@ impl Backward for CpuOps {
         let step_size = hp.lr / bc1;
         let bc2_sqrt = bc2.sqrt();
         let decay = 1.0 - hp.lr * hp.weight_decay;
-        for (((pi, &gi), mi), vi) in p
-            .data
-            .iter_mut()
-            .zip(&g.data)
-            .zip(m.data.iter_mut())
-            .zip(v.data.iter_mut())
-        {
-            let gi = gi as f64;
-            // The moments are stored (and then read) in f32, as torch's.
-            *mi = (hp.beta1 * *mi as f64 + (1.0 - hp.beta1) * gi) as f32;
-            *vi = (hp.beta2 * *vi as f64 + (1.0 - hp.beta2) * gi * gi) as f32;
-            let denom = (*vi as f64).sqrt() / bc2_sqrt + hp.eps;
-            *pi = (*pi as f64 * decay - step_size * *mi as f64 / denom) as f32;
-        }
+        // Each value's update is its own: blocks of values split over threads change no bit.
+        // (`par::run`, not a rayon iterator: its tasks clear the vector registers a product
+        // left dirty, without which this scalar f64 loop runs several times slower.)
+        const BLOCK: usize = 1 << 15;
+        let n = p.data.len();
+        let (ps, ms, vs) = (
+            par::SharedMut::new(&mut p.data),
+            par::SharedMut::new(&mut m.data),
+            par::SharedMut::new(&mut v.data),
+        );
+        par::run(n.div_ceil(BLOCK), |i| {
+            let (s, len) = (i * BLOCK, BLOCK.min(n - i * BLOCK));
+            // SAFETY: task `i` alone has values [s, s + len) of the three buffers, which
+            // outlive `run`.
+            let (pb, mb, vb) = unsafe { (ps.slice(s, len), ms.slice(s, len), vs.slice(s, len)) };
+            for (((pi, &gi), mi), vi) in pb.iter_mut().zip(&g.data[s..s + len]).zip(mb).zip(vb) {
+                let gi = gi as f64;
+                // The moments are stored (and then read) in f32, as torch's.
+                *mi = (hp.beta1 * *mi as f64 + (1.0 - hp.beta1) * gi) as f32;
+                *vi = (hp.beta2 * *vi as f64 + (1.0 - hp.beta2) * gi * gi) as f32;
+                let denom = (*vi as f64).sqrt() / bc2_sqrt + hp.eps;
+                *pi = (*pi as f64 * decay - step_size * *mi as f64 / denom) as f32;
+            }
+        });
         Ok(())
     }
 
@@ -310,14 +341,14 @@ impl Backward for CpuOps {
         // The factors are small (rank r): widened whole. The base W is not.
         let a32 = a.rows_f32(0, r);
         let b32 = bm.rows_f32(0, n);
-        let mut t = vec![0.0f32; m * r];
+        let mut t = pool::uninit(m * r);
         a_bt(&x.data, &a32, m, k, r, 1.0, &mut t, false);
-        let mut u = vec![0.0f32; m * r];
+        let mut u = pool::uninit(m * r);
         a_b(&dy.data, &b32, m, n, r, 1.0, &mut u, false);
         let db_lora = tensor(at_b(&dy.data, &t, m, n, r, scale), n, r);
         let da = tensor(at_b(&u, &x.data, m, r, k, scale), r, k);
         let dx = want_dx.then(|| {
-            let mut dx = vec![0.0f32; m * k];
+            let mut dx = pool::uninit(m * k);
             dy_times_w(&dy.data, m, w, &mut dx, false);
             // The mutation check's broken gradient drops the adapter's path to x.
             if !broken("lora_linear") {
@@ -326,6 +357,8 @@ impl Backward for CpuOps {
             tensor(dx, m, k)
         });
         let dbias = want_dbias.then(|| tensor(col_sums(&dy.data, n), 1, n));
+        pool::recycle(t);
+        pool::recycle(u);
         Ok(LoraGrads {
             dx,
             da,
@@ -359,14 +392,11 @@ impl Backward for CpuOps {
         let n = w.rows;
         let g: Vec<f32> = match scale {
             // The mutation check's broken gradient forgets the LayerScale on the branch.
-            Some(s) if !broken("linear_residual") => dy
-                .data
-                .chunks_exact(n.max(1))
-                .flat_map(|row| row.iter().zip(&s.data).map(|(&d, &s)| d * s))
-                .collect(),
-            _ => dy.data.clone(),
+            Some(s) if !broken("linear_residual") => per_column(&dy.data, n, &s.data, |d, s| d * s),
+            _ => pool::copied(&dy.data),
         };
         let lin = linear_grads(x, w, &g, want, false);
+        pool::recycle(g);
         let dscale = if want_dscale {
             let y = super::linear(x, w, b, Act::None)?;
             Some(tensor(col_sums_prod(&dy.data, &y.data, n), 1, n))
@@ -450,16 +480,11 @@ impl Backward for CpuOps {
             }
         }
         let dbeta = col_sums(&dy.data, cols);
-        let dz: Vec<f32> = dy
-            .data
-            .chunks_exact(cols.max(1))
-            .flat_map(|row| {
-                row.iter()
-                    .zip(&gamma.data)
-                    .map(|(&d, &g)| (d as f64 * (1.0 + g as f64)) as f32)
-            })
-            .collect();
+        let dz = per_column(&dy.data, cols, &gamma.data, |d, g| {
+            (d as f64 * (1.0 + g as f64)) as f32
+        });
         let mut grads = ln_backward(x, w, eps, &dz, want_params, false);
+        pool::recycle(dz);
         grads.dgamma = Some(tensor(dg.into_iter().map(|v| v as f32).collect(), 1, cols));
         grads.dbeta = Some(tensor(dbeta, 1, cols));
         Ok(grads)
@@ -477,7 +502,7 @@ impl Backward for CpuOps {
         shapes::rmsnorm(x.dims(), w.dims(), dy.dims())?;
         let (rows, cols) = (x.rows, x.cols);
         let bad = broken("rmsnorm");
-        let mut dx = vec![0.0f32; rows * cols];
+        let mut dx = pool::uninit(rows * cols);
         dx.par_chunks_mut(cols.max(1))
             .enumerate()
             .for_each(|(r, out)| {
@@ -532,8 +557,8 @@ impl Backward for CpuOps {
             .into_par_iter()
             .map(|h| attn_head_forward(q, k, v, p, h))
             .collect();
-        let mut out = vec![0.0f32; lq * nh * hd];
-        let mut stats = vec![0.0f32; lq * 2 * nh];
+        let mut out = pool::zeroed(lq * nh * hd);
+        let mut stats = pool::zeroed(lq * 2 * nh);
         for (h, (o, mx, sm)) in heads.iter().enumerate() {
             put_cols(&mut out, nh * hd, h * hd, o, hd);
             for i in 0..lq {
@@ -541,6 +566,7 @@ impl Backward for CpuOps {
                 stats[i * 2 * nh + nh + h] = sm[i];
             }
         }
+        heads.into_iter().for_each(|(o, _, _)| pool::recycle(o));
         Ok((tensor(out, lq, nh * hd), tensor(stats, lq, 2 * nh)))
     }
 
@@ -571,15 +597,20 @@ impl Backward for CpuOps {
             .map(|kh| attn_kv_head_backward(q, k, v, out, stats, dout, p, kh, bad))
             .collect();
         let group = nh / nkv;
-        let mut dq = vec![0.0f32; lq * nh * hd];
-        let mut dk = vec![0.0f32; lk * nkv * hd];
-        let mut dv = vec![0.0f32; lk * nkv * hd];
+        let mut dq = pool::zeroed(lq * nh * hd);
+        let mut dk = pool::zeroed(lk * nkv * hd);
+        let mut dv = pool::zeroed(lk * nkv * hd);
         for (kh, (dkh, dvh, dqs)) in parts.iter().enumerate() {
             put_cols(&mut dk, nkv * hd, kh * hd, dkh, hd);
             put_cols(&mut dv, nkv * hd, kh * hd, dvh, hd);
             for (gi, dqh) in dqs.iter().enumerate() {
                 put_cols(&mut dq, nh * hd, (kh * group + gi) * hd, dqh, hd);
             }
+        }
+        for (dkh, dvh, dqs) in parts {
+            pool::recycle(dkh);
+            pool::recycle(dvh);
+            dqs.into_iter().for_each(pool::recycle);
         }
         Ok(AttnGrads {
             dq: tensor(dq, lq, nh * hd),
@@ -619,7 +650,7 @@ impl Backward for CpuOps {
         let act = if broken("activation") { Act::None } else { act };
         // Element-wise in f32 (the forward's vectorised functions, `fastmath`), blocks of
         // values split over threads: the split changes no value.
-        let mut data = vec![0.0f32; x.data.len()];
+        let mut data = pool::uninit(x.data.len());
         data.par_chunks_mut(1 << 14)
             .zip(x.data.par_chunks(1 << 14))
             .zip(dy.data.par_chunks(1 << 14))
@@ -632,7 +663,7 @@ impl Backward for CpuOps {
         shapes::silu_mul(gu.dims(), dy.dims())?;
         let i = gu.cols / 2;
         let bad = broken("silu_mul");
-        let mut d = vec![0.0f32; gu.rows * gu.cols];
+        let mut d = pool::uninit(gu.rows * gu.cols);
         // Rows split over threads, each in f32 by the forward's vectorised SiLU (`fastmath`);
         // the broken gradient leaves out the factor u.
         let rows_per_task = ((1usize << 12) / i.max(1)).max(1);
@@ -662,12 +693,8 @@ impl Backward for CpuOps {
         );
         let cols = dout.cols;
         let dy = match scale {
-            Some(s) if !broken("residual") => dout
-                .data
-                .chunks_exact(cols.max(1))
-                .flat_map(|row| row.iter().zip(&s.data).map(|(&d, &s)| d * s))
-                .collect(),
-            _ => dout.data.clone(),
+            Some(s) if !broken("residual") => per_column(&dout.data, cols, &s.data, |d, s| d * s),
+            _ => pool::copied(&dout.data),
         };
         let dscale = want_dscale.then(|| tensor(col_sums_prod(&dout.data, &y.data, cols), 1, cols));
         Ok(ResidualGrads {
@@ -686,19 +713,13 @@ impl Backward for CpuOps {
         shapes::film(x.dims(), gamma.dims(), dout.dims())?;
         let cols = x.cols;
         let bad = broken("film");
-        let dx = dout
-            .data
-            .chunks_exact(cols.max(1))
-            .flat_map(|row| {
-                row.iter().zip(&gamma.data).map(move |(&d, &g)| {
-                    if bad {
-                        d
-                    } else {
-                        (d as f64 * (1.0 + g as f64)) as f32
-                    }
-                })
-            })
-            .collect();
+        let dx = per_column(&dout.data, cols, &gamma.data, |d, g| {
+            if bad {
+                d
+            } else {
+                (d as f64 * (1.0 + g as f64)) as f32
+            }
+        });
         Ok(FilmGrads {
             dx: tensor(dx, x.rows, cols),
             dgamma: tensor(col_sums_prod(&dout.data, &x.data, cols), 1, cols),
@@ -729,7 +750,7 @@ impl Backward for CpuOps {
                 let start = if bad { 0 } else { r0 };
                 r0 += r;
                 tensor(
-                    dy.data[start * dy.cols..(start + r) * dy.cols].to_vec(),
+                    pool::copied(&dy.data[start * dy.cols..(start + r) * dy.cols]),
                     r,
                     dy.cols,
                 )
@@ -747,10 +768,19 @@ impl Backward for CpuOps {
             .map(|&c| {
                 let start = if bad { 0 } else { c0 };
                 c0 += c;
-                let mut data = Vec::with_capacity(dy.rows * c);
-                for r in 0..dy.rows {
-                    data.extend_from_slice(&dy.row(r)[start..start + c]);
-                }
+                let mut data = pool::uninit(dy.rows * c);
+                crate::cpu::par::for_rows2(
+                    &mut data,
+                    c,
+                    &dy.data,
+                    dy.cols,
+                    crate::cpu::par::Cost::Light,
+                    |_, o, src| {
+                        for (orow, srow) in o.chunks_exact_mut(c).zip(src.chunks_exact(dy.cols)) {
+                            orow.copy_from_slice(&srow[start..start + c]);
+                        }
+                    },
+                );
                 tensor(data, dy.rows, c)
             })
             .collect())
@@ -765,7 +795,7 @@ impl Backward for CpuOps {
         let _t = self.prof("slice_tokens_backward");
         shapes::slice_tokens(dy.dims(), rows, start)?;
         let start = if broken("slice_tokens") { 0 } else { start };
-        let mut out = vec![0.0f32; rows * dy.cols];
+        let mut out = pool::zeroed(rows * dy.cols);
         out[start * dy.cols..][..dy.data.len()].copy_from_slice(&dy.data);
         Ok(tensor(out, rows, dy.cols))
     }
@@ -803,7 +833,7 @@ fn ln_backward(
     drop_proj: bool,
 ) -> NormGrads<CpuTensor> {
     let (rows, cols) = (x.rows, x.cols);
-    let mut dx = vec![0.0f32; rows * cols];
+    let mut dx = pool::uninit(rows * cols);
     dx.par_chunks_mut(cols.max(1))
         .enumerate()
         .for_each(|(r, out)| {

@@ -5,8 +5,8 @@ use super::ROW_BLOCK;
 use crate::cpu::CpuWeight;
 use faer::{linalg::matmul::matmul, Accum, MatMut, MatRef, Par};
 
-/// `dx (+)= dy · W`: `dy [M, N]`, `W [N, K]` in its stored dtype, widened one block of
-/// [`ROW_BLOCK`] rows at a time.
+/// `dx (+)= dy · W`: `dy [M, N]`, `W [N, K]`; one product when the weight is kept widened,
+/// else widened one block of [`ROW_BLOCK`] rows at a time into a scratch buffer.
 pub(super) fn dy_times_w(dy: &[f32], m: usize, w: &CpuWeight, dx: &mut [f32], add: bool) {
     let (n, k) = (w.rows, w.cols);
     let dym = MatRef::from_row_major_slice(dy, m, n);
@@ -14,12 +14,22 @@ pub(super) fn dy_times_w(dy: &[f32], m: usize, w: &CpuWeight, dx: &mut [f32], ad
     if n == 0 && !add {
         dxm.fill(0.0);
     }
+    if n == 0 {
+        return;
+    }
+    if let Some(wide) = w.wide() {
+        let wm = MatRef::from_row_major_slice(wide, n, k);
+        matmul(dxm, acc_mode(add), dym, wm, 1.0f32, Par::rayon(0));
+        return;
+    }
+    let mut scratch = crate::cpu::pool::uninit(ROW_BLOCK.min(n) * k);
     let mut n0 = 0;
     let mut first = !add;
     while n0 < n {
         let nb = ROW_BLOCK.min(n - n0);
-        let block = w.rows_f32(n0, nb);
-        let wb = MatRef::from_row_major_slice(&block, nb, k);
+        let block = &mut scratch[..nb * k];
+        w.rows_f32_into(n0, block);
+        let wb = MatRef::from_row_major_slice(block, nb, k);
         matmul(
             dxm.as_mut(),
             acc_mode(!first),
@@ -31,11 +41,17 @@ pub(super) fn dy_times_w(dy: &[f32], m: usize, w: &CpuWeight, dx: &mut [f32], ad
         first = false;
         n0 += nb;
     }
+    crate::cpu::pool::recycle(scratch);
 }
 
 /// `alpha · aᵀ · b`: `a [M, N]`, `b [M, K]` → `[N, K]` (a weight gradient).
 pub(super) fn at_b(a: &[f32], b: &[f32], m: usize, n: usize, k: usize, alpha: f32) -> Vec<f32> {
-    let mut out = vec![0.0f32; n * k];
+    let mut out = crate::cpu::pool::uninit(n * k);
+    if m == 0 {
+        // An empty sum; the reused buffer's values must not stay.
+        out.fill(0.0);
+        return out;
+    }
     let am = MatRef::from_row_major_slice(a, m, n);
     let bm = MatRef::from_row_major_slice(b, m, k);
     matmul(
@@ -61,6 +77,10 @@ pub(super) fn a_bt(
     out: &mut [f32],
     add: bool,
 ) {
+    if k == 0 && !add {
+        out.fill(0.0);
+        return;
+    }
     let am = MatRef::from_row_major_slice(a, m, k);
     let bm = MatRef::from_row_major_slice(b, n, k);
     matmul(
@@ -85,6 +105,10 @@ pub(super) fn a_b(
     out: &mut [f32],
     add: bool,
 ) {
+    if k == 0 && !add {
+        out.fill(0.0);
+        return;
+    }
     let am = MatRef::from_row_major_slice(a, m, k);
     let bm = MatRef::from_row_major_slice(b, k, n);
     matmul(

@@ -237,14 +237,14 @@ fn backward_is_deterministic_across_thread_counts() {
             )
             .unwrap();
         [
-            lin.dx.unwrap().data,
-            lin.dw.unwrap().data,
-            lin.db.unwrap().data,
-            a.dq.data,
-            a.dk.data,
-            a.dv.data,
-            ln.dx.data,
-            ln.dw.unwrap().data,
+            lin.dx.unwrap().into_data(),
+            lin.dw.unwrap().into_data(),
+            lin.db.unwrap().into_data(),
+            a.dq.into_data(),
+            a.dk.into_data(),
+            a.dv.into_data(),
+            ln.dx.into_data(),
+            ln.dw.unwrap().into_data(),
         ]
     };
     let pool = |n| {
