@@ -15,6 +15,8 @@ use anyhow::Result;
 use serde::Serialize;
 use std::time::Instant;
 
+pub mod sweep;
+
 /// The fusion modes the paper compares, on a base config.
 pub fn modes(base: &PolicyConfig) -> Result<Vec<(String, PolicyConfig)>> {
     let mut out = Vec::new();

@@ -18,7 +18,45 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
         train,
         train_batch,
         tactile_encoder,
+        sweep,
+        csv,
+        plot,
     } = args;
+    if let Some(axes) = sweep {
+        use tacfilm::bench::sweep;
+        let opts = sweep::SweepOptions {
+            config,
+            axes: sweep::Axis::parse(&axes)?,
+            reps: if quick { 2 } else { reps.min(5) },
+            cpu: !no_cpu,
+            gpu: if no_gpu { None } else { Some(device.options()?) },
+        };
+        let report = sweep::run(&opts, |p| {
+            if !json {
+                eprintln!("sweep: {p}");
+            }
+        })?;
+        let table = sweep::markdown(&report);
+        if let Some(p) = &markdown {
+            tacfilm::files::write_atomic(p, table.as_bytes())?;
+        }
+        if let Some(p) = &csv {
+            tacfilm::files::write_atomic(p, sweep::csv(&report).as_bytes())?;
+        }
+        if let Some(p) = &plot {
+            sweep::plot(&report, p)?;
+        }
+        if json {
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        } else {
+            print!("{table}");
+        }
+        return Ok(0);
+    }
+    anyhow::ensure!(
+        csv.is_none() && plot.is_none(),
+        "--csv and --plot are for --sweep"
+    );
     if train {
         return bench_train(
             &config,
@@ -32,6 +70,7 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
             json,
         );
     }
+    anyhow::ensure!(!no_gpu, "--no-gpu is for --train and --sweep");
     let opts = tacfilm::bench::BenchOptions {
         config,
         gpu: if count_only {
@@ -175,6 +214,7 @@ fn bench_train(
     "  tacfilm bench --quick\n",
     "  tacfilm bench --count-only --config openvla-7b-sparsh\n",
     "  tacfilm bench --config small-tacfilm --mode film --reps 20 --markdown bench.md\n",
+    "  tacfilm bench --config small-tacfilm --sweep all --no-gpu --csv sweep.csv --plot sweep.png\n",
 ))]
 pub struct BenchArgs {
     /// The model config to time: tiny-tacfilm, small-tacfilm or openvla-7b-sparsh.
@@ -191,8 +231,8 @@ pub struct BenchArgs {
     /// Skip the faer CPU path.
     #[arg(long)]
     pub no_cpu: bool,
-    /// Skip the GPU (with --train: time the CPU training step alone).
-    #[arg(long, requires = "train", conflicts_with = "no_cpu")]
+    /// Skip the GPU (--train, --sweep: time the CPU path alone).
+    #[arg(long, conflicts_with = "no_cpu")]
     pub no_gpu: bool,
     /// Only count FLOPs, parameters and tokens per mode: no GPU, no timing.
     ///
@@ -227,4 +267,20 @@ pub struct BenchArgs {
     /// t3-medium; repeat or comma-separate for several): FLOPs and latency per encoder.
     #[arg(long, value_delimiter = ',')]
     pub tactile_encoder: Vec<String>,
+    /// Cost curves: grow one thing at a time and time each point (comma-separated axes, or
+    /// `all`): images, tactile-tokens, chunk, film-blocks, lora-rank, batch (the last two time
+    /// training steps).
+    ///
+    /// Each point reports step time, FLOPs, peak memory and (GPU) dispatches per step; each
+    /// axis its fitted growth (log-log exponents of time and FLOPs, and the rate of the extra
+    /// work). --reps timed steps per point (at most 5).
+    #[arg(long, value_name = "AXES", conflicts_with_all = ["train", "count_only"])]
+    pub sweep: Option<String>,
+    /// With --sweep: write the points as CSV to this file.
+    #[arg(long, requires = "sweep")]
+    pub csv: Option<PathBuf>,
+    /// With --sweep: draw the curves (time and FLOPs relative to each axis's first point) to
+    /// this PNG.
+    #[arg(long, requires = "sweep")]
+    pub plot: Option<PathBuf>,
 }

@@ -60,6 +60,22 @@ pub fn process_usage() -> ProcessUsage {
     }
 }
 
+/// Reset the kernel's peak resident set mark (`VmHWM`) to the current resident set, so that
+/// [`peak_rss`] says what was reached after this call (Linux 4.0 and later: `clear_refs` 5;
+/// false where that cannot be done). `getrusage`'s `ru_maxrss` is not reset by it.
+pub fn reset_peak_rss() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// `VmHWM` of `/proc/self/status`: the peak resident set since the process started or since
+/// [`reset_peak_rss`], bytes (Linux).
+pub fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    kib.checked_mul(1024)
+}
+
 #[derive(Clone, Copy, Default, Debug)]
 pub struct Entry {
     pub calls: u64,

@@ -675,7 +675,7 @@ fn fit(
 }
 
 /// Writes a plot through a temporary file, so a kill never leaves half a PNG.
-fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
+pub(crate) fn save_png(img: &image::RgbImage, path: &Path) -> Result<()> {
     let mut png = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .with_context(|| format!("encoding plot {}", path.display()))?;

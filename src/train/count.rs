@@ -615,6 +615,7 @@ pub struct TrainTiming {
     pub peak_rss_bytes: u64,
 }
 
+/// [`time_train_step_with`] at the default recipe's LoRA rank, 32.
 pub fn time_train_step<B: Backward>(
     b: &B,
     cfg: &crate::checkpoint::config::PolicyConfig,
@@ -624,12 +625,27 @@ pub fn time_train_step<B: Backward>(
 where
     B::Tensor: Clone,
 {
+    time_train_step_with(b, cfg, batch, reps, 32)
+}
+
+/// One untimed and `reps` timed training steps of `batch` stand-in samples on random weights,
+/// LoRA rank `lora_rank` on every linear layer.
+pub fn time_train_step_with<B: Backward>(
+    b: &B,
+    cfg: &crate::checkpoint::config::PolicyConfig,
+    batch: usize,
+    reps: usize,
+    lora_rank: usize,
+) -> Result<TrainTiming>
+where
+    B::Tensor: Clone,
+{
     use super::{TrainOptions, Trainer};
     let mut ck = crate::load::Checkpoint::random_config(cfg, 0x7AC);
     let proprio = (cfg.proprio_dim > 0).then(|| unit_stats(cfg.proprio_dim));
     let opts = TrainOptions {
         batch,
-        lora_rank: 32,
+        lora_rank,
         ..TrainOptions::default()
     };
     let tr = Trainer::with_stats(b, &mut ck, &opts, unit_stats(cfg.action_dim), proprio)?;
