@@ -128,3 +128,72 @@ fn bench_count_only_counts_the_7b_modes_without_running_them() {
     assert!((8000.0..9500.0).contains(&gflop), "{gflop} GFLOP");
     assert!(m["params"].as_u64().unwrap() > 7_000_000_000);
 }
+
+/// `--sweep`: every axis's points on the CPU path, the CSV, the plot and the fits; then two
+/// axes on the adapter, with its dispatches per step.
+#[test]
+fn bench_sweep_writes_points_csv_plot_and_fits() {
+    let dir = std::env::temp_dir().join(format!("tacfilm-sweep-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (csv, png) = (dir.join("sweep.csv"), dir.join("sweep.png"));
+    let sweep = |extra: &[&str]| -> serde_json::Value {
+        let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+            .args(["bench", "--config", "tiny-tacfilm", "--reps", "1", "--json"])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let (c, p) = (csv.to_str().unwrap(), png.to_str().unwrap());
+    let v = sweep(&["--sweep", "all", "--no-gpu", "--csv", c, "--plot", p]);
+    let points = v["points"].as_array().unwrap();
+    // images 3, tactile tokens 3, chunk 4, FiLM blocks 2 (tiny's towers have 4 blocks), LoRA
+    // rank 4, batch 5.
+    assert_eq!(points.len(), 21, "{points:?}");
+    for p in points {
+        assert!(p["backend"].as_str().unwrap().starts_with("cpu"), "{p}");
+        assert!(p["step"]["median_ms"].as_f64().unwrap() > 0.0, "{p}");
+        assert!(p["gflop"].as_f64().unwrap() > 0.0, "{p}");
+        assert!(p["peak_bytes"].as_u64().unwrap() > 1 << 20, "{p}");
+    }
+    let fits = v["fits"].as_array().unwrap();
+    assert_eq!(fits.len(), 6);
+    let batch = fits.iter().find(|f| f["axis"] == "batch").unwrap();
+    assert!(
+        (batch["loglog_flop_slope"].as_f64().unwrap() - 1.0).abs() < 0.02,
+        "{batch}"
+    );
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert_eq!(text.lines().count(), 1 + points.len());
+    assert!(text.starts_with("axis,value,train,backend,gflop,median_ms"));
+    let img = std::fs::read(&png).unwrap();
+    assert!(img.starts_with(b"\x89PNG"), "not a PNG");
+    std::fs::remove_dir_all(&dir).ok();
+
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(["bench", "--config", "tiny-tacfilm", "--reps", "1", "--json"])
+        .args(["--sweep", "chunk,lora-rank", "--no-cpu"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if !out.status.success()
+        && stderr.contains("no GPU adapter")
+        && !std::env::var("CI").is_ok_and(|v| v == "true")
+    {
+        eprintln!("SKIPPED (adapter part): no adapter");
+        return;
+    }
+    assert!(out.status.success(), "{stderr}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let points = v["points"].as_array().unwrap();
+    assert_eq!(points.len(), 8, "{points:?}");
+    for p in points {
+        assert!(p["backend"].as_str().unwrap().starts_with("gpu"), "{p}");
+        assert!(p["dispatches_per_step"].as_f64().unwrap() > 0.0, "{p}");
+    }
+}

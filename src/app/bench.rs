@@ -27,9 +27,13 @@ pub fn bench(args: BenchArgs) -> Result<i32> {
         let opts = sweep::SweepOptions {
             config,
             axes: sweep::Axis::parse(&axes)?,
-            reps: if quick { 2 } else { reps.min(5) },
+            reps: if quick { 2 } else { reps.min(10) },
             cpu: !no_cpu,
-            gpu: if no_gpu { None } else { Some(device.options()?) },
+            gpu: if no_gpu {
+                None
+            } else {
+                Some(device.options()?)
+            },
         };
         let report = sweep::run(&opts, |p| {
             if !json {
@@ -272,8 +276,9 @@ pub struct BenchArgs {
     /// training steps).
     ///
     /// Each point reports step time, FLOPs, peak memory and (GPU) dispatches per step; each
-    /// axis its fitted growth (log-log exponents of time and FLOPs, and the rate of the extra
-    /// work). --reps timed steps per point (at most 5).
+    /// axis its fitted growth (the exponent e of a + b·valueᵉ for time and FLOPs, log-log
+    /// slopes, and the rate of the extra work). --reps timed policy steps per point (at most 10; on the CPU in rounds over the
+    /// axis's points, all loaded at once), training steps at most 3.
     #[arg(long, value_name = "AXES", conflicts_with_all = ["train", "count_only"])]
     pub sweep: Option<String>,
     /// With --sweep: write the points as CSV to this file.

@@ -134,7 +134,11 @@ impl Axis {
                 c.fusion = Fusion::Film {
                     placement: FilmPlacement::PreAttn,
                     hidden_dim: 0,
-                    blocks: c.towers.iter().map(|t| (0..v.min(t.depth)).collect()).collect(),
+                    blocks: c
+                        .towers
+                        .iter()
+                        .map(|t| (0..v.min(t.depth)).collect())
+                        .collect(),
                 }
             }
             Axis::LoraRank | Axis::Batch => {}
@@ -148,6 +152,8 @@ pub struct SweepOptions {
     /// A built-in config (`small-tacfilm`, ...); the sweep runs its FiLM-in-every-block mode.
     pub config: String,
     pub axes: Vec<Axis>,
+    /// Timed policy steps per point (on the CPU: rounds over the axis's points); training
+    /// points take at most 3.
     pub reps: usize,
     pub cpu: bool,
     pub gpu: Option<GpuOptions>,
@@ -179,7 +185,9 @@ pub struct AxisFit {
     pub axis: String,
     pub backend: String,
     /// `e` of the least-squares fit `time = a + b·valueᵉ` (three points or more): how the part
-    /// of the step that grows grows (1: linear, 2: quadratic). `None` where it cannot be told.
+    /// of the step that grows grows (1: linear, 2: quadratic). `None` where it cannot be told:
+    /// the FLOPs grow by under [`MIN_GROWTH_FOR_EXPONENT`] along the axis (the time's growth is
+    /// then within a shared machine's noise), or the best `e` is at the searched range's edge.
     pub time_exponent: Option<f64>,
     /// The same fit of the counted FLOPs: what the arithmetic predicts for the time's `e`.
     pub flop_exponent: Option<f64>,
@@ -237,6 +245,10 @@ fn fresh_cpu_memory() -> bool {
 }
 
 /// Time one point on `b`: a policy step, or a training step for the training axes.
+/// Time one point on `b`: a policy step, or a training step for the training axes. Returns
+/// the timing and how much `counter` (GPU dispatches, CPU page faults) grew per timed step:
+/// the load and the warm-up step excluded, except for training's dispatches (the training
+/// timer's warm-up is inside it), which are per step over all its steps.
 fn time_point<B: Backward>(
     b: &B,
     store: &WeightStore,
@@ -244,24 +256,38 @@ fn time_point<B: Backward>(
     cfg: &PolicyConfig,
     v: usize,
     reps: usize,
-) -> Result<Timing>
+    counter: &dyn Fn() -> u64,
+) -> Result<(Timing, f64)>
 where
     B::Tensor: Clone,
 {
+    let reps = reps.max(1);
     if axis.trains() {
         let o = train_opts(axis, v);
+        let c0 = counter();
         let t = crate::train::count::time_train_step_with(b, cfg, o.batch, reps, o.lora_rank)?;
-        // Per step, from the median split (the train timer reports medians, not a spread).
-        return Ok(Timing {
+        // The training timer counts page faults after its warm-up step itself.
+        let per_step = if b.describe().starts_with("cpu") {
+            t.minor_faults_per_step
+        } else {
+            (counter() - c0) as f64 / (reps + 1) as f64
+        };
+        // The training timer reports the median of each phase, not a spread.
+        let timing = Timing {
             median_ms: t.step_ms,
             p99_ms: t.step_ms,
             min_ms: t.step_ms,
             reps,
-        });
+        };
+        return Ok((timing, per_step));
     }
     let inputs = StepInputs::stand_in(cfg);
     let p = Policy::load(b, store, cfg)?;
-    super::time_steps(b, &p, &inputs, reps, 1)
+    p.step(b, &inputs)?;
+    b.sync()?;
+    let c0 = counter();
+    let t = super::time_steps(b, &p, &inputs, reps, 0)?;
+    Ok((t, (counter() - c0) as f64 / reps as f64))
 }
 
 pub fn run(opts: &SweepOptions, mut progress: impl FnMut(&str)) -> Result<SweepReport> {
@@ -273,12 +299,17 @@ pub fn run(opts: &SweepOptions, mut progress: impl FnMut(&str)) -> Result<SweepR
     };
     let mut points = Vec::new();
     for &axis in &opts.axes {
+        let first = points.len();
         for v in axis.values(&base) {
             let cfg = axis.config(&base, v)?;
             progress(&format!("{} = {v}", axis.name()));
             let gflop = if axis.trains() {
-                crate::train::count::count_train_step(&cfg, train_opts(axis, v).batch, &train_opts(axis, v))?
-                    .flops
+                crate::train::count::count_train_step(
+                    &cfg,
+                    train_opts(axis, v).batch,
+                    &train_opts(axis, v),
+                )?
+                .flops
                     / 1e9
             } else {
                 count(&cfg, &StepInputs::stand_in(&cfg))?.0 / 1e9
@@ -301,12 +332,16 @@ pub fn run(opts: &SweepOptions, mut progress: impl FnMut(&str)) -> Result<SweepR
             };
             if let Some(g) = &gpu {
                 g.trim_pool();
-                let d0 = g.stats().dispatches;
-                let t = time_point(g, &store, axis, &cfg, v, opts.reps)?;
+                let dispatches = || g.stats().dispatches;
+                let reps = if axis.trains() {
+                    opts.reps.min(3)
+                } else {
+                    opts.reps
+                };
+                let (t, per_step) = time_point(g, &store, axis, &cfg, v, reps, &dispatches)?;
                 let st = g.stats();
-                // Every step of the point, its warm-up included (the same kernels each time).
                 let mut p = point(g.describe());
-                p.dispatches_per_step = Some((st.dispatches - d0) as f64 / (opts.reps + 1) as f64);
+                p.dispatches_per_step = Some(per_step);
                 p.peak_bytes = Some(st.pool_peak_bytes + st.weight_bytes);
                 p.step = t;
                 points.push(p);
@@ -315,15 +350,31 @@ pub fn run(opts: &SweepOptions, mut progress: impl FnMut(&str)) -> Result<SweepR
             if opts.cpu {
                 let cpu = CpuOps::new();
                 let reset = fresh_cpu_memory();
-                let f0 = crate::cpu::profile::process_usage().minor_faults;
-                let t = time_point(&cpu, &store, axis, &cfg, v, opts.reps)?;
-                let f1 = crate::cpu::profile::process_usage().minor_faults;
+                let faults = || crate::cpu::profile::process_usage().minor_faults;
+                // A policy step's time comes from the interleaved rounds below; this pass,
+                // one policy at a time, gives its own peak memory and page faults.
+                let reps = if axis.trains() { opts.reps.min(3) } else { 1 };
+                let (t, per_step) = time_point(&cpu, &store, axis, &cfg, v, reps, &faults)?;
                 let mut p = point(cpu.describe());
                 p.peak_bytes = reset.then(crate::cpu::profile::peak_rss).flatten();
-                // Every step of the point (its warm-up and the weights' first touch included).
-                p.minor_faults_per_step = Some((f1 - f0) as f64 / (opts.reps + 1) as f64);
+                p.minor_faults_per_step = Some(per_step);
                 p.step = t;
                 points.push(p);
+            }
+        }
+        if opts.cpu && !axis.trains() {
+            progress(&format!("{}: interleaved timing", axis.name()));
+            let cfgs = axis
+                .values(&base)
+                .into_iter()
+                .map(|v| axis.config(&base, v))
+                .collect::<Result<Vec<_>>>()?;
+            let times = interleaved_cpu_steps(&store, &cfgs, opts.reps)?;
+            let cpu_points = points[first..]
+                .iter_mut()
+                .filter(|p| p.backend.starts_with("cpu"));
+            for (p, t) in cpu_points.zip(times) {
+                p.step = t;
             }
         }
     }
@@ -346,6 +397,39 @@ fn distinct<'a>(it: impl Iterator<Item = &'a str>) -> Vec<&'a str> {
     v
 }
 
+/// Policy steps of every config in `cfgs`, all loaded at once and timed in rounds (one step
+/// of each per round, the order reversed every other round), so that every point of an axis
+/// sees the same machine load: on a shared machine, timing one point after the other drifts
+/// by more than the axis changes the step. One untimed step each first.
+fn interleaved_cpu_steps(
+    store: &WeightStore,
+    cfgs: &[PolicyConfig],
+    reps: usize,
+) -> Result<Vec<Timing>> {
+    let cpu = CpuOps::new();
+    let policies = cfgs
+        .iter()
+        .map(|c| Ok((Policy::load(&cpu, store, c)?, StepInputs::stand_in(c))))
+        .collect::<Result<Vec<_>>>()?;
+    for (p, inputs) in &policies {
+        p.step(&cpu, inputs)?;
+    }
+    let mut ms = vec![Vec::new(); policies.len()];
+    for round in 0..reps.max(1) {
+        let mut order: Vec<usize> = (0..policies.len()).collect();
+        if round % 2 == 1 {
+            order.reverse();
+        }
+        for i in order {
+            let (p, inputs) = &policies[i];
+            let t = std::time::Instant::now();
+            p.step(&cpu, inputs)?;
+            ms[i].push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(ms.into_iter().map(Timing::from_ms).collect())
+}
+
 /// Least-squares slope and intercept of y on x.
 fn line(xs: &[f64], ys: &[f64]) -> (f64, f64) {
     let n = xs.len() as f64;
@@ -356,9 +440,13 @@ fn line(xs: &[f64], ys: &[f64]) -> (f64, f64) {
     (slope, my - slope * mx)
 }
 
+/// The least growth of the FLOPs along an axis (last point over first, minus one) for which
+/// the time's growth exponent is fitted.
+pub const MIN_GROWTH_FOR_EXPONENT: f64 = 0.25;
+
 /// `e` of the least-squares fit `y = a + b·xᵉ`, `b > 0`, over `e` in [0.25, 3] (steps of
-/// 0.01; `a` and `b` by linear least squares at each `e`): `None` under three points or
-/// where `y` does not grow.
+/// 0.01; `a` and `b` by linear least squares at each `e`): `None` under three points, where
+/// `y` does not grow, or where the best `e` is an end of the range (no interior fit).
 fn growth_exponent(xs: &[f64], ys: &[f64]) -> Option<f64> {
     if xs.len() < 3 || ys.last()? <= ys.first()? {
         return None;
@@ -371,12 +459,16 @@ fn growth_exponent(xs: &[f64], ys: &[f64]) -> Option<f64> {
         if !(b > 0.0) {
             continue;
         }
-        let sse: f64 = xe.iter().zip(ys).map(|(x, y)| (a + b * x - y).powi(2)).sum();
+        let sse: f64 = xe
+            .iter()
+            .zip(ys)
+            .map(|(x, y)| (a + b * x - y).powi(2))
+            .sum();
         if best.is_none_or(|(_, s)| sse < s) {
             best = Some((e, sse));
         }
     }
-    best.map(|(e, _)| e)
+    best.map(|(e, _)| e).filter(|&e| e > 0.25 && e < 3.0)
 }
 
 fn fit(axes: &[Axis], points: &[SweepPoint]) -> Vec<AxisFit> {
@@ -398,16 +490,23 @@ fn fit(axes: &[Axis], points: &[SweepPoint]) -> Vec<AxisFit> {
             }
             let v: Vec<f64> = ps.iter().map(|p| p.value as f64).collect();
             let fl: Vec<f64> = ps.iter().map(|p| p.gflop).collect();
-            let ms: Vec<f64> = ps.iter().map(|p| p.step.median_ms).collect();
+            // The fastest step of each point: on a shared machine the others carry the
+            // neighbours' load, which has nothing to do with the axis.
+            let ms: Vec<f64> = ps.iter().map(|p| p.step.min_ms).collect();
             let ln = |xs: &[f64]| xs.iter().map(|x| x.ln()).collect::<Vec<f64>>();
             let (ms_per_gflop, fixed) = line(&fl, &ms);
-            let (f0, f1) = (fl.iter().cloned().fold(f64::INFINITY, f64::min), fl.iter().cloned().fold(0.0, f64::max));
+            let (f0, f1) = (
+                fl.iter().cloned().fold(f64::INFINITY, f64::min),
+                fl.iter().cloned().fold(0.0, f64::max),
+            );
             // Under 2 % more FLOPs end to end, the line's slope is noise over noise.
             let flops_grow = f1 > 1.02 * f0 && ms_per_gflop > 0.0;
+            let (first, last) = (fl[0], fl[fl.len() - 1]);
+            let measurable = last > (1.0 + MIN_GROWTH_FOR_EXPONENT) * first;
             out.push(AxisFit {
                 axis: axis.name().into(),
                 backend: be.to_string(),
-                time_exponent: growth_exponent(&v, &ms),
+                time_exponent: growth_exponent(&v, &ms).filter(|_| measurable),
                 flop_exponent: growth_exponent(&v, &fl),
                 loglog_time_slope: line(&ln(&v), &ln(&ms)).0,
                 loglog_flop_slope: line(&ln(&v), &ln(&fl)).0,
@@ -444,7 +543,7 @@ pub fn markdown(r: &SweepReport) -> String {
             opt(p.minor_faults_per_step, 0),
         ));
     }
-    s.push_str("\nGrowth per axis: `e` of `a + b·valueᵉ` fitted to the time and to the FLOPs (the part that grows; 1 linear, 2 quadratic), the log-log slope of the whole step, and time against FLOPs as a line (the extra work's rate, the fixed part).\n\n");
+    s.push_str(&format!("\nGrowth per axis, from each point's fastest step: `e` of `a + b·valueᵉ` fitted to the time and to the FLOPs (the part that grows; 1 linear, 2 quadratic; the time's only where the FLOPs grow by {:.0} % or more, below which a shared machine's noise decides it), the log-log slope of the whole step, and time against FLOPs as a line (the extra work's rate, the fixed part).\n\n", 100.0 * MIN_GROWTH_FOR_EXPONENT));
     s.push_str("| axis | backend | time e | FLOP e | log-log time | log-log FLOPs | extra work, GFLOP/s | fixed ms | expected |\n");
     s.push_str("|---|---|---:|---:|---:|---:|---:|---:|---|\n");
     for f in &r.fits {
@@ -488,7 +587,8 @@ pub fn csv(r: &SweepReport) -> String {
     s
 }
 
-/// One PNG: a panel per axis, time and FLOPs relative to the axis's first point, per backend
+/// One PNG: a panel per axis, time (each point's fastest step) and FLOPs relative to the
+/// axis's first point, per backend
 /// (where time follows the FLOPs line, the step costs what its arithmetic does).
 pub fn plot(r: &SweepReport, path: &Path) -> Result<()> {
     crate::log::plot::register_fonts()?;
@@ -502,8 +602,8 @@ pub fn plot(r: &SweepReport, path: &Path) -> Result<()> {
     let mut buf = vec![0u8; w as usize * h as usize * 3];
     draw(r, &axes, &mut buf, (w, h), (rows, cols))
         .map_err(|e| anyhow::anyhow!("drawing the plot {}: {e}", path.display()))?;
-    let img = image::RgbImage::from_raw(w, h, buf)
-        .ok_or_else(|| anyhow::anyhow!("plot buffer size"))?;
+    let img =
+        image::RgbImage::from_raw(w, h, buf).ok_or_else(|| anyhow::anyhow!("plot buffer size"))?;
     crate::log::plot::save_png(&img, path)
 }
 
@@ -540,14 +640,14 @@ fn draw(
         ));
         for (i, be) in backends.iter().enumerate() {
             let bp: Vec<&&SweepPoint> = ps.iter().filter(|p| p.backend == *be).collect();
-            let t0 = bp.first().map_or(1.0, |p| p.step.median_ms);
+            let t0 = bp.first().map_or(1.0, |p| p.step.min_ms);
             let short: String = be.split(':').next().unwrap_or(be).to_string();
             series.push((
                 format!("time ({short})"),
                 palette[i % palette.len()],
                 false,
                 bp.iter()
-                    .map(|p| (p.value as f64, p.step.median_ms / t0))
+                    .map(|p| (p.value as f64, p.step.min_ms / t0))
                     .collect(),
             ));
         }
@@ -558,7 +658,17 @@ fn draw(
             * 1.1;
         let pad = ((x1 - x0) * 0.05).max(0.5);
         let mut chart = ChartBuilder::on(panel)
-            .caption(format!("{axis} ({})", if ps[0].train { "training step" } else { "policy step" }), ("sans-serif", 16))
+            .caption(
+                format!(
+                    "{axis} ({})",
+                    if ps[0].train {
+                        "training step"
+                    } else {
+                        "policy step"
+                    }
+                ),
+                ("sans-serif", 16),
+            )
             .margin(12)
             .x_label_area_size(28)
             .y_label_area_size(40)
@@ -611,7 +721,10 @@ mod tests {
                 a.config(&base, v).unwrap();
             }
         }
-        assert_eq!(Axis::parse("chunk,batch").unwrap(), vec![Axis::Chunk, Axis::Batch]);
+        assert_eq!(
+            Axis::parse("chunk,batch").unwrap(),
+            vec![Axis::Chunk, Axis::Batch]
+        );
         assert!(Axis::parse("tokens").is_err());
         // t = 3 + 2 v², FLOPs = 5 v: growth exponents 2 and 1.
         let points: Vec<SweepPoint> = [1usize, 2, 4, 8]
@@ -625,7 +738,7 @@ mod tests {
                 step: Timing {
                     median_ms: 3.0 + 2.0 * (v * v) as f64,
                     p99_ms: 0.0,
-                    min_ms: 0.0,
+                    min_ms: 3.0 + 2.0 * (v * v) as f64,
                     reps: 1,
                 },
                 peak_bytes: None,
@@ -637,8 +750,14 @@ mod tests {
         assert_eq!(f.time_exponent, Some(2.0), "{f:?}");
         assert_eq!(f.flop_exponent, Some(1.0), "{f:?}");
         assert!((f.loglog_flop_slope - 1.0).abs() < 1e-9, "{f:?}");
-        assert!(f.loglog_time_slope < 2.0, "the fixed part flattens the whole step's slope");
-        assert!(growth_exponent(&[1.0, 2.0], &[1.0, 2.0]).is_none(), "two points");
+        assert!(
+            f.loglog_time_slope < 2.0,
+            "the fixed part flattens the whole step's slope"
+        );
+        assert!(
+            growth_exponent(&[1.0, 2.0], &[1.0, 2.0]).is_none(),
+            "two points"
+        );
         let r = SweepReport {
             config: "tiny-tacfilm".into(),
             points,
