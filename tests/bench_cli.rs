@@ -2,10 +2,11 @@
 
 use std::process::Command;
 
-#[test]
-fn bench_quick_json_runs_every_mode() {
+/// `tacfilm ARGS`'s JSON report from a run that uses the GPU; `None` (the caller skips) where
+/// the machine has no adapter, except under `CI=true`, where that fails.
+fn json_on_the_adapter(args: &[&str]) -> Option<serde_json::Value> {
     let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["bench", "--quick", "--json"])
+        .args(args)
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -14,10 +15,17 @@ fn bench_quick_json_runs_every_mode() {
         && !std::env::var("CI").is_ok_and(|v| v == "true")
     {
         eprintln!("SKIPPED: no adapter");
-        return;
+        return None;
     }
     assert!(out.status.success(), "{stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("bench --json is JSON");
+    Some(serde_json::from_slice(&out.stdout).expect("bench --json is JSON"))
+}
+
+#[test]
+fn bench_quick_json_runs_every_mode() {
+    let Some(v) = json_on_the_adapter(&["bench", "--quick", "--json"]) else {
+        return;
+    };
     let modes: Vec<&str> = v["modes"]
         .as_array()
         .unwrap()
@@ -175,21 +183,19 @@ fn bench_sweep_writes_points_csv_plot_and_fits() {
     assert!(img.starts_with(b"\x89PNG"), "not a PNG");
     std::fs::remove_dir_all(&dir).ok();
 
-    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args(["bench", "--config", "tiny-tacfilm", "--reps", "1", "--json"])
-        .args(["--sweep", "chunk,lora-rank", "--no-cpu"])
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    if !out.status.success()
-        && stderr.contains("no GPU adapter")
-        && !std::env::var("CI").is_ok_and(|v| v == "true")
-    {
-        eprintln!("SKIPPED (adapter part): no adapter");
+    let Some(v) = json_on_the_adapter(&[
+        "bench",
+        "--config",
+        "tiny-tacfilm",
+        "--reps",
+        "1",
+        "--json",
+        "--sweep",
+        "chunk,lora-rank",
+        "--no-cpu",
+    ]) else {
         return;
-    }
-    assert!(out.status.success(), "{stderr}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    };
     let points = v["points"].as_array().unwrap();
     assert_eq!(points.len(), 8, "{points:?}");
     for p in points {
