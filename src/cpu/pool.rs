@@ -12,10 +12,9 @@
 //! well), and the idle buffers together never exceed the pool's limit: a buffer that would
 //! pass it is freed instead. The limit is `TACFILM_CPU_POOL` (a size: `2G`, `512MiB`; `0`
 //! turns the pool off), by default a quarter of the memory available when the pool is first
-//! used. [`stats`] says what the pool did.
+//! used.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Mutex, OnceLock};
 
 /// Buffers shorter than this (f32 values: 64 KiB) are left to `malloc`.
@@ -33,12 +32,9 @@ struct Pool {
 }
 
 static POOL: OnceLock<Mutex<Pool>> = OnceLock::new();
-static HITS: AtomicU64 = AtomicU64::new(0);
-static MISSES: AtomicU64 = AtomicU64::new(0);
-static DROPPED: AtomicU64 = AtomicU64::new(0);
-/// Fill every reused buffer handed out as "uninitialised" with NaN, so that an op that reads
-/// a value it did not write shows up in its parity test instead of passing on stale data.
-static POISON: AtomicBool = AtomicBool::new(cfg!(test));
+/// Under unit tests, every reused buffer handed out as "uninitialised" is NaN-filled, so that
+/// an op that reads a value it did not write fails its check instead of passing on stale data.
+const POISON: bool = cfg!(test);
 
 fn pool() -> &'static Mutex<Pool> {
     POOL.get_or_init(|| {
@@ -73,18 +69,9 @@ fn reuse(len: usize) -> Option<Vec<f32>> {
         return None;
     }
     let mut p = lock();
-    let v = p.free.get_mut(&len).and_then(Vec::pop);
-    match v {
-        Some(v) => {
-            p.idle_bytes -= len * 4;
-            HITS.fetch_add(1, Ordering::Relaxed);
-            Some(v)
-        }
-        None => {
-            MISSES.fetch_add(1, Ordering::Relaxed);
-            None
-        }
-    }
+    let v = p.free.get_mut(&len).and_then(Vec::pop)?;
+    p.idle_bytes -= len * 4;
+    Some(v)
 }
 
 /// A buffer of `len` values whose contents are unspecified (an earlier tensor's values, or
@@ -92,7 +79,7 @@ fn reuse(len: usize) -> Option<Vec<f32>> {
 pub fn uninit(len: usize) -> Vec<f32> {
     match reuse(len) {
         Some(mut v) => {
-            if POISON.load(Ordering::Relaxed) {
+            if POISON {
                 v.fill(f32::NAN);
             }
             v
@@ -127,37 +114,10 @@ pub fn recycle(v: Vec<f32>) {
     }
     let mut p = lock();
     if p.idle_bytes + len * 4 > p.limit_bytes {
-        drop(p);
-        DROPPED.fetch_add(1, Ordering::Relaxed);
         return;
     }
     p.idle_bytes += len * 4;
     p.free.entry(len).or_default().push(v);
-}
-
-/// What the pool has done since the process started.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct Stats {
-    /// Requests served by an idle buffer.
-    pub hits: u64,
-    /// Requests that allocated (no idle buffer of that length).
-    pub misses: u64,
-    /// Buffers freed rather than kept because the pool was at its limit.
-    pub dropped: u64,
-    /// Bytes held idle now.
-    pub idle_bytes: u64,
-    pub limit_bytes: u64,
-}
-
-pub fn stats() -> Stats {
-    let p = lock();
-    Stats {
-        hits: HITS.load(Ordering::Relaxed),
-        misses: MISSES.load(Ordering::Relaxed),
-        dropped: DROPPED.load(Ordering::Relaxed),
-        idle_bytes: p.idle_bytes as u64,
-        limit_bytes: p.limit_bytes as u64,
-    }
 }
 
 /// Free every idle buffer (the memory goes back to `malloc`, and from there to the system).
@@ -165,11 +125,6 @@ pub fn release_idle() {
     let mut p = lock();
     p.free.clear();
     p.idle_bytes = 0;
-}
-
-/// Turn NaN-filling of reused "uninitialised" buffers on or off (on in unit tests).
-pub fn set_poison(on: bool) {
-    POISON.store(on, Ordering::Relaxed);
 }
 
 #[cfg(test)]
