@@ -102,6 +102,26 @@ fn descale(x: i64, n: i32) -> i64 {
     (x + (1i64 << (n - 1))) >> n
 }
 
+/// The odd part both 1-D transforms share (libjpeg's jfdctint and jidctint rotate the same
+/// four values by the same constants): `(t0, t1, t2, t3)` → the four rotated outputs, unscaled.
+fn odd_part(t0: i64, t1: i64, t2: i64, t3: i64) -> (i64, i64, i64, i64) {
+    let z1 = t0 + t3;
+    let z2 = t1 + t2;
+    let z3 = t0 + t2;
+    let z4 = t1 + t3;
+    let z5 = (z3 + z4) * FIX_1_175875602;
+    let z1 = -z1 * FIX_0_899976223;
+    let z2 = -z2 * FIX_2_562915447;
+    let z3 = -z3 * FIX_1_961570560 + z5;
+    let z4 = -z4 * FIX_0_390180644 + z5;
+    (
+        t0 * FIX_0_298631336 + z1 + z3,
+        t1 * FIX_2_053119869 + z2 + z4,
+        t2 * FIX_3_072711026 + z2 + z3,
+        t3 * FIX_1_501321110 + z1 + z4,
+    )
+}
+
 /// The 1-D forward transform of both passes, in place on the 8 values of `d` that start at
 /// `base`, `stride` apart. Pass 1 (rows) leaves its outputs scaled by 2^PASS1_BITS; pass 2
 /// (columns) removes that and leaves the whole transform scaled by 8, as libjpeg's does.
@@ -136,23 +156,11 @@ fn fdct_1d(d: &mut [i64; 64], base: usize, stride: usize, pass1: bool) {
     d[at(2)] = descale(z1 + tmp13 * FIX_0_765366865, n);
     d[at(6)] = descale(z1 - tmp12 * FIX_1_847759065, n);
 
-    let z1 = tmp4 + tmp7;
-    let z2 = tmp5 + tmp6;
-    let z3 = tmp4 + tmp6;
-    let z4 = tmp5 + tmp7;
-    let z5 = (z3 + z4) * FIX_1_175875602;
-    let tmp4 = tmp4 * FIX_0_298631336;
-    let tmp5 = tmp5 * FIX_2_053119869;
-    let tmp6 = tmp6 * FIX_3_072711026;
-    let tmp7 = tmp7 * FIX_1_501321110;
-    let z1 = -z1 * FIX_0_899976223;
-    let z2 = -z2 * FIX_2_562915447;
-    let z3 = -z3 * FIX_1_961570560 + z5;
-    let z4 = -z4 * FIX_0_390180644 + z5;
-    d[at(7)] = descale(tmp4 + z1 + z3, n);
-    d[at(5)] = descale(tmp5 + z2 + z4, n);
-    d[at(3)] = descale(tmp6 + z2 + z3, n);
-    d[at(1)] = descale(tmp7 + z1 + z4, n);
+    let (o7, o5, o3, o1) = odd_part(tmp4, tmp5, tmp6, tmp7);
+    d[at(7)] = descale(o7, n);
+    d[at(5)] = descale(o5, n);
+    d[at(3)] = descale(o3, n);
+    d[at(1)] = descale(o1, n);
 }
 
 /// The 1-D inverse transform: reads `d` (8 values `stride` apart), writes the 8 outputs
@@ -171,24 +179,7 @@ fn idct_1d(d: &[i64; 64], out: &mut [i64; 64], base: usize, stride: usize, n: i3
     let tmp11 = tmp1 + tmp2;
     let tmp12 = tmp1 - tmp2;
 
-    let (t0, t1, t2, t3) = (d[at(7)], d[at(5)], d[at(3)], d[at(1)]);
-    let z1 = t0 + t3;
-    let z2 = t1 + t2;
-    let z3 = t0 + t2;
-    let z4 = t1 + t3;
-    let z5 = (z3 + z4) * FIX_1_175875602;
-    let t0 = t0 * FIX_0_298631336;
-    let t1 = t1 * FIX_2_053119869;
-    let t2 = t2 * FIX_3_072711026;
-    let t3 = t3 * FIX_1_501321110;
-    let z1 = -z1 * FIX_0_899976223;
-    let z2 = -z2 * FIX_2_562915447;
-    let z3 = -z3 * FIX_1_961570560 + z5;
-    let z4 = -z4 * FIX_0_390180644 + z5;
-    let t0 = t0 + z1 + z3;
-    let t1 = t1 + z2 + z4;
-    let t2 = t2 + z2 + z3;
-    let t3 = t3 + z1 + z4;
+    let (t0, t1, t2, t3) = odd_part(d[at(7)], d[at(5)], d[at(3)], d[at(1)]);
 
     out[at(0)] = descale(tmp10 + t3, n);
     out[at(7)] = descale(tmp10 - t3, n);
