@@ -247,8 +247,9 @@ fn fresh_cpu_memory() -> bool {
 /// Time one point on `b`: a policy step, or a training step for the training axes.
 /// Time one point on `b`: a policy step, or a training step for the training axes. Returns
 /// the timing and how much `counter` (GPU dispatches, CPU page faults) grew per timed step:
-/// the load and the warm-up step excluded, except for training's dispatches (the training
-/// timer's warm-up is inside it), which are per step over all its steps.
+/// the load and the warm-up step excluded, except for a training step, whose timer's warm-up
+/// is inside it: there it is per step over all its steps, and the third value is the page
+/// faults per timed step the training timer counted itself.
 fn time_point<B: Backward>(
     b: &B,
     store: &WeightStore,
@@ -257,7 +258,7 @@ fn time_point<B: Backward>(
     v: usize,
     reps: usize,
     counter: &dyn Fn() -> u64,
-) -> Result<(Timing, f64)>
+) -> Result<(Timing, f64, Option<f64>)>
 where
     B::Tensor: Clone,
 {
@@ -266,12 +267,7 @@ where
         let o = train_opts(axis, v);
         let c0 = counter();
         let t = crate::train::count::time_train_step_with(b, cfg, o.batch, reps, o.lora_rank)?;
-        // The training timer counts page faults after its warm-up step itself.
-        let per_step = if b.describe().starts_with("cpu") {
-            t.minor_faults_per_step
-        } else {
-            (counter() - c0) as f64 / (reps + 1) as f64
-        };
+        let per_step = (counter() - c0) as f64 / (reps + 1) as f64;
         // The training timer reports the median of each phase, not a spread.
         let timing = Timing {
             median_ms: t.step_ms,
@@ -279,7 +275,7 @@ where
             min_ms: t.step_ms,
             reps,
         };
-        return Ok((timing, per_step));
+        return Ok((timing, per_step, Some(t.minor_faults_per_step)));
     }
     let inputs = StepInputs::stand_in(cfg);
     let p = Policy::load(b, store, cfg)?;
@@ -287,7 +283,7 @@ where
     b.sync()?;
     let c0 = counter();
     let t = super::time_steps(b, &p, &inputs, reps, 0)?;
-    Ok((t, (counter() - c0) as f64 / reps as f64))
+    Ok((t, (counter() - c0) as f64 / reps as f64, None))
 }
 
 pub fn run(opts: &SweepOptions, mut progress: impl FnMut(&str)) -> Result<SweepReport> {
@@ -338,7 +334,7 @@ pub fn run(opts: &SweepOptions, mut progress: impl FnMut(&str)) -> Result<SweepR
                 } else {
                     opts.reps
                 };
-                let (t, per_step) = time_point(g, &store, axis, &cfg, v, reps, &dispatches)?;
+                let (t, per_step, _) = time_point(g, &store, axis, &cfg, v, reps, &dispatches)?;
                 let st = g.stats();
                 let mut p = point(g.describe());
                 p.dispatches_per_step = Some(per_step);
@@ -354,10 +350,11 @@ pub fn run(opts: &SweepOptions, mut progress: impl FnMut(&str)) -> Result<SweepR
                 // A policy step's time comes from the interleaved rounds below; this pass,
                 // one policy at a time, gives its own peak memory and page faults.
                 let reps = if axis.trains() { opts.reps.min(3) } else { 1 };
-                let (t, per_step) = time_point(&cpu, &store, axis, &cfg, v, reps, &faults)?;
+                let (t, per_step, train_faults) =
+                    time_point(&cpu, &store, axis, &cfg, v, reps, &faults)?;
                 let mut p = point(cpu.describe());
                 p.peak_bytes = reset.then(crate::cpu::profile::peak_rss).flatten();
-                p.minor_faults_per_step = Some(per_step);
+                p.minor_faults_per_step = Some(train_faults.unwrap_or(per_step));
                 p.step = t;
                 points.push(p);
             }
