@@ -2,6 +2,20 @@
 
 use std::process::Command;
 
+/// `tacfilm ARGS`'s JSON report, the run required to succeed.
+fn json_of(args: &[&str]) -> serde_json::Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("bench --json is JSON")
+}
+
 /// `tacfilm ARGS`'s JSON report from a run that uses the GPU; `None` (the caller skips) where
 /// the machine has no adapter, except under `CI=true`, where that fails.
 fn json_on_the_adapter(args: &[&str]) -> Option<serde_json::Value> {
@@ -110,24 +124,15 @@ fn bench_quick_json_runs_every_mode() {
 /// `--count-only` at the 7B config: FLOPs, parameters and tokens without a device or weights.
 #[test]
 fn bench_count_only_counts_the_7b_modes_without_running_them() {
-    let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-        .args([
-            "bench",
-            "--count-only",
-            "--config",
-            "openvla-7b-sparsh",
-            "--mode",
-            "film_all",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = json_of(&[
+        "bench",
+        "--count-only",
+        "--config",
+        "openvla-7b-sparsh",
+        "--mode",
+        "film_all",
+        "--json",
+    ]);
     let m = &v["modes"][0];
     assert_eq!(m["mode"], "film_all");
     assert!(m["gpu"].is_null() && m["cpu"].is_null());
@@ -144,21 +149,22 @@ fn bench_sweep_writes_points_csv_plot_and_fits() {
     let dir = std::env::temp_dir().join(format!("tacfilm-sweep-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (csv, png) = (dir.join("sweep.csv"), dir.join("sweep.png"));
-    let sweep = |extra: &[&str]| -> serde_json::Value {
-        let out = Command::new(env!("CARGO_BIN_EXE_tacfilm"))
-            .args(["bench", "--config", "tiny-tacfilm", "--reps", "1", "--json"])
-            .args(extra)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        serde_json::from_slice(&out.stdout).unwrap()
-    };
     let (c, p) = (csv.to_str().unwrap(), png.to_str().unwrap());
-    let v = sweep(&["--sweep", "all", "--no-gpu", "--csv", c, "--plot", p]);
+    let v = json_of(&[
+        "bench",
+        "--config",
+        "tiny-tacfilm",
+        "--reps",
+        "1",
+        "--json",
+        "--sweep",
+        "all",
+        "--no-gpu",
+        "--csv",
+        c,
+        "--plot",
+        p,
+    ]);
     let points = v["points"].as_array().unwrap();
     // images 3, tactile tokens 3, chunk 4, FiLM blocks 2 (tiny's towers have 4 blocks), LoRA
     // rank 4, batch 5.
