@@ -7,6 +7,7 @@ pub mod quantize;
 pub mod random;
 pub mod store;
 pub mod tactile;
+pub mod write;
 
 pub use config::PolicyConfig;
 pub use store::WeightStore;

@@ -275,12 +275,7 @@ pub fn quantize_file(
     let bytes_in = tensor_bytes(&st);
     let bytes_out: u64 = views.iter().map(|(_, v)| v.data().len() as u64).sum();
     let kept_n = views.len() - out.len();
-    let tmp = crate::files::temp_for(dst);
-    if let Err(e) = safetensors::serialize_to_file(views, Some(meta), &tmp) {
-        let _ = std::fs::remove_file(&tmp);
-        bail!("writing {}: {e}", tmp.display());
-    }
-    crate::files::commit_temp(&tmp, dst)?;
+    super::write::write_safetensors(dst, views, Some(meta))?;
     let report = FileReport {
         file: dst
             .file_name()

@@ -471,10 +471,5 @@ pub fn write(c: &Converted, out: &Path) -> Result<()> {
                 .map_err(|e| anyhow!("{k}: {e}"))
         })
         .collect::<Result<_>>()?;
-    let tmp = crate::files::temp_for(out);
-    if let Err(e) = safetensors::serialize_to_file(views, Some(meta), &tmp) {
-        let _ = std::fs::remove_file(&tmp);
-        anyhow::bail!("writing {}: {e}", out.display());
-    }
-    crate::files::commit_temp(&tmp, out)
+    super::write::write_safetensors(out, views, Some(meta))
 }

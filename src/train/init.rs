@@ -344,12 +344,7 @@ pub fn write_f32_safetensors_meta(
                 .map_err(|e| anyhow!("{k}: {e}"))
         })
         .collect::<Result<_>>()?;
-    let tmp = crate::files::temp_for(path);
-    if let Err(e) = safetensors::serialize_to_file(views, meta, &tmp) {
-        let _ = std::fs::remove_file(&tmp);
-        bail!("writing {}: {e}", tmp.display());
-    }
-    crate::files::commit_temp(&tmp, path)
+    crate::checkpoint::write::write_safetensors(path, views, meta)
 }
 
 fn write_json(path: &Path, v: &Value) -> Result<()> {

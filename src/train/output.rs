@@ -146,12 +146,7 @@ fn write_safetensors(
                 .map_err(|e| anyhow!("{n}: {e}"))
         })
         .collect::<Result<_>>()?;
-    let tmp = crate::files::temp_for(path);
-    if let Err(e) = safetensors::serialize_to_file(views, meta, &tmp) {
-        let _ = std::fs::remove_file(&tmp);
-        bail!("writing {}: {e}", tmp.display());
-    }
-    crate::files::commit_temp(&tmp, path)
+    crate::checkpoint::write::write_safetensors(path, views, meta)
 }
 
 fn st_dtype(d: crate::DType) -> Dtype {
