@@ -3,7 +3,7 @@ use tacfilm::dtype::DType;
 use tacfilm::gpu::device::AdapterChoice;
 use tacfilm::gpu::{AttentionKernel, GpuOptions, ATTENTION_TILED_ROWS};
 use tacfilm::ops::{Act, HostWeight, Ops};
-use tacfilm::parity::{cases, Case};
+use tacfilm::parity::{cases, AttnShape, Case, Mode};
 
 /// The whole suite on the default adapter (the software Vulkan adapter in CI).
 #[test]
@@ -47,7 +47,7 @@ fn fallback_paths_match_without_f16_and_subgroups() {
     let mut list = cases(false);
     list.retain(|c| {
         matches!(
-            c.op(),
+            c.op(Mode::Forward).unwrap_or_default(),
             "linear" | "lora_linear" | "gather_rows" | "patch_embed"
         )
     });
@@ -79,40 +79,13 @@ fn weights_split_across_bindings() {
     let mut list = Vec::new();
     for dtype in DType::ALL {
         for m in [1, 3] {
-            list.push(Case::Linear {
-                m,
-                k: 100,
-                n: 300,
-                dtype,
-                act: Act::None,
-                bias: true,
-            });
+            list.push(Case::linear(m, 100, 300, dtype, Act::None, true));
         }
         // Each chunk's epilogue adds its own columns of the residual.
-        list.push(Case::LinearResidual {
-            m: 3,
-            k: 100,
-            n: 300,
-            dtype,
-            scale: true,
-        });
+        list.push(Case::linear_residual(3, 100, 300, dtype, true));
         // The tiled path (M > 8) with chunks narrower than one 64-column tile.
-        list.push(Case::Linear {
-            m: 9,
-            k: 100,
-            n: 110,
-            dtype,
-            act: Act::None,
-            bias: true,
-        });
-        list.push(Case::Linear {
-            m: 2,
-            k: 33,
-            n: 301,
-            dtype,
-            act: Act::Gelu,
-            bias: true,
-        });
+        list.push(Case::linear(9, 100, 110, dtype, Act::None, true));
+        list.push(Case::linear(2, 33, 301, dtype, Act::Gelu, true));
         list.push(Case::GatherRows {
             vocab: 301,
             cols: 33,
@@ -128,7 +101,7 @@ fn product_cases() -> Vec<Case> {
     let mut list = cases(false);
     list.retain(|c| {
         matches!(
-            c.op(),
+            c.op(Mode::Forward).unwrap_or_default(),
             "linear" | "lora_linear" | "linear_residual" | "patch_embed"
         )
     });
@@ -260,7 +233,7 @@ fn both_attention_kernels_match() {
         };
         assert_eq!(gpu.attention_direct(), direct);
         let mut list = cases(false);
-        list.retain(|c| c.op() == "attention");
+        list.retain(|c| c.op(Mode::Forward).unwrap_or_default() == "attention");
         assert_all_pass(&run_quiet(&gpu, &list));
     }
 }
@@ -275,7 +248,7 @@ fn both_attention_kernels_match() {
 /// dot product's terms differ.
 fn tiled_attention_cases() -> Vec<Case> {
     let mut list = cases(false);
-    list.retain(|c| c.op() == "attention");
+    list.retain(|c| c.op(Mode::Forward).unwrap_or_default() == "attention");
     for &(lq, lk, heads, kv_heads, hd, causal, fused) in &[
         (1, 1, 2, 1, 64, false, false),
         (1, 7, 1, 1, 72, false, false),
@@ -291,7 +264,7 @@ fn tiled_attention_cases() -> Vec<Case> {
         (17, 17, 4, 4, 12, false, true),
         (9, 40, 4, 4, 32, false, false),
     ] {
-        list.push(Case::Attention {
+        list.push(Case::Attention(AttnShape {
             lq,
             lk,
             heads,
@@ -299,7 +272,7 @@ fn tiled_attention_cases() -> Vec<Case> {
             hd,
             causal,
             fused,
-        });
+        }));
     }
     list
 }
@@ -360,7 +333,7 @@ fn broken(kernel: &str, from: &str, to: &str, filter: &str) -> tacfilm::parity::
     } else {
         cases(false)
     };
-    list.retain(|c| c.op() == filter);
+    list.retain(|c| c.op(Mode::Forward).unwrap_or_default() == filter);
     run_quiet(&gpu, &list)
 }
 

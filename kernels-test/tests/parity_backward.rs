@@ -9,10 +9,11 @@ use tacfilm::dtype::DType;
 use tacfilm::gpu::device::AdapterChoice;
 use tacfilm::gpu::{GpuOps, GpuOptions};
 use tacfilm::ops::backward::LinearWants;
-use tacfilm::parity::backward::{self as parity_backward, cases, BackwardCase};
+use tacfilm::parity::backward::{self as parity_backward, cases};
 use tacfilm::parity::Report;
+use tacfilm::parity::{Case, Mode};
 
-fn run_quiet(gpu: &GpuOps, cases: &[BackwardCase]) -> Report {
+fn run_quiet(gpu: &GpuOps, cases: &[Case]) -> Report {
     parity_backward::run(gpu, cases, |_| {})
 }
 
@@ -88,7 +89,7 @@ fn weight_reading_backward_ops_match_without_f16_and_subgroups() {
     let mut list = cases(false);
     list.retain(|c| {
         matches!(
-            c.op(),
+            c.op(Mode::Backward).unwrap_or_default(),
             "linear_backward"
                 | "lora_linear_backward"
                 | "linear_residual_backward"
@@ -111,15 +112,17 @@ fn backward_reads_weights_split_across_bindings() {
     let mut list = Vec::new();
     for dtype in DType::ALL {
         for m in [1, 3] {
-            list.push(BackwardCase::Linear {
+            list.push(Case::Linear {
                 m,
                 k: 100,
                 n: 300,
                 dtype,
+                act: tacfilm::ops::Act::None,
+                bias: false,
                 want: LinearWants::DX,
             });
         }
-        list.push(BackwardCase::Lora {
+        list.push(Case::Lora {
             m: 3,
             k: 100,
             n: 300,
@@ -128,7 +131,7 @@ fn backward_reads_weights_split_across_bindings() {
             want_dx: true,
             want_dbias: true,
         });
-        list.push(BackwardCase::LinearResidual {
+        list.push(Case::LinearResidual {
             m: 3,
             k: 100,
             n: 300,
@@ -150,11 +153,13 @@ fn has_adapter() -> bool {
 
 /// Replace `from` by `to` in `kernel` (`shaders/<kernel>.wgsl`) and run the cases of `ops`.
 fn broken(kernel: &str, from: &str, to: &str, ops: &[&str]) -> Report {
-    broken_on(kernel, from, to, &|c| ops.contains(&c.op()))
+    broken_on(kernel, from, to, &|c| {
+        ops.contains(&c.op(Mode::Backward).unwrap_or_default())
+    })
 }
 
 /// [`broken`] on the cases `keep` keeps.
-fn broken_on(kernel: &str, from: &str, to: &str, keep: &dyn Fn(&BackwardCase) -> bool) -> Report {
+fn broken_on(kernel: &str, from: &str, to: &str, keep: &dyn Fn(&Case) -> bool) -> Report {
     let gpu = gpu_or_skip(env_options()).expect("mutation tests need an adapter");
     let src = tacfilm::gpu::shader::source(kernel)
         .unwrap_or_else(|| panic!("no shader {kernel} (renamed? update the mutation)"));
@@ -171,8 +176,8 @@ fn broken_on(kernel: &str, from: &str, to: &str, keep: &dyn Fn(&BackwardCase) ->
 
 /// The attention backward cases of head dims 16 and 64 (every kernel is compiled per head dim,
 /// slowly on CPU adapters): causal, cross, grouped-query and fused cases, one to five blocks.
-fn some_attention(c: &BackwardCase) -> bool {
-    matches!(c, BackwardCase::Attention(s) if s.hd == 16 || s.hd == 64)
+fn some_attention(c: &Case) -> bool {
+    matches!(c, Case::Attention(s) if s.hd == 16 || s.hd == 64)
 }
 
 fn errors(r: &Report) -> Vec<(String, String)> {
@@ -404,7 +409,7 @@ fn softmax_statistics_off_by_a_thousandth_are_caught() {
         "attention",
         "stats[qi * 2u * p.num_heads + p.num_heads + head] = l;",
         "stats[qi * 2u * p.num_heads + p.num_heads + head] = l * 1.001;",
-        &|c| matches!(c, BackwardCase::AttentionStats(s) if s.hd == 16 || s.hd == 64),
+        &|c| matches!(c, Case::AttentionStats(s) if s.hd == 16 || s.hd == 64),
     );
     for c in &r.cases {
         let e = c.error.as_deref().unwrap_or("");
@@ -425,7 +430,7 @@ fn the_tiled_attention_writes_the_statistics_too() {
     let stats_cases = || {
         let mut list = cases(false);
         // Head dims 16 and 64: every kernel is compiled per head dim, slowly on CPU adapters.
-        list.retain(|c| matches!(c, BackwardCase::AttentionStats(s) if s.hd == 16 || s.hd == 64));
+        list.retain(|c| matches!(c, Case::AttentionStats(s) if s.hd == 16 || s.hd == 64));
         assert!(!list.is_empty());
         list
     };

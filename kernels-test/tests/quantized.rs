@@ -65,14 +65,14 @@ fn quantized_weights_split_across_bindings() {
     // Activations stay under the cap: M ≤ 3 at N = 300; the tiled path (M > 8) at N = 110.
     for dtype in DType::QUANT {
         for (m, n) in [(1, 300), (3, 300), (9, 110)] {
-            list.push(Case::Linear {
+            list.push(Case::linear(
                 m,
-                k: 100,
+                100,
                 n,
                 dtype,
-                act: tacfilm::ops::Act::None,
-                bias: true,
-            });
+                tacfilm::ops::Act::None,
+                true,
+            ));
         }
     }
     assert_all_pass(&run_quiet(&gpu, &list));

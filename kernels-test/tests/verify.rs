@@ -77,36 +77,10 @@ fn open(opts: &GpuOptions) -> Option<GpuOps> {
 /// Products on the M > 8 path, every epilogue and weight dtype.
 fn product_cases() -> Vec<Case> {
     vec![
-        Case::Linear {
-            m: 65,
-            k: 100,
-            n: 130,
-            dtype: DType::F32,
-            act: Act::Gelu,
-            bias: true,
-        },
-        Case::LinearResidual {
-            m: 70,
-            k: 64,
-            n: 130,
-            dtype: DType::BF16,
-            scale: true,
-        },
-        Case::Lora {
-            m: 33,
-            k: 70,
-            n: 45,
-            r: 16,
-            dtype: DType::F16,
-        },
-        Case::Linear {
-            m: 40,
-            k: 129,
-            n: 70,
-            dtype: DType::Q4_0,
-            act: Act::None,
-            bias: true,
-        },
+        Case::linear(65, 100, 130, DType::F32, Act::Gelu, true),
+        Case::linear_residual(70, 64, 130, DType::BF16, true),
+        Case::lora(33, 70, 45, 16, DType::F16),
+        Case::linear(40, 129, 70, DType::Q4_0, Act::None, true),
     ]
 }
 

@@ -5,7 +5,7 @@ use super::DeviceArgs;
 use anyhow::Result;
 use serde::Serialize;
 use tacfilm::gpu::{verify, GpuOps, GpuOptions};
-use tacfilm::parity::{self, backward as parity_backward};
+use tacfilm::parity::{self, backward as parity_backward, Mode};
 
 /// Which kernels `--only` keeps.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -71,13 +71,13 @@ pub fn parity(
     } else {
         parity::cases(real)
     };
-    forward.retain(|c| keep(c.op()));
+    forward.retain(|c| keep(c.op(Mode::Forward).unwrap_or_default()));
     let mut backward = if only == Some(Only::Forward) {
         Vec::new()
     } else {
         parity_backward::cases(real)
     };
-    backward.retain(|c| keep(c.op()));
+    backward.retain(|c| keep(c.op(Mode::Backward).unwrap_or_default()));
     if !json {
         let i = gpu.info();
         println!(

@@ -31,7 +31,7 @@ use super::{AttentionKernel, GpuOps, GpuOptions};
 use crate::cpu::CpuOps;
 use crate::dtype::DType;
 use crate::ops::Act;
-use crate::parity::{self, Case, Tolerance};
+use crate::parity::{self, AttnShape, Case, Mode, Tolerance};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use std::cell::{Cell, RefCell};
@@ -309,7 +309,6 @@ pub fn registry(
 /// LoRA, q8_0 and q4_0), and M ≤ 8 for the matrix-vector kernel; for attention, causal and
 /// not, grouped-query heads, a fused QKV input, head dims 16 to 72.
 pub fn cases_for(v: &Variant) -> Vec<Case> {
-    use Case::*;
     match v.force {
         Force::Linear(kern) => {
             let small = kern == LinearKernel::Matvec;
@@ -319,44 +318,11 @@ pub fn cases_for(v: &Variant) -> Vec<Case> {
                 (33, 19, 40, 65, 9)
             };
             vec![
-                Linear {
-                    m: m1,
-                    k: 37,
-                    n: 70,
-                    dtype: DType::F32,
-                    act: Act::Gelu,
-                    bias: true,
-                },
-                LinearResidual {
-                    m: m2,
-                    k: 64,
-                    n: 70,
-                    dtype: DType::BF16,
-                    scale: true,
-                },
-                Lora {
-                    m: m3,
-                    k: 64,
-                    n: 72,
-                    r: 8,
-                    dtype: DType::F16,
-                },
-                Linear {
-                    m: m4,
-                    k: 96,
-                    n: 130,
-                    dtype: DType::Q8_0,
-                    act: Act::None,
-                    bias: true,
-                },
-                Linear {
-                    m: m5,
-                    k: 100,
-                    n: 33,
-                    dtype: DType::Q4_0,
-                    act: Act::Silu,
-                    bias: true,
-                },
+                Case::linear(m1, 37, 70, DType::F32, Act::Gelu, true),
+                Case::linear_residual(m2, 64, 70, DType::BF16, true),
+                Case::lora(m3, 64, 72, 8, DType::F16),
+                Case::linear(m4, 96, 130, DType::Q8_0, Act::None, true),
+                Case::linear(m5, 100, 33, DType::Q4_0, Act::Silu, true),
             ]
         }
         Force::Attention(_) => [
@@ -367,14 +333,16 @@ pub fn cases_for(v: &Variant) -> Vec<Case> {
             (9, 9, 2, 2, 12, true, true),
         ]
         .into_iter()
-        .map(|(lq, lk, heads, kv_heads, hd, causal, fused)| Attention {
-            lq,
-            lk,
-            heads,
-            kv_heads,
-            hd,
-            causal,
-            fused,
+        .map(|(lq, lk, heads, kv_heads, hd, causal, fused)| {
+            Case::Attention(AttnShape {
+                lq,
+                lk,
+                heads,
+                kv_heads,
+                hd,
+                causal,
+                fused,
+            })
         })
         .collect(),
     }
@@ -385,7 +353,7 @@ pub fn tolerance_for(v: &Variant, case: &Case) -> Tolerance {
     match v.force {
         Force::Linear(LinearKernel::Reg(RegKernel { f16: true, .. })) => F16_PRODUCTS,
         Force::Linear(LinearKernel::Coop(c)) => c.tolerance(),
-        _ => parity::tolerance(case.kind()),
+        _ => case.tolerance(Mode::Forward).expect("a forward case"),
     }
 }
 

@@ -8,18 +8,23 @@
 //! [`crate::ops::backward::Backward`] backward), so it also runs with the CPU on both sides.
 //!
 //! - [`tolerance`]: the thresholds and the comparison (a leaf the runtime may use);
-//! - [`forward`]: the forward ops' cases ([`Case`], [`cases`], [`quantized_cases`]);
-//! - [`backward`]: the gradients' cases, one per forward case whose op has a backward, plus
-//!   what only training has (the loss, AdamW, accumulation, clipping);
+//! - [`case`]: one [`Case`] per op, serving both directions: its shape, the dtype of the
+//!   weight it reads, the gradients it asks for, its op and tolerance in each [`Mode`];
+//! - [`cases`](mod@cases): the one list both run, the inference shapes then what training adds;
+//! - [`forward`], [`backward`]: the two harnesses, generic over the backend, each running the
+//!   list's cases that have an op in its direction;
 //! - the report both fill ([`CaseResult`], [`Report`]).
 //!
 //! Used by `cargo test -p kernels-test` and by `tacfilm parity`.
 
 pub mod backward;
+pub mod case;
+pub mod cases;
 pub mod forward;
 pub mod tolerance;
 
-pub use forward::{cases, check_case, check_case_within, quantized_cases, run, Case};
+pub use case::{AttnShape, Case, Mode};
+pub use forward::{cases, check_case, check_case_within, quantized_cases, run};
 pub use tolerance::{compare, tolerance, Tolerance};
 
 use serde::Serialize;

@@ -6,28 +6,25 @@
 //! judged on its own), runs one backward op, reads back every gradient it returns and checks
 //! each against the CPU's with NMSE and max-abs error against the op's line in [`tolerance`],
 //! for NaN/Inf (in guard mode every fresh GPU output is NaN-filled, so an element never written
-//! fails), and through [`Ops::check_output`] for guard bytes around every output (an
+//! fails), and through [`crate::ops::Ops::check_output`] for guard bytes around every output (an
 //! out-of-bounds write fails the case). A gradient returned that was not asked for, or missing
 //! when asked for, fails too. One rule differs from the forward's: a gradient that is zero by
 //! the math (a one-key attention's dq) is rounding noise on both sides, so where every reference
 //! value is within the op's absolute bound of zero, that bound alone judges it.
 //!
-//! The cases follow the forward's ([`super::cases`]): every forward case's shape and
-//! weight dtype gets the backward of its op (see `from_forward`), plus what only the backward
-//! has: which gradients are wanted, grouped-query and cross attention with fused QKV, repeated
+//! The cases are the forward's ([`super::cases`]), one list: every case whose op has a
+//! backward runs it, at the same shape and weight dtype, with the gradients the case asks for;
+//! the list's training shapes add grouped-query and cross attention with fused QKV, repeated
 //! ids, one realistic width (K = N = 1024) per matrix op, the loss, AdamW over several steps,
 //! accumulation, scaling, the global norm and clipping. The harness is generic over the
 //! backend under test, so it runs (and is tested) with [`CpuOps`] on both sides too. Used by
 //! `tacfilm parity` and `cargo test -p kernels-test --test parity_backward`.
 
-use super::forward::{self as parity, weight};
+use super::case::{in_mode, Case, Mode};
 use super::{compare, CaseResult, OutputResult, Report, Tolerance};
 use crate::cpu::CpuOps;
-use crate::dtype::DType;
-use crate::ops::backward::{AdamW as AdamWParams, Backward, LinearWants};
-use crate::ops::{Act, AttnParams, Ops, RopeParams};
-use crate::rng::SplitMix64;
-use anyhow::{bail, Result};
+use crate::ops::backward::Backward;
+use anyhow::Result;
 
 /// Every [`Backward`] method, for what is said per op: tolerances, reports, `--op`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -223,13 +220,16 @@ pub fn tolerance(op: BackwardOp) -> Tolerance {
     }
 }
 
-mod case;
-mod list;
+mod run;
 #[cfg(test)]
 mod tests;
 
-pub use case::*;
-pub use list::cases;
+pub use run::{Output, Value};
+
+/// The backward cases: every case of [`super::cases::all`] with a training op, each once.
+pub fn cases(real_shapes: bool) -> Vec<Case> {
+    in_mode(super::cases::all(real_shapes), Mode::Backward)
+}
 
 /// Compare one value with the reference's: NMSE and max-abs error against the op's line in
 /// [`tolerance`], except that NMSE is not judged where every reference value is within the
@@ -299,12 +299,7 @@ fn judge(op: BackwardOp, got: &Output, reference: &Output) -> Option<OutputResul
 }
 
 /// Run one case on the backend under test and on the CPU reference, and judge every output.
-pub fn check_case<G: Backward>(
-    gpu: &G,
-    cpu: &CpuOps,
-    case: &BackwardCase,
-    seed: u64,
-) -> CaseResult {
+pub fn check_case<G: Backward>(gpu: &G, cpu: &CpuOps, case: &Case, seed: u64) -> CaseResult {
     check_case_with(gpu, cpu, case, seed, &|_| {})
 }
 
@@ -313,14 +308,14 @@ pub fn check_case<G: Backward>(
 pub(crate) fn check_case_with<G: Backward>(
     gpu: &G,
     cpu: &CpuOps,
-    case: &BackwardCase,
+    case: &Case,
     seed: u64,
     tamper: &dyn Fn(&mut Vec<Output>),
 ) -> CaseResult {
     let mut res = CaseResult {
-        op: case.op().to_string(),
-        dtype: case.dtype().to_string(),
-        shape: case.shape(),
+        op: case.op(Mode::Backward).unwrap_or("none").to_string(),
+        dtype: case.dtype(Mode::Backward).to_string(),
+        shape: case.shape(Mode::Backward),
         nmse: f64::NAN,
         max_abs: f64::NAN,
         pass: false,
@@ -328,8 +323,12 @@ pub(crate) fn check_case_with<G: Backward>(
         outputs: Some(Vec::new()),
         error: None,
     };
+    let Some(kind) = case.backward_op() else {
+        res.error = Some("the case has no training op".into());
+        return res;
+    };
     let t0 = std::time::Instant::now();
-    let got = case.run(gpu, cpu, seed);
+    let got = case.run_backward(gpu, cpu, seed);
     res.gpu_ms = t0.elapsed().as_secs_f64() * 1e3;
     let mut got = match got {
         Ok(g) => g,
@@ -339,7 +338,7 @@ pub(crate) fn check_case_with<G: Backward>(
         }
     };
     tamper(&mut got);
-    let reference = match case.run(cpu, cpu, seed) {
+    let reference = match case.run_backward(cpu, cpu, seed) {
         Ok(r) => r,
         Err(e) => {
             res.error = Some(format!("the CPU reference failed: {e:#}"));
@@ -355,7 +354,6 @@ pub(crate) fn check_case_with<G: Backward>(
         ));
         return res;
     }
-    let kind = case.kind();
     let outputs: Vec<OutputResult> = got
         .iter()
         .zip(&reference)
@@ -384,11 +382,7 @@ pub(crate) fn check_case_with<G: Backward>(
 }
 
 /// Run `cases` on `gpu` against the CPU reference and build the report.
-pub fn run<G: Backward>(
-    gpu: &G,
-    cases: &[BackwardCase],
-    mut progress: impl FnMut(&CaseResult),
-) -> Report {
+pub fn run<G: Backward>(gpu: &G, cases: &[Case], mut progress: impl FnMut(&CaseResult)) -> Report {
     let cpu = CpuOps::new();
     let mut results = Vec::with_capacity(cases.len());
     for (i, case) in cases.iter().enumerate() {

@@ -1,5 +1,10 @@
-use super::list::from_forward;
 use super::*;
+use crate::dtype::DType;
+use crate::ops::backward::{AdamW as AdamWParams, LinearWants};
+use crate::parity::AttnShape;
+use crate::rng::SplitMix64;
+
+const B: Mode = Mode::Backward;
 
 /// Every op's thresholds, pinned: a change here is a change of what parity accepts.
 #[test]
@@ -54,14 +59,17 @@ fn op_names_parse_and_a_misspelled_one_is_an_error() {
     assert_eq!(names.len(), BackwardOp::ALL.len());
 }
 
-/// Every op has cases, every op reading a weight has them in every dtype, every forward
-/// op's backward has a case of each forward case's shape, and no case is listed twice.
+/// Every op has cases, every op reading a weight has them in every dtype, every case of the
+/// one list whose op has a backward is checked backward, and no case is listed twice.
 #[test]
 fn every_op_has_cases_in_every_dtype_it_reads() {
     for real in [false, true] {
         let list = cases(real);
         for op in BackwardOp::ALL {
-            assert!(list.iter().any(|c| c.kind() == op), "no case for {op}");
+            assert!(
+                list.iter().any(|c| c.backward_op() == Some(op)),
+                "no case for {op}"
+            );
         }
         for op in [
             "linear_backward",
@@ -70,37 +78,30 @@ fn every_op_has_cases_in_every_dtype_it_reads() {
         ] {
             for dtype in DType::ALL {
                 assert!(
-                    list.iter().any(|c| c.op() == op && c.dtype() == dtype),
+                    list.iter()
+                        .any(|c| c.op(B) == Some(op) && c.dtype(B) == dtype),
                     "no {dtype} case for {op}"
                 );
             }
         }
-        let mut keys: Vec<_> = list
-            .iter()
-            .map(|c| (c.op(), c.dtype().name(), c.shape()))
-            .collect();
+        let key = |c: &Case| (c.op(B), c.dtype(B).name(), c.shape(B));
+        let mut keys: Vec<_> = list.iter().map(key).collect();
         let n = keys.len();
         keys.sort();
         keys.dedup();
         assert_eq!(keys.len(), n, "a case is listed twice");
-    }
-    let fwd = parity::cases(false);
-    let bwd = cases(false);
-    for f in &fwd {
-        let mut mapped = Vec::new();
-        from_forward(f, &mut mapped);
-        for b in mapped {
-            assert!(
-                bwd.iter()
-                    .any(|c| (c.op(), c.dtype(), c.shape()) == (b.op(), b.dtype(), b.shape())),
-                "the backward of {} {} {} is not in the list",
-                f.op(),
-                f.dtype(),
-                f.shape()
-            );
+        for c in super::super::cases::all(real) {
+            if c.backward_op().is_some() {
+                assert!(
+                    list.iter().any(|b| key(b) == key(&c)),
+                    "the backward of {:?} {} is not in the list",
+                    c.op(Mode::Forward),
+                    c.shape(Mode::Forward)
+                );
+            }
         }
     }
-    assert!(bwd.len() > 150, "{} cases", bwd.len());
+    assert!(cases(false).len() > 150, "{} cases", cases(false).len());
 }
 
 /// The harness itself, with the CPU reference on both sides: every case runs, the
@@ -120,28 +121,27 @@ fn the_cpu_reference_against_itself_passes_every_case() {
     assert!(report.passed);
     let mut nonzero = std::collections::BTreeMap::<(&str, String), bool>::new();
     for (i, case) in list.iter().enumerate() {
-        let out = case.run(&cpu, &cpu, 99 + i as u64).unwrap();
+        let out = case.run_backward(&cpu, &cpu, 99 + i as u64).unwrap();
         let mut any = false;
         for (o, v) in out.iter().filter_map(|o| o.value.as_ref().map(|v| (o, v))) {
             assert!(
                 v.data.iter().all(|x| x.is_finite()),
                 "{} {}",
-                case.op(),
+                case.op(B).unwrap(),
                 o.name
             );
             let nz = v.data.iter().any(|&x| x != 0.0);
             any |= nz;
-            *nonzero.entry((case.op(), o.name.clone())).or_default() |= nz;
+            *nonzero
+                .entry((case.op(B).unwrap(), o.name.clone()))
+                .or_default() |= nz;
         }
-        let zero_by_design = matches!(
-            case,
-            BackwardCase::Zeros { .. } | BackwardCase::ScaleInPlace { s: 0.0, .. }
-        );
+        let zero_by_design = matches!(case, Case::Zeros { .. } | Case::ScaleInPlace { s: 0.0, .. });
         assert!(
             any || zero_by_design,
             "{} {}: every value is zero",
-            case.op(),
-            case.shape()
+            case.op(B).unwrap(),
+            case.shape(B)
         );
     }
     for ((op, name), nz) in nonzero {
@@ -149,7 +149,7 @@ fn the_cpu_reference_against_itself_passes_every_case() {
     }
 }
 
-fn tampered(case: &BackwardCase, tamper: &dyn Fn(&mut Vec<Output>)) -> CaseResult {
+fn tampered(case: &Case, tamper: &dyn Fn(&mut Vec<Output>)) -> CaseResult {
     let cpu = CpuOps::new();
     check_case_with(&cpu, &cpu, case, 5, tamper)
 }
@@ -159,9 +159,9 @@ fn tampered(case: &BackwardCase, tamper: &dyn Fn(&mut Vec<Output>)) -> CaseResul
 #[test]
 fn every_case_fails_on_an_error_just_over_its_bound() {
     for case in cases(false) {
-        let tol = tolerance(case.kind());
+        let tol = case.tolerance(B).unwrap();
         let cpu = CpuOps::new();
-        let out = case.run(&cpu, &cpu, 5).unwrap();
+        let out = case.run_backward(&cpu, &cpu, 5).unwrap();
         for (idx, o) in out.iter().enumerate() {
             if o.value.is_none() {
                 continue;
@@ -180,25 +180,25 @@ fn every_case_fails_on_an_error_just_over_its_bound() {
                     x + 1.5 * tol.max_abs as f32 + 2.0 * f32::EPSILON * x.abs()
                 };
             });
-            assert!(!r.pass, "{} {} {}: passed", case.op(), case.shape(), o.name);
+            assert!(
+                !r.pass,
+                "{} {} {}: passed",
+                case.op(B).unwrap(),
+                case.shape(B),
+                o.name
+            );
             let e = r.error.unwrap();
             assert!(
                 e.contains("over tolerance") && e.contains(&o.name),
                 "{}: {e}",
-                case.op()
+                case.op(B).unwrap()
             );
         }
     }
 }
 
-fn case_linear() -> BackwardCase {
-    BackwardCase::Linear {
-        m: 65,
-        k: 100,
-        n: 130,
-        dtype: DType::BF16,
-        want: LinearWants::ALL,
-    }
+fn case_linear() -> Case {
+    Case::linear(65, 100, 130, DType::BF16, crate::ops::Act::None, true)
 }
 
 #[test]
@@ -216,11 +216,13 @@ fn an_unwritten_element_a_missing_or_extra_gradient_and_a_wrong_shape_fail() {
     assert!(!r.pass && r.error.unwrap().contains("db: [1, 129]"));
     let r = tampered(&case, &|g| g.truncate(2));
     assert!(!r.pass && r.error.unwrap().contains("returned"));
-    let frozen = BackwardCase::Linear {
+    let frozen = Case::Linear {
         m: 65,
         k: 100,
         n: 130,
         dtype: DType::BF16,
+        act: crate::ops::Act::None,
+        bias: false,
         want: LinearWants::DX,
     };
     let r = tampered(&frozen, &|g| {
@@ -237,7 +239,7 @@ fn an_unwritten_element_a_missing_or_extra_gradient_and_a_wrong_shape_fail() {
 /// passes (its NMSE is noise over noise), anything over it fails.
 #[test]
 fn a_gradient_zero_by_the_math_is_judged_by_max_abs() {
-    let one_key = BackwardCase::Attention(AttnShape {
+    let one_key = Case::Attention(AttnShape {
         lq: 1,
         lk: 1,
         heads: 1,
@@ -294,7 +296,7 @@ fn realistic_kernel_bugs_fail() {
         causal: true,
         fused: false,
     };
-    let r = tampered(&BackwardCase::Attention(s), &|g| {
+    let r = tampered(&Case::Attention(s), &|g| {
         let dk = g[1].value.as_mut().unwrap();
         let cols = dk.cols;
         dk.data[128 * cols..].fill(0.0);
@@ -302,7 +304,7 @@ fn realistic_kernel_bugs_fail() {
     assert!(!r.pass && r.error.unwrap().contains("dk: over tolerance"));
     // AdamW without bias correction, computed for the case's inputs.
     let hp = AdamWParams::default();
-    let case = BackwardCase::AdamW {
+    let case = Case::AdamW {
         rows: 37,
         cols: 129,
         steps: 3,
@@ -333,7 +335,7 @@ fn realistic_kernel_bugs_fail() {
     });
     assert!(!r.pass && r.error.unwrap().contains("p: over tolerance"));
     // And the backend's own error is the case's error.
-    let bad = BackwardCase::LinearResidual {
+    let bad = Case::LinearResidual {
         m: 3,
         k: 4,
         n: 5,

@@ -1,361 +1,19 @@
-//! One backward case: its shape, the inputs it builds from a seed, the op it runs and the
-//! values it reads back.
+//! Running one case's training op: the inputs it builds from a seed, the [`Backward`] method
+//! it calls and the values it reads back.
 
-use super::*;
+use super::super::case::{weight, Case};
+use crate::cpu::CpuOps;
+use crate::dtype::DType;
+use crate::ops::backward::Backward;
+use crate::ops::{Ops, RopeParams};
+use crate::rng::SplitMix64;
+use anyhow::{bail, Result};
 
-/// The shape of an attention case. Fused cases read q, k and v from one `[L, (H + 2·Hkv)·hd]`
-/// tensor at column offsets `0`, `H·hd`, `(H + Hkv)·hd`; they need `lq == lk`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct AttnShape {
-    pub lq: usize,
-    pub lk: usize,
-    pub heads: usize,
-    pub kv_heads: usize,
-    pub hd: usize,
-    pub causal: bool,
-    pub fused: bool,
-}
-
-impl AttnShape {
-    pub fn params(&self) -> AttnParams {
-        let mut p = AttnParams::new(self.heads, self.hd);
-        p.num_kv_heads = self.kv_heads;
-        p.causal = self.causal;
-        if self.fused {
-            p.q_col = 0;
-            p.k_col = self.heads * self.hd;
-            p.v_col = (self.heads + self.kv_heads) * self.hd;
-        }
-        p
-    }
-
-    fn describe(&self) -> String {
-        let AttnShape {
-            lq,
-            lk,
-            heads,
-            kv_heads,
-            hd,
-            causal,
-            fused,
-        } = *self;
-        format!(
-            "lq={lq} lk={lk} heads={heads} kv_heads={kv_heads} hd={hd} causal={causal} fused_qkv={fused}"
-        )
-    }
-}
-
-/// One backward parity case: an op, the dtype of the weights it reads (f32 where it reads none)
-/// and its shape, with which gradients are wanted where the op lets the caller choose.
-#[derive(Clone, Debug)]
-pub enum BackwardCase {
-    Linear {
-        m: usize,
-        k: usize,
-        n: usize,
-        dtype: DType,
-        want: LinearWants,
-    },
-    Lora {
-        m: usize,
-        k: usize,
-        n: usize,
-        r: usize,
-        dtype: DType,
-        want_dx: bool,
-        want_dbias: bool,
-    },
-    LinearResidual {
-        m: usize,
-        k: usize,
-        n: usize,
-        dtype: DType,
-        bias: bool,
-        scale: bool,
-        want: LinearWants,
-        want_dscale: bool,
-    },
-    /// The weight is only a shape here (the backward reads the image and dy), so f32 only.
-    PatchEmbed {
-        c: usize,
-        h: usize,
-        w: usize,
-        patch: usize,
-        d: usize,
-    },
-    LayerNorm {
-        rows: usize,
-        cols: usize,
-        film: bool,
-        want_params: bool,
-    },
-    RmsNorm {
-        rows: usize,
-        cols: usize,
-        want_params: bool,
-    },
-    /// `attention_with_stats`: the output and the statistics.
-    AttentionStats(AttnShape),
-    /// `attention_backward` from the CPU's output and statistics.
-    Attention(AttnShape),
-    Rope {
-        rows: usize,
-        heads: usize,
-        hd: usize,
-        theta: f32,
-        offset: usize,
-        extra: usize,
-    },
-    Activation {
-        rows: usize,
-        cols: usize,
-        act: Act,
-    },
-    SiluMul {
-        rows: usize,
-        cols: usize,
-    },
-    Residual {
-        rows: usize,
-        cols: usize,
-        scale: bool,
-        want_dscale: bool,
-    },
-    Film {
-        rows: usize,
-        cols: usize,
-    },
-    MeanTokens {
-        rows: usize,
-        cols: usize,
-    },
-    ConcatTokens {
-        rows: Vec<usize>,
-        cols: usize,
-    },
-    ConcatChannels {
-        rows: usize,
-        cols: Vec<usize>,
-    },
-    SliceTokens {
-        rows: usize,
-        cols: usize,
-        start: usize,
-        len: usize,
-    },
-    /// `ids` ids into a table of `vocab` rows, the first and last rows among them and every
-    /// third id a repeat of an earlier one.
-    GatherRows {
-        vocab: usize,
-        cols: usize,
-        ids: usize,
-    },
-    L1Loss {
-        rows: usize,
-        cols: usize,
-        grad_scale: f32,
-    },
-    /// `steps` AdamW steps numbered from `first_step`, moments from zero, a fresh gradient each.
-    AdamW {
-        rows: usize,
-        cols: usize,
-        steps: u64,
-        first_step: u64,
-        hp: AdamWParams,
-    },
-    /// `parts` gradients accumulated into a non-zero accumulator.
-    Accumulate {
-        rows: usize,
-        cols: usize,
-        parts: usize,
-    },
-    ScaleInPlace {
-        rows: usize,
-        cols: usize,
-        s: f32,
-    },
-    SumSquares {
-        shapes: Vec<(usize, usize)>,
-    },
-    ClipGradNorm {
-        shapes: Vec<(usize, usize)>,
-        max_norm: f32,
-    },
-    Zeros {
-        rows: usize,
-        cols: usize,
-    },
-    /// A tensor made a weight, read back whole through `gather_rows`.
-    WeightFromTensor {
-        rows: usize,
-        cols: usize,
-    },
-}
-
-pub(super) fn wants(w: LinearWants) -> String {
-    let names: Vec<&str> = [(w.dx, "dx"), (w.dw, "dw"), (w.db, "db")]
-        .into_iter()
-        .filter_map(|(on, n)| on.then_some(n))
-        .collect();
-    if names.is_empty() {
-        "none".into()
-    } else {
-        names.join("+")
-    }
-}
-
-impl BackwardCase {
-    /// The op the case runs.
-    pub fn kind(&self) -> BackwardOp {
-        use BackwardCase as C;
-        use BackwardOp as K;
-        match self {
-            C::Linear { .. } => K::LinearBackward,
-            C::Lora { .. } => K::LoraLinearBackward,
-            C::LinearResidual { .. } => K::LinearResidualBackward,
-            C::PatchEmbed { .. } => K::PatchEmbedBackward,
-            C::LayerNorm { film: false, .. } => K::LayerNormBackward,
-            C::LayerNorm { film: true, .. } => K::LayerNormFilmBackward,
-            C::RmsNorm { .. } => K::RmsNormBackward,
-            C::AttentionStats(_) => K::AttentionWithStats,
-            C::Attention(_) => K::AttentionBackward,
-            C::Rope { .. } => K::RopeBackward,
-            C::Activation { .. } => K::ActivationBackward,
-            C::SiluMul { .. } => K::SiluMulBackward,
-            C::Residual { .. } => K::ResidualBackward,
-            C::Film { .. } => K::FilmBackward,
-            C::MeanTokens { .. } => K::MeanTokensBackward,
-            C::ConcatTokens { .. } => K::ConcatTokensBackward,
-            C::ConcatChannels { .. } => K::ConcatChannelsBackward,
-            C::SliceTokens { .. } => K::SliceTokensBackward,
-            C::GatherRows { .. } => K::GatherRowsBackward,
-            C::L1Loss { .. } => K::L1Loss,
-            C::AdamW { .. } => K::AdamW,
-            C::Accumulate { .. } => K::Accumulate,
-            C::ScaleInPlace { .. } => K::ScaleInPlace,
-            C::SumSquares { .. } => K::SumSquares,
-            C::ClipGradNorm { .. } => K::ClipGradNorm,
-            C::Zeros { .. } => K::Zeros,
-            C::WeightFromTensor { .. } => K::WeightFromTensor,
-        }
-    }
-
-    /// The op's name (its [`Backward`] method).
-    pub fn op(&self) -> &'static str {
-        self.kind().name()
-    }
-
-    /// The dtype of the weights the op reads (f32 for ops that read none).
-    pub fn dtype(&self) -> DType {
-        match self {
-            BackwardCase::Linear { dtype, .. }
-            | BackwardCase::Lora { dtype, .. }
-            | BackwardCase::LinearResidual { dtype, .. } => *dtype,
-            _ => DType::F32,
-        }
-    }
-
-    pub fn shape(&self) -> String {
-        use BackwardCase as C;
-        match self {
-            C::Linear { m, k, n, want, .. } => format!("m={m} k={k} n={n} wants={}", wants(*want)),
-            C::Lora {
-                m,
-                k,
-                n,
-                r,
-                want_dx,
-                want_dbias,
-                ..
-            } => format!("m={m} k={k} n={n} r={r} dx={want_dx} dbias={want_dbias}"),
-            C::LinearResidual {
-                m,
-                k,
-                n,
-                bias,
-                scale,
-                want,
-                want_dscale,
-                ..
-            } => format!(
-                "m={m} k={k} n={n} bias={bias} scale={scale} wants={} dscale={want_dscale}",
-                wants(*want)
-            ),
-            C::PatchEmbed { c, h, w, patch, d } => format!("c={c} {h}x{w} patch={patch} d={d}"),
-            C::LayerNorm {
-                rows,
-                cols,
-                want_params,
-                ..
-            }
-            | C::RmsNorm {
-                rows,
-                cols,
-                want_params,
-            } => format!("{rows}x{cols} params={want_params}"),
-            C::AttentionStats(s) | C::Attention(s) => s.describe(),
-            C::Rope {
-                rows,
-                heads,
-                hd,
-                theta,
-                offset,
-                extra,
-            } => format!(
-                "rows={rows} heads={heads} hd={hd} theta={theta} offset={offset} extra={extra}"
-            ),
-            C::Activation { rows, cols, act } => format!("{rows}x{cols} {}", act.name()),
-            C::SiluMul { rows, cols }
-            | C::Film { rows, cols }
-            | C::MeanTokens { rows, cols }
-            | C::Zeros { rows, cols }
-            | C::WeightFromTensor { rows, cols } => format!("{rows}x{cols}"),
-            C::Residual {
-                rows,
-                cols,
-                scale,
-                want_dscale,
-            } => format!("{rows}x{cols} scale={scale} dscale={want_dscale}"),
-            C::ConcatTokens { rows, cols } => format!("rows={rows:?} cols={cols}"),
-            C::ConcatChannels { rows, cols } => format!("rows={rows} cols={cols:?}"),
-            C::SliceTokens {
-                rows,
-                cols,
-                start,
-                len,
-            } => format!("{rows}x{cols} [{start}..+{len}]"),
-            C::GatherRows { vocab, cols, ids } => format!("vocab={vocab} cols={cols} ids={ids}"),
-            C::L1Loss {
-                rows,
-                cols,
-                grad_scale,
-            } => format!("{rows}x{cols} grad_scale={grad_scale}"),
-            C::AdamW {
-                rows,
-                cols,
-                steps,
-                first_step,
-                hp,
-            } => format!(
-                "{rows}x{cols} steps {first_step}..={} lr={} betas=({}, {}) eps={} wd={}",
-                first_step + steps - 1,
-                hp.lr,
-                hp.beta1,
-                hp.beta2,
-                hp.eps,
-                hp.weight_decay
-            ),
-            C::Accumulate { rows, cols, parts } => format!("{rows}x{cols} parts={parts}"),
-            C::ScaleInPlace { rows, cols, s } => format!("{rows}x{cols} s={s}"),
-            C::SumSquares { shapes } => format!("{shapes:?}"),
-            C::ClipGradNorm { shapes, max_norm } => format!("{shapes:?} max_norm={max_norm}"),
-        }
-    }
-
-    /// Run the case on `o` from inputs made from `seed` (both backends see identical inputs;
+impl Case {
+    /// Run the case's training op on `o` from inputs made from `seed` (both backends see identical inputs;
     /// `cpu` makes attention's saved output and statistics) and read back every value it
     /// returns, in a fixed order, after the backend's output check (guard bytes on the GPU).
-    pub fn run<B: Backward>(&self, o: &B, cpu: &CpuOps, seed: u64) -> Result<Vec<Output>> {
+    pub fn run_backward<B: Backward>(&self, o: &B, cpu: &CpuOps, seed: u64) -> Result<Vec<Output>> {
         let mut inp = Inputs {
             o,
             rng: SplitMix64::new(seed),
@@ -366,12 +24,13 @@ impl BackwardCase {
         };
         let inv_sqrt = |rows: usize| 1.0 / (rows.max(1) as f32).sqrt();
         match *self {
-            BackwardCase::Linear {
+            Case::Linear {
                 m,
                 k,
                 n,
                 dtype,
                 want,
+                ..
             } => {
                 let x = inp.t(m, k, 1.0)?;
                 let w = weight(o, seed ^ 1, dtype, n, k)?;
@@ -381,7 +40,7 @@ impl BackwardCase {
                 out.want("dw", want.dw, g.dw.as_ref())?;
                 out.want("db", want.db, g.db.as_ref())?;
             }
-            BackwardCase::Lora {
+            Case::Lora {
                 m,
                 k,
                 n,
@@ -403,7 +62,7 @@ impl BackwardCase {
                 out.put("db_lora", &g.db_lora)?;
                 out.want("dbias", want_dbias, g.dbias.as_ref())?;
             }
-            BackwardCase::LinearResidual {
+            Case::LinearResidual {
                 m,
                 k,
                 n,
@@ -432,12 +91,13 @@ impl BackwardCase {
                 out.want("db", want.db, g.db.as_ref())?;
                 out.want("dscale", want_dscale, g.dscale.as_ref())?;
             }
-            BackwardCase::PatchEmbed {
+            Case::PatchEmbed {
                 c,
                 h,
                 w: width,
                 patch,
                 d,
+                ..
             } => {
                 let img = inp.t(c, h * width, 1.0)?;
                 let w = weight(o, seed ^ 1, DType::F32, d, c * patch * patch)?;
@@ -447,7 +107,7 @@ impl BackwardCase {
                 out.put("dw", &dw)?;
                 out.put("db", &db)?;
             }
-            BackwardCase::LayerNorm {
+            Case::LayerNorm {
                 rows,
                 cols,
                 film,
@@ -469,7 +129,7 @@ impl BackwardCase {
                 out.want("dgamma", film, g.dgamma.as_ref())?;
                 out.want("dbeta", film, g.dbeta.as_ref())?;
             }
-            BackwardCase::RmsNorm {
+            Case::RmsNorm {
                 rows,
                 cols,
                 want_params,
@@ -484,7 +144,7 @@ impl BackwardCase {
                 out.want("dgamma", false, g.dgamma.as_ref())?;
                 out.want("dbeta", false, g.dbeta.as_ref())?;
             }
-            BackwardCase::AttentionStats(s) | BackwardCase::Attention(s) => {
+            Case::AttentionStats(s) | Case::Attention(s) => {
                 let p = s.params();
                 // Scale q and k up so the softmax is peaked as well as flat across cases.
                 let host: Vec<(Vec<f32>, usize, usize)> = if s.fused {
@@ -503,7 +163,7 @@ impl BackwardCase {
                     .map(|(v, r, c)| o.upload(v, *r, *c))
                     .collect::<Result<Vec<_>>>()?;
                 let (q, k, v) = (&ts[0], &ts[1 % ts.len()], &ts[2 % ts.len()]);
-                if matches!(self, BackwardCase::AttentionStats(_)) {
+                if matches!(self, Case::AttentionStats(_)) {
                     let (y, stats) = o.attention_with_stats(q, k, v, &p)?;
                     out.put("out", &y)?;
                     out.put("stats", &stats)?;
@@ -525,7 +185,7 @@ impl BackwardCase {
                     out.put("dv", &g.dv)?;
                 }
             }
-            BackwardCase::Rope {
+            Case::Rope {
                 rows,
                 heads,
                 hd,
@@ -542,7 +202,7 @@ impl BackwardCase {
                 };
                 out.put("dx", &o.rope_backward(&dy, &p)?)?;
             }
-            BackwardCase::Activation { rows, cols, act } => {
+            Case::Activation { rows, cols, act } => {
                 // Exact zeros among the inputs: ReLU's derivative there is 0 (PyTorch's).
                 let mut xv = inp.host(rows, cols, 8.0);
                 for i in (0..xv.len()).step_by(97) {
@@ -552,12 +212,12 @@ impl BackwardCase {
                 let dy = inp.t(rows, cols, 1.0)?;
                 out.put("dx", &o.activation_backward(&x, act, &dy)?)?;
             }
-            BackwardCase::SiluMul { rows, cols } => {
+            Case::SiluMul { rows, cols } => {
                 let gu = inp.t(rows, 2 * cols, 4.0)?;
                 let dy = inp.t(rows, cols, 1.0)?;
                 out.put("dgu", &o.silu_mul_backward(&gu, &dy)?)?;
             }
-            BackwardCase::Residual {
+            Case::Residual {
                 rows,
                 cols,
                 scale,
@@ -570,7 +230,7 @@ impl BackwardCase {
                 out.put("dy", &g.dy)?;
                 out.want("dscale", want_dscale, g.dscale.as_ref())?;
             }
-            BackwardCase::Film { rows, cols } => {
+            Case::Film { rows, cols } => {
                 let x = inp.t(rows, cols, 1.0)?;
                 let gamma = inp.t(1, cols, 0.5)?;
                 let dout = inp.t(rows, cols, inv_sqrt(rows))?;
@@ -579,23 +239,23 @@ impl BackwardCase {
                 out.put("dgamma", &g.dgamma)?;
                 out.put("dbeta", &g.dbeta)?;
             }
-            BackwardCase::MeanTokens { rows, cols } => {
+            Case::MeanTokens { rows, cols } => {
                 let dy = inp.t(1, cols, 1.0)?;
                 out.put("dx", &o.mean_tokens_backward(&dy, rows)?)?;
             }
-            BackwardCase::ConcatTokens { ref rows, cols } => {
+            Case::ConcatTokens { ref rows, cols } => {
                 let dy = inp.t(rows.iter().sum(), cols, 1.0)?;
                 for (i, part) in o.concat_tokens_backward(&dy, rows)?.iter().enumerate() {
                     out.put(format!("dpart{i}"), part)?;
                 }
             }
-            BackwardCase::ConcatChannels { rows, ref cols } => {
+            Case::ConcatChannels { rows, ref cols } => {
                 let dy = inp.t(rows, cols.iter().sum(), 1.0)?;
                 for (i, part) in o.concat_channels_backward(&dy, cols)?.iter().enumerate() {
                     out.put(format!("dpart{i}"), part)?;
                 }
             }
-            BackwardCase::SliceTokens {
+            Case::SliceTokens {
                 rows,
                 cols,
                 start,
@@ -604,12 +264,14 @@ impl BackwardCase {
                 let dy = inp.t(len, cols, 1.0)?;
                 out.put("dx", &o.slice_tokens_backward(&dy, rows, start)?)?;
             }
-            BackwardCase::GatherRows { vocab, cols, ids } => {
+            Case::GatherRows {
+                vocab, cols, ids, ..
+            } => {
                 let dy = inp.t(ids, cols, 1.0)?;
                 let list = gather_ids(seed, vocab, ids);
                 out.put("dtable", &o.gather_rows_backward(&dy, &list, vocab)?)?;
             }
-            BackwardCase::L1Loss {
+            Case::L1Loss {
                 rows,
                 cols,
                 grad_scale,
@@ -625,7 +287,7 @@ impl BackwardCase {
                 out.put("loss", &l.loss)?;
                 out.put("dpred", &l.dpred)?;
             }
-            BackwardCase::AdamW {
+            Case::AdamW {
                 rows,
                 cols,
                 steps,
@@ -648,7 +310,7 @@ impl BackwardCase {
                 out.put("m", &m)?;
                 out.put("v", &v)?;
             }
-            BackwardCase::Accumulate { rows, cols, parts } => {
+            Case::Accumulate { rows, cols, parts } => {
                 let mut acc = inp.t(rows, cols, 1.0)?;
                 for _ in 0..parts {
                     let g = inp.t(rows, cols, 1.0)?;
@@ -656,17 +318,17 @@ impl BackwardCase {
                 }
                 out.put("acc", &acc)?;
             }
-            BackwardCase::ScaleInPlace { rows, cols, s } => {
+            Case::ScaleInPlace { rows, cols, s } => {
                 let mut t = inp.t(rows, cols, 1.0)?;
                 o.scale_in_place(&mut t, s)?;
                 out.put("t", &t)?;
             }
-            BackwardCase::SumSquares { ref shapes } => {
+            Case::SumSquares { ref shapes } => {
                 let gs = inp.grads(shapes)?;
                 let s = o.sum_squares(&gs.iter().collect::<Vec<_>>())?;
                 out.scalar("sum", s);
             }
-            BackwardCase::ClipGradNorm {
+            Case::ClipGradNorm {
                 ref shapes,
                 max_norm,
             } => {
@@ -680,10 +342,10 @@ impl BackwardCase {
                     out.put(format!("g{i}"), g)?;
                 }
             }
-            BackwardCase::Zeros { rows, cols } => {
+            Case::Zeros { rows, cols } => {
                 out.put("zeros", &o.zeros(rows, cols)?)?;
             }
-            BackwardCase::WeightFromTensor { rows, cols } => {
+            Case::WeightFromTensor { rows, cols } => {
                 let t = inp.t(rows, cols, 1.0)?;
                 let w = o.weight_from_tensor(&t)?;
                 if o.weight_shape(&w) != (rows, cols) {
