@@ -11,7 +11,7 @@
 
 use tacfilm::cpu::CpuOps;
 use tacfilm::dtype::DType;
-use tacfilm::gpu::{device::AdapterChoice, GpuOps, GpuOptions};
+use tacfilm::gpu::{device::AdapterChoice, GpuOptions};
 use tacfilm::ops::{Act, AttnParams, HostWeight, Ops};
 use tacfilm::rng::SplitMix64;
 use tacfilm::timing::{measure, Timing};
@@ -32,7 +32,7 @@ fn main() {
         adapter: AdapterChoice::from_flag_or_env(None),
         ..Default::default()
     };
-    let gpu = match GpuOps::tuned(&opts) {
+    let gpu = match tacfilm::kernel_check::tuned(&opts) {
         Ok(g) => g,
         Err(e) => {
             eprintln!("no GPU adapter: {e:#}");

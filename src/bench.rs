@@ -6,7 +6,7 @@ use crate::checkpoint::config::{film_preset, ConcatTokens, FilmPlacement, Fusion
 use crate::checkpoint::WeightStore;
 use crate::cpu::CpuOps;
 use crate::dtype::DType;
-use crate::gpu::{GpuOps, GpuOptions, KernelTime};
+use crate::gpu::{GpuOptions, KernelTime};
 use crate::model::{Policy, StepInputs};
 use crate::ops::count::CountOps;
 use crate::ops::Ops;
@@ -274,7 +274,7 @@ pub fn run(opts: &BenchOptions, mut progress: impl FnMut(&str)) -> Result<BenchR
         }
     }
     let gpu = match &opts.gpu {
-        Some(g) => Some(GpuOps::tuned(&GpuOptions {
+        Some(g) => Some(crate::kernel_check::tuned(&GpuOptions {
             profile: true,
             ..g.clone()
         })?),

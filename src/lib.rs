@@ -17,6 +17,7 @@ pub mod files;
 pub mod gpu;
 pub mod guard;
 pub mod io;
+pub mod kernel_check;
 pub mod log;
 pub mod memory;
 pub mod model;

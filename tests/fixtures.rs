@@ -152,7 +152,7 @@ fn cpu_reference_matches_pytorch_on_every_fixture() {
 }
 
 fn gpu() -> Option<GpuOps> {
-    match GpuOps::tuned(&GpuOptions {
+    match tacfilm::kernel_check::tuned(&GpuOptions {
         adapter: AdapterChoice::from_flag_or_env(None),
         ..Default::default()
     }) {

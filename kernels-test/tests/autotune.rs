@@ -1,5 +1,5 @@
 //! Tuning is an explicit step: `GpuOps::new` reads no cache and times nothing, `autotune`
-//! (or `GpuOps::tuned`) does, and guard mode, `autotune: false` and blockings fixed in the
+//! (or `kernel_check::tuned`) does, and guard mode, `autotune: false` and blockings fixed in the
 //! options keep their meaning. A cache file written here stands in for a measurement, so
 //! nothing is timed. (Its own test binary: it sets `TACFILM_CACHE_DIR`.)
 
@@ -59,10 +59,13 @@ fn only_autotune_reads_the_tuning_cache() {
         LinearTuning::default(),
         "new read the cache"
     );
-    assert_eq!(fresh.autotune(), TuningSource::Cached(path.clone()));
+    assert_eq!(
+        tacfilm::kernel_check::autotune(&fresh),
+        TuningSource::Cached(path.clone())
+    );
     assert_eq!(fresh.tuning(), cached);
 
-    let tuned = GpuOps::tuned(&opts).unwrap();
+    let tuned = tacfilm::kernel_check::tuned(&opts).unwrap();
     assert_eq!(tuned.tuning_source(), TuningSource::Cached(path.clone()));
     assert_eq!(tuned.tuning(), cached);
 
@@ -77,13 +80,13 @@ fn only_autotune_reads_the_tuning_cache() {
             ..opts.clone()
         },
     ] {
-        let g = GpuOps::tuned(&off).unwrap();
+        let g = tacfilm::kernel_check::tuned(&off).unwrap();
         assert_eq!(g.tuning_source(), TuningSource::Default);
         assert_eq!(g.tuning(), LinearTuning::default());
     }
 
     // A blocking fixed in the options wins over the cache; the other one is tuned.
-    let fixed = GpuOps::tuned(&GpuOptions {
+    let fixed = tacfilm::kernel_check::tuned(&GpuOptions {
         linear_direct_rows: Some(4),
         ..opts.clone()
     })

@@ -200,7 +200,7 @@ fn the_f16_product_linear_matches_within_its_tolerance() {
         let (mut nmse, mut max_abs) = (0.0f64, 0.0f64);
         let mut failed = Vec::new();
         for (i, case) in product_cases().iter().enumerate() {
-            let r = verify::judge(&gpu, &cpu, case, 0x7AC_F11A + i as u64, tol);
+            let r = tacfilm::kernel_check::judge(&gpu, &cpu, case, 0x7AC_F11A + i as u64, tol);
             if r.pass {
                 nmse = nmse.max(r.nmse);
                 max_abs = max_abs.max(r.max_abs);

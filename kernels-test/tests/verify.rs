@@ -121,7 +121,7 @@ fn a_wrong_variant_is_caught_disabled_and_replaced() {
     assert!(src.contains(from), "mutation target not in linear_reg.wgsl");
     let mutated = src.replacen(from, "var v = acc[c] + 0.01;", 1);
     gpu.override_shader("linear_reg", mutated.clone());
-    gpu.autotune();
+    tacfilm::kernel_check::autotune(&gpu);
 
     let warnings = gpu.verification_warnings();
     assert_eq!(warnings.len(), 1, "{warnings:?}");
@@ -153,7 +153,7 @@ fn a_wrong_variant_is_caught_disabled_and_replaced() {
     // A later process with the same (wrong) kernel reads the verdicts instead of checking.
     let again = open(&opts).unwrap();
     again.override_shader("linear_reg", mutated);
-    again.autotune();
+    tacfilm::kernel_check::autotune(&again);
     assert_eq!(again.verification_checks_run(), 0);
     let warnings = again.verification_warnings();
     assert_eq!(warnings.len(), 1, "{warnings:?}");
@@ -162,7 +162,7 @@ fn a_wrong_variant_is_caught_disabled_and_replaced() {
 
     // The fixed kernel is a different source: checked afresh, passes, and runs again.
     let fixed = open(&opts).unwrap();
-    fixed.autotune();
+    tacfilm::kernel_check::autotune(&fixed);
     assert!(fixed.verification_warnings().is_empty());
     assert_eq!(fixed.verification_checks_run(), 1);
     assert_eq!(fixed.linear_kernel(65, 64).unwrap(), LinearKernel::Reg(REG));
@@ -176,7 +176,7 @@ fn a_cached_failed_verdict_is_honoured_without_checking_again() {
     let dir = fresh_cache("cached");
     let opts = options();
     let Some(first) = open(&opts) else { return };
-    first.autotune();
+    tacfilm::kernel_check::autotune(&first);
     assert_eq!(first.verification_checks_run(), 3);
     assert!(first.verification_warnings().is_empty());
     let reg = LinearKernel::Reg(REG);
@@ -199,7 +199,7 @@ fn a_cached_failed_verdict_is_honoured_without_checking_again() {
     std::fs::write(&path, serde_json::to_vec(&file).unwrap()).unwrap();
 
     let second = open(&opts).unwrap();
-    second.autotune();
+    tacfilm::kernel_check::autotune(&second);
     assert_eq!(second.verification_checks_run(), 0);
     let warnings = second.verification_warnings();
     assert_eq!(warnings.len(), 1, "{warnings:?}");
@@ -242,7 +242,7 @@ fn a_dropped_k_quad_in_the_register_tiled_kernel_is_caught() {
         .into_iter()
         .find(|v| v.name == LinearKernel::Reg(REG).name())
         .unwrap();
-    let (verdict, results) = verify::check(&gpu, &v);
+    let (verdict, results) = tacfilm::kernel_check::check(&gpu, &v);
     assert!(
         matches!(verdict, verify::Verdict::Failed { .. }),
         "{verdict:?}"

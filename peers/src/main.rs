@@ -8,7 +8,7 @@
 use burn::tensor::{activation::softmax, Distribution, Tensor};
 use tacfilm::cpu::CpuOps;
 use tacfilm::dtype::DType;
-use tacfilm::gpu::{GpuOps, GpuOptions};
+use tacfilm::gpu::GpuOptions;
 use tacfilm::ops::{Act, AttnParams, HostWeight, Ops};
 use tacfilm::rng::SplitMix64;
 use tacfilm::timing::measure;
@@ -17,7 +17,7 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick");
     let json = args.iter().any(|a| a == "--json");
-    let ours = GpuOps::tuned(&GpuOptions::default()).expect("a GPU adapter");
+    let ours = tacfilm::kernel_check::tuned(&GpuOptions::default()).expect("a GPU adapter");
     let cpu = CpuOps::new();
     let device: burn::tensor::Device = burn::backend::wgpu::WgpuDevice::default().into();
     let reps = if quick { 3 } else { 10 };

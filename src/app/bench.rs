@@ -178,7 +178,7 @@ fn bench_train(
     }
     let mut all = Vec::new();
     let gpu = if gpu {
-        Some(tacfilm::gpu::GpuOps::tuned(&device.options()?)?)
+        Some(tacfilm::kernel_check::tuned(&device.options()?)?)
     } else {
         None
     };

@@ -6,7 +6,6 @@ use anyhow::Result;
 use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
-use tacfilm::gpu::GpuOps;
 use tacfilm::load::load_and_step;
 use tacfilm::model::StepInputs;
 use tacfilm::preprocess;
@@ -105,7 +104,7 @@ pub fn infer(a: &InferArgs) -> Result<i32> {
             (c, t, tacfilm::ops::Ops::describe(&ops))
         }
         DeviceKind::Gpu => {
-            let ops = GpuOps::tuned(&a.gpu.options()?)?;
+            let ops = tacfilm::kernel_check::tuned(&a.gpu.options()?)?;
             let (c, t) = load_and_step(&ops, &ck, &inputs)?;
             let s = ops.stats();
             eprintln!(

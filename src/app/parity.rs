@@ -112,7 +112,7 @@ pub fn parity(
     } else {
         // `--op` keeps a variant by its op or by its name (`--op linear_reg`).
         let name_has = |name: &str| op.as_deref().is_none_or(|op| name.contains(op));
-        verify::verify_all(&gpu, &|v| keep(v.op) || name_has(&v.name))
+        tacfilm::kernel_check::verify_all(&gpu, &|v| keep(v.op) || name_has(&v.name))
     };
     if !json {
         for s in &variants {

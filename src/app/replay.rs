@@ -7,7 +7,6 @@ use std::path::PathBuf;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::control::touch::TouchMode;
 use tacfilm::cpu::CpuOps;
-use tacfilm::gpu::GpuOps;
 
 pub fn replay(args: ReplayArgs) -> Result<i32> {
     let ReplayArgs {
@@ -45,9 +44,12 @@ pub fn replay(args: ReplayArgs) -> Result<i32> {
     )?;
     let r = match device {
         DeviceKind::Cpu => tacfilm::open_loop::replay(&CpuOps::new(), &ck, &episode, &opts)?,
-        DeviceKind::Gpu => {
-            tacfilm::open_loop::replay(&GpuOps::tuned(&gpu.options()?)?, &ck, &episode, &opts)?
-        }
+        DeviceKind::Gpu => tacfilm::open_loop::replay(
+            &tacfilm::kernel_check::tuned(&gpu.options()?)?,
+            &ck,
+            &episode,
+            &opts,
+        )?,
     };
     if json {
         println!("{}", serde_json::to_string_pretty(&r)?);

@@ -6,7 +6,6 @@ use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use tacfilm::checkpoint::config::ConfigOverrides;
 use tacfilm::cpu::CpuOps;
-use tacfilm::gpu::GpuOps;
 use tacfilm::load::Checkpoint;
 use tacfilm::train::{self, LogRow, TactileTraining, TrainOptions};
 
@@ -111,7 +110,7 @@ pub fn train(a: TrainArgs) -> Result<i32> {
             summary
         }
         DeviceKind::Gpu => {
-            let ops = GpuOps::tuned(&a.gpu.options()?)?;
+            let ops = tacfilm::kernel_check::tuned(&a.gpu.options()?)?;
             train::train(&ops, &mut ck, &ds, &opts, &mut progress)?
         }
     };

@@ -11,7 +11,7 @@ use crate::checkpoint::config::{FilmPlacement, Fusion, PolicyConfig};
 use crate::checkpoint::WeightStore;
 use crate::cpu::CpuOps;
 use crate::dtype::DType;
-use crate::gpu::{GpuOps, GpuOptions};
+use crate::gpu::GpuOptions;
 use crate::model::{Policy, StepInputs};
 use crate::ops::backward::Backward;
 use crate::ops::Ops;
@@ -290,7 +290,7 @@ pub fn run(opts: &SweepOptions, mut progress: impl FnMut(&str)) -> Result<SweepR
     let base = sweep_base(&opts.config)?;
     let store = WeightStore::random(7, DType::BF16);
     let gpu = match &opts.gpu {
-        Some(g) => Some(GpuOps::tuned(g)?),
+        Some(g) => Some(crate::kernel_check::tuned(g)?),
         None => None,
     };
     let mut points = Vec::new();

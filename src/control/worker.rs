@@ -98,7 +98,7 @@ pub fn spawn_worker(
                 resp_tx,
                 &ready_tx,
             ),
-            DeviceChoice::Gpu(opts) => match crate::gpu::GpuOps::tuned(&opts) {
+            DeviceChoice::Gpu(opts) => match crate::kernel_check::tuned(&opts) {
                 Ok(ops) => serve(&ops, &ck, film_norms, req_rx, resp_tx, &ready_tx),
                 Err(e) => {
                     let _ = ready_tx.send(Err(e));

@@ -94,7 +94,7 @@ pub struct GpuOptions {
     pub disable_kernels: Vec<String>,
     /// Let `GpuOps::autotune` read the cached blockings or measure them at the first run on an
     /// adapter (`tune`); off in guard mode and with `TACFILM_AUTOTUNE=0`, which use the
-    /// defaults. `GpuOps::new` never tunes; `GpuOps::tuned` is `new` then `autotune`.
+    /// defaults. `GpuOps::new` never tunes; `crate::kernel_check::tuned` is `new` then `autotune`.
     pub autotune: bool,
 }
 

@@ -1,6 +1,6 @@
 //! Per-adapter tuning of `linear`'s blocking: measured once, at the first `GpuOps::autotune`
 //! on an adapter, and cached on disk by adapter and kernel source. Tuning is always an explicit
-//! step (`GpuOps::autotune`, or `GpuOps::tuned` = `new` + `autotune`): `GpuOps::new` does no
+//! step (`GpuOps::autotune`, or `crate::kernel_check::tuned` = `new` + `autotune` with the parity cases as the variants' check): `GpuOps::new` does no
 //! timing and no disk I/O, so the parity suite, guard mode and tests that want the defaults
 //! never pay for it.
 //!
@@ -212,25 +212,20 @@ impl GpuOps {
     /// a second on a CPU adapter) and cached. Does nothing when `GpuOptions::autotune` is off
     /// or in guard mode; blockings the options fix stay as fixed. A failure costs a warning
     /// and leaves the defaults. Returns where the blockings in use came from.
-    pub fn autotune(&self) -> TuningSource {
+    ///
+    /// `check` is each variant's check (`crate::kernel_check::autotune` passes the parity
+    /// cases'), run with the variant forced.
+    pub fn autotune(&self, check: super::verify::VariantCheck<'_>) -> TuningSource {
         if self.tuning.enabled {
             // Every variant the selection may reach is checked on this adapter first (or its
             // cached verdict read), so timing only ever picks between passing kernels.
-            super::verify::first_run_checks(self);
+            super::verify::first_run_checks(self, check);
             match load_or_measure(self, None) {
                 Ok((t, source)) => self.tuning.apply(t, source),
                 Err(e) => eprintln!("warning: linear tuning failed, using defaults: {e:#}"),
             }
         }
         self.tuning_source()
-    }
-
-    /// `GpuOps::new` then `autotune`: for the callers that run the model for speed (the
-    /// runtime's policy worker, `tacfilm step` / `replay`, the benches).
-    pub fn tuned(opts: &GpuOptions) -> Result<GpuOps> {
-        let ops = GpuOps::new(opts)?;
-        ops.autotune();
-        Ok(ops)
     }
 }
 

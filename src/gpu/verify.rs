@@ -21,17 +21,17 @@
 //! wrong values and NaN, not stray writes; those are the CI suite's and `tacfilm parity`'s
 //! (guard mode) job.
 //!
+//! The checks themselves (which parity cases, which tolerance) are `crate::kernel_check`'s,
+//! passed in as a [`VariantCheck`]: this backend does not depend on the parity harness.
+//!
 //! A new kernel variant joins by adding its entries to [`registry`] (name, shader, whether the
 //! adapter supports it, whether the selection can reach it), a [`Force`] arm that makes the
-//! runtime run it, and its cases in [`cases_for`].
+//! runtime run it, and its cases in `crate::kernel_check::cases_for`.
 
 use super::kernels::LinearKernel;
 use super::tune::{self, RegKernel, DIRECT_ROWS, REG_SHAPES, TILED_SHAPES};
 use super::{AttentionKernel, GpuOps, GpuOptions};
-use crate::cpu::CpuOps;
-use crate::dtype::DType;
-use crate::ops::Act;
-use crate::parity::{self, AttnShape, Case, Mode, Tolerance};
+use crate::parity::tolerance::Tolerance;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use std::cell::{Cell, RefCell};
@@ -304,58 +304,18 @@ pub fn registry(
     out
 }
 
-/// The parity cases a variant is checked with: small, off every tile grid, each weight dtype
-/// and epilogue once (f32 with GELU and odd K, bf16 with the residual and LayerScale, f16 with
-/// LoRA, q8_0 and q4_0), and M ≤ 8 for the matrix-vector kernel; for attention, causal and
-/// not, grouped-query heads, a fused QKV input, head dims 16 to 72.
-pub fn cases_for(v: &Variant) -> Vec<Case> {
-    match v.force {
-        Force::Linear(kern) => {
-            let small = kern == LinearKernel::Matvec;
-            let (m1, m2, m3, m4, m5) = if small {
-                (1, 3, 5, 8, 2)
-            } else {
-                (33, 19, 40, 65, 9)
-            };
-            vec![
-                Case::linear(m1, 37, 70, DType::F32, Act::Gelu, true),
-                Case::linear_residual(m2, 64, 70, DType::BF16, true),
-                Case::lora(m3, 64, 72, 8, DType::F16),
-                Case::linear(m4, 96, 130, DType::Q8_0, Act::None, true),
-                Case::linear(m5, 100, 33, DType::Q4_0, Act::Silu, true),
-            ]
-        }
-        Force::Attention(_) => [
-            (7, 7, 2, 2, 64, false, true),
-            (20, 20, 2, 2, 16, true, false),
-            (5, 12, 4, 2, 16, true, false),
-            (33, 33, 3, 3, 72, false, true),
-            (9, 9, 2, 2, 12, true, true),
-        ]
-        .into_iter()
-        .map(|(lq, lk, heads, kv_heads, hd, causal, fused)| {
-            Case::Attention(AttnShape {
-                lq,
-                lk,
-                heads,
-                kv_heads,
-                hd,
-                causal,
-                fused,
-            })
-        })
-        .collect(),
-    }
+/// Runs `f` with `v`'s kernel forced on `ops`: every `linear` (or `attention`) call inside
+/// runs that variant; the selection is restored when `f` returns or unwinds.
+pub fn forced<R>(ops: &GpuOps, v: &Variant, f: impl FnOnce() -> R) -> R {
+    let _forced = Forced::new(ops, v.force);
+    f()
 }
 
-/// The tolerance of `case` for variant `v`: the parity suite's, except for f16 products.
-pub fn tolerance_for(v: &Variant, case: &Case) -> Tolerance {
-    match v.force {
-        Force::Linear(LinearKernel::Reg(RegKernel { f16: true, .. })) => F16_PRODUCTS,
-        Force::Linear(LinearKernel::Coop(c)) => c.tolerance(),
-        _ => case.tolerance(Mode::Forward).expect("a forward case"),
-    }
-}
+/// Runs `v`'s kernel on `ops` (forced, see [`forced`]) through its check cases against the
+/// CPU reference and says whether it may be used. The checks live above this module
+/// (`crate::kernel_check` holds the parity cases), so the backend does not depend on the
+/// test harness.
+pub type VariantCheck<'a> = &'a dyn Fn(&GpuOps, &Variant) -> Verdict;
 
 /// Runs the variant's forced kernel while alive; restores the selection when dropped.
 struct Forced<'a>(&'a GpuOps);
@@ -375,55 +335,6 @@ impl Drop for Forced<'_> {
         self.0.verify.forced_linear.set(None);
         self.0.verify.forced_attention.set(None);
     }
-}
-
-/// One case on both backends, judged against `tol` (as `parity::check_case` does with the
-/// op's own tolerance).
-pub fn judge(
-    gpu: &GpuOps,
-    cpu: &CpuOps,
-    case: &Case,
-    seed: u64,
-    tol: Tolerance,
-) -> parity::CaseResult {
-    parity::check_case_within(gpu, cpu, case, seed, tol)
-}
-
-/// Run `v`'s cases on `ops` with the variant forced; the verdict and each case's result.
-pub fn check(ops: &GpuOps, v: &Variant) -> (Verdict, Vec<parity::CaseResult>) {
-    let cpu = CpuOps::new();
-    let _forced = Forced::new(ops, v.force);
-    let mut results = Vec::new();
-    for (i, case) in cases_for(v).iter().enumerate() {
-        let r = judge(
-            ops,
-            &cpu,
-            case,
-            0x7AC_F11A + i as u64,
-            tolerance_for(v, case),
-        );
-        results.push(r);
-    }
-    ops.verify.checks_run.set(ops.verify.checks_run.get() + 1);
-    let verdict = match results.iter().find(|r| !r.pass) {
-        Some(r) => Verdict::Failed {
-            why: format!(
-                "{} {} {}: {} (nmse {:.1e}, max_abs {:.1e})",
-                r.op,
-                r.dtype,
-                r.shape,
-                r.error.as_deref().unwrap_or("failed"),
-                r.nmse,
-                r.max_abs
-            ),
-        },
-        None => Verdict::Passed {
-            cases: results.len(),
-            worst_nmse: results.iter().map(|r| r.nmse).fold(0.0, f64::max),
-            worst_max_abs: results.iter().map(|r| r.max_abs).fold(0.0, f64::max),
-        },
-    };
-    (verdict, results)
 }
 
 /// FNV-1a of a shader's source and every snippet it includes (recursively), as `get` gives
@@ -547,18 +458,22 @@ fn disable(ops: &GpuOps, v: &Variant, why: &str, cached: bool) {
 }
 
 /// The first-run check (`GpuOps::autotune` calls it): every variant the selection can reach
-/// on `ops` gets its cached verdict, or is checked now and the verdict cached; failures are
-/// disabled. Variants the user disabled or the adapter cannot run are skipped.
-pub fn first_run_checks(ops: &GpuOps) {
+/// on `ops` gets its cached verdict, or is checked now by `check` and the verdict cached;
+/// failures are disabled. Variants the user disabled or the adapter cannot run are skipped.
+pub fn first_run_checks(ops: &GpuOps, check: VariantCheck<'_>) {
     let dir = tune::cache_dir();
-    run_checks(ops, dir.as_deref(), None);
+    run_checks(ops, dir.as_deref(), None, check);
 }
 
-/// Every supported variant that `keep` keeps, checked now, cache or not (`tacfilm parity`);
-/// the verdicts are cached for later runs.
-pub fn verify_all(ops: &GpuOps, keep: &dyn Fn(&Variant) -> bool) -> Vec<VariantStatus> {
+/// Every supported variant that `keep` keeps, checked now by `check`, cache or not
+/// (`tacfilm parity`); the verdicts are cached for later runs.
+pub fn verify_all(
+    ops: &GpuOps,
+    keep: &dyn Fn(&Variant) -> bool,
+    check: VariantCheck<'_>,
+) -> Vec<VariantStatus> {
     let dir = tune::cache_dir();
-    run_checks(ops, dir.as_deref(), Some(keep))
+    run_checks(ops, dir.as_deref(), Some(keep), check)
 }
 
 /// `all`: check every variant it keeps afresh; `None`: the first-run rule (reachable ones,
@@ -567,6 +482,7 @@ fn run_checks(
     ops: &GpuOps,
     dir: Option<&Path>,
     all: Option<&dyn Fn(&Variant) -> bool>,
+    check: VariantCheck<'_>,
 ) -> Vec<VariantStatus> {
     let info = ops.info();
     let path = dir.map(|d| cache_path(d, info));
@@ -606,7 +522,8 @@ fn run_checks(
         let (verdict, from_cache) = match cached {
             Some(verdict) => (verdict, true),
             None => {
-                let (verdict, _) = check(ops, &v);
+                let verdict = forced(ops, &v, || check(ops, &v));
+                ops.verify.checks_run.set(ops.verify.checks_run.get() + 1);
                 record(&mut file, &v.name, &source, &verdict);
                 changed = true;
                 (verdict, false)

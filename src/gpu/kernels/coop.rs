@@ -19,7 +19,7 @@ use crate::dtype::DType;
 use crate::gpu::params::LinearParams;
 use crate::gpu::{GpuOps, GpuTensor, GpuWeight};
 use crate::ops::Act;
-use crate::parity::Tolerance;
+use crate::parity::tolerance::Tolerance;
 use anyhow::{anyhow, ensure, Result};
 
 /// The element type of the A and B matrices; C is always f32.
@@ -83,7 +83,7 @@ impl Config {
                 nmse: 1e-5,
                 max_abs: 1e-2,
             },
-            CoopInput::F32 => crate::parity::tolerance(crate::ops::OpKind::Linear),
+            CoopInput::F32 => crate::parity::tolerance::tolerance(crate::ops::OpKind::Linear),
         }
     }
 }
