@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod control;
 pub mod cpu;
+pub mod dataset;
 pub mod dtype;
 pub mod files;
 pub mod gpu;

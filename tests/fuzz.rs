@@ -504,7 +504,7 @@ fn sample_dataset(dir: &Path) -> PathBuf {
 }
 
 fn lerobot_target(cases: u32) {
-    use tacfilm::io::lerobot as lr;
+    use tacfilm::dataset::lerobot as lr;
     let dir = tmp("lerobot");
     let ds = sample_dataset(&dir);
     lr::Dataset::open(&ds).expect("the exported dataset opens");
@@ -691,7 +691,7 @@ fn hostile_fixtures_are_refused() {
     let target = ds.join("meta/episodes/chunk-000/file-000.parquet");
     for p in &parquets {
         std::fs::copy(p, &target).unwrap();
-        let e = tacfilm::io::lerobot::Dataset::open(&ds)
+        let e = tacfilm::dataset::lerobot::Dataset::open(&ds)
             .err()
             .unwrap_or_else(|| panic!("{}: opened", p.display()));
         assert!(format!("{e:#}").contains("file-000.parquet"), "{e:#}");

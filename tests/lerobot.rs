@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use tacfilm::checkpoint::config::{Fusion, PolicyConfig};
-use tacfilm::io::lerobot as lr;
+use tacfilm::dataset::lerobot as lr;
 use tacfilm::io::replay::{read_images, TactileLog};
 use tacfilm::log::read_episode;
 

@@ -5,7 +5,6 @@ pub mod clock;
 pub mod digit;
 pub mod digit_background;
 pub mod franka;
-pub mod lerobot;
 pub mod mujoco;
 pub mod perturb;
 pub mod replay;

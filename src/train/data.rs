@@ -165,7 +165,10 @@ pub fn episode_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
 /// Read every episode for `cfg`: steps the safety layer held are dropped, failures skipped
 /// unless `include_failures`. Any problem is an error naming the file.
 pub fn load(paths: &[PathBuf], cfg: &PolicyConfig, include_failures: bool) -> Result<TrainingSet> {
-    if let Some(ds) = paths.iter().find(|p| crate::io::lerobot::is_dataset(p)) {
+    if let Some(ds) = paths
+        .iter()
+        .find(|p| crate::dataset::lerobot::is_dataset(p))
+    {
         ensure!(
             paths.len() == 1,
             "{}: a LeRobot dataset is trained on alone (give it as the only --data)",

@@ -1,7 +1,7 @@
 //! Training episodes from a LeRobot dataset (`train --data DATASET`): the dataset's frames
 //! prepared as [`super::data::load`] prepares an episode log's.
 
-use crate::io::lerobot::{
+use crate::dataset::lerobot::{
     decode_image, is_failure, Dataset, ACTION, INFO_PATH, STATE, TACTILE, TACTILE_PREV,
 };
 use anyhow::{anyhow, ensure, Context, Result};

@@ -375,12 +375,16 @@ pub fn observation_from_state(step: u64, s: &[f32]) -> crate::log::ObservationRe
     }
 }
 
+mod export;
 mod frames;
+mod import;
 mod read;
 mod stats;
 mod write;
 
+pub use export::{export, ExportSummary};
 pub use frames::*;
+pub use import::{import, ImportSummary};
 pub use read::*;
 pub use stats::*;
 pub use write::*;
