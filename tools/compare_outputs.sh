@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Are two builds of tacfilm the same program? Runs both on the same inputs and compares what
 # they write byte for byte: `infer`'s chunk (CPU and the software adapter), `train`'s gradients,
-# batch and checkpoint, `export`'s LeRobot dataset, `replay`'s report and `init`'s checkpoint.
+# batch and checkpoint, `export`'s LeRobot dataset and `import`'s logs of it, `dataset
+# info|check`, `replay`'s report and `init`'s checkpoint.
 # A refactor that is only a move must leave every one of them identical.
 #
 #   bash tools/compare_outputs.sh BEFORE_BINARY AFTER_BINARY [WORKDIR]
@@ -81,6 +82,9 @@ outputs() {
             > "$out/replay-$f.json"
     done
     "$bin" -q export "$logs" --format lerobot --out "$out/lerobot" --json > "$out/export.json"
+    "$bin" -q import "$out/lerobot" --out "$out/imported" --json > "$out/import.json"
+    "$bin" -q dataset check "$logs" --json > "$out/dataset-check.json"
+    "$bin" -q dataset info "$logs" --json > "$out/dataset-info.json"
     "$bin" -q init --config tiny-tacfilm --fusion film --seed 3 --out "$out/init" --json \
         > "$out/init.json"
 }
