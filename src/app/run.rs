@@ -26,9 +26,8 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     use std::sync::atomic::AtomicBool;
     use std::sync::Arc;
     use tacfilm::control::touch::{self, TouchFeed, TouchMode};
-    use tacfilm::control::{self, safety, ActionSpace, LoopConfig};
+    use tacfilm::control::{self, setup, ActionSpace, LoopConfig};
     use tacfilm::control::{spawn_worker, DeviceChoice};
-    use tacfilm::io::sim::SimConfig;
     use tacfilm::io::sources;
     use tacfilm::load::checkpoint_hash;
 
@@ -51,64 +50,23 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     }
     // --touch: a closed-loop ablation of a touch policy. The source's episodes are listed now,
     // before anything connects; each is read as its episode starts.
-    let touch = match &driver {
-        Driver::Policy(p) => TouchMode::parse(&p.touch)?,
-        Driver::Teleop(_) => TouchMode::Own,
-    };
-    let touch_files = match (&driver, touch) {
-        (Driver::Policy(p), TouchMode::Shuffled) => match &p.touch_source {
-            Some(src) => touch::source_files(src)?,
-            None => anyhow::bail!(
-                "--touch shuffled needs --touch-source LOG_OR_DIR: the episodes whose touch to give"
-            ),
-        },
-        (Driver::Policy(p), _) if p.touch_source.is_some() => {
-            anyhow::bail!("--touch-source is for --touch shuffled")
-        }
-        _ => Vec::new(),
+    let (touch, touch_files) = match &driver {
+        Driver::Policy(p) => setup::touch_plan(&p.touch, p.touch_source.as_deref())?,
+        Driver::Teleop(_) => (TouchMode::Own, Vec::new()),
     };
     if let Driver::Teleop(r) = &driver {
-        // At full deflection a gain is one step's motion: positive, finite, and within the
-        // guard's own per-step limits would be typical; beyond 0.1 m or 0.5 rad per step it is
-        // surely a typo (the guard clamps it either way).
-        for (flag, v, max) in [
-            ("--teleop-translation-gain", r.teleop_translation_gain, 0.1),
-            ("--teleop-rotation-gain", r.teleop_rotation_gain, 0.5),
-        ] {
-            anyhow::ensure!(
-                v.is_finite() && v > 0.0 && v <= max,
-                "{flag} {v}: must be positive and at most {max} per step"
-            );
-        }
+        setup::check_teleop_gains(r.teleop_translation_gain, r.teleop_rotation_gain)?;
     }
-    let mut limits = match &a.safety {
-        Some(p) => safety::SafetyLimits::from_toml_file(p)?,
-        None => safety::SafetyLimits::default(),
-    };
-    if let Some(f) = a.max_force {
-        limits.max_force = f;
-    }
-    if let Some(s) = a.stale_ms {
-        limits.stale_ms = s;
-    }
-    anyhow::ensure!(
-        (1.0..=100.0).contains(&a.hz),
-        "--hz {}: the control rate must be between 1 and 100 Hz",
-        a.hz
-    );
-    anyhow::ensure!(
-        a.max_seconds > 0.0 && a.max_seconds <= 86_400.0,
-        "--max-seconds {}: must be positive and at most a day (86400 s)",
-        a.max_seconds
-    );
     // The limits are checked before anything connects or loads: a run that would not be
     // guarded never starts.
-    let guard = safety::SafetyGuard::new(limits, a.hz, a.override_envelope).map_err(|e| {
-        let from = a.safety.as_ref().map_or(String::new(), |p| {
-            format!(" (from {} and the flags)", p.display())
-        });
-        anyhow::anyhow!("{e:#}{from}")
-    })?;
+    let guard = setup::safety_guard(
+        a.safety.as_deref(),
+        a.max_force,
+        a.stale_ms,
+        a.hz,
+        a.max_seconds,
+        a.override_envelope,
+    )?;
     for o in &guard.overrides {
         eprintln!("warning: safety limit beyond the arm's envelope (--override-envelope): {o}");
     }
@@ -118,31 +76,13 @@ pub fn run_loop(a: &LoopArgs, driver: Driver<'_>) -> Result<i32> {
     // run's clock is its simulated time.
     let robot_spec =
         tacfilm::io::mujoco::spec_with_loop_flags(&a.robot, a.seed, a.hz, a.lockstep, a.latency_ms);
-    anyhow::ensure!(
-        !a.lockstep || robot_spec.starts_with("mujoco:"),
-        "--lockstep needs a simulated arm that steps on command (--robot mujoco:SCENE)"
-    );
+    setup::check_lockstep(a.lockstep, &robot_spec)?;
     let clock = tacfilm::io::mujoco::clock_for(&robot_spec);
-    let mut sim_cfg = SimConfig {
-        fail_at_step: a.sim_fail_at_step,
-        ..SimConfig::default()
-    };
-    if let Some(spec) = &a.sim_stall {
-        let bad = || anyhow::anyhow!("--sim-stall STEP:MS (MS in 0 to 10000)");
-        let (s, ms) = spec.split_once(':').ok_or_else(bad)?;
-        let (s, ms): (u64, f64) = (
-            s.parse().map_err(|_| bad())?,
-            ms.parse().map_err(|_| bad())?,
-        );
-        anyhow::ensure!(ms.is_finite() && (0.0..=10_000.0).contains(&ms), bad());
-        sim_cfg.stall = Some((s, ms));
-    }
-    if let Some(spec) = &a.sim_inject_force {
-        let (s, f) = spec
-            .split_once(':')
-            .ok_or_else(|| anyhow::anyhow!("--sim-inject-force STEP:NEWTONS"))?;
-        sim_cfg.inject_force = Some((s.parse()?, f.parse()?));
-    }
+    let sim_cfg = setup::sim_config(
+        a.sim_fail_at_step,
+        a.sim_stall.as_deref(),
+        a.sim_inject_force.as_deref(),
+    )?;
     let franka_opts = tacfilm::io::franka::FrankaOptions {
         recover_errors: a.recover_errors,
         gripper: !a.no_gripper,

@@ -5,6 +5,7 @@
 pub mod lockstep;
 pub mod safety;
 pub mod schedule;
+pub mod setup;
 pub mod touch;
 pub mod worker;
 
