@@ -1,5 +1,6 @@
 //! The TacFiLM / OpenVLA-OFT policy, written once over [`crate::ops::Ops`].
 
+pub mod config;
 pub mod fusion;
 pub mod heads;
 pub mod layers;
