@@ -249,3 +249,34 @@ fn a_dropped_k_quad_in_the_register_tiled_kernel_is_caught() {
     );
     assert!(results.iter().any(|r| !r.pass));
 }
+
+/// A register-tiled blocking that is disabled (by name here; a failed check disables it the
+/// same way) hands over to the next register-tiled blocking, not to the slower tiled kernel;
+/// with the whole family disabled the tiled kernel runs. Results are right either way.
+#[test]
+fn a_disabled_register_tiled_blocking_falls_back_to_the_next_one() {
+    let next = LinearKernel::Reg(RegKernel {
+        shape: REG_SHAPES[1],
+        f16: false,
+    });
+    for (disabled, expect) in [
+        (LinearKernel::Reg(REG).name(), next),
+        (
+            "linear_reg".to_string(),
+            LinearKernel::Tiled(TILED_SHAPES[0]),
+        ),
+    ] {
+        let Some(gpu) = open(&GpuOptions {
+            linear_direct: Some(false),
+            linear_reg: Some(REG),
+            autotune: false,
+            disable_kernels: vec![disabled.clone()],
+            ..env_options()
+        }) else {
+            return;
+        };
+        assert!(!gpu.kernel_enabled(&LinearKernel::Reg(REG).name()));
+        assert_eq!(gpu.linear_kernel(65, 64).unwrap(), expect, "{disabled}");
+        assert_all_pass(&run_quiet(&gpu, &product_cases()));
+    }
+}

@@ -1,7 +1,7 @@
 use super::coop::{coop_supported, linear_coop, Config};
 use super::{u32_of, weight_defines};
 use crate::gpu::params::{LinearParams, PatchParams};
-use crate::gpu::tune::{RegKernel, TiledShape, DIRECT_ROWS, TILED_SHAPES};
+use crate::gpu::tune::{RegKernel, TiledShape, DIRECT_ROWS, REG_SHAPES, TILED_SHAPES};
 use crate::gpu::{grid, GpuOps, GpuTensor, GpuWeight};
 use crate::ops::check::{self, Dims};
 use crate::ops::Act;
@@ -151,8 +151,8 @@ fn applies(ops: &GpuOps, kernel: LinearKernel, m: usize, k: usize) -> bool {
 /// the first enabled one of the adapter's order. CPU adapters: the barrier-free kernel at the
 /// tuned rows (shared X loads where they apply), its other row blockings, then the GPU
 /// kernels. GPUs: matrix-vector for M ≤ 8, cooperative matrices where the adapter offers a
-/// square configuration, the tuned register-tiled kernel, the tuned tiled
-/// shape, the other tiled shapes. A variant that failed its first-run check or that
+/// square configuration, the tuned register-tiled kernel, its other blockings, the tuned
+/// tiled shape, the other tiled shapes. A variant that failed its first-run check or that
 /// `TACFILM_DISABLE_KERNELS` names is skipped.
 pub(crate) fn select(ops: &GpuOps, m: usize, k: usize) -> Result<LinearKernel> {
     if let Some(f) = ops.forced_linear() {
@@ -180,6 +180,12 @@ pub(crate) fn select(ops: &GpuOps, m: usize, k: usize) -> Result<LinearKernel> {
     }
     if let Some(r) = t.reg {
         order.push(LinearKernel::Reg(r));
+        // The tuned blocking disabled (failed its check, or named by the user): the other
+        // register-tiled blockings in the same precision, then (after f16 products) in f32,
+        // before the slower tiled kernel.
+        for f16 in [r.f16, false] {
+            order.extend(REG_SHAPES.map(|shape| LinearKernel::Reg(RegKernel { shape, f16 })));
+        }
     }
     order.push(LinearKernel::Tiled(t.tiled));
     order.extend(TILED_SHAPES.map(LinearKernel::Tiled));
