@@ -280,3 +280,38 @@ fn a_disabled_register_tiled_blocking_falls_back_to_the_next_one() {
         assert_all_pass(&run_quiet(&gpu, &product_cases()));
     }
 }
+
+/// The runtime check runs with guard regions around its outputs: a register-tiled kernel that
+/// also stores the row past the last one (every value inside the output still right) fails
+/// it, while the same kernel on the runtime's unguarded buffers gives right results.
+#[test]
+fn a_write_past_the_output_is_caught_by_the_runtime_check() {
+    let Some(gpu) = open(&GpuOptions {
+        linear_direct: Some(false),
+        linear_reg: Some(REG),
+        autotune: false,
+        guard: false,
+        ..env_options()
+    }) else {
+        return;
+    };
+    let src = tacfilm::gpu::shader::source("linear_reg").unwrap();
+    let from = "if (gm >= p.m) {";
+    assert!(src.contains(from), "mutation target not in linear_reg.wgsl");
+    gpu.override_shader("linear_reg", src.replacen(from, "if (gm > p.m) {", 1));
+    assert_eq!(gpu.linear_kernel(65, 64).unwrap(), LinearKernel::Reg(REG));
+    // Unguarded, the stray row lands where no one reads: the values compare right.
+    assert_all_pass(&run_quiet(&gpu, &product_cases()));
+    let v = verify::registry(gpu.info(), gpu.features(), gpu.limits(), Some(&gpu))
+        .into_iter()
+        .find(|v| v.name == LinearKernel::Reg(REG).name())
+        .unwrap();
+    let (verdict, results) = tacfilm::kernel_check::check(&gpu, &v);
+    assert!(
+        matches!(&verdict, verify::Verdict::Failed { why } if why.contains("out-of-bounds write")),
+        "{verdict:?}"
+    );
+    assert!(results.iter().any(|r| !r.pass));
+    // The check leaves the runtime's buffers as they were: unguarded, pooled.
+    assert_all_pass(&run_quiet(&gpu, &product_cases()));
+}

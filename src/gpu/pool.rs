@@ -178,7 +178,9 @@ pub(super) struct PoolStats {
 /// Every buffer the ops allocate: pooled (or guarded) tensors and weights.
 pub(super) struct BufferPool {
     pool: Rc<RefCell<Pool>>,
-    guard: bool,
+    /// Guard mode: `GpuOptions::guard`, or switched on for a runtime self-check
+    /// ([`BufferPool::set_guard`]).
+    guard: Cell<bool>,
     /// Largest storage binding: the adapter's limit or `GpuOptions::max_binding`.
     max_binding: u64,
     weight_bytes: Rc<Cell<u64>>,
@@ -196,11 +198,18 @@ impl BufferPool {
         });
         BufferPool {
             pool: Rc::default(),
-            guard,
+            guard: Cell::new(guard),
             max_binding,
             weight_bytes: Rc::new(Cell::new(0)),
             dummy,
         }
+    }
+
+    /// Turn guard mode on or off for the tensors allocated from now on (a tensor keeps the
+    /// layout it was made with, and the guard check reads it from the tensor); returns the
+    /// previous mode.
+    pub(super) fn set_guard(&self, on: bool) -> bool {
+        self.guard.replace(on)
     }
 
     pub(super) fn max_binding(&self) -> u64 {
@@ -259,7 +268,7 @@ impl BufferPool {
         let usage = wgpu::BufferUsages::STORAGE
             | wgpu::BufferUsages::COPY_SRC
             | wgpu::BufferUsages::COPY_DST;
-        if self.guard {
+        if self.guard.get() {
             let cap = GUARD_BYTES + bytes.next_multiple_of(4) + GUARD_BYTES;
             let buffer = dev.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("guarded tensor"),

@@ -17,9 +17,10 @@
 //! by full name or by family (the part before the first `/`, e.g. `linear_reg_f16`).
 //! `tacfilm info` lists every variant with its cached verdict; `tacfilm parity` runs them all.
 //!
-//! The runtime check runs without guard bytes (the runtime's buffers have none), so it sees
-//! wrong values and NaN, not stray writes; those are the CI suite's and `tacfilm parity`'s
-//! (guard mode) job.
+//! The runtime check runs in guard mode whatever the options say (see [`forced`]): every
+//! output it makes is bracketed by guard regions and NaN-filled, so a variant that writes past
+//! its output or leaves an element unwritten fails here too, not only in the CI suite and
+//! `tacfilm parity`. The model's own buffers stay pooled and unguarded.
 //!
 //! The checks themselves (which parity cases, which tolerance) are `crate::kernel_check`'s,
 //! passed in as a [`VariantCheck`]: this backend does not depend on the parity harness.
@@ -305,7 +306,10 @@ pub fn registry(
 }
 
 /// Runs `f` with `v`'s kernel forced on `ops`: every `linear` (or `attention`) call inside
-/// runs that variant; the selection is restored when `f` returns or unwinds.
+/// runs that variant, and every tensor made inside is guarded (bracketed by guard regions and
+/// NaN-filled, as in the parity suite's guard mode), so the check sees a stray write or an
+/// element never written, not only wrong values. The selection and the guard mode are restored
+/// when `f` returns or unwinds.
 pub fn forced<R>(ops: &GpuOps, v: &Variant, f: impl FnOnce() -> R) -> R {
     let _forced = Forced::new(ops, v.force);
     f()
@@ -317,8 +321,12 @@ pub fn forced<R>(ops: &GpuOps, v: &Variant, f: impl FnOnce() -> R) -> R {
 /// test harness.
 pub type VariantCheck<'a> = &'a dyn Fn(&GpuOps, &Variant) -> Verdict;
 
-/// Runs the variant's forced kernel while alive; restores the selection when dropped.
-struct Forced<'a>(&'a GpuOps);
+/// Runs the variant's forced kernel, with guarded outputs, while alive; restores the
+/// selection and the guard mode when dropped.
+struct Forced<'a> {
+    ops: &'a GpuOps,
+    guard_before: bool,
+}
 
 impl<'a> Forced<'a> {
     fn new(ops: &'a GpuOps, force: Force) -> Forced<'a> {
@@ -326,14 +334,16 @@ impl<'a> Forced<'a> {
             Force::Linear(k) => ops.verify.forced_linear.set(Some(k)),
             Force::Attention(k) => ops.verify.forced_attention.set(Some(k)),
         }
-        Forced(ops)
+        let guard_before = ops.buffers.set_guard(true);
+        Forced { ops, guard_before }
     }
 }
 
 impl Drop for Forced<'_> {
     fn drop(&mut self) {
-        self.0.verify.forced_linear.set(None);
-        self.0.verify.forced_attention.set(None);
+        self.ops.verify.forced_linear.set(None);
+        self.ops.verify.forced_attention.set(None);
+        self.ops.buffers.set_guard(self.guard_before);
     }
 }
 
