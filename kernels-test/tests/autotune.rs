@@ -35,6 +35,7 @@ fn only_autotune_reads_the_tuning_cache() {
         direct_rows: 16,
         tiled: TILED_SHAPES[3],
         reg: None,
+        coop: false,
     };
     assert_ne!(cached, LinearTuning::default());
     let info = gpu.info();

@@ -125,6 +125,11 @@ pub struct LinearTuning {
     /// best tiled shape (`None`: the tiled kernel at `tiled`).
     #[serde(default)]
     pub reg: Option<RegKernel>,
+    /// On GPUs with a cooperative-matrix configuration, for M > 8: the tensor-core kernel goes
+    /// first, because the tuner timed it faster than the register-tiled or tiled choice above.
+    /// Untimed (the defaults, a cache from before it was timed): `false`.
+    #[serde(default)]
+    pub coop: bool,
 }
 
 impl Default for LinearTuning {
@@ -133,6 +138,7 @@ impl Default for LinearTuning {
             direct_rows: 8,
             tiled: TILED_SHAPES[0],
             reg: None,
+            coop: false,
         }
     }
 }
@@ -422,6 +428,11 @@ fn measure(ops: &GpuOps) -> Result<(LinearTuning, Vec<(String, f64)>, [usize; 3]
             }
             return Ok(best.1);
         }
+        // Tiled and register-tiled first, with the tensor-core kernel out of the way.
+        let saved = LinearTuning {
+            coop: false,
+            ..saved
+        };
         let mut best_tiled = (f64::INFINITY, saved.tiled);
         for &shape in &TILED_SHAPES {
             let kern = LinearKernel::Tiled(shape);
@@ -455,10 +466,23 @@ fn measure(ops: &GpuOps) -> Result<(LinearTuning, Vec<(String, f64)>, [usize; 3]
                 }
             }
         }
-        Ok::<_, anyhow::Error>(LinearTuning {
+        let chosen = LinearTuning {
             tiled: best_tiled.1,
             reg: best_reg.1,
             ..saved
+        };
+        // Then the cooperative-matrix kernel against that choice: first only where faster.
+        let coop = LinearTuning {
+            coop: true,
+            ..chosen
+        };
+        let coop_ms = time(coop, &|c| matches!(c, LinearKernel::Coop(_)))?;
+        if let (Some(ms), Some(kern)) = (coop_ms, super::kernels::coop::coop_supported(ops)) {
+            timings.push((LinearKernel::Coop(kern).name(), ms));
+        }
+        Ok::<_, anyhow::Error>(LinearTuning {
+            coop: coop_first(coop_ms, best_reg.0),
+            ..chosen
         })
     })();
     ops.set_tuning(saved);
@@ -466,8 +490,29 @@ fn measure(ops: &GpuOps) -> Result<(LinearTuning, Vec<(String, f64)>, [usize; 3]
     Ok((best, timings, shape))
 }
 
+/// Whether the tensor-core kernel goes first: it ran (supported, passed its check, enabled)
+/// and beat the best register-tiled or tiled time.
+fn coop_first(coop_ms: Option<f64>, best_other_ms: f64) -> bool {
+    coop_ms.is_some_and(|ms| ms < best_other_ms)
+}
+
 #[cfg(test)]
 mod tests {
+    use super::{coop_first, LinearTuning};
+
+    #[test]
+    fn the_tensor_core_kernel_goes_first_only_when_timed_faster() {
+        assert!(coop_first(Some(1.0), 2.0));
+        assert!(!coop_first(Some(2.0), 2.0));
+        assert!(!coop_first(Some(3.0), 2.0));
+        // Not run (unsupported, disabled or failed its check): never first.
+        assert!(!coop_first(None, f64::INFINITY));
+        assert!(!LinearTuning::default().coop);
+        // A cache written before the kernel was timed reads as untimed.
+        let old = r#"{"direct_rows": 8, "tiled": {"wg_x": 16, "wg_y": 16, "bk": 16}}"#;
+        assert!(!serde_json::from_str::<LinearTuning>(old).unwrap().coop);
+    }
+
     #[test]
     fn the_wgpu_version_in_the_cache_key_is_the_linked_one() {
         let lock = include_str!("../../Cargo.lock");

@@ -151,7 +151,7 @@ fn applies(ops: &GpuOps, kernel: LinearKernel, m: usize, k: usize) -> bool {
 /// the first enabled one of the adapter's order. CPU adapters: the barrier-free kernel at the
 /// tuned rows (shared X loads where they apply), its other row blockings, then the GPU
 /// kernels. GPUs: matrix-vector for M ≤ 8, cooperative matrices where the adapter offers a
-/// square configuration, the tuned register-tiled kernel, its other blockings, the tuned
+/// square configuration and the tuner timed them faster, the tuned register-tiled kernel, its other blockings, the tuned
 /// tiled shape, the other tiled shapes. A variant that failed its first-run check or that
 /// `TACFILM_DISABLE_KERNELS` names is skipped.
 pub(crate) fn select(ops: &GpuOps, m: usize, k: usize) -> Result<LinearKernel> {
@@ -172,8 +172,9 @@ pub(crate) fn select(ops: &GpuOps, m: usize, k: usize) -> Result<LinearKernel> {
         order.extend(DIRECT_ROWS.map(|rows| LinearKernel::Direct { rows }));
     }
     order.push(LinearKernel::Matvec);
-    if !ops.linear_direct() {
-        // Tensor cores first where the adapter has them and the variant passed its check.
+    if !ops.linear_direct() && t.coop {
+        // Tensor cores first where the adapter has them, the variant passed its check and the
+        // tuner timed it faster than the register-tiled choice.
         if let Some(c) = coop_supported(ops) {
             order.push(LinearKernel::Coop(c));
         }
