@@ -68,15 +68,7 @@ pub fn cases_for(v: &Variant) -> Vec<Case> {
         ]
         .into_iter()
         .map(|(lq, lk, heads, kv_heads, hd, causal, fused)| {
-            Case::Attention(AttnShape {
-                lq,
-                lk,
-                heads,
-                kv_heads,
-                hd,
-                causal,
-                fused,
-            })
+            Case::Attention(AttnShape::new(lq, lk, heads, kv_heads, hd, causal, fused))
         })
         .collect(),
     }

@@ -264,15 +264,9 @@ fn tiled_attention_cases() -> Vec<Case> {
         (17, 17, 4, 4, 12, false, true),
         (9, 40, 4, 4, 32, false, false),
     ] {
-        list.push(Case::Attention(AttnShape {
-            lq,
-            lk,
-            heads,
-            kv_heads,
-            hd,
-            causal,
-            fused,
-        }));
+        list.push(Case::Attention(AttnShape::new(
+            lq, lk, heads, kv_heads, hd, causal, fused,
+        )));
     }
     list
 }

@@ -35,6 +35,26 @@ pub struct AttnShape {
 }
 
 impl AttnShape {
+    pub fn new(
+        lq: usize,
+        lk: usize,
+        heads: usize,
+        kv_heads: usize,
+        hd: usize,
+        causal: bool,
+        fused: bool,
+    ) -> AttnShape {
+        AttnShape {
+            lq,
+            lk,
+            heads,
+            kv_heads,
+            hd,
+            causal,
+            fused,
+        }
+    }
+
     pub fn params(&self) -> AttnParams {
         let mut p = AttnParams::new(self.heads, self.hd);
         p.num_kv_heads = self.kv_heads;

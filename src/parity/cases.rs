@@ -25,27 +25,6 @@ fn attention(v: &mut Vec<Case>, s: AttnShape) {
     v.push(Case::Attention(s));
 }
 
-#[allow(clippy::too_many_arguments)]
-fn attn(
-    lq: usize,
-    lk: usize,
-    heads: usize,
-    kv_heads: usize,
-    hd: usize,
-    causal: bool,
-    fused: bool,
-) -> AttnShape {
-    AttnShape {
-        lq,
-        lk,
-        heads,
-        kv_heads,
-        hd,
-        causal,
-        fused,
-    }
-}
-
 /// The block-quantized weights (q8_0, q4_0) through every product path: K below one block, off
 /// the 32-value block grid by one either way (the last block's padding), a whole number of
 /// blocks, odd and quad K, an odd number of blocks (a padded scale word), M on both sides of
@@ -181,7 +160,10 @@ fn inference_shapes(real_shapes: bool) -> Vec<Case> {
         (5, 12, 4, 2, 16, true, false),
         (6, 6, 1, 1, 6, false, false),
     ] {
-        attention(&mut v, attn(lq, lk, heads, kv_heads, hd, causal, fused));
+        attention(
+            &mut v,
+            AttnShape::new(lq, lk, heads, kv_heads, hd, causal, fused),
+        );
     }
     for &(rows, heads, hd, theta, offset, extra) in &[
         (7, 2, 16, 10000.0, 0, 0),
@@ -257,9 +239,9 @@ fn inference_shapes(real_shapes: bool) -> Vec<Case> {
                 dtype,
             });
         }
-        attention(&mut v, attn(600, 600, 32, 32, 128, false, true));
-        attention(&mut v, attn(600, 600, 32, 32, 64, false, false));
-        attention(&mut v, attn(256, 256, 16, 16, 72, false, true));
+        attention(&mut v, AttnShape::new(600, 600, 32, 32, 128, false, true));
+        attention(&mut v, AttnShape::new(600, 600, 32, 32, 64, false, false));
+        attention(&mut v, AttnShape::new(256, 256, 16, 16, 72, false, true));
         v.push(Case::LayerNorm {
             rows: 600,
             cols: 4096,
@@ -385,7 +367,10 @@ fn training_shapes() -> Vec<Case> {
         (5, 70, 4, 2, 64, true, false),
         (130, 130, 2, 1, 64, true, false),
     ] {
-        attention(&mut v, attn(lq, lk, heads, kv_heads, hd, causal, fused));
+        attention(
+            &mut v,
+            AttnShape::new(lq, lk, heads, kv_heads, hd, causal, fused),
+        );
     }
     v.push(Case::Activation {
         rows: 3,
