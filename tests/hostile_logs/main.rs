@@ -583,7 +583,8 @@ fn image_reads_share_the_bounded_scan() {
 
 /// A recorded session's log, damaged (a flipped byte in a chunk, a cut tail) or replaced by
 /// each hostile file: `replay`, `export --format lerobot` and `dataset info|check` neither
-/// crash nor hang, and when they refuse, they name the file.
+/// crash nor hang, and when they refuse, they name the file; `replay` and `export` in one
+/// `error:` line, the last, after nothing but warnings.
 #[test]
 fn replay_export_and_dataset_refuse_damaged_logs_cleanly() {
     let dir = TempDir::new("subcommands");
@@ -667,6 +668,23 @@ fn replay_export_and_dataset_refuse_damaged_logs_cleanly() {
             );
             if !out.status.success() {
                 assert!(said.contains(name.as_str()), "{what}: {said}");
+                if args[0] == "dataset" {
+                    continue; // `dataset check` reports its problems on stdout (exit status 1)
+                }
+                // One error line, last, naming the file; whatever came before it is a warning.
+                let stderr = String::from_utf8_lossy(&out.stderr);
+                let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+                let errors = lines.iter().filter(|l| l.starts_with("error:")).count();
+                assert!(
+                    errors == 1
+                        && lines
+                            .last()
+                            .is_some_and(|l| l.starts_with("error:") && l.contains(name.as_str()))
+                        && lines
+                            .iter()
+                            .all(|l| l.starts_with("error:") || l.starts_with("warning:")),
+                    "{what}: not one error line:\n{stderr}"
+                );
             }
         }
         std::fs::remove_file(&p).unwrap();
