@@ -308,6 +308,7 @@ pub fn cache_key(info: &wgpu::AdapterInfo) -> String {
         "linear_direct",
         "linear_direct_sg",
         "linear_reg",
+        "linear_coop",
         "common/linear_io",
         "common/direct_io",
         "common/weights",
@@ -368,8 +369,9 @@ pub fn load_or_measure(ops: &GpuOps, dir: Option<&Path>) -> Result<(LinearTuning
 
 /// Time every enabled candidate of the kernels this adapter runs (f32 weights; one warm-up,
 /// the median of three) and keep the fastest. CPU adapters: the barrier-free kernel's row
-/// blockings. GPUs: the tiled shapes and the register-tiled variants; the best tiled shape is
-/// kept either way, as the fallback should the register-tiled one be disabled later.
+/// blockings. GPUs: the tiled shapes and the register-tiled variants (the best tiled shape is
+/// kept either way, as the fallback should the register-tiled one be disabled later), then the
+/// cooperative-matrix kernel, which goes first only if it beat them (`LinearTuning::coop`).
 fn measure(ops: &GpuOps) -> Result<(LinearTuning, Vec<(String, f64)>, [usize; 3])> {
     let shape = if ops.is_software() { SHAPE } else { SHAPE_GPU };
     let [m, k, n] = shape;

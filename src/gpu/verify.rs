@@ -246,7 +246,8 @@ pub fn registry(
                         | LinearKernel::DirectShared { .. }
                         | LinearKernel::Matvec
                 ) || kern == LinearKernel::Tiled(t.tiled)
-                    || t.reg.is_some_and(|r| kern == LinearKernel::Reg(r))
+                    // A tuned register-tiled kernel, and the blockings it falls back to.
+                    || (t.reg.is_some() && matches!(kern, LinearKernel::Reg(_)))
             } else {
                 !matches!(
                     kern,
@@ -349,6 +350,9 @@ impl Drop for Forced<'_> {
 
 /// FNV-1a of a shader's source and every snippet it includes (recursively), as `get` gives
 /// them (the runtime's overrides, or the embedded sources).
+/// Bumped when the runtime check changes what it checks (2: outputs guarded).
+const CHECK_VERSION: &str = "check-v2-guarded";
+
 pub fn source_hash(shader: &str, get: &dyn Fn(&str) -> Option<String>) -> String {
     let mut parts = Vec::new();
     let mut todo = vec![shader.to_string()];
@@ -365,9 +369,10 @@ pub fn source_hash(shader: &str, get: &dyn Fn(&str) -> Option<String>) -> String
         parts.push((name, src));
     }
     parts.sort();
-    let flat: Vec<&str> = parts
-        .iter()
-        .flat_map(|(n, s)| [n.as_str(), s.as_str()])
+    // How the check itself runs is part of what a verdict vouches for: a verdict cached by an
+    // older check (before its outputs were guarded) is checked afresh.
+    let flat: Vec<&str> = std::iter::once(CHECK_VERSION)
+        .chain(parts.iter().flat_map(|(n, s)| [n.as_str(), s.as_str()]))
         .collect();
     format!("{:016x}", tune::fnv1a_str(&flat))
 }
