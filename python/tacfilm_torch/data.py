@@ -610,7 +610,7 @@ class PromptTokenizer:
 def load_lerobot_episodes(root, cfg, include_failures=False):
     """A LeRobot dataset (v3.0, as `tacfilm export --format lerobot` writes it) read through
     lerobot's own `LeRobotDataset`, into the samples `tacfilm train --data DS` makes of it
-    (src/io/lerobot.rs): cameras `observation.images.third_person` then `.wrist` (else the
+    (src/dataset/lerobot/): cameras `observation.images.third_person` then `.wrist` (else the
     other image features in name order), the tactile pair `observation.images.tactile` /
     `.tactile_prev` with the episode's `tacfilm/tactile_background`, proprio the first
     `proprio_dim` values of `observation.state` (zero-padded), `action`; the prompt from the

@@ -8,8 +8,7 @@ use tacfilm::dataset::lerobot as lr;
 
 /// `tacfilm export DIR... --format lerobot --out DS`.
 pub fn export(dirs: &[PathBuf], out: &Path, video: bool, stride: usize, json: bool) -> Result<i32> {
-    let files = tacfilm::dataset::logs::files(dirs)?;
-    let summary = lr::export(&files, out, video, stride)?;
+    let summary = lr::export(dirs, out, video, stride)?;
     let fps = summary.fps;
     if json {
         println!("{}", serde_json::to_string_pretty(&summary)?);

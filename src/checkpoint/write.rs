@@ -22,7 +22,7 @@ pub fn write_safetensors(
 ) -> Result<()> {
     let tmp = crate::files::temp_for(path);
     let written = safetensors::serialize_to_file(tensors, metadata, &tmp)
-        .map_err(|e| anyhow!("writing {}: {e}", tmp.display()))
+        .map_err(|e| anyhow!("writing {}: {e}", path.display()))
         .and_then(|()| sort_metadata_in_place(&tmp));
     if let Err(e) = written {
         let _ = std::fs::remove_file(&tmp);

@@ -1,7 +1,7 @@
-//! What a closed-loop run checks before anything connects or loads: the rate and duration, the
-//! safety limits (a run that would not be guarded never starts), the touch ablation's sources,
-//! the teleoperation gains and the simulator's fault injections. `tacfilm run` and `record`
-//! call these in this order; each error names the flag it is about.
+//! What a closed-loop run checks before anything connects or loads. `tacfilm run` and `record`
+//! call these in this order: the touch ablation's sources, the teleoperation gains, the safety
+//! guard (its limits, the rate and the duration: a run that would not be guarded never
+//! starts), `--lockstep`, and the simulator's fault injections. Each error names its flag.
 
 use super::safety::{SafetyGuard, SafetyLimits};
 use super::touch::{self, TouchMode};
@@ -43,8 +43,8 @@ pub fn check_teleop_gains(translation: f64, rotation: f64) -> Result<()> {
 
 /// The safety guard of a run at `hz`: the limits of `--safety FILE` (else the defaults) with
 /// `--max-force` and `--stale-ms` over them, checked against the arm's envelope unless
-/// `--override-envelope` (the guard's `overrides` then list what goes beyond it). `--hz` and
-/// `--max-seconds` are checked first.
+/// `--override-envelope` (the guard's `overrides` then list what goes beyond it). After the
+/// file is read, and before the limits are checked, `--hz` and `--max-seconds`.
 pub fn safety_guard(
     file: Option<&Path>,
     max_force: Option<f64>,
@@ -110,10 +110,9 @@ pub fn sim_config(
         sim.stall = Some((s, ms));
     }
     if let Some(spec) = inject_force {
-        let (s, f) = spec
-            .split_once(':')
-            .ok_or_else(|| anyhow!("--sim-inject-force STEP:NEWTONS"))?;
-        sim.inject_force = Some((s.parse()?, f.parse()?));
+        let bad = || anyhow!("--sim-inject-force STEP:NEWTONS");
+        let (s, f) = spec.split_once(':').ok_or_else(bad)?;
+        sim.inject_force = Some((s.parse().map_err(|_| bad())?, f.parse().map_err(|_| bad())?));
     }
     Ok(sim)
 }

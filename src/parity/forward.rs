@@ -1,6 +1,6 @@
 //! The forward direction: each case's inference op ([`Ops`]) runs on the backend under test
 //! and on the CPU reference from the same seeded inputs, and the outputs are compared (see
-//! [`super`]). The cases are [`super::cases`]'s, those with a forward op.
+//! [`super`]). The cases are [`super::cases::all`]'s, those with a forward op.
 
 use super::case::{in_mode, weight, Case, Mode};
 use super::{compare, CaseResult, Report, Tolerance};

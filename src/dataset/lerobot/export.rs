@@ -289,15 +289,17 @@ pub struct ExportSummary {
     pub features: Vec<String>,
 }
 
-/// Writes the episode logs `files` as a LeRobot dataset in the new (or empty) folder `out`
-/// (`tacfilm export`). `stride`: sensor frames between the tactile pair, for steps whose log
-/// names no pair (older logs).
-pub fn export(files: &[PathBuf], out: &Path, video: bool, stride: usize) -> Result<ExportSummary> {
+/// Writes the episode logs of `dirs` (files, or folders searched as
+/// [`crate::dataset::logs::files`] does) as a LeRobot dataset in the new (or empty) folder
+/// `out` (`tacfilm export`). `stride`: sensor frames between the tactile pair, for steps whose
+/// log names no pair (older logs).
+pub fn export(dirs: &[PathBuf], out: &Path, video: bool, stride: usize) -> Result<ExportSummary> {
     ensure!(
         !video,
         "--video: this tacfilm has no video encoder; without --video every frame is stored \
          as an image feature with the bytes the log holds, which lerobot reads the same way"
     );
+    let files = crate::dataset::logs::files(dirs)?;
     new_dir(out)?;
     let _lock = crate::files::OutputLock::acquire(out, "export")?;
     let mut features: Option<BTreeMap<String, Feature>> = None;

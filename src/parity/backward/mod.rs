@@ -12,7 +12,7 @@
 //! the math (a one-key attention's dq) is rounding noise on both sides, so where every reference
 //! value is within the op's absolute bound of zero, that bound alone judges it.
 //!
-//! The cases are the forward's ([`super::cases`]), one list: every case whose op has a
+//! The cases are the forward's ([`super::cases::all`]), one list: every case whose op has a
 //! backward runs it, at the same shape and weight dtype, with the gradients the case asks for;
 //! the list's training shapes add grouped-query and cross attention with fused QKV, repeated
 //! ids, one realistic width (K = N = 1024) per matrix op, the loss, AdamW over several steps,
