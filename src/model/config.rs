@@ -1,10 +1,34 @@
 //! The policy's hyperparameters: the towers, the tactile encoder, the language model, the
 //! fusion and the chunk (candle keeps a model's `Config` beside it). Read from a checkpoint's
 //! `config.json`, `tacfilm.json` and `dataset_statistics.json` by `crate::checkpoint::config`,
-//! which also holds the limits they are checked against and the presets.
+//! which also holds the limits they are checked against and the presets; this module imports
+//! nothing from it.
 
-use crate::checkpoint::config::{Bounds, Normalization, TACTILE_CHANS};
 use crate::ops::Act;
+
+/// Tactile input channels: the runtime feeds the (current, previous) RGB frame pair.
+pub(crate) const TACTILE_CHANS: usize = 6;
+
+/// Which bounds of `dataset_statistics.json` normalise actions and proprio.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Normalization {
+    BoundsQ99,
+    Bounds,
+}
+
+/// One side (action or proprio) of `dataset_statistics.json`: the bounds used and the mask.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Bounds {
+    pub lo: Vec<f32>,
+    pub hi: Vec<f32>,
+    pub mask: Vec<bool>,
+    /// Per dim, its value where the statistics say it never varied (`min == max`); empty when
+    /// the statistics have no `min`/`max`. Training (training.md) makes such a dim's target 0,
+    /// so the network's output there carries nothing: an unmasked one (the gripper of demos
+    /// that hold the object throughout) is un-normalised to this constant rather than to the
+    /// raw 0, which a gripper reads as half open.
+    pub constant: Vec<Option<f32>>,
+}
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum PosEmbed {

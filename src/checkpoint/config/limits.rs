@@ -63,8 +63,6 @@ pub(super) const MAX_MLP_RATIO: f64 = 64.0;
 pub(super) const MAX_PIXEL_MEAN: f32 = 1e3;
 pub(super) const MIN_PIXEL_STD: f32 = 1e-3;
 pub(super) const MAX_PIXEL_STD: f32 = 1e3;
-/// Tactile input channels: the runtime feeds the (current, previous) RGB frame pair.
-pub(crate) const TACTILE_CHANS: usize = 6;
 /// Sensor frames a tactile pair may span (`frame_stride`): about a second at 60 fps. The
 /// sensor's frame ring (`io::digit::RING_LEN`) is sized from it.
 pub const MAX_FRAME_STRIDE: usize = 63;

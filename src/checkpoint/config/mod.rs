@@ -138,4 +138,3 @@ use checks::*;
 use json::*;
 pub use limits::*;
 use parts::*;
-pub use stats::*;

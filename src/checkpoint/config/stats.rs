@@ -5,26 +5,6 @@ use super::*;
 use anyhow::{anyhow, ensure, Result};
 use serde_json::Value;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Normalization {
-    BoundsQ99,
-    Bounds,
-}
-
-/// One side (action or proprio) of `dataset_statistics.json`: the bounds used and the mask.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Bounds {
-    pub lo: Vec<f32>,
-    pub hi: Vec<f32>,
-    pub mask: Vec<bool>,
-    /// Per dim, its value where the statistics say it never varied (`min == max`); empty when
-    /// the statistics have no `min`/`max`. Training (training.md) makes such a dim's target 0,
-    /// so the network's output there carries nothing: an unmasked one (the gripper of demos
-    /// that hold the object throughout) is un-normalised to this constant rather than to the
-    /// raw 0, which a gripper reads as half open.
-    pub constant: Vec<Option<f32>>,
-}
-
 impl Bounds {
     /// One side of a statistics entry; `at` is `file: key.action`. Every array that is present
     /// (`mean`, `std`, `min`, `max`, `q01`, `q99`) is checked, not only the two bounds used, so
