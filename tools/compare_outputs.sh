@@ -2,7 +2,7 @@
 # Are two builds of tacfilm the same program? Runs both on the same inputs and compares what
 # they write byte for byte: `infer`'s chunk (CPU and the software adapter), `train`'s gradients,
 # batch and checkpoint, `export`'s LeRobot dataset and `import`'s logs of it, `dataset
-# info|check`, `replay`'s report and `init`'s checkpoint.
+# info|check`, `replay`'s report, `init`'s checkpoint and `parity --json` (every case's errors).
 # A refactor that is only a move must leave every one of them identical.
 #
 #   bash tools/compare_outputs.sh BEFORE_BINARY AFTER_BINARY [WORKDIR]
@@ -56,11 +56,13 @@ if [ ! -d "$bases" ]; then
     done
 fi
 
-# Everything one binary writes, under $work/NAME.
+# Everything one binary writes, under $work/NAME. Each build tunes and checks its kernels
+# afresh in its own cache folder (sharing one would let AFTER reuse BEFORE's verdicts).
 outputs() {
     local bin=$1 out=$work/$2
-    rm -rf "$out"
+    rm -rf "$out" "$work/cache-$2"
     mkdir -p "$out"
+    export TACFILM_CACHE_DIR=$work/cache-$2
     for f in "${fixtures[@]}"; do
         local ck=$root/tests/fixtures/$f
         [ -d "$ck" ] || continue
@@ -87,22 +89,40 @@ outputs() {
     "$bin" -q dataset info "$logs" --json > "$out/dataset-info.json"
     "$bin" -q init --config tiny-tacfilm --fusion film --seed 3 --out "$out/init" --json \
         > "$out/init.json"
+    if [ "${SKIP_GPU:-0}" != 1 ]; then
+        # Every kernel against the CPU reference: the cases, their inputs and their errors.
+        "$bin" -q parity --adapter software --json > "$out/parity.json"
+    fi
 }
 
 outputs "$before" before
 outputs "$after" after
 
-# Timings (durations, rates) and the output folder's own name are the only things allowed to
-# differ: in JSON the fields named so, in train_log.csv its last column (samples_per_s).
+# Timings and the output folder's own name are the only things allowed to differ: in JSON the
+# fields named in TIMINGS (any depth), in train_log.csv its last column (samples_per_s). The
+# normalised copies are written to files first, so a normaliser that fails fails the run
+# instead of comparing two empty streams.
 normalise() {
-    case $1 in
-    *.json)
-        sed -E -e 's/"([a-z_]*(_ms|_s|seconds|per_s|elapsed|wall)[a-z_]*)": *[-0-9.eE+]+/"\1": T/g' \
-            -e "s#$work/(before|after)#OUT#g" "$1"
-        ;;
-    *train_log.csv) sed -E 's/,[^,]*$/,T/' "$1" ;;
-    *) cat "$1" ;;
-    esac
+    python3 - "$1" "$2" "$work" <<'PY'
+import csv, io, json, sys
+src, dst, work = sys.argv[1:4]
+TIMINGS = {"first_step_ms", "load_ms", "step_ms", "samples_per_s", "seconds", "gpu_ms"}
+text = open(src).read()
+for side in ("before", "after"):
+    text = text.replace(f"{work}/{side}", "OUT")
+if src.endswith(".json"):
+    def mask(o):
+        if isinstance(o, dict):
+            return {k: ("T" if k in TIMINGS else mask(v)) for k, v in o.items()}
+        if isinstance(o, list):
+            return [mask(v) for v in o]
+        return o
+    text = json.dumps(mask(json.loads(text)), indent=1)
+else:
+    rows = list(csv.reader(io.StringIO(text)))
+    text = "\n".join(",".join(r[:-1]) for r in rows)
+open(dst, "w").write(text)
+PY
 }
 
 status=0
@@ -112,7 +132,9 @@ while IFS= read -r f; do
         echo "missing after: $f"
         status=1
     elif [[ $f == *.json || $f == *train_log.csv ]]; then
-        if ! cmp -s <(normalise "$f") <(normalise "$work/after/$f"); then
+        normalise "$f" "$work/norm-before"
+        normalise "$work/after/$f" "$work/norm-after"
+        if ! cmp -s "$work/norm-before" "$work/norm-after"; then
             echo "DIFFERS: $f"
             status=1
         else
