@@ -161,37 +161,43 @@ pub(crate) fn select(ops: &GpuOps, m: usize, k: usize) -> Result<LinearKernel> {
         }
     }
     let t = ops.tuning();
-    let mut order = Vec::with_capacity(12);
-    if ops.linear_direct() {
-        order.push(LinearKernel::DirectShared {
+    let direct = ops.linear_direct();
+    // Built lazily on every call (this runs per dispatch): no allocation.
+    let barrier_free = [
+        LinearKernel::DirectShared {
             rows: t.direct_rows,
-        });
-        order.push(LinearKernel::Direct {
+        },
+        LinearKernel::Direct {
             rows: t.direct_rows,
-        });
-        order.extend(DIRECT_ROWS.map(|rows| LinearKernel::Direct { rows }));
-    }
-    order.push(LinearKernel::Matvec);
-    if !ops.linear_direct() && t.coop {
-        // Tensor cores first where the adapter has them, the variant passed its check and the
-        // tuner timed it faster than the register-tiled choice.
-        if let Some(c) = coop_supported(ops) {
-            order.push(LinearKernel::Coop(c));
-        }
-    }
-    if let Some(r) = t.reg {
-        order.push(LinearKernel::Reg(r));
-        // The tuned blocking disabled (failed its check, or named by the user): the other
-        // register-tiled blockings in the same precision, then (after f16 products) in f32,
-        // before the slower tiled kernel.
-        for f16 in [r.f16, false] {
-            order.extend(REG_SHAPES.map(|shape| LinearKernel::Reg(RegKernel { shape, f16 })));
-        }
-    }
-    order.push(LinearKernel::Tiled(t.tiled));
-    order.extend(TILED_SHAPES.map(LinearKernel::Tiled));
-    order
-        .into_iter()
+        },
+    ]
+    .into_iter()
+    .chain(DIRECT_ROWS.map(|rows| LinearKernel::Direct { rows }))
+    .filter(move |_| direct);
+    // Tensor cores first where the adapter has them, the variant passed its check and the
+    // tuner timed it faster than the register-tiled choice.
+    let coop = (!direct && t.coop)
+        .then(|| coop_supported(ops))
+        .flatten()
+        .map(LinearKernel::Coop);
+    // The tuned register-tiled blocking; should it be disabled (failed its check, or named by
+    // the user), the other blockings in the same precision, then (after f16 products) in f32,
+    // before the slower tiled kernel.
+    let reg = t.reg.into_iter().flat_map(|r| {
+        std::iter::once(r)
+            .chain(
+                [r.f16, false]
+                    .into_iter()
+                    .flat_map(|f16| REG_SHAPES.map(move |shape| RegKernel { shape, f16 })),
+            )
+            .map(LinearKernel::Reg)
+    });
+    barrier_free
+        .chain([LinearKernel::Matvec])
+        .chain(coop)
+        .chain(reg)
+        .chain([LinearKernel::Tiled(t.tiled)])
+        .chain(TILED_SHAPES.map(LinearKernel::Tiled))
         .find(|&c| applies(ops, c, m, k) && ops.kernel_enabled(&c.name()))
         .ok_or_else(|| anyhow!("linear: every kernel variant is disabled on this adapter"))
 }
