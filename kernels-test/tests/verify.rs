@@ -84,6 +84,14 @@ fn product_cases() -> Vec<Case> {
     ]
 }
 
+/// `REG`'s entry in the adapter's variant registry.
+fn reg_variant(gpu: &GpuOps) -> verify::Variant {
+    verify::registry(gpu.info(), gpu.features(), gpu.limits(), Some(gpu))
+        .into_iter()
+        .find(|v| v.name == LinearKernel::Reg(REG).name())
+        .expect("the register-tiled variant is registered")
+}
+
 fn status<'a>(gpu: &'a GpuOps, name: &str) -> verify::VariantStatus {
     gpu.verification()
         .into_iter()
@@ -238,10 +246,7 @@ fn a_dropped_k_quad_in_the_register_tiled_kernel_is_caught() {
         "linear_reg",
         src.replacen(from, "if (e >= WQ || gn >= p.n || gk + 4u >= p.k) {", 1),
     );
-    let v = verify::registry(gpu.info(), gpu.features(), gpu.limits(), Some(&gpu))
-        .into_iter()
-        .find(|v| v.name == LinearKernel::Reg(REG).name())
-        .unwrap();
+    let v = reg_variant(&gpu);
     let (verdict, results) = tacfilm::kernel_check::check(&gpu, &v);
     assert!(
         matches!(verdict, verify::Verdict::Failed { .. }),
@@ -302,10 +307,7 @@ fn a_write_past_the_output_is_caught_by_the_runtime_check() {
     assert_eq!(gpu.linear_kernel(65, 64).unwrap(), LinearKernel::Reg(REG));
     // Unguarded, the stray row lands where no one reads: the values compare right.
     assert_all_pass(&run_quiet(&gpu, &product_cases()));
-    let v = verify::registry(gpu.info(), gpu.features(), gpu.limits(), Some(&gpu))
-        .into_iter()
-        .find(|v| v.name == LinearKernel::Reg(REG).name())
-        .unwrap();
+    let v = reg_variant(&gpu);
     let (verdict, results) = tacfilm::kernel_check::check(&gpu, &v);
     assert!(
         matches!(&verdict, verify::Verdict::Failed { why } if why.contains("out-of-bounds write")),
